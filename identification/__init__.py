@@ -1,0 +1,1 @@
+"""System identification from recorded digs (planned; see the project issues)."""

@@ -1,0 +1,1 @@
+"""Automatic controller-gain tuning (planned; see the project issues)."""
