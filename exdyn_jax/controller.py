@@ -33,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
-from exdyn_jax.dynamics import bias_forces, friction_torques, inverse_dynamics, mass_matrix
+from exdyn_jax.dynamics import friction_scalar, friction_torques, mass_matrix, rnea, rnea_scalar
+from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
 SPACES = ("torque", "acceleration")
@@ -143,8 +144,45 @@ def nominal_machine(machine: Machine, mass_offset) -> Machine:
     return dataclasses.replace(machine, links=links)
 
 
+def feedforward_torque(nominal: Machine, gains: Gains, q_d, qd_d, qdd_d, load_d):
+    """The part of the command that depends on the reference only, ``(..., 3)`` N m.
+
+    Torque space: ``ID_hat(q_d, qd_d, qdd_d) + F_load_d`` (the primary controller
+    of Fig. 4); acceleration space: ``F_load_d`` (the inverse dynamics is
+    evaluated at the measured state, see :func:`control_torque_scalar`).
+    Vectorised over leading axes, so a simulator computes it once per run.
+    """
+    load_d = jnp.asarray(load_d)
+    if gains.space == "acceleration":
+        return load_d
+    tau = rnea(nominal, q_d, qd_d, qdd_d) + friction_torques(nominal, qd_d)
+    return tau + load_d
+
+
+def control_torque_scalar(nominal: Machine, gains: Gains, geo_m: ChainGeometry, qd_m, e, ed, qdd_d, ff, load, load_d):
+    """Joint torque command of Fig. 4 on scalars (3-tuples), N m.
+
+    Args:
+        nominal: the controller's (mass-offset) model.
+        geo_m: chain geometry at the measured angles.
+        qd_m: measured rates.
+        e, ed: tracking error ``q_d - q`` and its rate.
+        qdd_d: reference acceleration.
+        ff: :func:`feedforward_torque` at this sample.
+        load, load_d: measured and desired load torques ``-J^T F_tip``.
+    """
+    kp, kd, kf = gains.kp, gains.kd, gains.kf
+    force = tuple(ff[i] + kf[i] * (load[i] - load_d[i]) for i in range(3))
+    if gains.space == "torque":
+        return tuple(force[i] + kp[i] * e[i] + kd[i] * ed[i] for i in range(3))
+    v = tuple(qdd_d[i] + kd[i] * ed[i] + kp[i] * e[i] for i in range(3))
+    inv = rnea_scalar(nominal, geo_m, qd_m, v)  # D_hat v + C_hat qd + G_hat
+    fr = friction_scalar(nominal, qd_m)
+    return tuple(inv[i] + fr[i] + force[i] for i in range(3))
+
+
 def control_torque(nominal: Machine, gains: Gains, q, qd, q_d, qd_d, qdd_d, load, load_d):
-    """Joint torque command of Fig. 4, ``(3,)`` N m.
+    """Joint torque command of Fig. 4 for one sample, ``(3,)`` N m.
 
     Args:
         nominal: the controller's (mass-offset) model.
@@ -153,10 +191,10 @@ def control_torque(nominal: Machine, gains: Gains, q, qd, q_d, qd_d, qdd_d, load
         load: measured load torque ``F_load = -J^T F_tip`` ``(3,)`` N m.
         load_d: desired load torque ``(3,)`` N m.
     """
-    e = q_d - q
-    ed = qd_d - qd
-    force_term = load_d + gains.kf * (load - load_d)
-    if gains.space == "torque":
-        return inverse_dynamics(nominal, q_d, qd_d, qdd_d) + gains.kp * e + gains.kd * ed + force_term
-    v = qdd_d + gains.kd * ed + gains.kp * e
-    return mass_matrix(nominal, q) @ v + bias_forces(nominal, q, qd) + friction_torques(nominal, qd) + force_term
+    t = lambda x: tuple(jnp.asarray(x)[i] for i in range(3))  # noqa: E731
+    ff = feedforward_torque(nominal, gains, q_d, qd_d, qdd_d, load_d)
+    geo = chain_geometry(nominal, *t(q))
+    e = t(jnp.asarray(q_d) - jnp.asarray(q))
+    ed = t(jnp.asarray(qd_d) - jnp.asarray(qd))
+    tau = control_torque_scalar(nominal, gains, geo, t(qd), e, ed, t(qdd_d), t(ff), t(load), t(load_d))
+    return jnp.stack(tau)

@@ -4,10 +4,15 @@ Equation of motion (``docs/model-conventions.md``)::
 
     D(q) qdd + C(q, qd) qd + G(q) + B(qd) = Gamma(q) F_ram + J_tip(q)^T F_tip
 
-Everything here is computed by a recursive Newton-Euler pass (eqs. 4-14, as
-corrected) specialised to the plane of the digging motion: forward recursion of
-link angular rates and accelerations and of joint and centre-of-mass linear
-accelerations, backward recursion of joint forces and moments. Gravity enters as
+Torques come from a recursive Newton-Euler pass (eqs. 4-14, as corrected)
+specialised to the plane of the digging motion: forward recursion of link
+angular rates and accelerations and of joint and centre-of-mass linear
+accelerations, backward recursion of joint forces and moments. The inertia
+matrix is the composite sum ``sum_i m_i Jv_i^T Jv_i + I_i Jw_i^T Jw_i``.
+
+The kernels (``*_scalar``) work on tuples of scalars (see
+:class:`~exdyn_jax.kinematics.ChainGeometry`) because that is what XLA
+vectorises best across a batch; the array functions below wrap them. Gravity enters as
 an upward acceleration of the base, so ``G(q) = dV/dq`` with ``g`` a magnitude.
 The full 3-D, four-joint recursion is in :mod:`exdyn_jax.full_model`; this
 module is its theta1-locked special case (the tests check they agree).
@@ -19,20 +24,10 @@ and work under ``jit``, ``vmap`` and ``grad``.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
+from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
-
-
-def _cross(a, b):
-    """z-component of the cross product of two planar vectors (last axis 2)."""
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _perp(v):
-    """Rotate a planar vector by +90 deg (= e_z x v)."""
-    return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
 
 
 def payload_links(machine: Machine, payload_mass=0.0):
@@ -47,50 +42,149 @@ def payload_links(machine: Machine, payload_mass=0.0):
     return mass, lk.inertia_zz
 
 
+def _masses(machine: Machine, payload_mass):
+    m = machine.links.mass
+    return (m[0], m[1], m[2] + payload_mass)
+
+
+def rnea_scalar(machine: Machine, geo: ChainGeometry, qd, qdd, *, gravity=True, f_tip=None, payload_mass=0.0):
+    """Planar recursive Newton-Euler on scalars (see :class:`ChainGeometry`).
+
+    Args:
+        geo: the chain at the configuration.
+        qd, qdd: tuples of three scalars (rad/s, rad/s^2).
+        f_tip: ``(fx, fz)`` force on the edge, N, or ``None``.
+
+    Returns:
+        tuple of three joint torques, N m: ``D qdd + C qd + G - J^T f_tip``
+        (``G`` only if ``gravity``).
+    """
+    mass = _masses(machine, payload_mass)
+    inertia = machine.links.inertia_zz
+    g = machine.gravity if gravity else 0.0 * machine.gravity
+    omega = (qd[0], qd[0] + qd[1], qd[0] + qd[1] + qd[2])
+    alpha = (qdd[0], qdd[0] + qdd[1], qdd[0] + qdd[1] + qdd[2])
+    ax, az = 0.0 * g, g  # the base accelerates upward: gravity
+    a_com, r_link, r_com = [], [], []
+    for i in range(3):  # forward recursion
+        (x0, z0), (x1, z1) = geo.joints[i], geo.joints[i + 1]
+        gx, gz = geo.coms[i]
+        rl, rc = (x1 - x0, z1 - z0), (gx - x0, gz - z0)
+        w2 = omega[i] * omega[i]
+        a_com.append((ax - alpha[i] * rc[1] - w2 * rc[0], az + alpha[i] * rc[0] - w2 * rc[1]))
+        ax, az = ax - alpha[i] * rl[1] - w2 * rl[0], az + alpha[i] * rl[0] - w2 * rl[1]
+        r_link.append(rl)
+        r_com.append(rc)
+    # backward recursion: (fx, fz), n = force and moment on link i from link i-1
+    if f_tip is None:
+        fx = fz = 0.0 * g
+    else:
+        fx, fz = -f_tip[0], -f_tip[1]
+    n = 0.0 * g
+    tau = [None, None, None]
+    for i in (2, 1, 0):
+        rl, rc = r_link[i], r_com[i]
+        nfx, nfz = mass[i] * a_com[i][0] + fx, mass[i] * a_com[i][1] + fz
+        n = (
+            inertia[i] * alpha[i]
+            + n
+            + (rc[0] * nfz - rc[1] * nfx)
+            + ((rl[0] - rc[0]) * fz - (rl[1] - rc[1]) * fx)
+        )
+        tau[i] = n
+        fx, fz = nfx, nfz
+    return tuple(tau)
+
+
+def mass_matrix_scalar(machine: Machine, geo: ChainGeometry, payload_mass=0.0):
+    """Unique entries ``(D00, D01, D02, D11, D12, D22)`` of the inertia matrix, kg m^2.
+
+    Composite form ``D_jk = sum_{i >= max(j, k)} m_i (G_i - O_j).(G_i - O_k) + I_i``
+    (planar: the COM Jacobian columns are ``e_z x (G_i - O_j)``).
+    """
+    mass = _masses(machine, payload_mass)
+    inertia = machine.links.inertia_zz
+    D = {}
+    for j in range(3):
+        for k in range(j, 3):
+            total = 0.0
+            for i in range(k, 3):
+                gx, gz = geo.coms[i]
+                (xj, zj), (xk, zk) = geo.joints[j], geo.joints[k]
+                total = total + mass[i] * ((gx - xj) * (gx - xk) + (gz - zj) * (gz - zk)) + inertia[i]
+            D[j, k] = total
+    return D[0, 0], D[0, 1], D[0, 2], D[1, 1], D[1, 2], D[2, 2]
+
+
+def cholesky_solve_scalar(D, b):
+    """Solve ``D x = b`` for symmetric positive definite ``D`` given as its unique
+    entries ``(D00, D01, D02, D11, D12, D22)`` and ``b`` a 3-tuple, by an
+    unrolled Cholesky factorisation (cheap under ``vmap``; no LAPACK call)."""
+    d00, d01, d02, d11, d12, d22 = D
+    l00 = jnp.sqrt(d00)
+    l10 = d01 / l00
+    l20 = d02 / l00
+    l11 = jnp.sqrt(d11 - l10 * l10)
+    l21 = (d12 - l20 * l10) / l11
+    l22 = jnp.sqrt(d22 - l20 * l20 - l21 * l21)
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return x0, x1, x2
+
+
+def friction_scalar(machine: Machine, qd):
+    """Joint friction on a 3-tuple of rates, N m."""
+    fr = machine.friction
+    return tuple(fr.viscous[i] * qd[i] + fr.coulomb[i] * jnp.tanh(qd[i] / fr.velocity_scale) for i in range(3))
+
+
+def forward_dynamics_scalar(machine: Machine, geo: ChainGeometry, qd, tau, *, f_tip=None, payload_mass=0.0):
+    """Joint accelerations (3-tuple, rad/s^2) on scalars; friction included."""
+    zero = (0.0 * qd[0],) * 3
+    h = rnea_scalar(machine, geo, qd, zero, f_tip=f_tip, payload_mass=payload_mass)
+    b = friction_scalar(machine, qd)
+    D = mass_matrix_scalar(machine, geo, payload_mass)
+    return cholesky_solve_scalar(D, tuple(tau[i] - h[i] - b[i] for i in range(3)))
+
+
+# ----------------------------------------------------------------------------- array API
+
+
+def _tuple(x):
+    x = jnp.asarray(x)
+    return x[..., 0], x[..., 1], x[..., 2]
+
+
+def _geometry(machine: Machine, q):
+    return chain_geometry(machine, *_tuple(q))
+
+
 def rnea(machine: Machine, q, qd, qdd, *, gravity=True, f_tip=None, payload_mass=0.0):
     """Planar recursive Newton-Euler: joint torques for a motion, ``(3,)`` N m.
 
     Returns ``D qdd + C qd + G - J_tip^T f_tip`` (``G`` only if ``gravity``;
     friction is not included: see :func:`friction_torques`).
     """
-    lk = machine.links
-    q, qd, qdd = jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
-    mass, inertia = payload_links(machine, payload_mass)
-    phi = jnp.cumsum(q)
-    omega = jnp.cumsum(qd)
-    alpha = jnp.cumsum(qdd)
-    e = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)  # (3, 2) link directions
-    com_dir = jnp.stack([jnp.cos(phi + lk.com_angle), jnp.sin(phi + lk.com_angle)], axis=-1)
-    r_link = lk.length[:, None] * e  # O_{i-1} -> O_i
-    r_com = lk.com_distance[:, None] * com_dir  # O_{i-1} -> G_i
+    f = None if f_tip is None else _pair(f_tip)
+    tau = rnea_scalar(
+        machine, _geometry(machine, q), _tuple(qd), _tuple(qdd), gravity=gravity, f_tip=f, payload_mass=payload_mass
+    )
+    return jnp.stack(tau, axis=-1)
 
-    g = machine.gravity if gravity else 0.0 * machine.gravity
-    a_joint = jnp.stack([0.0 * g, g])  # base accelerates upward: gravity
-    a_com = []
-    for i in range(3):  # forward recursion
-        w2 = omega[i] ** 2
-        a_com.append(a_joint + alpha[i] * _perp(r_com[i]) - w2 * r_com[i])
-        a_joint = a_joint + alpha[i] * _perp(r_link[i]) - w2 * r_link[i]
 
-    # backward recursion: f, n = force and moment on link i from link i-1 at O_{i-1}
-    f_next = jnp.zeros(2, dtype=phi.dtype) if f_tip is None else -jnp.asarray(f_tip, phi.dtype)
-    n_next = jnp.zeros((), dtype=phi.dtype)
-    tau = [None, None, None]
-    for i in (2, 1, 0):
-        f = mass[i] * a_com[i] + f_next
-        n = inertia[i] * alpha[i] + n_next + _cross(r_com[i], f) + _cross(r_link[i] - r_com[i], f_next)
-        tau[i] = n
-        f_next, n_next = f, n
-    return jnp.stack(tau)
+def _pair(v):
+    v = jnp.asarray(v)
+    return v[..., 0], v[..., 1]
 
 
 def mass_matrix(machine: Machine, q, *, payload_mass=0.0):
     """Inertia matrix ``D(q)``, ``(3, 3)`` kg m^2, symmetric positive definite."""
-    q = jnp.asarray(q)
-    eye = jnp.eye(3, dtype=q.dtype)
-    zero = jnp.zeros_like(q)
-    cols = jax.vmap(lambda ej: rnea(machine, q, zero, ej, gravity=False, payload_mass=payload_mass))(eye)
-    return cols.T
+    d00, d01, d02, d11, d12, d22 = mass_matrix_scalar(machine, _geometry(machine, q), payload_mass)
+    return jnp.stack([jnp.stack([d00, d01, d02]), jnp.stack([d01, d11, d12]), jnp.stack([d02, d12, d22])])
 
 
 def gravity_torques(machine: Machine, q, *, payload_mass=0.0):
@@ -127,47 +221,23 @@ def inverse_dynamics(machine: Machine, q, qd, qdd, *, f_tip=None, payload_mass=0
     return rnea(machine, q, qd, qdd, f_tip=f_tip, payload_mass=payload_mass) + friction_torques(machine, qd)
 
 
-def cholesky_solve_3x3(D, b):
-    """Solve ``D x = b`` for a symmetric positive definite ``(3, 3)`` D by an
-    unrolled Cholesky factorisation (cheap under ``vmap``; no LAPACK call)."""
-    l00 = jnp.sqrt(D[0, 0])
-    l10 = D[1, 0] / l00
-    l20 = D[2, 0] / l00
-    l11 = jnp.sqrt(D[1, 1] - l10 * l10)
-    l21 = (D[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(D[2, 2] - l20 * l20 - l21 * l21)
-    y0 = b[0] / l00
-    y1 = (b[1] - l10 * y0) / l11
-    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
-    x2 = y2 / l22
-    x1 = (y1 - l21 * x2) / l11
-    x0 = (y0 - l10 * x1 - l20 * x2) / l00
-    return jnp.stack([x0, x1, x2])
-
-
 def forward_dynamics(machine: Machine, q, qd, tau, *, f_tip=None, payload_mass=0.0):
     """Joint accelerations for a total applied joint torque ``tau`` ``(3,)`` N m.
 
     ``qdd = D^-1 (tau + J^T f_tip - C qd - G - B(qd))`` by a Cholesky solve;
     friction is included. Returns ``(3,)`` rad/s^2.
     """
-    q = jnp.asarray(q)
-    D = mass_matrix(machine, q, payload_mass=payload_mass)
-    rhs = jnp.asarray(tau) - inverse_dynamics(machine, q, qd, jnp.zeros_like(q), f_tip=f_tip, payload_mass=payload_mass)
-    return cholesky_solve_3x3(D, rhs)
+    f = None if f_tip is None else _pair(f_tip)
+    qdd = forward_dynamics_scalar(
+        machine, _geometry(machine, q), _tuple(qd), _tuple(tau), f_tip=f, payload_mass=payload_mass
+    )
+    return jnp.stack(qdd, axis=-1)
 
 
 def com_positions(machine: Machine, q):
     """Centres of mass G2, G3, G4 in the x0-z0 plane, ``(3, 2)`` m."""
-    lk = machine.links
-    q = jnp.asarray(q)
-    phi = jnp.cumsum(q)
-    r_link = lk.length[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
-    joints = jnp.concatenate([jnp.zeros((1, 2), q.dtype), jnp.cumsum(r_link, axis=0)[:-1]])
-    r_com = lk.com_distance[:, None] * jnp.stack(
-        [jnp.cos(phi + lk.com_angle), jnp.sin(phi + lk.com_angle)], axis=-1
-    )
-    return joints + r_com + jnp.stack([lk.a1, 0.0 * lk.a1])
+    geo = _geometry(machine, q)
+    return jnp.stack([jnp.stack([x + machine.links.a1, z]) for x, z in geo.coms])
 
 
 def kinetic_energy(machine: Machine, q, qd, *, payload_mass=0.0):

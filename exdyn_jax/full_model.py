@@ -17,9 +17,9 @@ Links (``docs/machine-koivo1996.md`` section 5):
 
 * link 1, the upper structure: mass ``machine.swing.mass`` with its centre of
   mass on the swing axis, i.e. at ``(-a1, 0, 0)`` in frame 1, and an isotropic
-  centroidal inertia ``machine.swing.inertia`` (only the moment about the swing
-  axis matters while the boom joint axis stays horizontal, but an isotropic
-  tensor is the simplest complete choice);
+  centroidal inertia ``machine.swing.inertia`` (link 1 only ever turns about the
+  swing axis, so only that moment enters the joint torques; the other two only
+  change the constraint moments at the swing bearing);
 * links 2-4, boom, arm, bucket: centroidal inertia
   ``diag(inertia_xx, inertia_yy, inertia_zz)`` in DH frame i, centre of mass at
   ``L_i (cos sigma_i, sin sigma_i, 0) - (a_i, 0, 0)`` in frame i.

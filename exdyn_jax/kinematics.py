@@ -84,6 +84,65 @@ class PlanarChain(NamedTuple):
     O4: jax.Array
 
 
+class ChainGeometry(NamedTuple):
+    """The digging chain at one configuration, on scalars.
+
+    Every entry is a scalar array (or a tuple of them), so that under ``vmap``
+    each becomes one ``(B,)`` array: XLA then vectorises across the batch
+    instead of across 2- and 3-vectors. Positions are relative to the boom foot
+    O1 (add ``a1`` to x for x0).
+
+    Attributes:
+        c, s: cosines and sines of the absolute link angles
+            ``(theta2, theta23, theta234)``.
+        joints: ``((x, z) of O1, O2, O3, O4)``, m.
+        coms: ``((x, z) of G2, G3, G4)``, m.
+    """
+
+    c: tuple
+    s: tuple
+    joints: tuple
+    coms: tuple
+
+
+def chain_geometry(machine: Machine, q2, q3, q4) -> ChainGeometry:
+    """Link directions, joint and centre-of-mass positions for scalar joint angles.
+
+    Only three sines and three cosines are evaluated (of the absolute link
+    angles); the centre-of-mass directions follow by angle addition with the
+    constant offsets ``sigma_i``, which keeps the transcendental count low in
+    the simulator's inner loop.
+    """
+    lk = machine.links
+    phi = (q2, q2 + q3, q2 + q3 + q4)
+    c = tuple(jnp.cos(p) for p in phi)
+    s = tuple(jnp.sin(p) for p in phi)
+    cs, ss = jnp.cos(lk.com_angle), jnp.sin(lk.com_angle)
+    zero = jnp.zeros_like(q2)
+    joints = [(zero, zero)]
+    coms = []
+    for i in range(3):
+        x0, z0 = joints[-1]
+        r = lk.com_distance[i]
+        coms.append((x0 + r * (c[i] * cs[i] - s[i] * ss[i]), z0 + r * (s[i] * cs[i] + c[i] * ss[i])))
+        joints.append((x0 + lk.length[i] * c[i], z0 + lk.length[i] * s[i]))
+    return ChainGeometry(c, s, tuple(joints), tuple(coms))
+
+
+def chain_tip_jacobian(geo: ChainGeometry):
+    """Tip Jacobian entries from a :class:`ChainGeometry`: ``((dx/dq2, dx/dq3,
+    dx/dq4), (dz/dq2, dz/dq3, dz/dq4))``. Column j is ``e_z x (O4 - O_j)``."""
+    xt, zt = geo.joints[3]
+    dx = tuple(-(zt - geo.joints[j][1]) for j in range(3))
+    dz = tuple(xt - geo.joints[j][0] for j in range(3))
+    return dx, dz
+
+
+def _unpack(q):
+    q = jnp.asarray(q)
+    return q[..., 0], q[..., 1], q[..., 2]
+
+
 def bucket_angle(q):
     """Bucket orientation ``phi = theta2 + theta3 + theta4`` (rad)."""
     return jnp.sum(jnp.asarray(q), axis=-1)
@@ -91,31 +150,21 @@ def bucket_angle(q):
 
 def joint_positions(machine: Machine, q) -> PlanarChain:
     """Positions O1..O4 in the x0-z0 plane for the digging model ``q`` ``(3,)``."""
-    lk = machine.links
-    q = jnp.asarray(q)
-    phi = jnp.cumsum(q)
-    step = lk.length[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
-    O1 = jnp.stack([lk.a1 * jnp.ones_like(q[0]), jnp.zeros_like(q[0])])
-    O2 = O1 + step[0]
-    O3 = O2 + step[1]
-    O4 = O3 + step[2]
-    return PlanarChain(O1, O2, O3, O4)
+    geo = chain_geometry(machine, *_unpack(q))
+    a1 = machine.links.a1
+    return PlanarChain(*(jnp.stack([x + a1, z]) for x, z in geo.joints))
 
 
 def tip_position(machine: Machine, q):
     """Bucket edge ``(x0, z0)`` in m for ``q = [theta2, theta3, theta4]``. Returns ``(2,)``."""
-    return joint_positions(machine, q).O4
+    x, z = chain_geometry(machine, *_unpack(q)).joints[3]
+    return jnp.stack([x + machine.links.a1, z])
 
 
 def tip_jacobian(machine: Machine, q):
     """Jacobian ``d(x0, z0)/dq`` of the bucket edge, ``(2, 3)`` m/rad."""
-    lk = machine.links
-    phi = jnp.cumsum(jnp.asarray(q))
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    # column j sums the lever arms of links j..3 (reverse cumulative sum)
-    dx = -jnp.cumsum((lk.length * s)[::-1])[::-1]
-    dz = jnp.cumsum((lk.length * c)[::-1])[::-1]
-    return jnp.stack([dx, dz])
+    dx, dz = chain_tip_jacobian(chain_geometry(machine, *_unpack(q)))
+    return jnp.stack([jnp.stack(dx), jnp.stack(dz)])
 
 
 def tip_velocity(machine: Machine, q, qd):

@@ -356,7 +356,7 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
     for i in range(3):
         ixx, iyy, izz = lk["inertia_xx"][i], lk["inertia_yy"][i], lk["inertia_zz"][i]
         if ixx + iyy < izz or iyy + izz < ixx or izz + ixx < iyy:
-            fail(f"links.inertia[{i}]", f"principal moments ({ixx}, {iyy}, {izz}) violate the triangle inequality")
+            fail(f"links.inertia_xx/inertia_yy/inertia_zz[{i}]", f"principal moments ({ixx}, {iyy}, {izz}) violate the triangle inequality")
     for name in ("d_AB", "d_AI", "d_CF", "d_CJ", "d_CL", "d_DP", "l_LK", "l_PK"):
         positive("linkage", name)
     for name in ("bore", "rod", "count", "relief_pressure", "length_min", "length_max"):
@@ -462,9 +462,12 @@ def load_machine(path: str | os.PathLike) -> Machine:
     if isinstance(path, str) and path in PRESETS:
         return preset(path)
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise MachineError(f"{path}: no such file (and not a preset: {', '.join(PRESETS)})")
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MachineError(f"{path}: cannot read: {exc}") from None
     try:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:

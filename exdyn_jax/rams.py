@@ -17,6 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from exdyn_jax.kinematics import ChainGeometry, _unpack, chain_geometry
 from exdyn_jax.machine import Machine
 
 
@@ -50,15 +51,21 @@ def _perp(v):
     return jnp.stack([-v[1], v[0]])
 
 
+def four_bar_pin_xz(l_LK, l_PK, Lx, Lz, Px, Pz):
+    """Pin K of the four-bar on scalars: the intersection of circles of radius
+    ``l_LK`` about L and ``l_PK`` about P, on the branch ``K = L + a e + h perp(e)``
+    (outside the arm). Returns ``(Kx, Kz)``."""
+    dx, dz = Px - Lx, Pz - Lz
+    dist = jnp.sqrt(dx * dx + dz * dz)
+    ex, ez = dx / dist, dz / dist
+    a = (dist * dist + l_LK * l_LK - l_PK * l_PK) / (2 * dist)
+    h = jnp.sqrt(l_LK * l_LK - a * a)
+    return Lx + a * ex - h * ez, Lz + a * ez + h * ex
+
+
 def four_bar_pin(l_LK, l_PK, L, P):
-    """Pin K of the four-bar: the intersection of circles of radius ``l_LK`` about L
-    and ``l_PK`` about P, on the branch ``K = L + a e + h perp(e)`` (outside the arm)."""
-    diff = P - L
-    dist = jnp.sqrt(jnp.sum(diff**2))
-    e = diff / dist
-    a = (dist**2 + l_LK**2 - l_PK**2) / (2 * dist)
-    h = jnp.sqrt(l_LK**2 - a**2)
-    return L + a * e + h * _perp(e)
+    """Pin K of the four-bar for planar points ``L``, ``P`` ``(2,)``; returns ``(2,)``."""
+    return jnp.stack(four_bar_pin_xz(l_LK, l_PK, L[0], L[1], P[0], P[1]))
 
 
 def ram_pins(machine: Machine, q) -> RamPins:
@@ -82,14 +89,71 @@ def ram_pins(machine: Machine, q) -> RamPins:
     return RamPins(A, E, B, I, C, F, J, L, D, P, K)
 
 
+# Each ram length as a function of (cos, sin) of its own relative joint angle,
+# with the pins in the frame of the body that carries the ram's base: the
+# upper structure (boom ram), the boom (arm ram), the arm (bucket ram).
+
+
+def _boom_ram_length(machine: Machine, c, s):
+    g = machine.linkage
+    cb = c * jnp.cos(g.sigma11) - s * jnp.sin(g.sigma11)
+    sb = s * jnp.cos(g.sigma11) + c * jnp.sin(g.sigma11)
+    dx, dz = g.d_AB * cb - g.d_EH, g.d_AB * sb + g.d_AH  # B - E
+    return jnp.sqrt(dx * dx + dz * dz)
+
+
+def _arm_ram_length(machine: Machine, c, s):
+    g, a2 = machine.linkage, machine.links.length[0]
+    cf = c * jnp.cos(g.sigma8) - s * jnp.sin(g.sigma8)
+    sf = s * jnp.cos(g.sigma8) + c * jnp.sin(g.sigma8)
+    dx = a2 + g.d_CF * cf - g.d_AI * jnp.cos(g.sigma10)  # F - I in the boom frame
+    dz = g.d_CF * sf - g.d_AI * jnp.sin(g.sigma10)
+    return jnp.sqrt(dx * dx + dz * dz)
+
+
+def _bucket_ram_length(machine: Machine, c, s):
+    g, a3 = machine.linkage, machine.links.length[1]
+    cp = c * jnp.cos(g.phi_P) - s * jnp.sin(g.phi_P)
+    sp = s * jnp.cos(g.phi_P) + c * jnp.sin(g.phi_P)
+    Lx, Lz = g.d_CL * jnp.cos(g.sigma6), g.d_CL * jnp.sin(g.sigma6)  # arm frame, origin C
+    Kx, Kz = four_bar_pin_xz(g.l_LK, g.l_PK, Lx, Lz, a3 + g.d_DP * cp, g.d_DP * sp)
+    dx, dz = Kx - g.d_CJ * jnp.cos(g.sigma7), Kz - g.d_CJ * jnp.sin(g.sigma7)  # K - J
+    return jnp.sqrt(dx * dx + dz * dz)
+
+
+_RAM_LENGTHS = (_boom_ram_length, _arm_ram_length, _bucket_ram_length)
+
+
+def relative_trig(geo: ChainGeometry):
+    """``((cos, sin) of theta2, theta3, theta4)`` from the absolute-angle trig of a
+    :class:`~exdyn_jax.kinematics.ChainGeometry` (angle subtraction: no new
+    transcendentals)."""
+    c, s = geo.c, geo.s
+    return (
+        (c[0], s[0]),
+        (c[1] * c[0] + s[1] * s[0], s[1] * c[0] - c[1] * s[0]),
+        (c[2] * c[1] + s[2] * s[1], s[2] * c[1] - c[2] * s[1]),
+    )
+
+
+def ram_lengths_and_levers(machine: Machine, geo: ChainGeometry):
+    """Ram lengths and lever arms ``dL_k/dtheta_k`` on scalars.
+
+    Returns ``(lengths, levers)``, each a 3-tuple (m, m/rad). The lever arm is
+    the forward-mode derivative along ``d(cos, sin)/dtheta = (-sin, cos)``.
+    """
+    lengths, levers = [], []
+    for fn, (c, s) in zip(_RAM_LENGTHS, relative_trig(geo)):
+        L, dL = jax.jvp(lambda cc, ss: fn(machine, cc, ss), (c, s), (-s, c))
+        lengths.append(L)
+        levers.append(dL)
+    return tuple(lengths), tuple(levers)
+
+
 def ram_lengths(machine: Machine, q):
     """Pin-to-pin lengths ``[L_BE, L_FI, L_JK]`` of boom, arm and bucket ram, ``(3,)`` m."""
-    p = ram_pins(machine, q)
-
-    def dist(u, v):
-        return jnp.sqrt(jnp.sum((u - v) ** 2))
-
-    return jnp.stack([dist(p.B, p.E), dist(p.F, p.I), dist(p.K, p.J)])
+    geo = chain_geometry(machine, *_unpack(q))
+    return jnp.stack([fn(machine, c, s) for fn, (c, s) in zip(_RAM_LENGTHS, relative_trig(geo))], axis=-1)
 
 
 def ram_jacobian(machine: Machine, q):
@@ -99,13 +163,9 @@ def ram_jacobian(machine: Machine, q):
 
 
 def ram_lever_arms(machine: Machine, q):
-    """Diagonal of ``dL/dq`` (= diagonal of Gamma), ``(3,)`` m/rad.
-
-    One forward-mode pass with tangent ``[1, 1, 1]``: because each ram length
-    depends on one joint only, the directional derivative is the diagonal.
-    """
-    q = jnp.asarray(q)
-    return jax.jvp(lambda qq: ram_lengths(machine, qq), (q,), (jnp.ones_like(q),))[1]
+    """Diagonal of ``dL/dq`` (= diagonal of Gamma), ``(3,)`` m/rad."""
+    geo = chain_geometry(machine, *_unpack(q))
+    return jnp.stack(ram_lengths_and_levers(machine, geo)[1], axis=-1)
 
 
 def gamma_matrix(machine: Machine, q):

@@ -28,17 +28,21 @@ import jax
 import jax.numpy as jnp
 
 from exdyn_jax import soil as soil_lib
-from exdyn_jax.controller import Controller, control_torque, nominal_machine
-from exdyn_jax.dynamics import forward_dynamics
-from exdyn_jax.kinematics import tip_jacobian, tip_position
+from exdyn_jax.controller import Controller, control_torque_scalar, feedforward_torque, nominal_machine
+from exdyn_jax.dynamics import forward_dynamics_scalar
+from exdyn_jax.kinematics import ChainGeometry, chain_geometry, chain_tip_jacobian, tip_jacobian
 from exdyn_jax.machine import Machine
-from exdyn_jax.rams import clip_ram_forces, ram_lengths, ram_lever_arms
+from exdyn_jax.rams import ram_lengths_and_levers
 from exdyn_jax.reference import Reference
 
 
 class PlantState(NamedTuple):
-    """State of the plant: joint angles ``q`` ``(3,)`` rad, rates ``qd`` ``(3,)``
-    rad/s, and the soil state: cut length ``cut`` (scalar, m)."""
+    """State of the plant: joint angles ``q`` rad, rates ``qd`` rad/s, and the
+    soil state ``cut`` (the cut length sum(dx), m).
+
+    Inside the integrator ``q`` and ``qd`` are 3-tuples of scalars (so that a
+    batch is a tuple of ``(B,)`` arrays); :func:`rollout` returns arrays.
+    """
 
     q: Any
     qd: Any
@@ -53,31 +57,50 @@ class Environment(NamedTuple):
     contact: Any
 
 
-def tip_soil_force(machine: Machine, env: Environment | None, q, qd, cut):
-    """Soil force on the edge ``(2,)`` N, zero in free air."""
+class _Point(NamedTuple):
+    """Everything the plant and the controller need at one configuration."""
+
+    geo: ChainGeometry
+    levers: tuple  # dL_k/dtheta_k, m/rad
+    lengths: tuple  # ram lengths, m
+    jx: tuple  # tip Jacobian rows
+    jz: tuple
+
+
+def _point(machine: Machine, q) -> _Point:
+    geo = chain_geometry(machine, *q)
+    lengths, levers = ram_lengths_and_levers(machine, geo)
+    jx, jz = chain_tip_jacobian(geo)
+    return _Point(geo, levers, lengths, jx, jz)
+
+
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _soil_terms(env: Environment | None, pt: _Point, qd, cut):
+    """Soil force ``(fx, fz)`` on the edge, cut-length rate and payload mass."""
+    vx, vz = _dot3(pt.jx, qd), _dot3(pt.jz, qd)
+    z = pt.geo.joints[3][1]
     if env is None or env.soil is None:
-        return jnp.zeros(2, dtype=jnp.result_type(q))
-    pos = tip_position(machine, q)
-    vel = tip_jacobian(machine, q) @ qd
-    return soil_lib.tip_force(env.soil, env.contact, pos, vel, cut)
+        zero = 0.0 * z
+        return (zero, zero), zero, 0.0
+    f = soil_lib.tip_force_xz(env.soil, env.contact, z, vx, vz, cut)
+    rate = soil_lib.cut_length_rate(env.contact, z, vx)
+    return f, rate, soil_lib.payload_mass(env.soil, env.contact, cut)
 
 
 def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces) -> PlantState:
-    """Time derivative of the plant state for held ram forces ``(3,)`` N."""
-    q, qd, cut = state
-    J = tip_jacobian(machine, q)
-    pos = tip_position(machine, q)
-    vel = J @ qd
-    if env is None or env.soil is None:
-        f_tip = jnp.zeros(2, dtype=q.dtype)
-        cut_rate = jnp.zeros((), dtype=q.dtype)
-        payload = 0.0
-    else:
-        f_tip = soil_lib.tip_force(env.soil, env.contact, pos, vel, cut)
-        cut_rate = soil_lib.cut_length_rate(env.contact, pos[1], vel[0])
-        payload = soil_lib.payload_mass(env.soil, env.contact, cut)
-    tau = ram_lever_arms(machine, q) * ram_forces
-    qdd = forward_dynamics(machine, q, qd, tau, f_tip=f_tip, payload_mass=payload)
+    """Time derivative of the plant state for held ram forces (3-tuple or ``(3,)``, N).
+
+    ``state.q`` and ``state.qd`` may be 3-tuples of scalars or ``(3,)`` arrays;
+    the result has 3-tuples.
+    """
+    q, qd = tuple(state.q[i] for i in range(3)), tuple(state.qd[i] for i in range(3))
+    pt = _point(machine, q)
+    f_tip, cut_rate, payload = _soil_terms(env, pt, qd, state.cut)
+    tau = tuple(pt.levers[i] * ram_forces[i] for i in range(3))
+    qdd = forward_dynamics_scalar(machine, pt.geo, qd, tau, f_tip=f_tip, payload_mass=payload)
     return PlantState(qd, qdd, cut_rate)
 
 
@@ -96,6 +119,11 @@ def _integrate_period(machine, env, state, ram_forces, dt, substeps: int):
     for _ in range(substeps):  # static, small
         state = rk4_step(machine, env, state, ram_forces, dt)
     return state
+
+
+def _as_tuple_state(q, qd, cut) -> PlantState:
+    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    return PlantState(tuple(q[..., i] for i in range(3)), tuple(qd[..., i] for i in range(3)), jnp.asarray(cut, q.dtype))
 
 
 # ----------------------------------------------------------------------------- open loop
@@ -119,17 +147,19 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
     """
     env = None if soil is None else Environment(soil, contact)
     q0 = jnp.asarray(q0)
-    state0 = PlantState(q0, jnp.asarray(qd0, q0.dtype), jnp.asarray(cut0, q0.dtype))
+    state0 = _as_tuple_state(q0, jnp.asarray(qd0, q0.dtype), cut0)
     h = dt / substeps
+    forces = jnp.asarray(ram_forces, q0.dtype)
 
-    def step(state, forces):
-        new = _integrate_period(machine, env, state, forces, h, substeps)
+    def step(state, f):
+        new = _integrate_period(machine, env, state, (f[0], f[1], f[2]), h, substeps)
         return new, new
 
     if checkpoint:
         step = jax.checkpoint(step)
-    _, traj = jax.lax.scan(step, state0, jnp.asarray(ram_forces, q0.dtype))
-    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), state0, traj)
+    _, traj = jax.lax.scan(step, state0, forces)
+    traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), state0, traj)
+    return PlantState(jnp.stack(traj.q, axis=-1), jnp.stack(traj.qd, axis=-1), traj.cut)
 
 
 # ----------------------------------------------------------------------------- closed loop
@@ -192,6 +222,29 @@ class SimResult(NamedTuple):
     fill: Any
     saturated: Any
     summary: SimSummary
+
+
+_ACC_SIZES = (("sum_e2", 3), ("max_tip", 2), ("peak", 3), ("ratio", 3), ("sat", 3), ("energy", 0), ("engaged", 0))
+
+
+def _pack_carry(state: PlantState, meas, acc):
+    st = jnp.stack
+    x = st([*state.q, *state.qd, state.cut])
+    m = st([*meas[0], *meas[1]])
+    a = st([v for name, size in _ACC_SIZES for v in (acc[name] if size else (acc[name],))])
+    return x, m, a, acc["diverged_at"]
+
+
+def _unpack_carry(packed):
+    x, m, a, diverged_at = packed
+    state = PlantState((x[0], x[1], x[2]), (x[3], x[4], x[5]), x[6])
+    meas = ((m[0], m[1], m[2]), (m[3], m[4], m[5]))
+    acc, i = {}, 0
+    for name, size in _ACC_SIZES:
+        acc[name] = tuple(a[i + j] for j in range(size)) if size else a[i]
+        i += max(size, 1)
+    acc["diverged_at"] = diverged_at
+    return state, meas, acc
 
 
 def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
@@ -257,86 +310,113 @@ def simulate(
     dtype = jnp.result_type(ref.q)
     env = None if soil is None else Environment(soil, contact)
     nominal = nominal_machine(machine, controller.mass_offset)
+    gains = controller.gains
     ctrl_soil = soil if nominal_soil is None else nominal_soil
-    f_tip_d, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
-    tip_d = ref.cartesian[:, :2]
+    _, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
+    ff = feedforward_torque(nominal, gains, ref.q, ref.qd, ref.qdd, load_d)
     n = ref.q.shape[0]
     period = ref.t[1] - ref.t[0]
     h = period / substeps
+    noisy = key is not None
 
-    if key is None:
-        noise = jnp.zeros((n, 2, 3), dtype)
-    else:
-        noise = jax.random.normal(key, (n, 2, 3), dtype) * jnp.stack([controller.noise_q, controller.noise_qd])
     q_init = ref.q[0] if q0 is None else jnp.asarray(q0, dtype)
     qd_init = ref.qd[0] if qd0 is None else jnp.asarray(qd0, dtype)
-    state0 = PlantState(q_init, qd_init, jnp.zeros((), dtype))
+    state0 = _as_tuple_state(q_init, qd_init, 0.0)
     lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
     hi = jnp.asarray(machine.joints.upper, dtype) + divergence_tolerance
     push, pull = machine.rams.force_push, machine.rams.force_pull
-    zeros3 = jnp.zeros(3, dtype)
+    zero = jnp.zeros((), dtype)
     acc0 = dict(
-        sum_e2=zeros3, max_tip=jnp.zeros(2, dtype), peak=zeros3, ratio=zeros3, sat=zeros3,
-        energy=jnp.zeros((), dtype), engaged=jnp.zeros((), dtype),
-        diverged_at=jnp.asarray(n, jnp.int32),
+        sum_e2=(zero,) * 3, max_tip=(zero,) * 2, peak=(zero,) * 3, ratio=(zero,) * 3, sat=(zero,) * 3,
+        energy=zero, engaged=zero, diverged_at=jnp.asarray(n, jnp.int32),
     )
-    meas0 = (q_init, qd_init)
 
-    def step(carry, xs):
-        state, meas_prev, acc = carry
-        k, q_d, qd_d, qdd_d, ld, tipd, nz = xs
+    # Per-step inputs packed into one (N, K) array: one slice a step instead of ~20.
+    columns = [ref.q, ref.qd, ref.qdd, ff, load_d, ref.cartesian[:, :2]]
+    if noisy:
+        nz = jax.random.normal(key, (2, n, 3), dtype)
+        columns += [nz[0] * controller.noise_q, nz[1] * controller.noise_qd]
+    xs = (jnp.arange(n, dtype=jnp.int32), jnp.concatenate(columns, axis=1))
+
+    def split_inputs(k, row):
+        r = lambda i: (row[i], row[i + 1], row[i + 2])  # noqa: E731
+        x = dict(k=k, q_d=r(0), qd_d=r(3), qdd_d=r(6), ff=r(9), load_d=r(12), tip_d=(row[15], row[16]))
+        if noisy:
+            x["noise_q"], x["noise_qd"] = r(17), r(20)
+        return x
+
+    # The carry is packed into three flat arrays: XLA:CPU emits one fusion per
+    # carry element, so a tuple of ~40 scalars costs ~40 kernel launches a step.
+    def step(packed, inputs):
+        x = split_inputs(*inputs)
+        state, meas_prev, acc = _unpack_carry(packed)
         alive = acc["diverged_at"] == n
-        meas_now = (state.q + nz[0], state.qd + nz[1])
+        q, qd = state.q, state.qd
+        pt = _point(machine, q)
+        if noisy:
+            meas_now = (tuple(q[i] + x["noise_q"][i] for i in range(3)), tuple(qd[i] + x["noise_qd"][i] for i in range(3)))
+        else:
+            meas_now = (q, qd)
         q_m, qd_m = meas_prev if controller.delay else meas_now
-        f_tip = tip_soil_force(machine, env, state.q, state.qd, state.cut)
-        load = -(tip_jacobian(machine, q_m).T @ f_tip)
-        tau = control_torque(nominal, controller.gains, q_m, qd_m, q_d, qd_d, qdd_d, load, ld)
-        cmd = tau / ram_lever_arms(machine, q_m)  # Gamma^-1 tau (Gamma is diagonal)
-        forces, saturated = clip_ram_forces(machine, cmd)
-        new = _integrate_period(machine, env, state, forces, h, substeps)
-        ok = jnp.all(jnp.isfinite(new.q)) & jnp.all(jnp.isfinite(new.qd)) & jnp.all((new.q >= lo) & (new.q <= hi))
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(alive & ok, a, b), new, state)
+        pt_m = pt if (q_m is q) else _point(machine, q_m)
 
-        tip = tip_position(machine, state.q)
-        e = q_d - state.q
-        rate = ram_lever_arms(machine, state.q) * state.qd  # dL/dt
-        limit = jnp.where(forces >= 0, push, pull)
-        engaged = 0.0 if env is None else (soil_lib.engagement(env.contact, tip[1]) > 0.5).astype(dtype)
+        f_tip, _, _ = _soil_terms(env, pt, qd, state.cut)  # what a force sensor at the edge reads
+        load = tuple(-(pt_m.jx[i] * f_tip[0] + pt_m.jz[i] * f_tip[1]) for i in range(3))
+        e_m = tuple(x["q_d"][i] - q_m[i] for i in range(3))
+        ed_m = tuple(x["qd_d"][i] - qd_m[i] for i in range(3))
+        tau = control_torque_scalar(nominal, gains, pt_m.geo, qd_m, e_m, ed_m, x["qdd_d"], x["ff"], load, x["load_d"])
+        cmd = tuple(tau[i] / pt_m.levers[i] for i in range(3))  # Gamma^-1 tau (Gamma is diagonal)
+        forces = tuple(jnp.clip(cmd[i], -pull[i], push[i]) for i in range(3))
+        saturated = tuple(forces[i] != cmd[i] for i in range(3))
+
+        new = _integrate_period(machine, env, state, forces, h, substeps)
+        ok = alive
+        for i in range(3):
+            ok = ok & jnp.isfinite(new.q[i]) & jnp.isfinite(new.qd[i]) & (new.q[i] >= lo[i]) & (new.q[i] <= hi[i])
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+
         w = alive.astype(dtype)
+        e = tuple(x["q_d"][i] - q[i] for i in range(3))
+        tip = (pt.geo.joints[3][0] + machine.links.a1, pt.geo.joints[3][1])
+        limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
+        power = sum(jnp.maximum(forces[i] * pt.levers[i] * qd[i], 0.0) for i in range(3))
+        engaged = zero if env is None else (soil_lib.engagement(env.contact, tip[1]) > 0.5).astype(dtype)
         acc = dict(
-            sum_e2=acc["sum_e2"] + w * e**2,
-            max_tip=jnp.maximum(acc["max_tip"], w * jnp.abs(tip - tipd)),
-            peak=jnp.maximum(acc["peak"], w * jnp.abs(forces)),
-            ratio=jnp.maximum(acc["ratio"], w * jnp.abs(forces) / limit),
-            sat=acc["sat"] + w * saturated.astype(dtype) * period,
-            energy=acc["energy"] + w * jnp.sum(jnp.maximum(forces * rate, 0.0)) * period,
+            sum_e2=tuple(acc["sum_e2"][i] + w * e[i] ** 2 for i in range(3)),
+            max_tip=tuple(jnp.maximum(acc["max_tip"][i], w * jnp.abs(tip[i] - x["tip_d"][i])) for i in range(2)),
+            peak=tuple(jnp.maximum(acc["peak"][i], w * jnp.abs(forces[i])) for i in range(3)),
+            ratio=tuple(jnp.maximum(acc["ratio"][i], w * jnp.abs(forces[i]) / limit[i]) for i in range(3)),
+            sat=tuple(acc["sat"][i] + w * saturated[i].astype(dtype) * period for i in range(3)),
+            energy=acc["energy"] + w * power * period,
             engaged=acc["engaged"] + w * engaged * period,
-            diverged_at=jnp.where(alive & ~ok, k, acc["diverged_at"]),
+            diverged_at=jnp.where(alive & ~ok, x["k"], acc["diverged_at"]),
         )
         rec = None
         if record:
-            fill = jnp.zeros((), dtype) if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)
-            rec = (state.q, state.qd, tip, ram_lengths(machine, state.q), forces, cmd, f_tip, fill, saturated)
-        return (new, meas_now, acc), rec
+            fill = zero if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)
+            st = jnp.stack
+            rec = (st(q), st(qd), st(tip), st(pt.lengths), st(forces), st(cmd), st(f_tip), fill, st(saturated))
+        return _pack_carry(new, meas_now, acc), rec
 
     if checkpoint:
         step = jax.checkpoint(step)
-    xs = (jnp.arange(n, dtype=jnp.int32), ref.q, ref.qd, ref.qdd, load_d, tip_d, noise)
-    (final, _, acc), rec = jax.lax.scan(step, (state0, meas0, acc0), xs, unroll=unroll)
+    packed, rec = jax.lax.scan(step, _pack_carry(state0, (state0.q, state0.qd), acc0), xs, unroll=unroll)
+    final, _, acc = _unpack_carry(packed)
 
+    st = jnp.stack
     steps_done = jnp.minimum(acc["diverged_at"], n).astype(dtype)
-    mse_joint = acc["sum_e2"] / jnp.maximum(steps_done, 1.0)
+    mse_joint = st(acc["sum_e2"]) / jnp.maximum(steps_done, 1.0)
     mse = jnp.mean(mse_joint)
     diverged = acc["diverged_at"] < n
-    fill_end = jnp.zeros((), dtype) if env is None else soil_lib.bucket_fill(env.soil, final.cut, env.contact)
+    fill_end = zero if env is None else soil_lib.bucket_fill(env.soil, final.cut, env.contact)
     summary = SimSummary(
         mse_joint=mse_joint,
         mse=mse,
         rms=jnp.sqrt(mse),
-        max_tip_error=acc["max_tip"],
-        peak_ram_force=acc["peak"],
-        peak_force_ratio=acc["ratio"],
-        saturation_time=acc["sat"],
+        max_tip_error=st(acc["max_tip"]),
+        peak_ram_force=st(acc["peak"]),
+        peak_force_ratio=st(acc["ratio"]),
+        saturation_time=st(acc["sat"]),
         energy=acc["energy"],
         fill=fill_end,
         dig_time=acc["engaged"],
@@ -344,9 +424,9 @@ def simulate(
         divergence_time=jnp.where(diverged, ref.t[0] + (acc["diverged_at"] + 1) * period, jnp.inf),
     )
     if not record:
-        return SimResult(*([None] * 12), summary=summary)
+        return SimResult._make([None] * (len(SimResult._fields) - 1) + [summary])
     q, qd, tip, L, F, cmd, f_tip, fill, sat = rec
-    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, tip_d, L, F, cmd, f_tip, fill, sat, summary)
+    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary)
 
 
 def tracking_loss(result: SimResult):

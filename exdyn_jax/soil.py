@@ -128,10 +128,10 @@ class SoilContact:
     Attributes:
         ground_height: z0 of the (horizontal) ground line, m. The origin is at the
             boom-foot height, so this is minus the height of the boom foot above
-            grade. Default -1.0 m: the paper gives no terrain, and with -1.0 a cut
-            of the paper's depth h = 0.5 m (edge at z0 = -1.5 m) is reachable inside
-            the joint limits over x0 = 3..8 m with a wide range of bucket angles,
-            and the 1.90 m of stroke that fills the bucket (V_b / (b h)) fits in it.
+            grade. Default -1.5 m, the ground line of the default dig plan
+            (:func:`exdyn_jax.reference.default_dig_plan`): a cut of the paper's
+            depth h = 0.5 m (edge at z0 = -2.0 m) and the 1.90 m of drag that
+            fills the bucket (V_b / (b h)) fit inside the joint and stroke limits.
         sharpness: steepness of the smooth switches, 1/m (smooth mode). Default
             50 /m: the engagement goes from 12 % to 88 % within +-4 cm of the ground
             line, and the smooth volume cap is at most ln 2 / 50 = 1.4 cm of cut
@@ -145,7 +145,7 @@ class SoilContact:
             default, as in the paper.
     """
 
-    ground_height: Any = -1.0
+    ground_height: Any = -1.5
     sharpness: Any = 50.0
     velocity_scale: Any = 0.01
     mode: str = static_field(default="smooth")
@@ -291,15 +291,22 @@ def tip_force(soil: AlekseevaSoil, contact: SoilContact, tip_pos, tip_vel, cut_l
         cut_length: ``sum(dx)``, m.
     """
     tip_pos, tip_vel = jnp.asarray(tip_pos), jnp.asarray(tip_vel)
+    return jnp.stack(tip_force_xz(soil, contact, tip_pos[1], tip_vel[0], tip_vel[1], cut_length))
+
+
+def tip_force_xz(soil: AlekseevaSoil, contact: SoilContact, tip_z, tip_vx, tip_vz, cut_length):
+    """:func:`tip_force` on scalars: returns ``(fx, fz)``, N (for the simulator's
+    inner loop, where a batch is a tuple of ``(B,)`` arrays)."""
     F_r = resistance_magnitude(soil, cut_length, contact)
-    e = engagement(contact, tip_pos[1])
+    e = engagement(contact, tip_z)
     # regularised unit vector against the motion: |u| = |v| / sqrt(|v|^2 + vs^2) < 1
-    u = -tip_vel / jnp.sqrt(jnp.sum(tip_vel * tip_vel) + contact.velocity_scale**2)
+    inv = 1.0 / jnp.sqrt(tip_vx * tip_vx + tip_vz * tip_vz + contact.velocity_scale**2)
+    ux, uz = -tip_vx * inv, -tip_vz * inv
     # turn by -offset: with F_t = F_r cos a, F_n = -F_r sin a, eq. (47) is R(theta_dg) [F_t, F_n]
     # = F_r R(theta_dg - a) e_x, i.e. the digging direction rotated clockwise by a
     c, s = jnp.cos(soil.direction_offset), jnp.sin(soil.direction_offset)
-    direction = jnp.stack([c * u[0] + s * u[1], -s * u[0] + c * u[1]])
-    return e * F_r * direction
+    scale = e * F_r
+    return scale * (c * ux + s * uz), scale * (-s * ux + c * uz)
 
 
 def soil_joint_torques(machine: Machine, q, f_tip):

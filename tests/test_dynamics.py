@@ -9,7 +9,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from jax import lax
 from jax.test_util import check_grads
 
@@ -355,12 +354,18 @@ def _simulate(machine, q0, qd0, F):
         T, V = dyn.energies(machine, x[:3], x[3:])
         return jnp.stack([T, V, F @ rams.ram_lengths(machine, x[:3])])
 
+    # classical RK4; the four stages run as an inner scan so f is compiled once
+    c = jnp.array([0.0, 0.5, 0.5, 1.0])
+    w = jnp.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+
     def step(x, _):
-        k1 = f(x)
-        k2 = f(x + 0.5 * dt * k1)
-        k3 = f(x + 0.5 * dt * k2)
-        k4 = f(x + dt * k3)
-        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        def stage(carry, cw):
+            k_prev, acc = carry
+            k = f(x + cw[0] * dt * k_prev)
+            return (k, acc + cw[1] * k), None
+
+        (_, incr), _ = lax.scan(stage, (jnp.zeros_like(x), jnp.zeros_like(x)), jnp.stack([c, w], axis=1))
+        x = x + dt * incr
         return x, energy(x)
 
     x0 = jnp.concatenate([q0, qd0])
@@ -398,11 +403,11 @@ def test_energy_with_constant_ram_forces(machine):
     assert np.all(np.isfinite(xT))
     drift, Tmax = _drift(E)
     assert drift < 1e-6, drift
-    # the rams did work, and it is accounted for by F . L
-    assert abs(E[-1, 2] - E[0, 2]) > 10 * np.max(E[:, 0]) * 1e-3
-    # without the F . L term the energy would not be conserved
+    # the rams did substantial work (more than the peak kinetic energy) ...
+    assert abs(E[-1, 2] - E[0, 2]) > np.max(E[:, 0])
+    # ... so T + V alone is not conserved: the F . L term is what balances it
     H = E[:, 0] + E[:, 1]
-    assert np.max(np.abs(H - H[0])) / np.max(E[:, 0]) > 1e-2
+    assert np.max(np.abs(H - H[0])) / np.max(E[:, 0]) > 1.0
 
 
 # ----------------------------------------------------------------------------- forward / inverse, friction
@@ -452,26 +457,16 @@ def test_friction_torques_formula(machine):
 # ----------------------------------------------------------------------------- gradients
 
 
-def test_check_grads_forward_dynamics_state(machine):
+def test_check_grads_forward_dynamics(machine):
+    """Gradients of forward_dynamics w.r.t. the state, the torques and the machine
+    parameters (masses, inertias, COM distances, friction) against finite differences."""
     q = jnp.array([0.2, -1.4, -0.7])
     qd = jnp.array([0.3, -0.25, 0.04])  # theta4 rate inside the Coulomb smoothing band
-    tau = jnp.array([1.5e5, -2.0e4, 8.0e3])
-    f = jax.jit(lambda q, qd, tau: dyn.forward_dynamics(machine, q, qd, tau))
-    # eps well below the 0.01 rad/s Coulomb smoothing scale
-    check_grads(f, (q, qd, tau), order=1, modes=("fwd", "rev"), eps=1e-6)
-    # second order in the velocity (Coriolis terms are quadratic, friction is tanh)
-    g = jax.jit(lambda qd: dyn.forward_dynamics(machine, q, qd, tau))
-    check_grads(g, (qd,), order=2, modes=("fwd", "rev"), eps=1e-6)
-
-
-def test_check_grads_forward_dynamics_parameters(machine):
-    q = jnp.array([0.2, -1.4, -0.7])
-    qd = jnp.array([0.3, -0.25, 0.04])
     tau = jnp.array([1.5e5, -2.0e4, 8.0e3])
     lk, fr = machine.links, machine.friction
 
     @jax.jit
-    def f(mass, inertia, com, viscous, coulomb):
+    def f(q, qd, tau, mass, inertia, com, viscous, coulomb):
         m = dataclasses.replace(
             machine,
             links=dataclasses.replace(lk, mass=mass, inertia_zz=inertia, com_distance=com),
@@ -479,11 +474,20 @@ def test_check_grads_forward_dynamics_parameters(machine):
         )
         return dyn.forward_dynamics(m, q, qd, tau)
 
-    args = tuple(jnp.asarray(a) for a in (lk.mass, lk.inertia_zz, lk.com_distance, fr.viscous, fr.coulomb))
+    params = tuple(jnp.asarray(a) for a in (lk.mass, lk.inertia_zz, lk.com_distance, fr.viscous, fr.coulomb))
+    args = (q, qd, tau) + params
+    np.testing.assert_allclose(f(*args), _fd(machine, q, qd, tau), rtol=1e-14)
+    # eps well below the 0.01 rad/s Coulomb smoothing scale
     check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6)
-    # the gradient is not trivially zero in any argument
-    g = jax.jit(jax.jacrev(lambda *a: jnp.sum(f(*a)), argnums=(0, 1, 2, 3, 4)))(*args)
-    assert all(float(jnp.max(jnp.abs(gi))) > 0 for gi in g)
+    # the result depends on every argument (so the check above is not vacuous)
+    base = np.asarray(f(*args))
+    for i in range(len(args)):
+        bumped = list(args)
+        bumped[i] = args[i] * 1.01 + 1e-3
+        assert np.abs(np.asarray(f(*bumped)) - base).max() > 1e-9, i
+    # second order in the velocity (Coriolis terms are quadratic, friction is tanh)
+    fv = jax.jit(lambda qd: dyn.forward_dynamics(machine, q, qd, tau))
+    check_grads(fv, (qd,), order=2, modes=("fwd", "rev"), eps=1e-6)
 
 
 # ----------------------------------------------------------------------------- payload

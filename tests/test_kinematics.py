@@ -194,7 +194,7 @@ def test_workspace_extents(machine):
     q = _grid(machine, 41)
     tip = np.asarray(_tips(machine, q))
     x, z = tip[:, 0], tip[:, 1]
-    assert abs(x.min() - (-0.66)) < 0.06 and abs(x.max() - 8.91) < 0.06
+    assert abs(x.min() - (-0.66)) < 0.02 and abs(x.max() - 8.91) < 0.02
     assert abs(z.min() - (-7.96)) < 0.03 and abs(z.max() - 6.70) < 0.03
     # the O3 pin always stays in the annulus used by the reach check
     O3 = np.asarray(jax.jit(jax.vmap(lambda qq: kin.joint_positions(machine, qq).O3))(q)) - np.array([0.05, 0.0])

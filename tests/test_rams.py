@@ -4,7 +4,6 @@ statics of the pins, force conversions and limits, holding forces."""
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -19,9 +18,21 @@ _gamma_b = jax.jit(jax.vmap(rams.gamma_matrix, in_axes=(None, 0)))
 _pins_b = jax.jit(jax.vmap(rams.ram_pins, in_axes=(None, 0)))
 _fpk_b = jax.jit(jax.vmap(rams.link_force_PK, in_axes=(None, 0)))
 _lever = jax.jit(rams.ram_lever_arms)
+_jac = jax.jit(rams.ram_jacobian)
+_gamma = jax.jit(rams.gamma_matrix)
+_pins = jax.jit(rams.ram_pins)
+_vel = jax.jit(rams.ram_velocities)
+_torques = jax.jit(rams.ram_torques)
+_forces = jax.jit(rams.ram_forces_for_torques)
+_clip = jax.jit(rams.clip_ram_forces)
+_margin = jax.jit(rams.stroke_margin)
+_margin_b = jax.jit(jax.vmap(rams.stroke_margin, in_axes=(None, 0)))
+_G = jax.jit(dyn.gravity_torques)
+
+N_GRID = 7  # every batched call uses N_GRID**3 points, so each compiles once
 
 
-def _grid(machine, n=7):
+def _grid(machine, n=N_GRID):
     lo, hi = np.asarray(machine.joints.lower), np.asarray(machine.joints.upper)
     axes = [np.linspace(lo[i], hi[i], n) for i in range(3)]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -46,16 +57,16 @@ def test_ram_lengths_at_joint_limits_are_stroke_limits(machine):
 
 
 def test_stroke_margin_over_the_joint_range(machine):
-    q = _grid(machine, 7)
-    margin = np.asarray(jax.jit(jax.vmap(rams.stroke_margin, in_axes=(None, 0)))(machine, q))
+    q = _grid(machine)
+    margin = np.asarray(_margin_b(machine, q))
     assert margin.min() > -1e-3  # inside the end stops (to the 1 mm rounding of the limits)
     # beyond a joint limit the stroke limit is exceeded
-    out = np.asarray(rams.stroke_margin(machine, np.asarray(machine.joints.upper) + np.array([0.1, 0.1, 0.1])))
+    out = np.asarray(_margin(machine, np.asarray(machine.joints.upper) + np.array([0.1, 0.1, 0.1])))
     assert np.all(out < -1e-3)
 
 
 def test_ram_jacobian_is_diagonal_with_documented_signs(machine):
-    q = _grid(machine, 7)
+    q = _grid(machine)
     J = np.asarray(_jac_b(machine, q))
     off = J.copy()
     off[:, [0, 1, 2], [0, 1, 2]] = 0.0
@@ -68,15 +79,16 @@ def test_ram_jacobian_is_diagonal_with_documented_signs(machine):
     np.testing.assert_allclose(_gamma_b(machine, q), np.swapaxes(J, 1, 2), atol=1e-14)
     np.testing.assert_allclose(_lever_b(machine, q), diag, atol=1e-14)
     # each length depends on its own joint only
-    L = np.asarray(_lengths_b(machine, q)).reshape(7, 7, 7, 3)
-    np.testing.assert_allclose(L[..., 0], L[:, :1, :1, 0] * np.ones((1, 7, 7)), atol=1e-13)
-    np.testing.assert_allclose(L[..., 1], L[:1, :, :1, 1] * np.ones((7, 1, 7)), atol=1e-13)
-    np.testing.assert_allclose(L[..., 2], L[:1, :1, :, 2] * np.ones((7, 7, 1)), atol=1e-13)
+    n = N_GRID
+    L = np.asarray(_lengths_b(machine, q)).reshape(n, n, n, 3)
+    np.testing.assert_allclose(L[..., 0], L[:, :1, :1, 0] * np.ones((1, n, n)), atol=1e-13)
+    np.testing.assert_allclose(L[..., 1], L[:1, :, :1, 1] * np.ones((n, 1, n)), atol=1e-13)
+    np.testing.assert_allclose(L[..., 2], L[:1, :1, :, 2] * np.ones((n, n, 1)), atol=1e-13)
 
 
 def test_ram_jacobian_equals_finite_differences(machine):
     q = np.array([0.3, -1.4, -0.6])
-    J = np.asarray(rams.ram_jacobian(machine, q))
+    J = np.asarray(_jac(machine, q))
     h = 1e-6
     fd = np.stack(
         [(np.asarray(_lengths(machine, q + h * e)) - np.asarray(_lengths(machine, q - h * e))) / (2 * h) for e in np.eye(3)],
@@ -88,7 +100,7 @@ def test_ram_jacobian_equals_finite_differences(machine):
 def test_gamma_44_equals_statics_at_bucket_pin(machine):
     """Gamma_44 = moment about O3 (= D) of the link force P-K on the bucket at P,
     per unit bucket-ram force (force balance at the massless pin K, eqs. 71-74)."""
-    th4 = np.linspace(float(machine.joints.lower[2]), float(machine.joints.upper[2]), 41)
+    th4 = np.linspace(float(machine.joints.lower[2]), float(machine.joints.upper[2]), N_GRID**3)
     q = np.stack([np.full_like(th4, 0.2), np.full_like(th4, -1.4), th4], axis=1)
     p = _pins_b(machine, q)
     F_pk = np.asarray(_fpk_b(machine, q))
@@ -96,7 +108,8 @@ def test_gamma_44_equals_statics_at_bucket_pin(machine):
     gamma44 = np.asarray(_lever_b(machine, q))[:, 2]
     np.testing.assert_allclose(moment, gamma44, rtol=1e-10, atol=1e-12)
     # doc: the bucket-ram lever is monotone, 0.054 - 0.75 m in magnitude
-    assert np.all(np.diff(np.abs(gamma44)) != 0)
+    step = np.diff(np.abs(gamma44))
+    assert np.all(step > 0) or np.all(step < 0)
     assert 0.04 < np.abs(gamma44).min() < 0.07 and 0.7 < np.abs(gamma44).max() < 0.8
     # the pin K is a valid four-bar pin: link lengths are kept
     K, L, P = np.asarray(p.K), np.asarray(p.L), np.asarray(p.P)
@@ -107,7 +120,7 @@ def test_gamma_44_equals_statics_at_bucket_pin(machine):
 def test_gamma_22_33_are_moment_arms(machine):
     """Gamma_22: signed perpendicular distance from A to the line E->B of the boom
     ram; Gamma_33: that of the arm ram (I->F) about C."""
-    q = _grid(machine, 5)
+    q = _grid(machine)
     p = jax.tree_util.tree_map(np.asarray, _pins_b(machine, q))
     lever = np.asarray(_lever_b(machine, q))
     u_b = (p.B - p.E) / np.linalg.norm(p.B - p.E, axis=1, keepdims=True)
@@ -129,7 +142,7 @@ def test_gamma_22_33_are_moment_arms(machine):
 
 def test_pins_follow_the_documented_geometry(machine):
     q = np.array([0.3, -1.2, -0.4])
-    p = jax.tree_util.tree_map(np.asarray, rams.ram_pins(machine, q))
+    p = jax.tree_util.tree_map(np.asarray, _pins(machine, q))
     A = np.array([0.05, 0.0])
     np.testing.assert_allclose(p.A, A, atol=1e-15)
     np.testing.assert_allclose(p.E, A + [0.42, -0.56], atol=1e-15)
@@ -145,7 +158,7 @@ def test_pins_follow_the_documented_geometry(machine):
 def test_ram_velocities_equal_finite_difference(machine):
     q = np.array([0.1, -1.7, -0.8])
     qd = np.array([0.4, -0.3, 0.6])
-    v = np.asarray(rams.ram_velocities(machine, q, qd))
+    v = np.asarray(_vel(machine, q, qd))
     h = 1e-6
     fd = (np.asarray(_lengths(machine, q + h * qd)) - np.asarray(_lengths(machine, q - h * qd))) / (2 * h)
     np.testing.assert_allclose(v, fd, rtol=1e-7, atol=1e-10)
@@ -155,9 +168,9 @@ def test_ram_velocities_equal_finite_difference(machine):
 def test_ram_forces_for_torques_inverts_ram_torques(machine):
     q = np.array([-0.2, -2.0, -1.5])
     F = np.array([150e3, -40e3, 20e3])
-    tau = np.asarray(rams.ram_torques(machine, q, F))
-    np.testing.assert_allclose(tau, np.asarray(rams.gamma_matrix(machine, q)) @ F, rtol=1e-12)
-    np.testing.assert_allclose(rams.ram_forces_for_torques(machine, q, tau), F, rtol=1e-12)
+    tau = np.asarray(_torques(machine, q, F))
+    np.testing.assert_allclose(tau, np.asarray(_gamma(machine, q)) @ F, rtol=1e-12)
+    np.testing.assert_allclose(_forces(machine, q, tau), F, rtol=1e-12)
 
 
 def test_ram_force_limits_and_clipping(machine):
@@ -165,14 +178,14 @@ def test_ram_force_limits_and_clipping(machine):
     np.testing.assert_allclose(-np.asarray(lo) / 1e3, [325.5, 171.5, 128.2], atol=0.05)
     np.testing.assert_allclose(np.asarray(hi) / 1e3, [608.2, 332.4, 251.3], atol=0.05)
     F = np.array([700e3, -200e3, 100e3])
-    clipped, sat = rams.clip_ram_forces(machine, F)
+    clipped, sat = _clip(machine, F)
     np.testing.assert_allclose(clipped, [float(hi[0]), float(lo[1]), 100e3], rtol=1e-15)
     np.testing.assert_array_equal(sat, [True, True, False])
-    clipped, sat = rams.clip_ram_forces(machine, np.array([-400e3, 300e3, -128e3]))
+    clipped, sat = _clip(machine, np.array([-400e3, 300e3, -128e3]))
     np.testing.assert_allclose(clipped, [float(lo[0]), 300e3, -128e3], rtol=1e-15)
     np.testing.assert_array_equal(sat, [True, False, False])
     # exactly at the limit is not saturated
-    _, sat = rams.clip_ram_forces(machine, hi)
+    _, sat = _clip(machine, hi)
     assert not np.any(np.asarray(sat))
 
 
@@ -180,8 +193,8 @@ def test_ram_force_limits_and_clipping(machine):
 def test_static_holding_forces(machine, q):
     """Doc reference: about 140 kN (boom) and under 10 kN (arm, bucket) at typical poses."""
     q = np.array(q)
-    G = np.asarray(jax.jit(dyn.gravity_torques)(machine, q))
-    F = np.asarray(rams.ram_forces_for_torques(machine, q, G))
+    G = np.asarray(_G(machine, q))
+    F = np.asarray(_forces(machine, q, G))
     assert 120e3 < F[0] < 160e3  # the boom ram pushes
     assert abs(F[1]) < 10e3 and abs(F[2]) < 10e3
     # the forces are within the ram limits
@@ -206,5 +219,5 @@ def test_virtual_work_energy_identity(machine):
     for t in (0.0, 0.1, 0.2):
         dW = (work(t + h) - work(t - h)) / (2 * h)
         qd = qd0 + qdd0 * t
-        tau = np.asarray(rams.ram_torques(machine, q_of(t), F))
+        tau = np.asarray(_torques(machine, q_of(t), F))
         np.testing.assert_allclose(dW, tau @ qd, rtol=1e-7)

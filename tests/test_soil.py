@@ -34,8 +34,9 @@ from exdyn_jax.soil import (
 # switch seen through 8 m of lever arm (the tip moves 0.8 mm per 1e-4 rad)
 EPS = 1e-6
 
-SMOOTH = SoilContact()
-HARD = SoilContact(mode="hard")
+GROUND = -1.0  # the tests place the ground line here explicitly
+SMOOTH = SoilContact(ground_height=GROUND)
+HARD = SoilContact(ground_height=GROUND, mode="hard")
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +93,7 @@ def test_preset_values_exact(soil):
 def test_contact_defaults_and_static_fields():
     c = SoilContact()
     assert c.mode == "smooth" and c.payload is False
-    assert float(c.ground_height) == -1.0
+    assert float(c.ground_height) == -1.5  # the default dig plan's ground line
     leaves, treedef = jax.tree_util.tree_flatten(c)
     assert len(leaves) == 3  # ground_height, sharpness, velocity_scale; mode/payload static
     with pytest.raises(ValueError, match="mode"):
@@ -141,7 +142,7 @@ def test_volume_cap(soil):
     exact = np.minimum(bh * np.asarray(L), 0.58)
     prev = None
     for k in (10.0, 50.0, 500.0, 5000.0):
-        c = SoilContact(sharpness=k)
+        c = SoilContact(ground_height=GROUND, sharpness=k)
         v = np.asarray(jax.vmap(lambda x: soil_volume(soil, x, c))(L))
         assert np.all(v <= exact + 1e-15)  # smooth min is below the exact min
         err = np.max(exact - v)
@@ -159,7 +160,7 @@ def test_volume_cap(soil):
 
 def test_payload(soil, machine):
     assert float(payload_mass(soil, SMOOTH, 1.0)) == 0.0
-    on = SoilContact(mode="hard", payload=True)
+    on = SoilContact(ground_height=GROUND, mode="hard", payload=True)
     assert float(payload_mass(soil, on, 1.0)) == pytest.approx(1921.8 * 0.61 * 0.5 * 1.0)
     assert float(payload_mass(soil, on, 10.0)) == pytest.approx(1921.8 * 0.58)
     # feeds the dynamics: a full bucket adds gravity torque, and is differentiable
@@ -181,7 +182,7 @@ def test_engagement_smooth_tends_to_hard():
     assert float(engagement(SMOOTH, -1.0)) == 0.5
     errs = []
     for k in (10.0, 100.0, 1000.0, 1e4):
-        e = np.asarray(engagement(SoilContact(sharpness=k), z))
+        e = np.asarray(engagement(SoilContact(ground_height=GROUND, sharpness=k), z))
         assert np.all((e >= 0) & (e <= 1))
         errs.append(np.max(np.abs(e - hard)))
     assert all(b < a for a, b in zip(errs, errs[1:]))
@@ -209,7 +210,7 @@ def test_direction_opposes_motion_with_offset(soil, vel):
     v = np.asarray(vel)
     pos = np.array([5.0, -1.5])
     L = 0.9
-    c = SoilContact(mode="hard")
+    c = SoilContact(ground_height=GROUND, mode="hard")
     f = np.asarray(tip_force(soil, c, pos, v, L))
     F_r = float(resistance_magnitude(soil, L, c))
     speed = np.linalg.norm(v)
@@ -399,7 +400,7 @@ def test_smooth_force_tends_to_hard(soil, machine, dig_state):
         pos = jnp.array([5.0, z])
         hard = np.asarray(tip_force(soil, HARD, pos, vel, L))
         errs = [
-            np.max(np.abs(np.asarray(tip_force(soil, SoilContact(sharpness=k), pos, vel, L)) - hard))
+            np.max(np.abs(np.asarray(tip_force(soil, SoilContact(ground_height=GROUND, sharpness=k), pos, vel, L)) - hard))
             for k in (50.0, 500.0, 5000.0)
         ]
         assert errs[-1] < 1e-6 * max(1.0, np.max(np.abs(hard))) and errs[-1] <= errs[0]

@@ -1,0 +1,564 @@
+"""The ``exdyn`` command line.
+
+``exdyn dig`` runs a closed-loop dig (by default the paper's experiment: the
+``koivo1996`` excavator in the paper's silty clay, the printed gains read as
+computed-torque gains, +10 % mass offset in the controller's model, 1 kHz
+control with RK4 at 1 ms), prints a summary table next to the paper's figure,
+and writes figures, a run log in the recorded-dig format and ``summary.json``
+into the output folder. See ``exdyn dig --help``.
+
+Every input is checked before anything is simulated or written; a bad input
+prints one ``exdyn dig: error: ...`` line naming the option or file and exits
+with status 2. A run that diverges still writes its outputs (marked in
+``summary.json``) and exits with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ["main", "build_parser"]
+
+GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")  # = scenario.GAIN_CHOICES
+PAPER_MSE = 8.095e-4  # = scenario.PAPER_MSE (kept here so that --help needs no JAX import)
+SOIL_PRESET = "silty_clay_1996"
+
+
+class UsageError(Exception):
+    """A bad input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``prog: error: message``) and exit status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+# ----------------------------------------------------------------------------- argument types
+
+
+def _number(kind: str, test, cast=float):
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(v) and test(v)):
+            raise argparse.ArgumentTypeError(f"must be {kind}, got {text}")
+        return v
+
+    parse.__name__ = kind
+    return parse
+
+
+_positive = _number("positive", lambda v: v > 0)
+_non_negative = _number("non-negative", lambda v: v >= 0)
+_mass_offset = _number("greater than -1", lambda v: v > -1)
+_positive_int = _number("a positive integer", lambda v: v >= 1, int)
+_seed = _number("a non-negative integer", lambda v: v >= 0, int)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``exdyn`` argument parser."""
+    parser = _Parser(
+        prog="exdyn",
+        description="Differentiable simulator of a hydraulic excavator digging soil (Koivo et al. 1996).",
+        epilog="Run 'exdyn dig' for the paper's experiment; 'exdyn dig --help' lists its options.",
+        formatter_class=_Formatter,
+    )
+    from exdyn_jax import __version__
+
+    parser.add_argument("--version", action="version", version=f"exdyn-jax {__version__}")
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", title="verbs", parser_class=_Parser)
+    dig = verbs.add_parser(
+        "dig",
+        help="simulate a closed-loop dig (default: the paper's experiment) and write figures, logs and a summary",
+        description=(
+            "Simulate a closed-loop dig and summarise it next to the paper's figure (MSE 8.095e-4 rad^2).\n\n"
+            "Default: machine koivo1996, soil silty_clay_1996, the planned 5 s dig of the default plan,\n"
+            "the printed gains Kp = 638 863, Kv = 800 read as computed-torque gains, +10 %% mass offset,\n"
+            "1 kHz control, RK4 at 1 ms, float64.\n\n"
+            "Writes into --out: fig5.png (edge path and x/z errors, the paper's Fig. 5), joints.png,\n"
+            "rams.png, soil.png, the run log dig.csv + dig.json (recorded-dig format, controller rate,\n"
+            "noise-free), gains.toml (the gains used) and summary.json. With --record also a noisy\n"
+            "sensor log record.csv + record.json and the true machine and soil (true_machine.toml,\n"
+            "true_soil.toml).\n\n"
+            "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written)."
+        ),
+        formatter_class=_Formatter,
+    )
+    g = dig.add_argument_group("model")
+    g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE",
+                   help="machine: preset name (koivo1996, koivo1996_centroidal) or a TOML/JSON machine file")
+    g.add_argument("--soil", default=SOIL_PRESET, metavar="NAME|FILE",
+                   help="soil: 'silty_clay_1996' (the paper's), 'none' (free air) or a soil TOML file "
+                        "([soil] and optional [contact])")
+    g = dig.add_argument_group("controller")
+    g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
+                   help=f"gains: one of {', '.join(GAIN_CHOICES)} or a gains TOML file ([gains] space, kp, kd, kf)")
+    g.add_argument("--kf", type=_non_negative, default=None, metavar="KF",
+                   help="load-force gain on every joint (default: the gains' own, 0 for the named gains)")
+    g.add_argument("--mass-offset", type=_mass_offset, default=None, metavar="FRAC",
+                   help="mass offset of the controller's nominal model as a fraction (default: the gains file's "
+                        "mass_offset, else 0.1 = the paper's +10 %%)")
+    g.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
+    g = dig.add_argument_group("path")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument("--plan", default=None, metavar="FILE",
+                     help="dig plan TOML file ([plan] with every DigPlan field) (default: the built-in plan "
+                          "for the soil)")
+    src.add_argument("--waypoints", default=None, metavar="CSV",
+                     help="CSV with header t,x,z,phi (s, m, m, rad) of the bucket edge: a C2 spline path "
+                          "replaces the plan")
+    g.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="simulated time, s (default: the path's duration)")
+    g = dig.add_argument_group("integration")
+    step = g.add_mutually_exclusive_group()
+    step.add_argument("--dt", type=_positive, default=None, metavar="S",
+                      help="RK4 step, s; must divide the control period (default: one step per period)")
+    step.add_argument("--substeps", type=_positive_int, default=None, metavar="N",
+                      help="RK4 steps per control period (default: 1)")
+    g.add_argument("--float32", action="store_true", help="simulate in float32 (default: float64)")
+    g = dig.add_argument_group("output")
+    g.add_argument("--out", default="runs/dig", metavar="DIR", help="output folder")
+    g.add_argument("--record", action="store_true",
+                   help="also write a noisy sensor log record.csv + record.json (pressures, angles) and the true "
+                        "machine/soil beside it")
+    g.add_argument("--record-rate", type=_positive, default=200.0, metavar="HZ",
+                   help="sample rate of the sensor log, Hz; must divide --rate")
+    g.add_argument("--encoder-noise", type=_non_negative, default=1e-4, metavar="RAD",
+                   help="standard deviation of the joint-angle noise in the sensor log, rad")
+    g.add_argument("--encoder-resolution", type=_non_negative, default=0.0, metavar="RAD",
+                   help="quantisation step of the logged joint angles, rad (0: none)")
+    g.add_argument("--pressure-noise", type=_non_negative, default=0.005, metavar="REL",
+                   help="relative standard deviation of the logged chamber pressures")
+    g.add_argument("--seed", type=_seed, default=0, help="seed of the sensor-log noise")
+    return parser
+
+
+# ----------------------------------------------------------------------------- preparing a run
+
+
+@dataclasses.dataclass
+class _Run:
+    scenario: Any
+    reference: Any
+    machine_np: Any  # the machine as loaded (float64 NumPy), for saving
+    machine_is_preset: bool
+    soil_label: str
+    gains_label: str
+    substeps: int
+    dt: float
+    options: dict[str, Any]
+
+
+def _existing_file(text: str, option: str) -> Path:
+    p = Path(text)
+    if not p.exists():
+        raise UsageError(f"{option} {text}: no such file")
+    if not p.is_file():
+        raise UsageError(f"{option} {text}: not a file")
+    return p
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    parent = out.resolve().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {out}: cannot write into {parent}")
+    if out.exists() and not os.access(out, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {out}: folder is not writable")
+
+
+def _drag_pose(machine, plan):
+    """Joint angles in the middle of the drag (operating pose of torque-space designs)."""
+    import numpy as np
+
+    from exdyn_jax.kinematics import inverse_kinematics
+
+    x = float(plan.entry_x) - 0.5 * float(plan.drag_length)
+    z = float(plan.ground_height) - float(plan.cut_depth)
+    phi = 0.5 * (float(plan.phi_entry) + float(plan.phi_drag_end))
+    return np.asarray(inverse_kinematics(machine, x, z, phi))
+
+
+def _prepare(args) -> _Run:
+    """Load, check and assemble everything; raise :class:`UsageError` on any bad input."""
+    import numpy as np
+
+    from exdyn_jax.config_io import ConfigError, load_gains, load_plan, load_soil
+    from exdyn_jax.controller import Controller, GainsError
+    from exdyn_jax.kinematics import ReachError
+    from exdyn_jax.machine import PRESETS, MachineError, load_machine
+    from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
+    from exdyn_jax.scenario import Scenario, named_gains, plan_reference
+    from exdyn_jax.soil import SoilContact, silty_clay_1996
+
+    out = Path(args.out)
+    _check_out(out)
+
+    # machine
+    is_preset = args.machine in PRESETS
+    if not is_preset:
+        _existing_file(args.machine, "--machine")
+    try:
+        machine = load_machine(args.machine)
+    except MachineError as exc:
+        raise UsageError(f"--machine: {exc}") from None
+
+    # soil
+    soil_cfg = None
+    if args.soil == SOIL_PRESET:
+        soil, soil_label = silty_clay_1996(), SOIL_PRESET
+    elif args.soil.lower() == "none":
+        soil, soil_label = None, "none (free air)"
+    else:
+        _existing_file(args.soil, "--soil")
+        try:
+            soil_cfg = load_soil(args.soil)
+        except ConfigError as exc:
+            raise UsageError(f"--soil: {exc}") from None
+        soil, soil_label = soil_cfg.soil, args.soil
+
+    # plan / path
+    path = None
+    if args.plan is not None:
+        _existing_file(args.plan, "--plan")
+        try:
+            plan = load_plan(args.plan)
+        except ConfigError as exc:
+            raise UsageError(f"--plan: {exc}") from None
+    else:
+        plan = default_dig_plan(soil)
+    if args.waypoints is not None:
+        _existing_file(args.waypoints, "--waypoints")
+        try:
+            path = load_path_csv(args.waypoints)
+        except TrajectoryError as exc:
+            raise UsageError(f"--waypoints: {exc}") from None
+    contact = soil_cfg.make_contact(plan.ground_height) if soil_cfg is not None else SoilContact(ground_height=plan.ground_height)
+
+    # gains
+    file_offset = None
+    if args.gains in GAIN_CHOICES:
+        try:
+            q_op = _drag_pose(machine, plan) if args.gains == "second-order-torque" else None
+            gains = named_gains(args.gains, machine, q_op)
+        except (ReachError, GainsError) as exc:
+            raise UsageError(f"--gains {args.gains}: {exc}") from None
+        gains_label = args.gains
+    elif Path(args.gains).suffix.lower() == ".toml" or Path(args.gains).exists():
+        _existing_file(args.gains, "--gains")
+        try:
+            cfg = load_gains(args.gains)
+        except ConfigError as exc:
+            raise UsageError(f"--gains: {exc}") from None
+        gains, file_offset, gains_label = cfg.gains, cfg.mass_offset, args.gains
+    else:
+        raise UsageError(f"--gains {args.gains!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
+    if args.kf is not None:
+        gains = dataclasses.replace(gains, kf=np.full(3, float(args.kf)))
+    mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)
+
+    # timing
+    period = 1.0 / args.rate
+    if args.dt is not None:
+        ratio = period / args.dt
+        substeps = int(round(ratio))
+        if substeps < 1 or abs(ratio - substeps) > 1e-6 * ratio:
+            raise UsageError(f"--dt {args.dt:g}: must divide the control period {period:g} s (1 / --rate) "
+                             f"into a whole number of steps (got {ratio:g})")
+    else:
+        substeps = args.substeps or 1
+    dt = period / substeps
+    if args.record:
+        ratio = args.rate / args.record_rate
+        if abs(ratio - round(ratio)) > 1e-6 * ratio or round(ratio) < 1:
+            raise UsageError(f"--record-rate {args.record_rate:g}: must divide the controller rate "
+                             f"--rate {args.rate:g} Hz by a whole number (got {ratio:g})")
+
+    scenario = Scenario(
+        machine=machine,
+        soil=soil,
+        contact=contact,
+        plan=plan,
+        controller=Controller(gains=gains, mass_offset=float(mass_offset)),
+        path=path,
+        rate=float(args.rate),
+        substeps=substeps,
+        duration=args.duration,
+    )
+    if args.float32:
+        scenario = _cast_scenario(scenario, np.float32)
+    where = f"--waypoints {args.waypoints}" if path is not None else (f"--plan {args.plan}" if args.plan else "dig plan")
+    try:
+        reference = plan_reference(scenario)
+    except (ReachError, TrajectoryError) as exc:
+        raise UsageError(f"{where}: {exc}") from None
+    options = {
+        "machine": args.machine,
+        "soil": args.soil,
+        "gains": args.gains,
+        "kf": args.kf,
+        "mass_offset": float(mass_offset),
+        "plan": args.plan,
+        "waypoints": args.waypoints,
+        "duration_s": float(np.asarray(reference.t[-1] - reference.t[0])),
+        "rate_hz": float(args.rate),
+        "dt_s": dt,
+        "substeps": substeps,
+        "float32": bool(args.float32),
+        "out": str(out),
+        "record": bool(args.record),
+        "record_rate_hz": float(args.record_rate),
+        "encoder_noise_rad": float(args.encoder_noise),
+        "encoder_resolution_rad": float(args.encoder_resolution),
+        "pressure_noise_rel": float(args.pressure_noise),
+        "seed": int(args.seed),
+    }
+    return _Run(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options)
+
+
+def _cast_scenario(scenario, dtype):
+    """Every floating leaf of the scenario's pytrees cast to ``dtype``."""
+    import jax
+    import numpy as np
+
+    def cast(tree):
+        if tree is None:
+            return None
+        return jax.tree_util.tree_map(lambda x: np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else x, tree)
+
+    return dataclasses.replace(
+        scenario,
+        machine=cast(scenario.machine),
+        soil=cast(scenario.soil),
+        contact=cast(scenario.contact),
+        plan=cast(scenario.plan),
+        controller=cast(scenario.controller),
+        path=cast(scenario.path),
+    )
+
+
+# ----------------------------------------------------------------------------- writing outputs
+
+
+def _write_outputs(out: Path, writer) -> list[str]:
+    """Run ``writer(tmp_dir)`` on a temporary sibling of ``out``, then move the
+    files into place: a rename of the whole folder when ``out`` does not exist,
+    else an atomic ``os.replace`` per file."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        writer(tmp)
+        names = sorted(p.name for p in tmp.iterdir())
+        try:
+            if out.exists():
+                raise FileExistsError
+            os.rename(tmp, out)
+        except OSError:
+            out.mkdir(parents=True, exist_ok=True)
+            for name in names:
+                os.replace(tmp / name, out / name)
+            tmp.rmdir()
+        return names
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _run_log_columns(result):
+    """The run log: recorded-dig columns plus reference, edge, fill and command extras."""
+    import numpy as np
+
+    a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    cols = {
+        "t": a(result.t), "q": a(result.q), "qd": a(result.qd), "ram_force": a(result.ram_force),
+        "ram_length": a(result.ram_length), "f_tip": a(result.f_tip),
+    }
+    extras = {}
+    for j, n in enumerate(("theta2", "theta3", "theta4")):
+        extras[f"{n}_ref"] = a(result.q_des)[:, j]
+    extras["x_edge"], extras["z_edge"] = a(result.tip)[:, 0], a(result.tip)[:, 1]
+    extras["x_edge_ref"], extras["z_edge_ref"] = a(result.tip_des)[:, 0], a(result.tip_des)[:, 1]
+    for j, n in enumerate(("boom", "arm", "bucket")):
+        extras[f"F_{n}_cmd"] = a(result.ram_force_cmd)[:, j]
+    extras["fill"] = a(result.fill)
+    cols.update(extras)
+    # keep the rows up to the first non-finite value (only possible after a divergence)
+    n = cols["t"].shape[0]
+    finite = np.ones(n, bool)
+    for v in cols.values():
+        finite &= np.isfinite(v).reshape(n, -1).all(axis=1)
+    stop = n if finite.all() else int(np.argmin(finite))
+    return {k: v[:stop] for k, v in cols.items()}
+
+
+def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> str:
+    tr = summary["tracking"]
+    s = run.scenario
+    opts = run.options
+    ctrl = summary["controller"]
+    lines = [
+        f"exdyn dig: machine {opts['machine']}, soil {run.soil_label}, gains {run.gains_label} ({ctrl['space']} space), "
+        f"mass offset {100 * ctrl['mass_offset']:+.1f} %",
+        f"           {s.rate:g} Hz control, RK4 {1e3 * run.dt:g} ms ({run.substeps} per period), "
+        f"{opts['duration_s']:.3f} s simulated, {'float32' if opts['float32'] else 'float64'}",
+        "",
+    ]
+    rows: list[tuple[str, str, str]] = [
+        ("tracking MSE (rad^2)", f"{tr['mse_rad2']:.4e}", f"paper {PAPER_MSE:.4e}  (ratio {tr['ratio_to_paper_mse']:.3g})"),
+        ("tracking RMS (rad)", f"{tr['rms_rad']:.4e}", f"paper {math.sqrt(PAPER_MSE):.4e}"),
+        ("MSE per joint th2/th3/th4 (rad^2)", " / ".join(f"{v:.2e}" for v in tr["mse_per_joint_rad2"]), ""),
+        ("largest x edge error (mm)", f"{1e3 * tr['max_tip_error_x_m']:.3f}", ""),
+        ("largest z edge error (mm)", f"{1e3 * tr['max_tip_error_z_m']:.3f}", ""),
+    ]
+    for name, r in summary["rams"].items():
+        rows.append((
+            f"{name} ram peak |F| (kN)",
+            f"{r['peak_force_N'] / 1e3:.1f}",
+            f"limit push {r['push_limit_N'] / 1e3:.1f} / pull {r['pull_limit_N'] / 1e3:.1f}  "
+            f"({100 * r['peak_over_limit']:.1f} % of limit)",
+        ))
+    rows.append(("time at force limit boom/arm/bucket (s)",
+                 " / ".join(f"{r['saturation_time_s']:.3f}" for r in summary["rams"].values()), ""))
+    rows += [
+        ("bucket fill V_s/V_b", f"{summary['bucket_fill']:.3f}", ""),
+        ("dig time, edge in soil (s)", f"{summary['dig_time_s']:.3f}", ""),
+        ("hydraulic work (kJ)", f"{summary['hydraulic_energy_J'] / 1e3:.1f}", ""),
+        ("wall time compile+run (s)", f"{timing['first_call_s']:.2f}", ""),
+        ("wall time run (s)", f"{timing['run_s']:.3f}", ""),
+    ]
+    if summary["diverged"]:
+        rows.append(("DIVERGED at t (s)", f"{summary['divergence_time_s']:.3f}", "figures of merit cover the run up to it"))
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    lines.append(f"  {'quantity'.ljust(w0)}  {'this run'.rjust(w1)}  paper / limit")
+    lines.append(f"  {'-' * w0}  {'-' * w1}  {'-' * 13}")
+    for a, b, c in rows:
+        lines.append(f"  {a.ljust(w0)}  {b.rjust(w1)}  {c}".rstrip())
+    return "\n".join(lines)
+
+
+def _dig(args) -> int:
+    import jax
+
+    prev_x64 = bool(jax.config.read("jax_enable_x64"))
+    jax.config.update("jax_enable_x64", not args.float32)
+    try:
+        return _dig_impl(args)
+    finally:
+        jax.config.update("jax_enable_x64", prev_x64)
+
+
+def _dig_impl(args) -> int:
+    import numpy as np
+
+    from exdyn_jax import __version__
+    from exdyn_jax._io import atomic_write_text
+    from exdyn_jax.config_io import save_gains, save_soil
+    from exdyn_jax.machine import save_machine
+    from exdyn_jax.plotting import plot_fig5, plot_joint_tracking, plot_ram_forces, plot_soil_force
+    from exdyn_jax.records import record_from_simulation, write_record
+    from exdyn_jax.scenario import run_scenario, summarize
+
+    prog = "exdyn dig"
+    try:
+        run = _prepare(args)
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+    s = run.scenario
+    ref, result, timing = run_scenario(s, reference=run.reference)
+    summary = summarize(s, result)
+    ground = float(np.asarray(s.contact.ground_height))
+    machine_ref = args.machine if run.machine_is_preset else "true_machine.toml"
+    out = Path(args.out)
+    summary_doc = {
+        "exdyn_version": __version__,
+        "verb": "dig",
+        **summary,
+        "timing": timing,
+        "options": run.options,
+    }
+
+    def writer(d: Path):
+        plot_fig5(ref, result, ground, d / "fig5.png", machine=s.machine)
+        plot_joint_tracking(result, d / "joints.png")
+        plot_ram_forces(s.machine, result, d / "rams.png")
+        plot_soil_force(result, d / "soil.png")
+        write_record(
+            d / "dig.csv", _run_log_columns(result), machine_ref, ground, s.rate,
+            notes=f"exdyn dig run log (noise-free, controller rate); gains {run.gains_label}, soil {run.soil_label}",
+            meta={"source": "simulation", "run_log": True, "diverged": summary["diverged"]},
+        )
+        save_gains(d / "gains.toml", s.controller.gains, mass_offset=float(s.controller.mass_offset),
+                   meta={"source": "exdyn dig", "gains": run.gains_label})
+        if not run.machine_is_preset or args.record:
+            save_machine(run.machine_np, d / "true_machine.toml")
+        if args.record:
+            if s.soil is not None:
+                save_soil(d / "true_soil.toml", s.soil, s.contact)
+            rec = record_from_simulation(
+                run.machine_np, result, args.record_rate, args.encoder_noise, args.pressure_noise,
+                args.encoder_resolution or None, seed=args.seed, use_pressures=True,
+                machine_ref="true_machine.toml", ground_height=ground,
+                notes=f"synthetic sensor log of an exdyn dig; true soil in {'true_soil.toml' if s.soil is not None else '(free air)'}",
+            )
+            write_record(d / "record.csv", rec)
+        names = sorted(p.name for p in d.iterdir())
+        summary_doc["files"] = sorted([*names, "summary.json"])
+        atomic_write_text(d / "summary.json", json.dumps(summary_doc, indent=2, allow_nan=False) + "\n")
+
+    names = _write_outputs(out, writer)
+    print(_fmt_table(run, summary, timing))
+    print(f"\nwrote {out}/: {' '.join(names)}")
+    if summary["diverged"]:
+        print(f"{prog}: the run diverged at t = {summary['divergence_time_s']:.4f} s "
+              f"(outputs written, marked diverged in summary.json)", file=sys.stderr)
+        return 1
+    return 0
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``exdyn`` console script; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    if args.verb is None:
+        parser.print_help(sys.stderr)
+        print("\nexdyn: error: choose a verb (dig)", file=sys.stderr)
+        return 2
+    if args.verb == "dig":
+        return _dig(args)
+    raise AssertionError(args.verb)  # pragma: no cover
+
+
+if __name__ == "__main__":
+    sys.exit(main())

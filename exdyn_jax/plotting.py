@@ -1,0 +1,208 @@
+"""Figures of a dig: the paper's Fig. 5, joint tracking, ram forces, soil force.
+
+Every function builds a :class:`matplotlib.figure.Figure` directly on the Agg
+canvas (no :mod:`matplotlib.pyplot`, so no global figure state is created or
+leaked), returns it, and when given ``path`` also writes it as PNG atomically
+(rendered in memory, written to a temporary file in the target folder, then
+``os.replace``). Inputs are a :class:`~exdyn_jax.reference.Reference` and a
+recorded :class:`~exdyn_jax.simulation.SimResult`; JAX arrays are fine.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from exdyn_jax._io import atomic_write_bytes
+
+__all__ = ["DPI", "figure_png", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
+
+DPI = 120
+RAMS = ("boom", "arm", "bucket")
+JOINTS = (r"$\theta_2$ (boom)", r"$\theta_3$ (arm)", r"$\theta_4$ (bucket)")
+
+
+def _new_figure(figsize) -> Figure:
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def figure_png(fig: Figure, dpi: int = DPI) -> bytes:
+    """The figure rendered as PNG bytes (e.g. for ``IPython.display.Image``)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
+
+
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = DPI) -> Path:
+    """Write ``fig`` as PNG to ``path`` atomically (temporary file + ``os.replace``)."""
+    return atomic_write_bytes(path, figure_png(fig, dpi))
+
+
+def _finish(fig: Figure, path, dpi: int) -> Figure:
+    if path is not None:
+        save_figure(fig, path, dpi)
+    return fig
+
+
+def _np(x) -> np.ndarray:
+    return np.asarray(x, dtype=float)
+
+
+def _check_recorded(result) -> None:
+    if getattr(result, "t", None) is None:
+        raise ValueError("the simulation result has no recorded signals (simulate with record=True)")
+
+
+def _divergence_marker(ax, result) -> None:
+    s = getattr(result, "summary", None)
+    if s is not None and bool(np.asarray(s.diverged)):
+        t_div = float(np.asarray(s.divergence_time))
+        ax.axvline(t_div, color="red", lw=1.0, ls=":", label=f"diverged, t = {t_div:.3f} s")
+
+
+def plot_fig5(ref, result, ground_height: float, path=None, *, machine=None, dpi: int = DPI) -> Figure:
+    """The paper's Fig. 5: (a) the desired bucket-edge path in the x0-z0 plane
+    with the ground line (and the actual path), (b) the x error and (c) the z
+    error of the edge vs time (desired minus actual, mm).
+
+    ``machine`` (optional) draws the boom, arm and bucket at the start, in the
+    middle and at the end of the dig.
+    """
+    _check_recorded(result)
+    t = _np(result.t)
+    des = _np(ref.cartesian)[:, :2]
+    act = _np(result.tip)
+    err = (des - act) * 1e3
+    fig = _new_figure((11.0, 6.5))
+    gs = fig.add_gridspec(2, 2, width_ratios=(1.25, 1.0))
+    ax_a = fig.add_subplot(gs[:, 0])
+    ax_b = fig.add_subplot(gs[0, 1])
+    ax_c = fig.add_subplot(gs[1, 1], sharex=ax_b)
+
+    if machine is not None:
+        from exdyn_jax.kinematics import joint_positions
+
+        q = _np(result.q)
+        for k, alpha in ((0, 0.25), (len(q) // 2, 0.18), (len(q) - 1, 0.25)):
+            ch = joint_positions(machine, q[k])
+            pts = np.stack([_np(p) for p in ch])
+            ax_a.plot(pts[:, 0], pts[:, 1], "-o", color="0.3", alpha=alpha, lw=3, ms=4, zorder=1)
+    xs = np.concatenate([des[:, 0], act[:, 0]])
+    lo, hi = float(np.nanmin(xs)), float(np.nanmax(xs))
+    pad = 0.15 * (hi - lo + 1.0)
+    ax_a.axhline(ground_height, color="saddlebrown", lw=1.5, label="ground line")
+    ax_a.fill_between([lo - pad, hi + pad], ground_height, ground_height - 1.0, color="burlywood", alpha=0.35, lw=0)
+    ax_a.plot(des[:, 0], des[:, 1], "k--", lw=1.5, label="desired edge path")
+    ax_a.plot(act[:, 0], act[:, 1], color="tab:blue", lw=1.2, label="actual edge path")
+    ax_a.plot(des[0, 0], des[0, 1], "ko", ms=5)
+    ax_a.annotate("start", (des[0, 0], des[0, 1]), textcoords="offset points", xytext=(6, 4), fontsize=8)
+    ax_a.set_xlim(lo - pad, hi + pad)
+    ax_a.set_aspect("equal", adjustable="datalim")
+    ax_a.set_xlabel(r"$x_0$ (m)")
+    ax_a.set_ylabel(r"$z_0$ (m)")
+    ax_a.set_title("(a) bucket-edge path")
+    ax_a.legend(loc="best", fontsize=8)
+    ax_a.grid(alpha=0.3)
+
+    for ax, j, name in ((ax_b, 0, "x"), (ax_c, 1, "z")):
+        ax.plot(t, err[:, j], color="tab:blue", lw=1.0)
+        ax.axhline(0.0, color="0.5", lw=0.6)
+        ax.set_ylabel(f"{name} error (mm)")
+        ax.grid(alpha=0.3)
+        _divergence_marker(ax, result)
+    ax_b.set_title("(b) x error of the edge (desired - actual)")
+    ax_c.set_title("(c) z error of the edge (desired - actual)")
+    ax_c.set_xlabel("t (s)")
+    return _finish(fig, path, dpi)
+
+
+def plot_joint_tracking(result, path=None, *, dpi: int = DPI) -> Figure:
+    """Desired and actual joint angles (deg, left) and the tracking error (mrad, right)."""
+    _check_recorded(result)
+    t = _np(result.t)
+    q, qdes = _np(result.q), _np(result.q_des)
+    fig = _new_figure((10.0, 7.0))
+    axes = fig.subplots(3, 2, sharex=True)
+    for j in range(3):
+        ax, ax_e = axes[j]
+        ax.plot(t, np.degrees(qdes[:, j]), "k--", lw=1.2, label="desired")
+        ax.plot(t, np.degrees(q[:, j]), color="tab:blue", lw=1.0, label="actual")
+        ax.set_ylabel(f"{JOINTS[j]} (deg)")
+        ax.grid(alpha=0.3)
+        ax_e.plot(t, 1e3 * (qdes[:, j] - q[:, j]), color="tab:red", lw=1.0)
+        ax_e.axhline(0.0, color="0.5", lw=0.6)
+        ax_e.set_ylabel("error (mrad)")
+        ax_e.grid(alpha=0.3)
+        _divergence_marker(ax_e, result)
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 0].set_title("joint angles")
+    axes[0, 1].set_title("tracking error (desired - actual)")
+    axes[-1, 0].set_xlabel("t (s)")
+    axes[-1, 1].set_xlabel("t (s)")
+    return _finish(fig, path, dpi)
+
+
+def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
+    """Applied (and commanded) ram forces with the push/pull limits dashed;
+    intervals at a limit are shaded."""
+    _check_recorded(result)
+    t = _np(result.t)
+    F = _np(result.ram_force) / 1e3
+    cmd = None if result.ram_force_cmd is None else _np(result.ram_force_cmd) / 1e3
+    sat = None if result.saturated is None else np.asarray(result.saturated, dtype=bool)
+    push = _np(machine.rams.force_push) / 1e3
+    pull = _np(machine.rams.force_pull) / 1e3
+    fig = _new_figure((9.0, 7.0))
+    axes = fig.subplots(3, 1, sharex=True)
+    for j, ax in enumerate(axes):
+        if cmd is not None:
+            ax.plot(t, cmd[:, j], color="0.6", lw=0.8, label="commanded")
+        ax.plot(t, F[:, j], color="tab:blue", lw=1.1, label="applied")
+        ax.axhline(push[j], color="tab:red", ls="--", lw=1.0, label=f"push limit {push[j]:.0f} kN")
+        ax.axhline(-pull[j], color="tab:purple", ls="--", lw=1.0, label=f"pull limit {-pull[j]:.0f} kN")
+        if sat is not None and sat[:, j].any():
+            ax.fill_between(t, 0, 1, where=sat[:, j], transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.12, lw=0)
+        span = max(push[j], pull[j])
+        ax.set_ylim(-1.25 * span, 1.25 * span)
+        ax.set_ylabel(f"{RAMS[j]} ram (kN)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+        _divergence_marker(ax, result)
+    axes[0].set_title("ram forces (positive extends)")
+    axes[-1].set_xlabel("t (s)")
+    return _finish(fig, path, dpi)
+
+
+def plot_soil_force(result, path=None, *, dpi: int = DPI) -> Figure:
+    """Soil force on the bucket edge: x0 and z0 components and magnitude (kN),
+    with the bucket fill ``V_s / V_b`` on a twin axis."""
+    _check_recorded(result)
+    t = _np(result.t)
+    f = _np(result.f_tip) / 1e3
+    fig = _new_figure((9.0, 4.5))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(t, f[:, 0], color="tab:blue", lw=1.0, label=r"$F_x$")
+    ax.plot(t, f[:, 1], color="tab:green", lw=1.0, label=r"$F_z$")
+    ax.plot(t, np.hypot(f[:, 0], f[:, 1]), color="k", lw=1.4, label=r"$|F|$")
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("soil force on the edge (kN)")
+    ax.grid(alpha=0.3)
+    _divergence_marker(ax, result)
+    ax2 = ax.twinx()
+    if result.fill is not None:
+        ax2.plot(t, _np(result.fill), color="tab:orange", lw=1.4, ls="-.", label="bucket fill")
+    ax2.set_ylim(0.0, 1.1)
+    ax2.set_ylabel(r"bucket fill $V_s / V_b$", color="tab:orange")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=8)
+    ax.set_title("soil force (eq. 86) and bucket fill")
+    return _finish(fig, path, dpi)

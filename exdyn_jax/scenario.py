@@ -1,0 +1,167 @@
+"""Scenarios: a machine, a soil, a dig plan and a controller, run as one.
+
+:func:`paper_scenario` is the paper's experiment: machine ``koivo1996``, soil
+``silty_clay_1996``, +10 % mass offset in the primary controller, the planned
+dig of :func:`exdyn_jax.reference.default_dig_plan`, control at 1 kHz with RK4
+at 1 ms. :func:`run_scenario` plans the reference, simulates and returns both;
+:func:`summarize` turns a run into plain numbers next to the paper's figure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
+from exdyn_jax.machine import Machine, koivo1996
+from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
+from exdyn_jax.simulation import SimResult, simulate
+from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996
+
+#: The paper's figure: "the mean squared tracking error of the three joints is 8.095e-4 rad".
+PAPER_MSE = 8.095e-4
+
+GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Everything one closed-loop dig needs.
+
+    Attributes:
+        machine: the true plant.
+        soil: Alekseeva soil, or ``None`` for free air.
+        contact: ground line and contact settings.
+        plan: the dig plan (used unless ``path`` is given).
+        controller: gains, mass offset, sensor noise, delay.
+        path: an explicit Cartesian path (waypoints or CSV) replacing the plan.
+        rate: controller rate, Hz.
+        substeps: RK4 steps per control period.
+        duration: simulated time, s (default: the path's duration).
+    """
+
+    machine: Machine
+    soil: AlekseevaSoil | None
+    contact: SoilContact
+    plan: DigPlan
+    controller: Controller
+    path: PiecewisePath | None = None
+    rate: float = 1000.0
+    substeps: int = 1
+    duration: float | None = None
+
+    def reference_path(self) -> PiecewisePath:
+        return self.path if self.path is not None else dig_path(validate_plan(self.plan))
+
+
+def named_gains(name: str, machine: Machine, q_operating=None) -> Gains:
+    """Gains by name: ``paper-acceleration`` / ``paper-torque`` (the printed
+    Kp = 638 863, Kv = 800 read as computed-torque or as torque gains) or
+    ``second-order`` / ``second-order-torque`` (10 % overshoot, 0.1 s settling)."""
+    if name == "paper-acceleration":
+        return paper_gains("acceleration")
+    if name == "paper-torque":
+        return paper_gains("torque")
+    if name == "second-order":
+        return second_order_gains(0.10, 0.1, space="acceleration")
+    if name == "second-order-torque":
+        return second_order_gains(0.10, 0.1, space="torque", machine=machine, q_operating=q_operating)
+    raise ValueError(f"unknown gains {name!r}; choose one of {', '.join(GAIN_CHOICES)} or give a gains file")
+
+
+def paper_scenario(gains: str | Gains = "paper-acceleration", *, mass_offset: float = 0.1) -> Scenario:
+    """The paper's experiment with the chosen gains (default: the printed gains
+    read as computed-torque gains)."""
+    machine = koivo1996()
+    soil = silty_clay_1996()
+    plan = default_dig_plan(soil)
+    contact = SoilContact(ground_height=plan.ground_height)
+    if isinstance(gains, str):
+        q_op = _drag_pose(machine, plan)
+        gains = named_gains(gains, machine, q_op)
+    return Scenario(machine, soil, contact, plan, Controller(gains=gains, mass_offset=mass_offset))
+
+
+def _drag_pose(machine: Machine, plan: DigPlan):
+    """Joint angles in the middle of the drag (operating pose for torque-space designs)."""
+    from exdyn_jax.kinematics import inverse_kinematics
+
+    x = float(plan.entry_x) - 0.5 * float(plan.drag_length)
+    z = float(plan.ground_height) - float(plan.cut_depth)
+    phi = 0.5 * (float(plan.phi_entry) + float(plan.phi_drag_end))
+    return np.asarray(inverse_kinematics(machine, x, z, phi))
+
+
+def plan_reference(scenario: Scenario) -> Reference:
+    """The joint-space reference of a scenario, checked against reach, joint and
+    stroke limits (errors name the time and coordinates)."""
+    return sample_reference(scenario.machine, scenario.reference_path(), scenario.rate, scenario.duration)
+
+
+def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=None, record: bool = True):
+    """Plan (unless ``reference`` is given) and simulate a scenario.
+
+    Returns ``(reference, result, timing)`` where ``timing`` has the wall times
+    of the first call (compile + run) and of a second, compiled run, in s.
+    """
+    ref = plan_reference(scenario) if reference is None else reference
+    s = scenario
+
+    def go():
+        out = simulate(s.machine, s.soil, s.contact, s.controller, ref, key=key, substeps=s.substeps, record=record)
+        return jax.block_until_ready(out)
+
+    t0 = time.perf_counter()
+    result = go()
+    t1 = time.perf_counter()
+    result = go()
+    t2 = time.perf_counter()
+    return ref, result, {"first_call_s": t1 - t0, "run_s": t2 - t1}
+
+
+def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
+    """Plain-number summary of a run (JSON-ready), with the paper's figure beside ours."""
+    s = result.summary
+    m = scenario.machine
+    f = lambda x: np.asarray(x, dtype=float).tolist()  # noqa: E731
+    rams = ("boom", "arm", "bucket")
+    peak = np.asarray(s.peak_ram_force)
+    return {
+        "tracking": {
+            "mse_rad2": float(s.mse),
+            "rms_rad": float(s.rms),
+            "mse_per_joint_rad2": f(s.mse_joint),
+            "paper_mse": PAPER_MSE,
+            "ratio_to_paper_mse": float(s.mse) / PAPER_MSE,
+            "max_tip_error_x_m": float(s.max_tip_error[0]),
+            "max_tip_error_z_m": float(s.max_tip_error[1]),
+        },
+        "rams": {
+            r: {
+                "peak_force_N": float(peak[i]),
+                "peak_over_limit": float(np.asarray(s.peak_force_ratio)[i]),
+                "push_limit_N": float(np.asarray(m.rams.force_push)[i]),
+                "pull_limit_N": float(np.asarray(m.rams.force_pull)[i]),
+                "saturation_time_s": float(np.asarray(s.saturation_time)[i]),
+            }
+            for i, r in enumerate(rams)
+        },
+        "bucket_fill": float(s.fill),
+        "dig_time_s": float(s.dig_time),
+        "hydraulic_energy_J": float(s.energy),
+        "diverged": bool(s.diverged),
+        "divergence_time_s": None if not bool(s.diverged) else float(s.divergence_time),
+        "controller": {
+            "space": scenario.controller.gains.space,
+            "kp": f(scenario.controller.gains.kp),
+            "kd": f(scenario.controller.gains.kd),
+            "kf": f(scenario.controller.gains.kf),
+            "mass_offset": float(scenario.controller.mass_offset),
+            "rate_hz": scenario.rate,
+            "substeps": scenario.substeps,
+        },
+    }
