@@ -1,28 +1,36 @@
 """Forward-dynamics throughput on this CPU: exdyn-jax against Pinocchio's C++ ABA.
 
-What is timed (``qdd = FD(q, qd, tau)``, one state and a batch):
+What is timed (``qdd = FD(q, qd, tau)``, friction included, one state and a batch):
 
-* ``dynamics.forward_dynamics``: the digging model (3 joints, friction included)
-  as the package ships it, ``jit`` for one state and ``jit(vmap)`` for a batch;
+* ``dynamics.forward_dynamics``: the digging model (3 joints) as the package
+  ships it, ``jit`` for one state and ``jit(vmap)`` over ``(B, 3)`` rows;
 * ``full_model.full_forward_dynamics``: the full four-joint model, likewise;
-* ``proto``: :func:`fast_digging_forward_dynamics` below, a prototype of a faster
-  ``dynamics.forward_dynamics`` (same numbers to rounding; see its docstring);
-* Pinocchio 4 ``pin.abaInParallel(num_threads, pin.ModelPool, q, v, tau)`` on
-  the same chains and batch with 1 and 2 threads (its ABA has no joint friction;
-  for the comparison the friction torque is subtracted from ``tau`` beforehand,
-  outside the timing), and ``pin.aba`` called from Python for one state.
+* ``fd_scalar``: the package's own kernel ``dynamics.forward_dynamics_scalar``
+  called on joint-major ``(3, B)`` arrays without ``vmap``, as it is and with the
+  two changes proposed for ``kinematics.chain_geometry`` (a shared-reduction
+  polynomial sincos, :func:`poly_sincos`, and a fusion barrier after the
+  trigonometry, :func:`runtime_identity`);
+* ``proto``: :func:`fast_digging_forward_dynamics`, a self-contained prototype
+  of the same ideas (kept so the benchmark survives changes to the package's
+  internals; it replaces the ``fd_scalar`` rows when those kernels are absent);
+* Pinocchio 4 ``pin.abaInParallel(num_threads, pin.ModelPool(model, n), q, v, tau, a)``
+  on the same chains and batch with 1 and 2 threads, and one ``pin.aba`` called
+  from Python. Its ABA has no joint friction, so the friction torque is
+  subtracted from ``tau`` beforehand, outside the timing.
 
-Compile time (``jax.jit(f).lower(...).compile()``) is reported apart from run
-time; run time is the median over ``--repeats`` timed blocks of calls, each
-ended by ``block_until_ready``. ``--devices 2`` splits the batch over two XLA
-host devices (``--xla_force_host_platform_device_count=2``) with ``shard_map``,
-the layout ``docs/performance-notes.md`` found to use both cores well.
+Compile time (``jax.jit(f).lower(...).compile()``, tracing included) is reported
+apart from run time. Run time: every row is timed in ``--repeats`` interleaved
+rounds of blocks of calls, each call ended by ``block_until_ready``; the table
+gives the median block and the best one. ``rel.err`` checks each row against the
+float64 ``jit(vmap)`` of its model. ``--devices 2`` splits the batch over two XLA
+host devices (``--xla_force_host_platform_device_count=2``) with ``shard_map``.
 
 Usage::
 
     python benchmarks/bench_forward_dynamics.py [--devices 2] [--batch 4096] [--repeats 9]
 
-The machine drifts by tens of per cent between runs: compare rows of one run.
+The machine drifts by tens of per cent between runs (and more when other jobs
+share the two cores: the load average is printed): compare rows of one run.
 """
 
 from __future__ import annotations
@@ -41,16 +49,16 @@ def _parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--devices", type=int, default=1, help="XLA host devices to shard the batch over (1 or 2)")
     p.add_argument("--batch", type=int, default=4096, help="batch size (states per call)")
-    p.add_argument("--repeats", type=int, default=9, help="timed blocks; the median is reported")
+    p.add_argument("--repeats", type=int, default=9, help="interleaved timing rounds (median and best reported)")
     p.add_argument("--dtypes", default="float64,float32", help="comma-separated dtypes")
     p.add_argument("--no-pinocchio", action="store_true", help="skip the Pinocchio rows")
     p.add_argument("--no-profile", action="store_true", help="skip the HLO op counts")
     return p.parse_args(argv)
 
 
-ARGS = _parse_args()
+# parsed before jax is imported: XLA_FLAGS must be set before jax creates its CPU client
+ARGS = _parse_args() if __name__ == "__main__" else _parse_args([])
 if ARGS.devices > 1:
-    # must be set before jax initialises its CPU client
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
     ).strip()

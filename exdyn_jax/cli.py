@@ -45,7 +45,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+    """Shows defaults, except where there is none to show (None, flags): the help says it."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or isinstance(action, argparse._HelpAction):
+            return action.help
+        return super()._get_help_string(action)
 
 
 # ----------------------------------------------------------------------------- argument types
@@ -90,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Simulate a closed-loop dig and summarise it next to the paper's figure (MSE 8.095e-4 rad^2).\n\n"
             "Default: machine koivo1996, soil silty_clay_1996, the planned 5 s dig of the default plan,\n"
-            "the printed gains Kp = 638 863, Kv = 800 read as computed-torque gains, +10 %% mass offset,\n"
+            "the printed gains Kp = 638 863, Kv = 800 read as computed-torque gains, +10 % mass offset,\n"
             "1 kHz control, RK4 at 1 ms, float64.\n\n"
             "Writes into --out: fig5.png (edge path and x/z errors, the paper's Fig. 5), joints.png,\n"
             "rams.png, soil.png, the run log dig.csv + dig.json (recorded-dig format, controller rate,\n"
@@ -166,10 +171,10 @@ class _Run:
     options: dict[str, Any]
 
 
-def _existing_file(text: str, option: str) -> Path:
+def _existing_file(text: str, option: str, hint: str = "") -> Path:
     p = Path(text)
     if not p.exists():
-        raise UsageError(f"{option} {text}: no such file")
+        raise UsageError(f"{option} {text}: no such file{hint}")
     if not p.is_file():
         raise UsageError(f"{option} {text}: not a file")
     return p
@@ -217,7 +222,7 @@ def _prepare(args) -> _Run:
     # machine
     is_preset = args.machine in PRESETS
     if not is_preset:
-        _existing_file(args.machine, "--machine")
+        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
     try:
         machine = load_machine(args.machine)
     except MachineError as exc:
@@ -230,7 +235,7 @@ def _prepare(args) -> _Run:
     elif args.soil.lower() == "none":
         soil, soil_label = None, "none (free air)"
     else:
-        _existing_file(args.soil, "--soil")
+        _existing_file(args.soil, "--soil", f" (and not '{SOIL_PRESET}' or 'none')")
         try:
             soil_cfg = load_soil(args.soil)
         except ConfigError as exc:
@@ -460,6 +465,17 @@ def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> 
     return "\n".join(lines)
 
 
+def _json_safe(x):
+    """Non-finite floats as None (strict JSON); tuples as lists."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def _dig(args) -> int:
     import jax
 
@@ -529,7 +545,7 @@ def _dig_impl(args) -> int:
             write_record(d / "record.csv", rec)
         names = sorted(p.name for p in d.iterdir())
         summary_doc["files"] = sorted([*names, "summary.json"])
-        atomic_write_text(d / "summary.json", json.dumps(summary_doc, indent=2, allow_nan=False) + "\n")
+        atomic_write_text(d / "summary.json", json.dumps(_json_safe(summary_doc), indent=2, allow_nan=False) + "\n")
 
     names = _write_outputs(out, writer)
     print(_fmt_table(run, summary, timing))

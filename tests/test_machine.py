@@ -269,7 +269,7 @@ CASES = [
     ("inf-inertia", _set((("links", "inertia_xx", 2), float("inf"))), ["links.inertia_xx[2]", "finite"]),
     ("zero-inertia", _set((("links", "inertia_yy", 2), 0.0)), ["links.inertia_yy[2]", "positive"]),
     ("negative-inertia", _set((("links", "inertia_zz", 1), -727.7)), ["links.inertia_zz[1]", "positive"]),
-    ("triangle", _set((("links", "inertia_xx", 0), 30000.0)), ["links.inertia[0]", "triangle"]),
+    ("triangle", _set((("links", "inertia_xx", 0), 30000.0)), ["links.inertia_xx/inertia_yy/inertia_zz[0]", "triangle"]),
     ("unknown-top-key", _set((("colour",), "red")), ["unknown key", "colour"]),
     ("unknown-section-key", _set((("links", "colour"), 1.0)), ["links.colour", "unknown key"]),
     ("missing-key", _del("links", "mass"), ["links.mass", "missing key"]),
@@ -358,3 +358,14 @@ def test_unparsable_file(tmp_path, fmt, text):
 
 def test_machine_error_is_value_error():
     assert issubclass(MachineError, ValueError)
+
+
+def test_load_machine_directory_and_binary_file_are_named_errors(tmp_path):
+    from exdyn_jax.machine import MachineError, load_machine
+
+    with pytest.raises(MachineError, match="no such file"):
+        load_machine(tmp_path)
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(MachineError, match=r"bad\.toml: cannot (read|parse)"):
+        load_machine(bad)
