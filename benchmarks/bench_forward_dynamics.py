@@ -130,18 +130,18 @@ def runtime_identity(flag: jax.Array, tree: Any) -> Any:
 
 
 def fast_digging_forward_dynamics(machine: Machine, q, qd, tau, *, flag=None, sincos=poly_sincos):
-    """Prototype of a faster :func:`exdyn_jax.dynamics.forward_dynamics` (friction included).
+    """Self-contained prototype of a fast digging-model forward dynamics (friction included).
 
-    Same equation and result to rounding; the differences are how it is traced:
+    The same equation as :func:`exdyn_jax.dynamics.forward_dynamics`, to rounding,
+    traced so that XLA:CPU has little to duplicate:
 
-    1. one sin/cos pair per absolute link angle (3 pairs per state): the COM
-       directions use the angle-addition formula with the constant
-       ``cos/sin(sigma_i)``, and the mass matrix and bias pass share them;
-    2. scalars instead of ``(3, 2)`` stacks, explicit sums instead of ``cumsum``
-       (``reduce_window`` on CPU) and no ``vmap`` over an identity matrix: every
-       op is elementwise, so ``q`` may carry any trailing batch shape;
-    3. mass-matrix column j touches only links j..3 (the unit acceleration is a
-       trace-time constant, the composite-rigid-body cost);
+    1. one sin/cos pair per absolute link angle (3 pairs per state); the COM
+       directions follow by angle addition with the constant ``cos/sin(sigma_i)``,
+       and the mass matrix and the bias pass share them;
+    2. scalars only and no ``vmap``: every op is elementwise, so ``q`` may carry
+       any trailing batch shape (joint-major ``(3, B)`` is what vectorises best);
+    3. mass-matrix column j is a Newton-Euler pass over links j..3 only (the unit
+       acceleration is a trace-time constant: composite-rigid-body cost);
     4. Cholesky with three reciprocal pivots instead of nine divisions;
     5. optionally (``flag``, a run-time ``True``) a fusion barrier after the
        trigonometry, and a shared-reduction polynomial ``sincos``.
@@ -367,7 +367,8 @@ def pinocchio_chain(pin, machine: Machine, *, swing: bool):
     for i in range(0 if swing else 1, 4):
         placement = pin.SE3.Identity() if i == 0 else dh_link(i - 1)
         parent = model.addJoint(parent, pin.JointModelRZ(), placement, f"theta{i + 1}")
-        model.appendBodyToJoint(parent, dh_link(i).act(pin.Inertia(masses[i], coms[i], inertias[i])), pin.SE3.Identity())
+        body = dh_link(i).act(pin.Inertia(masses[i], coms[i], inertias[i]))  # DH frame i -> joint frame i
+        model.appendBodyToJoint(parent, body, pin.SE3.Identity())
     model.gravity.linear = np.array([0.0, 0.0, -float(machine.gravity)])
     return model
 
@@ -482,7 +483,8 @@ def main() -> None:
         cast = lambda x: np.asarray(x, dtype)
         # ---- one state (latency of one jitted call, dispatch included)
         for model_name, impl, fn, xs, ref in (
-            ("digging", "jit", lambda a, b, c: dynamics.forward_dynamics(m, a, b, c), (q[0], qd[0], tau[0]), ref_dig[0]),
+            ("digging", "jit", lambda a, b, c: dynamics.forward_dynamics(m, a, b, c),
+             (q[0], qd[0], tau[0]), ref_dig[0]),
             ("full", "jit", lambda a, b, c: full_forward_dynamics(m, a, b, c), (q4[0], qd4[0], tau4[0]), ref_full[0]),
         ):
             xs = tuple(jax.device_put(cast(x), devices[0]) for x in xs)

@@ -28,9 +28,31 @@ from exdyn_jax.machine import (
     save_machine,
     validate_machine,
 )
-from exdyn_jax.rams import gamma_matrix, ram_jacobian, ram_lengths
+from exdyn_jax._pytree import replace
+from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
+from exdyn_jax.rams import gamma_matrix, ram_forces_for_torques, ram_jacobian, ram_lengths
+from exdyn_jax.reference import DigPlan, default_dig_plan, dig_path, sample_reference
+from exdyn_jax.simulation import rollout, simulate
+from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996, soil_force, tip_force
 
 __all__ = [
+    "AlekseevaSoil",
+    "Controller",
+    "DigPlan",
+    "Gains",
+    "SoilContact",
+    "default_dig_plan",
+    "dig_path",
+    "paper_gains",
+    "ram_forces_for_torques",
+    "replace",
+    "rollout",
+    "sample_reference",
+    "second_order_gains",
+    "silty_clay_1996",
+    "simulate",
+    "soil_force",
+    "tip_force",
     "Machine",
     "MachineError",
     "ReachError",

@@ -377,6 +377,8 @@ def _write_outputs(out: Path, writer) -> list[str]:
         os.chmod(tmp, 0o777 & ~umask)
         writer(tmp)
         names = sorted(p.name for p in tmp.iterdir())
+        for name in names:  # atomic writes create 0600 files; give them the usual mode
+            os.chmod(tmp / name, 0o666 & ~umask)
         try:
             if out.exists():
                 raise FileExistsError
@@ -390,6 +392,15 @@ def _write_outputs(out: Path, writer) -> list[str]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+_RUN_LOG_EXTRAS = {
+    "theta2_ref, theta3_ref, theta4_ref": "desired joint angles, rad",
+    "x_edge, z_edge": "bucket-edge position, m",
+    "x_edge_ref, z_edge_ref": "desired bucket-edge position, m",
+    "F_boom_cmd, F_arm_cmd, F_bucket_cmd": "commanded ram forces before clipping, N",
+    "fill": "bucket fill V_s / V_b",
+}
 
 
 def _run_log_columns(result):
@@ -431,10 +442,11 @@ def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> 
         f"{opts['duration_s']:.3f} s simulated, {'float32' if opts['float32'] else 'float64'}",
         "",
     ]
+    per_joint = ", ".join(f"th{j + 2} {v:.2e}" for j, v in enumerate(tr["mse_per_joint_rad2"]))
     rows: list[tuple[str, str, str]] = [
         ("tracking MSE (rad^2)", f"{tr['mse_rad2']:.4e}", f"paper {PAPER_MSE:.4e}  (ratio {tr['ratio_to_paper_mse']:.3g})"),
+        ("  per joint (rad^2)", "", per_joint),
         ("tracking RMS (rad)", f"{tr['rms_rad']:.4e}", f"paper {math.sqrt(PAPER_MSE):.4e}"),
-        ("MSE per joint th2/th3/th4 (rad^2)", " / ".join(f"{v:.2e}" for v in tr["mse_per_joint_rad2"]), ""),
         ("largest x edge error (mm)", f"{1e3 * tr['max_tip_error_x_m']:.3f}", ""),
         ("largest z edge error (mm)", f"{1e3 * tr['max_tip_error_z_m']:.3f}", ""),
     ]
@@ -442,11 +454,10 @@ def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> 
         rows.append((
             f"{name} ram peak |F| (kN)",
             f"{r['peak_force_N'] / 1e3:.1f}",
-            f"limit push {r['push_limit_N'] / 1e3:.1f} / pull {r['pull_limit_N'] / 1e3:.1f}  "
-            f"({100 * r['peak_over_limit']:.1f} % of limit)",
+            f"{100 * r['peak_over_limit']:5.1f} % of limit (push {r['push_limit_N'] / 1e3:.1f} / pull "
+            f"{r['pull_limit_N'] / 1e3:.1f} kN)",
         ))
-    rows.append(("time at force limit boom/arm/bucket (s)",
-                 " / ".join(f"{r['saturation_time_s']:.3f}" for r in summary["rams"].values()), ""))
+        rows.append((f"  {name} ram at its limit (s)", f"{r['saturation_time_s']:.3f}", ""))
     rows += [
         ("bucket fill V_s/V_b", f"{summary['bucket_fill']:.3f}", ""),
         ("dig time, edge in soil (s)", f"{summary['dig_time_s']:.3f}", ""),
@@ -527,7 +538,8 @@ def _dig_impl(args) -> int:
         write_record(
             d / "dig.csv", _run_log_columns(result), machine_ref, ground, s.rate,
             notes=f"exdyn dig run log (noise-free, controller rate); gains {run.gains_label}, soil {run.soil_label}",
-            meta={"source": "simulation", "run_log": True, "diverged": summary["diverged"]},
+            meta={"source": "simulation", "run_log": True, "diverged": summary["diverged"],
+                  "extra_columns": _RUN_LOG_EXTRAS},
         )
         save_gains(d / "gains.toml", s.controller.gains, mass_offset=float(s.controller.mass_offset),
                    meta={"source": "exdyn dig", "gains": run.gains_label})

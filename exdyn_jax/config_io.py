@@ -362,6 +362,8 @@ def plan_from_dict(data: Mapping[str, Any], source: str | None = None) -> DigPla
     for name in _PLAN_FIELDS:
         n = _PLAN_LENGTHS.get(name)
         vals[name] = c.vector(p[name], f"plan.{name}", n) if n else np.float64(c.number(p[name], f"plan.{name}"))
+    for name in ("durations", "cut_depth", "fill_volume", "cut_width"):
+        c.bounded(vals[name], f"plan.{name}", positive=True)
     c.bounded(vals["clearance"], "plan.clearance", non_negative=True)
     c.bounded(vals["curl_back"], "plan.curl_back", non_negative=True)
     plan = DigPlan(**vals)

@@ -240,6 +240,8 @@ def _check_columns(header: list[str], where: str) -> None:
         if name not in seen:
             raise RecordError(f"{where}: missing column {name!r} (header: {', '.join(header)})")
     for attr, names in GROUPS.items():
+        if attr.startswith("pressure_"):
+            continue  # the six pressures are one group, below
         present = [n for n in names if n in seen]
         if present and len(present) != len(names):
             missing = [n for n in names if n not in seen]

@@ -277,6 +277,7 @@ def validate_plan(plan: DigPlan) -> DigPlan:
     return plan
 
 
+@jax.jit
 def dig_path(plan: DigPlan) -> PiecewisePath:
     """The planned dig as minimum-jerk segments between :func:`dig_waypoints`
     (the same quintics as :func:`min_jerk_path`, written traceably)."""
@@ -322,6 +323,11 @@ def _joint_path(machine: Machine, path: PiecewisePath, t):
     return p, pd, q, qd, qdd
 
 
+@jax.jit
+def _sample_joint_path(machine: Machine, path: PiecewisePath, t):
+    return jax.vmap(lambda tt: _joint_path(machine, path, tt))(t)
+
+
 def sample_reference(
     machine: Machine,
     path: PiecewisePath,
@@ -351,10 +357,17 @@ def sample_reference(
         raise TrajectoryError(f"rate and duration must be positive, got rate={rate} Hz, duration={duration} s")
     n = int(round(duration * rate)) + 1
     t = jnp.asarray(np.asarray(path.breaks)[0] + np.arange(n) / rate) if not _is_traced(path) else path.breaks[0] + jnp.arange(n) / rate
-    p, pd, q, qd, qdd = jax.vmap(lambda tt: _joint_path(machine, path, tt))(t)
+    p, pd, q, qd, qdd = _sample_joint_path(machine, path, t)
     if check and not _is_traced(machine, path):
         check_reference(machine, Reference(t, p, pd, q, qd, qdd))
     return Reference(t, p, pd, q, qd, qdd)
+
+
+@jax.jit
+def _reach_and_strokes(machine: Machine, cartesian, q):
+    # cos(theta3) of the IK tells "out of reach" from "out of limits"
+    _, c3 = _ik_raw(machine, cartesian[:, 0], cartesian[:, 1], cartesian[:, 2])
+    return c3, jax.vmap(lambda qq: ram_lengths(machine, qq))(q)
 
 
 def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9) -> None:
@@ -362,10 +375,8 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
     reach, outside the joint limits, or outside the ram stroke limits."""
     p = np.asarray(ref.cartesian)
     q = np.asarray(ref.q)
-    # recompute cos(theta3) to tell "out of reach" from "out of limits"
-    _, c3 = _ik_raw(machine, jnp.asarray(p[:, 0]), jnp.asarray(p[:, 1]), jnp.asarray(p[:, 2]))
-    check_joint_targets(machine, q, np.asarray(c3), p[:, 0], p[:, 1], p[:, 2], tolerance=tolerance, times=np.asarray(ref.t))
-    L = np.asarray(jax.vmap(lambda qq: ram_lengths(machine, qq))(jnp.asarray(q)))
+    c3, L = (np.asarray(v) for v in _reach_and_strokes(machine, ref.cartesian, ref.q))
+    check_joint_targets(machine, q, c3, p[:, 0], p[:, 1], p[:, 2], tolerance=tolerance, times=np.asarray(ref.t))
     lo, hi = np.asarray(machine.rams.length_min), np.asarray(machine.rams.length_max)
     out = (L < lo - 1e-6) | (L > hi + 1e-6)
     rows = np.flatnonzero(out.any(axis=1))

@@ -105,14 +105,25 @@ def plant_derivative(machine: Machine, env: Environment | None, state: PlantStat
 
 
 def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_forces, dt) -> PlantState:
-    """One classical Runge-Kutta step of length ``dt`` (s) with held ram forces."""
-    f = lambda s: plant_derivative(machine, env, s, ram_forces)  # noqa: E731
-    add = lambda s, k, h: jax.tree_util.tree_map(lambda a, b: a + h * b, s, k)  # noqa: E731
-    k1 = f(state)
-    k2 = f(add(state, k1, dt / 2))
-    k3 = f(add(state, k2, dt / 2))
-    k4 = f(add(state, k3, dt))
-    return jax.tree_util.tree_map(lambda s, a, b, c, d: s + dt / 6 * (a + 2 * b + 2 * c + d), state, k1, k2, k3, k4)
+    """One classical Runge-Kutta step of length ``dt`` (s) with held ram forces.
+
+    The four stages run as a ``lax.scan`` over the stage coefficients, so the
+    plant's right-hand side is traced and compiled once rather than four times
+    (compile time drops about fourfold; the run time is the same).
+    """
+    tm = jax.tree_util.tree_map
+    offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype=jnp.result_type(state.cut)) * dt  # where the next stage is
+    weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype=offsets.dtype) * (dt / 6)
+
+    def stage(carry, coef):
+        trial, total = carry
+        k = plant_derivative(machine, env, trial, ram_forces)
+        total = tm(lambda t, kk: t + coef[1] * kk, total, k)
+        trial = tm(lambda s, kk: s + coef[0] * kk, state, k)
+        return (trial, total), None
+
+    (_, total), _ = jax.lax.scan(stage, (state, state), jnp.stack([offsets, weights], axis=1))
+    return total
 
 
 def _integrate_period(machine, env, state, ram_forces, dt, substeps: int):

@@ -258,16 +258,17 @@ def test_forward_inverts_inverse(machine):
     f = np.random.default_rng(9).normal(0.0, 5e4, (N_STATES, 3))
     tau = batched(lambda a, b, c, d: full_inverse_dynamics(machine, a, b, c, f_tip=d))(q, qd, qdd, f)
     qdd_back = batched(lambda a, b, c, d: full_forward_dynamics(machine, a, b, c, d))(q, qd, tau, f)
-    np.testing.assert_allclose(qdd_back, qdd, rtol=1e-9, atol=1e-9)
-    # and without a tip force, against a dense solve of the same equation
+    # without a tip force, also against a dense solve of D qdd = tau - (C qd + G) - B
     tau0 = batched(lambda a, b, c: full_inverse_dynamics(machine, a, b, c))(q, qd, qdd)
-    M = batched(lambda a: full_mass_matrix(machine, a))(q)
-    h = batched(lambda a, b: full_bias_forces(machine, a, b))(q, qd) + jax.vmap(
-        lambda b: full_friction_torques(machine, b)
-    )(qd)
-    np.testing.assert_allclose(np.linalg.solve(M, np.asarray(tau0 - h)[..., None])[..., 0], qdd, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(batched(lambda a, b, c: full_forward_dynamics(machine, a, b, c))(q, qd, tau0), qdd,
-                               rtol=1e-9, atol=1e-9)
+    qdd_back0 = batched(lambda a, b, c: full_forward_dynamics(machine, a, b, c))(q, qd, tau0)
+    M = np.asarray(batched(lambda a: full_mass_matrix(machine, a))(q))
+    h = batched(lambda a, b: full_bias_forces(machine, a, b))(q, qd)
+    B = batched(lambda b: full_friction_torques(machine, b))(qd)
+    dense = np.linalg.solve(M, np.asarray(tau0 - h - B)[..., None])[..., 0]
+    for k in range(N_STATES):
+        assert rel_err(qdd_back[k], qdd[k]) < 1e-10
+        assert rel_err(qdd_back0[k], qdd[k]) < 1e-10
+        assert rel_err(dense[k], qdd[k]) < 1e-10
 
 
 def test_mass_matrix_spd(machine):
@@ -282,12 +283,16 @@ def test_mass_matrix_spd(machine):
 
 def test_jit_vmap_grad(machine):
     q, qd, qdd = random_states(machine, 8, seed=11)
-    fd = jax.jit(batched(lambda a, b, c: full_forward_dynamics(machine, a, b, c)))
+    fd = batched(lambda a, b, c: full_forward_dynamics(machine, a, b, c))
     assert fd(q, qd, qdd).shape == (8, 4)
     # gradient with respect to a machine parameter and the state is finite
     loss = lambda m, a: jnp.sum(full_rnea(m, a, qd[0], qdd[0]) ** 2)
     g = jax.jit(jax.grad(loss, argnums=(0, 1)))(machine, q[0])
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(g))
+    # d qdd / d tau = D^-1 (forward mode through the Cholesky solve)
+    J = jax.jit(jax.jacfwd(lambda t: full_forward_dynamics(machine, q[0], qd[0], t), argnums=0))(qdd[0])
+    Minv = np.linalg.inv(np.asarray(full_mass_matrix(machine, q[0])))
+    assert rel_err(J, Minv) < 1e-10
 
 
 def test_dh_twists_match_kinematics(machine):
