@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exdyn_jax._trig import sincos
 from exdyn_jax.machine import Machine
 
 
@@ -108,15 +109,16 @@ class ChainGeometry(NamedTuple):
 def chain_geometry(machine: Machine, q2, q3, q4) -> ChainGeometry:
     """Link directions, joint and centre-of-mass positions for scalar joint angles.
 
-    Only three sines and three cosines are evaluated (of the absolute link
-    angles); the centre-of-mass directions follow by angle addition with the
-    constant offsets ``sigma_i``, which keeps the transcendental count low in
-    the simulator's inner loop.
+    Only three sine/cosine pairs are evaluated (of the absolute link angles, by
+    :func:`exdyn_jax._trig.sincos`); the centre-of-mass directions follow by
+    angle addition with the constant offsets ``sigma_i``, which keeps the
+    transcendental count low in the simulator's inner loop.
     """
     lk = machine.links
     phi = (q2, q2 + q3, q2 + q3 + q4)
-    c = tuple(jnp.cos(p) for p in phi)
-    s = tuple(jnp.sin(p) for p in phi)
+    pairs = tuple(sincos(p) for p in phi)
+    s = tuple(p[0] for p in pairs)
+    c = tuple(p[1] for p in pairs)
     cs, ss = jnp.cos(lk.com_angle), jnp.sin(lk.com_angle)
     zero = jnp.zeros_like(q2)
     joints = [(zero, zero)]

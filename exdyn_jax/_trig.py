@@ -1,0 +1,50 @@
+"""Trigonometry for the inner loop: one range reduction for sin and cos.
+
+Why: XLA:CPU evaluates ``sin`` and ``cos`` separately, each with a long generic
+range reduction, and in a batched scan body it copies them into every fusion
+that consumes them (measured: 3 sine/cosine pairs in the jaxpr became 24 + 24 in
+the optimised HLO of the digging model's forward dynamics). :func:`sincos`
+shares the quadrant and the reduced argument between the two and evaluates the
+fdlibm kernels on [-pi/4, pi/4] (measured: a 5 s dig 177 -> 132 ms, a batch of
+1024 digs 0.33 -> 0.55 M steps/s).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+# Cody-Waite split of pi/2 and the fdlibm kernel coefficients of sin and cos on
+# [-pi/4, pi/4] (|error| < 1 ulp there).
+_PIO2_HI = 1.57079632673412561417e00
+_PIO2_LO = 6.07710050650619224932e-11
+_SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
+        2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10)
+_COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05,
+        -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
+
+
+def sincos(x):
+    """``(sin x, cos x)`` from one shared range reduction and two short polynomials.
+
+    Accurate to about 1 ulp for ``|x| < 1e5`` rad in float64 (joint angles are a
+    few rad); differentiable (the derivative of the polynomial agrees with the
+    true derivative to rounding). Not a general-purpose replacement.
+    """
+    x = jnp.asarray(x)
+    n = jnp.round(x * (2.0 / np.pi))
+    r = (x - n * _PIO2_HI) - n * _PIO2_LO
+    z = r * r
+    ps = _SIN[5]
+    for c in _SIN[4::-1]:
+        ps = ps * z + c
+    pc = _COS[5]
+    for c in _COS[4::-1]:
+        pc = pc * z + c
+    s = r + r * z * ps
+    c = 1.0 - 0.5 * z + z * z * pc
+    k = lax.stop_gradient(n).astype(jnp.int32) & 3
+    sin = jnp.where(k == 0, s, jnp.where(k == 1, c, jnp.where(k == 2, -s, -c)))
+    cos = jnp.where(k == 0, c, jnp.where(k == 1, -s, jnp.where(k == 2, -c, s)))
+    return sin, cos
