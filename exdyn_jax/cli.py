@@ -28,8 +28,8 @@ from typing import Any, Sequence
 
 __all__ = ["main", "build_parser"]
 
-GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")  # = scenario.GAIN_CHOICES
-PAPER_MSE = 8.095e-4  # = scenario.PAPER_MSE (kept here so that --help needs no JAX import)
+from exdyn_jax._io import current_umask
+from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 SOIL_PRESET = "silty_clay_1996"
 
 
@@ -192,18 +192,6 @@ def _check_out(out: Path) -> None:
         raise UsageError(f"--out {out}: folder is not writable")
 
 
-def _drag_pose(machine, plan):
-    """Joint angles in the middle of the drag (operating pose of torque-space designs)."""
-    import numpy as np
-
-    from exdyn_jax.kinematics import inverse_kinematics
-
-    x = float(plan.entry_x) - 0.5 * float(plan.drag_length)
-    z = float(plan.ground_height) - float(plan.cut_depth)
-    phi = 0.5 * (float(plan.phi_entry) + float(plan.phi_drag_end))
-    return np.asarray(inverse_kinematics(machine, x, z, phi))
-
-
 def _prepare(args) -> _Run:
     """Load, check and assemble everything; raise :class:`UsageError` on any bad input."""
     import numpy as np
@@ -213,7 +201,7 @@ def _prepare(args) -> _Run:
     from exdyn_jax.kinematics import ReachError
     from exdyn_jax.machine import PRESETS, MachineError, load_machine
     from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
-    from exdyn_jax.scenario import Scenario, named_gains, plan_reference
+    from exdyn_jax.scenario import Scenario, drag_pose, named_gains, plan_reference
     from exdyn_jax.soil import SoilContact, silty_clay_1996
 
     out = Path(args.out)
@@ -264,7 +252,7 @@ def _prepare(args) -> _Run:
     file_offset = None
     if args.gains in GAIN_CHOICES:
         try:
-            q_op = _drag_pose(machine, plan) if args.gains == "second-order-torque" else None
+            q_op = drag_pose(machine, plan) if args.gains == "second-order-torque" else None
             gains = named_gains(args.gains, machine, q_op)
         except (ReachError, GainsError) as exc:
             raise UsageError(f"--gains {args.gains}: {exc}") from None
@@ -372,13 +360,9 @@ def _write_outputs(out: Path, writer) -> list[str]:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)
+        os.chmod(tmp, 0o777 & ~current_umask())
         writer(tmp)
         names = sorted(p.name for p in tmp.iterdir())
-        for name in names:  # atomic writes create 0600 files; give them the usual mode
-            os.chmod(tmp / name, 0o666 & ~umask)
         try:
             if out.exists():
                 raise FileExistsError

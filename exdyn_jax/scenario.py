@@ -18,14 +18,11 @@ import numpy as np
 
 from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
 from exdyn_jax.machine import Machine, koivo1996
+from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
 from exdyn_jax.simulation import SimResult, simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996
 
-#: The paper's figure: "the mean squared tracking error of the three joints is 8.095e-4 rad".
-PAPER_MSE = 8.095e-4
-
-GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,13 +78,14 @@ def paper_scenario(gains: str | Gains = "paper-acceleration", *, mass_offset: fl
     plan = default_dig_plan(soil)
     contact = SoilContact(ground_height=plan.ground_height)
     if isinstance(gains, str):
-        q_op = _drag_pose(machine, plan)
+        q_op = drag_pose(machine, plan)
         gains = named_gains(gains, machine, q_op)
     return Scenario(machine, soil, contact, plan, Controller(gains=gains, mass_offset=mass_offset))
 
 
-def _drag_pose(machine: Machine, plan: DigPlan):
-    """Joint angles in the middle of the drag (operating pose for torque-space designs)."""
+def drag_pose(machine: Machine, plan: DigPlan):
+    """Joint angles ``(3,)`` in the middle of the drag of ``plan`` (the operating
+    pose of torque-space gain designs and step experiments)."""
     from exdyn_jax.kinematics import inverse_kinematics
 
     x = float(plan.entry_x) - 0.5 * float(plan.drag_length)

@@ -513,3 +513,19 @@ def test_payload_adds_point_mass_gravity(machine):
     # and the payload adds no centroidal inertia: D equals the heavier bucket's
     Dp = jax.jit(lambda m, q, p: dyn.mass_matrix(m, q, payload_mass=p))
     np.testing.assert_allclose(Dp(machine, q, mp), _D(heavy, q), rtol=1e-12)
+
+
+def test_forward_dynamics_joint_major_equals_vmapped_rows(machine):
+    import numpy as np
+
+    from exdyn_jax.dynamics import forward_dynamics, forward_dynamics_joint_major
+
+    rng = np.random.default_rng(7)
+    lo, hi = np.asarray(machine.joints.lower), np.asarray(machine.joints.upper)
+    q = rng.uniform(lo, hi, size=(64, 3))
+    qd = rng.normal(size=(64, 3))
+    tau = rng.normal(scale=1e4, size=(64, 3))
+    f = rng.normal(scale=1e4, size=(64, 2))
+    rows = jax.vmap(lambda a, b, c, d: forward_dynamics(machine, a, b, c, f_tip=d))(q, qd, tau, f)
+    cols = forward_dynamics_joint_major(machine, q.T, qd.T, tau.T, f_tip=f.T)
+    np.testing.assert_allclose(np.asarray(cols).T, np.asarray(rows), rtol=1e-12, atol=1e-12)

@@ -1,0 +1,12 @@
+"""Names and reference figures shared by the library and the command line.
+
+Kept free of JAX imports so that ``exdyn --help`` starts instantly.
+"""
+
+#: Named controller-gain designs accepted by ``exdyn dig --gains`` and
+#: :func:`exdyn_jax.scenario.named_gains`.
+GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")
+
+#: The paper's figure of merit: "the mean squared tracking error of the three
+#: joints is 8.095e-4 rad" (the unit is ambiguous: we report rad^2 and its root).
+PAPER_MSE = 8.095e-4

@@ -1,0 +1,293 @@
+"""The ``exdyn`` command line: a short dig end to end, reruns, divergence, every input error.
+
+All runs use a 1 s horizon at 1 kHz in float64 with the same array shapes and
+static settings, so the simulation compiles once for the whole module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exdyn_jax import cli
+from exdyn_jax.config_io import load_gains, load_soil, save_gains
+from exdyn_jax.machine import koivo1996, load_machine, save_machine
+from exdyn_jax.records import read_record
+from exdyn_jax.reference import default_dig_plan, dig_path, evaluate_path
+from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
+from exdyn_jax.soil import silty_clay_1996
+
+SHORT = ["--duration", "1.0"]
+FILES = {"fig5.png", "joints.png", "rams.png", "soil.png", "dig.csv", "dig.json", "summary.json", "gains.toml"}
+RECORD_FILES = {"record.csv", "record.json", "true_machine.toml", "true_soil.toml"}
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def finite_numbers(tree, where="summary"):
+    """Every number in a JSON tree is finite (None allowed only for divergence_time_s)."""
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            if v is None and k in ("divergence_time_s", "kf", "plan", "waypoints"):
+                continue
+            finite_numbers(v, f"{where}.{k}")
+    elif isinstance(tree, list):
+        for i, v in enumerate(tree):
+            finite_numbers(v, f"{where}[{i}]")
+    elif isinstance(tree, (int, float)) and not isinstance(tree, bool):
+        assert math.isfinite(tree), where
+    else:
+        assert isinstance(tree, (str, bool)), f"{where}: {tree!r}"
+
+
+@pytest.fixture(scope="module")
+def dig(tmp_path_factory):
+    """One short dig with a sensor log, shared by the tests below."""
+    out = tmp_path_factory.mktemp("cli") / "run"
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--record"])
+    return out, code, stdout, stderr
+
+
+def test_gain_choices_match_scenario():
+    assert cli.GAIN_CHOICES == GAIN_CHOICES and cli.PAPER_MSE == PAPER_MSE
+
+
+def test_dig_writes_every_file_and_a_finite_summary(dig):
+    out, code, stdout, stderr = dig
+    assert code == 0, stderr
+    assert {p.name for p in out.iterdir()} == FILES | RECORD_FILES
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")], "temporary folder left behind"
+    summary = json.loads((out / "summary.json").read_text())
+    finite_numbers(summary)
+    assert summary["diverged"] is False and summary["divergence_time_s"] is None
+    assert summary["options"]["duration_s"] == pytest.approx(1.0)
+    assert summary["options"]["gains"] == "paper-acceleration" and summary["options"]["mass_offset"] == 0.1
+    assert summary["tracking"]["paper_mse"] == PAPER_MSE
+    assert summary["timing"]["first_call_s"] > 0 and summary["timing"]["run_s"] > 0
+    assert set(summary["files"]) == FILES | RECORD_FILES
+    assert 0 < summary["tracking"]["mse_rad2"] < 1e-3
+    for name in ("fig5.png", "joints.png", "rams.png", "soil.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the printed table
+    for words in ("tracking MSE (rad^2)", "paper 8.0950e-04", "tracking RMS (rad)", "largest x edge error",
+                  "largest z edge error", "boom ram peak |F| (kN)", "% of limit", "at its limit (s)",
+                  "bucket fill", "dig time", "wall time compile+run (s)", "wall time run (s)"):
+        assert words in stdout, words
+
+
+def test_run_log_and_sensor_log(dig):
+    out = dig[0]
+    log = read_record(out / "dig.csv")
+    assert len(log) == 1001 and log.sample_rate == 1000.0 and log.machine == "koivo1996"
+    assert log.ground_height == -1.5
+    assert log.qd is not None and log.ram_length is not None and log.f_tip is not None
+    assert {"theta2_ref", "x_edge", "z_edge_ref", "F_boom_cmd", "fill"} <= set(log.extra)
+    rec = read_record(out / "record.csv")
+    assert len(rec) == 201 and rec.sample_rate == 200.0 and rec.has_pressures and rec.ram_force is None
+    np.testing.assert_allclose(rec.t, log.t[::5])
+    assert np.abs(rec.q - log.q[::5]).max() < 1e-3  # 1e-4 rad encoder noise
+    m = rec.load_machine()  # true_machine.toml beside the record
+    F = rec.forces()
+    tol = 5 * 0.005 * (rec.pressure_head * np.asarray(m.rams.head_area) + rec.pressure_rod * np.asarray(m.rams.rod_area))
+    assert np.all(np.abs(F - log.ram_force[::5]) <= tol + 1.0)
+    soil = load_soil(out / "true_soil.toml")
+    assert float(soil.soil.eps) == float(silty_clay_1996().eps)
+    assert float(soil.make_contact().ground_height) == -1.5
+    assert load_machine(out / "true_machine.toml").name == "koivo1996"
+    g = load_gains(out / "gains.toml")
+    assert g.gains.space == "acceleration" and g.mass_offset == 0.1
+
+
+def waypoint_csv(path: Path, rows):
+    path.write_text("t,x,z,phi\n" + "".join(",".join(str(v) for v in r) + "\n" for r in rows))
+    return path
+
+
+def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path):
+    out = dig[0]
+    before = (out / "summary.json").stat().st_mtime_ns
+    gains = tmp_path / "my_gains.toml"
+    cfg = load_gains(out / "gains.toml")
+    save_gains(gains, dataclasses.replace(cfg.gains, kd=np.full(3, 700.0)), mass_offset=0.05)
+    plan_path = dig_path(default_dig_plan())
+    pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.0, 11)]
+    csv = waypoint_csv(tmp_path / "wp.csv", pts)
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5"])
+    assert code == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "summary.json").stat().st_mtime_ns != before
+    assert summary["options"]["waypoints"] == str(csv) and summary["options"]["mass_offset"] == 0.05
+    assert summary["controller"]["kd"] == [700.0] * 3 and summary["controller"]["kf"] == [0.5] * 3
+    finite_numbers(summary)
+    # files of the first run that this one does not write are left as they were
+    assert {p.name for p in out.iterdir()} == FILES | RECORD_FILES
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_divergence_exits_1_and_still_writes(tmp_path):
+    weak = koivo1996()
+    weak = dataclasses.replace(weak, rams=dataclasses.replace(weak.rams, relief_pressure=np.asarray(1e6)))
+    machine = save_machine(weak, tmp_path / "weak.toml")
+    out = tmp_path / "div"
+    code, stdout, stderr = run_main(["dig", *SHORT, "--machine", machine, "--out", out])
+    assert code == 1
+    assert "diverged at t = " in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["diverged"] is True and 0 < summary["divergence_time_s"] <= 1.0
+    assert {p.name for p in out.iterdir()} == FILES | {"true_machine.toml"}
+    assert json.loads((out / "dig.json").read_text())["machine"] == "true_machine.toml"
+    assert "DIVERGED" in stdout
+
+
+# ----------------------------------------------------------------------------- input errors
+
+
+def _bad_gains(d: Path):
+    p = d / "bad_gains.toml"
+    p.write_text('[gains]\nspace = "torque"\nkp = [1, -2, 3]\nkd = [1, 1, 1]\n')
+    return ["--gains", p], [str(p), "gains.kp[1]", "non-negative"]
+
+
+def _bad_soil(d: Path):
+    p = d / "soil.toml"
+    p.write_text('[soil]\nmodel = "alekseeva"\n')
+    return ["--soil", p], [str(p), "soil.k_p", "missing key"]
+
+
+def _bad_plan(d: Path):
+    p = d / "plan.toml"
+    p.write_text("[plan]\nground_height = 'low'\n")
+    return ["--plan", p], ["--plan", str(p), "plan."]
+
+
+def _bad_waypoint_row(d: Path):
+    p = d / "wp.csv"
+    p.write_text("t,x,z,phi\n0.0,6.7,-0.6,-1.65\n0.5,abc,-0.6,-1.65\n1.0,6.3,-1.25,-1.9\n")
+    return ["--waypoints", p], ["--waypoints", str(p), "row 3", "column 'x'", "not a number"]
+
+
+def _unreachable_waypoint(d: Path):
+    p = waypoint_csv(d / "far.csv", [[0.0, 6.7, -0.6, -1.65], [0.5, 20.0, -0.6, -1.65], [1.0, 6.7, -0.6, -1.65]])
+    return ["--waypoints", p], ["--waypoints", str(p), "t = ", "s (x = ", "m, z = ", "out of reach"]
+
+
+def _out_is_a_file(d: Path):
+    p = d / "taken"
+    p.write_text("x")
+    return ["--out", p], ["--out", "not a folder"]
+
+
+ERRORS = {
+    "missing machine file": lambda d: (["--machine", d / "nope.toml"], ["--machine", "nope.toml", "no such file"]),
+    "bad machine file": lambda d: ((d / "m.toml").write_text("gravity = 9.81\n") and ["--machine", d / "m.toml"], ["--machine", "m.toml", "missing key"]),
+    "bad gains name": lambda d: (["--gains", "fast"], ["--gains 'fast'", "paper-acceleration"]),
+    "missing gains file": lambda d: (["--gains", d / "g.toml"], ["--gains", "no such file"]),
+    "negative gains": _bad_gains,
+    "missing soil file": lambda d: (["--soil", d / "s.toml"], ["--soil", "no such file"]),
+    "bad soil": _bad_soil,
+    "bad plan": _bad_plan,
+    "negative duration": lambda d: (["--duration", "-1"], ["--duration", "must be positive", "-1"]),
+    "zero rate": lambda d: (["--rate", "0"], ["--rate", "must be positive"]),
+    "non-numeric dt": lambda d: (["--dt", "fast"], ["--dt", "not a number"]),
+    "dt not dividing": lambda d: (["--dt", "0.0003"], ["--dt", "must divide the control period"]),
+    "zero substeps": lambda d: (["--substeps", "0"], ["--substeps", "positive integer"]),
+    "dt and substeps": lambda d: (["--dt", "0.001", "--substeps", "2"], ["not allowed with argument"]),
+    "plan and waypoints": lambda d: (["--plan", "a.toml", "--waypoints", "b.csv"], ["not allowed with argument"]),
+    "bad mass offset": lambda d: (["--mass-offset", "-1.5"], ["--mass-offset", "greater than -1"]),
+    "negative kf": lambda d: (["--kf", "-1"], ["--kf", "non-negative"]),
+    "record rate not dividing": lambda d: (["--record", "--record-rate", "300"], ["--record-rate", "must divide"]),
+    "negative encoder noise": lambda d: (["--encoder-noise=-1e-4"], ["--encoder-noise", "non-negative"]),
+    "bad waypoint row": _bad_waypoint_row,
+    "unreachable waypoint": _unreachable_waypoint,
+    "out is a file": _out_is_a_file,
+    "unknown option": lambda d: (["--speed", "2"], ["unrecognized arguments: --speed"]),
+}
+
+
+@pytest.mark.parametrize("case", list(ERRORS))
+def test_input_errors_exit_2_and_write_nothing(tmp_path, case):
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    extra, words = ERRORS[case](inputs)
+    before = sorted(p.name for p in inputs.iterdir())
+    out = tmp_path / "out"
+    argv = ["dig", *SHORT, *extra]
+    if "--out" not in [str(a) for a in extra]:
+        argv += ["--out", out]
+    code, stdout, stderr = run_main(argv)
+    assert code == 2, (stdout, stderr)
+    msg = stderr.strip()
+    assert len(msg.splitlines()) == 1, msg
+    assert msg.startswith("exdyn dig: error: " if case != "unknown option" else "exdyn: error: "), msg
+    for w in words:
+        assert w in msg, (w, msg)
+    assert stdout == ""
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
+    assert sorted(p.name for p in inputs.iterdir()) == before
+
+
+def test_no_verb_exits_2():
+    code, _, stderr = run_main([])
+    assert code == 2 and "choose a verb" in stderr
+
+
+def test_dig_help_shows_defaults():
+    code, stdout, _ = run_main(["dig", "--help"])
+    assert code == 0
+    for words in ("--machine", "(default: koivo1996)", "(default: runs/dig)", "--record-rate", "(default: 200.0)",
+                  "--encoder-noise", "--pressure-noise", "--float32", "--waypoints", "second-order-torque"):
+        assert words in stdout, words
+
+
+def test_console_script_help():
+    exe = Path(sys.executable).with_name("exdyn")
+    cmd = [str(exe), "--help"] if exe.exists() else [sys.executable, "-m", "exdyn_jax.cli", "--help"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 0, proc.stderr
+    assert "dig" in proc.stdout and "usage: exdyn" in proc.stdout
+
+
+def test_figures_return_figures_and_leave_no_pyplot_state(tmp_path):
+    from matplotlib.figure import Figure
+
+    from exdyn_jax import plotting
+    from exdyn_jax.reference import Reference
+    from exdyn_jax.simulation import SimResult
+
+    n = 50
+    t = np.linspace(0.0, 0.49, n)
+    q = np.array([0.45, -1.07, -1.03]) + 0.01 * np.sin(t)[:, None]
+    tip = np.stack([6.5 - t, -1.5 - 0.2 * np.sin(3 * t)], axis=1)
+    F = np.full((n, 3), 1e5)
+    res = SimResult(t, q, 0 * q, q + 1e-3, 0 * q, tip, tip + 1e-3, 0 * q + 2.5, F, F * 1.1, 0 * tip, t / t[-1],
+                    np.zeros((n, 3), bool), summary=None)
+    ref = Reference(t, np.concatenate([tip + 1e-3, 0 * t[:, None]], axis=1), 0 * q, q, 0 * q, 0 * q)
+    figs = [
+        plotting.plot_fig5(ref, res, -1.5, tmp_path / "a.png", machine=koivo1996()),
+        plotting.plot_joint_tracking(res, tmp_path / "b.png"),
+        plotting.plot_ram_forces(koivo1996(), res, tmp_path / "c.png"),
+        plotting.plot_soil_force(res),
+    ]
+    assert all(isinstance(f, Figure) for f in figs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png", "c.png"]  # no temporary files left
+    assert plotting.figure_png(figs[3])[:4] == b"\x89PNG"
+    if "matplotlib.pyplot" in sys.modules:  # never imported by exdyn_jax; if a test did, no figure is registered
+        assert sys.modules["matplotlib.pyplot"].get_fignums() == []
+    with pytest.raises(ValueError, match="no recorded signals"):
+        plotting.plot_soil_force(res._replace(t=None))
