@@ -111,19 +111,27 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
     plant's right-hand side is traced and compiled once rather than four times
     (compile time drops about fourfold; the run time is the same).
     """
-    tm = jax.tree_util.tree_map
-    offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype=jnp.result_type(state.cut)) * dt  # where the next stage is
-    weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype=offsets.dtype) * (dt / 6)
+    dtype = jnp.result_type(state.cut)
+    offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype=dtype) * dt  # where the next stage is
+    weights = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype=dtype) * (dt / 6)
+    x0 = _flat(state)
 
+    # the stage carry is one flat array: XLA:CPU emits a kernel per carry element
     def stage(carry, coef):
-        trial, total = carry
-        k = plant_derivative(machine, env, trial, ram_forces)
-        total = tm(lambda t, kk: t + coef[1] * kk, total, k)
-        trial = tm(lambda s, kk: s + coef[0] * kk, state, k)
-        return (trial, total), None
+        trial, total = carry[:7], carry[7:]
+        k = _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
+        return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
 
-    (_, total), _ = jax.lax.scan(stage, (state, state), jnp.stack([offsets, weights], axis=1))
-    return total
+    out, _ = jax.lax.scan(stage, jnp.concatenate([x0, x0]), jnp.stack([offsets, weights], axis=1))
+    return _unflat(out[7:])
+
+
+def _flat(state: PlantState):
+    return jnp.stack([*state.q, *state.qd, state.cut])
+
+
+def _unflat(x) -> PlantState:
+    return PlantState((x[0], x[1], x[2]), (x[3], x[4], x[5]), x[6])
 
 
 def _integrate_period(machine, env, state, ram_forces, dt, substeps: int):
@@ -239,16 +247,14 @@ _ACC_SIZES = (("sum_e2", 3), ("max_tip", 2), ("peak", 3), ("ratio", 3), ("sat", 
 
 
 def _pack_carry(state: PlantState, meas, acc):
-    st = jnp.stack
-    x = st([*state.q, *state.qd, state.cut])
-    m = st([*meas[0], *meas[1]])
-    a = st([v for name, size in _ACC_SIZES for v in (acc[name] if size else (acc[name],))])
-    return x, m, a, acc["diverged_at"]
+    m = jnp.stack([*meas[0], *meas[1]])
+    a = jnp.stack([v for name, size in _ACC_SIZES for v in (acc[name] if size else (acc[name],))])
+    return _flat(state), m, a, acc["diverged_at"]
 
 
 def _unpack_carry(packed):
     x, m, a, diverged_at = packed
-    state = PlantState((x[0], x[1], x[2]), (x[3], x[4], x[5]), x[6])
+    state = _unflat(x)
     meas = ((m[0], m[1], m[2]), (m[3], m[4], m[5]))
     acc, i = {}, 0
     for name, size in _ACC_SIZES:
