@@ -11,6 +11,7 @@ fdlibm kernels on [-pi/4, pi/4] (measured: a 5 s dig 177 -> 132 ms, a batch of
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -48,3 +49,17 @@ def sincos(x):
     sin = jnp.where(k == 0, s, jnp.where(k == 1, c, jnp.where(k == 2, -s, -c)))
     cos = jnp.where(k == 0, c, jnp.where(k == 1, -s, jnp.where(k == 2, -c, s)))
     return sin, cos
+
+
+def runtime_identity(flag, tree):
+    """An identity XLA cannot see through: a fusion barrier on CPU.
+
+    ``lax.cond`` on a run-time predicate that is always true, with branches that
+    are not pure pass-throughs (JAX would forward those and drop the cond).
+    Every value crossing it is materialised once, so downstream fusions read it
+    instead of recomputing it. It costs microseconds per evaluation, so it pays
+    only for large batches; ``flag=None`` makes it a no-op.
+    """
+    if flag is None:
+        return tree
+    return lax.cond(flag, lambda t: jax.tree_util.tree_map(lambda v: v + 0.0, t), lambda t: t, tree)

@@ -234,12 +234,16 @@ def forward_dynamics(machine: Machine, q, qd, tau, *, f_tip=None, payload_mass=0
     return jnp.stack(qdd, axis=-1)
 
 
-def forward_dynamics_joint_major(machine: Machine, q, qd, tau, *, f_tip=None, payload_mass=0.0):
+def forward_dynamics_joint_major(machine: Machine, q, qd, tau, *, f_tip=None, payload_mass=0.0, barrier=None):
     """:func:`forward_dynamics` for a batch laid out joint-major, without ``vmap``.
 
     Args:
         q, qd, tau: ``(3, ...)`` arrays: joint i is ``q[i]``, any batch shape after.
         f_tip: ``(2, ...)`` or ``None``.
+        barrier: ``None``, or a run-time boolean ``True`` (pass it as an argument
+            of the jitted caller): a fusion barrier after the trigonometry, which
+            stops XLA:CPU from recomputing it in every consumer; pays for batches
+            of thousands, costs microseconds for a single state.
 
     Returns:
         ``(3, ...)`` rad/s^2. Every operation is elementwise over the batch, which
@@ -247,7 +251,7 @@ def forward_dynamics_joint_major(machine: Machine, q, qd, tau, *, f_tip=None, pa
         ``vmap(forward_dynamics)`` over ``(B, 3)`` rows).
     """
     q, qd, tau = jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau)
-    geo = chain_geometry(machine, q[0], q[1], q[2])
+    geo = chain_geometry(machine, q[0], q[1], q[2], barrier=barrier)
     f = None if f_tip is None else (jnp.asarray(f_tip)[0], jnp.asarray(f_tip)[1])
     qdd = forward_dynamics_scalar(machine, geo, (qd[0], qd[1], qd[2]), (tau[0], tau[1], tau[2]), f_tip=f, payload_mass=payload_mass)
     return jnp.stack(qdd)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._trig import sincos
+from exdyn_jax._trig import runtime_identity, sincos
 from exdyn_jax.machine import Machine
 
 
@@ -106,17 +106,19 @@ class ChainGeometry(NamedTuple):
     coms: tuple
 
 
-def chain_geometry(machine: Machine, q2, q3, q4) -> ChainGeometry:
+def chain_geometry(machine: Machine, q2, q3, q4, *, barrier=None) -> ChainGeometry:
     """Link directions, joint and centre-of-mass positions for scalar joint angles.
 
     Only three sine/cosine pairs are evaluated (of the absolute link angles, by
     :func:`exdyn_jax._trig.sincos`); the centre-of-mass directions follow by
     angle addition with the constant offsets ``sigma_i``, which keeps the
-    transcendental count low in the simulator's inner loop.
+    transcendental count low in the simulator's inner loop. ``barrier``, a
+    run-time boolean ``True``, materialises the trigonometry once for large
+    batches (see :func:`exdyn_jax._trig.runtime_identity`).
     """
     lk = machine.links
     phi = (q2, q2 + q3, q2 + q3 + q4)
-    pairs = tuple(sincos(p) for p in phi)
+    pairs = runtime_identity(barrier, tuple(sincos(p) for p in phi))
     s = tuple(p[0] for p in pairs)
     c = tuple(p[1] for p in pairs)
     cs, ss = jnp.cos(lk.com_angle), jnp.sin(lk.com_angle)
@@ -223,10 +225,16 @@ def inverse_kinematics(machine: Machine, x, z, phi, *, check: bool = True, toler
     return q
 
 
-def check_joint_targets(machine: Machine, q, c3, x, z, phi, *, tolerance: float = 1e-9, times=None):
-    """Raise :class:`ReachError` for the first unreachable or out-of-limits target.
+def check_joint_targets(
+    machine: Machine, q, c3, x, z, phi, *, tolerance: float = 1e-9, times=None, ram_lengths=None
+):
+    """Raise :class:`ReachError` for the earliest bad target, saying why.
 
-    ``times`` (optional, same shape as x) is used to name the target by time.
+    A target is bad if it is out of reach (``|cos theta3| > 1``), needs a joint
+    outside its limits (by more than ``tolerance`` rad), or, when
+    ``ram_lengths`` ``(K, 3)`` are given, a ram outside its stroke limits. The
+    earliest bad target is reported, with the first of those reasons that
+    applies to it. ``times`` (same shape as ``x``) names targets by time.
     """
     q = np.atleast_2d(np.asarray(q, dtype=float).reshape(-1, 3))
     c3 = np.asarray(c3, dtype=float).reshape(-1)
@@ -238,26 +246,37 @@ def check_joint_targets(machine: Machine, q, c3, x, z, phi, *, tolerance: float 
         lead = f"t = {ts[k]:.4f} s" if ts is not None else (f"target {k}" if xs.size > 1 else "target")
         return f"{lead} (x = {xs[k]:.4f} m, z = {zs[k]:.4f} m, phi = {ps[k]:.4f} rad)"
 
-    lk = machine.links
-    a2, a3 = float(np.asarray(lk.length)[0]), float(np.asarray(lk.length)[1])
-    bad = np.flatnonzero(~(np.abs(c3) <= 1.0))
-    if bad.size:
-        k = bad[0]
+    lo = np.asarray(machine.joints.lower, dtype=float)
+    hi = np.asarray(machine.joints.upper, dtype=float)
+    unreachable = ~(np.abs(c3) <= 1.0)
+    joint_out = ((q < lo - tolerance) | (q > hi + tolerance)) & ~unreachable[:, None]
+    bad = unreachable | joint_out.any(axis=1)
+    if ram_lengths is not None:
+        L = np.asarray(ram_lengths, dtype=float).reshape(-1, 3)
+        Lmin, Lmax = np.asarray(machine.rams.length_min), np.asarray(machine.rams.length_max)
+        stroke_out = ((L < Lmin - 1e-6) | (L > Lmax + 1e-6)) & ~unreachable[:, None]
+        bad |= stroke_out.any(axis=1)
+    rows = np.flatnonzero(bad)
+    if not rows.size:
+        return
+    k = rows[0]
+    if unreachable[k]:
+        a2, a3 = float(np.asarray(machine.links.length)[0]), float(np.asarray(machine.links.length)[1])
         raise ReachError(
             f"{name(k)} is out of reach: the bucket pin O3 would need to be outside the "
             f"annulus {abs(a2 - a3):.3f}-{a2 + a3:.3f} m around the boom foot"
         )
-    lo = np.asarray(machine.joints.lower, dtype=float)
-    hi = np.asarray(machine.joints.upper, dtype=float)
-    out = (q < lo - tolerance) | (q > hi + tolerance)
-    rows = np.flatnonzero(out.any(axis=1))
-    if rows.size:
-        k = rows[0]
-        j = int(np.flatnonzero(out[k])[0])
+    if joint_out[k].any():
+        j = int(np.flatnonzero(joint_out[k])[0])
         raise ReachError(
             f"{name(k)} needs theta{j + 2} = {q[k, j]:.4f} rad, outside the joint limits "
             f"[{lo[j]:.4f}, {hi[j]:.4f}]"
         )
+    j = int(np.flatnonzero(stroke_out[k])[0])
+    raise ReachError(
+        f"{name(k)} needs {('boom', 'arm', 'bucket')[j]} ram length {L[k, j]:.4f} m, outside the stroke "
+        f"limits [{Lmin[j]:.4f}, {Lmax[j]:.4f}] m"
+    )
 
 
 def inverse_kinematics_3d(machine: Machine, target, phi, *, check: bool = True):

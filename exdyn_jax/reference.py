@@ -158,6 +158,11 @@ def load_path_csv(path: str | os.PathLike) -> PiecewisePath:
                 if not math.isfinite(v):
                     raise TrajectoryError(f"{path}: row {line_no}, column {c!r}: not finite: {v}")
                 vals.append(v)
+            if rows and not vals[0] > rows[-1][0]:
+                raise TrajectoryError(
+                    f"{path}: row {line_no}, column 't': times must increase strictly: "
+                    f"t = {vals[0]} s follows t = {rows[-1][0]} s"
+                )
             rows.append(vals)
     data = np.asarray(rows, dtype=float).reshape(-1, 4)
     try:
@@ -376,18 +381,9 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
     p = np.asarray(ref.cartesian)
     q = np.asarray(ref.q)
     c3, L = (np.asarray(v) for v in _reach_and_strokes(machine, ref.cartesian, ref.q))
-    check_joint_targets(machine, q, c3, p[:, 0], p[:, 1], p[:, 2], tolerance=tolerance, times=np.asarray(ref.t))
-    lo, hi = np.asarray(machine.rams.length_min), np.asarray(machine.rams.length_max)
-    out = (L < lo - 1e-6) | (L > hi + 1e-6)
-    rows = np.flatnonzero(out.any(axis=1))
-    if rows.size:
-        k = rows[0]
-        j = int(np.flatnonzero(out[k])[0])
-        ram = ("boom", "arm", "bucket")[j]
-        raise ReachError(
-            f"t = {float(ref.t[k]):.4f} s (x = {p[k, 0]:.4f} m, z = {p[k, 1]:.4f} m, phi = {p[k, 2]:.4f} rad) "
-            f"needs {ram} ram length {L[k, j]:.4f} m, outside the stroke limits [{lo[j]:.4f}, {hi[j]:.4f}] m"
-        )
+    check_joint_targets(
+        machine, q, c3, p[:, 0], p[:, 1], p[:, 2], tolerance=tolerance, times=np.asarray(ref.t), ram_lengths=L
+    )
 
 
 __all__ = [

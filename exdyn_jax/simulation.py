@@ -392,22 +392,27 @@ def simulate(
             ok = ok & jnp.isfinite(new.q[i]) & jnp.isfinite(new.qd[i]) & (new.q[i] >= lo[i]) & (new.q[i] <= hi[i])
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
 
-        w = alive.astype(dtype)
+        # the diverging step and a frozen run do not count (the averages divide by
+        # the steps before divergence); jnp.where, not a 0/1 weight, so that a NaN
+        # there cannot leak into the figures of merit
+        keep = lambda new_value, old_value: jnp.where(ok, new_value, old_value)  # noqa: E731
         e = tuple(x["q_d"][i] - q[i] for i in range(3))
         tip = (pt.geo.joints[3][0] + machine.links.a1, pt.geo.joints[3][1])
         limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
         power = sum(jnp.maximum(forces[i] * pt.levers[i] * qd[i], 0.0) for i in range(3))
         engaged = zero if env is None else (soil_lib.engagement(env.contact, tip[1]) > 0.5).astype(dtype)
+        old = acc
         acc = dict(
-            sum_e2=tuple(acc["sum_e2"][i] + w * e[i] ** 2 for i in range(3)),
-            max_tip=tuple(jnp.maximum(acc["max_tip"][i], w * jnp.abs(tip[i] - x["tip_d"][i])) for i in range(2)),
-            peak=tuple(jnp.maximum(acc["peak"][i], w * jnp.abs(forces[i])) for i in range(3)),
-            ratio=tuple(jnp.maximum(acc["ratio"][i], w * jnp.abs(forces[i]) / limit[i]) for i in range(3)),
-            sat=tuple(acc["sat"][i] + w * saturated[i].astype(dtype) * period for i in range(3)),
-            energy=acc["energy"] + w * power * period,
-            engaged=acc["engaged"] + w * engaged * period,
-            diverged_at=jnp.where(alive & ~ok, x["k"], acc["diverged_at"]),
+            sum_e2=tuple(old["sum_e2"][i] + e[i] ** 2 for i in range(3)),
+            max_tip=tuple(jnp.maximum(old["max_tip"][i], jnp.abs(tip[i] - x["tip_d"][i])) for i in range(2)),
+            peak=tuple(jnp.maximum(old["peak"][i], jnp.abs(forces[i])) for i in range(3)),
+            ratio=tuple(jnp.maximum(old["ratio"][i], jnp.abs(forces[i]) / limit[i]) for i in range(3)),
+            sat=tuple(old["sat"][i] + saturated[i].astype(dtype) * period for i in range(3)),
+            energy=old["energy"] + power * period,
+            engaged=old["engaged"] + engaged * period,
         )
+        acc = jax.tree_util.tree_map(keep, acc, {k: old[k] for k in acc})
+        acc["diverged_at"] = jnp.where(alive & ~ok, x["k"], old["diverged_at"])
         rec = None
         if record:
             fill = zero if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)

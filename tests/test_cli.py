@@ -182,7 +182,8 @@ def _bad_waypoint_row(d: Path):
 
 
 def _unreachable_waypoint(d: Path):
-    p = waypoint_csv(d / "far.csv", [[0.0, 6.7, -0.6, -1.65], [0.5, 20.0, -0.6, -1.65], [1.0, 6.7, -0.6, -1.65]])
+    # starts out of reach, so the earliest bad sample is an unreachable one
+    p = waypoint_csv(d / "far.csv", [[0.0, 20.0, -0.6, -1.65], [0.5, 6.7, -0.6, -1.65], [1.0, 6.7, -0.6, -1.65]])
     return ["--waypoints", p], ["--waypoints", str(p), "t = ", "s (x = ", "m, z = ", "out of reach"]
 
 
