@@ -16,6 +16,7 @@ Results are recorded in ``docs/benchmarks.md``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -48,6 +49,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
+    ap.add_argument("--batch", type=int, default=0, help="also time a vmap over this many soils (k_s varied)")
+    ap.add_argument("--no-gradient", action="store_true", help="skip the reverse-mode rows")
     args = ap.parse_args(argv)
 
     device = jax.devices()[0]
@@ -75,6 +78,25 @@ def main(argv=None):
         )
 
     m, soil, contact, ctrl, ref = scen.machine, scen.soil, scen.contact, scen.controller, ref64
+
+    if args.batch:
+        # a batch of digs over soils: the Monte-Carlo shape of the work
+        k_s = jnp.linspace(0.5, 1.5, args.batch) * soil.k_s
+
+        def batch_mse(ks):
+            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False).summary.mse  # noqa: E731
+            return jax.vmap(one)(ks)
+
+        t0 = time.perf_counter()
+        compiled = jax.jit(batch_mse).lower(k_s).compile()
+        compile_s = time.perf_counter() - t0
+        run_s = _time(compiled, (k_s,), max(1, args.repeats // 2))
+        print(
+            f"batch    dtype=float64 batch={args.batch} compile={compile_s:6.2f} s  run={run_s * 1e3:8.1f} ms  "
+            f"steps/s={args.batch * steps / run_s / 1e6:6.3f} M  digs/s={args.batch / run_s:8.1f}"
+        )
+    if args.no_gradient:
+        return
 
     for checkpoint in (False, True):
 
