@@ -49,15 +49,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
+from exdyn_jax.controller import Controller
 from exdyn_jax.kinematics import tip_position
 from exdyn_jax.machine import Machine
+from exdyn_jax.names import GAIN_CHOICES
 from exdyn_jax.reference import Reference
 
 JOINT_NAMES = ("boom", "arm", "bucket")
 
 #: Readings of the gains compared by :func:`printed_gain_step_report`.
-READINGS = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")
+READINGS = GAIN_CHOICES  # the named gain designs of exdyn_jax.scenario.named_gains
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -412,22 +413,6 @@ def joint_step_experiment(
 # ----------------------------------------------------------------------------- printed-gain report
 
 
-def reading_gains(reading: str, machine: Machine, q_operating) -> Gains:
-    """Gains of one reading: ``paper-acceleration`` / ``paper-torque`` (the
-    printed Kp, Kv read as computed-torque or torque gains), ``second-order`` /
-    ``second-order-torque`` (10 % / 0.1 s design; torque space scaled by the
-    diagonal of ``D(q_operating)``)."""
-    if reading == "paper-acceleration":
-        return paper_gains("acceleration")
-    if reading == "paper-torque":
-        return paper_gains("torque")
-    if reading == "second-order":
-        return second_order_gains(0.10, 0.1, space="acceleration")
-    if reading == "second-order-torque":
-        return second_order_gains(0.10, 0.1, space="torque", machine=machine, q_operating=q_operating)
-    raise ValueError(f"unknown reading {reading!r}; choose one of {', '.join(READINGS)}")
-
-
 def _limit_from_sensitivity(machine: Machine, c0, sens) -> float:
     push = np.asarray(machine.rams.force_push, float)
     pull = np.asarray(machine.rams.force_pull, float)
@@ -620,7 +605,7 @@ def printed_gain_step_report(
     from exdyn_jax.controller import PAPER_KD, PAPER_KP, damping_for_overshoot
     from exdyn_jax.machine import koivo1996
     from exdyn_jax.reference import default_dig_plan
-    from exdyn_jax.scenario import drag_pose
+    from exdyn_jax.scenario import drag_pose, named_gains
     from exdyn_jax.soil import silty_clay_1996
 
     machine = koivo1996() if machine is None else machine
@@ -630,7 +615,7 @@ def printed_gain_step_report(
     sign = math.copysign(1.0, size)
     rows = []
     for reading in readings:
-        ctrl = Controller(gains=reading_gains(reading, machine, q_op), mass_offset=mass_offset)
+        ctrl = Controller(gains=named_gains(reading, machine, q_op), mass_offset=mass_offset)
         for joint in joints:
             j = _joint_index(joint)
             run = lambda a: joint_step_experiment(machine, ctrl, j, a, q_op, duration, rate)  # noqa: E731
@@ -689,7 +674,6 @@ __all__ = [
     "peak",
     "percent_overshoot",
     "printed_gain_step_report",
-    "reading_gains",
     "sampled_pd_metrics",
     "sampled_pd_step",
     "rise_time",
