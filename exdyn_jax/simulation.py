@@ -449,8 +449,3 @@ def simulate(
         return SimResult._make([None] * (len(SimResult._fields) - 1) + [summary])
     q, qd, tip, L, F, cmd, f_tip, fill, sat = rec
     return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary)
-
-
-def tracking_loss(result: SimResult):
-    """Mean squared joint tracking error of a run, rad^2 (a differentiable scalar)."""
-    return result.summary.mse
