@@ -30,19 +30,13 @@ from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
 
-def payload_links(machine: Machine, payload_mass=0.0):
-    """Link masses and inertias with an optional payload point mass at G4.
-
-    Returns ``(mass (3,), inertia_zz (3,))``. The paper keeps the bucket mass
-    constant; with the payload option the soil in the bucket is a point mass at
-    the bucket's centre of mass, which adds mass but no centroidal inertia.
-    """
-    lk = machine.links
-    mass = lk.mass + jnp.stack([0.0 * payload_mass, 0.0 * payload_mass, payload_mass])
-    return mass, lk.inertia_zz
-
-
 def _masses(machine: Machine, payload_mass):
+    """Link masses (3-tuple, kg) with the optional payload point mass at G4.
+
+    The paper keeps the bucket mass constant; with the payload option the soil
+    in the bucket is a point mass at the bucket's centre of mass, which adds
+    mass but no centroidal inertia.
+    """
     m = machine.links.mass
     return (m[0], m[1], m[2] + payload_mass)
 
@@ -271,8 +265,8 @@ def kinetic_energy(machine: Machine, q, qd, *, payload_mass=0.0):
 
 def potential_energy(machine: Machine, q, *, payload_mass=0.0):
     """``V = g sum_i m_i z_Gi``, J (zero at the height of the boom foot)."""
-    mass, _ = payload_links(machine, payload_mass)
-    return machine.gravity * jnp.sum(mass * com_positions(machine, q)[:, 1])
+    z = com_positions(machine, q)[:, 1]
+    return machine.gravity * sum(m * z[i] for i, m in enumerate(_masses(machine, payload_mass)))
 
 
 def energies(machine: Machine, q, qd, *, payload_mass=0.0):

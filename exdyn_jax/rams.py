@@ -47,10 +47,6 @@ def _pol(r, angle):
     return r * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
 
 
-def _perp(v):
-    return jnp.stack([-v[1], v[0]])
-
-
 def four_bar_pin_xz(l_LK, l_PK, Lx, Lz, Px, Pz):
     """Pin K of the four-bar on scalars: the intersection of circles of radius
     ``l_LK`` about L and ``l_PK`` about P, on the branch ``K = L + a e + h perp(e)``

@@ -77,10 +77,14 @@ def evaluate_path(path: PiecewisePath, t):
     return acc
 
 
-def _min_jerk_coeffs(p0, p1, T):
-    """Quintic from ``p0`` to ``p1`` over ``T`` s, zero velocity and acceleration at both ends."""
-    d = p1 - p0
-    return np.stack([p0, 0 * d, 0 * d, 10 * d / T**3, -15 * d / T**4, 6 * d / T**5])
+def _min_jerk_segments(times, points) -> PiecewisePath:
+    """Quintics through ``points`` ``(K + 1, 3)`` at ``times`` ``(K + 1,)``, each at
+    rest (zero velocity and acceleration) at both ends. Traceable, unchecked."""
+    T = jnp.diff(times)[:, None]
+    d = points[1:] - points[:-1]
+    z = jnp.zeros_like(d)
+    coeffs = jnp.stack([points[:-1], z, z, 10 * d / T**3, -15 * d / T**4, 6 * d / T**5], axis=1)
+    return PiecewisePath(breaks=times, coeffs=coeffs)
 
 
 def min_jerk_path(times: Sequence[float], points) -> PiecewisePath:
@@ -102,8 +106,7 @@ def min_jerk_path(times: Sequence[float], points) -> PiecewisePath:
     if bad.size:
         k = bad[0] + 1
         raise TrajectoryError(f"waypoint times must increase strictly: waypoint {k} at t = {times[k]} s follows t = {times[k - 1]} s")
-    coeffs = np.stack([_min_jerk_coeffs(points[k], points[k + 1], steps[k]) for k in range(len(steps))])
-    return PiecewisePath(breaks=times, coeffs=coeffs)
+    return _min_jerk_segments(jnp.asarray(times), jnp.asarray(points))
 
 
 def spline_path(times, points) -> PiecewisePath:
@@ -285,13 +288,8 @@ def validate_plan(plan: DigPlan) -> DigPlan:
 @jax.jit
 def dig_path(plan: DigPlan) -> PiecewisePath:
     """The planned dig as minimum-jerk segments between :func:`dig_waypoints`
-    (the same quintics as :func:`min_jerk_path`, written traceably)."""
-    times, pts = dig_waypoints(plan)
-    T = jnp.diff(times)[:, None]
-    d = pts[1:] - pts[:-1]
-    z = jnp.zeros_like(d)
-    coeffs = jnp.stack([pts[:-1], z, z, 10 * d / T**3, -15 * d / T**4, 6 * d / T**5], axis=1)
-    return PiecewisePath(breaks=times, coeffs=coeffs)
+    (the same quintics as :func:`min_jerk_path`)."""
+    return _min_jerk_segments(*dig_waypoints(plan))
 
 
 class Reference(NamedTuple):
