@@ -23,13 +23,15 @@ import os
 import shutil
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 from exdyn_jax._io import current_umask
 from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
+
 SOIL_PRESET = "silty_clay_1996"
 
 
@@ -40,7 +42,7 @@ class UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``prog: error: message``) and exit status 2."""
 
-    def error(self, message: str):  # noqa: D401 - argparse API
+    def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
@@ -82,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="exdyn",
         description="Differentiable simulator of a hydraulic excavator digging soil (Koivo et al. 1996).",
-        epilog="Run 'exdyn dig' for the paper's experiment; 'exdyn dig --help' lists its options.",
+        epilog="Run 'exdyn dig' for the paper's experiment, 'exdyn tune' to tune the gains; 'exdyn VERB --help' lists the options.",
         formatter_class=_Formatter,
     )
     from exdyn_jax import __version__
@@ -152,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pressure-noise", type=_non_negative, default=0.005, metavar="REL",
                    help="relative standard deviation of the logged chamber pressures")
     g.add_argument("--seed", type=_seed, default=0, help="seed of the sensor-log noise")
+
+    from tuning.cli import add_parser as add_tune_parser
+
+    add_tune_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
     return parser
 
 
@@ -391,7 +397,7 @@ def _run_log_columns(result):
     """The run log: recorded-dig columns plus reference, edge, fill and command extras."""
     import numpy as np
 
-    a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    a = lambda x: np.asarray(x, dtype=np.float64)
     cols = {
         "t": a(result.t), "q": a(result.q), "qd": a(result.qd), "ram_force": a(result.ram_force),
         "ram_length": a(result.ram_length), "f_tip": a(result.f_tip),
@@ -489,7 +495,12 @@ def _dig_impl(args) -> int:
     from exdyn_jax._io import atomic_write_text
     from exdyn_jax.config_io import save_gains, save_soil
     from exdyn_jax.machine import save_machine
-    from exdyn_jax.plotting import plot_fig5, plot_joint_tracking, plot_ram_forces, plot_soil_force
+    from exdyn_jax.plotting import (
+        plot_fig5,
+        plot_joint_tracking,
+        plot_ram_forces,
+        plot_soil_force,
+    )
     from exdyn_jax.records import record_from_simulation, write_record
     from exdyn_jax.scenario import run_scenario, summarize
 
@@ -565,10 +576,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if args.verb is None:
         parser.print_help(sys.stderr)
-        print("\nexdyn: error: choose a verb (dig)", file=sys.stderr)
+        print("\nexdyn: error: choose a verb (dig, tune)", file=sys.stderr)
         return 2
     if args.verb == "dig":
         return _dig(args)
+    if args.verb == "tune":
+        from tuning.cli import run as tune
+
+        return tune(args)
     raise AssertionError(args.verb)  # pragma: no cover
 
 

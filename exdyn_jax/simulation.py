@@ -292,6 +292,7 @@ def simulate(
     nominal_soil=None,
     q0=None,
     qd0=None,
+    cut0=0.0,
     key=None,
     substeps: int = 1,
     divergence_tolerance=0.1,
@@ -312,6 +313,8 @@ def simulate(
         nominal_soil: the controller's soil model for the desired load (default:
             the true soil).
         q0, qd0: initial state (default: the reference's first sample).
+        cut0: initial cut length sum(dx), m (soil already in the bucket; with
+            ``contact.payload`` its mass rides at G4 from the start).
         key: PRNG key for the sensor noise (no noise when ``None``).
         substeps: RK4 steps per control period (static).
         divergence_tolerance: how far (rad) a joint may leave its limits before
@@ -338,7 +341,7 @@ def simulate(
 
     q_init = ref.q[0] if q0 is None else jnp.asarray(q0, dtype)
     qd_init = ref.qd[0] if qd0 is None else jnp.asarray(qd0, dtype)
-    state0 = _as_tuple_state(q_init, qd_init, 0.0)
+    state0 = _as_tuple_state(q_init, qd_init, cut0)
     lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
     hi = jnp.asarray(machine.joints.upper, dtype) + divergence_tolerance
     push, pull = machine.rams.force_push, machine.rams.force_pull

@@ -1,0 +1,53 @@
+"""Wall time of a full tuning run against the gradient-free baseline, in one run.
+
+Both start from the second-order design (Kf = 1) on the default robust set
+(108 joint-step experiments, 0.3 s at 1 kHz, float64) and stop as soon as the
+exact spec holds. Prints wall time (first evaluation, i.e. compilation plus one
+simulation, apart), iterations / simulations, and the worst metrics per joint.
+
+    python benchmarks/bench_tune.py [--baseline-evaluations 600]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+
+import jax
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--baseline-evaluations", type=int, default=600)
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    from exdyn_jax.machine import koivo1996
+    from exdyn_jax.reference import default_dig_plan
+    from exdyn_jax.soil import silty_clay_1996
+    from tuning.baselines import nelder_mead, second_order_design
+    from tuning.experiments import robust_experiments
+    from tuning.spec import TuningSpec
+    from tuning.tuner import tune
+
+    machine, soil = koivo1996(), silty_clay_1996()
+    experiments = robust_experiments(machine, default_dig_plan(soil))
+    spec = TuningSpec()
+    start = second_order_design(spec)
+    print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64, {len(experiments)} experiments")
+    tuned = tune(machine, soil, experiments, start, spec)
+    base = nelder_mead(machine, soil, experiments, start, spec, max_evaluations=args.baseline_evaluations)
+    head = f"{'method':<24} {'met':>4} {'evals':>6} {'wall s':>7} {'first eval s':>12} " + " ".join(f"{j + ' OS/Ts':>16}" for j in ("boom", "arm", "bucket"))
+    print(head)
+    print("-" * len(head))
+
+    def row(name, met, n, wall, first, check):
+        w = " ".join(f"{v['overshoot']:>8.2f}/{v['settling_time']:.3f}" for v in check.worst.values())
+        print(f"{name:<24} {'yes' if met else 'no':>4} {n:>6} {wall:>7.1f} {first:>12} {w}")
+
+    row("gauss-newton (ours)", tuned.met, tuned.iterations, tuned.wall_time, f"{tuned.compile_time:.1f}", tuned.check)
+    row("scipy Nelder-Mead", base.met, base.evaluations, base.wall_time, "-", base.check)
+    print(f"time to spec: tuner {tuned.wall_time:.1f} s, Nelder-Mead {base.time_to_spec:.1f} s; ratio {base.time_to_spec / tuned.wall_time:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,221 @@
+"""Gain tuning: metrics, spec validation, experiments, and `exdyn tune` end to end."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from exdyn_jax.cli import main
+from exdyn_jax.config_io import load_gains
+from exdyn_jax.controller import second_order_gains
+from exdyn_jax.machine import koivo1996
+from exdyn_jax.reference import default_dig_plan
+from exdyn_jax.soil import silty_clay_1996
+from exdyn_jax.step_response import second_order_step
+from tuning.experiments import (
+    ExperimentError,
+    dig_poses,
+    make_experiments,
+    simulate_steps,
+)
+from tuning.metrics import (
+    exact_metrics,
+    smooth_max,
+    smooth_overshoot,
+    smooth_settling_time,
+)
+from tuning.spec import SpecError, TuningSpec
+
+control = pytest.importorskip("control")
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    prev = bool(jax.config.read("jax_enable_x64"))
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", prev)
+
+
+def _responses():
+    t = np.arange(0.0, 0.3, 1e-3)
+    zw = [(0.5912, 66.2), (0.45, 90.0), (0.8, 50.0), (0.3, 40.0)]
+    return t, np.stack([second_order_step(z, w, t) for z, w in zw])
+
+
+def test_exact_metrics_equal_python_control():
+    t, y = _responses()
+    scale = np.array([1e-3, 2.0, 0.5, 1.0])
+    m = exact_metrics(t, y * scale[:, None], scale)
+    for i in range(y.shape[0]):
+        ref = control.step_info(y[i] * scale[i], t, yfinal=scale[i], SettlingTimeThreshold=0.02)
+        assert m.overshoot[i] == pytest.approx(ref["Overshoot"], rel=1e-12, abs=1e-12)
+        assert m.rise_time[i] == pytest.approx(ref["RiseTime"], rel=1e-12)
+        if m.settled[i]:
+            assert m.settling_time[i] == pytest.approx(ref["SettlingTime"], rel=1e-12)
+
+
+def test_smooth_metrics_tend_to_the_exact_ones():
+    t, y = _responses()
+    exact = exact_metrics(t, y, np.ones(len(y)))
+    os_ = np.asarray(smooth_overshoot(y, temperature=1e-5))
+    np.testing.assert_allclose(os_, exact.overshoot, atol=0.01)  # percentage points
+    ts = np.asarray(smooth_settling_time(t, y, band=0.02, width=1e-5, temperature=1e-5))
+    settled = exact.settled
+    # the smooth one locates the last exit, the exact one the first sample inside: one sample apart at most
+    assert np.all(np.abs(ts[settled] - exact.settling_time[settled]) <= 1.01e-3)
+    # overdamped responses still have an overshoot gradient (no clipping at zero)
+    grad = jax.grad(lambda s: smooth_overshoot(s * np.asarray(y[2]) / np.max(y[2]) * 0.9))(1.0)
+    assert grad > 0
+
+
+def test_smooth_max_bounds():
+    x = np.array([1.0, 3.0, 2.5, -4.0])
+    for tau in (1.0, 0.1, 0.01):
+        v = float(smooth_max(x, tau))
+        assert 3.0 <= v <= 3.0 + tau * math.log(len(x)) + 1e-12
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"overshoot": 0.0}, "overshoot"),
+        ({"overshoot": -5.0}, "overshoot"),
+        ({"overshoot": 100.0}, "overshoot"),
+        ({"settling_time": 0.0}, "settling_time"),
+        ({"settling_time": -0.1}, "settling_time"),
+        ({"band": 0.0}, "band"),
+        ({"overshoot_tolerance": 0.0}, "overshoot_tolerance"),
+        ({"robust_overshoot": 9.0}, "robust_overshoot"),
+        ({"robust_settling_time": 0.05}, "robust_settling_time"),
+        ({"settling_time": float("nan")}, "settling_time"),
+    ],
+)
+def test_invalid_spec_names_the_option(kwargs, name):
+    with pytest.raises(SpecError, match=f"^{name}:"):
+        TuningSpec(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--overshoot", "100"], "--overshoot"),
+        (["--overshoot", "-1"], "--overshoot"),
+        (["--settling", "0"], "--settling"),
+        (["--robust-overshoot", "5"], "--robust-overshoot"),
+        (["--mass-offsets", "a,b"], "--mass-offsets"),
+        (["--steps", "1e-3,2e-3"], "--steps"),
+        (["--machine", "nope.toml"], "--machine"),
+        (["--horizon", "0.1"], "--horizon"),
+    ],
+)
+def test_cli_bad_input_is_one_clear_error(tmp_path, capsys, argv, fragment):
+    out = tmp_path / "tune"
+    assert main(["tune", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("exdyn tune: error:") and fragment in err
+    assert not out.exists()
+
+
+def test_experiment_validation():
+    m = koivo1996()
+    poses = dig_poses(m, default_dig_plan(silty_clay_1996()))
+    with pytest.raises(ExperimentError, match="payloads"):
+        make_experiments(m, poses, payloads=(-1.0,))
+    with pytest.raises(ExperimentError, match="sizes"):
+        make_experiments(m, poses, sizes=(0.0, 1e-3, 1e-3))
+    with pytest.raises(ExperimentError, match="nominal_pose"):
+        make_experiments(m, poses, nominal_pose="nowhere")
+    with pytest.raises(ExperimentError, match="poses"):
+        make_experiments(m, {"far": np.array([3.0, 0.0, 0.0])})
+
+
+def test_experiments_start_at_rest_and_end_at_the_final_value():
+    """Held reference (step 0): the loop stays at its rest pose; stepped: the
+    response ends at the equilibrium of the stepped reference."""
+    m, soil = koivo1996(), silty_clay_1996()
+    poses = dig_poses(m, default_dig_plan(soil))
+    ex = make_experiments(m, {"drag-middle": poses["drag-middle"]}, mass_offsets=(0.1,), payloads=(0.0, 20.0), depths=(None,))
+    gains = second_order_gains(0.1, 0.1, kf=1.0)
+    res = simulate_steps(m, soil, gains, ex, duration=0.6)
+    y, target = np.asarray(res.y), np.asarray(res.target)
+    assert y.shape == (6, 601)
+    np.testing.assert_allclose(y[:, 0], 0.0, atol=1e-15)
+    np.testing.assert_allclose(y[:, -1], target, rtol=1e-5)
+    # the mass mismatch leaves a static offset, so the final value is not exactly the step
+    assert np.all(np.abs(target / ex.size - 1) < 1e-3)
+    hold = make_experiments(m, {"drag-middle": poses["drag-middle"]}, sizes=(1e-12, 1e-12, 1e-12), payloads=(20.0,))
+    q = np.asarray(simulate_steps(m, soil, gains, hold, duration=0.1).q)
+    assert np.max(np.abs(q - q[:, :1])) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    """One full `exdyn tune` run with the defaults (the robust set of 108 experiments)."""
+    prev = bool(jax.config.read("jax_enable_x64"))
+    out = tmp_path_factory.mktemp("tune") / "run"
+    rc = main(["tune", "--no-progress", "--out", str(out)])
+    jax.config.update("jax_enable_x64", prev)
+    return rc, out
+
+
+def test_tune_meets_the_spec_nominal_and_robust(tuned):
+    rc, out = tuned
+    report = json.loads((out / "report.json").read_text())
+    assert rc == 0 and report["met"], report["message"]
+    rows = report["experiments"]["after"]
+    assert len(rows) >= 64
+    for r in rows:
+        if r["nominal"]:
+            assert abs(r["overshoot_pct"] - 10.0) <= 0.5, r
+            assert r["settling_time_s"] is not None and r["settling_time_s"] <= 0.100 + 1e-12, r
+        assert r["overshoot_pct"] <= 12.0, r
+        assert r["settling_time_s"] is not None and r["settling_time_s"] <= 0.120 + 1e-12, r
+    assert {r["joint"] for r in rows if r["nominal"]} == {"boom", "arm", "bucket"}
+
+
+def test_tune_outputs_recompute_and_feed_dig(tuned, tmp_path):
+    rc, out = tuned
+    report = json.loads((out / "report.json").read_text())
+    assert sorted(report["files"]) == ["gains.toml", "report.json", "steps.csv", "steps.png"]
+    cfg = load_gains(out / "gains.toml")
+    np.testing.assert_allclose(np.asarray(cfg.gains.kp), report["gains"]["after"]["kp"], rtol=1e-12)
+    # anyone can recompute the metrics from steps.csv
+    with open(out / "steps.csv", newline="") as f:
+        data = list(csv.DictReader(f))
+    rows = report["experiments"]["after"]
+    for i in (0, len(rows) // 2, len(rows) - 1):
+        sel = [d for d in data if d["gains"] == "after" and int(d["experiment"]) == i]
+        assert sel[0]["label"] == rows[i]["label"]
+        t = np.array([float(d["t_s"]) for d in sel])
+        y = np.array([float(d["response_rad"]) for d in sel])
+        final = float(sel[0]["final_value_rad"])
+        m = exact_metrics(t, y[None, :], np.array([final]))
+        assert m.overshoot[0] == pytest.approx(rows[i]["overshoot_pct"], abs=1e-9)
+        ref = control.step_info(y, t, yfinal=final)
+        assert m.overshoot[0] == pytest.approx(ref["Overshoot"], abs=1e-9)
+    assert (out / "steps.png").stat().st_size > 10_000
+    dig_out = tmp_path / "dig"
+    assert main(["dig", "--gains", str(out / "gains.toml"), "--duration", "0.3", "--out", str(dig_out)]) == 0
+    summary = json.loads((dig_out / "summary.json").read_text())
+    np.testing.assert_allclose(summary["controller"]["kp"], report["gains"]["after"]["kp"], rtol=1e-12)
+
+
+def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
+    """A settling time the ram force limits cannot deliver ends with the best gains and the binding constraint."""
+    out = tmp_path / "tune"
+    rc = main([
+        "tune", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
+        "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "3", "--out", str(out),
+    ])
+    assert rc == 1
+    report = json.loads((out / "report.json").read_text())
+    assert not report["met"]
+    assert any("settling" in b for b in report["binding"])
+    assert "NOT met" in capsys.readouterr().out
+    assert load_gains(out / "gains.toml").gains.space == "acceleration"

@@ -1,0 +1,312 @@
+"""``exdyn tune``: tune the controller gains to a step-response spec and write the evidence.
+
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`). Writes
+into ``--out``: ``gains.toml`` (usable by ``exdyn dig --gains``),
+``report.json`` (spec, per joint and experiment the metrics before and after,
+the baselines, timings), ``steps.csv`` (the sampled step responses before and
+after) and ``steps.png`` (the nominal responses before and after with the band
+and the overshoot target).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from tuning.experiments import JOINT_NAMES
+
+DESCRIPTION = (
+    "Tune per-joint Kp, Kd, Kf so that joint steps of the closed loop (with the primary controller's\n"
+    "mass offset) meet an overshoot and settling spec, robustly over a set of experiments: the three\n"
+    "joints stepped at the start, middle and end of the dig's drag, the controller model's masses\n"
+    "+5/+10/+15 %, 0 or --payload kg of unmodelled soil in the bucket, in free air and with the edge\n"
+    "--soil-depth m in soil (108 experiments by default). Starts from the second-order design\n"
+    "(zeta from the overshoot, omega_n from the settling time, Kf = 1), tunes the log-gains by\n"
+    "Gauss-Newton steps through the simulator, and verifies every experiment with the exact metrics.\n\n"
+    "Writes into --out: gains.toml (for 'exdyn dig --gains'), report.json, steps.csv, steps.png.\n"
+    "With --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
+    "Exit status: 0 spec met, 1 spec not met (best gains and the binding constraints written),\n"
+    "2 bad input (nothing written)."
+)
+
+
+def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
+    """Add the ``tune`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.names import GAIN_CHOICES
+
+    p = verbs.add_parser("tune", help="tune the controller gains to an overshoot/settling spec", description=DESCRIPTION, formatter_class=formatter)
+    g = p.add_argument_group("spec")
+    g.add_argument("--overshoot", type=float, default=10.0, metavar="PCT", help="target overshoot of the nominal steps, percent")
+    g.add_argument("--settling", type=float, default=0.1, metavar="S", help="settling time of the nominal steps, s")
+    g.add_argument("--band", type=float, default=2.0, metavar="PCT", help="settling band, percent of the step")
+    g.add_argument("--tolerance", type=float, default=0.5, metavar="PCT", help="allowed deviation of the nominal overshoot, points")
+    g.add_argument("--robust-overshoot", type=float, default=12.0, metavar="PCT", help="largest overshoot on any experiment, percent")
+    g.add_argument("--robust-settling", type=float, default=0.12, metavar="S", help="latest settling on any experiment, s")
+    g = p.add_argument_group("experiments")
+    g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
+    g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE", help="soil of the engaged experiments: 'silty_clay_1996' or a soil TOML file")
+    g.add_argument("--mass-offsets", default="0.05,0.10,0.15", metavar="LIST", help="controller-model mass offsets (fractions, comma-separated); the nominal is 0.10")
+    g.add_argument("--payload", type=non_negative, default=20.0, metavar="KG", help="unmodelled soil in the bucket in the loaded experiments, kg (0: none)")
+    g.add_argument("--soil-depth", type=non_negative, default=0.1, metavar="M", help="edge depth in soil of the engaged experiments, m (0: free air only)")
+    g.add_argument("--steps", default=None, metavar="LIST", help="step sizes boom,arm,bucket in rad (default 2.5e-4,1.2e-3,5e-3: a quarter of what saturates a ram)")
+    g.add_argument("--horizon", type=positive, default=0.3, metavar="S", help="recorded time after each step, s")
+    g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
+    g = p.add_argument_group("tuner")
+    g.add_argument("--start", default="second-order", metavar="NAME|FILE", help=f"starting gains: 'second-order' (the design for the spec, Kf = 1), one of {', '.join(GAIN_CHOICES)}, or a gains TOML file")
+    g.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "adam"), help="optimiser of the log-gains")
+    g.add_argument("--iterations", type=positive_int, default=30, metavar="N", help="most iterations (simulations of the set)")
+    g.add_argument("--baseline", action="store_true", help="also run the gradient-free baseline (scipy Nelder-Mead) on the same objective")
+    g.add_argument("--baseline-evaluations", type=positive_int, default=600, metavar="N", help="most simulations of the baseline")
+    g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/tune", metavar="DIR", help="output folder")
+    return p
+
+
+def _floats(text: str, option: str, n: int | None = None) -> list[float]:
+    from exdyn_jax.cli import UsageError
+
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"{option} {text!r}: not a comma-separated list of numbers") from None
+    if not values or (n is not None and len(values) != n) or not all(math.isfinite(v) for v in values):
+        want = f"{n} finite numbers" if n else "one or more finite numbers"
+        raise UsageError(f"{option} {text!r}: needs {want}")
+    return values
+
+
+def _prepare(args):
+    """Check every input and build what the run needs; raise UsageError naming the option."""
+    from exdyn_jax.cli import UsageError, _check_out, _existing_file
+    from exdyn_jax.config_io import ConfigError, load_gains, load_soil
+    from exdyn_jax.machine import PRESETS, MachineError, load_machine
+    from exdyn_jax.reference import default_dig_plan
+    from exdyn_jax.scenario import drag_pose, named_gains
+    from exdyn_jax.soil import silty_clay_1996
+    from tuning.baselines import second_order_design
+    from tuning.experiments import (
+        DEFAULT_STEP_SIZES,
+        ExperimentError,
+        dig_poses,
+        make_experiments,
+    )
+    from tuning.spec import SpecError, TuningSpec
+
+    try:
+        spec = TuningSpec(
+            overshoot=args.overshoot, settling_time=args.settling, band=args.band / 100.0, overshoot_tolerance=args.tolerance,
+            robust_overshoot=args.robust_overshoot, robust_settling_time=args.robust_settling,
+        )
+    except SpecError as exc:
+        option = {"overshoot": "--overshoot", "settling_time": "--settling", "band": "--band", "overshoot_tolerance": "--tolerance",
+                  "robust_overshoot": "--robust-overshoot", "robust_settling_time": "--robust-settling"}
+        name = str(exc).split(":", 1)[0]
+        raise UsageError(f"{option.get(name, name)}: {str(exc).split(':', 1)[1].strip()}") from None
+    if args.horizon < 1.5 * args.robust_settling:
+        raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
+    out = Path(args.out)
+    _check_out(out)
+    if args.machine not in PRESETS:
+        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
+    try:
+        machine = load_machine(args.machine)
+    except MachineError as exc:
+        raise UsageError(f"--machine: {exc}") from None
+    if args.soil == "silty_clay_1996":
+        soil, contact = silty_clay_1996(), None
+    else:
+        _existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
+        try:
+            cfg = load_soil(args.soil)
+        except ConfigError as exc:
+            raise UsageError(f"--soil: {exc}") from None
+        soil, contact = cfg.soil, cfg.make_contact()
+    offsets = _floats(args.mass_offsets, "--mass-offsets")
+    if any(not v > -1 for v in offsets):
+        raise UsageError(f"--mass-offsets {args.mass_offsets!r}: each must be greater than -1")
+    if 0.1 not in offsets:
+        offsets = sorted([*offsets, 0.1])  # the nominal experiments use the paper's +10 %
+    sizes = DEFAULT_STEP_SIZES if args.steps is None else _floats(args.steps, "--steps", 3)
+    plan = default_dig_plan(soil)
+    try:
+        experiments = make_experiments(
+            machine, dig_poses(machine, plan), sizes=sizes, mass_offsets=offsets,
+            payloads=(0.0,) if args.payload == 0 else (0.0, args.payload),
+            depths=(None,) if args.soil_depth == 0 else (None, args.soil_depth), nominal_pose="drag-middle",
+        )
+    except ExperimentError as exc:
+        raise UsageError(f"experiments: {exc}") from None
+    if args.start == "second-order":
+        initial, start_label = second_order_design(spec), "second-order design for the spec, Kf = 1"
+    elif Path(args.start).suffix == ".toml" or Path(args.start).exists():
+        _existing_file(args.start, "--start")
+        try:
+            initial, start_label = load_gains(args.start).gains, args.start
+        except ConfigError as exc:
+            raise UsageError(f"--start: {exc}") from None
+    else:
+        try:
+            initial = named_gains(args.start, machine, drag_pose(machine, plan))
+        except ValueError as exc:
+            raise UsageError(f"--start: {exc}") from None
+        start_label = args.start
+    return spec, machine, soil, contact, experiments, initial, start_label, out
+
+
+def _metrics_rows(experiments, metrics, peak_ratio) -> list[dict[str, Any]]:
+    rows = []
+    for i, row in enumerate(experiments.rows()):
+        rows.append({
+            **row,
+            "overshoot_pct": float(metrics.overshoot[i]),
+            "settling_time_s": float(metrics.settling_time[i]) if metrics.settled[i] else None,
+            "rise_time_s": float(metrics.rise_time[i]) if math.isfinite(metrics.rise_time[i]) else None,
+            "steady_state_error": float(metrics.steady_state_error[i]),
+            "peak_force_over_limit": None if peak_ratio is None else float(peak_ratio[i]),
+        })
+    return rows
+
+
+def _steps_csv(t, experiments, before, after) -> str:
+    """Long-format CSV: one row per sample of each experiment, before and after."""
+    import numpy as np
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["experiment", "label", "joint", "gains", "t_s", "reference_rad", "final_value_rad", "response_rad"])
+    sizes = experiments.size
+    for name, (y, target) in (("before", before), ("after", after)):
+        y, target = np.asarray(y), np.asarray(target)
+        for i in range(len(experiments)):
+            head = [i, experiments.labels[i], JOINT_NAMES[experiments.joint[i]], name]
+            tail = [repr(float(sizes[i])), repr(float(target[i]))]
+            w.writerows([*head, f"{t[k]:.4f}", *tail, repr(float(y[i, k]))] for k in range(len(t)))
+    return buf.getvalue()
+
+
+def _gains_dict(g) -> dict[str, Any]:
+    import numpy as np
+
+    return {"space": g.space, "kp": np.asarray(g.kp, float).tolist(), "kd": np.asarray(g.kd, float).tolist(), "kf": np.asarray(g.kf, float).tolist()}
+
+
+def _table(rows: list[tuple]) -> str:
+    head = f"{'gains':<22} {'joint':<7} {'nominal OS %':>12} {'nominal Ts s':>12} {'worst OS %':>10} {'worst Ts s':>10} {'spec':>5}"
+    lines = [head, "-" * len(head)]
+    for name, check, nominal in rows:
+        for j, w in check.worst.items():
+            nom = nominal.get(j, {})
+            lines.append(f"{name:<22} {j:<7} {nom.get('overshoot', math.nan):>12.2f} {nom.get('settling_time', math.nan):>12.3f} "
+                         f"{w['overshoot']:>10.2f} {w['settling_time']:>10.3f} {'met' if check.met else 'no':>5}")
+    return "\n".join(lines)
+
+
+def _nominal(experiments, metrics, horizon) -> dict[str, dict[str, float]]:
+    import numpy as np
+
+    out = {}
+    ts = metrics.settling_or_horizon(horizon)
+    for i in np.flatnonzero(np.asarray(experiments.nominal)):
+        out[JOINT_NAMES[experiments.joint[i]]] = {"overshoot": float(metrics.overshoot[i]), "settling_time": float(ts[i])}
+    return out
+
+
+def run(args) -> int:
+    import jax
+
+    prev = bool(jax.config.read("jax_enable_x64"))
+    jax.config.update("jax_enable_x64", True)
+    try:
+        return _run(args)
+    finally:
+        jax.config.update("jax_enable_x64", prev)
+
+
+def _run(args) -> int:
+    import numpy as np
+
+    from exdyn_jax import __version__
+    from exdyn_jax._io import atomic_write_text
+    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    from exdyn_jax.config_io import save_gains
+    from tuning.baselines import nelder_mead
+    from tuning.plotting import plot_step_responses
+    from tuning.tuner import TunerOptions, tune
+
+    prog = "exdyn tune"
+    try:
+        spec, machine, soil, contact, experiments, initial, start_label, out = _prepare(args)
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate)
+    progress = not args.no_progress
+    result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    baseline = None
+    if args.baseline:
+        baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
+                               max_evaluations=args.baseline_evaluations, progress=progress)
+    horizon = args.horizon
+    t = np.asarray(result.responses.t)
+    rows = [("start: " + ("second-order" if args.start == "second-order" else args.start)[:15], result.initial_check, _nominal(experiments, result.initial_metrics, horizon))]
+    if baseline is not None:
+        rows.append(("nelder-mead", baseline.check, _nominal(experiments, baseline.metrics, horizon)))
+    rows.append((f"tuned ({args.method})", result.check, _nominal(experiments, result.metrics, horizon)))
+    report = {
+        "exdyn_version": __version__,
+        "verb": "tune",
+        "spec": {"overshoot_pct": spec.overshoot, "settling_time_s": spec.settling_time, "band": spec.band,
+                 "overshoot_tolerance_pct": spec.overshoot_tolerance, "robust_overshoot_pct": spec.robust_overshoot,
+                 "robust_settling_time_s": spec.robust_settling_time},
+        "met": result.met,
+        "message": result.message,
+        "binding": result.check.binding,
+        "gains": {"before": _gains_dict(initial), "after": _gains_dict(result.gains), "start": start_label},
+        "constraints": {"before": result.initial_check.constraints, "after": result.check.constraints},
+        "worst": {"before": result.initial_check.worst, "after": result.check.worst},
+        "experiments": {
+            "count": len(experiments), "horizon_s": horizon, "rate_hz": args.rate,
+            "before": _metrics_rows(experiments, result.initial_metrics, None),
+            "after": _metrics_rows(experiments, result.metrics, result.responses.peak_force_ratio),
+        },
+        "tuner": {"method": args.method, "iterations": result.iterations, "wall_time_s": result.wall_time,
+                  "compile_time_s": result.compile_time, "objective": result.history.objective},
+        "baseline": None if baseline is None else {
+            "method": "scipy Nelder-Mead on the exact objective", "gains": _gains_dict(baseline.gains), "met": baseline.met,
+            "evaluations": baseline.evaluations, "wall_time_s": baseline.wall_time, "time_to_spec_s": baseline.time_to_spec,
+            "worst": baseline.check.worst, "binding": baseline.check.binding,
+        },
+        "options": {k: v for k, v in vars(args).items() if k != "func"},
+    }
+
+    def writer(d: Path):
+        save_gains(d / "gains.toml", result.gains, mass_offset=0.1,
+                   meta={"source": "exdyn tune", "met": bool(result.met), "overshoot_pct": spec.overshoot, "settling_time_s": spec.settling_time,
+                         "experiments": len(experiments)})
+        before = (result.initial_y, result.initial_target)
+        atomic_write_text(d / "steps.csv", _steps_csv(t, experiments, before, (result.responses.y, result.responses.target)))
+        plot_step_responses(t, experiments, result.initial_y, result.responses.y, result.responses.target, spec, d / "steps.png")
+        names = sorted(p.name for p in d.iterdir())
+        report["files"] = sorted([*names, "report.json"])
+        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+
+    names = _write_outputs(out, writer)
+    print(_table(rows))
+    print(f"\ntuner: {result.iterations} iterations, {result.wall_time:.1f} s (first evaluation incl. compilation {result.compile_time:.1f} s)")
+    if baseline is not None:
+        tts = f"{baseline.time_to_spec:.1f} s" if math.isfinite(baseline.time_to_spec) else "never"
+        print(f"nelder-mead: {baseline.evaluations} simulations, {baseline.wall_time:.1f} s, spec reached: {tts}")
+    print(result.message)
+    g = result.gains
+    print(f"gains ({g.space} space): Kp = {np.round(np.asarray(g.kp), 1).tolist()}, Kd = {np.round(np.asarray(g.kd), 2).tolist()}, "
+          f"Kf = {np.round(np.asarray(g.kf), 3).tolist()}")
+    print(f"\nwrote {out}/: {' '.join(names)}")
+    return 0 if result.met else 1
+

@@ -1,0 +1,456 @@
+"""Gradient-based gain tuning through the closed-loop simulator.
+
+The parameters are the logarithms of the per-joint gains ``theta = log [Kp; Kd;
+Kf]`` ``(3 gains, 3 joints)``, so every gain stays positive. The objective, per
+joint, built from the smooth metrics of :mod:`tuning.metrics`:
+
+* ``((OS_nom - OS*) / tol)^2``: the nominal overshoot on target;
+* ``relu((Ts_nom - (1 - m) Ts*) / s)^2``: nominal settling before the target,
+  with a margin ``m`` (5 %) so that the exact metric is met too;
+* ``relu((smax_e OS_e - (OS_r - 0.3)) / tol)^2`` and
+  ``relu((smax_e Ts_e - (1 - m) Ts_r) / s)^2``: the worst case over the robust
+  set, by the log-sum-exp maximum;
+* a small pull towards settling (the mean squared error, in band widths, after
+  the target settling time), which has a gradient even where a response is far
+  from settled (a bucket stuck in soil);
+* optionally a small control-effort term ``w log Kp`` (lowest gains that meet
+  the spec).
+
+Gradients come by forward-mode autodiff through the simulator: each experiment
+steps one joint, and its metrics are differentiated with respect to that joint's
+three gains (three tangents per experiment, carried alongside the simulation).
+The dependence of an experiment on the *other* joints' gains (through the small
+motion of the held joints) is left out of the gradient, and so is that of the
+rest poses (micro-radians, moving start and final value together); the
+verification is exact. The steps are Levenberg-Marquardt steps on the residual
+vector (default) or Adam steps (optax) on half its squared norm; after each, the
+exact metrics of the same simulation (:func:`tuning.metrics.exact_metrics`) are
+checked against the spec, and the run stops as soon as it holds. The result is
+the best iterate: the first that meets the spec, else the lowest objective.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from exdyn_jax.controller import Gains
+from exdyn_jax.machine import Machine
+from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from tuning.experiments import (
+    StepExperiments,
+    StepResponses,
+    _one_step,
+    simulate_steps,
+    step_contact,
+)
+from tuning.metrics import (
+    ExactMetrics,
+    exact_metrics,
+    smooth_max,
+    smooth_overshoot,
+    smooth_settling_time,
+)
+from tuning.spec import SpecCheck, TuningSpec, check_spec
+
+GAIN_ROWS = ("kp", "kd", "kf")
+
+
+def gains_from_log(theta, space: str = "acceleration") -> Gains:
+    """Gains from ``theta = log [Kp; Kd; Kf]`` ``(3, 3)`` (rows: gain, columns: joint)."""
+    g = jnp.exp(jnp.asarray(theta))
+    return Gains(kp=g[0], kd=g[1], kf=g[2], space=space)
+
+
+def log_gains(gains: Gains, kf_floor: float = 1e-3) -> np.ndarray:
+    """``log [Kp; Kd; max(Kf, kf_floor)]`` ``(3, 3)`` (a zero force gain starts at ``kf_floor``)."""
+    kp = np.broadcast_to(np.asarray(gains.kp, float), (3,))
+    kd = np.broadcast_to(np.asarray(gains.kd, float), (3,))
+    kf = np.maximum(np.broadcast_to(np.asarray(gains.kf, float), (3,)), kf_floor)
+    return np.log(np.stack([kp, kd, kf]))
+
+
+METHODS = ("gauss-newton", "adam")
+
+
+@dataclasses.dataclass(frozen=True)
+class TunerOptions:
+    """Settings of :func:`tune`.
+
+    Attributes:
+        method: ``"gauss-newton"`` (Levenberg-Marquardt steps on the residuals,
+            the default: a handful of iterations) or ``"adam"`` (optax Adam on
+            half the squared residual norm).
+        iterations: most iterations (simulations of the whole set).
+        learning_rate: Adam step size, log-gain units.
+        damping: initial Levenberg-Marquardt damping (relative to the diagonal).
+        max_step: largest change of any log-gain in one step (1: a factor e).
+        duration: horizon of the experiments, s (the verification uses the same
+            horizon, so a response must stay in the band to its end).
+        rate: controller rate, Hz.
+        settling_margin: fraction by which the smooth settling targets are
+            tightened (so the exact ones hold).
+        overshoot_margin: percentage points below the robust overshoot limit
+            that the smooth worst case aims at.
+        overshoot_band: half-width, in tolerances, of the dead band around the
+            target in which the nominal overshoot is not penalised (0.7: within
+            +-0.35 points for the default 0.5 tolerance).
+        centre_weight: weight of the pull of the nominal overshoot to the target.
+        late_weight: weight of the mean squared error after the target settling time.
+        temperature_overshoot, temperature_settling: of the smooth maxima over
+            experiments (percentage points, s).
+        stop_when_met: stop at the first iterate where the exact spec holds.
+    """
+
+    method: str = "gauss-newton"
+    iterations: int = 30
+    learning_rate: float = 0.03
+    damping: float = 1e-2
+    max_step: float = 1.0
+    duration: float = 0.3
+    rate: float = 1000.0
+    settling_margin: float = 0.05
+    overshoot_margin: float = 0.15
+    overshoot_band: float = 0.7
+    centre_weight: float = 0.3
+    late_weight: float = 0.05
+    temperature_overshoot: float = 0.1
+    temperature_settling: float = 0.002
+    stop_when_met: bool = True
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"iterations: must be a positive integer, got {self.iterations!r}")
+        for name in ("learning_rate", "damping", "duration", "rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+
+
+def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, rate, n, theta_own, q_op, step, mass_offset, payload, depth, onehot):
+    """Smooth metrics ``(3,)`` of one experiment as a function of its joint's
+    log-gains: overshoot %, settling time s, and the mean squared error (in band
+    widths) after ``late_after`` s."""
+    mix = theta * (1.0 - onehot)[None, :] + theta_own[:, None] * onehot[None, :]
+    gains = gains_from_log(mix, space)
+    y, target, _, cmd, ratio, _, diverged = _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, onehot, rate=rate, n=n, substeps=1, rest_gradient=False)
+    t = jnp.arange(n, dtype=y.dtype) / rate
+    r = y / target
+    os_ = smooth_overshoot(r)
+    ts = smooth_settling_time(t, r, band)
+    late = jnp.sum(jnp.where(t > late_after, ((r - 1.0) / band) ** 2, 0.0)) / n
+    metrics = jnp.stack([os_, ts, late])
+    return metrics, (metrics, y, target, jnp.max(ratio), diverged)
+
+
+@functools.partial(jax.jit, static_argnames=("space", "duration", "rate"))
+def _metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float, rate: float):
+    n = int(round(duration * rate)) + 1
+    onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
+    f = functools.partial(_experiment_metrics, machine, soil, contact, theta, space, band, late_after, rate, n)
+
+    def one(q_op, step, m, p, d, oh):
+        own = theta @ oh  # (3,) this joint's log-gains
+        return jax.jacfwd(lambda th: f(th, q_op, step, m, p, d, oh), has_aux=True)(own)
+
+    jac, aux = jax.vmap(one)(experiments.q_operating, experiments.step, experiments.mass_offset, experiments.payload, experiments.depth, onehot)
+    return jac, aux
+
+
+def _residuals(metrics, theta, nominal, joint_onehot, spec: TuningSpec, opts: TunerOptions):
+    """Residual vector ``(18,)`` (six per joint) from the smooth metrics ``(E, 3)``;
+    the objective is half its squared norm.
+
+    Per joint: the nominal overshoot outside a dead band of half the tolerance
+    around the target, plus a weak pull to the target itself (so the band's
+    middle is preferred when the robust set allows); nominal settling past its
+    tightened target; the smooth worst overshoot and settling of the robust set
+    past theirs; the late error. Joints without experiments give zeros."""
+    os_, ts, late = metrics[:, 0], metrics[:, 1], metrics[:, 2]
+    s_t = 0.05 * spec.settling_time
+    tol = spec.overshoot_tolerance
+    big = 1e6
+    out = []
+    for j in range(3):
+        on = joint_onehot[:, j] > 0
+        nom = on & nominal
+        n_nom = jnp.maximum(jnp.sum(nom), 1)
+        has_nom, has_any = jnp.any(nom), jnp.any(on)
+        os_nom = jnp.sum(jnp.where(nom, os_, 0.0)) / n_nom
+        ts_nom = jnp.sum(jnp.where(nom, ts, 0.0)) / n_nom
+        worst_os = smooth_max(jnp.where(on, os_, -big), opts.temperature_overshoot)
+        worst_ts = smooth_max(jnp.where(on, ts, -big), opts.temperature_settling)
+        dev = (os_nom - spec.overshoot) / tol
+        r = [
+            jax.nn.relu(jnp.abs(dev) - opts.overshoot_band) * 4.0,
+            opts.centre_weight * dev,
+            jax.nn.relu((ts_nom - (1 - opts.settling_margin) * spec.settling_time) / s_t),
+            jax.nn.relu((worst_os - (spec.robust_overshoot - opts.overshoot_margin)) / tol) * 4.0,
+            jax.nn.relu((worst_ts - (1 - opts.settling_margin) * spec.robust_settling_time) / s_t),
+            opts.late_weight * jnp.sum(jnp.where(on, late, 0.0)) / jnp.maximum(jnp.sum(on), 1),
+        ]
+        mask = [has_nom, has_nom, has_nom, has_any, has_any, has_any]
+        out += [jnp.where(m, v, 0.0) for v, m in zip(r, mask)]
+    return jnp.stack(out)
+
+
+@dataclasses.dataclass
+class TuneHistory:
+    """Per-iteration record: objective, worst exact overshoot and settling per joint."""
+
+    objective: list = dataclasses.field(default_factory=list)
+    worst_overshoot: list = dataclasses.field(default_factory=list)
+    worst_settling: list = dataclasses.field(default_factory=list)
+    nominal_overshoot: list = dataclasses.field(default_factory=list)
+    gains: list = dataclasses.field(default_factory=list)
+    met: list = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """Outcome of :func:`tune`.
+
+    Attributes:
+        gains: the tuned :class:`~exdyn_jax.controller.Gains` (the best found:
+            the first that met the spec, else the lowest objective).
+        initial: the starting gains.
+        check: :class:`~tuning.spec.SpecCheck` of the verification.
+        metrics: exact :class:`~tuning.metrics.ExactMetrics` of the verification.
+        responses: :class:`~tuning.experiments.StepResponses` of the verification
+            (``t``, ``y``, ``target``, ``peak_force_ratio``, ``diverged``).
+        initial_check, initial_metrics, initial_y, initial_target: the same for the
+            initial gains.
+        iterations: Adam steps taken.
+        wall_time: s, the whole run (compilation included).
+        compile_time: s, the first evaluation (compilation and one run).
+        history: :class:`TuneHistory`.
+        message: what happened, in words (which constraint binds if the spec
+            was not met).
+    """
+
+    gains: Gains
+    initial: Gains
+    check: SpecCheck
+    metrics: ExactMetrics
+    responses: StepResponses
+    initial_check: SpecCheck
+    initial_metrics: ExactMetrics
+    initial_y: Any
+    initial_target: Any
+    iterations: int
+    wall_time: float
+    compile_time: float
+    history: TuneHistory
+    message: str
+
+    @property
+    def met(self) -> bool:
+        return self.check.met
+
+
+def _describe(check: SpecCheck, peak_force_ratio, diverged, experiments: StepExperiments) -> str:
+    if np.any(np.asarray(diverged)):
+        k = int(np.flatnonzero(np.asarray(diverged))[0])
+        return f"the closed loop diverged on {int(np.sum(diverged))} experiment(s), first: {experiments.labels[k]}"
+    if check.met:
+        return "spec met on every experiment"
+    parts = []
+    for name in check.binding:
+        c = check.constraints[name]
+        parts.append(f"{name} (got {c['value']:.4g}, on {c['experiment']})")
+    msg = "spec NOT met; binding: " + "; ".join(parts)
+    peak = float(np.max(np.asarray(peak_force_ratio)))
+    if peak >= 0.999:
+        msg += f"; the rams reach their force limits (peak force / limit {peak:.3f}): the target asks for more force than they have"
+    return msg
+
+
+def verify(machine, soil, gains, experiments, spec: TuningSpec, *, contact=None, duration: float = 0.3, rate: float = 1000.0):
+    """Exact metrics and spec check of ``gains`` on every experiment (one
+    simulation of the set, ``duration`` s). A diverged experiment fails the check.
+
+    Returns ``(check, metrics, responses)``.
+    """
+    res = jax.device_get(simulate_steps(machine, soil, gains, experiments, contact=contact, duration=duration, rate=rate))
+    metrics = exact_metrics(res.t, res.y, res.target, band=spec.band)
+    check = check_spec(spec, experiments, metrics, duration)
+    diverged = np.flatnonzero(np.asarray(res.diverged))
+    if diverged.size:
+        name = f"diverged on {diverged.size} experiment(s)"
+        constraints = dict(check.constraints)
+        constraints[name] = {"value": float(diverged.size), "limit": 0.0, "met": False, "joint": None, "experiment": experiments.labels[int(diverged[0])]}
+        check = SpecCheck(False, constraints, [name, *check.binding], check.worst)
+    return check, metrics, res
+
+
+class _Evaluation(NamedTuple):
+    theta: Any
+    residuals: Any
+    jacobian: Any  # d residuals / d theta, (18, 3 gains, 3 joints)
+    value: float
+    check: SpecCheck
+    exact: ExactMetrics
+    y: Any
+    target: Any
+    peak_force_ratio: Any
+    diverged: Any
+
+
+def tune(
+    machine: Machine,
+    soil: AlekseevaSoil,
+    experiments: StepExperiments,
+    initial: Gains,
+    spec: TuningSpec = TuningSpec(),
+    *,
+    contact: SoilContact | None = None,
+    options: TunerOptions = TunerOptions(),
+    progress: bool | Callable = False,
+) -> TuneResult:
+    """Tune per-joint ``Kp, Kd, Kf`` (log-gains) to meet ``spec`` on ``experiments``.
+
+    Args:
+        machine: the true plant.
+        soil: what an engaged bucket digs (and what weighs in it).
+        experiments: the robust set (its ``nominal`` flags mark the nominal ones).
+        initial: starting gains (their ``space`` is kept; a zero ``Kf`` starts at 1e-3).
+        spec: the targets.
+        contact: soil contact settings (default :class:`~exdyn_jax.soil.SoilContact`).
+        options: :class:`TunerOptions`.
+        progress: show a progress bar (tqdm), or a callable ``f(iteration, objective, check)``.
+
+    Returns:
+        :class:`TuneResult`. When the spec cannot be met the result holds the best
+        gains found and ``message`` names the binding constraints.
+    """
+    t_start = time.perf_counter()
+    if len(experiments) == 0:
+        raise ValueError("experiments: the set is empty")
+    contact = step_contact(contact)
+    space = initial.space
+    theta = jnp.asarray(log_gains(initial))
+    nominal = jnp.asarray(experiments.nominal, bool)
+    onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
+    n = int(round(options.duration * options.rate)) + 1
+    t = np.arange(n) / options.rate
+    joint = np.asarray(experiments.joint, int)
+    is_nominal = np.asarray(experiments.nominal, bool)
+
+    @jax.jit
+    def residuals_and_jacobian(metrics, jac, th):
+        res = lambda m: _residuals(m, th, nominal, onehot, spec, options)
+        r = res(metrics)
+        dr_dm = jax.jacfwd(res)(metrics)  # (R, E, K)
+        # chain rule through each experiment's own-joint Jacobian, onto its joint's column
+        return r, jnp.einsum("rek,ekg,ej->rgj", dr_dm, jac, onehot)
+
+    compile_time = math.nan
+
+    def evaluate(th) -> _Evaluation:
+        nonlocal compile_time
+        jac, aux = _metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration, options.rate)
+        metrics, y, target, ratio, diverged = aux
+        r, jr = residuals_and_jacobian(metrics, jac, th)
+        y, target, r_np = np.asarray(y), np.asarray(target), np.asarray(r)
+        if math.isnan(compile_time):
+            compile_time = time.perf_counter() - t_start
+        exact = exact_metrics(t, y, target, band=spec.band)
+        check = check_spec(spec, experiments, exact, options.duration)
+        return _Evaluation(th, r, jr, 0.5 * float(r_np @ r_np), check, exact, y, target, np.asarray(ratio), np.asarray(diverged))
+
+    history = TuneHistory()
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=options.iterations, desc=f"tune ({options.method})", unit="it")
+
+    def record(ev: _Evaluation, it: int):
+        nom_os = [float(np.mean(ev.exact.overshoot[is_nominal & (joint == j)])) if np.any(is_nominal & (joint == j)) else math.nan for j in range(3)]
+        history.objective.append(ev.value)
+        history.worst_overshoot.append([ev.check.worst[k]["overshoot"] for k in ev.check.worst])
+        history.worst_settling.append([ev.check.worst[k]["settling_time"] for k in ev.check.worst])
+        history.nominal_overshoot.append(nom_os)
+        history.gains.append(np.exp(np.asarray(ev.theta)).tolist())
+        history.met.append(bool(ev.check.met))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(objective=f"{ev.value:.3g}", worst_os=f"{max(history.worst_overshoot[-1]):.2f}", met=ev.check.met)
+        elif callable(progress):
+            progress(it, ev.value, ev.check)
+        return ok(ev)
+
+    def ok(ev: _Evaluation) -> bool:
+        return bool(ev.check.met) and not bool(np.any(ev.diverged))
+
+    def better(a: _Evaluation, b: _Evaluation) -> bool:
+        return (0 if ok(a) else 1, a.value) < (0 if ok(b) else 1, b.value)
+
+    current = evaluate(theta)
+    first = current
+    best = current
+    done = record(current, 1) and options.stop_when_met
+    it = 1
+    if options.method == "adam":
+        optimizer = optax.adam(options.learning_rate)
+        opt_state = optimizer.init(theta)
+        while not done and it < options.iterations:
+            grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian)
+            updates, opt_state = optimizer.update(grad, opt_state, current.theta)
+            current = evaluate(optax.apply_updates(current.theta, updates))
+            it += 1
+            best = current if better(current, best) else best
+            done = record(current, it) and options.stop_when_met
+    else:
+        lam = options.damping
+        while not done and it < options.iterations:
+            jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9)
+            r = np.asarray(current.residuals)
+            jtj = jr.T @ jr
+            step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(9), jr.T @ r)
+            # a trust region in log-gain units: the metrics are strongly nonlinear far out
+            step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
+            trial = evaluate(current.theta + jnp.asarray(step.reshape(3, 3)))
+            it += 1
+            best = trial if better(trial, best) else best
+            done = record(trial, it) and options.stop_when_met
+            if trial.value < current.value or ok(trial):
+                current, lam = trial, max(lam / 3.0, 1e-7)
+            else:
+                lam *= 4.0
+    if bar is not None:
+        bar.close()
+    g = gains_from_log(best.theta, space)
+    gains = Gains(kp=np.asarray(g.kp), kd=np.asarray(g.kd), kf=np.asarray(g.kf), space=space)
+    responses = StepResponses(
+        t=t, y=best.y, target=best.target, q=None, ram_force_cmd=None, peak_force_ratio=best.peak_force_ratio, saturation_time=None, diverged=best.diverged
+    )
+    return TuneResult(
+        gains=gains,
+        initial=initial,
+        check=best.check,
+        metrics=best.exact,
+        responses=responses,
+        initial_check=first.check,
+        initial_metrics=first.exact,
+        initial_y=first.y,
+        initial_target=first.target,
+        iterations=it,
+        wall_time=time.perf_counter() - t_start,
+        compile_time=compile_time,
+        history=history,
+        message=_describe(best.check, best.peak_force_ratio, best.diverged, experiments),
+    )
+
+
+__all__ = ["GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
