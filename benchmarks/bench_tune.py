@@ -5,7 +5,7 @@ Both start from the second-order design (Kf = 1) on the default robust set
 exact spec holds. Prints wall time (first evaluation, i.e. compilation plus one
 simulation, apart), iterations / simulations, and the worst metrics per joint.
 
-    python benchmarks/bench_tune.py [--baseline-evaluations 600]
+    python benchmarks/bench_tune.py [--start second-order|paper-acceleration|second-order-torque] [--baseline-evaluations 600]
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import jax
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline-evaluations", type=int, default=600)
+    ap.add_argument("--start", default="second-order", help="starting gains: the second-order design (Kf = 0.9) or a named design")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     from exdyn_jax.machine import koivo1996
@@ -32,8 +33,13 @@ def main() -> None:
     machine, soil = koivo1996(), silty_clay_1996()
     experiments = robust_experiments(machine, default_dig_plan(soil))
     spec = TuningSpec()
-    start = second_order_design(spec)
-    print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64, {len(experiments)} experiments")
+    if args.start == "second-order":
+        start = second_order_design(spec)
+    else:
+        from exdyn_jax.scenario import drag_pose, named_gains
+
+        start = named_gains(args.start, machine, drag_pose(machine, default_dig_plan(soil)))
+    print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64, {len(experiments)} experiments, start {args.start}")
     tuned = tune(machine, soil, experiments, start, spec)
     base = nelder_mead(machine, soil, experiments, start, spec, max_evaluations=args.baseline_evaluations)
     head = f"{'method':<24} {'met':>4} {'evals':>6} {'wall s':>7} {'first eval s':>12} " + " ".join(f"{j + ' OS/Ts':>16}" for j in ("boom", "arm", "bucket"))

@@ -112,6 +112,7 @@ def test_invalid_spec_names_the_option(kwargs, name):
         (["--steps", "1e-3,2e-3"], "--steps"),
         (["--machine", "nope.toml"], "--machine"),
         (["--horizon", "0.1"], "--horizon"),
+        (["--compare", "nope"], "--compare"),
     ],
 )
 def test_cli_bad_input_is_one_clear_error(tmp_path, capsys, argv, fragment):
@@ -141,7 +142,7 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     m, soil = koivo1996(), silty_clay_1996()
     poses = dig_poses(m, default_dig_plan(soil))
     ex = make_experiments(m, {"drag-middle": poses["drag-middle"]}, mass_offsets=(0.1,), payloads=(0.0, 20.0), depths=(None,))
-    gains = second_order_gains(0.1, 0.1, kf=1.0)
+    gains = second_order_gains(0.1, 0.1, kf=0.9)
     res = simulate_steps(m, soil, gains, ex, duration=0.6)
     y, target = np.asarray(res.y), np.asarray(res.target)
     assert y.shape == (6, 601)
@@ -177,6 +178,22 @@ def test_tune_meets_the_spec_nominal_and_robust(tuned):
         assert r["overshoot_pct"] <= 12.0, r
         assert r["settling_time_s"] is not None and r["settling_time_s"] <= 0.120 + 1e-12, r
     assert {r["joint"] for r in rows if r["nominal"]} == {"boom", "arm", "bucket"}
+    # the force gains stay at or below the bound that keeps the dig's force loop sane
+    assert max(report["gains"]["after"]["kf"]) <= 0.9 + 1e-12
+
+
+def test_tune_reports_the_printed_gains_and_the_dig(tuned):
+    rc, out = tuned
+    report = json.loads((out / "report.json").read_text())
+    paper = report["compared"]["paper-acceleration"]
+    # as computed-torque gains the printed Kp, Kv overshoot far beyond the spec on these steps
+    assert not paper["met"] and max(w["overshoot"] for w in paper["worst"].values()) > 50.0
+    assert not report["compared"]["paper-torque"]["met"]
+    dig = report["dig_check"]
+    assert set(dig) == {"start", "tuned", "paper-acceleration", "paper-torque"}
+    assert not dig["tuned"]["diverged"]
+    # mm-level tracking in the dig (the unstable force-feedback regime, Kf >= 0.95, gives ~1e-5)
+    assert dig["tuned"]["mse_rad2"] < 1e-6 and dig["tuned"]["max_tip_error_z_m"] < 0.01
 
 
 def test_tune_outputs_recompute_and_feed_dig(tuned, tmp_path):
@@ -211,7 +228,8 @@ def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
     out = tmp_path / "tune"
     rc = main([
         "tune", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
-        "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "3", "--out", str(out),
+        "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "3", "--compare", "none",
+        "--no-dig-check", "--out", str(out),
     ])
     assert rc == 1
     report = json.loads((out / "report.json").read_text())

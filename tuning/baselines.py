@@ -2,7 +2,8 @@
 
 * :func:`second_order_design`: the textbook design, ``zeta`` from the overshoot
   (0.5912 for 10 %) and ``omega_n = -ln(band) / (zeta T_s)``, with the force
-  gain given (default 1: the measured soil load is fed back in full).
+  gain given (default 0.9: most of the measured soil load fed back, at the
+  tuner's bound ``TunerOptions.kf_max``).
 * :func:`nelder_mead`: scipy's gradient-free Nelder-Mead on the log-gains, on the
   *exact* metrics (the same residuals as the tuner's, with hard maxima), stopped
   as soon as the exact spec holds (the tuner's own stopping rule), or after
@@ -26,10 +27,10 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, gains_from_log, log_gains
+from tuning.tuner import TunerOptions, _residuals, gains_from_log, log_gains, project
 
 
-def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 1.0, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
+def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
     """Per-joint gains from the ideal second-order formulas for ``spec``'s
     overshoot and settling time (see :func:`exdyn_jax.controller.second_order_gains`)."""
     return second_order_gains(
@@ -84,19 +85,20 @@ def nelder_mead(
     rate: float = 1000.0,
     max_evaluations: int = 600,
     initial_step: float = 0.1,
+    kf_max: float = TunerOptions.kf_max,
     progress: bool | Callable = False,
 ) -> BaselineResult:
     """Gradient-free search (scipy Nelder-Mead) of the log-gains on the exact objective.
 
     ``initial_step`` is the size of the initial simplex in log-gain units (0.1:
-    about 10 % per gain).
+    about 10 % per gain). The force gains are clamped at ``kf_max`` as in the tuner.
     """
     from scipy.optimize import minimize
 
     t_start = time.perf_counter()
     contact = step_contact(contact)
     space = initial.space
-    theta0 = log_gains(initial)
+    theta0 = np.asarray(project(log_gains(initial), kf_max))
     exact_opts = dataclasses.replace(TunerOptions(), temperature_overshoot=1e-9, temperature_settling=1e-12)
     nominal = jnp.asarray(experiments.nominal, bool)
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=jnp.float64)
@@ -109,7 +111,7 @@ def nelder_mead(
         bar = tqdm(total=max_evaluations, desc="nelder-mead", unit="sim")
 
     def evaluate(x):
-        th = np.asarray(x, float).reshape(3, 3)
+        th = np.asarray(project(np.asarray(x, float).reshape(3, 3), kf_max))
         res = jax.device_get(simulate_steps(machine, soil, gains_from_log(th, space), experiments, contact=contact, duration=duration, rate=rate))
         metrics, arr = exact_objective_metrics(res.t, res.y, res.target, spec, duration)
         r = np.asarray(residuals(jnp.asarray(arr), jnp.asarray(th)))

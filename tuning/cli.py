@@ -27,10 +27,11 @@ DESCRIPTION = (
     "joints stepped at the start, middle and end of the dig's drag, the controller model's masses\n"
     "+5/+10/+15 %, 0 or --payload kg of unmodelled soil in the bucket, in free air and with the edge\n"
     "--soil-depth m in soil (108 experiments by default). Starts from the second-order design\n"
-    "(zeta from the overshoot, omega_n from the settling time, Kf = 1), tunes the log-gains by\n"
+    "(zeta from the overshoot, omega_n from the settling time, Kf = 0.9), tunes the log-gains by\n"
     "Gauss-Newton steps through the simulator, and verifies every experiment with the exact metrics.\n\n"
     "Writes into --out: gains.toml (for 'exdyn dig --gains'), report.json, steps.csv, steps.png.\n"
-    "With --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
+    "Also verifies the paper's printed gains (--compare) on the same set and reports what they give;\n"
+    "with --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
     "Exit status: 0 spec met, 1 spec not met (best gains and the binding constraints written),\n"
     "2 bad input (nothing written)."
 )
@@ -58,11 +59,16 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--horizon", type=positive, default=0.3, metavar="S", help="recorded time after each step, s")
     g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
     g = p.add_argument_group("tuner")
-    g.add_argument("--start", default="second-order", metavar="NAME|FILE", help=f"starting gains: 'second-order' (the design for the spec, Kf = 1), one of {', '.join(GAIN_CHOICES)}, or a gains TOML file")
+    g.add_argument("--start", default="second-order", metavar="NAME|FILE", help=f"starting gains: 'second-order' (the design for the spec, Kf = 0.9), one of {', '.join(GAIN_CHOICES)}, or a gains TOML file")
     g.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "adam"), help="optimiser of the log-gains")
+    g.add_argument("--kf-max", type=positive, default=0.9, metavar="KF",
+                   help="upper bound of the force gains (at 0.95 and above the paper's dig drives the rams into their limits)")
     g.add_argument("--iterations", type=positive_int, default=30, metavar="N", help="most iterations (simulations of the set)")
+    g.add_argument("--compare", default="paper-acceleration,paper-torque", metavar="LIST",
+                   help=f"named gains also verified on the set and reported, comma-separated from {', '.join(GAIN_CHOICES)} ('none': no comparison)")
     g.add_argument("--baseline", action="store_true", help="also run the gradient-free baseline (scipy Nelder-Mead) on the same objective")
     g.add_argument("--baseline-evaluations", type=positive_int, default=600, metavar="N", help="most simulations of the baseline")
+    g.add_argument("--no-dig-check", action="store_true", help="skip the check of the tuned gains on the default dig (tracking error, ram saturation)")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/tune", metavar="DIR", help="output folder")
@@ -143,8 +149,16 @@ def _prepare(args):
         )
     except ExperimentError as exc:
         raise UsageError(f"experiments: {exc}") from None
+    compare = [] if args.compare.strip().lower() == "none" else [c.strip() for c in args.compare.split(",") if c.strip()]
+    from exdyn_jax.names import GAIN_CHOICES
+
+    for name in compare:
+        if name not in GAIN_CHOICES:
+            raise UsageError(f"--compare {name!r}: not one of {', '.join(GAIN_CHOICES)} (or 'none')")
+    q_drag = drag_pose(machine, plan)
+    compare = {name: named_gains(name, machine, q_drag) for name in compare}
     if args.start == "second-order":
-        initial, start_label = second_order_design(spec), "second-order design for the spec, Kf = 1"
+        initial, start_label = second_order_design(spec, kf=min(0.9, args.kf_max)), "second-order design for the spec, Kf = 0.9"
     elif Path(args.start).suffix == ".toml" or Path(args.start).exists():
         _existing_file(args.start, "--start")
         try:
@@ -157,10 +171,12 @@ def _prepare(args):
         except ValueError as exc:
             raise UsageError(f"--start: {exc}") from None
         start_label = args.start
-    return spec, machine, soil, contact, experiments, initial, start_label, out
+    return spec, machine, soil, contact, experiments, initial, start_label, out, compare
 
 
 def _metrics_rows(experiments, metrics, peak_ratio) -> list[dict[str, Any]]:
+    import numpy as np
+
     rows = []
     for i, row in enumerate(experiments.rows()):
         rows.append({
@@ -169,7 +185,7 @@ def _metrics_rows(experiments, metrics, peak_ratio) -> list[dict[str, Any]]:
             "settling_time_s": float(metrics.settling_time[i]) if metrics.settled[i] else None,
             "rise_time_s": float(metrics.rise_time[i]) if math.isfinite(metrics.rise_time[i]) else None,
             "steady_state_error": float(metrics.steady_state_error[i]),
-            "peak_force_over_limit": None if peak_ratio is None else float(peak_ratio[i]),
+            "peak_force_over_limit": None if peak_ratio is None else float(np.max(peak_ratio[i])),
         })
     return rows
 
@@ -197,14 +213,17 @@ def _gains_dict(g) -> dict[str, Any]:
     return {"space": g.space, "kp": np.asarray(g.kp, float).tolist(), "kd": np.asarray(g.kd, float).tolist(), "kf": np.asarray(g.kf, float).tolist()}
 
 
-def _table(rows: list[tuple]) -> str:
+def _table(rows: list[tuple], horizon: float) -> str:
+    def ts(v):
+        return f">{horizon:g}" if v >= horizon else f"{v:.3f}"
+
     head = f"{'gains':<22} {'joint':<7} {'nominal OS %':>12} {'nominal Ts s':>12} {'worst OS %':>10} {'worst Ts s':>10} {'spec':>5}"
     lines = [head, "-" * len(head)]
     for name, check, nominal in rows:
         for j, w in check.worst.items():
             nom = nominal.get(j, {})
-            lines.append(f"{name:<22} {j:<7} {nom.get('overshoot', math.nan):>12.2f} {nom.get('settling_time', math.nan):>12.3f} "
-                         f"{w['overshoot']:>10.2f} {w['settling_time']:>10.3f} {'met' if check.met else 'no':>5}")
+            lines.append(f"{name:<22} {j:<7} {nom.get('overshoot', math.nan):>12.2f} {ts(nom.get('settling_time', math.nan)):>12} "
+                         f"{w['overshoot']:>10.2f} {ts(w['settling_time']):>10} {'met' if check.met else 'no':>5}")
     return "\n".join(lines)
 
 
@@ -215,6 +234,28 @@ def _nominal(experiments, metrics, horizon) -> dict[str, dict[str, float]]:
     ts = metrics.settling_or_horizon(horizon)
     for i in np.flatnonzero(np.asarray(experiments.nominal)):
         out[JOINT_NAMES[experiments.joint[i]]] = {"overshoot": float(metrics.overshoot[i]), "settling_time": float(ts[i])}
+    return out
+
+
+def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
+    """The default dig of ``soil`` with each set of gains: tracking and saturation."""
+    from exdyn_jax.controller import Controller
+    from exdyn_jax.reference import default_dig_plan
+    from exdyn_jax.scenario import Scenario, run_scenario, summarize
+    from exdyn_jax.soil import SoilContact
+
+    plan = default_dig_plan(soil)
+    con = SoilContact(ground_height=plan.ground_height) if contact is None else contact
+    out = {}
+    for name, g in gains.items():
+        scenario = Scenario(machine, soil, con, plan, Controller(gains=g, mass_offset=0.1))
+        _, result, _ = run_scenario(scenario)
+        summary = summarize(scenario, result)
+        out[name] = {
+            **{k: summary["tracking"][k] for k in ("mse_rad2", "rms_rad", "max_tip_error_x_m", "max_tip_error_z_m")},
+            "saturation_time_s": {k: v["saturation_time_s"] for k, v in summary["rams"].items()},
+            "diverged": summary["diverged"],
+        }
     return out
 
 
@@ -238,24 +279,30 @@ def _run(args) -> int:
     from exdyn_jax.config_io import save_gains
     from tuning.baselines import nelder_mead
     from tuning.plotting import plot_step_responses
-    from tuning.tuner import TunerOptions, tune
+    from tuning.tuner import TunerOptions, tune, verify
 
     prog = "exdyn tune"
     try:
-        spec, machine, soil, contact, experiments, initial, start_label, out = _prepare(args)
+        spec, machine, soil, contact, experiments, initial, start_label, out, compare = _prepare(args)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate)
+    options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max)
     progress = not args.no_progress
     result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    compared = {}
+    for name, gains in compare.items():
+        check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate)
+        compared[name] = (gains, check, metrics, res)
     baseline = None
     if args.baseline:
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
-                               max_evaluations=args.baseline_evaluations, progress=progress)
+                               max_evaluations=args.baseline_evaluations, kf_max=args.kf_max, progress=progress)
+    dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)
-    rows = [("start: " + ("second-order" if args.start == "second-order" else args.start)[:15], result.initial_check, _nominal(experiments, result.initial_metrics, horizon))]
+    rows = [(name, check, _nominal(experiments, metrics, horizon)) for name, (_, check, metrics, _) in compared.items()]
+    rows.append(("start: " + ("second-order" if args.start == "second-order" else args.start)[:15], result.initial_check, _nominal(experiments, result.initial_metrics, horizon)))
     if baseline is not None:
         rows.append(("nelder-mead", baseline.check, _nominal(experiments, baseline.metrics, horizon)))
     rows.append((f"tuned ({args.method})", result.check, _nominal(experiments, result.metrics, horizon)))
@@ -278,6 +325,13 @@ def _run(args) -> int:
         },
         "tuner": {"method": args.method, "iterations": result.iterations, "wall_time_s": result.wall_time,
                   "compile_time_s": result.compile_time, "objective": result.history.objective},
+        "compared": {
+            name: {"gains": _gains_dict(gains), "met": check.met, "worst": check.worst, "binding": check.binding,
+                   "nominal": _nominal(experiments, metrics, horizon),
+                   "experiments": _metrics_rows(experiments, metrics, res.peak_force_ratio)}
+            for name, (gains, check, metrics, res) in compared.items()
+        },
+        "dig_check": dig_check,
         "baseline": None if baseline is None else {
             "method": "scipy Nelder-Mead on the exact objective", "gains": _gains_dict(baseline.gains), "met": baseline.met,
             "evaluations": baseline.evaluations, "wall_time_s": baseline.wall_time, "time_to_spec_s": baseline.time_to_spec,
@@ -298,11 +352,16 @@ def _run(args) -> int:
         atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
     names = _write_outputs(out, writer)
-    print(_table(rows))
+    print(_table(rows, horizon))
     print(f"\ntuner: {result.iterations} iterations, {result.wall_time:.1f} s (first evaluation incl. compilation {result.compile_time:.1f} s)")
     if baseline is not None:
         tts = f"{baseline.time_to_spec:.1f} s" if math.isfinite(baseline.time_to_spec) else "never"
         print(f"nelder-mead: {baseline.evaluations} simulations, {baseline.wall_time:.1f} s, spec reached: {tts}")
+    if dig_check is not None:
+        print("\nthe default dig with these gains (MSE of the three joints, ram time at a force limit):")
+        for name, d in dig_check.items():
+            sat = ", ".join(f"{k} {v:.3f} s" for k, v in d["saturation_time_s"].items())
+            print(f"  {name:<20} MSE {d['mse_rad2']:.3e} rad^2, largest edge error x {d['max_tip_error_x_m'] * 1e3:.1f} / z {d['max_tip_error_z_m'] * 1e3:.1f} mm; saturated: {sat}")
     print(result.message)
     g = result.gains
     print(f"gains ({g.space} space): Kp = {np.round(np.asarray(g.kp), 1).tolist()}, Kd = {np.round(np.asarray(g.kd), 2).tolist()}, "

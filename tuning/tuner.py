@@ -71,8 +71,8 @@ def gains_from_log(theta, space: str = "acceleration") -> Gains:
     return Gains(kp=g[0], kd=g[1], kf=g[2], space=space)
 
 
-def log_gains(gains: Gains, kf_floor: float = 1e-3) -> np.ndarray:
-    """``log [Kp; Kd; max(Kf, kf_floor)]`` ``(3, 3)`` (a zero force gain starts at ``kf_floor``)."""
+def log_gains(gains: Gains, kf_floor: float = 0.1) -> np.ndarray:
+    """``log [Kp; Kd; max(Kf, kf_floor)]`` ``(3, 3)`` (a force gain below ``kf_floor`` starts there: the log-gain of a zero gain has no gradient)."""
     kp = np.broadcast_to(np.asarray(gains.kp, float), (3,))
     kd = np.broadcast_to(np.asarray(gains.kd, float), (3,))
     kf = np.maximum(np.broadcast_to(np.asarray(gains.kf, float), (3,)), kf_floor)
@@ -109,6 +109,13 @@ class TunerOptions:
         temperature_overshoot, temperature_settling: of the smooth maxima over
             experiments (percentage points, s).
         stop_when_met: stop at the first iterate where the exact spec holds.
+        kf_max: upper bound of the force gains (the log-gains are projected onto
+            it after every step). Default 0.9: in the paper's dig, feeding the
+            measured soil load back at ``Kf >= 0.95`` (with the 1 kHz
+            zero-order hold) drives the arm and bucket rams into their limits
+            and the tracking error up a hundredfold, while ``Kf = 0.9`` still
+            lowers it (``docs/tuning.md``); the small steps in soil alone do not
+            show this, so the bound keeps the tuner away from it.
     """
 
     method: str = "gauss-newton"
@@ -126,13 +133,14 @@ class TunerOptions:
     temperature_overshoot: float = 0.1
     temperature_settling: float = 0.002
     stop_when_met: bool = True
+    kf_max: float = 0.9
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise ValueError(f"iterations: must be a positive integer, got {self.iterations!r}")
-        for name in ("learning_rate", "damping", "duration", "rate"):
+        for name in ("learning_rate", "damping", "duration", "rate", "kf_max"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
 
@@ -293,6 +301,12 @@ def verify(machine, soil, gains, experiments, spec: TuningSpec, *, contact=None,
     return check, metrics, res
 
 
+def project(theta, kf_max: float):
+    """Clamp the force log-gains (row 2) at ``log(kf_max)``."""
+    theta = jnp.asarray(theta)
+    return theta.at[2].set(jnp.minimum(theta[2], math.log(kf_max)))
+
+
 class _Evaluation(NamedTuple):
     theta: Any
     residuals: Any
@@ -323,7 +337,7 @@ def tune(
         machine: the true plant.
         soil: what an engaged bucket digs (and what weighs in it).
         experiments: the robust set (its ``nominal`` flags mark the nominal ones).
-        initial: starting gains (their ``space`` is kept; a zero ``Kf`` starts at 1e-3).
+        initial: starting gains (their ``space`` is kept; a ``Kf`` below 0.1 starts at 0.1).
         spec: the targets.
         contact: soil contact settings (default :class:`~exdyn_jax.soil.SoilContact`).
         options: :class:`TunerOptions`.
@@ -338,7 +352,7 @@ def tune(
         raise ValueError("experiments: the set is empty")
     contact = step_contact(contact)
     space = initial.space
-    theta = jnp.asarray(log_gains(initial))
+    theta = project(log_gains(initial), options.kf_max)
     nominal = jnp.asarray(experiments.nominal, bool)
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
     n = int(round(options.duration * options.rate)) + 1
@@ -407,7 +421,7 @@ def tune(
         while not done and it < options.iterations:
             grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian)
             updates, opt_state = optimizer.update(grad, opt_state, current.theta)
-            current = evaluate(optax.apply_updates(current.theta, updates))
+            current = evaluate(project(optax.apply_updates(current.theta, updates), options.kf_max))
             it += 1
             best = current if better(current, best) else best
             done = record(current, it) and options.stop_when_met
@@ -420,7 +434,7 @@ def tune(
             step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(9), jr.T @ r)
             # a trust region in log-gain units: the metrics are strongly nonlinear far out
             step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
-            trial = evaluate(current.theta + jnp.asarray(step.reshape(3, 3)))
+            trial = evaluate(project(current.theta + jnp.asarray(step.reshape(3, 3)), options.kf_max))
             it += 1
             best = trial if better(trial, best) else best
             done = record(trial, it) and options.stop_when_met
@@ -453,4 +467,4 @@ def tune(
     )
 
 
-__all__ = ["GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["project", "GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
