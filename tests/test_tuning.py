@@ -237,3 +237,18 @@ def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
     assert any("settling" in b for b in report["binding"])
     assert "NOT met" in capsys.readouterr().out
     assert load_gains(out / "gains.toml").gains.space == "acceleration"
+
+
+def test_adam_lowers_the_objective_on_the_nominal_steps():
+    """The optax path: Adam steps on the same residuals, from a detuned start."""
+    from tuning.experiments import nominal_experiments
+    from tuning.tuner import TunerOptions, tune
+
+    m, soil = koivo1996(), silty_clay_1996()
+    ex = nominal_experiments(m, default_dig_plan(soil))
+    start = second_order_gains(0.25, 0.1, kf=0.5)  # about 25 % overshoot: far from the spec
+    res = tune(m, soil, ex, start, TuningSpec(), options=TunerOptions(method="adam", iterations=8, learning_rate=0.05, duration=0.2))
+    obj = res.history.objective
+    assert len(obj) == 8 or res.met
+    assert min(obj) < 0.5 * obj[0]
+    assert max(res.metrics.overshoot) < max(res.initial_metrics.overshoot)
