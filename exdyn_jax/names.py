@@ -10,3 +10,6 @@ GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-or
 #: The paper's figure of merit: "the mean squared tracking error of the three
 #: joints is 8.095e-4 rad" (the unit is ambiguous: we report rad^2 and its root).
 PAPER_MSE = 8.095e-4
+
+#: The digging model's joints, in order (theta2, theta3, theta4).
+JOINT_NAMES = ("boom", "arm", "bucket")

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tuning.experiments import JOINT_NAMES
+from exdyn_jax.names import JOINT_NAMES
 
 DESCRIPTION = (
     "Tune per-joint Kp, Kd, Kf so that joint steps of the closed loop (with the primary controller's\n"

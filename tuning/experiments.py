@@ -36,11 +36,11 @@ from exdyn_jax.controller import Controller, Gains, nominal_machine
 from exdyn_jax.dynamics import gravity_torques, mass_matrix
 from exdyn_jax.kinematics import inverse_kinematics, tip_position
 from exdyn_jax.machine import Machine
+from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
 from exdyn_jax.simulation import simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 
-JOINT_NAMES = ("boom", "arm", "bucket")
 
 #: Default step sizes per joint, rad: about a quarter of the largest step the
 #: second-order design (10 %, 0.1 s) takes at the drag pose without a ram
