@@ -320,8 +320,10 @@ class StepResponses(NamedTuple):
 def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, joint_onehot, rate, n, substeps, rest_gradient=True):
     dtype = jnp.result_type(q_op)
     q_d = q_op + step
-    # rest_gradient=False: the rest poses are not differentiated (they move by
-    # micro-radians with the gains, and start and final value move together)
+    # rest_gradient=False drops the rest poses from derivatives. Do not use it for
+    # tuning: the static offset is up to ~13 % of a default boom step (koivo1996_centroidal),
+    # and a start that is no longer at rest in the tangent puts a spurious transient
+    # into d(overshoot)/d(Kp) (it flipped its sign there)
     g_rest = gains if rest_gradient else jax.lax.stop_gradient(gains)
     q_start = closed_loop_equilibrium(machine, g_rest, mass_offset, q_op, payload)
     q_end = closed_loop_equilibrium(machine, g_rest, mass_offset, q_d, payload)

@@ -20,9 +20,9 @@ Gradients come by forward-mode autodiff through the simulator: each experiment
 steps one joint, and its metrics are differentiated with respect to that joint's
 three gains (three tangents per experiment, carried alongside the simulation).
 The dependence of an experiment on the *other* joints' gains (through the small
-motion of the held joints) is left out of the gradient, and so is that of the
-rest poses (micro-radians, moving start and final value together); the
-verification is exact. The steps are Levenberg-Marquardt steps on the residual
+motion of the held joints) is left out of the gradient (a finite-difference
+check agrees within about 5 %); the rest poses, which move with ``Kp``, are
+differentiated. The verification is exact. The steps are Levenberg-Marquardt steps on the residual
 vector (default) or Adam steps (optax) on half its squared norm; after each, the
 exact metrics of the same simulation (:func:`tuning.metrics.exact_metrics`) are
 checked against the spec, and the run stops as soon as it holds. The result is
@@ -151,7 +151,7 @@ def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, 
     widths) after ``late_after`` s."""
     mix = theta * (1.0 - onehot)[None, :] + theta_own[:, None] * onehot[None, :]
     gains = gains_from_log(mix, space)
-    y, target, _, cmd, ratio, _, diverged = _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, onehot, rate=rate, n=n, substeps=1, rest_gradient=False)
+    y, target, _, cmd, ratio, _, diverged = _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, onehot, rate=rate, n=n, substeps=1)
     t = jnp.arange(n, dtype=y.dtype) / rate
     r = y / target
     os_ = smooth_overshoot(r)
