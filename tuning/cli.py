@@ -63,6 +63,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--method", default="gauss-newton", choices=("gauss-newton", "adam"), help="optimiser of the log-gains")
     g.add_argument("--kf-max", type=positive, default=0.9, metavar="KF",
                    help="upper bound of the force gains (at 0.95 and above the paper's dig drives the rams into their limits)")
+    g.add_argument("--per-joint-kf", action="store_true",
+                   help="tune a force gain per joint (default: one shared Kf; unequal ones destabilise the dig's force loop)")
     g.add_argument("--iterations", type=positive_int, default=30, metavar="N", help="most iterations (simulations of the set)")
     g.add_argument("--compare", default="paper-acceleration,paper-torque", metavar="LIST",
                    help=f"named gains also verified on the set and reported, comma-separated from {', '.join(GAIN_CHOICES)} ('none': no comparison)")
@@ -287,7 +289,8 @@ def _run(args) -> int:
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max)
+    options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
+                           shared_kf=not args.per_joint_kf)
     progress = not args.no_progress
     result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
     compared = {}

@@ -267,26 +267,42 @@ def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, pa
     ``D_hat(q) Kp (q_d - q) + G_hat(q)`` (acceleration space) or
     ``Kp (q_d - q) + G_hat(q_d)`` (torque space). Newton's method from ``q_d``
     (the offset is micro- to milliradians, so a few iterations reach machine
-    precision).
+    precision). Differentiable: the derivative is the implicit one (one Newton
+    step with live parameters after the frozen solve).
     """
-    nominal = nominal_machine(machine, mass_offset)
-    kp = jnp.asarray(gains.kp)
     accel = gains.space == "acceleration"
 
-    def gravity_mismatch(q):  # G_hat - G at q (torque space: G_hat at the reference)
-        g_hat = gravity_torques(nominal, q if accel else q_d)
-        return g_hat - gravity_torques(machine, q, payload_mass=payload)
+    def residual_and_jacobian(params, q, with_jacobian=True):
+        machine_, kp, offset, q_ref, load = params
+        nominal = nominal_machine(machine_, offset)
 
-    def newton(_, q):
-        e = q_d - q
+        def gravity_mismatch(qq):  # G_hat - G at qq (torque space: G_hat at the reference)
+            g_hat = gravity_torques(nominal, qq if accel else q_ref)
+            return g_hat - gravity_torques(machine_, qq, payload_mass=load)
+
         d_hat = mass_matrix(nominal, q) if accel else jnp.eye(3, dtype=q.dtype)
-        residual = d_hat @ (kp * e) + gravity_mismatch(q)
-        # Jacobian without the dD_hat/dq e term (e is micro-radians at the solution)
-        jac = -d_hat * kp[None, :] + jax.jacfwd(gravity_mismatch)(q)
-        return q - jnp.linalg.solve(jac, residual)
+        residual = d_hat @ (kp * (q_ref - q)) + gravity_mismatch(q)
+        if not with_jacobian:
+            return residual, None
+        # Jacobian without the dD_hat/dq e term (e is micro- to milliradians at the solution)
+        return residual, -d_hat * kp[None, :] + jax.jacfwd(gravity_mismatch)(q)
 
-    # a loop, not unrolled: traced and compiled once
-    return jax.lax.fori_loop(0, iterations, newton, jnp.asarray(q_d))
+    def newton(_, carry):
+        q, _ = carry
+        r, jac = residual_and_jacobian(frozen, q)
+        return q - jnp.linalg.solve(jac, r), jac
+
+    params = (machine, jnp.asarray(gains.kp), mass_offset, jnp.asarray(q_d), payload)
+    frozen = jax.lax.stop_gradient(params)
+    # Solve with the parameters frozen (a loop: traced and compiled once, and no
+    # derivative is carried through it) ...
+    q0 = frozen[3]
+    q, jac = jax.lax.fori_loop(0, iterations, newton, (q0, jnp.eye(3, dtype=q0.dtype)))
+    # ... then one more Newton step with the (converged) frozen Jacobian and the
+    # live residual: the same value (the residual is zero there) and, by the
+    # implicit function theorem, the derivative -J^-1 dR/dparams of the rest pose.
+    r, _ = residual_and_jacobian(params, q, with_jacobian=False)
+    return q - jnp.linalg.solve(jac, r)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -327,7 +343,9 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
     g_rest = gains if rest_gradient else jax.lax.stop_gradient(gains)
     q_start = closed_loop_equilibrium(machine, g_rest, mass_offset, q_op, payload)
     q_end = closed_loop_equilibrium(machine, g_rest, mass_offset, q_d, payload)
-    z_edge = tip_position(machine, q_start)[1]
+    # the ground line is placed once, relative to the edge at rest: geometry, not a
+    # function of the gains (its tangent would reach every soil-force evaluation)
+    z_edge = jax.lax.stop_gradient(tip_position(machine, q_start)[1])
     ground = jnp.where(depth > 0, z_edge + depth, z_edge - FREE_AIR_CLEARANCE)
     con = dataclasses.replace(contact, ground_height=ground)
     tip = tip_position(machine, q_d)

@@ -116,6 +116,11 @@ class TunerOptions:
             and the tracking error up a hundredfold, while ``Kf = 0.9`` still
             lowers it (``docs/tuning.md``); the small steps in soil alone do not
             show this, so the bound keeps the tuner away from it.
+        shared_kf: one force gain for all three joints (default). In the dig,
+            unequal force gains are what breaks the force loop: Kf = (0.68,
+            0.84, 0.9) gives 4.2e-6 rad^2 and saturates the arm and bucket rams,
+            (0.9, 0.9, 0.9) gives 3.5e-8 (the measured soil load is then
+            compensated along its own direction, 0.9 J^T F).
     """
 
     method: str = "gauss-newton"
@@ -134,6 +139,7 @@ class TunerOptions:
     temperature_settling: float = 0.002
     stop_when_met: bool = True
     kf_max: float = 0.9
+    shared_kf: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -352,7 +358,18 @@ def tune(
         raise ValueError("experiments: the set is empty")
     contact = step_contact(contact)
     space = initial.space
-    theta = project(log_gains(initial), options.kf_max)
+    theta0 = log_gains(initial)
+    if options.shared_kf:
+        theta0[2] = np.mean(theta0[2])
+    theta = project(theta0, options.kf_max)
+    # the optimiser's variables z map to the log-gains by theta = P z (flat, row-major)
+    tie = np.eye(9)
+    if options.shared_kf:
+        tie = np.zeros((9, 7))
+        tie[:6, :6] = np.eye(6)
+        tie[6:, 6] = 1.0
+    kf_var = np.zeros(tie.shape[1], bool)
+    kf_var[6:] = True
     nominal = jnp.asarray(experiments.nominal, bool)
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
     n = int(round(options.duration * options.rate)) + 1
@@ -417,21 +434,37 @@ def tune(
     it = 1
     if options.method == "adam":
         optimizer = optax.adam(options.learning_rate)
-        opt_state = optimizer.init(theta)
+        z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta).reshape(-1), rcond=None)[0])
+        opt_state = optimizer.init(z)
         while not done and it < options.iterations:
-            grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian)
-            updates, opt_state = optimizer.update(grad, opt_state, current.theta)
-            current = evaluate(project(optax.apply_updates(current.theta, updates), options.kf_max))
+            grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian).reshape(-1) @ jnp.asarray(tie)
+            updates, opt_state = optimizer.update(grad, opt_state, z)
+            z = optax.apply_updates(z, updates)
+            theta_new = project((jnp.asarray(tie) @ z).reshape(3, 3), options.kf_max)
+            z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta_new).reshape(-1), rcond=None)[0])
+            current = evaluate(theta_new)
             it += 1
             best = current if better(current, best) else best
             done = record(current, it) and options.stop_when_met
     else:
         lam = options.damping
         while not done and it < options.iterations:
-            jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9)
+            jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9) @ tie
             r = np.asarray(current.residuals)
-            jtj = jr.T @ jr
-            step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(9), jr.T @ r)
+            # force gains at their bound that the step would raise are held there
+            # (an active set), so the other gains' step does not count on them
+            at_kf_max = kf_var & (np.max(np.asarray(current.theta)[2]) >= math.log(options.kf_max) - 1e-9)
+            held = np.zeros(tie.shape[1], bool)
+            for _ in range(4):
+                j_free = np.where(held[None, :], 0.0, jr)
+                jtj = j_free.T @ j_free
+                step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(len(held)), j_free.T @ r)
+                step[held] = 0.0
+                newly = at_kf_max & ~held & (step > 0)
+                if not newly.any():
+                    break
+                held |= newly
+            step = tie @ step
             # a trust region in log-gain units: the metrics are strongly nonlinear far out
             step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
             trial = evaluate(project(current.theta + jnp.asarray(step.reshape(3, 3)), options.kf_max))
