@@ -86,19 +86,31 @@ def nelder_mead(
     max_evaluations: int = 600,
     initial_step: float = 0.1,
     kf_max: float = TunerOptions.kf_max,
+    shared_kf: bool = TunerOptions.shared_kf,
     progress: bool | Callable = False,
 ) -> BaselineResult:
     """Gradient-free search (scipy Nelder-Mead) of the log-gains on the exact objective.
 
     ``initial_step`` is the size of the initial simplex in log-gain units (0.1:
-    about 10 % per gain). The force gains are clamped at ``kf_max`` as in the tuner.
+    about 10 % per gain). The force gains are clamped at ``kf_max`` and, with
+    ``shared_kf``, searched as one gain, as in the tuner.
     """
     from scipy.optimize import minimize
 
     t_start = time.perf_counter()
     contact = step_contact(contact)
     space = initial.space
-    theta0 = np.asarray(project(log_gains(initial), kf_max))
+    theta0 = log_gains(initial)
+    if shared_kf:
+        theta0[2] = np.mean(theta0[2])
+    theta0 = np.asarray(project(theta0, kf_max))
+    # the search variables x map to the log-gains by theta = P x (as in the tuner)
+    tie = np.eye(9)
+    if shared_kf:
+        tie = np.zeros((9, 7))
+        tie[:6, :6] = np.eye(6)
+        tie[6:, 6] = 1.0
+    x0 = np.linalg.lstsq(tie, theta0.reshape(-1), rcond=None)[0]
     exact_opts = dataclasses.replace(TunerOptions(), temperature_overshoot=1e-9, temperature_settling=1e-12)
     nominal = jnp.asarray(experiments.nominal, bool)
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=jnp.float64)
@@ -111,7 +123,7 @@ def nelder_mead(
         bar = tqdm(total=max_evaluations, desc="nelder-mead", unit="sim")
 
     def evaluate(x):
-        th = np.asarray(project(np.asarray(x, float).reshape(3, 3), kf_max))
+        th = np.asarray(project((tie @ np.asarray(x, float)).reshape(3, 3), kf_max))
         res = jax.device_get(simulate_steps(machine, soil, gains_from_log(th, space), experiments, contact=contact, duration=duration, rate=rate))
         metrics, arr = exact_objective_metrics(res.t, res.y, res.target, spec, duration)
         r = np.asarray(residuals(jnp.asarray(arr), jnp.asarray(th)))
@@ -132,9 +144,9 @@ def nelder_mead(
             raise _Reached
         return value if math.isfinite(value) else 1e12
 
-    simplex = np.vstack([theta0.reshape(-1)] + [theta0.reshape(-1) + initial_step * e for e in np.eye(9)])
+    simplex = np.vstack([x0] + [x0 + initial_step * e for e in np.eye(len(x0))])
     try:
-        minimize(evaluate, theta0.reshape(-1), method="Nelder-Mead", options={"maxfev": max_evaluations, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
+        minimize(evaluate, x0, method="Nelder-Mead", options={"maxfev": max_evaluations, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
     except _Reached:
         pass
     if bar is not None:

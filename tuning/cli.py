@@ -65,7 +65,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="upper bound of the force gains (at 0.95 and above the paper's dig drives the rams into their limits)")
     g.add_argument("--per-joint-kf", action="store_true",
                    help="tune a force gain per joint (default: one shared Kf; unequal ones destabilise the dig's force loop)")
-    g.add_argument("--iterations", type=positive_int, default=30, metavar="N", help="most iterations (simulations of the set)")
+    g.add_argument("--iterations", type=positive_int, default=60, metavar="N", help="most iterations (simulations of the set)")
     g.add_argument("--compare", default="paper-acceleration,paper-torque", metavar="LIST",
                    help=f"named gains also verified on the set and reported, comma-separated from {', '.join(GAIN_CHOICES)} ('none': no comparison)")
     g.add_argument("--baseline", action="store_true", help="also run the gradient-free baseline (scipy Nelder-Mead) on the same objective")
@@ -300,7 +300,8 @@ def _run(args) -> int:
     baseline = None
     if args.baseline:
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
-                               max_evaluations=args.baseline_evaluations, kf_max=args.kf_max, progress=progress)
+                               max_evaluations=args.baseline_evaluations, kf_max=args.kf_max,
+                               shared_kf=not args.per_joint_kf, progress=progress)
     dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)

@@ -124,7 +124,7 @@ class TunerOptions:
     """
 
     method: str = "gauss-newton"
-    iterations: int = 30
+    iterations: int = 60
     learning_rate: float = 0.03
     damping: float = 1e-2
     max_step: float = 1.0
