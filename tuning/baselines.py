@@ -27,7 +27,7 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, gains_from_log, log_gains, project
+from tuning.tuner import TunerOptions, _residuals, gains_from_log, project, search_space
 
 
 def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
@@ -100,16 +100,8 @@ def nelder_mead(
     t_start = time.perf_counter()
     contact = step_contact(contact)
     space = initial.space
-    theta0 = log_gains(initial)
-    if shared_kf:
-        theta0[2] = np.mean(theta0[2])
-    theta0 = np.asarray(project(theta0, kf_max))
-    # the search variables x map to the log-gains by theta = P x (as in the tuner)
-    tie = np.eye(9)
-    if shared_kf:
-        tie = np.zeros((9, 7))
-        tie[:6, :6] = np.eye(6)
-        tie[6:, 6] = 1.0
+    theta0, tie = search_space(initial, kf_max, shared_kf)
+    theta0 = np.asarray(theta0)
     x0 = np.linalg.lstsq(tie, theta0.reshape(-1), rcond=None)[0]
     exact_opts = dataclasses.replace(TunerOptions(), temperature_overshoot=1e-9, temperature_settling=1e-12)
     nominal = jnp.asarray(experiments.nominal, bool)

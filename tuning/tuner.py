@@ -313,6 +313,21 @@ def project(theta, kf_max: float):
     return theta.at[2].set(jnp.minimum(theta[2], math.log(kf_max)))
 
 
+def search_space(initial: Gains, kf_max: float, shared_kf: bool):
+    """Starting log-gains ``(3, 3)`` and the map ``P`` from the search variables
+    to the flat log-gains (``theta = P z``): the identity, or with ``shared_kf``
+    a ``(9, 7)`` map whose last variable is the one force log-gain (the start's
+    geometric mean), clamped at ``kf_max``."""
+    theta0 = log_gains(initial)
+    tie = np.eye(9)
+    if shared_kf:
+        theta0[2] = np.mean(theta0[2])
+        tie = np.zeros((9, 7))
+        tie[:6, :6] = np.eye(6)
+        tie[6:, 6] = 1.0
+    return project(theta0, kf_max), tie
+
+
 class _Evaluation(NamedTuple):
     theta: Any
     residuals: Any
@@ -358,16 +373,7 @@ def tune(
         raise ValueError("experiments: the set is empty")
     contact = step_contact(contact)
     space = initial.space
-    theta0 = log_gains(initial)
-    if options.shared_kf:
-        theta0[2] = np.mean(theta0[2])
-    theta = project(theta0, options.kf_max)
-    # the optimiser's variables z map to the log-gains by theta = P z (flat, row-major)
-    tie = np.eye(9)
-    if options.shared_kf:
-        tie = np.zeros((9, 7))
-        tie[:6, :6] = np.eye(6)
-        tie[6:, 6] = 1.0
+    theta, tie = search_space(initial, options.kf_max, options.shared_kf)
     kf_var = np.zeros(tie.shape[1], bool)
     kf_var[6:] = True
     nominal = jnp.asarray(experiments.nominal, bool)
@@ -500,4 +506,4 @@ def tune(
     )
 
 
-__all__ = ["project", "GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["project", "search_space", "GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
