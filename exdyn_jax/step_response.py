@@ -52,10 +52,9 @@ import numpy as np
 from exdyn_jax.controller import Controller
 from exdyn_jax.kinematics import tip_position
 from exdyn_jax.machine import Machine
-from exdyn_jax.names import GAIN_CHOICES
+from exdyn_jax.names import GAIN_CHOICES, JOINT_NAMES
 from exdyn_jax.reference import Reference
 
-JOINT_NAMES = ("boom", "arm", "bucket")
 
 #: Readings of the gains compared by :func:`printed_gain_step_report`.
 READINGS = GAIN_CHOICES  # the named gain designs of exdyn_jax.scenario.named_gains
@@ -315,7 +314,8 @@ class StepExperiment(NamedTuple):
         return step_info(self.t, self.response, target=self.size, settling_threshold=threshold, rise_limits=rise_limits)
 
 
-def _joint_index(joint) -> int:
+def joint_index(joint) -> int:
+    """Joint index 0, 1, 2 from an index or a name (boom, arm, bucket); ValueError otherwise."""
     if isinstance(joint, str):
         if joint not in JOINT_NAMES:
             raise ValueError(f"joint must be one of {JOINT_NAMES} or 0, 1, 2, got {joint!r}")
@@ -332,7 +332,7 @@ def step_reference(machine: Machine, q_operating, joint, size: float, duration: 
     ``t = 0``), with zero rates and accelerations (``size = 0`` holds the
     pose). ``cartesian`` is the forward kinematics ``(x, z, phi)`` of ``q_d``
     and ``cartesian_rate`` zero."""
-    j = _joint_index(joint)
+    j = joint_index(joint)
     if not math.isfinite(size):
         raise ValueError(f"step size must be finite, got {size}")
     if not (rate > 0 and duration > 0):
@@ -384,7 +384,7 @@ def joint_step_experiment(
     """
     from exdyn_jax.simulation import simulate
 
-    j = _joint_index(joint)
+    j = joint_index(joint)
     q_op = np.asarray(q_operating, dtype=float).reshape(3)
     ref = step_reference(machine, q_op, j, size, duration, rate)
     if soil is not None and contact is None:
@@ -430,7 +430,7 @@ def linear_step_limit(
     operating pose held) gives the holding commands ``c0(t)``, a tiny ``probe``
     step their sensitivity ``s(t) = (c(t) - c0(t)) / probe``; the limit is the
     largest ``a`` with ``-pull <= c0 + a sign s <= push`` at every sample and ram."""
-    j = _joint_index(joint)
+    j = joint_index(joint)
     hold = joint_step_experiment(machine, controller, j, 0.0, q_operating, duration, rate)
     tiny = joint_step_experiment(machine, controller, j, math.copysign(probe, sign), q_operating, duration, rate)
     return _limit_from_sensitivity(machine, hold.ram_force_cmd, (tiny.ram_force_cmd - hold.ram_force_cmd) / probe)
@@ -531,7 +531,7 @@ class StepReport(NamedTuple):
     rate: float
 
     def row(self, reading: str, joint) -> StepRow:
-        name = JOINT_NAMES[_joint_index(joint)]
+        name = JOINT_NAMES[joint_index(joint)]
         for r in self.rows:
             if r.reading == reading and r.joint == name:
                 return r
@@ -617,7 +617,7 @@ def printed_gain_step_report(
     for reading in readings:
         ctrl = Controller(gains=named_gains(reading, machine, q_op), mass_offset=mass_offset)
         for joint in joints:
-            j = _joint_index(joint)
+            j = joint_index(joint)
             run = lambda a: joint_step_experiment(machine, ctrl, j, a, q_op, duration, rate)  # noqa: E731
             exp = run(size)
             info = exp.info(threshold)
@@ -669,6 +669,7 @@ __all__ = [
     "StepReport",
     "StepRow",
     "ideal_second_order",
+    "joint_index",
     "joint_step_experiment",
     "linear_step_limit",
     "peak",

@@ -27,7 +27,7 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, gains_from_log, project, search_space
+from tuning.tuner import TunerOptions, _residuals, gains_from_log, project, search_space, verify
 
 
 def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
@@ -146,9 +146,7 @@ def nelder_mead(
     wall = time.perf_counter() - t_start
     g = gains_from_log(state["best"][1], space)
     gains = Gains(kp=np.asarray(g.kp), kd=np.asarray(g.kd), kf=np.asarray(g.kf), space=space)
-    res = jax.device_get(simulate_steps(machine, soil, gains, experiments, contact=contact, duration=duration, rate=rate))
-    metrics = exact_metrics(res.t, res.y, res.target, band=spec.band)
-    check = check_spec(spec, experiments, metrics, duration)
+    check, metrics, _ = verify(machine, soil, gains, experiments, spec, contact=contact, duration=duration, rate=rate)
     return BaselineResult(gains, check, metrics, state["n"], wall, state["time_to_spec"], bool(check.met))
 
 

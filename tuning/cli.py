@@ -241,18 +241,22 @@ def _nominal(experiments, metrics, horizon) -> dict[str, dict[str, float]]:
 
 def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
     """The default dig of ``soil`` with each set of gains: tracking and saturation."""
+    import jax
+
     from exdyn_jax.controller import Controller
     from exdyn_jax.reference import default_dig_plan
-    from exdyn_jax.scenario import Scenario, run_scenario, summarize
+    from exdyn_jax.scenario import Scenario, plan_reference, summarize
+    from exdyn_jax.simulation import simulate
     from exdyn_jax.soil import SoilContact
 
     plan = default_dig_plan(soil)
     con = SoilContact(ground_height=plan.ground_height) if contact is None else contact
-    out = {}
+    out, ref = {}, None
     for name, g in gains.items():
         scenario = Scenario(machine, soil, con, plan, Controller(gains=g, mass_offset=0.1))
-        _, result, _ = run_scenario(scenario)
-        summary = summarize(scenario, result)
+        ref = plan_reference(scenario) if ref is None else ref  # the same path for every set of gains
+        result = simulate(machine, soil, con, scenario.controller, ref)
+        summary = summarize(scenario, jax.device_get(result))
         out[name] = {
             **{k: summary["tracking"][k] for k in ("mse_rad2", "rms_rad", "max_tip_error_x_m", "max_tip_error_z_m")},
             "saturation_time_s": {k: v["saturation_time_s"] for k, v in summary["rams"].items()},

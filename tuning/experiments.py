@@ -40,6 +40,7 @@ from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
 from exdyn_jax.simulation import simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.step_response import joint_index
 
 
 #: Default step sizes per joint, rad: about a quarter of the largest step the
@@ -95,15 +96,6 @@ class StepExperiments:
     def engaged(self) -> np.ndarray:
         return np.asarray(self.depth) > 0
 
-    def select(self, mask) -> StepExperiments:
-        """The experiments where ``mask`` (``(E,)`` bool) is true."""
-        idx = np.flatnonzero(np.asarray(mask, bool))
-        take = lambda x: np.asarray(x)[idx]
-        return StepExperiments(
-            take(self.q_operating), take(self.step), take(self.mass_offset), take(self.payload), take(self.depth),
-            tuple(self.joint[i] for i in idx), tuple(self.nominal[i] for i in idx), tuple(self.labels[i] for i in idx),
-        )
-
     def rows(self) -> list[dict[str, Any]]:
         """One plain dict per experiment (for reports)."""
         out = []
@@ -122,14 +114,6 @@ class StepExperiments:
                 }
             )
         return out
-
-
-def _joint_index(joint) -> int:
-    if isinstance(joint, str):
-        if joint not in JOINT_NAMES:
-            raise ExperimentError(f"joint must be one of {JOINT_NAMES}, got {joint!r}")
-        return JOINT_NAMES.index(joint)
-    return int(joint)
 
 
 def dig_poses(machine: Machine, plan: DigPlan) -> dict[str, np.ndarray]:
@@ -186,9 +170,10 @@ def make_experiments(
         raise ExperimentError(f"payloads: each must be a non-negative mass in kg, got {list(payloads)}")
     if any(d is not None and not (d > 0.0) for d in depths):
         raise ExperimentError(f"depths: each must be a positive depth in m or None (free air), got {list(depths)}")
-    joints = [_joint_index(j) for j in joints]
-    if any(j not in (0, 1, 2) for j in joints):
-        raise ExperimentError(f"joints: each must be 0, 1, 2 or a joint name, got {joints}")
+    try:
+        joints = [joint_index(j) for j in joints]
+    except ValueError as exc:
+        raise ExperimentError(f"joints: {exc}") from None
     nominal_pose = next(iter(poses)) if nominal_pose is None else nominal_pose
     if nominal_pose not in poses:
         raise ExperimentError(f"nominal_pose: {nominal_pose!r} is not one of the poses {list(poses)}")
@@ -333,16 +318,11 @@ class StepResponses(NamedTuple):
     diverged: Any
 
 
-def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, joint_onehot, rate, n, substeps, rest_gradient=True):
+def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, joint_onehot, rate, n, substeps):
     dtype = jnp.result_type(q_op)
     q_d = q_op + step
-    # rest_gradient=False drops the rest poses from derivatives. Do not use it for
-    # tuning: the static offset is up to ~13 % of a default boom step (koivo1996_centroidal),
-    # and a start that is no longer at rest in the tangent puts a spurious transient
-    # into d(overshoot)/d(Kp) (it flipped its sign there)
-    g_rest = gains if rest_gradient else jax.lax.stop_gradient(gains)
-    q_start = closed_loop_equilibrium(machine, g_rest, mass_offset, q_op, payload)
-    q_end = closed_loop_equilibrium(machine, g_rest, mass_offset, q_d, payload)
+    q_start = closed_loop_equilibrium(machine, gains, mass_offset, q_op, payload)
+    q_end = closed_loop_equilibrium(machine, gains, mass_offset, q_d, payload)
     # the ground line is placed once, relative to the edge at rest: geometry, not a
     # function of the gains (its tangent would reach every soil-force evaluation)
     z_edge = jax.lax.stop_gradient(tip_position(machine, q_start)[1])

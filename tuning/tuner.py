@@ -62,7 +62,6 @@ from tuning.metrics import (
 )
 from tuning.spec import SpecCheck, TuningSpec, check_spec
 
-GAIN_ROWS = ("kp", "kd", "kf")
 
 
 def gains_from_log(theta, space: str = "acceleration") -> Gains:
@@ -506,4 +505,4 @@ def tune(
     )
 
 
-__all__ = ["project", "search_space", "GAIN_ROWS", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
