@@ -33,11 +33,33 @@ from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_ga
 from exdyn_jax.rams import gamma_matrix, ram_forces_for_torques, ram_jacobian, ram_lengths
 from exdyn_jax.reference import DigPlan, default_dig_plan, dig_path, sample_reference
 from exdyn_jax.simulation import rollout, simulate
-from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996, soil_force, tip_force
+from exdyn_jax.soil import (
+    SOIL_MODELS,
+    AlekseevaSoil,
+    FEESoil,
+    MixedSoil,
+    SoilContact,
+    ZeleninSoil,
+    silty_clay_1996,
+    soil_force,
+    soil_model_name,
+    tip_force,
+)
+from exdyn_jax.soil_classes import PRESET_NAMES, SOIL_CLASSES, SoilClass, make_soil, soil_preset
 
 __all__ = [
     "AlekseevaSoil",
     "Controller",
+    "FEESoil",
+    "MixedSoil",
+    "PRESET_NAMES",
+    "SOIL_CLASSES",
+    "SOIL_MODELS",
+    "SoilClass",
+    "ZeleninSoil",
+    "make_soil",
+    "soil_model_name",
+    "soil_preset",
     "DigPlan",
     "Gains",
     "SoilContact",

@@ -1,4 +1,4 @@
-"""TOML files for controller gains, Alekseeva soils and dig plans.
+"""TOML files for controller gains, soils and dig plans.
 
 Three small formats, each one table (plus optional ones), read with
 :mod:`tomllib` and written atomically (:mod:`exdyn_jax._io`). Every load is
@@ -17,10 +17,10 @@ Gains (``gains.toml``; also what ``exdyn tune`` writes)::
     [meta]                        # optional, free-form: who/what made the gains
     source = "exdyn tune"
 
-Soil (``soil.toml``)::
+Soil (``soil.toml``), one of three models (SI units, angles in rad)::
 
     [soil]
-    model = "alekseeva"
+    model = "alekseeva"  # the paper's eq. (86)
     k_p = 1.0005        # -
     k_s = 5500.0        # N/m^2
     b = 0.61            # m
@@ -31,6 +31,37 @@ Soil (``soil.toml``)::
     V_b = 0.58          # m^3
     density = 1921.8    # kg/m^3
     direction_offset = 0.1  # rad
+
+    [soil]
+    model = "fee"       # Reece / McKyes
+    phi = 0.576         # rad, [0, pi/2)
+    cohesion = 500.0    # Pa
+    delta = 0.366       # rad, [0, pi/2)
+    adhesion = 250.0    # Pa
+    surcharge = 0.0     # Pa
+    rake = 1.047        # rad, (0, pi); rake + delta + phi <= 175 deg
+    gravity = 9.81      # m/s^2, optional
+    b = 0.61
+    h = 0.5
+    V_b = 0.58
+    density = 1600.0
+    direction_offset = 0.1
+
+    [soil]
+    model = "zelenin"
+    blow_count = 2.5    # -
+    cutting_angle = 0.785  # rad, (0, pi/2]
+    edge_factor = 1.0   # -, optional
+    b = 0.61
+    h = 0.5
+    V_b = 0.58
+    density = 1600.0
+    direction_offset = 0.1
+
+    [soil]              # or a preset (exdyn_jax.soil_classes.PRESET_NAMES) ...
+    preset = "dry_sand"
+    model = "fee"       # ... optional (default "alekseeva") ...
+    rake = 0.9          # ... and optional overrides of that model's fields
 
     [contact]           # optional; every key optional (SoilContact defaults)
     ground_height = -1.5
@@ -61,7 +92,8 @@ import numpy as np
 from exdyn_jax._io import atomic_write_text
 from exdyn_jax.controller import SPACES, Gains
 from exdyn_jax.reference import DigPlan, TrajectoryError, validate_plan
-from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.soil import AlekseevaSoil, FEESoil, SoilContact, ZeleninSoil
+from exdyn_jax.soil_classes import _MIN_WEDGE, PRESET_NAMES, soil_preset
 
 __all__ = [
     "ConfigError",
@@ -248,23 +280,36 @@ def save_gains(path: str | os.PathLike, gains: Gains | GainsConfig, mass_offset:
 
 # ----------------------------------------------------------------------------- soil
 
-_SOIL_FIELDS = tuple(f.name for f in dataclasses.fields(AlekseevaSoil))
-_SOIL_POSITIVE = ("k_p", "b", "h", "V_b")
-_SOIL_NON_NEGATIVE = ("k_s", "mu", "N", "eps", "density")
+_SOIL_CLASSES = {"alekseeva": AlekseevaSoil, "fee": FEESoil, "zelenin": ZeleninSoil}
+_SOIL_MODEL_FIELDS = {m: tuple(f.name for f in dataclasses.fields(cls)) for m, cls in _SOIL_CLASSES.items()}
+_SOIL_FIELDS = _SOIL_MODEL_FIELDS["alekseeva"]
+# fields with a default in the dataclass: optional in a file
+_SOIL_OPTIONAL = {"alekseeva": (), "fee": ("gravity",), "zelenin": ("edge_factor",)}
+_SOIL_POSITIVE = ("k_p", "b", "h", "V_b", "gravity", "blow_count", "edge_factor")
+_SOIL_NON_NEGATIVE = ("k_s", "mu", "N", "eps", "density", "cohesion", "adhesion", "surcharge")
+# angles, rad: (low, high, low_open, high_open, how the message writes the interval)
+_SOIL_ANGLES = {
+    "direction_offset": (-math.pi / 2, math.pi / 2, True, True, "(-pi/2, pi/2)"),
+    "phi": (0.0, math.pi / 2, False, True, "[0, pi/2)"),
+    "delta": (0.0, math.pi / 2, False, True, "[0, pi/2)"),
+    "rake": (0.0, math.pi, True, True, "(0, pi)"),
+    "cutting_angle": (0.0, math.pi / 2, True, False, "(0, pi/2]"),
+}
 _CONTACT_FIELDS = ("ground_height", "sharpness", "velocity_scale", "mode", "payload")
 _CONTACT_MODES = ("smooth", "hard")
 
 
 @dataclasses.dataclass(frozen=True)
 class SoilConfig:
-    """A soil file: the Alekseeva constants and the contact settings it gives.
+    """A soil file: the soil and the contact settings it gives.
 
     Attributes:
-        soil: :class:`~exdyn_jax.soil.AlekseevaSoil`.
+        soil: :class:`~exdyn_jax.soil.AlekseevaSoil`, ``FEESoil`` or
+            ``ZeleninSoil`` (float64 numpy leaves).
         contact: the ``[contact]`` keys the file sets (validated), possibly empty.
     """
 
-    soil: AlekseevaSoil
+    soil: AlekseevaSoil | FEESoil | ZeleninSoil
     contact: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def make_contact(self, ground_height: float | None = None) -> SoilContact:
@@ -276,25 +321,81 @@ class SoilConfig:
         return SoilContact(**{k: (np.float64(v) if isinstance(v, float) else v) for k, v in kw.items()})
 
 
+def _soil_model(c: _Checker, value: Any) -> str:
+    if not isinstance(value, str) or value not in _SOIL_CLASSES:
+        known = ", ".join(repr(m) for m in _SOIL_CLASSES)
+        c.fail("soil.model", f"unknown model {value!r}: supported are only {known}")
+    return value
+
+
+def _soil_value(c: _Checker, name: str, value: Any) -> np.float64:
+    """One validated soil field (a finite number within its field's range)."""
+    field = f"soil.{name}"
+    v = c.number(value, field)
+    if name in _SOIL_POSITIVE:
+        c.bounded(v, field, positive=True)
+    elif name in _SOIL_NON_NEGATIVE:
+        c.bounded(v, field, non_negative=True)
+    elif name in _SOIL_ANGLES:
+        lo, hi, lo_open, hi_open, text = _SOIL_ANGLES[name]
+        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        if not ok:
+            c.fail(field, f"must lie within {text} rad, got {v}")
+    return np.float64(v)
+
+
+def _check_soil_whole(c: _Checker, soil) -> None:
+    """Checks across fields: the FEE's failure wedge must exist."""
+    if isinstance(soil, FEESoil):
+        total = float(soil.rake) + float(soil.delta) + float(soil.phi)
+        if not total <= math.pi - _MIN_WEDGE:
+            c.fail(
+                "soil.rake",
+                f"rake + delta + phi = {math.degrees(total):.2f} deg leaves no failure wedge "
+                f"(at most {180.0 - math.degrees(_MIN_WEDGE):.0f} deg)",
+            )
+
+
+def _soil_table_from_preset(c: _Checker, s: Mapping[str, Any]):
+    name = s["preset"]
+    if not isinstance(name, str) or name not in PRESET_NAMES:
+        c.fail("soil.preset", f"unknown preset {name!r} (known: {', '.join(PRESET_NAMES)})")
+    model = _soil_model(c, s.get("model", "alekseeva"))
+    if name == "silty_clay_1996" and model != "alekseeva":
+        c.fail("soil.model", f"preset 'silty_clay_1996' exists only as an 'alekseeva' soil, got {model!r} (use preset 'silty_clay')")
+    fields = _SOIL_MODEL_FIELDS[model]
+    c.keys(s, "soil.", ("preset",), ("model", *fields))
+    base = soil_preset(name, model)
+    overrides = {k: _soil_value(c, k, s[k]) for k in fields if k in s}
+    return dataclasses.replace(base, **overrides)
+
+
+def _soil_table_explicit(c: _Checker, s: Mapping[str, Any]):
+    if "model" not in s:
+        c.fail("soil.model", "missing key (or give a preset)")
+    model = _soil_model(c, s["model"])
+    fields = _SOIL_MODEL_FIELDS[model]
+    optional = _SOIL_OPTIONAL[model]
+    c.keys(s, "soil.", ("model", *(f for f in fields if f not in optional)), optional)
+    vals = {name: _soil_value(c, name, s[name]) for name in fields if name in s}
+    return _SOIL_CLASSES[model](**vals)
+
+
 def soil_from_dict(data: Mapping[str, Any], source: str | None = None) -> SoilConfig:
-    """Build a :class:`SoilConfig` from the TOML layout (``{"soil": {...}, "contact": {...}}``)."""
+    """Build a :class:`SoilConfig` from the TOML layout (``{"soil": {...}, "contact": {...}}``).
+
+    ``[soil]`` either names a ``model`` (``"alekseeva"``, ``"fee"``,
+    ``"zelenin"``) with every field of that model (FEE ``gravity`` and Zelenin
+    ``edge_factor`` optional), or a ``preset`` (:data:`~exdyn_jax.soil_classes.PRESET_NAMES`)
+    with an optional ``model`` (default ``"alekseeva"``) and optional overrides
+    of any field of that model.
+    """
     c = _Checker(source)
     c.table(data, "(top level)")
     c.keys(data, "", ("soil",), ("contact",))
     s = c.table(data["soil"], "soil")
-    c.keys(s, "soil.", ("model", *_SOIL_FIELDS))
-    if s["model"] != "alekseeva":
-        c.fail("soil.model", f"only 'alekseeva' is supported, got {s['model']!r}")
-    vals = {}
-    for name in _SOIL_FIELDS:
-        v = c.number(s[name], f"soil.{name}")
-        if name in _SOIL_POSITIVE:
-            c.bounded(v, f"soil.{name}", positive=True)
-        elif name in _SOIL_NON_NEGATIVE:
-            c.bounded(v, f"soil.{name}", non_negative=True)
-        vals[name] = np.float64(v)
-    if not abs(float(vals["direction_offset"])) < math.pi / 2:
-        c.fail("soil.direction_offset", f"must lie within (-pi/2, pi/2) rad, got {float(vals['direction_offset'])}")
+    soil = _soil_table_from_preset(c, s) if "preset" in s else _soil_table_explicit(c, s)
+    _check_soil_whole(c, soil)
     contact: dict[str, Any] = {}
     if "contact" in data:
         t = c.table(data["contact"], "contact")
@@ -314,12 +415,17 @@ def soil_from_dict(data: Mapping[str, Any], source: str | None = None) -> SoilCo
             if not isinstance(t["payload"], bool):
                 c.fail("contact.payload", f"must be true or false, got {t['payload']!r}")
             contact["payload"] = t["payload"]
-    return SoilConfig(AlekseevaSoil(**vals), contact)
+    return SoilConfig(soil, contact)
 
 
-def soil_to_dict(soil: AlekseevaSoil, contact: SoilContact | Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The TOML layout of a soil and (optionally) its contact settings."""
-    data: dict[str, Any] = {"soil": {"model": "alekseeva", **{n: _floats(getattr(soil, n)) for n in _SOIL_FIELDS}}}
+def soil_to_dict(soil, contact: SoilContact | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The TOML layout of a soil (every field of its model written out) and,
+    optionally, its contact settings. A :class:`~exdyn_jax.soil.MixedSoil` has
+    no file form: save its members."""
+    model = next((m for m, cls in _SOIL_CLASSES.items() if isinstance(soil, cls)), None)
+    if model is None:
+        raise ConfigError(f"(soil to save): soil: no file form for {type(soil).__name__} (supported are only {', '.join(repr(m) for m in _SOIL_CLASSES)})")
+    data: dict[str, Any] = {"soil": {"model": model, **{n: _floats(getattr(soil, n)) for n in _SOIL_MODEL_FIELDS[model]}}}
     if contact is not None:
         if isinstance(contact, SoilContact):
             contact = {
@@ -340,7 +446,7 @@ def load_soil(path: str | os.PathLike) -> SoilConfig:
     return soil_from_dict(data, source)
 
 
-def save_soil(path: str | os.PathLike, soil: AlekseevaSoil, contact: SoilContact | Mapping[str, Any] | None = None) -> Path:
+def save_soil(path: str | os.PathLike, soil, contact: SoilContact | Mapping[str, Any] | None = None) -> Path:
     """Write a soil (and its contact settings) as TOML, atomically."""
     return _write_toml(path, soil_to_dict(soil, contact))
 

@@ -1,19 +1,36 @@
-"""Soil-tool interaction: the paper's Alekseeva resistance (Appendix III, eq. 86).
+"""Soil-tool interaction: the soil force on the bucket edge, four soil models.
 
-The soil force on the bucket edge O4 is
+Every model gives the magnitude ``F_r`` (N) of the resistance while the edge is
+in the soil, as a function of the cut length ``sum(dx)``;
+:func:`tip_force_xz` then applies one engagement, direction and offset rule for
+all of them (``docs/model-conventions.md``, "Soil force")::
 
-    F_r = k_p [ k_s b h + mu N + eps (1 + V_s / V_b) b h sum(dx) ]          (86)
-
-acting while the edge is below the ground line, parallel to the digging
-direction and against the edge's motion, turned by the paper's fixed 0.1 rad
-offset (``docs/model-conventions.md``, "Soil force")::
-
-    F_t = F_r cos(0.1),  F_n = -F_r sin(0.1)
+    F_t = F_r cos(offset),  F_n = -F_r sin(offset)
     F45 = [F_t cos th_dg - F_n sin th_dg, F_t sin th_dg + F_n cos th_dg]    (47)
-        = F_r [cos(th_dg - 0.1), sin(th_dg - 0.1)]
+        = F_r [cos(th_dg - offset), sin(th_dg - offset)]
 
 with ``th_dg`` the direction of the resistance (opposite to the edge velocity)
-measured counter-clockwise from +x0 in the x0-z0 plane.
+measured counter-clockwise from +x0 in the x0-z0 plane, and ``offset`` the
+soil's ``direction_offset`` (the paper's 0.1 rad).
+
+Models (``docs/soil-models.md`` has the formulas, units and the choices made):
+
+* :class:`AlekseevaSoil`: the paper's eq. (86),
+  ``F_r = k_p [k_s b h + mu N + eps (1 + V_s / V_b) b h sum(dx)]``.
+* :class:`FEESoil`: Reece's fundamental earthmoving equation with McKyes'
+  factors; the soil already in the bucket loads the failure wedge as a
+  surcharge, and the failure-plane angle minimises the force (a smooth minimum
+  over a fixed grid, :func:`fee_force`).
+* :class:`ZeleninSoil`: Zelenin's empirical blow-count formula (cutting only).
+* :class:`MixedSoil`: a weighted sum of the three, so that a Monte-Carlo batch
+  can vary the model form per sample (one-hot weights) in one compiled program.
+
+The type of the soil pytree selects the model at trace time (Python
+``isinstance``), so every function below takes any of them. Each carries the
+common geometry leaves ``b`` (cut width, m), ``h`` (cut depth = slice
+thickness, m), ``V_b`` (bucket volume, m^3), ``density`` (kg/m^3) and
+``direction_offset`` (rad); :class:`MixedSoil` reads them from its Alekseeva
+member.
 
 Soil state. The only state is the cut length ``sum(dx)`` (m): the horizontal
 distance the edge has travelled while engaged. A simulator integrates
@@ -43,12 +60,13 @@ the ground is not pushed by the soil; static soil reaction is outside eq. 86). F
 Shapes: ``q``, ``qd`` ``(3,)`` (rad, rad/s); ``tip_pos``, ``tip_vel``, ``f_tip``
 ``(2,)`` in (x0, z0) (m, m/s, N); scalars otherwise. All functions are pure and
 work under ``jit``, ``vmap`` (e.g. over a batch of soils whose leaves carry a
-leading axis) and ``grad``. Only three products of the constants are
+leading axis) and ``grad``. Only three products of the Alekseeva constants are
 identifiable from force data: see :func:`identifiable_products`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -56,6 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax._trig import sincos
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 
@@ -119,6 +138,315 @@ def silty_clay_1996() -> AlekseevaSoil:
         density=_f64(1921.8),
         direction_offset=_f64(0.1),
     )
+
+
+# ----------------------------------------------------------------------------- other soil models
+
+GRAVITY = 9.81  # m/s^2, the magnitude the dynamics use
+GEOMETRY_FIELDS = ("b", "h", "V_b", "density", "direction_offset")
+SOIL_MODELS = ("alekseeva", "fee", "zelenin")
+
+
+@pytree_dataclass
+class FEESoil:
+    """Reece's fundamental earthmoving equation with McKyes' factors. Every field is a leaf.
+
+    ``F = w (gamma g d^2 N_gamma + c d N_c + q d N_q + c_a d N_ca)`` for a blade
+    of width ``w = b`` cutting at depth ``d = h`` (:func:`fee_force`). The soil
+    already in the bucket loads the failure wedge: the surcharge is
+    ``q = surcharge + density g V_s / (b h)`` (:func:`resistance_magnitude`).
+
+    Attributes:
+        phi: internal friction angle of the soil, rad, in [0, pi/2).
+        cohesion: cohesion c, Pa.
+        delta: soil-tool friction angle, rad, in [0, pi/2).
+        adhesion: soil-tool adhesion c_a, Pa.
+        surcharge: surcharge q0 on the soil surface ahead of the blade, Pa
+            (0 for open ground).
+        rake: rake angle beta of the tool face from the horizontal, rad
+            (``rake + delta + phi`` must stay below pi: the wedge must exist).
+        b: cut width = blade width w, m.
+        h: cut depth d = slice thickness, m.
+        V_b: bucket volume, m^3.
+        density: bulk density gamma, kg/m^3 (weight of the wedge, payload).
+        direction_offset: angle by which the force is turned from the digging
+            direction, rad (as for :class:`AlekseevaSoil`).
+        gravity: g, m/s^2 (default 9.81).
+    """
+
+    phi: Any
+    cohesion: Any
+    delta: Any
+    adhesion: Any
+    surcharge: Any
+    rake: Any
+    b: Any
+    h: Any
+    V_b: Any
+    density: Any
+    direction_offset: Any
+    gravity: Any = GRAVITY
+
+
+@pytree_dataclass
+class ZeleninSoil:
+    """Zelenin's empirical cutting resistance. Every field is a leaf.
+
+    ``P = 10 C h^1.35 (1 + 2.6 b) (1 + 0.0075 alpha) z`` with P in N, h in cm,
+    b in m and alpha in degrees (:func:`zelenin_force` converts from SI).
+
+    Attributes:
+        blow_count: C, the blow count of the soil category (dimensionless):
+            I 1-4, II 5-8, III 9-16, IV 17-35.
+        cutting_angle: cutting angle alpha of the edge, rad (stored in SI; the
+            formula reads it in degrees).
+        b: cut width, m.
+        h: cut depth = slice thickness, m.
+        V_b: bucket volume, m^3.
+        density: bulk density, kg/m^3 (payload only).
+        direction_offset: angle by which the force is turned from the digging
+            direction, rad.
+        edge_factor: z, the edge factor (1 for a plain sharp edge; default 1).
+    """
+
+    blow_count: Any
+    cutting_angle: Any
+    b: Any
+    h: Any
+    V_b: Any
+    density: Any
+    direction_offset: Any
+    edge_factor: Any = 1.0
+
+
+@pytree_dataclass
+class MixedSoil:
+    """A weighted sum of the three models: ``F_r = sum_k weights[k] F_r_k``.
+
+    For Monte-Carlo runs that vary the model form per sample inside one
+    compiled batch: give each sample one-hot ``weights`` and it behaves exactly
+    as the chosen model (every member is still evaluated, so a mixed soil costs
+    the three models together). The geometry (``b``, ``h``, ``V_b``,
+    ``density``, ``direction_offset``) is the Alekseeva member's; build one
+    with :func:`mixed_soil`, which makes the three members' geometry equal.
+
+    Attributes:
+        alekseeva, fee, zelenin: the members.
+        weights: ``(3,)`` (or ``(..., 3)`` for a batch) weights of
+            (alekseeva, fee, zelenin), dimensionless; one-hot selects a model.
+    """
+
+    alekseeva: AlekseevaSoil
+    fee: FEESoil
+    zelenin: ZeleninSoil
+    weights: Any
+
+    @property
+    def b(self):
+        return self.alekseeva.b
+
+    @property
+    def h(self):
+        return self.alekseeva.h
+
+    @property
+    def V_b(self):
+        return self.alekseeva.V_b
+
+    @property
+    def density(self):
+        return self.alekseeva.density
+
+    @property
+    def direction_offset(self):
+        return self.alekseeva.direction_offset
+
+
+Soil = AlekseevaSoil | FEESoil | ZeleninSoil | MixedSoil
+
+
+def mixed_soil(alekseeva: AlekseevaSoil, fee: FEESoil, zelenin: ZeleninSoil, weights) -> MixedSoil:
+    """A :class:`MixedSoil` whose FEE and Zelenin members take the Alekseeva
+    member's geometry (``GEOMETRY_FIELDS``), so that all three cut the same slice.
+
+    Args:
+        weights: ``(3,)`` or ``(n, 3)`` weights of (alekseeva, fee, zelenin).
+    """
+    geometry = {name: getattr(alekseeva, name) for name in GEOMETRY_FIELDS}
+    return MixedSoil(
+        alekseeva=alekseeva,
+        fee=dataclasses.replace(fee, **geometry),
+        zelenin=dataclasses.replace(zelenin, **geometry),
+        weights=weights,
+    )
+
+
+def soil_model_name(soil) -> str:
+    """``"alekseeva"``, ``"fee"``, ``"zelenin"`` or ``"mixed"`` for a soil pytree."""
+    if isinstance(soil, AlekseevaSoil):
+        return "alekseeva"
+    if isinstance(soil, FEESoil):
+        return "fee"
+    if isinstance(soil, ZeleninSoil):
+        return "zelenin"
+    if isinstance(soil, MixedSoil):
+        return "mixed"
+    raise TypeError(f"not a soil model: {type(soil).__name__} (expected AlekseevaSoil, FEESoil, ZeleninSoil or MixedSoil)")
+
+
+# ----------------------------------------------------------------------------- FEE
+
+# Fixed grid of failure-plane angles, rad: 1..88 deg, denser at small angles
+# (rho_i = 1 + 87 u^2 deg, u uniform), where the minimum lies for frictional soils
+# and steep tools and where F varies fastest. Fixed, so cot(rho_i) are constants:
+# the addition formula then gives cot(rho_i + phi) without trigonometry per angle.
+FEE_FAILURE_ANGLES = np.radians(1.0 + 87.0 * np.linspace(0.0, 1.0, 24) ** 2)
+_FEE_COT_GRID = 1.0 / np.tan(FEE_FAILURE_ANGLES)
+# Temperature of the soft argmin, relative to the force level (see fee_failure_angle).
+FEE_TEMPERATURE = 0.03
+
+
+def _fee_leaf_terms(soil: FEESoil):
+    """``(tan phi, cot beta, cos(beta + delta), sin(beta + delta))``: all the
+    trigonometry of the leaves an FEE evaluation needs (three sine/cosine pairs,
+    each from one shared range reduction)."""
+    s_phi, c_phi = sincos(soil.phi)
+    s_b, c_b = sincos(soil.rake)
+    s_a, c_a = sincos(soil.rake + soil.delta)
+    return s_phi / c_phi, c_b / s_b, c_a, s_a
+
+
+def _fee_parts(soil: FEESoil, depth, surcharge, cot_rho, terms, expand: bool):
+    """Numerator and denominator of ``F = num / Den`` (N and dimensionless) at
+    ``cot(rho)``. ``expand`` appends an axis to every leaf-derived value so that
+    a grid of angles runs along the last axis."""
+    tan_phi, cot_b, cos_a, sin_a = terms
+    ex = (lambda v: jnp.expand_dims(jnp.asarray(v), -1)) if expand else jnp.asarray
+    tan_phi, cot_b, cos_a, sin_a = ex(tan_phi), ex(cot_b), ex(cos_a), ex(sin_a)
+    cot_rp = (cot_rho - tan_phi) / (1.0 + cot_rho * tan_phi)  # cot(rho + phi)
+    den = cos_a + sin_a * cot_rp
+    weight = ex(0.5 * soil.density * soil.gravity * depth + surcharge)  # gamma g d / 2 + q, Pa
+    bracket = (
+        weight * (cot_b + cot_rho)  # gamma g d N_gamma + q N_q, times Den
+        + ex(soil.cohesion) * (1.0 + cot_rho * cot_rp)  # c N_c, times Den
+        + ex(soil.adhesion) * (1.0 - cot_b * cot_rp)  # c_a N_ca, times Den
+    )
+    return ex(soil.b * depth) * bracket, den
+
+
+def _fee_defaults(soil: FEESoil, depth, surcharge):
+    return (soil.h if depth is None else jnp.asarray(depth)), (soil.surcharge if surcharge is None else jnp.asarray(surcharge))
+
+
+def _fee_soft_angle(soil: FEESoil, depth, surcharge, terms):
+    # F on the grid; angles beyond the wedge's limit (Den <= 0: rho >= pi - beta - delta - phi)
+    # are masked, with a safe denominator so that no inf/NaN reaches the derivatives
+    cot_rho = jnp.asarray(_FEE_COT_GRID, dtype=jnp.result_type(terms[0]))
+    num, den = _fee_parts(soil, depth, surcharge, cot_rho, terms, expand=True)
+    valid = den > 0
+    F = num / jnp.where(valid, den, 1.0)
+    # force level: the 4-norm of 1/F, (sum F^-4)^(-1/4), smooth and between
+    # min F / 24^(1/4) and min F, so the temperature scales with the force
+    inv = jnp.where(valid, 1.0 / jnp.where(valid, F, 1.0), 0.0)
+    inv2 = inv * inv
+    level = 1.0 / jnp.sqrt(jnp.sqrt(jnp.sum(inv2 * inv2, axis=-1)))
+    logits = jnp.where(valid, -F / jnp.expand_dims(FEE_TEMPERATURE * level, -1), -jnp.inf)
+    w = jax.nn.softmax(logits, axis=-1)
+    return jnp.sum(w * jnp.asarray(FEE_FAILURE_ANGLES, dtype=cot_rho.dtype), axis=-1)
+
+
+def fee_failure_angle(soil: FEESoil, depth=None, surcharge=None):
+    """The (smooth) failure-plane angle rho that minimises the FEE force, rad.
+
+    A soft argmin over the fixed grid :data:`FEE_FAILURE_ANGLES` (24 angles,
+    1-88 deg): ``rho = sum_i w_i rho_i`` with ``w = softmax(-F_i / T)`` over the
+    angles where the wedge exists, and a temperature ``T = FEE_TEMPERATURE * L``
+    proportional to the force level ``L = (sum_i F_i^-4)^(-1/4)`` (smooth, between
+    ``min F / 2.2`` and ``min F``). The weights spread over the few angles
+    nearest the minimum, so the average interpolates between grid points.
+    Smooth in every leaf. Being a convex combination of admissible angles it is
+    itself admissible.
+
+    Args:
+        depth: cut depth d, m (default ``soil.h``).
+        surcharge: q, Pa (default ``soil.surcharge``, i.e. an empty bucket).
+    """
+    depth, surcharge = _fee_defaults(soil, depth, surcharge)
+    return _fee_soft_angle(soil, depth, surcharge, _fee_leaf_terms(soil))
+
+
+def fee_factors(soil: FEESoil, rho):
+    """McKyes' factors ``(N_gamma, N_c, N_q, N_ca)`` at failure angle ``rho`` (rad), dimensionless.
+
+    ``Den = cos(beta + delta) + sin(beta + delta) cot(rho + phi)``,
+    ``N_gamma = (cot beta + cot rho) / (2 Den)``, ``N_c = (1 + cot rho cot(rho + phi)) / Den``,
+    ``N_q = (cot beta + cot rho) / Den``, ``N_ca = (1 - cot beta cot(rho + phi)) / Den``.
+    """
+    tan_phi, cot_b, cos_a, sin_a = _fee_leaf_terms(soil)
+    s, c = sincos(jnp.asarray(rho))
+    cot_rho = c / s
+    cot_rp = (cot_rho - tan_phi) / (1.0 + cot_rho * tan_phi)
+    den = cos_a + sin_a * cot_rp
+    n_q = (cot_b + cot_rho) / den
+    return 0.5 * n_q, (1.0 + cot_rho * cot_rp) / den, n_q, (1.0 - cot_b * cot_rp) / den
+
+
+def fee_force(soil: FEESoil, depth=None, surcharge=None, rho=None):
+    """The FEE force on the blade and McKyes' components ``(F, F_h, F_v)``, N.
+
+    ``F = w (gamma g d^2 N_gamma + c d N_c + q d N_q + c_a d N_ca)`` with
+    ``w = soil.b``, ``gamma g = density * gravity``; ``F_h = F sin(beta + delta)``
+    (horizontal, against the motion) and ``F_v = F cos(beta + delta)``.
+
+    Without ``rho`` the failure angle is :func:`fee_failure_angle` and F is
+    evaluated exactly there: a smooth minimum that is never below the true
+    minimum over rho and, over phi 0-45 deg, delta/phi 0.5-1, rake 30-80 deg and
+    any c, c_a, q, exceeds it by at most 3e-4 (relative; 1e-4 in 99 % of the
+    cases tried). With ``rho`` (rad) F is evaluated at that angle.
+
+    Args:
+        depth: cut depth d, m (default ``soil.h``).
+        surcharge: q, Pa (default ``soil.surcharge``).
+        rho: failure-plane angle, rad (default: the smooth minimiser).
+    """
+    depth, surcharge = _fee_defaults(soil, depth, surcharge)
+    terms = _fee_leaf_terms(soil)
+    if rho is None:
+        rho = _fee_soft_angle(soil, depth, surcharge, terms)
+    s, c = sincos(jnp.asarray(rho))
+    num, den = _fee_parts(soil, depth, surcharge, c / s, terms, expand=False)
+    F = num / den
+    _, _, cos_a, sin_a = terms
+    return F, F * sin_a, F * cos_a
+
+
+def fee_surcharge(soil: FEESoil, cut_length, contact: SoilContact):
+    """Surcharge on the failure wedge, Pa: ``q0 + density g V_s / (b h)``.
+
+    The soil already in the bucket rests on the wedge in front of the blade;
+    its weight ``density g V_s`` is spread over a strip as wide as the cut and as
+    long as the cut is deep (``b h``), so the surcharge grows with the fill as
+    eq. (86)'s filling term does and stops growing when the bucket is full.
+    """
+    return soil.surcharge + soil.density * soil.gravity * soil_volume(soil, cut_length, contact) / (soil.b * soil.h)
+
+
+# ----------------------------------------------------------------------------- Zelenin
+
+
+def zelenin_force(soil: ZeleninSoil, depth=None):
+    """Zelenin's cutting resistance ``P = 10 C h^1.35 (1 + 2.6 b)(1 + 0.0075 alpha) z``, N.
+
+    The formula is empirical with mixed units: h in cm (``100 * depth``), b in
+    m, alpha in degrees (``cutting_angle`` converted from rad); P comes out in
+    N (the original formula gives kgf without the factor 10, about 9.81 N/kgf).
+
+    Args:
+        depth: cut depth, m (default ``soil.h``).
+    """
+    h_cm = 100.0 * jnp.asarray(soil.h if depth is None else depth)
+    alpha_deg = jnp.asarray(soil.cutting_angle) * (180.0 / np.pi)
+    return 10.0 * soil.blow_count * h_cm**1.35 * (1.0 + 2.6 * soil.b) * (1.0 + 0.0075 * alpha_deg) * soil.edge_factor
 
 
 @pytree_dataclass
@@ -203,7 +531,7 @@ def cut_length_rate(contact: SoilContact, tip_z, tip_xdot):
     return engagement(contact, tip_z) * speed
 
 
-def soil_volume(soil: AlekseevaSoil, cut_length, contact: SoilContact):
+def soil_volume(soil: Soil, cut_length, contact: SoilContact):
     """Soil volume in the bucket ``V_s = min(b h sum(dx), V_b)``, m^3.
 
     Hard mode: the exact min. Smooth mode: the cap is applied to the cut length
@@ -225,12 +553,12 @@ def soil_volume(soil: AlekseevaSoil, cut_length, contact: SoilContact):
     return jnp.minimum(bh * cut_length, soil.V_b)
 
 
-def bucket_fill(soil: AlekseevaSoil, cut_length, contact: SoilContact):
+def bucket_fill(soil: Soil, cut_length, contact: SoilContact):
     """Fill fraction ``V_s / V_b`` in [0, 1] (dimensionless)."""
     return soil_volume(soil, cut_length, contact) / soil.V_b
 
 
-def payload_mass(soil: AlekseevaSoil, contact: SoilContact, cut_length):
+def payload_mass(soil: Soil, contact: SoilContact, cut_length):
     """Mass of the soil in the bucket, kg: ``density * V_s`` if ``contact.payload``
     else 0 (the paper keeps the bucket mass constant). Pass it as ``payload_mass``
     to :mod:`exdyn_jax.dynamics`, which puts it at G4."""
@@ -241,22 +569,43 @@ def payload_mass(soil: AlekseevaSoil, contact: SoilContact, cut_length):
 # ----------------------------------------------------------------------------- force
 
 
-def resistance_magnitude(soil: AlekseevaSoil, cut_length, contact: SoilContact):
-    """Eq. (86): ``F_r = k_p [k_s b h + mu N + eps (1 + V_s/V_b) b h sum(dx)]``, N.
+def resistance_magnitude(soil: Soil, cut_length, contact: SoilContact):
+    """Magnitude of the resistance while engaged, N, for any soil model.
 
-    Cutting, friction and filling terms. ``V_s`` is :func:`soil_volume` (capped);
-    the last factor ``b h sum(dx)`` is the uncapped swept volume, as printed, so
-    the filling term keeps growing if the stroke continues past a full bucket.
-    This is the magnitude while engaged; :func:`tip_force` multiplies by the
-    engagement.
+    * :class:`AlekseevaSoil`, eq. (86):
+      ``F_r = k_p [k_s b h + mu N + eps (1 + V_s/V_b) b h sum(dx)]`` - cutting,
+      friction and filling terms. ``V_s`` is :func:`soil_volume` (capped); the
+      last factor ``b h sum(dx)`` is the uncapped swept volume, as printed, so
+      the filling term keeps growing if the stroke continues past a full bucket.
+    * :class:`FEESoil`: :func:`fee_force` at depth ``h`` under the surcharge
+      :func:`fee_surcharge` (grows with the soil in the bucket, capped with it).
+    * :class:`ZeleninSoil`: :func:`zelenin_force` at depth ``h``; cutting only,
+      independent of the cut length.
+    * :class:`MixedSoil`: ``sum_k weights[k] F_r_k`` over its three members.
+
+    :func:`tip_force` multiplies by the engagement.
     """
     cut_length = jnp.asarray(cut_length)
-    bh = soil.b * soil.h
-    fill = soil_volume(soil, cut_length, contact) / soil.V_b
-    return soil.k_p * (soil.k_s * bh + soil.mu * soil.N + soil.eps * (1.0 + fill) * bh * cut_length)
+    if isinstance(soil, AlekseevaSoil):
+        bh = soil.b * soil.h
+        fill = soil_volume(soil, cut_length, contact) / soil.V_b
+        return soil.k_p * (soil.k_s * bh + soil.mu * soil.N + soil.eps * (1.0 + fill) * bh * cut_length)
+    if isinstance(soil, FEESoil):
+        return fee_force(soil, soil.h, fee_surcharge(soil, cut_length, contact))[0]
+    if isinstance(soil, ZeleninSoil):
+        return zelenin_force(soil) + jnp.zeros_like(cut_length)
+    if isinstance(soil, MixedSoil):
+        w = jnp.asarray(soil.weights)
+        return (
+            w[..., 0] * resistance_magnitude(soil.alekseeva, cut_length, contact)
+            + w[..., 1] * resistance_magnitude(soil.fee, cut_length, contact)
+            + w[..., 2] * resistance_magnitude(soil.zelenin, cut_length, contact)
+        )
+    soil_model_name(soil)  # raises, naming the type
+    raise AssertionError("unreachable")
 
 
-def force_components(soil: AlekseevaSoil, F_r):
+def force_components(soil: Soil, F_r):
     """The paper's tangential and normal components ``(F_t, F_n)``, N:
     ``F_t = F_r cos(offset)``, ``F_n = -F_r sin(offset)`` (Appendix III)."""
     return F_r * jnp.cos(soil.direction_offset), -F_r * jnp.sin(soil.direction_offset)
@@ -273,7 +622,7 @@ def digging_angle(tip_vel):
     return jnp.arctan2(-tip_vel[..., 1], -tip_vel[..., 0])
 
 
-def tip_force(soil: AlekseevaSoil, contact: SoilContact, tip_pos, tip_vel, cut_length):
+def tip_force(soil: Soil, contact: SoilContact, tip_pos, tip_vel, cut_length):
     """Soil force ON the bucket edge O4 in (x0, z0), ``(2,)`` N.
 
     ``engagement(z) * F_r * R(-offset) u`` with ``F_r`` from eq. (86) and
@@ -294,7 +643,7 @@ def tip_force(soil: AlekseevaSoil, contact: SoilContact, tip_pos, tip_vel, cut_l
     return jnp.stack(tip_force_xz(soil, contact, tip_pos[1], tip_vel[0], tip_vel[1], cut_length))
 
 
-def tip_force_xz(soil: AlekseevaSoil, contact: SoilContact, tip_z, tip_vx, tip_vz, cut_length):
+def tip_force_xz(soil: Soil, contact: SoilContact, tip_z, tip_vx, tip_vz, cut_length):
     """:func:`tip_force` on scalars: returns ``(fx, fz)``, N (for the simulator's
     inner loop, where a batch is a tuple of ``(B,)`` arrays)."""
     F_r = resistance_magnitude(soil, cut_length, contact)
@@ -325,7 +674,7 @@ def load_torques(machine: Machine, q, f_tip):
     return -soil_joint_torques(machine, q, f_tip)
 
 
-def soil_force(machine: Machine, soil: AlekseevaSoil, contact: SoilContact, q, qd, cut_length):
+def soil_force(machine: Machine, soil: Soil, contact: SoilContact, q, qd, cut_length):
     """Soil force and its joint torques for a machine state.
 
     Args:
@@ -349,8 +698,10 @@ def identifiable_products(soil: AlekseevaSoil) -> dict[str, Any]:
     Eq. (86) is linear in ``k_p k_s`` (N/m^2), ``k_p mu N`` (N) and ``k_p eps``
     (N/m^3) once b, h, V_b and the cut length are known; the individual factors
     are not separately identifiable. Keys ``"k_p_k_s"``, ``"k_p_mu_N"``,
-    ``"k_p_eps"``.
+    ``"k_p_eps"``. Alekseeva soils only.
     """
+    if not isinstance(soil, AlekseevaSoil):
+        raise TypeError(f"identifiable_products needs an AlekseevaSoil, got {type(soil).__name__} ({soil_model_name(soil)} model)")
     return {
         "k_p_k_s": soil.k_p * soil.k_s,
         "k_p_mu_N": soil.k_p * soil.mu * soil.N,
