@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="exdyn",
         description="Differentiable simulator of a hydraulic excavator digging soil (Koivo et al. 1996).",
-        epilog="Run 'exdyn dig' for the paper's experiment, 'exdyn tune' to tune the gains; 'exdyn VERB --help' lists the options.",
+        epilog="Run 'exdyn dig' for the paper's experiment, 'exdyn tune' to tune the gains, 'exdyn montecarlo' for many digs over sampled soils; 'exdyn VERB --help' lists the options.",
         formatter_class=_Formatter,
     )
     from exdyn_jax import __version__
@@ -112,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE",
                    help="machine: preset name (koivo1996, koivo1996_centroidal) or a TOML/JSON machine file")
     g.add_argument("--soil", default=SOIL_PRESET, metavar="NAME|FILE",
-                   help="soil: 'silty_clay_1996' (the paper's), 'none' (free air) or a soil TOML file "
-                        "([soil] and optional [contact])")
+                   help="soil: 'silty_clay_1996' (the paper's), a soil class NAME[:MODEL] (dry_sand, dense_sand, "
+                        "sandy_loam, silty_clay, soft_clay, medium_clay, stiff_clay, gravel; MODEL alekseeva, fee or "
+                        "zelenin, default alekseeva), 'none' (free air) or a soil TOML file ([soil] and optional [contact])")
     g = dig.add_argument_group("controller")
     g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
                    help=f"gains: one of {', '.join(GAIN_CHOICES)} or a gains TOML file ([gains] space, kp, kd, kf)")
@@ -158,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     from tuning.cli import add_parser as add_tune_parser
 
     add_tune_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
+
+    from montecarlo.cli import add_parser as add_montecarlo_parser
+
+    add_montecarlo_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
     return parser
 
 
@@ -209,6 +214,7 @@ def _prepare(args) -> _Run:
     from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
     from exdyn_jax.scenario import Scenario, drag_pose, named_gains, plan_reference
     from exdyn_jax.soil import SoilContact, silty_clay_1996
+    from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
 
     out = Path(args.out)
     _check_out(out)
@@ -224,12 +230,19 @@ def _prepare(args) -> _Run:
 
     # soil
     soil_cfg = None
+    preset, _, model = args.soil.partition(":")
     if args.soil == SOIL_PRESET:
         soil, soil_label = silty_clay_1996(), SOIL_PRESET
+    elif preset in PRESET_NAMES and not Path(args.soil).exists():
+        try:
+            soil = soil_preset(preset, model or "alekseeva")
+        except ValueError as exc:
+            raise UsageError(f"--soil {args.soil}: {exc}") from None
+        soil_label = args.soil
     elif args.soil.lower() == "none":
         soil, soil_label = None, "none (free air)"
     else:
-        _existing_file(args.soil, "--soil", f" (and not '{SOIL_PRESET}' or 'none')")
+        _existing_file(args.soil, "--soil", f" (and not 'none' or a preset NAME[:MODEL] with NAME one of {', '.join(PRESET_NAMES)})")
         try:
             soil_cfg = load_soil(args.soil)
         except ConfigError as exc:
@@ -576,7 +589,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if args.verb is None:
         parser.print_help(sys.stderr)
-        print("\nexdyn: error: choose a verb (dig, tune)", file=sys.stderr)
+        print("\nexdyn: error: choose a verb (dig, tune, montecarlo)", file=sys.stderr)
         return 2
     if args.verb == "dig":
         return _dig(args)
@@ -584,6 +597,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from tuning.cli import run as tune
 
         return tune(args)
+    if args.verb == "montecarlo":
+        from montecarlo.cli import run as montecarlo
+
+        return montecarlo(args)
     raise AssertionError(args.verb)  # pragma: no cover
 
 

@@ -118,6 +118,26 @@ def waypoint_csv(path: Path, rows):
     return path
 
 
+def test_soil_class_presets_and_model_forms(tmp_path):
+    from exdyn_jax.config_io import load_soil
+    from exdyn_jax.soil import ZeleninSoil
+    from exdyn_jax.soil_classes import soil_preset
+
+    out = tmp_path / "zelenin"
+    code, stdout, stderr = run_main(["dig", "--duration", "2.0", "--soil", "stiff_clay:zelenin", "--out", out, "--record"])
+    assert code == 0, stderr
+    assert "soil stiff_clay:zelenin" in stdout
+    saved = load_soil(out / "true_soil.toml").soil
+    assert isinstance(saved, ZeleninSoil)
+    want = soil_preset("stiff_clay", "zelenin")
+    for f in ("blow_count", "cutting_angle", "b", "h", "V_b"):
+        assert float(getattr(saved, f)) == float(getattr(want, f)), f
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rams"]["boom"]["peak_force_N"] > 0
+    code, _, stderr = run_main(["dig", "--soil", "dry_sand:clay", "--out", tmp_path / "bad"])
+    assert code == 2 and "--soil dry_sand:clay" in stderr and not (tmp_path / "bad").exists()
+
+
 def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path):
     out = dig[0]
     before = (out / "summary.json").stat().st_mtime_ns

@@ -1,0 +1,1 @@
+"""Monte-Carlo runs of the closed-loop dig over sampled soil conditions (`exdyn montecarlo`)."""

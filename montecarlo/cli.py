@@ -1,0 +1,278 @@
+"""``exdyn montecarlo``: many digs over sampled soil conditions, chunked, sharded, resumable.
+
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = (
+    "Run N closed-loop digs over soil conditions sampled from a TOML spec (soil classes, model\n"
+    "forms, parameter distributions, and optionally cut depth, ground line, mass offset and gains),\n"
+    "vmapped, sharded over the local devices, in chunks. Each chunk is written as soon as it is done;\n"
+    "--resume continues an interrupted run. Results are the same for a seed whatever the chunk size,\n"
+    "device count or process count.\n\n"
+    "Default spec: the shipped example (a mixture of sands, loams and clays; Alekseeva, FEE and\n"
+    "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %%), on the default dig of 'exdyn dig'.\n"
+    "The controller plans its desired load with --controller-soil (default: the paper's silty clay),\n"
+    "not with the sampled soil.\n\n"
+    "Writes into --out: manifest.json, chunks/chunk-*.parquet|csv, samples.csv (and samples.parquet\n"
+    "with pyarrow): one row per sample with the sampled values, tracking MSE, largest edge error,\n"
+    "peak ram forces and their ratio to the limits, saturation time, bucket fill, dig time, energy and\n"
+    "the failure flags; summary.json (statistics by soil class and model, failure counts, rank\n"
+    "correlations of each sampled parameter with each output, throughput) and figures (histograms by\n"
+    "soil class, peak ram force against its limit, sensitivity chart).\n\n"
+    "Several processes (a cluster): start one per node with --coordinator HOST:PORT --num-processes P\n"
+    "--process-id I (jax.distributed); they share the chunks and process 0 writes the summary.\n\n"
+    "Exit status: 0 done (failed samples are flagged, not fatal), 2 bad input (nothing written)."
+)
+
+
+def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
+    """Add the ``montecarlo`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.names import GAIN_CHOICES
+
+    p = verbs.add_parser("montecarlo", help="run many digs over sampled soil conditions and summarise the spread",
+                         description=DESCRIPTION, formatter_class=formatter)
+    g = p.add_argument_group("sampling")
+    g.add_argument("--spec", default=None, metavar="FILE", help="sampling spec TOML (default: the shipped example, montecarlo/data/soils.toml)")
+    g.add_argument("--n", type=positive_int, default=1000, metavar="N", help="number of sampled digs")
+    g.add_argument("--seed", type=int, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
+    g = p.add_argument_group("base scenario")
+    g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
+    g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
+                   help=f"gains: one of {', '.join(GAIN_CHOICES)} or a gains TOML file (e.g. from 'exdyn tune')")
+    g.add_argument("--mass-offset", type=float, default=None, metavar="FRAC",
+                   help="mass offset of the controller's model (default: the gains file's, else 0.1); a sampled mass_offset replaces it")
+    g.add_argument("--controller-soil", default="silty_clay_1996", metavar="NAME|FILE|true",
+                   help="the soil the controller plans its desired load with: a preset, a soil TOML file, or 'true' (each sample's own soil)")
+    g.add_argument("--plan", default=None, metavar="FILE", help="dig plan TOML (default: the built-in plan); sampled cut_depth/ground_height replace its fields")
+    g.add_argument("--duration", type=positive, default=None, metavar="S", help="simulated time per dig, s (default: the plan's)")
+    g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz (RK4 at the same step)")
+    g = p.add_argument_group("execution")
+    g.add_argument("--devices", type=positive_int, default=None, metavar="N",
+                   help="local devices to shard over (default: all; on a CPU, one host device per core)")
+    g.add_argument("--chunk", type=positive_int, default=1024, metavar="N", help="samples per chunk (memory stays flat in --n)")
+    g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
+    g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
+    g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (with --num-processes, --process-id)")
+    g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes (jax.distributed)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--no-figures", action="store_true", help="skip the figures")
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/mc", metavar="DIR", help="output folder")
+    return p
+
+
+def default_spec_path() -> Path:
+    """The shipped example spec."""
+    return Path(__file__).resolve().parent / "data" / "soils.toml"
+
+
+def _setup_devices(args) -> None:
+    """Choose the device count and start jax.distributed before any backend exists."""
+    import jax
+    from jax._src import xla_bridge
+
+    from exdyn_jax.cli import UsageError
+
+    dist = [args.coordinator, args.num_processes, args.process_id]
+    if any(v is not None for v in dist) and not all(v is not None for v in dist):
+        raise UsageError("--coordinator, --num-processes and --process-id go together")
+    if args.process_id is not None and not (0 <= args.process_id < args.num_processes):
+        raise UsageError(f"--process-id {args.process_id}: must lie in 0..{args.num_processes - 1}")
+    if not xla_bridge.backends_are_initialized():
+        # host devices: one per core by default (XLA:CPU spreads one device over the cores badly)
+        want = args.devices or (os.cpu_count() or 1)
+        jax.config.update("jax_num_cpu_devices", int(want))
+        if args.coordinator is not None:
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+            jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                       process_id=args.process_id)
+    elif args.coordinator is not None and jax.process_count() == 1:
+        raise UsageError("--coordinator: jax is already initialised in this process; run exdyn montecarlo in a fresh process")
+    if args.devices is not None and args.devices > jax.local_device_count():
+        raise UsageError(f"--devices {args.devices}: only {jax.local_device_count()} local device(s) here")
+
+
+def _prepare(args):
+    """Check every input; build the base scenario and the spec. Raises UsageError naming the option."""
+    import numpy as np
+
+    from exdyn_jax.cli import UsageError, _check_out, _existing_file
+    from exdyn_jax.config_io import ConfigError, load_gains, load_plan, load_soil
+    from exdyn_jax.controller import Controller, GainsError
+    from exdyn_jax.kinematics import ReachError
+    from exdyn_jax.machine import PRESETS, MachineError, load_machine
+    from exdyn_jax.names import GAIN_CHOICES
+    from exdyn_jax.reference import (
+        TrajectoryError,
+        default_dig_plan,
+        dig_path,
+        sample_reference,
+        validate_plan,
+    )
+    from exdyn_jax.scenario import drag_pose, named_gains
+    from exdyn_jax.soil import SoilContact
+    from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
+    from montecarlo.engine import DigBase
+    from montecarlo.spec import SpecError, load_spec
+
+    out = Path(args.out)
+    _check_out(out)
+    spec_path = Path(args.spec) if args.spec is not None else default_spec_path()
+    if args.spec is not None:
+        _existing_file(args.spec, "--spec")
+    try:
+        spec = load_spec(spec_path)
+    except SpecError as exc:
+        raise UsageError(f"--spec: {exc}") from None
+
+    if args.machine not in PRESETS:
+        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
+    try:
+        machine = load_machine(args.machine)
+    except MachineError as exc:
+        raise UsageError(f"--machine: {exc}") from None
+
+    if args.plan is not None:
+        _existing_file(args.plan, "--plan")
+        try:
+            plan = validate_plan(load_plan(args.plan))
+        except (ConfigError, TrajectoryError) as exc:
+            raise UsageError(f"--plan: {exc}") from None
+    else:
+        plan = default_dig_plan()
+    duration = args.duration
+    if duration is None:
+        duration = float(np.sum(np.asarray(plan.durations)))
+    try:
+        sample_reference(machine, dig_path(plan), args.rate, duration)  # the base plan must be feasible
+    except (ReachError, TrajectoryError) as exc:
+        raise UsageError(f"{'--plan ' + args.plan if args.plan else 'dig plan'}: {exc}") from None
+
+    file_offset = None
+    if args.gains in GAIN_CHOICES:
+        try:
+            q_op = drag_pose(machine, plan) if args.gains == "second-order-torque" else None
+            gains = named_gains(args.gains, machine, q_op)
+        except (ReachError, GainsError) as exc:
+            raise UsageError(f"--gains {args.gains}: {exc}") from None
+    elif Path(args.gains).exists() or Path(args.gains).suffix.lower() == ".toml":
+        _existing_file(args.gains, "--gains")
+        try:
+            cfg = load_gains(args.gains)
+        except ConfigError as exc:
+            raise UsageError(f"--gains: {exc}") from None
+        gains, file_offset = cfg.gains, cfg.mass_offset
+    else:
+        raise UsageError(f"--gains {args.gains!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
+    mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)
+    if not mass_offset > -1:
+        raise UsageError(f"--mass-offset {mass_offset}: must be greater than -1")
+
+    cs = args.controller_soil
+    if cs == "true":
+        controller_soil = None
+    elif cs in PRESET_NAMES:
+        controller_soil = soil_preset(cs)
+    else:
+        _existing_file(cs, "--controller-soil", f" (and not 'true' or a preset: {', '.join(PRESET_NAMES)})")
+        try:
+            controller_soil = load_soil(cs).soil
+        except ConfigError as exc:
+            raise UsageError(f"--controller-soil: {exc}") from None
+
+    base = DigBase(
+        machine=machine,
+        plan=plan,
+        contact=SoilContact(ground_height=plan.ground_height),
+        controller=Controller(gains=gains, mass_offset=np.float64(mass_offset)),
+        controller_soil=controller_soil,
+        rate=float(args.rate),
+        duration=float(duration),
+    )
+    description = {
+        "machine": args.machine,
+        "gains": args.gains,
+        "mass_offset": float(mass_offset),
+        "controller_soil": cs,
+        "plan": args.plan,
+        "duration_s": float(duration),
+        "rate_hz": float(args.rate),
+    }
+    return base, spec, spec_path, description
+
+
+def _fmt(x: Any, spec: str = ".3g") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _print_summary(result, spec_path) -> None:
+    s = result.summary
+    run = s["run"]
+    print(f"exdyn montecarlo: {run['n']} digs from {spec_path} (seed {run['seed']}, {run['dtype']}, "
+          f"{run['devices']} {run['platform']} device(s) x {run['processes']} process(es), chunks of {run['chunk']})")
+    if result.chunks_skipped:
+        print(f"  resumed: {result.chunks_skipped} chunk(s) were done already, {result.chunks_run} run now")
+    if run["steps_per_s"]:
+        print(f"  compile {run['compile_s']:.1f} s; run {run['run_s']:.1f} s = {run['digs_per_s']:.0f} digs/s, "
+              f"{run['steps_per_s'] / 1e6:.2f} M controller steps/s")
+    fails = s.get("failures", {})
+    if fails:
+        print("  flags: " + ", ".join(f"{k} {v}" for k, v in fails.items() if not isinstance(v, dict)))
+    outs = s.get("outputs", {})
+    rows = [("mse", "tracking MSE rad^2"), ("max_edge_error_x", "max edge error x m"), ("max_edge_error_z", "max edge error z m"),
+            ("peak_ratio_boom", "peak boom force / limit"), ("peak_ratio_arm", "peak arm force / limit"),
+            ("peak_ratio_bucket", "peak bucket force / limit"), ("fill", "bucket fill"), ("energy", "energy J")]
+    print(f"  {'output':28s} {'p5':>10s} {'median':>10s} {'p95':>10s}")
+    for key, label in rows:
+        st = outs.get(key, {}).get("all") if isinstance(outs.get(key), dict) else None
+        if st:
+            print(f"  {label:28s} {_fmt(st.get('p5')):>10s} {_fmt(st.get('p50')):>10s} {_fmt(st.get('p95')):>10s}")
+    print(f"  written to {result.out}/ (samples.csv, summary.json, figures)")
+
+
+def run(args) -> int:
+    """Run ``exdyn montecarlo``; returns the exit status."""
+    from exdyn_jax.cli import UsageError
+
+    prog = "exdyn montecarlo"
+    try:
+        _setup_devices(args)
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        base, spec, spec_path, description = _prepare(args)
+        from montecarlo.runner import RunError, run_montecarlo
+        from montecarlo.storage import resolve_format
+
+        try:
+            resolve_format(args.format)
+        except ValueError as exc:
+            raise UsageError(f"--format: {exc}") from None
+        devices = jax.local_devices()[: args.devices] if args.devices else None
+        try:
+            result = run_montecarlo(
+                base, spec, args.n, args.out, seed=args.seed, chunk=args.chunk, dtype=args.dtype, devices=devices,
+                resume=args.resume, fmt=args.format, progress=not args.no_progress, description=description,
+                figures=not args.no_figures,
+            )
+        except RunError as exc:
+            raise UsageError(str(exc)) from None
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    if result.summary is not None:
+        _print_summary(result, spec_path)
+    return 0
+
+
+__all__ = ["add_parser", "default_spec_path", "run"]

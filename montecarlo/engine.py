@@ -1,0 +1,278 @@
+"""The batch engine: many closed-loop digs over sampled conditions.
+
+One dig of the batch is :func:`exdyn_jax.simulation.simulate` (summary only) on
+a scenario built from a base scenario (:class:`DigBase`) and one row of sampled
+parameters (:class:`montecarlo.spec.Samples`). The batch function maps that over
+the rows with ``vmap``, splits the rows over the local devices with
+``jax.shard_map`` and is compiled once per chunk size. :func:`run_chunks` runs a
+whole Monte-Carlo chunk by chunk, writing each finished chunk at once
+(:mod:`montecarlo.storage`), so an interrupted run resumes where it stopped; with
+``jax.distributed`` initialised, the processes share the chunks round-robin.
+
+Determinism: every sample is drawn from ``(seed, index)`` only and simulated
+independently of the others, so a sample's results do not depend on the chunk
+size, the device count or the process count (tested).
+
+Failure flags never stop the batch: ``unreachable`` (the sample's dig plan leaves
+the reach, the joint limits or the ram strokes somewhere), ``diverged`` (the
+simulator's divergence test: non-finite state or a joint beyond its limits by
+0.1 rad; ``divergence_time`` says when), ``saturated`` (a ram sat at its force
+limit for some time) and ``failed = unreachable or diverged``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exdyn_jax._pytree import replace
+from exdyn_jax.controller import Controller
+from exdyn_jax.machine import Machine
+from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
+from exdyn_jax.simulation import simulate
+from exdyn_jax.soil import SOIL_MODELS, SoilContact
+from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
+
+RAMS = ("boom", "arm", "bucket")
+# columns of the per-sample results, after the sample index, class, model and the sampled values
+OUTPUTS = (
+    "mse", "rms", "max_edge_error_x", "max_edge_error_z",
+    *(f"peak_force_{r}" for r in RAMS),
+    *(f"peak_ratio_{r}" for r in RAMS),
+    *(f"saturation_time_{r}" for r in RAMS),
+    "fill", "dig_time", "energy", "divergence_time",
+    "diverged", "saturated", "unreachable", "failed",
+)
+FLAGS = ("diverged", "saturated", "unreachable", "failed")
+# sampled names that change the dig plan (and so need a reference per sample)
+PLAN_PARAMETERS = ("cut_depth", "ground_height")
+OTHER_PARAMETERS = ("cut_depth", "ground_height", "mass_offset", "kp_scale", "kd_scale", "kf", "mass_scale")
+
+
+@dataclasses.dataclass(frozen=True)
+class DigBase:
+    """The base scenario every sample varies.
+
+    Attributes:
+        machine: the true plant (its masses scaled per sample by ``mass_scale``).
+        plan: the dig plan; ``cut_depth`` and ``ground_height`` are replaced per
+            sample when sampled. Its ``cut_width`` and ``fill_volume`` are the
+            soil's ``b`` and ``V_b``.
+        contact: contact settings (smooth mode); ``ground_height`` follows the plan.
+        controller: gains and mass offset (``kp_scale``, ``kd_scale``, ``kf``,
+            ``mass_offset`` replace them per sample when sampled).
+        controller_soil: the soil model the controller plans its desired load
+            with (a fixed soil: the controller does not know the sampled soil),
+            or ``None`` to give it the true soil of each sample.
+        rate: controller rate, Hz (the control period is the step of RK4 times
+            ``substeps``).
+        duration: simulated time, s.
+        substeps: RK4 steps per control period.
+        soil_defaults: keyword arguments of :func:`exdyn_jax.soil_classes.make_soil`
+            other than the geometry (``k_p``, ``mu``, ``rake`` ...).
+    """
+
+    machine: Machine
+    plan: DigPlan
+    contact: SoilContact
+    controller: Controller
+    controller_soil: Any = None
+    rate: float = 1000.0
+    duration: float = 5.0
+    substeps: int = 1
+    soil_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        """Controller steps of one dig."""
+        return int(round(self.duration * self.rate)) + 1
+
+
+def cast_tree(tree, dtype):
+    """Every floating leaf of ``tree`` as ``dtype`` (integer and bool leaves kept)."""
+
+    def cast(x):
+        a = np.asarray(x) if not isinstance(x, jax.Array) else x
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def reference_flags(machine: Machine, ref: Reference):
+    """``True`` where a reference leaves the reach, the joint limits or the
+    strokes at any sample (traceable; the CLI raises for the base plan instead)."""
+    from exdyn_jax.reference import _reach_and_strokes
+
+    c3, lengths = _reach_and_strokes(machine, ref.cartesian, ref.q)
+    lo, hi = jnp.asarray(machine.joints.lower), jnp.asarray(machine.joints.upper)
+    lmin, lmax = jnp.asarray(machine.rams.length_min), jnp.asarray(machine.rams.length_max)
+    bad = ~(jnp.abs(c3) <= 1.0)
+    bad = bad | jnp.any((ref.q < lo - 1e-9) | (ref.q > hi + 1e-9) | ~jnp.isfinite(ref.q), axis=-1)
+    bad = bad | jnp.any((lengths < lmin - 1e-6) | (lengths > lmax + 1e-6), axis=-1)
+    return jnp.any(bad)
+
+
+class DigBatch:
+    """A compiled batch function for one base, sampled-name set, model set and dtype.
+
+    ``DigBatch(base, names, models, dtype)(values, weights)`` takes ``values``
+    ``{name: (B,)}`` (the sampled names, ``B`` divisible by the device count) and
+    the model weights ``(B, 3)`` (one-hot over ``SOIL_MODELS``; only used when
+    more than one model form is sampled) and returns ``{output: (B,)}``.
+
+    Args:
+        base: :class:`DigBase`.
+        names: the sampled names (soil properties and any of ``OTHER_PARAMETERS``).
+        models: model forms present (subset of ``SOIL_MODELS``); one form is
+            simulated as that model, several as a ``MixedSoil`` whose one-hot
+            weights pick each sample's form.
+        dtype: ``float64`` or ``float32``.
+        devices: the local devices to shard the batch over (default: all).
+    """
+
+    def __init__(self, base: DigBase, names, models, dtype=np.float64, devices=None):
+        unknown = [n for n in names if n not in SOIL_PROPERTIES and n not in OTHER_PARAMETERS
+                   and n not in ("delta_ratio", "adhesion_ratio")]
+        if unknown:
+            raise ValueError(f"unknown sampled parameter(s): {', '.join(unknown)}")
+        bad = [m for m in models if m not in SOIL_MODELS]
+        if bad or not models:
+            raise ValueError(f"model forms must be among {SOIL_MODELS}, got {list(models)}")
+        self.dtype = np.dtype(dtype)
+        self.base = dataclasses.replace(
+            base,
+            **{f: cast_tree(getattr(base, f), self.dtype) for f in ("machine", "plan", "contact", "controller", "controller_soil")},
+        )
+        self.names = tuple(names)
+        self.models = tuple(m for m in SOIL_MODELS if m in models)
+        self.devices = list(jax.local_devices() if devices is None else devices)
+        self.per_plan = any(n in self.names for n in PLAN_PARAMETERS)
+        b = self.base
+        self.shared_reference = None
+        if not self.per_plan:
+            self.shared_reference = self._reference(b.plan)
+        self._fn = jax.jit(self._build())
+
+    # -- one dig ---------------------------------------------------------------------
+
+    def _reference(self, plan: DigPlan) -> Reference:
+        b = self.base
+        ref = sample_reference(b.machine, dig_path(plan), b.rate, b.duration, check=False)
+        return cast_tree(ref, self.dtype)
+
+    def _soil(self, v: Mapping[str, Any], weights, h):
+        b = self.base
+        props = {k: v[k] for k in SOIL_PROPERTIES}
+        geometry = dict(b=b.plan.cut_width, h=h, V_b=b.plan.fill_volume)
+        model = self.models[0] if len(self.models) == 1 else "mixed"
+        kw = dict(b.soil_defaults)
+        if model == "mixed":
+            kw["weights"] = weights
+        soil = make_soil(model, props, **geometry, **kw)
+        return cast_tree(soil, self.dtype)
+
+    def _one(self, v: Mapping[str, Any], weights):
+        b = self.base
+        dt = self.dtype
+        plan = b.plan
+        if self.per_plan:
+            plan = replace(
+                plan,
+                cut_depth=v.get("cut_depth", plan.cut_depth),
+                ground_height=v.get("ground_height", plan.ground_height),
+            )
+            ref = self._reference(plan)
+            unreachable = reference_flags(b.machine, ref)
+        else:
+            ref = self.shared_reference
+            unreachable = jnp.zeros((), bool)
+        soil = self._soil(v, weights, v.get("cut_depth", plan.cut_depth))
+        contact = replace(b.contact, ground_height=jnp.asarray(plan.ground_height, dt))
+        machine = b.machine
+        if "mass_scale" in v:
+            s = v["mass_scale"]
+            lk = machine.links
+            machine = replace(machine, links=replace(lk, mass=lk.mass * s, inertia_zz=lk.inertia_zz * s,
+                                                     inertia_xx=lk.inertia_xx * s, inertia_yy=lk.inertia_yy * s))
+        ctrl = b.controller
+        g = ctrl.gains
+        gains = replace(
+            g,
+            kp=g.kp * v.get("kp_scale", 1.0),
+            kd=g.kd * v.get("kd_scale", 1.0),
+            kf=jnp.broadcast_to(v["kf"], (3,)).astype(dt) if "kf" in v else g.kf,
+        )
+        ctrl = replace(ctrl, gains=gains, mass_offset=v.get("mass_offset", ctrl.mass_offset))
+        nominal_soil = soil if b.controller_soil is None else cast_tree(
+            replace(b.controller_soil, h=jnp.asarray(plan.cut_depth, dt)) if hasattr(b.controller_soil, "h") else b.controller_soil,
+            dt,
+        )
+        res = simulate(machine, soil, contact, ctrl, ref, nominal_soil=nominal_soil, substeps=b.substeps, record=False)
+        s = res.summary
+        out = {
+            "mse": s.mse, "rms": s.rms,
+            "max_edge_error_x": s.max_tip_error[0], "max_edge_error_z": s.max_tip_error[1],
+            "fill": s.fill, "dig_time": s.dig_time, "energy": s.energy,
+            "divergence_time": s.divergence_time,
+        }
+        for i, r in enumerate(RAMS):
+            out[f"peak_force_{r}"] = s.peak_ram_force[i]
+            out[f"peak_ratio_{r}"] = s.peak_force_ratio[i]
+            out[f"saturation_time_{r}"] = s.saturation_time[i]
+        out["diverged"] = s.diverged
+        out["saturated"] = jnp.any(s.saturation_time > 0)
+        out["unreachable"] = unreachable
+        out["failed"] = s.diverged | unreachable
+        return out
+
+    def _build(self):
+        from jax.sharding import Mesh
+        from jax.sharding import PartitionSpec as P
+
+        local = jax.vmap(self._one)
+        if len(self.devices) == 1:
+            return local
+        mesh = Mesh(np.asarray(self.devices), ("batch",))
+        # check_vma=False: the scan carries start from unbatched constants (zeros), which
+        # the varying-axes check would reject although every row is independent
+        return jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"), check_vma=False)
+
+    # -- calling ---------------------------------------------------------------------
+
+    def inputs(self, values: Mapping[str, np.ndarray], models: np.ndarray):
+        """The device arrays of one chunk: ``({name: (B,)}, weights (B, 3))``."""
+        v = {k: np.asarray(values[k], dtype=self.dtype) for k in self.names}
+        onehot = np.stack([(np.asarray(models) == m) for m in SOIL_MODELS], axis=-1).astype(self.dtype)
+        return v, onehot
+
+    def __call__(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
+        v, w = self.inputs(values, models)
+        n = len(w)
+        if n % len(self.devices):
+            raise ValueError(f"batch of {n} does not split over {len(self.devices)} devices")
+        out = jax.device_get(self._fn(v, w))
+        return {k: np.asarray(out[k]) for k in OUTPUTS}
+
+    def lower(self, batch: int):
+        """The lowered batch function for ``batch`` rows (for HLO inspection)."""
+        v = {k: jax.ShapeDtypeStruct((batch,), self.dtype) for k in self.names}
+        w = jax.ShapeDtypeStruct((batch, len(SOIL_MODELS)), self.dtype)
+        return self._fn.lower(v, w)
+
+
+def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
+    """Rows repeated from the last one up to ``size`` (so every chunk has the
+    compiled shape); the caller drops the padding."""
+    n = len(models)
+    if n == size:
+        return dict(values), models
+    idx = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+    return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
+
+
+__all__ = ["FLAGS", "OTHER_PARAMETERS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]

@@ -1,0 +1,259 @@
+"""A whole Monte-Carlo run: draw, simulate chunk by chunk, write, resume, summarise.
+
+:func:`run_montecarlo` is what ``exdyn montecarlo`` calls. The run folder gets
+``manifest.json`` first (what was asked), then one file per chunk as each
+finishes (:mod:`montecarlo.storage`), then ``samples.csv`` (and
+``samples.parquet`` with pyarrow), ``summary.json`` and the figures. Rerun with
+``resume=True`` on the same folder and the finished chunks are read back, not
+recomputed; the manifest must match what is asked (else an error names the
+field that differs).
+
+Several processes: when ``jax.distributed`` is initialised (``exdyn montecarlo
+--coordinator ...``), process ``p`` of ``P`` runs chunks ``p, p + P, ...`` on
+its own devices, the processes meet at a barrier, and process 0 gathers the
+chunk files (a folder all of them see) and writes the summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from exdyn_jax._io import atomic_write_text
+from montecarlo import storage
+from montecarlo.engine import OUTPUTS, DigBase, DigBatch, padded
+from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
+
+VERSION = 1
+
+
+class RunError(ValueError):
+    """A run folder that does not fit the request (names the field)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """What a finished run reports.
+
+    Attributes:
+        out: the run folder.
+        table: every sample's row ``{column: (n,)}`` (process 0; ``None`` elsewhere).
+        summary: the content of ``summary.json`` (process 0).
+        chunks_run, chunks_skipped: chunks simulated in this call / found done.
+        compile_s: compile time of the batch function, s.
+        run_s: wall time of the chunks simulated here (compile apart), s.
+    """
+
+    out: Path
+    table: dict[str, np.ndarray] | None
+    summary: dict[str, Any] | None
+    chunks_run: int
+    chunks_skipped: int
+    compile_s: float
+    run_s: float
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def sample_table(samples: Samples, start: int, stop: int) -> dict[str, np.ndarray]:
+    """The leading columns of rows ``start:stop``: index, class, model, sampled values."""
+    s = samples.slice(start, stop)
+    table: dict[str, np.ndarray] = {
+        "sample": np.arange(start, stop, dtype=np.int64),
+        "soil_class": np.asarray(s.soil_class, dtype=str),
+        "model": np.asarray(s.model, dtype=str),
+    }
+    for k, v in s.values.items():
+        table[k] = np.asarray(v, dtype=np.float64)
+    return table
+
+
+def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -> None:
+    for key in sorted(set(old["identity"]) | set(new["identity"])):
+        a, b = old["identity"].get(key), new["identity"].get(key)
+        if json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
+            raise RunError(
+                f"--resume {out}: the run there was made with a different {key} "
+                f"({json.dumps(a, sort_keys=True)[:200]} there, {json.dumps(b, sort_keys=True)[:200]} now); "
+                f"use another --out or the same options"
+            )
+
+
+def run_montecarlo(
+    base: DigBase,
+    spec: MonteCarloSpec,
+    n: int,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    chunk: int = 1024,
+    dtype=np.float64,
+    devices=None,
+    resume: bool = False,
+    fmt: str = "auto",
+    progress: bool = True,
+    description: Mapping[str, Any] | None = None,
+    figures: bool = True,
+    on_chunk: Callable[[int], None] | None = None,
+) -> RunResult:
+    """Run ``n`` sampled digs in chunks of ``chunk`` and write them to ``out``.
+
+    Args:
+        base: the base scenario (:class:`montecarlo.engine.DigBase`).
+        spec: what to sample (:class:`montecarlo.spec.MonteCarloSpec`).
+        n: number of samples.
+        out: run folder (created).
+        seed: sample ``i`` is drawn from ``(seed, i)`` only.
+        chunk: samples per chunk (rounded up to a multiple of the device count);
+            one compiled shape, the last chunk padded.
+        dtype: ``float64`` or ``float32`` for the simulation.
+        devices: local devices to shard each chunk over (default: all).
+        resume: continue the run in ``out`` (skipping finished chunks); without
+            it an existing run there is an error.
+        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``.
+        progress: show a progress bar (chunks, samples/s, time left).
+        description: JSON-able description of the base (machine, gains, plan
+            ...), stored in the manifest and compared on resume.
+        figures: write the summary figures.
+        on_chunk: called with each chunk index once its file is written.
+    """
+    from montecarlo.summary import plot_summary, summarize
+
+    out = Path(out)
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float64, np.float32):
+        raise ValueError(f"dtype must be float64 or float32, got {dtype}")
+    if n < 1:
+        raise ValueError(f"n must be at least 1, got {n}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
+    devices = list(jax.local_devices() if devices is None else devices)
+    ndev = len(devices)
+    size = int(math.ceil(chunk / ndev) * ndev)
+    fmt = storage.resolve_format(fmt)
+    n_chunks = int(math.ceil(n / size))
+    identity = {
+        "version": VERSION,
+        "spec": spec_to_dict(spec),
+        "n": int(n),
+        "seed": int(seed),
+        "chunk": int(size),
+        "dtype": dtype.name,
+        "format": fmt,
+        "base": dict(description or {}),
+    }
+    manifest = {"identity": identity, "n_chunks": n_chunks}
+    pid, pcount = jax.process_index(), jax.process_count()
+    if pid == 0:
+        old = storage.read_manifest(out)
+        if old is not None and not resume:
+            raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
+        if old is not None:
+            _check_manifest(old, manifest, out)
+        storage.write_manifest(out, manifest)
+    _barrier("exdyn-montecarlo-manifest")
+
+    samples = draw_samples(spec, n, seed)
+    names = tuple(samples.values)
+    models = sorted(set(np.asarray(samples.model).tolist()))
+    batch = DigBatch(base, names, models, dtype, devices)
+
+    mine = [c for c in range(n_chunks) if c % pcount == pid]
+    done = [c for c in mine if storage.chunk_path(out, c, fmt).exists()]
+    todo = [c for c in mine if c not in done]
+
+    compile_s = 0.0
+    run_s = 0.0
+    if todo:
+        t0 = time.perf_counter()
+        compiled = batch.lower(size).compile()
+        compile_s = time.perf_counter() - t0
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            total = sum(min(size, n - c * size) for c in todo)
+            bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
+                       dynamic_ncols=True)
+        for k, c in enumerate(todo):
+            start, stop = c * size, min(n, (c + 1) * size)
+            rows = sample_table(samples, start, stop)
+            values = {name: rows[name] for name in names}
+            pv, pm = padded(values, rows["model"], size)
+            v, w = batch.inputs(pv, pm)
+            t1 = time.perf_counter()
+            res = jax.device_get(compiled(v, w))
+            run_s += time.perf_counter() - t1
+            for key in OUTPUTS:
+                rows[key] = np.asarray(res[key])[: stop - start]
+            storage.write_table(storage.chunk_path(out, c, fmt), rows)
+            if on_chunk is not None:
+                on_chunk(c)
+            if bar is not None:
+                bar.update(stop - start)
+                bar.set_postfix_str(f"chunk {k + 1}/{len(todo)}")
+        if bar is not None:
+            bar.close()
+    _barrier("exdyn-montecarlo-chunks")
+    if pid != 0:
+        return RunResult(out, None, None, len(todo), len(done), compile_s, run_s)
+
+    kinds = None
+    tables = []
+    for c in range(n_chunks):
+        p = storage.chunk_path(out, c, fmt)
+        if not p.exists():
+            raise RunError(f"{p}: missing after the run (a process did not finish its chunks)")
+        tables.append(storage.read_table(p, kinds))
+    table = storage.concat_tables(tables)
+    storage.write_table(out / "samples.csv", table)
+    if storage.have_parquet():
+        storage.write_table(out / "samples.parquet", table)
+
+    limits = {
+        r: (float(np.asarray(base.machine.rams.force_push)[i]), float(np.asarray(base.machine.rams.force_pull)[i]))
+        for i, r in enumerate(("boom", "arm", "bucket"))
+    }
+    stats = summarize(table, sampled=list(names), limits=limits)
+    simulated = sum(min(size, n - c * size) for c in todo)
+    run_info = {
+        "n": int(n),
+        "seed": int(seed),
+        "dtype": dtype.name,
+        "chunk": int(size),
+        "chunks": n_chunks,
+        "chunks_run": len(todo),
+        "chunks_resumed": len(done),
+        "devices": ndev,
+        "device_kind": devices[0].device_kind if devices else "",
+        "platform": devices[0].platform if devices else "",
+        "processes": pcount,
+        "format": fmt,
+        "steps_per_dig": base.steps,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "digs_per_s": simulated / run_s if run_s > 0 else None,
+        "steps_per_s": simulated * base.steps / run_s if run_s > 0 else None,
+        "base": dict(description or {}),
+    }
+    summary = {"run": run_info, **stats}
+    if figures:
+        summary["figures"] = [p.name for p in plot_summary(table, out, sampled=list(names))]
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s)
+
+
+__all__ = ["RunError", "RunResult", "run_montecarlo", "sample_table"]

@@ -1,0 +1,294 @@
+"""The Monte-Carlo batch engine and `exdyn montecarlo`: determinism across chunk
+sizes, devices and processes, resume after an interrupted run, failure flags,
+and the run-folder errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exdyn_jax.cli import main
+from montecarlo import storage
+from montecarlo.engine import OUTPUTS
+
+REPO = Path(__file__).resolve().parents[1]
+DURATION = "0.4"  # s of the dig: the approach and the start of the penetration
+
+# A small spec: two classes, two model forms, the cut depth and the mass offset sampled.
+SPEC = textwrap.dedent(
+    """
+    [classes]
+    dry_sand = 0.5
+    soft_clay = 0.5
+
+    [models]
+    alekseeva = 0.5
+    fee = 0.5
+
+    [parameters.cut_depth]
+    dist = "uniform"
+    low = 0.3
+    high = 0.6
+
+    [parameters.mass_offset]
+    dist = "uniform"
+    low = 0.0
+    high = 0.2
+    """
+)
+
+
+def _env(devices: int | None = None):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    return env
+
+
+def _cli(args, **kw):
+    cmd = [sys.executable, "-m", "exdyn_jax.cli", "montecarlo", *args]
+    return subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _run_cli(args, timeout=300):
+    p = _cli(args)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+def _table(out: Path):
+    return storage.read_table(out / "samples.csv")
+
+
+def _assert_same(a, b, exact=True):
+    assert list(a) == list(b)
+    for k in a:
+        x, y = np.asarray(a[k]), np.asarray(b[k])
+        if x.dtype.kind == "f" and not exact:
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=0, err_msg=k)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def spec_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("mcspec") / "spec.toml"
+    p.write_text(SPEC)
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference_run(spec_file, tmp_path_factory):
+    """8 samples in chunks of 4 on one device, in this process."""
+    out = tmp_path_factory.mktemp("mc") / "ref"
+    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION,
+               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 0
+    return out
+
+
+def test_run_folder_has_every_output(reference_run):
+    out = reference_run
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["identity"]["n"] == 8 and man["n_chunks"] == 2
+    fmt = man["identity"]["format"]
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [f"chunk-00000{i}.{fmt}" for i in range(2)]
+    t = _table(out)
+    assert len(t["sample"]) == 8 and list(t["sample"]) == list(range(8))
+    for k in OUTPUTS:
+        assert k in t, k
+    for k in ("cut_depth", "mass_offset", "phi", "cohesion"):
+        assert k in t, k
+    assert set(t["model"]) <= {"alekseeva", "fee"} and set(t["soil_class"]) <= {"dry_sand", "soft_clay"}
+    ok = ~t["failed"].astype(bool)
+    assert ok.any()
+    for k in ("mse", "peak_force_boom", "energy"):
+        assert np.all(np.isfinite(t[k][ok])), k
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["n"] == 8 and s["run"]["steps_per_dig"] == 401
+
+
+def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, spec_file, tmp_path):
+    out = tmp_path / "two-devices"
+    rc, _, err = _run_cli(["--spec", str(spec_file), "--n", "8", "--chunk", "6", "--duration", DURATION,
+                           "--out", str(out), "--no-progress", "--no-figures", "--devices", "2"])
+    assert rc == 0, err
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["identity"]["chunk"] == 6 and man["n_chunks"] == 2
+    assert json.loads((out / "summary.json").read_text())["run"]["devices"] == 2
+    _assert_same(_table(reference_run), _table(out))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path):
+    out = tmp_path / "two-processes"
+    port = _free_port()
+    common = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+              "--no-progress", "--no-figures", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [_cli([*common, "--process-id", str(i)]) for i in range(2)]
+    results = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, results):
+        assert p.returncode == 0, e
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["processes"] == 2
+    assert s["run"]["chunks_run"] == 2  # process 0 ran chunks 0 and 2 of 4; process 1 the others
+    _assert_same(_table(reference_run), _table(out))
+
+
+def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path):
+    out = tmp_path / "interrupted"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    p = _cli(args)
+    first = out / "chunks"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (first.exists() and any(first.iterdir())):
+        if p.poll() is not None:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.communicate()
+    done = sorted(first.iterdir())
+    assert 1 <= len(done) < 4, "the run should have been stopped part-way"
+    stamps = {f.name: f.stat().st_mtime_ns for f in done}
+    assert not (out / "summary.json").exists()
+
+    rc, _, err = _run_cli(args)  # without --resume: refused, nothing touched
+    assert rc == 2 and "--resume" in err
+    rc, stdout, err = _run_cli([*args, "--resume"])
+    assert rc == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["chunks_resumed"] == len(done) and s["run"]["chunks_run"] == 4 - len(done)
+    for f in done:
+        assert f.stat().st_mtime_ns == stamps[f.name], "a finished chunk was recomputed"
+    _assert_same(_table(reference_run), _table(out))
+
+    rc, _, err = _run_cli([*args, "--seed", "3", "--resume"])
+    assert rc == 2 and "seed" in err
+
+
+def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
+    from exdyn_jax import koivo1996, replace
+    from exdyn_jax.kinematics import ReachError
+    from exdyn_jax.reference import default_dig_plan, dig_path, sample_reference
+
+    # cut depths from 0.3 to 6 m: the deep ones leave the reach or the strokes
+    spec = tmp_path / "deep.toml"
+    spec.write_text(textwrap.dedent(
+        """
+        [classes]
+        stiff_clay = 1.0
+        [parameters.cut_depth]
+        dist = "uniform"
+        low = 0.3
+        high = 6.0
+        """
+    ))
+    out = tmp_path / "flags"
+    rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--duration", "1.6", "--out", str(out),
+               "--no-progress", "--no-figures", "--devices", "1", "--format", "csv"])
+    assert rc == 0
+    assert (out / "chunks" / "chunk-000000.csv").exists()
+    t = _table(out)
+    unreachable = t["unreachable"].astype(bool)
+    # the flag agrees with the checked planner, sample by sample
+    machine, plan = koivo1996(), default_dig_plan()
+    expected = []
+    for depth in t["cut_depth"]:
+        try:
+            sample_reference(machine, dig_path(replace(plan, cut_depth=np.float64(depth))), 1000.0, 1.6)
+            expected.append(False)
+        except ReachError:
+            expected.append(True)
+    assert list(unreachable) == expected
+    assert 0 < unreachable.sum() < 6, t["cut_depth"]
+    failed = t["failed"].astype(bool)
+    assert (failed == (unreachable | t["diverged"].astype(bool))).all()
+    assert t["saturated"].astype(bool).any()  # stiff clay at depth: the rams reach their limits
+    s = json.loads((out / "summary.json").read_text())
+    assert s["failures"]["unreachable"] == unreachable.sum()
+
+
+def test_diverging_digs_are_flagged_with_their_time(tmp_path):
+    # stiff clay under eq. (86) holds the full bucket so hard that the rams cannot lift
+    # it out: the joints leave their limits (about 4.2 s); dry sand digs normally
+    spec = tmp_path / "mixed.toml"
+    spec.write_text(textwrap.dedent(
+        """
+        [classes]
+        dry_sand = 0.5
+        stiff_clay = 0.5
+        [models]
+        alekseeva = 1.0
+        """
+    ))
+    out = tmp_path / "div"
+    rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--out", str(out),
+               "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 0
+    t = _table(out)
+    diverged = t["diverged"].astype(bool)
+    assert diverged.any() and not diverged.all(), t["soil_class"]
+    assert set(t["soil_class"][diverged]) == {"stiff_clay"}
+    assert np.all((t["divergence_time"][diverged] > 0) & (t["divergence_time"][diverged] <= 5.0))
+    assert np.all(np.isinf(t["divergence_time"][~diverged]))
+    assert np.all(t["fill"][~diverged] > 0.99)  # the others fill the bucket
+    assert np.all(np.isfinite(t["mse"]))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--devices", "64"], "--devices 64"),
+        (["--spec", "/nonexistent.toml"], "--spec"),
+        (["--chunk", "0"], "--chunk"),
+        (["--controller-soil", "mud"], "--controller-soil"),
+        (["--coordinator", "127.0.0.1:1"], "go together"),
+    ],
+)
+def test_bad_options_exit_2_and_write_nothing(tmp_path, capsys, extra, message):
+    out = tmp_path / "bad"
+    rc = main(["montecarlo", "--n", "4", "--out", str(out), "--no-progress", *extra])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_tables_round_trip_exactly_and_atomically(tmp_path, suffix):
+    if suffix == ".parquet" and not storage.have_parquet():
+        pytest.skip("pyarrow not installed")
+    rng = np.random.default_rng(1)
+    table = {
+        "sample": np.arange(5, dtype=np.int64),
+        "soil_class": np.asarray(["dry_sand", "soft_clay", "gravel", "dry_sand", "stiff_clay"]),
+        "model": np.asarray(["fee"] * 5),
+        "phi": rng.uniform(0, 1, 5),
+        "mse": np.asarray([1e-300, np.pi, np.inf, 0.1 + 0.2, -0.0]),
+        "diverged": np.asarray([True, False, False, True, False]),
+    }
+    p = storage.write_table(tmp_path / f"t{suffix}", table)
+    back = storage.read_table(p)
+    _assert_same(table, back)
+    assert [f.name for f in tmp_path.iterdir()] == [p.name]  # no temporary file left
+
+
+def test_csv_is_chosen_without_pyarrow(monkeypatch):
+    monkeypatch.setattr(storage, "have_parquet", lambda: False)
+    assert storage.resolve_format("auto") == "csv"
+    with pytest.raises(ValueError, match="pyarrow"):
+        storage.resolve_format("parquet")
