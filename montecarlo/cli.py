@@ -57,7 +57,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g = p.add_argument_group("execution")
     g.add_argument("--devices", type=positive_int, default=None, metavar="N",
                    help="local devices to shard over (default: all; on a CPU, one host device per core)")
-    g.add_argument("--chunk", type=positive_int, default=1024, metavar="N", help="samples per chunk (memory stays flat in --n)")
+    g.add_argument("--chunk", type=positive_int, default=None, metavar="N",
+                   help="samples per chunk, so memory stays flat in --n (default: sized to memory, at most 1024 per "
+                        "device; a resumed run keeps its own)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
     g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")

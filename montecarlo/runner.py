@@ -81,6 +81,37 @@ def sample_table(samples: Samples, start: int, stop: int) -> dict[str, np.ndarra
     return table
 
 
+#: samples per device of an automatic chunk: the batched step's working set of a few
+#: thousand trajectories per core still fits the caches (docs/benchmarks.md)
+AUTO_CHUNK_PER_DEVICE = 1024
+#: share of the free memory a chunk may use
+MEMORY_SHARE = 0.5
+
+
+def available_memory(device) -> int | None:
+    """Bytes a chunk may use on ``device``'s memory: its limit on an accelerator,
+    ``MemAvailable`` of ``/proc/meminfo`` on the host (``None`` if unknown)."""
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def program_bytes(compiled) -> int:
+    """Memory one call of a compiled chunk needs (arguments, outputs, temporaries), bytes."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return 0
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+
+
 def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -> None:
     for key in sorted(set(old["identity"]) | set(new["identity"])):
         a, b = old["identity"].get(key), new["identity"].get(key)
@@ -99,7 +130,7 @@ def run_montecarlo(
     out: str | Path,
     *,
     seed: int = 0,
-    chunk: int = 1024,
+    chunk: int | None = None,
     dtype=np.float64,
     devices=None,
     resume: bool = False,
@@ -118,7 +149,10 @@ def run_montecarlo(
         out: run folder (created).
         seed: sample ``i`` is drawn from ``(seed, i)`` only.
         chunk: samples per chunk (rounded up to a multiple of the device count);
-            one compiled shape, the last chunk padded.
+            one compiled shape, the last chunk padded. ``None``: sized to
+            memory: ``AUTO_CHUNK_PER_DEVICE`` per device (at most ``n``), halved
+            until XLA's memory analysis of the compiled chunk fits in half the
+            free memory. A resumed run keeps its chunk size.
         dtype: ``float64`` or ``float32`` for the simulation.
         devices: local devices to shard each chunk over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
@@ -138,49 +172,67 @@ def run_montecarlo(
         raise ValueError(f"dtype must be float64 or float32, got {dtype}")
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
-    if chunk < 1:
+    if chunk is not None and chunk < 1:
         raise ValueError(f"chunk must be at least 1, got {chunk}")
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = len(devices)
-    size = int(math.ceil(chunk / ndev) * ndev)
     fmt = storage.resolve_format(fmt)
-    n_chunks = int(math.ceil(n / size))
-    identity = {
-        "version": VERSION,
-        "spec": spec_to_dict(spec),
-        "n": int(n),
-        "seed": int(seed),
-        "chunk": int(size),
-        "dtype": dtype.name,
-        "format": fmt,
-        "base": dict(description or {}),
-    }
-    manifest = {"identity": identity, "n_chunks": n_chunks}
     pid, pcount = jax.process_index(), jax.process_count()
-    if pid == 0:
+
+    def identity(size: int) -> dict[str, Any]:
+        return {
+            "version": VERSION,
+            "spec": spec_to_dict(spec),
+            "n": int(n),
+            "seed": int(seed),
+            "chunk": int(size),
+            "dtype": dtype.name,
+            "format": fmt,
+            "base": dict(description or {}),
+        }
+
+    auto = False
+    if pid == 0:  # process 0 owns the folder: it checks it, sizes the chunks and writes the manifest
         old = storage.read_manifest(out)
         if old is not None and not resume:
             raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
+        if chunk is None and old is not None:
+            chunk = int(old["identity"]["chunk"])  # a resumed run keeps its chunks
+        auto = chunk is None
+        if auto:
+            chunk = min(AUTO_CHUNK_PER_DEVICE * ndev, n)
+        size = int(math.ceil(chunk / ndev) * ndev)
         if old is not None:
-            _check_manifest(old, manifest, out)
-        storage.write_manifest(out, manifest)
-    _barrier("exdyn-montecarlo-manifest")
+            _check_manifest(old, {"identity": identity(size)}, out)  # before any work
 
     samples = draw_samples(spec, n, seed)
     names = tuple(samples.values)
     models = sorted(set(np.asarray(samples.model).tolist()))
     batch = DigBatch(base, names, models, dtype, devices)
+    compile_s = 0.0
+    if pid == 0:
+        t0 = time.perf_counter()
+        compiled = batch.lower(size).compile()
+        budget = available_memory(devices[0])
+        while auto and budget is not None and size > ndev and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
+            size = int(math.ceil(size / 2 / ndev) * ndev)
+            compiled = batch.lower(size).compile()
+        compile_s = time.perf_counter() - t0
+        storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
+    _barrier("exdyn-montecarlo-manifest")
+    if pid != 0:  # the others take the chunk size process 0 chose
+        size = int(storage.read_manifest(out)["identity"]["chunk"])
+        t0 = time.perf_counter()
+        compiled = batch.lower(size).compile()
+        compile_s = time.perf_counter() - t0
+    n_chunks = int(math.ceil(n / size))
 
     mine = [c for c in range(n_chunks) if c % pcount == pid]
     done = [c for c in mine if storage.chunk_path(out, c, fmt).exists()]
     todo = [c for c in mine if c not in done]
 
-    compile_s = 0.0
     run_s = 0.0
     if todo:
-        t0 = time.perf_counter()
-        compiled = batch.lower(size).compile()
-        compile_s = time.perf_counter() - t0
         bar = None
         if progress:
             from tqdm.auto import tqdm

@@ -292,3 +292,22 @@ def test_csv_is_chosen_without_pyarrow(monkeypatch):
     assert storage.resolve_format("auto") == "csv"
     with pytest.raises(ValueError, match="pyarrow"):
         storage.resolve_format("parquet")
+
+
+def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_path, monkeypatch):
+    from montecarlo import runner
+    from montecarlo.spec import load_spec
+
+    spec = load_spec(spec_file)
+    names = len(spec.sampled_names())
+    row = (names + 3) * 8  # bytes of one row's arguments: the sampled values and the model weights
+
+    # count only the arguments, and leave room for 4 rows but not 8
+    monkeypatch.setattr(runner, "program_bytes", lambda c: int(c.memory_analysis().argument_size_in_bytes))
+    monkeypatch.setattr(runner, "available_memory", lambda device: int(4.5 * row / runner.MEMORY_SHARE))
+    out = tmp_path / "auto"
+    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--duration", DURATION,
+               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 0
+    assert json.loads((out / "manifest.json").read_text())["identity"]["chunk"] == 4
+    _assert_same(_table(reference_run), _table(out))

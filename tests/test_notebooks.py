@@ -12,7 +12,7 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 #: Size knobs the notebooks read: keep the test short.
-KNOBS = {"EXDYN_NOTEBOOK_DURATION": "1.0", "EXDYN_NOTEBOOK_TUNE_POSES": "1"}
+KNOBS = {"EXDYN_NOTEBOOK_DURATION": "1.0", "EXDYN_NOTEBOOK_TUNE_POSES": "1", "EXDYN_NOTEBOOK_MC_N": "24"}
 
 
 def test_there_are_notebooks():
