@@ -296,14 +296,9 @@ def soil_model_name(soil) -> str:
 
 # ----------------------------------------------------------------------------- FEE
 
-# Fixed grid of failure-plane angles, rad: 1..88 deg, denser at small angles
-# (rho_i = 1 + 87 u^2 deg, u uniform), where the minimum lies for frictional soils
-# and steep tools and where F varies fastest. Fixed, so cot(rho_i) are constants:
-# the addition formula then gives cot(rho_i + phi) without trigonometry per angle.
-FEE_FAILURE_ANGLES = np.radians(1.0 + 87.0 * np.linspace(0.0, 1.0, 24) ** 2)
-_FEE_COT_GRID = 1.0 / np.tan(FEE_FAILURE_ANGLES)
-# Temperature of the soft argmin, relative to the force level (see fee_failure_angle).
-FEE_TEMPERATURE = 0.03
+# Range of the failure-plane angle, rad: the exact minimiser is clipped to it (the
+# wedge degenerates at 0 and 90 deg).
+FEE_ANGLE_RANGE = (np.radians(1.0), np.radians(88.0))
 
 
 def _fee_leaf_terms(soil: FEESoil):
@@ -316,63 +311,68 @@ def _fee_leaf_terms(soil: FEESoil):
     return s_phi / c_phi, c_b / s_b, c_a, s_a
 
 
-def _fee_parts(soil: FEESoil, depth, surcharge, cot_rho, terms, expand: bool):
-    """Numerator and denominator of ``F = num / Den`` (N and dimensionless) at
-    ``cot(rho)``. ``expand`` appends an axis to every leaf-derived value so that
-    a grid of angles runs along the last axis."""
-    tan_phi, cot_b, cos_a, sin_a = terms
-    ex = (lambda v: jnp.expand_dims(jnp.asarray(v), -1)) if expand else jnp.asarray
-    tan_phi, cot_b, cos_a, sin_a = ex(tan_phi), ex(cot_b), ex(cos_a), ex(sin_a)
-    cot_rp = (cot_rho - tan_phi) / (1.0 + cot_rho * tan_phi)  # cot(rho + phi)
-    den = cos_a + sin_a * cot_rp
-    weight = ex(0.5 * soil.density * soil.gravity * depth + surcharge)  # gamma g d / 2 + q, Pa
-    bracket = (
-        weight * (cot_b + cot_rho)  # gamma g d N_gamma + q N_q, times Den
-        + ex(soil.cohesion) * (1.0 + cot_rho * cot_rp)  # c N_c, times Den
-        + ex(soil.adhesion) * (1.0 - cot_b * cot_rp)  # c_a N_ca, times Den
-    )
-    return ex(soil.b * depth) * bracket, den
+def _fee_rational(soil: FEESoil, depth, surcharge, terms):
+    """The FEE force as a rational function of ``x = cot(rho)``:
+    ``F(x) = b d (p2 x^2 + p1 x + p0) / (A1 x + A0)``, returned as
+    ``(b d, (p2, p1, p0), (A1, A0))``.
+
+    With ``t = tan(phi)``, ``cot(rho + phi) = (x - t) / (1 + x t)``; multiplying
+    McKyes' numerator and ``Den`` by ``1 + x t`` leaves a quadratic over a
+    linear function: ``Den (1 + x t) = x (sin a + t cos a) + (cos a - t sin a)``
+    (``a = beta + delta``), and with ``W = gamma g d / 2 + q``
+    ``p2 = W t + c``, ``p1 = W (1 + t cot beta) + c_a (t - cot beta)``,
+    ``p0 = W cot beta + c + c_a (1 + t cot beta)``.
+    """
+    t, cot_b, cos_a, sin_a = terms
+    W = 0.5 * soil.density * soil.gravity * depth + surcharge  # gamma g d / 2 + q, Pa
+    c, ca = soil.cohesion, soil.adhesion
+    p2 = W * t + c
+    p1 = W * (1.0 + t * cot_b) + ca * (t - cot_b)
+    p0 = W * cot_b + c + ca * (1.0 + t * cot_b)
+    return soil.b * depth, (p2, p1, p0), (sin_a + t * cos_a, cos_a - t * sin_a)
 
 
 def _fee_defaults(soil: FEESoil, depth, surcharge):
     return (soil.h if depth is None else jnp.asarray(depth)), (soil.surcharge if surcharge is None else jnp.asarray(surcharge))
 
 
-def _fee_soft_angle(soil: FEESoil, depth, surcharge, terms):
-    # F on the grid; angles beyond the wedge's limit (Den <= 0: rho >= pi - beta - delta - phi)
-    # are masked, with a safe denominator so that no inf/NaN reaches the derivatives
-    cot_rho = jnp.asarray(_FEE_COT_GRID, dtype=jnp.result_type(terms[0]))
-    num, den = _fee_parts(soil, depth, surcharge, cot_rho, terms, expand=True)
-    valid = den > 0
-    F = num / jnp.where(valid, den, 1.0)
-    # force level: the 4-norm of 1/F, (sum F^-4)^(-1/4), smooth and between
-    # min F / 24^(1/4) and min F, so the temperature scales with the force
-    inv = jnp.where(valid, 1.0 / jnp.where(valid, F, 1.0), 0.0)
-    inv2 = inv * inv
-    level = 1.0 / jnp.sqrt(jnp.sqrt(jnp.sum(inv2 * inv2, axis=-1)))
-    logits = jnp.where(valid, -F / jnp.expand_dims(FEE_TEMPERATURE * level, -1), -jnp.inf)
-    w = jax.nn.softmax(logits, axis=-1)
-    return jnp.sum(w * jnp.asarray(FEE_FAILURE_ANGLES, dtype=cot_rho.dtype), axis=-1)
+def _fee_min_cot(soil: FEESoil, depth, surcharge, terms):
+    """``x* = cot(rho*)`` of the failure plane that minimises the force, exactly.
+
+    In ``u = A1 x + A0`` (``= Den (1 + x t) > 0``) the force is
+    ``b d (alpha u + beta + gamma / u)`` with ``alpha = p2 / A1^2`` and
+    ``gamma = P(-A0 / A1)``; for ``alpha, gamma > 0`` its minimum is at
+    ``u* = sqrt(gamma / alpha)``. Otherwise (no cohesion and no friction) the
+    force only grows with ``u``, so the smallest admissible ``u`` (the steepest
+    failure plane) wins. The result is clipped to :data:`FEE_ANGLE_RANGE`.
+    Smooth in every leaf inside that range: the minimum needs no smoothing.
+    """
+    _, (p2, p1, p0), (A1, A0) = _fee_rational(soil, depth, surcharge, terms)
+    r = A0 / A1
+    alpha = p2 / (A1 * A1)
+    gamma = (p2 * r - p1) * r + p0
+    ok = (alpha > 0) & (gamma > 0)
+    u = jnp.sqrt(jnp.where(ok, gamma, 1.0) / jnp.where(ok, alpha, 1.0))
+    x_lo, x_hi = 1.0 / np.tan(FEE_ANGLE_RANGE[1]), 1.0 / np.tan(FEE_ANGLE_RANGE[0])
+    x = jnp.where(ok, (u - A0) / A1, x_lo)
+    return jnp.clip(x, x_lo, x_hi)
 
 
 def fee_failure_angle(soil: FEESoil, depth=None, surcharge=None):
-    """The (smooth) failure-plane angle rho that minimises the FEE force, rad.
+    """The failure-plane angle rho that minimises the FEE force, rad.
 
-    A soft argmin over the fixed grid :data:`FEE_FAILURE_ANGLES` (24 angles,
-    1-88 deg): ``rho = sum_i w_i rho_i`` with ``w = softmax(-F_i / T)`` over the
-    angles where the wedge exists, and a temperature ``T = FEE_TEMPERATURE * L``
-    proportional to the force level ``L = (sum_i F_i^-4)^(-1/4)`` (smooth, between
-    ``min F / 2.2`` and ``min F``). The weights spread over the few angles
-    nearest the minimum, so the average interpolates between grid points.
-    Smooth in every leaf. Being a convex combination of admissible angles it is
-    itself admissible.
+    Exact, in closed form (see :func:`_fee_min_cot`: in ``cot rho`` the force is
+    a quadratic over a linear function), clipped to :data:`FEE_ANGLE_RANGE`
+    (1-88 deg). The minimiser is a smooth function of every leaf, so the force
+    at it is differentiable without a smoothed minimum.
 
     Args:
         depth: cut depth d, m (default ``soil.h``).
         surcharge: q, Pa (default ``soil.surcharge``, i.e. an empty bucket).
     """
     depth, surcharge = _fee_defaults(soil, depth, surcharge)
-    return _fee_soft_angle(soil, depth, surcharge, _fee_leaf_terms(soil))
+    x = _fee_min_cot(soil, depth, surcharge, _fee_leaf_terms(soil))
+    return jnp.arctan2(1.0, x)
 
 
 def fee_factors(soil: FEESoil, rho):
@@ -398,24 +398,24 @@ def fee_force(soil: FEESoil, depth=None, surcharge=None, rho=None):
     ``w = soil.b``, ``gamma g = density * gravity``; ``F_h = F sin(beta + delta)``
     (horizontal, against the motion) and ``F_v = F cos(beta + delta)``.
 
-    Without ``rho`` the failure angle is :func:`fee_failure_angle` and F is
-    evaluated exactly there: a smooth minimum that is never below the true
-    minimum over rho and, over phi 0-45 deg, delta/phi 0.5-1, rake 30-80 deg and
-    any c, c_a, q, exceeds it by at most 3e-4 (relative; 1e-4 in 99 % of the
-    cases tried). With ``rho`` (rad) F is evaluated at that angle.
+    Without ``rho`` F is the exact minimum over the failure angle
+    (:func:`fee_failure_angle`: one square root, no search); with ``rho`` (rad)
+    F is evaluated at that angle.
 
     Args:
         depth: cut depth d, m (default ``soil.h``).
         surcharge: q, Pa (default ``soil.surcharge``).
-        rho: failure-plane angle, rad (default: the smooth minimiser).
+        rho: failure-plane angle, rad (default: the minimiser).
     """
     depth, surcharge = _fee_defaults(soil, depth, surcharge)
     terms = _fee_leaf_terms(soil)
     if rho is None:
-        rho = _fee_soft_angle(soil, depth, surcharge, terms)
-    s, c = sincos(jnp.asarray(rho))
-    num, den = _fee_parts(soil, depth, surcharge, c / s, terms, expand=False)
-    F = num / den
+        x = _fee_min_cot(soil, depth, surcharge, terms)
+    else:
+        s, c = sincos(jnp.asarray(rho))
+        x = c / s
+    bd, (p2, p1, p0), (A1, A0) = _fee_rational(soil, depth, surcharge, terms)
+    F = bd * ((p2 * x + p1) * x + p0) / (A1 * x + A0)
     _, _, cos_a, sin_a = terms
     return F, F * sin_a, F * cos_a
 

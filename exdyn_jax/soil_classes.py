@@ -202,8 +202,8 @@ def _build_classes() -> dict[str, SoilClass]:
 SOIL_CLASSES: Mapping[str, SoilClass] = types.MappingProxyType(_build_classes())
 PRESET_NAMES: tuple[str, ...] = (*SOIL_CLASSES, "silty_clay_1996")
 
-# smallest admissible FEE wedge: pi - (rake + delta + phi) below this leaves too few
-# failure angles of the grid (soil.FEE_FAILURE_ANGLES) for the minimisation
+# smallest admissible FEE wedge: as rake + delta + phi approaches pi the wedge
+# degenerates (McKyes' Den vanishes for every failure angle) and the force diverges
 _MIN_WEDGE = math.radians(5.0)
 
 

@@ -109,17 +109,17 @@ def test_fee_hand_checked_value():
     k = np.argmin(Fd)
     F_min, rho_min = Fd[k], rho[k]
     F_soft, F_h, F_v = (float(x) for x in fee_force(soil))
-    # the smooth minimum is F at the smooth argmin: never below the minimum, within the
-    # documented 3e-4 (soft-min bias) above it
-    assert F_min * (1 - 1e-12) <= F_soft <= F_min * (1 + 3e-4)
+    # the closed-form minimum equals the brute-force one (to the dense grid's resolution)
+    assert F_soft == pytest.approx(F_min, rel=1e-10)
+    assert F_soft <= F_min
     assert F_h == pytest.approx(F_soft * math.sin(RAD(80)), rel=1e-12)
-    assert float(fee_failure_angle(soil)) == pytest.approx(rho_min, abs=RAD(0.5))
+    assert float(fee_failure_angle(soil)) == pytest.approx(rho_min, abs=1e-5)
     assert F30 > F_min  # rho = 30 deg is near but not at the minimum (30.26 deg)
 
 
-def test_fee_smooth_minimum_bias_over_soils():
-    """The documented bound: for phi 0-45 deg, delta/phi 0.5-1, rake 30-80 deg, any c, c_a, q,
-    the smooth minimum is 0 to 3e-4 above the true minimum over rho. One vmapped batch."""
+def test_fee_closed_form_minimum_over_soils():
+    """For phi 0-45 deg, delta/phi 0.5-1, rake 30-80 deg, any c, c_a, q, the closed-form
+    minimum over rho equals a brute-force minimum on a dense grid. One vmapped batch."""
     rng = np.random.default_rng(7)
     n = 200
     phi = np.radians(rng.uniform(0, 45, n))
@@ -136,8 +136,8 @@ def test_fee_smooth_minimum_bias_over_soils():
     for i in range(n):
         F_min = fee_hand(rho, phi[i], delta[i], rake[i], c[i], ca[i], gamma[i], d[i], 0.61, q[i]).min()
         rel = F_soft[i] / F_min - 1
-        # the dense grid's own resolution (9e-4 deg) allows ~1e-8 below
-        assert -1e-8 <= rel <= 3e-4, (i, rel)
+        # never above the grid's minimum, and below it only by the grid's resolution (9e-4 deg)
+        assert -1e-7 <= rel <= 1e-12, (i, rel)
 
 
 def test_fee_resistance_uses_bucket_contents_as_surcharge():
