@@ -55,11 +55,20 @@ def runtime_identity(flag, tree):
     """An identity XLA cannot see through: a fusion barrier on CPU.
 
     ``lax.cond`` on a run-time predicate that is always true, with branches that
-    are not pure pass-throughs (JAX would forward those and drop the cond).
+    are not pure pass-throughs (JAX would forward those and drop the cond);
+    floating, integer and boolean leaves keep their dtype.
     Every value crossing it is materialised once, so downstream fusions read it
     instead of recomputing it. It costs microseconds per evaluation, so it pays
     only for large batches; ``flag=None`` makes it a no-op.
     """
     if flag is None:
         return tree
-    return lax.cond(flag, lambda t: jax.tree_util.tree_map(lambda v: v + 0.0, t), lambda t: t, tree)
+    return lax.cond(flag, lambda t: jax.tree_util.tree_map(_touch, t), lambda t: t, tree)
+
+
+def _touch(v):
+    # an operation that is the identity but that neither JAX nor XLA folds away
+    # (x + 0.0 is not x for x = -0.0; x ^ 0 on booleans and integers keeps the dtype)
+    if jnp.issubdtype(jnp.result_type(v), jnp.inexact):
+        return v + 0.0
+    return v ^ jnp.zeros_like(v)

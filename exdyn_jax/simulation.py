@@ -17,6 +17,11 @@ a :class:`SimResult` with the recorded signals (if ``record``) and a
 batch runs need not store trajectories. Divergence (a non-finite state or a
 joint beyond its limits by more than ``divergence_tolerance``) freezes the state
 and is reported with its time, instead of returning garbage.
+
+:func:`simulate_batch` runs the same closed loop for a batch of samples (soils,
+machines, controllers, dig plans) and returns their summaries: the layout
+XLA:CPU runs fastest for batches (``benchmarks/bench_batch_step.py``), equal to
+``jax.vmap(simulate)`` to rounding.
 """
 
 from __future__ import annotations
@@ -28,9 +33,20 @@ import jax
 import jax.numpy as jnp
 
 from exdyn_jax import soil as soil_lib
-from exdyn_jax.controller import Controller, control_torque_scalar, feedforward_torque, nominal_machine
+from exdyn_jax._trig import runtime_identity
+from exdyn_jax.controller import (
+    Controller,
+    control_torque_scalar,
+    feedforward_torque,
+    nominal_machine,
+)
 from exdyn_jax.dynamics import forward_dynamics_scalar
-from exdyn_jax.kinematics import ChainGeometry, chain_geometry, chain_tip_jacobian, tip_jacobian
+from exdyn_jax.kinematics import (
+    ChainGeometry,
+    chain_geometry,
+    chain_tip_jacobian,
+    tip_jacobian,
+)
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths_and_levers
 from exdyn_jax.reference import Reference
@@ -67,8 +83,18 @@ class _Point(NamedTuple):
     jz: tuple
 
 
-def _point(machine: Machine, q) -> _Point:
+def _point(machine: Machine, q, barrier=None) -> _Point:
+    """Kinematics and ram levers at joint angles ``q`` (3-tuple of scalars).
+
+    ``barrier`` (an unbatched run-time ``True``, or ``None``) materialises the
+    chain geometry once, so that XLA:CPU does not recompute it inside every
+    fusion that reads it (see :func:`exdyn_jax._trig.runtime_identity`).
+    """
     geo = chain_geometry(machine, *q)
+    if barrier is not None:
+        # joint O1 is the constant origin: kept out, so that XLA still sees the zeros
+        c, s, joints, coms = runtime_identity(barrier, (geo.c, geo.s, geo.joints[1:], geo.coms))
+        geo = ChainGeometry(c, s, (geo.joints[0], *joints), coms)
     lengths, levers = ram_lengths_and_levers(machine, geo)
     jx, jz = chain_tip_jacobian(geo)
     return _Point(geo, levers, lengths, jx, jz)
@@ -88,6 +114,17 @@ def _soil_terms(env: Environment | None, pt: _Point, qd, cut):
     f = soil_lib.tip_force_xz(env.soil, env.contact, z, vx, vz, cut)
     rate = soil_lib.cut_length_rate(env.contact, z, vx)
     return f, rate, soil_lib.payload_mass(env.soil, env.contact, cut)
+
+
+def _soil_at(env: Environment | None, pt: _Point, qd, cut, barrier=None):
+    """:func:`_soil_terms`, materialised behind ``barrier`` (see :func:`_point`)."""
+    f, rate, payload = _soil_terms(env, pt, qd, cut)
+    if barrier is None or env is None or env.soil is None:
+        return f, rate, payload
+    if isinstance(payload, (int, float)):  # a Python zero: XLA should keep seeing it
+        f, rate = runtime_identity(barrier, (f, rate))
+        return f, rate, payload
+    return runtime_identity(barrier, (f, rate, payload))
 
 
 def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces) -> PlantState:
@@ -281,6 +318,152 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
     return f, load
 
 
+def _loop_constants(machine: Machine, dtype, divergence_tolerance):
+    """Joint bounds of the divergence test (``(3,)`` rad) and ram force limits (``(3,)`` N)."""
+    lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
+    hi = jnp.asarray(machine.joints.upper, dtype) + divergence_tolerance
+    return lo, hi, machine.rams.force_push, machine.rams.force_pull
+
+
+def _initial_acc(dtype, n: int):
+    """The figures-of-merit accumulators before the first step; ``diverged_at = n`` means alive."""
+    zero = jnp.zeros((), dtype)
+    return dict(
+        sum_e2=(zero,) * 3, max_tip=(zero,) * 2, peak=(zero,) * 3, ratio=(zero,) * 3, sat=(zero,) * 3,
+        energy=zero, engaged=zero, diverged_at=jnp.asarray(n, jnp.int32),
+    )
+
+
+def _reference_columns(ref: Reference):
+    """Per-step inputs that depend on the reference only: ``(N, 11)`` = q_d, qd_d, qdd_d, tip_d."""
+    return jnp.concatenate([ref.q, ref.qd, ref.qdd, ref.cartesian[:, :2]], axis=1)
+
+
+def _load_columns(machine, soil, contact, controller: Controller, ref: Reference, nominal_soil, key):
+    """Per-step inputs that depend on the soil and the controller: ``(N, K)`` = load_d
+    (3), then ff (3) in torque space only (in acceleration space ff is load_d), then
+    the sensor noise of q and qd (3 + 3) if ``key`` is given."""
+    nominal = nominal_machine(machine, controller.mass_offset)
+    ctrl_soil = soil if nominal_soil is None else nominal_soil
+    _, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
+    columns = [load_d]
+    if controller.gains.space != "acceleration":
+        columns.append(feedforward_torque(nominal, controller.gains, ref.q, ref.qd, ref.qdd, load_d))
+    if key is not None:
+        n, dtype = ref.q.shape[0], jnp.result_type(ref.q)
+        nz = jax.random.normal(key, (2, n, 3), dtype)
+        columns += [nz[0] * controller.noise_q, nz[1] * controller.noise_qd]
+    return jnp.concatenate(columns, axis=1)
+
+
+def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool):
+    """The per-step inputs as 3-tuples (2-tuple for tip_d) of scalars."""
+    r = lambda row, i: (row[i], row[i + 1], row[i + 2])
+    x = dict(k=k, q_d=r(ref_row, 0), qd_d=r(ref_row, 3), qdd_d=r(ref_row, 6), tip_d=(ref_row[9], ref_row[10]))
+    x["load_d"] = r(load_row, 0)
+    i = 3
+    if torque_space:
+        x["ff"], i = r(load_row, 3), 6
+    else:
+        x["ff"] = x["load_d"]  # feedforward_torque in acceleration space
+    if noisy:
+        x["noise_q"], x["noise_qd"] = r(load_row, i), r(load_row, i + 3)
+    return x
+
+
+def _control_step(machine, nominal, env, controller: Controller, period, bounds, x, state: PlantState, meas_prev, acc,
+                  *, n: int, noisy: bool, record: bool, integrate, barrier=None):
+    """One control period on scalars: measure, control, integrate, check, accumulate.
+
+    ``integrate(state, pt, soil_terms, forces)`` advances the plant over the
+    period (``pt`` and ``soil_terms``: the kinematics and the soil terms at
+    ``state``, for integrators that reuse them as the first RK4 stage).
+    ``barrier``: see :func:`_point`; it also materialises the divergence test.
+    Returns ``(new_state, meas_now, acc, signals)``.
+    """
+    lo, hi, push, pull = bounds
+    dtype = jnp.result_type(state.cut)
+    zero = jnp.zeros((), dtype)
+    alive = acc["diverged_at"] == n
+    q, qd = state.q, state.qd
+    pt = _point(machine, q, barrier)
+    if noisy:
+        meas_now = (tuple(q[i] + x["noise_q"][i] for i in range(3)), tuple(qd[i] + x["noise_qd"][i] for i in range(3)))
+    else:
+        meas_now = (q, qd)
+    q_m, qd_m = meas_prev if controller.delay else meas_now
+    pt_m = pt if (q_m is q) else _point(machine, q_m, barrier)
+
+    soil_terms = _soil_at(env, pt, qd, state.cut, barrier)
+    f_tip = soil_terms[0]  # what a force sensor at the edge reads
+    load = tuple(-(pt_m.jx[i] * f_tip[0] + pt_m.jz[i] * f_tip[1]) for i in range(3))
+    e_m = tuple(x["q_d"][i] - q_m[i] for i in range(3))
+    ed_m = tuple(x["qd_d"][i] - qd_m[i] for i in range(3))
+    tau = control_torque_scalar(nominal, controller.gains, pt_m.geo, qd_m, e_m, ed_m, x["qdd_d"], x["ff"], load, x["load_d"])
+    cmd = tuple(tau[i] / pt_m.levers[i] for i in range(3))  # Gamma^-1 tau (Gamma is diagonal)
+    forces = tuple(jnp.clip(cmd[i], -pull[i], push[i]) for i in range(3))
+    saturated = tuple(forces[i] != cmd[i] for i in range(3))
+
+    new = integrate(state, pt, soil_terms, forces)
+    ok = alive
+    for i in range(3):
+        ok = ok & jnp.isfinite(new.q[i]) & jnp.isfinite(new.qd[i]) & (new.q[i] >= lo[i]) & (new.q[i] <= hi[i])
+    ok = runtime_identity(barrier, ok)  # read by every carry element: evaluated once
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+
+    # the diverging step and a frozen run do not count (the averages divide by
+    # the steps before divergence); jnp.where, not a 0/1 weight, so that a NaN
+    # there cannot leak into the figures of merit
+    keep = lambda new_value, old_value: jnp.where(ok, new_value, old_value)
+    e = tuple(x["q_d"][i] - q[i] for i in range(3))
+    tip = (pt.geo.joints[3][0] + machine.links.a1, pt.geo.joints[3][1])
+    limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
+    power = sum(jnp.maximum(forces[i] * pt.levers[i] * qd[i], 0.0) for i in range(3))
+    engaged = zero if env is None else (soil_lib.engagement(env.contact, tip[1]) > 0.5).astype(dtype)
+    old = acc
+    acc = dict(
+        sum_e2=tuple(old["sum_e2"][i] + e[i] ** 2 for i in range(3)),
+        max_tip=tuple(jnp.maximum(old["max_tip"][i], jnp.abs(tip[i] - x["tip_d"][i])) for i in range(2)),
+        peak=tuple(jnp.maximum(old["peak"][i], jnp.abs(forces[i])) for i in range(3)),
+        ratio=tuple(jnp.maximum(old["ratio"][i], jnp.abs(forces[i]) / limit[i]) for i in range(3)),
+        sat=tuple(old["sat"][i] + saturated[i].astype(dtype) * period for i in range(3)),
+        energy=old["energy"] + power * period,
+        engaged=old["engaged"] + engaged * period,
+    )
+    acc = jax.tree_util.tree_map(keep, acc, {k: old[k] for k in acc})
+    acc["diverged_at"] = jnp.where(alive & ~ok, x["k"], old["diverged_at"])
+    rec = None
+    if record:
+        fill = zero if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)
+        rec = (q, qd, tip, pt.lengths, forces, cmd, f_tip, fill, saturated)
+    return new, meas_now, acc, rec
+
+
+def _summary(env, t0, period, n: int, final: PlantState, acc) -> SimSummary:
+    """The figures of merit from the accumulators (one sample)."""
+    st = jnp.stack
+    dtype = jnp.result_type(final.cut)
+    steps_done = jnp.minimum(acc["diverged_at"], n).astype(dtype)
+    mse_joint = st(acc["sum_e2"]) / jnp.maximum(steps_done, 1.0)
+    mse = jnp.mean(mse_joint)
+    diverged = acc["diverged_at"] < n
+    fill_end = jnp.zeros((), dtype) if env is None else soil_lib.bucket_fill(env.soil, final.cut, env.contact)
+    return SimSummary(
+        mse_joint=mse_joint,
+        mse=mse,
+        rms=jnp.sqrt(mse),
+        max_tip_error=st(acc["max_tip"]),
+        peak_ram_force=st(acc["peak"]),
+        peak_force_ratio=st(acc["ratio"]),
+        saturation_time=st(acc["sat"]),
+        energy=acc["energy"],
+        fill=fill_end,
+        dig_time=acc["engaged"],
+        diverged=diverged,
+        divergence_time=jnp.where(diverged, t0 + (acc["diverged_at"] + 1) * period, jnp.inf),
+    )
+
+
 @functools.partial(jax.jit, static_argnames=("substeps", "record", "checkpoint", "unroll"))
 def simulate(
     machine: Machine,
@@ -324,131 +507,336 @@ def simulate(
         unroll: ``lax.scan`` unroll factor (static).
 
     Returns:
-        :class:`SimResult`.
+        :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
     """
     ref = reference
     dtype = jnp.result_type(ref.q)
     env = None if soil is None else Environment(soil, contact)
     nominal = nominal_machine(machine, controller.mass_offset)
-    gains = controller.gains
-    ctrl_soil = soil if nominal_soil is None else nominal_soil
-    _, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
-    ff = feedforward_torque(nominal, gains, ref.q, ref.qd, ref.qdd, load_d)
     n = ref.q.shape[0]
     period = ref.t[1] - ref.t[0]
     h = period / substeps
     noisy = key is not None
+    torque_space = controller.gains.space != "acceleration"
 
     q_init = ref.q[0] if q0 is None else jnp.asarray(q0, dtype)
     qd_init = ref.qd[0] if qd0 is None else jnp.asarray(qd0, dtype)
     state0 = _as_tuple_state(q_init, qd_init, cut0)
-    lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
-    hi = jnp.asarray(machine.joints.upper, dtype) + divergence_tolerance
-    push, pull = machine.rams.force_push, machine.rams.force_pull
-    zero = jnp.zeros((), dtype)
-    acc0 = dict(
-        sum_e2=(zero,) * 3, max_tip=(zero,) * 2, peak=(zero,) * 3, ratio=(zero,) * 3, sat=(zero,) * 3,
-        energy=zero, engaged=zero, diverged_at=jnp.asarray(n, jnp.int32),
-    )
+    bounds = _loop_constants(machine, dtype, divergence_tolerance)
+    acc0 = _initial_acc(dtype, n)
 
     # Per-step inputs packed into one (N, K) array: one slice a step instead of ~20.
-    columns = [ref.q, ref.qd, ref.qdd, ff, load_d, ref.cartesian[:, :2]]
-    if noisy:
-        nz = jax.random.normal(key, (2, n, 3), dtype)
-        columns += [nz[0] * controller.noise_q, nz[1] * controller.noise_qd]
-    xs = (jnp.arange(n, dtype=jnp.int32), jnp.concatenate(columns, axis=1))
+    ref_columns = _reference_columns(ref)
+    xs = (jnp.arange(n, dtype=jnp.int32), jnp.concatenate([ref_columns, _load_columns(machine, soil, contact, controller, ref, nominal_soil, key)], axis=1))
+    n_ref = ref_columns.shape[1]
 
-    def split_inputs(k, row):
-        r = lambda i: (row[i], row[i + 1], row[i + 2])  # noqa: E731
-        x = dict(k=k, q_d=r(0), qd_d=r(3), qdd_d=r(6), ff=r(9), load_d=r(12), tip_d=(row[15], row[16]))
-        if noisy:
-            x["noise_q"], x["noise_qd"] = r(17), r(20)
-        return x
+    def integrate(state, pt, soil_terms, forces):
+        return _integrate_period(machine, env, state, forces, h, substeps)
 
     # The carry is packed into three flat arrays: XLA:CPU emits one fusion per
     # carry element, so a tuple of ~40 scalars costs ~40 kernel launches a step.
     def step(packed, inputs):
-        x = split_inputs(*inputs)
+        k, row = inputs
+        x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy)
         state, meas_prev, acc = _unpack_carry(packed)
-        alive = acc["diverged_at"] == n
-        q, qd = state.q, state.qd
-        pt = _point(machine, q)
-        if noisy:
-            meas_now = (tuple(q[i] + x["noise_q"][i] for i in range(3)), tuple(qd[i] + x["noise_qd"][i] for i in range(3)))
-        else:
-            meas_now = (q, qd)
-        q_m, qd_m = meas_prev if controller.delay else meas_now
-        pt_m = pt if (q_m is q) else _point(machine, q_m)
-
-        f_tip, _, _ = _soil_terms(env, pt, qd, state.cut)  # what a force sensor at the edge reads
-        load = tuple(-(pt_m.jx[i] * f_tip[0] + pt_m.jz[i] * f_tip[1]) for i in range(3))
-        e_m = tuple(x["q_d"][i] - q_m[i] for i in range(3))
-        ed_m = tuple(x["qd_d"][i] - qd_m[i] for i in range(3))
-        tau = control_torque_scalar(nominal, gains, pt_m.geo, qd_m, e_m, ed_m, x["qdd_d"], x["ff"], load, x["load_d"])
-        cmd = tuple(tau[i] / pt_m.levers[i] for i in range(3))  # Gamma^-1 tau (Gamma is diagonal)
-        forces = tuple(jnp.clip(cmd[i], -pull[i], push[i]) for i in range(3))
-        saturated = tuple(forces[i] != cmd[i] for i in range(3))
-
-        new = _integrate_period(machine, env, state, forces, h, substeps)
-        ok = alive
-        for i in range(3):
-            ok = ok & jnp.isfinite(new.q[i]) & jnp.isfinite(new.qd[i]) & (new.q[i] >= lo[i]) & (new.q[i] <= hi[i])
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
-
-        # the diverging step and a frozen run do not count (the averages divide by
-        # the steps before divergence); jnp.where, not a 0/1 weight, so that a NaN
-        # there cannot leak into the figures of merit
-        keep = lambda new_value, old_value: jnp.where(ok, new_value, old_value)  # noqa: E731
-        e = tuple(x["q_d"][i] - q[i] for i in range(3))
-        tip = (pt.geo.joints[3][0] + machine.links.a1, pt.geo.joints[3][1])
-        limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
-        power = sum(jnp.maximum(forces[i] * pt.levers[i] * qd[i], 0.0) for i in range(3))
-        engaged = zero if env is None else (soil_lib.engagement(env.contact, tip[1]) > 0.5).astype(dtype)
-        old = acc
-        acc = dict(
-            sum_e2=tuple(old["sum_e2"][i] + e[i] ** 2 for i in range(3)),
-            max_tip=tuple(jnp.maximum(old["max_tip"][i], jnp.abs(tip[i] - x["tip_d"][i])) for i in range(2)),
-            peak=tuple(jnp.maximum(old["peak"][i], jnp.abs(forces[i])) for i in range(3)),
-            ratio=tuple(jnp.maximum(old["ratio"][i], jnp.abs(forces[i]) / limit[i]) for i in range(3)),
-            sat=tuple(old["sat"][i] + saturated[i].astype(dtype) * period for i in range(3)),
-            energy=old["energy"] + power * period,
-            engaged=old["engaged"] + engaged * period,
+        new, meas_now, acc, sig = _control_step(
+            machine, nominal, env, controller, period, bounds, x, state, meas_prev, acc,
+            n=n, noisy=noisy, record=record, integrate=integrate,
         )
-        acc = jax.tree_util.tree_map(keep, acc, {k: old[k] for k in acc})
-        acc["diverged_at"] = jnp.where(alive & ~ok, x["k"], old["diverged_at"])
         rec = None
         if record:
-            fill = zero if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)
             st = jnp.stack
-            rec = (st(q), st(qd), st(tip), st(pt.lengths), st(forces), st(cmd), st(f_tip), fill, st(saturated))
+            q, qd, tip, L, F, cmd, f_tip, fill, sat = sig
+            rec = (st(q), st(qd), st(tip), st(L), st(F), st(cmd), st(f_tip), fill, st(sat))
         return _pack_carry(new, meas_now, acc), rec
 
     if checkpoint:
         step = jax.checkpoint(step)
-    packed, rec = jax.lax.scan(step, _pack_carry(state0, (state0.q, state0.qd), acc0), xs, unroll=unroll)
+    packed0 = _pack_carry(state0, (state0.q, state0.qd), acc0)
+    varying = _varying_axes((machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key))
+    if varying:  # vmapped inside shard_map: the carry varies over the same mesh axes as the inputs
+        packed0 = _as_varying(packed0, varying)
+    packed, rec = jax.lax.scan(step, packed0, xs, unroll=unroll)
     final, _, acc = _unpack_carry(packed)
-
-    st = jnp.stack
-    steps_done = jnp.minimum(acc["diverged_at"], n).astype(dtype)
-    mse_joint = st(acc["sum_e2"]) / jnp.maximum(steps_done, 1.0)
-    mse = jnp.mean(mse_joint)
-    diverged = acc["diverged_at"] < n
-    fill_end = zero if env is None else soil_lib.bucket_fill(env.soil, final.cut, env.contact)
-    summary = SimSummary(
-        mse_joint=mse_joint,
-        mse=mse,
-        rms=jnp.sqrt(mse),
-        max_tip_error=st(acc["max_tip"]),
-        peak_ram_force=st(acc["peak"]),
-        peak_force_ratio=st(acc["ratio"]),
-        saturation_time=st(acc["sat"]),
-        energy=acc["energy"],
-        fill=fill_end,
-        dig_time=acc["engaged"],
-        diverged=diverged,
-        divergence_time=jnp.where(diverged, ref.t[0] + (acc["diverged_at"] + 1) * period, jnp.inf),
-    )
+    summary = _summary(env, ref.t[0], period, n, final, acc)
     if not record:
         return SimResult._make([None] * (len(SimResult._fields) - 1) + [summary])
     q, qd, tip, L, F, cmd, f_tip, fill, sat = rec
     return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary)
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+def _derivative_at(machine: Machine, pt: _Point, qd, soil_terms, ram_forces) -> PlantState:
+    """:func:`plant_derivative` from the kinematics and soil terms already evaluated."""
+    f_tip, cut_rate, payload = soil_terms
+    tau = tuple(pt.levers[i] * ram_forces[i] for i in range(3))
+    qdd = forward_dynamics_scalar(machine, pt.geo, qd, tau, f_tip=f_tip, payload_mass=payload)
+    return PlantState(qd, qdd, cut_rate)
+
+
+def _rk4_unrolled(machine, env, state: PlantState, ram_forces, dt, *, first=None, barrier=None) -> PlantState:
+    """:func:`rk4_step` with the four stages written out, on tuples of scalars.
+
+    The same arithmetic as the scanned stages (same coefficients, same order of
+    the sums), so the two agree to rounding. ``first``: ``(pt, soil_terms)`` at
+    ``state`` when the caller has them (the controller does), reused by the first
+    stage. ``barrier``: see :func:`_point`.
+    """
+    dtype = jnp.result_type(state.cut)
+    offsets = [jnp.asarray(c, dtype) * dt for c in (0.5, 0.5, 1.0)]
+    weights = [jnp.asarray(c, dtype) * (dt / 6) for c in (1.0, 2.0, 2.0, 1.0)]
+    x0 = (*state.q, *state.qd, state.cut)
+    trial, total = x0, x0
+    for i in range(4):
+        q, qd, cut = trial[:3], trial[3:6], trial[6]
+        if i == 0 and first is not None:
+            pt, soil_terms = first
+        else:
+            pt = _point(machine, q, barrier)
+            soil_terms = _soil_at(env, pt, qd, cut, barrier)
+        d = _derivative_at(machine, pt, qd, soil_terms, ram_forces)
+        k = (*d.q, *d.qd, d.cut)
+        if i < 3:
+            trial = tuple(x0[j] + offsets[i] * k[j] for j in range(7))
+        total = tuple(total[j] + weights[i] * k[j] for j in range(7))
+    return PlantState(total[:3], total[3:6], total[6])
+
+
+_BATCH_ARGS = ("machine", "soil", "contact", "controller", "reference")
+
+
+def _is_none(v) -> bool:
+    return v is None
+
+
+def _leaf_axes(in_axes, args):
+    """Broadcast the ``in_axes`` prefix over ``args``: one axis (None or 0) per leaf."""
+    if not isinstance(in_axes, (tuple, list)) or len(in_axes) != len(args):
+        raise ValueError(
+            f"simulate_batch: in_axes must be a tuple of {len(args)} entries, one for each of "
+            f"{', '.join(_BATCH_ARGS)}; got {in_axes!r}"
+        )
+    out = []
+    for name, prefix, arg in zip(_BATCH_ARGS, in_axes, args):
+        try:
+            full = jax.tree_util.tree_map(
+                lambda ax, sub: jax.tree_util.tree_map(lambda _: ax, sub), prefix, arg, is_leaf=_is_none
+            )
+        except ValueError as err:
+            raise ValueError(f"simulate_batch: in_axes entry for {name} is not a pytree prefix of {name}: {err}") from None
+        for ax in jax.tree_util.tree_leaves(full, is_leaf=_is_none):
+            if ax is not None and not (isinstance(ax, int) and not isinstance(ax, bool) and ax == 0):
+                raise ValueError(f"simulate_batch: in_axes entry for {name} may hold only None or 0, got {ax!r}")
+        out.append(full)
+    return tuple(out)
+
+
+def _batched(axes) -> bool:
+    return any(a == 0 for a in jax.tree_util.tree_leaves(axes, is_leaf=_is_none))
+
+
+def _batch_size(axes, args) -> int:
+    sizes: dict[int, str] = {}
+    for name, ax_tree, arg in zip(_BATCH_ARGS, axes, args):
+        for ax, leaf in zip(jax.tree_util.tree_leaves(ax_tree, is_leaf=_is_none), jax.tree_util.tree_leaves(arg)):
+            if ax == 0:
+                shape = jnp.shape(leaf)
+                if not shape:
+                    raise ValueError(f"simulate_batch: a leaf of {name} that in_axes marks batched (0) is a scalar")
+                sizes.setdefault(shape[0], name)
+    if not sizes:
+        raise ValueError(f"simulate_batch: in_axes marks no leaf of {', '.join(_BATCH_ARGS)} as batched")
+    if len(sizes) > 1:
+        found = ", ".join(f"{size} ({name})" for size, name in sizes.items())
+        raise ValueError(f"simulate_batch: the batched leaves disagree on the batch size: {found}")
+    return next(iter(sizes))
+
+
+def _leaf_varying(leaf) -> set:
+    aval = jax.typeof(leaf)
+    manual = getattr(aval, "manual_axis_type", None)
+    return set(getattr(manual, "varying", None) or getattr(aval, "vma", None) or ())
+
+
+def _as_varying(tree, axes: tuple):
+    """Mark every leaf of ``tree`` as varying over the mesh ``axes`` (inside
+    ``shard_map``): a leaf that varies over some of them already is cast over
+    the rest only (``pcast`` refuses a leaf that already varies)."""
+
+    def cast(leaf):
+        missing = tuple(a for a in axes if a not in _leaf_varying(leaf))
+        return jax.lax.pcast(leaf, missing, to="varying") if missing else leaf
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def _varying_axes(tree) -> tuple:
+    """Mesh axes over which some leaf of ``tree`` varies: inside ``shard_map``, else ``()``."""
+    names: set = set()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        aval = jax.typeof(leaf)
+        manual = getattr(aval, "manual_axis_type", None)
+        names |= set(getattr(manual, "varying", None) or getattr(aval, "vma", None) or ())
+    return tuple(sorted(names))
+
+
+def simulate_batch(
+    machine: Machine,
+    soil,
+    contact,
+    controller: Controller,
+    reference: Reference,
+    *,
+    in_axes,
+    nominal_soil=None,
+    q0=None,
+    qd0=None,
+    cut0=0.0,
+    key=None,
+    substeps: int = 1,
+    divergence_tolerance=0.1,
+    fusion_barrier: bool = True,
+) -> SimSummary:
+    """Closed-loop digs of a batch of samples; summaries only.
+
+    The same runs as ``jax.vmap(simulate, in_axes=...)(...).summary`` with
+    ``record=False``, equal to rounding, laid out for XLA:CPU: the state and the
+    figures of merit are carried as tuples of ``(B,)`` arrays, the four RK4
+    stages are written out and the first reuses the controller's kinematics and
+    soil force at the measured state, and with ``fusion_barrier`` the chain
+    geometry, the soil terms and the divergence test of every stage pass through
+    a run-time identity (:func:`exdyn_jax._trig.runtime_identity`), so that
+    XLA:CPU evaluates them once instead of inside every fusion that reads them.
+    Jit-able, and usable inside ``shard_map`` over the batch axis.
+
+    Args:
+        machine, soil, contact, controller, reference: as for :func:`simulate`;
+            the leaves that ``in_axes`` marks carry a leading batch axis of one
+            common size ``B``.
+        in_axes: five entries, for (machine, soil, contact, controller,
+            reference): each ``None`` (shared by every sample), ``0`` (every
+            leaf batched) or a pytree prefix of that argument with ``None`` or
+            ``0`` at its leaves, e.g. ``(None, soil_axes, None, None, None)`` with
+            ``soil_axes = dataclasses.replace(jax.tree_util.tree_map(lambda _:
+            None, soil), k_s=0)``. A batched reference gives each sample its own
+            dig plan (all of one length ``N``, one rate per sample).
+        nominal_soil: the controller's soil model, shared by every sample
+            (default: each sample's true soil).
+        q0, qd0, cut0: initial state shared by every sample (default: each
+            sample's reference at its first sample; no soil in the bucket).
+        key: ``None`` (no sensor noise) or one PRNG key; sample ``i`` draws its
+            noise with ``jax.random.split(key, B)[i]``.
+        substeps, divergence_tolerance: as for :func:`simulate`.
+        fusion_barrier: static. The barriers cost a few microseconds each per
+            control step, whatever the batch size, and save far more from a few
+            hundred samples up (about 2x at B = 2048, see
+            ``benchmarks/bench_batch_step.py``); off for a handful of samples.
+
+    Returns:
+        :class:`SimSummary` whose leaves carry the leading batch axis ``B``.
+
+    Mark only the leaves that vary: a batched leaf turns the arithmetic on it
+    into per-sample work in every step (all five arguments batched measured 1.5x
+    slower than only ``k_s`` batched, same samples).
+
+    Memory: the per-step inputs that depend on the soil or the controller (the
+    desired load, in torque space also the feed-forward, and the sensor noise)
+    are precomputed per sample when anything they depend on is batched:
+    ``3 N B`` numbers each (123 MB for a 5 s dig at 1 kHz and B = 1024 in
+    float64). Split larger batches into chunks.
+    """
+    args = (machine, soil, contact, controller, reference)
+    axes = _leaf_axes(in_axes, args)
+    if jnp.ndim(reference.q) != (3 if _batched(axes[4]) else 2):
+        raise ValueError(
+            f"simulate_batch: reference.q has shape {jnp.shape(reference.q)}; expected (N, 3), or (B, N, 3) "
+            "when in_axes batches the reference"
+        )
+    batch = _batch_size(axes, args)
+    spec = tuple(
+        (jax.tree_util.tree_structure(a, is_leaf=_is_none), tuple(jax.tree_util.tree_leaves(a, is_leaf=_is_none)))
+        for a in axes
+    )
+    return _simulate_batch(
+        machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, divergence_tolerance,
+        axes_spec=spec, batch=batch, substeps=substeps, fusion_barrier=fusion_barrier,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("axes_spec", "batch", "substeps", "fusion_barrier"))
+def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, divergence_tolerance,
+                    *, axes_spec, batch: int, substeps: int, fusion_barrier: bool):
+    m_ax, s_ax, c_ax, k_ax, r_ax = (jax.tree_util.tree_unflatten(tree, leaves) for tree, leaves in axes_spec)
+    ref = reference
+    dtype = jnp.result_type(ref.q)
+    n = ref.q.shape[-2]
+    noisy = key is not None
+    torque_space = controller.gains.space != "acceleration"
+    ref_batched = _batched(r_ax)
+    keys = jax.random.split(key, batch) if noisy else None
+    # the soil/controller columns are per sample if anything they depend on is
+    load_batched = noisy or any(_batched(a) for a in (m_ax, c_ax, k_ax, r_ax)) or (nominal_soil is None and _batched(s_ax))
+
+    # per-step inputs, time first: the reference's (N, 11) or (N, 11, B); the others (N, K) or (N, K, B)
+    ref_columns = jax.vmap(_reference_columns, in_axes=(r_ax,), out_axes=2)(ref) if ref_batched else _reference_columns(ref)
+    if load_batched:
+        load_columns = jax.vmap(
+            lambda m, s, c, k, r, key_: _load_columns(m, s, c, k, r, nominal_soil, key_),
+            in_axes=(m_ax, s_ax, c_ax, k_ax, r_ax, 0 if noisy else None), out_axes=2,
+        )(machine, soil, contact, controller, ref, keys)
+    else:
+        load_columns = _load_columns(machine, soil, contact, controller, ref, nominal_soil, None)
+    periods = jax.vmap(lambda r: r.t[1] - r.t[0], in_axes=(r_ax,))(ref) if ref_batched else ref.t[1] - ref.t[0]
+
+    def start(r):
+        q_init = r.q[0] if q0 is None else jnp.asarray(q0, dtype)
+        qd_init = r.qd[0] if qd0 is None else jnp.asarray(qd0, dtype)
+        state0 = _as_tuple_state(q_init, qd_init, cut0)
+        meas0 = (state0.q, state0.qd) if controller.delay else None
+        return state0, meas0, _initial_acc(dtype, n)
+
+    carry0 = jax.vmap(start, in_axes=(r_ax,), axis_size=batch)(ref)
+    varying = _varying_axes((machine, soil, contact, controller, reference, keys))
+    if varying:  # inside shard_map the carry varies over the same mesh axes as the inputs
+        carry0 = _as_varying(carry0, varying)
+
+    def one(m, s, c, k, period, ref_row, load_row, step_index, barrier, carry):
+        """One control period of one sample (vmapped over the batch)."""
+        state, meas_prev, acc = carry
+        env = None if s is None else Environment(s, c)
+        h = period / substeps
+        x = _split_inputs(step_index, ref_row, load_row, torque_space=torque_space, noisy=noisy)
+
+        def integrate(st, pt, soil_terms, forces):
+            for i in range(substeps):  # static, small
+                st = _rk4_unrolled(m, env, st, forces, h, first=(pt, soil_terms) if i == 0 else None, barrier=barrier)
+            return st
+
+        new, meas_now, acc, _ = _control_step(
+            m, nominal_machine(m, k.mass_offset), env, k, period, _loop_constants(m, dtype, divergence_tolerance),
+            x, state, meas_prev, acc, n=n, noisy=noisy, record=False, integrate=integrate, barrier=barrier,
+        )
+        return new, (meas_now if controller.delay else None), acc
+
+    step_one = jax.vmap(
+        one, in_axes=(m_ax, s_ax, c_ax, k_ax, 0 if ref_batched else None, 1 if ref_batched else None,
+                      1 if load_batched else None, None, None, 0),
+    )
+
+    def body(carry, inputs):
+        step_index, ref_row, load_row = inputs
+        # unbatched and known only at run time (the step index is never negative),
+        # so the identity conds stay conds under vmap
+        barrier = (step_index >= 0) if fusion_barrier else None
+        return step_one(machine, soil, contact, controller, periods, ref_row, load_row, step_index, barrier, carry), None
+
+    xs = (jnp.arange(n, dtype=jnp.int32), ref_columns, load_columns)
+    (final, _, acc), _ = jax.lax.scan(body, carry0, xs)
+
+    def summarize(s, c, r, fin, a):
+        env = None if s is None else Environment(s, c)
+        return _summary(env, r.t[0], r.t[1] - r.t[0], n, fin, a)
+
+    return jax.vmap(summarize, in_axes=(s_ax, c_ax, r_ax, 0, 0))(soil, contact, ref, final, acc)
