@@ -34,8 +34,8 @@ from exdyn_jax._pytree import replace
 from exdyn_jax.controller import Controller
 from exdyn_jax.machine import Machine
 from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
-from exdyn_jax.simulation import simulate
-from exdyn_jax.soil import SOIL_MODELS, SoilContact
+from exdyn_jax.simulation import simulate_batch
+from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
 from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
 
 RAMS = ("boom", "arm", "bucket")
@@ -158,74 +158,111 @@ class DigBatch:
             self.shared_reference = self._reference(b.plan)
         self._fn = jax.jit(self._build())
 
-    # -- one dig ---------------------------------------------------------------------
+    # -- one chunk (or one device's share of it) --------------------------------------
 
     def _reference(self, plan: DigPlan) -> Reference:
         b = self.base
         ref = sample_reference(b.machine, dig_path(plan), b.rate, b.duration, check=False)
         return cast_tree(ref, self.dtype)
 
-    def _soil(self, v: Mapping[str, Any], weights, h):
+    def _soil(self, v: Mapping[str, Any], weights):
+        """The batch's soils and their ``in_axes``: only the sampled leaves carry the
+        batch axis (a batched constant would cost per-sample work in every step)."""
         b = self.base
-        props = {k: v[k] for k in SOIL_PROPERTIES}
-        geometry = dict(b=b.plan.cut_width, h=h, V_b=b.plan.fill_volume)
+        h = v["cut_depth"] if "cut_depth" in v else b.plan.cut_depth
         model = self.models[0] if len(self.models) == 1 else "mixed"
         kw = dict(b.soil_defaults)
         if model == "mixed":
             kw["weights"] = weights
-        soil = make_soil(model, props, **geometry, **kw)
-        return cast_tree(soil, self.dtype)
+        soil = make_soil(model, {k: v[k] for k in SOIL_PROPERTIES},
+                         b=b.plan.cut_width, h=h, V_b=b.plan.fill_volume, **kw)
+        varying = set(SOIL_PROPERTIES) | {"weights"} | ({"h"} if "cut_depth" in v else set())
 
-    def _one(self, v: Mapping[str, Any], weights):
+        def split(node):
+            if isinstance(node, MixedSoil):
+                parts = {f.name: split(getattr(node, f.name)) for f in dataclasses.fields(node) if f.name != "weights"}
+                vals = {k: p[0] for k, p in parts.items()}
+                axes = {k: p[1] for k, p in parts.items()}
+                return (dataclasses.replace(node, weights=node.weights, **vals),
+                        dataclasses.replace(node, weights=0, **axes))
+            vals, axes = {}, {}
+            for f in dataclasses.fields(node):
+                if f.metadata.get("static", False):
+                    continue
+                leaf = jnp.asarray(getattr(node, f.name), self.dtype)
+                if f.name in varying:
+                    vals[f.name], axes[f.name] = leaf, 0
+                else:  # constant over the batch: one scalar
+                    vals[f.name], axes[f.name] = leaf.reshape(-1)[0], None
+            return dataclasses.replace(node, **vals), dataclasses.replace(node, **axes)
+
+        return split(soil)
+
+    def _batch(self, v: Mapping[str, Any], weights):
         b = self.base
         dt = self.dtype
+        none = lambda tree: jax.tree_util.tree_map(lambda _: None, tree)
+        n = weights.shape[0]
         plan = b.plan
         if self.per_plan:
-            plan = replace(
-                plan,
-                cut_depth=v.get("cut_depth", plan.cut_depth),
-                ground_height=v.get("ground_height", plan.ground_height),
-            )
-            ref = self._reference(plan)
-            unreachable = reference_flags(b.machine, ref)
+            depth = v.get("cut_depth", jnp.broadcast_to(jnp.asarray(plan.cut_depth, dt), (n,)))
+            ground = v.get("ground_height", jnp.broadcast_to(jnp.asarray(plan.ground_height, dt), (n,)))
+
+            def plan_reference(d, g):
+                ref = self._reference(replace(plan, cut_depth=d, ground_height=g))
+                return ref, reference_flags(b.machine, ref)
+
+            ref, unreachable = jax.vmap(plan_reference)(depth, ground)
+            ref_axes = 0
         else:
-            ref = self.shared_reference
-            unreachable = jnp.zeros((), bool)
-        soil = self._soil(v, weights, v.get("cut_depth", plan.cut_depth))
-        contact = replace(b.contact, ground_height=jnp.asarray(plan.ground_height, dt))
-        machine = b.machine
+            ref, ref_axes = self.shared_reference, None
+            unreachable = jnp.zeros((n,), bool)
+        soil, soil_axes = self._soil(v, weights)
+        contact, contact_axes = b.contact, None
+        if "ground_height" in v:
+            contact = replace(b.contact, ground_height=v["ground_height"])
+            contact_axes = replace(none(b.contact), ground_height=0)
+        machine, machine_axes = b.machine, None
         if "mass_scale" in v:
-            s = v["mass_scale"]
+            s = v["mass_scale"][:, None]
             lk = machine.links
-            machine = replace(machine, links=replace(lk, mass=lk.mass * s, inertia_zz=lk.inertia_zz * s,
-                                                     inertia_xx=lk.inertia_xx * s, inertia_yy=lk.inertia_yy * s))
+            links = replace(lk, mass=lk.mass * s, inertia_zz=lk.inertia_zz * s, inertia_xx=lk.inertia_xx * s,
+                            inertia_yy=lk.inertia_yy * s)
+            machine = replace(machine, links=links)
+            m_axes = none(b.machine)
+            machine_axes = replace(m_axes, links=replace(m_axes.links, mass=0, inertia_zz=0, inertia_xx=0, inertia_yy=0))
         ctrl = b.controller
         g = ctrl.gains
-        gains = replace(
-            g,
-            kp=g.kp * v.get("kp_scale", 1.0),
-            kd=g.kd * v.get("kd_scale", 1.0),
-            kf=jnp.broadcast_to(v["kf"], (3,)).astype(dt) if "kf" in v else g.kf,
+        c_axes = none(ctrl)
+        g_axes = c_axes.gains
+        gains = g
+        if "kp_scale" in v:
+            gains, g_axes = replace(gains, kp=g.kp * v["kp_scale"][:, None]), replace(g_axes, kp=0)
+        if "kd_scale" in v:
+            gains, g_axes = replace(gains, kd=g.kd * v["kd_scale"][:, None]), replace(g_axes, kd=0)
+        if "kf" in v:
+            gains, g_axes = replace(gains, kf=jnp.broadcast_to(v["kf"][:, None], (n, 3)).astype(dt)), replace(g_axes, kf=0)
+        ctrl, c_axes = replace(ctrl, gains=gains), replace(c_axes, gains=g_axes)
+        if "mass_offset" in v:
+            ctrl, c_axes = replace(ctrl, mass_offset=v["mass_offset"]), replace(c_axes, mass_offset=0)
+        nominal_soil = None if b.controller_soil is None else b.controller_soil
+        s = simulate_batch(
+            machine, soil, contact, ctrl, ref,
+            in_axes=(machine_axes, soil_axes, contact_axes, c_axes, ref_axes),
+            nominal_soil=nominal_soil, substeps=b.substeps,
         )
-        ctrl = replace(ctrl, gains=gains, mass_offset=v.get("mass_offset", ctrl.mass_offset))
-        nominal_soil = soil if b.controller_soil is None else cast_tree(
-            replace(b.controller_soil, h=jnp.asarray(plan.cut_depth, dt)) if hasattr(b.controller_soil, "h") else b.controller_soil,
-            dt,
-        )
-        res = simulate(machine, soil, contact, ctrl, ref, nominal_soil=nominal_soil, substeps=b.substeps, record=False)
-        s = res.summary
         out = {
             "mse": s.mse, "rms": s.rms,
-            "max_edge_error_x": s.max_tip_error[0], "max_edge_error_z": s.max_tip_error[1],
+            "max_edge_error_x": s.max_tip_error[:, 0], "max_edge_error_z": s.max_tip_error[:, 1],
             "fill": s.fill, "dig_time": s.dig_time, "energy": s.energy,
             "divergence_time": s.divergence_time,
         }
         for i, r in enumerate(RAMS):
-            out[f"peak_force_{r}"] = s.peak_ram_force[i]
-            out[f"peak_ratio_{r}"] = s.peak_force_ratio[i]
-            out[f"saturation_time_{r}"] = s.saturation_time[i]
+            out[f"peak_force_{r}"] = s.peak_ram_force[:, i]
+            out[f"peak_ratio_{r}"] = s.peak_force_ratio[:, i]
+            out[f"saturation_time_{r}"] = s.saturation_time[:, i]
         out["diverged"] = s.diverged
-        out["saturated"] = jnp.any(s.saturation_time > 0)
+        out["saturated"] = jnp.any(s.saturation_time > 0, axis=-1)
         out["unreachable"] = unreachable
         out["failed"] = s.diverged | unreachable
         return out
@@ -234,13 +271,10 @@ class DigBatch:
         from jax.sharding import Mesh
         from jax.sharding import PartitionSpec as P
 
-        local = jax.vmap(self._one)
         if len(self.devices) == 1:
-            return local
+            return self._batch
         mesh = Mesh(np.asarray(self.devices), ("batch",))
-        # check_vma=False: the scan carries start from unbatched constants (zeros), which
-        # the varying-axes check would reject although every row is independent
-        return jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"), check_vma=False)
+        return jax.shard_map(self._batch, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"))
 
     # -- calling ---------------------------------------------------------------------
 

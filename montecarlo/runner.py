@@ -204,6 +204,8 @@ def run_montecarlo(
         size = int(math.ceil(chunk / ndev) * ndev)
         if old is not None:
             _check_manifest(old, {"identity": identity(size)}, out)  # before any work
+            for stale in (out / "chunks").glob(".chunk-*.tmp"):  # writes cut short by a killed run
+                stale.unlink(missing_ok=True)
 
     samples = draw_samples(spec, n, seed)
     names = tuple(samples.values)

@@ -149,36 +149,66 @@ def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path)
     _assert_same(_table(reference_run), _table(out))
 
 
-def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path):
+def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, capsys, monkeypatch):
+    import montecarlo.runner as runner_module
+
     out = tmp_path / "interrupted"
     args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
             "--no-progress", "--no-figures", "--devices", "1"]
-    p = _cli(args)
-    first = out / "chunks"
-    deadline = time.time() + 300
-    while time.time() < deadline and not (first.exists() and any(first.iterdir())):
-        if p.poll() is not None:
-            break
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.communicate()
-    done = sorted(first.iterdir())
-    assert 1 <= len(done) < 4, "the run should have been stopped part-way"
+
+    # interrupt the run (as Ctrl-C would) once its second chunk is on disk
+    real = runner_module.run_montecarlo
+
+    def stop_after_chunk_1(c):
+        if c == 1:
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(runner_module, "run_montecarlo", lambda *a, **kw: real(*a, **kw, on_chunk=stop_after_chunk_1))
+        with pytest.raises(KeyboardInterrupt):
+            main(["montecarlo", *args])
+    done = sorted((out / "chunks").iterdir())
+    assert [f.name.split(".")[0] for f in done] == ["chunk-000000", "chunk-000001"]
     stamps = {f.name: f.stat().st_mtime_ns for f in done}
     assert not (out / "summary.json").exists()
 
-    rc, _, err = _run_cli(args)  # without --resume: refused, nothing touched
-    assert rc == 2 and "--resume" in err
-    rc, stdout, err = _run_cli([*args, "--resume"])
-    assert rc == 0, err
+    capsys.readouterr()
+    assert main(["montecarlo", *args]) == 2  # without --resume: refused, nothing touched
+    assert "--resume" in capsys.readouterr().err
+    assert main(["montecarlo", *args, "--resume"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["run"]["chunks_resumed"] == len(done) and s["run"]["chunks_run"] == 4 - len(done)
+    assert s["run"]["chunks_resumed"] == 2 and s["run"]["chunks_run"] == 2
     for f in done:
         assert f.stat().st_mtime_ns == stamps[f.name], "a finished chunk was recomputed"
     _assert_same(_table(reference_run), _table(out))
 
-    rc, _, err = _run_cli([*args, "--seed", "3", "--resume"])
-    assert rc == 2 and "seed" in err
+    capsys.readouterr()
+    assert main(["montecarlo", *args, "--seed", "3", "--resume"]) == 2
+    assert "seed" in capsys.readouterr().err
+
+
+def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):
+    """SIGKILL at any moment: every chunk file there is complete (atomic writes), and
+    --resume finishes the run."""
+    out = tmp_path / "killed"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    p = _cli(args)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / "manifest.json").exists() and p.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.communicate()
+    chunks = out / "chunks"
+    files = sorted(chunks.iterdir()) if chunks.exists() else []
+    for f in files:
+        if not f.name.startswith("."):  # a temporary file of a write in flight is hidden
+            assert len(storage.read_table(f)["sample"]) == 2
+    rc, _, err = _run_cli([*args, "--resume"])
+    assert rc == 0, err
+    assert len(_table(out)["sample"]) == 8
+    assert not [f for f in chunks.iterdir() if f.name.startswith(".")], "stale temporary files are left"
 
 
 def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
@@ -311,3 +341,42 @@ def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_pat
     assert rc == 0
     assert json.loads((out / "manifest.json").read_text())["identity"]["chunk"] == 4
     _assert_same(_table(reference_run), _table(out))
+
+
+def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
+    """The engine's batch (simulate_batch, sharded) against plain simulate, sample by
+    sample, built independently from the sampled values."""
+    import dataclasses
+
+    import jax
+
+    from exdyn_jax import koivo1996, replace
+    from exdyn_jax.controller import Controller
+    from exdyn_jax.reference import default_dig_plan, dig_path, sample_reference
+    from exdyn_jax.scenario import named_gains
+    from exdyn_jax.simulation import simulate
+    from exdyn_jax.soil import SoilContact, silty_clay_1996
+    from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
+    from montecarlo.engine import DigBase, DigBatch
+    from montecarlo.spec import draw_samples, load_spec
+
+    machine, plan = koivo1996(), default_dig_plan()
+    gains = named_gains("paper-acceleration", machine)
+    base = DigBase(machine, plan, SoilContact(ground_height=plan.ground_height), Controller(gains=gains, mass_offset=0.1),
+                   controller_soil=silty_clay_1996(), duration=1.6)
+    samples = draw_samples(load_spec(spec_file), 4, seed=5)
+    batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64)
+    got = batch(samples.values, samples.model)
+    for i in range(4):
+        v = {k: float(a[i]) for k, a in samples.values.items()}
+        depth = v["cut_depth"]
+        soil = make_soil(str(samples.model[i]), {k: v[k] for k in SOIL_PROPERTIES}, b=0.61, h=depth, V_b=0.58)
+        ref = sample_reference(machine, dig_path(replace(plan, cut_depth=np.float64(depth))), 1000.0, 1.6)
+        ctrl = dataclasses.replace(base.controller, mass_offset=np.float64(v["mass_offset"]))
+        want = jax.jit(simulate, static_argnames=("record",))(machine, soil, base.contact, ctrl, ref,
+                                                               nominal_soil=silty_clay_1996(), record=False).summary
+        assert got["mse"][i] == pytest.approx(float(want.mse), rel=1e-9)
+        assert got["energy"][i] == pytest.approx(float(want.energy), rel=1e-9)
+        assert got["peak_force_boom"][i] == pytest.approx(float(want.peak_ram_force[0]), rel=1e-9)
+        assert got["fill"][i] == pytest.approx(float(want.fill), rel=1e-9, abs=1e-12)
+        assert bool(got["diverged"][i]) == bool(want.diverged)
