@@ -52,9 +52,10 @@ def four_bar_pin_xz(l_LK, l_PK, Lx, Lz, Px, Pz):
     ``l_LK`` about L and ``l_PK`` about P, on the branch ``K = L + a e + h perp(e)``
     (outside the arm). Returns ``(Kx, Kz)``."""
     dx, dz = Px - Lx, Pz - Lz
-    dist = jnp.sqrt(dx * dx + dz * dz)
-    ex, ez = dx / dist, dz / dist
-    a = (dist * dist + l_LK * l_LK - l_PK * l_PK) / (2 * dist)
+    d2 = dx * dx + dz * dz
+    inv = jax.lax.rsqrt(d2)  # one reciprocal square root instead of a root and three divisions
+    ex, ez = dx * inv, dz * inv
+    a = 0.5 * (d2 + l_LK * l_LK - l_PK * l_PK) * inv
     h = jnp.sqrt(l_LK * l_LK - a * a)
     return Lx + a * ex - h * ez, Lz + a * ez + h * ex
 

@@ -1,1 +1,13 @@
-"""System identification from recorded digs (planned; see the project issues)."""
+"""System identification from recorded digs.
+
+* :mod:`identification.data`: loading and checking logs in the recorded-dig
+  format, strokes to angles, pressures to forces, resampling, smoothed
+  derivatives, engagement and cut length, windows.
+* :mod:`identification.regressor`: the dynamic regressor (inertial, friction
+  and soil parameters) by autodiff, and the identifiable base parameters.
+* :mod:`identification.least_squares`: the linear least-squares baseline with
+  standard errors, correlations and identifiability statements.
+
+Not built yet: the physically consistent gradient fit, the simulation-error fit,
+experiment design and ``exdyn identify`` (see the project's issue).
+"""
