@@ -353,7 +353,8 @@ def _fee_min_cot(soil: FEESoil, depth, surcharge, terms):
     gamma = (p2 * r - p1) * r + p0
     ok = (alpha > 0) & (gamma > 0)
     u = jnp.sqrt(jnp.where(ok, gamma, 1.0) / jnp.where(ok, alpha, 1.0))
-    x_lo, x_hi = 1.0 / np.tan(FEE_ANGLE_RANGE[1]), 1.0 / np.tan(FEE_ANGLE_RANGE[0])
+    # Python floats (weakly typed) so that a float32 soil stays float32
+    x_lo, x_hi = float(1.0 / np.tan(FEE_ANGLE_RANGE[1])), float(1.0 / np.tan(FEE_ANGLE_RANGE[0]))
     x = jnp.where(ok, (u - A0) / A1, x_lo)
     return jnp.clip(x, x_lo, x_hi)
 

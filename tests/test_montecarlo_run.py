@@ -380,3 +380,25 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
         assert got["peak_force_boom"][i] == pytest.approx(float(want.peak_ram_force[0]), rel=1e-9)
         assert got["fill"][i] == pytest.approx(float(want.fill), rel=1e-9, abs=1e-12)
         assert bool(got["diverged"][i]) == bool(want.diverged)
+
+
+def test_float32_runs_match_float64(spec_file, tmp_path):
+    """float32 is for throughput: on whole digs its figures of merit stay close to
+    float64's (the printed gains amplify rounding: Kp = 638 863 s^-2)."""
+    tables = {}
+    for dtype in ("float64", "float32"):
+        out = tmp_path / dtype
+        rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "4", "--out", str(out),
+                   "--no-progress", "--no-figures", "--devices", "1", "--dtype", dtype])
+        assert rc == 0
+        tables[dtype] = _table(out)
+    a, b = tables["float64"], tables["float32"]
+    np.testing.assert_array_equal(a["diverged"], b["diverged"])
+    ok = ~a["failed"]
+    assert ok.any()
+    # measured: mse 1e-3, edge errors 4e-3, energy 3e-4, fill 1e-7, peak forces 4e-2 (rounding
+    # times the printed gains while a ram chatters at its limit)
+    tolerance = {"mse": 1e-2, "max_edge_error_x": 2e-2, "max_edge_error_z": 2e-2, "energy": 3e-3, "fill": 1e-5,
+                 "peak_force_boom": 0.1, "peak_force_arm": 0.1, "peak_force_bucket": 0.1}
+    for k, rtol in tolerance.items():
+        np.testing.assert_allclose(b[k][ok], a[k][ok], rtol=rtol, err_msg=k)

@@ -490,3 +490,17 @@ def test_mixed_soil_has_no_file_form(tmp_path):
         save_soil(tmp_path / "m.toml", soil_preset("dry_sand", "mixed", weights=[1.0, 0.0, 0.0]))
     assert list(tmp_path.iterdir()) == []
     assert isinstance(load_soil(save_soil(tmp_path / "a.toml", silty_clay_1996())).soil, AlekseevaSoil)
+
+
+@pytest.mark.parametrize("model", ["alekseeva", "fee", "zelenin", "mixed"])
+def test_float32_soils_stay_float32(model):
+    from exdyn_jax.soil import SoilContact, tip_force
+    from exdyn_jax.soil_classes import SOIL_CLASSES, make_soil
+
+    props = {k: np.float32(v) for k, v in SOIL_CLASSES["sandy_loam"].central().items()}
+    kw = {"weights": np.asarray([0.2, 0.5, 0.3], np.float32)} if model == "mixed" else {}
+    soil = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), make_soil(model, props, **kw))
+    contact = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), SoilContact())
+    f = jax.jit(tip_force)(soil, contact, np.asarray([6.0, -1.7], np.float32), np.asarray([-0.5, 0.0], np.float32),
+                           np.float32(0.8))
+    assert f.dtype == np.float32
