@@ -7,7 +7,10 @@
   and soil parameters) by autodiff, and the identifiable base parameters.
 * :mod:`identification.least_squares`: the linear least-squares baseline with
   standard errors, correlations and identifiability statements.
+* :mod:`identification.equation_error`: the physically consistent fit of the
+  physical parameters (log-parametrised, optional priors) by optax on the
+  equation error, with Gauss-Newton standard errors.
 
-Not built yet: the physically consistent gradient fit, the simulation-error fit,
-experiment design and ``exdyn identify`` (see the project's issue).
+Not built yet: the simulation-error fit, experiment design, the benchmark and
+``exdyn identify`` (see the project's issue).
 """

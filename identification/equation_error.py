@@ -1,0 +1,696 @@
+"""The physically consistent fit on the equation error (estimator b).
+
+Where :mod:`identification.least_squares` fits the linear base parameters,
+this module fits the *physical* constants themselves, so that every estimate
+is a machine and a soil that exist:
+
+* per link i = 2, 3, 4 (boom, arm, bucket): ``mass_i`` (kg),
+  ``com_distance_i`` (m, from the proximal joint), ``com_angle_i`` (rad, signed
+  from the link line O_{i-1} -> O_i) and the centroidal ``inertia_zz_i``
+  (kg m^2);
+* friction: ``viscous2..4`` (N m s/rad) and ``coulomb2..4`` (N m), the Coulomb
+  shape ``tanh(qd / velocity_scale)`` fixed by the machine;
+* soil (Alekseeva, eq. 86): ``k_s`` (N/m^2), ``mu N`` (N) and ``eps`` (N/m^3),
+  with ``k_p``, ``N``, the slice ``b h``, ``V_b`` and the force direction taken
+  from the given soil (``mu = (mu N) / N``): only the products with ``k_p``
+  reach the forces, so ``k_p`` is held and the other three carry them.
+
+Unknowns ``z`` ``(21,)``: the logarithm of every positive constant (all of the
+above except the three centre-of-mass angles, which are free). Masses,
+distances, inertias, friction and soil constants therefore stay positive by
+construction, whatever the optimiser does.
+
+Residual, per sample k and joint j::
+
+    r_kj = w_kj * (Gamma(q_k) F_k - inverse_dynamics(machine(z), q_k, qd_k, qdd_k, f_tip=F_tip(soil(z))))_j
+
+with ``w`` the weights (default: 1 / RMS of each joint's measured torque, so
+the joints count alike and the loss is dimensionless), ``F_tip`` the
+simulator's own soil force (:func:`exdyn_jax.soil.tip_force`) at the recorded
+cut length. The loss, with optional Gaussian priors of width ``s_p`` around the
+start values ``z0`` (relative widths for the log-parameters, radians for the
+angles)::
+
+    L(z) = [ sum r^2 + prior_weight * sum_p ((z_p - z0_p) / s_p)^2 ] / (2 M)
+
+(M = 3 N equations). It is minimised by optax (``optax.lbfgs`` with its zoom
+line search, or ``optax.adam``) in one jit-compiled loop (``lax.while_loop``
+or ``lax.scan``).
+
+Uncertainty: the Gauss-Newton approximation at the optimum. ``J`` = ``jax.jacfwd``
+of the stacked residual (data rows, then the prior rows
+``sqrt(prior_weight) (z - z0) / s``) with respect to the fitted entries of
+``z``; its columns are scaled to unit norm and factorised by SVD; singular
+values at most ``rtol`` times the largest are directions the data (and
+priors) do not determine, reported in words, and never inverted. On the
+rest, ``cov_z = sigma^2 (J^T J)^+`` with ``sigma^2 = ||r||^2 / (M - rank)``
+(the data residual): standard errors of the log-parameters are relative
+errors; those of the physical values follow by the delta method
+(``p * se(log p)``). A parameter whose squared loading on undetermined
+directions exceeds 1e-6 gets an infinite standard error. Without priors the
+physical constants are *not* all identifiable: the boom's mass has no effect,
+the arm's and bucket's masses act only with the links inboard, and ``mu N``
+only adds to ``k_s b h`` for one slice (see ``docs/identification-ls.md``);
+the fit lands on one of the equivalent machines, and its base parameters are
+what the data determine.
+
+Enable float64 (``jax.config.update("jax_enable_x64", True)``) before calling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.dynamics import inverse_dynamics
+from exdyn_jax.kinematics import tip_position, tip_velocity
+from exdyn_jax.machine import Machine
+from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
+from identification.least_squares import _check_time, _row_weights, joint_torques
+from identification.regressor import (
+    FRICTION_NAMES,
+    LINK_LABELS,
+    _as_samples,
+    _check_soil_inputs,
+    _per_sample_axes,
+    parameter_vector,
+)
+
+_LINK_FIELDS = ("mass", "com_distance", "com_angle", "inertia_zz")
+_LINK_UNITS = ("kg", "m", "rad", "kg m^2")
+SOIL_PHYSICAL_NAMES = ("k_s", "mu N", "eps")
+PHYSICAL_NAMES = (
+    tuple(f"{field}{i}" for i in LINK_LABELS for field in _LINK_FIELDS) + FRICTION_NAMES + SOIL_PHYSICAL_NAMES
+)
+PHYSICAL_UNITS = (
+    tuple(u for _ in LINK_LABELS for u in _LINK_UNITS) + ("N m s/rad",) * 3 + ("N m",) * 3 + ("N/m^2", "N", "N/m^3")
+)
+N_PHYSICAL = len(PHYSICAL_NAMES)  # 21
+# True where z is the logarithm of the constant; the angles are free.
+IS_LOG = np.array([not name.startswith("com_angle") for name in PHYSICAL_NAMES])
+GROUPS = {
+    "inertial": tuple(range(12)),
+    "friction": tuple(range(12, 18)),
+    "soil": tuple(range(18, 21)),
+}
+METHODS = ("lbfgs", "adam")
+_DEFAULT_STEPS = {"lbfgs": 1000, "adam": 3000}
+_DEFAULT_LEARNING_RATE = {"lbfgs": None, "adam": 1e-2}
+# A fitted parameter whose squared loading on the undetermined directions
+# exceeds this gets an infinite standard error (as in least_squares).
+_LOADING_TOL = 1e-6
+
+
+def unconstrained_names() -> tuple[str, ...]:
+    """Names of the entries of ``z``: ``"log mass2"``, ..., ``"com_angle2"``, ..."""
+    return tuple(f"log {n}" if lg else n for n, lg in zip(PHYSICAL_NAMES, IS_LOG))
+
+
+# ----------------------------------------------------------------------------- parameter maps
+
+
+def physical_values(machine: Machine, soil: AlekseevaSoil | None = None) -> np.ndarray:
+    """The 21 physical constants of a machine and soil, ``(21,)`` numpy (SI).
+
+    Order as :data:`PHYSICAL_NAMES`; the soil entries are ``k_s``, ``mu N``,
+    ``eps`` (zero without a soil).
+    """
+    lk, fr = machine.links, machine.friction
+    per_link = np.stack([np.asarray(getattr(lk, f), np.float64) for f in _LINK_FIELDS], axis=-1).reshape(-1)
+    soil_part = np.zeros(3)
+    if soil is not None:
+        soil_part = np.array([np.asarray(x, np.float64) for x in (soil.k_s, soil.mu * soil.N, soil.eps)])
+    return np.concatenate([per_link, np.asarray(fr.viscous, np.float64), np.asarray(fr.coulomb, np.float64), soil_part])
+
+
+def to_unconstrained(p):
+    """``z`` from physical values ``p`` ``(21,)``: log of the positive ones."""
+    p = jnp.asarray(p)
+    return jnp.where(IS_LOG, jnp.log(jnp.where(IS_LOG, p, 1.0)), p)
+
+
+def to_physical(z):
+    """Physical values ``(21,)`` from ``z``: exp of the log entries."""
+    z = jnp.asarray(z)
+    return jnp.where(IS_LOG, jnp.exp(jnp.where(IS_LOG, z, 0.0)), z)
+
+
+def machine_with_physical(machine: Machine, p) -> Machine:
+    """``machine`` with the inertial and friction constants of ``p`` ``(21,)``.
+
+    The 3-D moments ``inertia_xx``, ``inertia_yy`` (unused by the digging
+    model) keep their ratios to ``inertia_zz`` so that a saved machine stays
+    physical. Everything else (kinematics, rams, limits, velocity scale) is
+    ``machine``'s.
+    """
+    p = jnp.asarray(p)
+    per_link = p[:12].reshape(3, 4)
+    lk = machine.links
+    izz = per_link[:, 3]
+    ratio = izz / lk.inertia_zz
+    links = dataclasses.replace(
+        lk, mass=per_link[:, 0], com_distance=per_link[:, 1], com_angle=per_link[:, 2], inertia_zz=izz,
+        inertia_xx=lk.inertia_xx * ratio, inertia_yy=lk.inertia_yy * ratio,
+    )
+    friction = dataclasses.replace(machine.friction, viscous=p[12:15], coulomb=p[15:18])
+    return dataclasses.replace(machine, links=links, friction=friction)
+
+
+def soil_with_physical(soil: AlekseevaSoil, p) -> AlekseevaSoil:
+    """``soil`` with ``k_s``, ``mu = (mu N) / N`` and ``eps`` from ``p[18:21]``
+    (``k_p``, ``N`` and the geometry are ``soil``'s)."""
+    p = jnp.asarray(p)
+    return dataclasses.replace(soil, k_s=p[18], mu=p[19] / soil.N, eps=p[20])
+
+
+# ----------------------------------------------------------------------------- the problem
+
+
+@pytree_dataclass
+class EquationProblem:
+    """Data and settings of one equation-error fit (a pytree; see
+    :func:`equation_problem`).
+
+    Attributes:
+        machine: the nominal machine (kinematics, rams, gravity, velocity scale).
+        soil: the Alekseeva soil with every leaf ``(N,)`` (one per sample), or None.
+        contact: the :class:`~exdyn_jax.soil.SoilContact` with leaves ``(N,)``, or None.
+        q, qd, qdd: ``(N, 3)`` rad, rad/s, rad/s^2.
+        cut_length: ``(N,)`` m (zeros without a soil).
+        tau: ``(N, 3)`` measured joint torques ``Gamma F_ram``, N m.
+        weights: ``(N, 3)`` weights of the torque equations, 1/(N m).
+        z0: ``(21,)`` unconstrained start values (also the prior centre).
+        prior_precision: ``(21,)`` ``prior_weight / s^2`` (0 where no prior).
+        free: static, indices into ``z`` of the fitted entries.
+    """
+
+    machine: Machine
+    soil: Any
+    contact: Any
+    q: Any
+    qd: Any
+    qdd: Any
+    cut_length: Any
+    tau: Any
+    weights: Any
+    z0: Any
+    prior_precision: Any
+    free: tuple[int, ...] = static_field()
+
+    @property
+    def n_equations(self) -> int:
+        """``M = 3 N``."""
+        return int(np.prod(np.shape(self.tau)))
+
+
+def full_unconstrained(problem: EquationProblem, z_free):
+    """``z`` ``(21,)``: the start values with the fitted entries ``z_free`` set."""
+    return jnp.asarray(problem.z0).at[jnp.asarray(problem.free)].set(z_free)
+
+
+def predicted_torques(problem: EquationProblem, z_free):
+    """Model joint torques ``(N, 3)`` (N m) for the fitted entries ``z_free``."""
+    p = to_physical(full_unconstrained(problem, z_free))
+    machine = machine_with_physical(problem.machine, p)
+
+    def one(q, qd, qdd, cut, soil, contact):
+        if soil is None:
+            return inverse_dynamics(machine, q, qd, qdd)
+        soil = soil_with_physical(soil, p)
+        f_tip = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
+        return inverse_dynamics(machine, q, qd, qdd, f_tip=f_tip)
+
+    return jax.vmap(one)(problem.q, problem.qd, problem.qdd, problem.cut_length, problem.soil, problem.contact)
+
+
+def equation_residual(problem: EquationProblem, z_free):
+    """Weighted equation error ``(N, 3)``: ``w * (tau - model torque)``."""
+    return problem.weights * (problem.tau - predicted_torques(problem, z_free))
+
+
+def _prior_rows(problem: EquationProblem, z_free):
+    free = jnp.asarray(problem.free)
+    return jnp.sqrt(problem.prior_precision[free]) * (z_free - problem.z0[free])
+
+
+def stacked_residual(problem: EquationProblem, z_free):
+    """``(3 N + k,)``: the weighted equation error (sample-major) and the
+    ``k`` prior rows ``sqrt(prior_weight) (z - z0) / s`` of the fitted entries;
+    the loss is half its squared norm over ``3 N``."""
+    return jnp.concatenate([equation_residual(problem, z_free).reshape(-1), _prior_rows(problem, z_free)])
+
+
+def equation_loss(problem: EquationProblem, z_free):
+    """The loss ``L(z)`` of the module docstring (dimensionless with the default
+    weights): ``0.5 * (||r||^2 + prior) / (3 N)``."""
+    r = stacked_residual(problem, z_free)
+    return 0.5 * jnp.sum(r * r) / problem.n_equations
+
+
+def _broadcast_leaves(tree, n: int, name: str):
+    _per_sample_axes(tree, n, name)  # validates: scalar or (n,) per leaf, naming the argument
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,)), tree)
+
+
+def _fit_indices(fit, soil) -> tuple[int, ...]:
+    if isinstance(fit, str):
+        fit = (fit,)
+    fit = tuple(fit)
+    unknown = [g for g in fit if g not in GROUPS]
+    if unknown or not fit:
+        raise ValueError(f"fit: expected a non-empty subset of {tuple(GROUPS)}, got {fit!r}")
+    if soil is None:
+        # without a soil model there are no soil constants to fit
+        fit = tuple(g for g in fit if g != "soil")
+        if not fit:
+            raise ValueError("fit: 'soil' alone needs a soil (soil=None was given)")
+    return tuple(sorted(i for g in fit for i in GROUPS[g]))
+
+
+def _prior_widths(prior, free) -> np.ndarray:
+    """``(21,)`` prior widths (inf where none) from None, a float or a mapping."""
+    widths = np.full(N_PHYSICAL, np.inf)
+    if prior is None:
+        return widths
+    if isinstance(prior, Mapping):
+        for key, value in prior.items():
+            if key not in PHYSICAL_NAMES:
+                raise ValueError(f"prior: unknown parameter {key!r}; names are {PHYSICAL_NAMES}")
+            widths[PHYSICAL_NAMES.index(key)] = float(value)
+    else:
+        widths[list(free)] = float(prior)
+    bad = np.flatnonzero(~(widths > 0))
+    if bad.size:
+        raise ValueError(f"prior: width of {PHYSICAL_NAMES[bad[0]]} must be positive, got {widths[bad[0]]}")
+    return widths
+
+
+def equation_problem(
+    machine: Machine,
+    t,
+    q,
+    qd,
+    qdd,
+    ram_forces,
+    *,
+    soil: AlekseevaSoil | None = None,
+    contact: SoilContact | None = None,
+    cut_length=None,
+    fit: Sequence[str] = ("inertial", "friction", "soil"),
+    prior=None,
+    prior_weight: float = 1.0,
+    weights=None,
+) -> EquationProblem:
+    """Check the data and build the :class:`EquationProblem` (see
+    :func:`fit_equation_error` for the arguments)."""
+    q = _as_samples(q, "q")
+    n = q.shape[0]
+    _check_time(t, n)
+    qd, qdd = _as_samples(qd, "qd", n), _as_samples(qdd, "qdd", n)
+    _check_soil_inputs(soil, contact, cut_length, "fit_equation_error")
+    free = _fit_indices(fit, soil)
+    dtype = jnp.result_type(float)
+    if dtype != jnp.float64:
+        warnings.warn("fit_equation_error: JAX is not in float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=3)
+    tau = joint_torques(machine, q, ram_forces)
+    if weights is None:
+        rms = np.sqrt(np.mean(tau**2, axis=0))
+        if np.any(rms == 0):
+            raise ValueError(f"ram_forces: joint {int(np.flatnonzero(rms == 0)[0])} has zero torque throughout; give weights")
+        w = np.broadcast_to(1.0 / rms, (n, 3))
+    else:
+        w = _row_weights(weights, n).reshape(n, 3)
+    cut = np.zeros(n)
+    if soil is not None:
+        for field in ("k_p", "k_s", "mu", "N", "eps"):
+            if np.shape(getattr(soil, field)) != ():
+                raise ValueError(f"soil.{field}: must be a scalar (one soil's constants are fitted), got shape {np.shape(getattr(soil, field))}")
+        if not np.asarray(soil.N) > 0:
+            raise ValueError(f"soil.N: must be positive (mu = (mu N) / N), got {soil.N}")
+        cut = np.asarray(cut_length, dtype=np.float64)
+        if cut.shape != (n,):
+            raise ValueError(f"cut_length: expected shape ({n},), got {cut.shape}")
+        bad = np.flatnonzero(~np.isfinite(cut) | (cut < 0))
+        if bad.size:
+            raise ValueError(f"cut_length[{bad[0]}]: must be finite and >= 0, got {cut[bad[0]]}")
+    p0 = physical_values(machine, soil)
+    for i in free:
+        if IS_LOG[i] and not p0[i] > 0:
+            raise ValueError(
+                f"machine/soil: start value of {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p0[i]}"
+            )
+    if not (np.isfinite(prior_weight) and prior_weight >= 0):
+        raise ValueError(f"prior_weight: must be finite and >= 0, got {prior_weight}")
+    widths = _prior_widths(prior, free)
+    z0 = np.where(IS_LOG, np.log(np.where(IS_LOG & (p0 > 0), p0, 1.0)), p0)
+    return EquationProblem(
+        machine=machine,
+        soil=None if soil is None else _broadcast_leaves(soil, n, "soil"),
+        contact=None if contact is None else _broadcast_leaves(contact, n, "contact"),
+        q=jnp.asarray(q, dtype), qd=jnp.asarray(qd, dtype), qdd=jnp.asarray(qdd, dtype),
+        cut_length=jnp.asarray(cut, dtype), tau=jnp.asarray(tau, dtype), weights=jnp.asarray(w, dtype),
+        z0=jnp.asarray(z0, dtype), prior_precision=jnp.asarray(prior_weight / widths**2, dtype),
+        free=free,
+    )
+
+
+# ----------------------------------------------------------------------------- optimisers
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size"))
+def _run_lbfgs(problem: EquationProblem, z_init, tol, *, steps: int, learning_rate, memory_size: int = 20):
+    fun = functools.partial(equation_loss, problem)
+    opt = optax.lbfgs(learning_rate=learning_rate, memory_size=memory_size)
+    value_and_grad = optax.value_and_grad_from_state(fun)
+    history = jnp.full((steps,), jnp.nan, z_init.dtype)
+
+    def cond(carry):
+        _, _, k, _, gnorm = carry
+        return (k < steps) & (gnorm > tol)
+
+    def body(carry):
+        z, state, k, history, _ = carry
+        value, grad = value_and_grad(z, state=state)
+        updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
+        return optax.apply_updates(z, updates), state, k + 1, history.at[k].set(value), jnp.max(jnp.abs(grad))
+
+    init = (z_init, opt.init(z_init), jnp.asarray(0), history, jnp.asarray(jnp.inf, z_init.dtype))
+    z, _, k, history, _ = jax.lax.while_loop(cond, body, init)
+    return z, k, history
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate"))
+def _run_adam(problem: EquationProblem, z_init, *, steps: int, learning_rate: float):
+    opt = optax.adam(learning_rate)
+    value_and_grad = jax.value_and_grad(functools.partial(equation_loss, problem))
+
+    def step(carry, _):
+        z, state = carry
+        value, grad = value_and_grad(z)
+        updates, state = opt.update(grad, state, z)
+        return (optax.apply_updates(z, updates), state), value
+
+    (z, _), history = jax.lax.scan(step, (z_init, opt.init(z_init)), None, length=steps)
+    return z, history
+
+
+@jax.jit
+def _jacobian(problem: EquationProblem, z_free):
+    return jax.jacfwd(functools.partial(stacked_residual, problem))(z_free)
+
+
+_loss_jit = jax.jit(equation_loss)
+_residual_jit = jax.jit(equation_residual)
+_predicted_jit = jax.jit(predicted_torques)
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclasses.dataclass(frozen=True)
+class EquationFitResult:
+    """The physically consistent fit (numpy arrays, SI units).
+
+    Attributes:
+        machine: the fitted :class:`~exdyn_jax.machine.Machine` (usable by every
+            other part of the project).
+        soil: the fitted :class:`~exdyn_jax.soil.AlekseevaSoil` (``k_p``, ``N``
+            and geometry as given), or None without a soil.
+        names: ``(21,)`` :data:`PHYSICAL_NAMES`; units in :data:`PHYSICAL_UNITS`.
+        fitted: indices of the entries that were fitted (the rest are held).
+        estimate: ``(21,)`` physical values (held ones at their start values).
+        z: ``(21,)`` unconstrained values (log of the positive constants).
+        std_error: ``(21,)`` of ``estimate`` (delta method); ``inf`` where the
+            data do not determine it, NaN where it was held.
+        log_std_error: ``(21,)`` of ``z``: relative errors of the log entries,
+            rad for the angles; same ``inf``/NaN convention.
+        covariance: ``(k, k)`` of the fitted entries of ``z`` (``k = len(fitted)``),
+            on the determined subspace.
+        correlation: ``(k, k)`` (NaN rows for undetermined entries).
+        loss: final value of the loss.
+        loss_history: ``(iterations,)`` loss before each iteration.
+        iterations: optimiser iterations taken.
+        method: ``"lbfgs"`` or ``"adam"``.
+        residual: ``(N, 3)`` measured minus fitted joint torque, N m (unweighted).
+        residual_rms: ``(3,)`` per joint, N m.
+        relative_residual_rms: ``(3,)`` ``residual_rms`` over the RMS measured torque.
+        residual_variance: ``sigma^2`` of the weighted data residual over
+            ``dof = 3 N - rank``.
+        dof: degrees of freedom.
+        singular_values: ``(k,)`` of the column-scaled Gauss-Newton Jacobian
+            (data and prior rows), descending.
+        undetermined_directions: ``(d, k)`` unit vectors (column-scaled
+            coordinates of the fitted ``z``) with singular value at most
+            ``rtol`` times the largest; the step in ``z`` they stand for is
+            ``direction / column_norms``.
+        column_norms: ``(k,)`` norms of the Jacobian's columns (1 for a zero column).
+        undetermined: plain statements of what the data cannot determine.
+    """
+
+    machine: Machine
+    soil: AlekseevaSoil | None
+    names: tuple[str, ...]
+    fitted: tuple[int, ...]
+    estimate: np.ndarray
+    z: np.ndarray
+    std_error: np.ndarray
+    log_std_error: np.ndarray
+    covariance: np.ndarray
+    correlation: np.ndarray
+    loss: float
+    loss_history: np.ndarray
+    iterations: int
+    method: str
+    residual: np.ndarray
+    residual_rms: np.ndarray
+    relative_residual_rms: np.ndarray
+    residual_variance: float
+    dof: int
+    singular_values: np.ndarray
+    undetermined_directions: np.ndarray
+    column_norms: np.ndarray
+    undetermined: tuple[str, ...]
+
+    def theta(self) -> np.ndarray:
+        """The linear parameter vector ``(21,)`` of the fitted machine and soil
+        (:func:`identification.regressor.parameter_vector`), for comparison
+        with the least-squares base parameters (``base.project(theta)``)."""
+        return parameter_vector(self.machine, self.soil)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (``inf``/NaN become ``None``)."""
+        f = lambda x: None if not np.isfinite(x) else float(x)
+        return {
+            "method": f"equation-{self.method}",
+            "parameters": [
+                {"name": n, "unit": u, "estimate": f(e), "std_error": f(s), "fitted": i in self.fitted}
+                for i, (n, u, e, s) in enumerate(zip(self.names, PHYSICAL_UNITS, self.estimate, self.std_error))
+            ],
+            "loss": f(self.loss),
+            "iterations": self.iterations,
+            "residual_rms_Nm": [f(x) for x in self.residual_rms],
+            "relative_residual_rms": [f(x) for x in self.relative_residual_rms],
+            "residual_variance": f(self.residual_variance),
+            "dof": self.dof,
+            "singular_values": [f(x) for x in self.singular_values],
+            "undetermined": list(self.undetermined),
+        }
+
+
+def _describe_direction(direction, names) -> str:
+    parts = [f"{direction[i]:+.3g} [{names[i]}]" for i in np.argsort(-np.abs(direction)) if abs(direction[i]) > 1e-3]
+    return " ".join(parts)
+
+
+def _uncertainty(J, r_data, n_rows: int, rtol: float):
+    """Gauss-Newton statistics of the fitted entries from ``J`` ``(M + k, k)``."""
+    k = J.shape[1]
+    norms = np.linalg.norm(J, axis=0)
+    zero = norms == 0
+    norms = np.where(zero, 1.0, norms)  # a zero column stays zero: singular value 0
+    _, s, Vt = np.linalg.svd(J / norms, full_matrices=False)
+    ok = s > rtol * s[0] if s.size and s[0] > 0 else np.zeros(k, bool)
+    rank = int(ok.sum())
+    dof = n_rows - rank
+    if dof <= 0:
+        raise ValueError(f"fit_equation_error: {n_rows} torque equations for {rank} determined parameters: need more samples")
+    sigma2 = float(r_data @ r_data) / dof
+    V = Vt[ok].T
+    cov = sigma2 * (V / s[ok] ** 2) @ V.T / np.outer(norms, norms)
+    null = Vt[~ok]
+    lost = np.sum(null**2, axis=0) > _LOADING_TOL
+    std = np.where(lost, np.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    corr[lost, :] = np.nan
+    corr[:, lost] = np.nan
+    return std, cov, corr, sigma2, dof, s, null, zero, norms
+
+
+def fit_equation_error(
+    machine: Machine,
+    t,
+    q,
+    qd,
+    qdd,
+    ram_forces,
+    *,
+    soil: AlekseevaSoil | None = None,
+    contact: SoilContact | None = None,
+    cut_length=None,
+    fit: Sequence[str] = ("inertial", "friction", "soil"),
+    prior: float | Mapping[str, float] | None = None,
+    prior_weight: float = 1.0,
+    weights=None,
+    steps: int | None = None,
+    learning_rate: float | None = None,
+    method: str = "lbfgs",
+    tol: float = 1e-13,
+    rtol: float = 1e-8,
+) -> EquationFitResult:
+    """Fit the physical constants to recorded motion and ram forces.
+
+    Args:
+        machine: the nominal machine: the start point (and prior centre) of
+            the fit; its kinematics, rams, gravity and friction velocity scale
+            are taken as known. Its masses, distances, inertias and friction
+            coefficients that are fitted must be positive.
+        t: ``(N,)`` sample times, s, strictly increasing.
+        q, qd, qdd: ``(N, 3)`` rad, rad/s, rad/s^2.
+        ram_forces: ``(N, 3)`` N (positive extends).
+        soil, contact, cut_length: the Alekseeva soil (start values of
+            ``k_s``, ``mu N``, ``eps``; ``k_p``, ``N``, ``b``, ``h``, ``V_b``,
+            ``direction_offset`` held), its :class:`~exdyn_jax.soil.SoilContact`
+            and the ``(N,)`` cut length, m. Geometry and contact leaves may be
+            ``(N,)``; the fitted constants are scalars. ``soil=None``: no soil
+            terms (the ``"soil"`` group is then dropped from ``fit``).
+        fit: groups to fit, any of ``"inertial"`` (12 link constants),
+            ``"friction"`` (6), ``"soil"`` (3); the rest are held.
+        prior: Gaussian prior widths around the start values: None (no prior),
+            one number for every fitted entry, or ``{name: width}`` with names
+            from :data:`PHYSICAL_NAMES`. Width of ``log p`` (relative: 0.2 is
+            about 20 %) for the positive constants, rad for ``com_angle*``.
+        prior_weight: factor on the prior term (1 with calibrated weights
+            gives the posterior mode).
+        weights: ``None`` (1 / RMS measured torque of each joint), ``(3,)`` or
+            ``(N, 3)``: weights of the torque equations, 1/(N m); 1 / noise
+            standard deviation makes ``residual_variance`` about 1.
+        steps: maximum iterations (default 1000 for L-BFGS, 3000 for Adam).
+        learning_rate: Adam's step (default 1e-2, in the log-parameters);
+            L-BFGS: None uses the zoom line search's step (default).
+        method: ``"lbfgs"`` (``optax.lbfgs``, stops when the largest gradient
+            entry is at most ``tol``) or ``"adam"`` (``optax.adam``, runs all steps).
+        tol: L-BFGS stopping tolerance on the gradient of the loss.
+        rtol: relative singular-value tolerance of the undetermined directions.
+
+    Returns:
+        :class:`EquationFitResult`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    steps = _DEFAULT_STEPS[method] if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: must be >= 1, got {steps}")
+    learning_rate = _DEFAULT_LEARNING_RATE[method] if learning_rate is None else float(learning_rate)
+    if learning_rate is not None and not learning_rate > 0:
+        raise ValueError(f"learning_rate: must be positive, got {learning_rate}")
+    problem = equation_problem(
+        machine, t, q, qd, qdd, ram_forces, soil=soil, contact=contact, cut_length=cut_length,
+        fit=fit, prior=prior, prior_weight=prior_weight, weights=weights,
+    )
+    free = list(problem.free)
+    z_init = problem.z0[jnp.asarray(free)]
+    if method == "lbfgs":
+        z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=learning_rate)
+        iterations = int(iterations)
+        history = np.asarray(history)[:iterations]
+    else:
+        z_free, history = _run_adam(problem, z_init, steps=steps, learning_rate=learning_rate)
+        iterations, history = steps, np.asarray(history)
+    loss = float(_loss_jit(problem, z_free))
+    if not np.isfinite(loss):
+        raise FloatingPointError(f"fit_equation_error: the loss is {loss} after {iterations} iterations; lower learning_rate")
+
+    z = np.asarray(full_unconstrained(problem, z_free))
+    p = np.asarray(to_physical(z))
+    fitted_machine = machine_with_physical(machine, p)
+    fitted_soil = None if soil is None else soil_with_physical(soil, p)
+
+    residual = np.asarray(problem.tau - _predicted_jit(problem, z_free))
+    r_data = np.asarray(_residual_jit(problem, z_free)).reshape(-1)
+    J = np.asarray(_jacobian(problem, z_free))
+    std_f, cov, corr, sigma2, dof, s, null, zero, norms = _uncertainty(J, r_data, problem.n_equations, rtol)
+
+    log_std = np.full(N_PHYSICAL, np.nan)
+    log_std[free] = std_f
+    std = np.where(IS_LOG, p * log_std, log_std)
+    znames = unconstrained_names()
+    free_names = [znames[i] for i in free]
+    statements = [
+        f"{PHYSICAL_NAMES[i]}: not determined: it has no effect on the joint torques of these data"
+        for i, z_col in zip(free, zero) if z_col
+    ]
+    for d in null:
+        if np.sum(d[~zero] ** 2) < 1e-12:
+            continue  # the direction of a zero column, stated above
+        statements.append(f"these data do not determine the combination {_describe_direction(d, free_names)}")
+    tau_rms = np.sqrt(np.mean(np.asarray(problem.tau) ** 2, axis=0))
+    rms = np.sqrt(np.mean(residual**2, axis=0))
+    return EquationFitResult(
+        machine=fitted_machine,
+        soil=fitted_soil,
+        names=PHYSICAL_NAMES,
+        fitted=tuple(free),
+        estimate=p,
+        z=z,
+        std_error=std,
+        log_std_error=log_std,
+        covariance=cov,
+        correlation=corr,
+        loss=loss,
+        loss_history=history,
+        iterations=iterations,
+        method=method,
+        residual=residual,
+        residual_rms=rms,
+        relative_residual_rms=rms / np.where(tau_rms > 0, tau_rms, 1.0),
+        residual_variance=sigma2,
+        dof=dof,
+        singular_values=s,
+        undetermined_directions=null,
+        column_norms=norms,
+        undetermined=tuple(statements),
+    )
+
+
+__all__ = [
+    "GROUPS",
+    "IS_LOG",
+    "PHYSICAL_NAMES",
+    "PHYSICAL_UNITS",
+    "SOIL_PHYSICAL_NAMES",
+    "EquationFitResult",
+    "EquationProblem",
+    "equation_loss",
+    "equation_problem",
+    "equation_residual",
+    "fit_equation_error",
+    "full_unconstrained",
+    "machine_with_physical",
+    "physical_values",
+    "predicted_torques",
+    "soil_with_physical",
+    "stacked_residual",
+    "to_physical",
+    "to_unconstrained",
+    "unconstrained_names",
+]
