@@ -203,16 +203,52 @@ def _check_out(out: Path) -> None:
         raise UsageError(f"--out {out}: folder is not writable")
 
 
+def machine_option(text: str, option: str = "--machine"):
+    """The machine a ``--machine NAME|FILE`` option names; UsageError otherwise."""
+    from exdyn_jax.machine import PRESETS, MachineError, load_machine
+
+    if text not in PRESETS:
+        _existing_file(text, option, f" (and not a preset: {', '.join(PRESETS)})")
+    try:
+        return load_machine(text)
+    except MachineError as exc:
+        raise UsageError(f"{option}: {exc}") from None
+
+
+def gains_option(text: str, machine, plan, option: str = "--gains"):
+    """The gains a ``--gains NAME|FILE`` option names, as ``(gains, mass_offset)``
+    (``mass_offset`` from a gains file, else ``None``); UsageError otherwise."""
+    from exdyn_jax.config_io import ConfigError, load_gains
+    from exdyn_jax.controller import GainsError
+    from exdyn_jax.kinematics import ReachError
+    from exdyn_jax.scenario import drag_pose, named_gains
+
+    if text in GAIN_CHOICES:
+        try:
+            q_op = drag_pose(machine, plan) if text == "second-order-torque" else None
+            return named_gains(text, machine, q_op), None
+        except (ReachError, GainsError) as exc:
+            raise UsageError(f"{option} {text}: {exc}") from None
+    if Path(text).suffix.lower() == ".toml" or Path(text).exists():
+        _existing_file(text, option)
+        try:
+            cfg = load_gains(text)
+        except ConfigError as exc:
+            raise UsageError(f"{option}: {exc}") from None
+        return cfg.gains, cfg.mass_offset
+    raise UsageError(f"{option} {text!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
+
+
 def _prepare(args) -> _Run:
     """Load, check and assemble everything; raise :class:`UsageError` on any bad input."""
     import numpy as np
 
-    from exdyn_jax.config_io import ConfigError, load_gains, load_plan, load_soil
-    from exdyn_jax.controller import Controller, GainsError
+    from exdyn_jax.config_io import ConfigError, load_plan, load_soil
+    from exdyn_jax.controller import Controller
     from exdyn_jax.kinematics import ReachError
-    from exdyn_jax.machine import PRESETS, MachineError, load_machine
+    from exdyn_jax.machine import PRESETS
     from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
-    from exdyn_jax.scenario import Scenario, drag_pose, named_gains, plan_reference
+    from exdyn_jax.scenario import Scenario, plan_reference
     from exdyn_jax.soil import SoilContact, silty_clay_1996
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
 
@@ -221,12 +257,7 @@ def _prepare(args) -> _Run:
 
     # machine
     is_preset = args.machine in PRESETS
-    if not is_preset:
-        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
-    try:
-        machine = load_machine(args.machine)
-    except MachineError as exc:
-        raise UsageError(f"--machine: {exc}") from None
+    machine = machine_option(args.machine)
 
     # soil
     soil_cfg = None
@@ -268,23 +299,8 @@ def _prepare(args) -> _Run:
     contact = soil_cfg.make_contact(plan.ground_height) if soil_cfg is not None else SoilContact(ground_height=plan.ground_height)
 
     # gains
-    file_offset = None
-    if args.gains in GAIN_CHOICES:
-        try:
-            q_op = drag_pose(machine, plan) if args.gains == "second-order-torque" else None
-            gains = named_gains(args.gains, machine, q_op)
-        except (ReachError, GainsError) as exc:
-            raise UsageError(f"--gains {args.gains}: {exc}") from None
-        gains_label = args.gains
-    elif Path(args.gains).suffix.lower() == ".toml" or Path(args.gains).exists():
-        _existing_file(args.gains, "--gains")
-        try:
-            cfg = load_gains(args.gains)
-        except ConfigError as exc:
-            raise UsageError(f"--gains: {exc}") from None
-        gains, file_offset, gains_label = cfg.gains, cfg.mass_offset, args.gains
-    else:
-        raise UsageError(f"--gains {args.gains!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
+    gains, file_offset = gains_option(args.gains, machine, plan)
+    gains_label = args.gains
     if args.kf is not None:
         gains = dataclasses.replace(gains, kf=np.full(3, float(args.kf)))
     mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)

@@ -91,9 +91,9 @@ def _setup_devices(args) -> None:
     if args.process_id is not None and not (0 <= args.process_id < args.num_processes):
         raise UsageError(f"--process-id {args.process_id}: must lie in 0..{args.num_processes - 1}")
     if not xla_bridge.backends_are_initialized():
-        # host devices: one per core by default (XLA:CPU spreads one device over the cores badly)
-        want = args.devices or (os.cpu_count() or 1)
-        jax.config.update("jax_num_cpu_devices", int(want))
+        # host devices: one per core (XLA:CPU spreads one device over the cores badly);
+        # --devices then picks the first N local devices, whatever the platform
+        jax.config.update("jax_num_cpu_devices", int(os.cpu_count() or 1))
         if args.coordinator is not None:
             jax.config.update("jax_cpu_collectives_implementation", "gloo")
             jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
@@ -108,12 +108,16 @@ def _prepare(args):
     """Check every input; build the base scenario and the spec. Raises UsageError naming the option."""
     import numpy as np
 
-    from exdyn_jax.cli import UsageError, _check_out, _existing_file
-    from exdyn_jax.config_io import ConfigError, load_gains, load_plan, load_soil
-    from exdyn_jax.controller import Controller, GainsError
+    from exdyn_jax.cli import (
+        UsageError,
+        _check_out,
+        _existing_file,
+        gains_option,
+        machine_option,
+    )
+    from exdyn_jax.config_io import ConfigError, load_plan, load_soil
+    from exdyn_jax.controller import Controller
     from exdyn_jax.kinematics import ReachError
-    from exdyn_jax.machine import PRESETS, MachineError, load_machine
-    from exdyn_jax.names import GAIN_CHOICES
     from exdyn_jax.reference import (
         TrajectoryError,
         default_dig_plan,
@@ -121,7 +125,6 @@ def _prepare(args):
         sample_reference,
         validate_plan,
     )
-    from exdyn_jax.scenario import drag_pose, named_gains
     from exdyn_jax.soil import SoilContact
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
     from montecarlo.engine import DigBase
@@ -137,12 +140,7 @@ def _prepare(args):
     except SpecError as exc:
         raise UsageError(f"--spec: {exc}") from None
 
-    if args.machine not in PRESETS:
-        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
-    try:
-        machine = load_machine(args.machine)
-    except MachineError as exc:
-        raise UsageError(f"--machine: {exc}") from None
+    machine = machine_option(args.machine)
 
     if args.plan is not None:
         _existing_file(args.plan, "--plan")
@@ -160,22 +158,7 @@ def _prepare(args):
     except (ReachError, TrajectoryError) as exc:
         raise UsageError(f"{'--plan ' + args.plan if args.plan else 'dig plan'}: {exc}") from None
 
-    file_offset = None
-    if args.gains in GAIN_CHOICES:
-        try:
-            q_op = drag_pose(machine, plan) if args.gains == "second-order-torque" else None
-            gains = named_gains(args.gains, machine, q_op)
-        except (ReachError, GainsError) as exc:
-            raise UsageError(f"--gains {args.gains}: {exc}") from None
-    elif Path(args.gains).exists() or Path(args.gains).suffix.lower() == ".toml":
-        _existing_file(args.gains, "--gains")
-        try:
-            cfg = load_gains(args.gains)
-        except ConfigError as exc:
-            raise UsageError(f"--gains: {exc}") from None
-        gains, file_offset = cfg.gains, cfg.mass_offset
-    else:
-        raise UsageError(f"--gains {args.gains!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
+    gains, file_offset = gains_option(args.gains, machine, plan)
     mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)
     if not mass_offset > -1:
         raise UsageError(f"--mass-offset {mass_offset}: must be greater than -1")

@@ -92,9 +92,8 @@ def _floats(text: str, option: str, n: int | None = None) -> list[float]:
 
 def _prepare(args):
     """Check every input and build what the run needs; raise UsageError naming the option."""
-    from exdyn_jax.cli import UsageError, _check_out, _existing_file
+    from exdyn_jax.cli import UsageError, _check_out, _existing_file, machine_option
     from exdyn_jax.config_io import ConfigError, load_gains, load_soil
-    from exdyn_jax.machine import PRESETS, MachineError, load_machine
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.scenario import drag_pose, named_gains
     from exdyn_jax.soil import silty_clay_1996
@@ -121,12 +120,7 @@ def _prepare(args):
         raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
     out = Path(args.out)
     _check_out(out)
-    if args.machine not in PRESETS:
-        _existing_file(args.machine, "--machine", f" (and not a preset: {', '.join(PRESETS)})")
-    try:
-        machine = load_machine(args.machine)
-    except MachineError as exc:
-        raise UsageError(f"--machine: {exc}") from None
+    machine = machine_option(args.machine)
     if args.soil == "silty_clay_1996":
         soil, contact = silty_clay_1996(), None
     else:
