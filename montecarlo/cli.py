@@ -73,11 +73,6 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     return p
 
 
-def default_spec_path() -> Path:
-    """The shipped example spec."""
-    return Path(__file__).resolve().parent / "data" / "soils.toml"
-
-
 def _setup_devices(args) -> None:
     """Choose the device count and start jax.distributed before any backend exists."""
     import jax
@@ -128,7 +123,7 @@ def _prepare(args):
     from exdyn_jax.soil import SoilContact
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
     from montecarlo.engine import DigBase
-    from montecarlo.spec import SpecError, load_spec
+    from montecarlo.spec import SpecError, default_spec_path, load_spec
 
     out = Path(args.out)
     _check_out(out)
@@ -260,4 +255,4 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["add_parser", "default_spec_path", "run"]
+__all__ = ["add_parser", "run"]

@@ -37,6 +37,7 @@ from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
 from exdyn_jax.simulation import simulate_batch
 from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
 from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
+from montecarlo.spec import NON_SOIL_PARAMETERS, SOIL_QUANTITIES
 
 RAMS = ("boom", "arm", "bucket")
 # columns of the per-sample results, after the sample index, class, model and the sampled values
@@ -51,7 +52,6 @@ OUTPUTS = (
 FLAGS = ("diverged", "saturated", "unreachable", "failed")
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
-OTHER_PARAMETERS = ("cut_depth", "ground_height", "mass_offset", "kp_scale", "kd_scale", "kf", "mass_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +127,8 @@ class DigBatch:
 
     Args:
         base: :class:`DigBase`.
-        names: the sampled names (soil properties and any of ``OTHER_PARAMETERS``).
+        names: the sampled names (``montecarlo.spec``'s soil quantities and any of
+            its ``NON_SOIL_PARAMETERS``).
         models: model forms present (subset of ``SOIL_MODELS``); one form is
             simulated as that model, several as a ``MixedSoil`` whose one-hot
             weights pick each sample's form.
@@ -136,8 +137,7 @@ class DigBatch:
     """
 
     def __init__(self, base: DigBase, names, models, dtype=np.float64, devices=None):
-        unknown = [n for n in names if n not in SOIL_PROPERTIES and n not in OTHER_PARAMETERS
-                   and n not in ("delta_ratio", "adhesion_ratio")]
+        unknown = [n for n in names if n not in SOIL_QUANTITIES and n not in NON_SOIL_PARAMETERS]
         if unknown:
             raise ValueError(f"unknown sampled parameter(s): {', '.join(unknown)}")
         bad = [m for m in models if m not in SOIL_MODELS]
@@ -245,11 +245,10 @@ class DigBatch:
         ctrl, c_axes = replace(ctrl, gains=gains), replace(c_axes, gains=g_axes)
         if "mass_offset" in v:
             ctrl, c_axes = replace(ctrl, mass_offset=v["mass_offset"]), replace(c_axes, mass_offset=0)
-        nominal_soil = None if b.controller_soil is None else b.controller_soil
         s = simulate_batch(
             machine, soil, contact, ctrl, ref,
             in_axes=(machine_axes, soil_axes, contact_axes, c_axes, ref_axes),
-            nominal_soil=nominal_soil, substeps=b.substeps,
+            nominal_soil=b.controller_soil, substeps=b.substeps,
         )
         out = {
             "mse": s.mse, "rms": s.rms,
@@ -309,4 +308,4 @@ def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
 
 
-__all__ = ["FLAGS", "OTHER_PARAMETERS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]
+__all__ = ["FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]

@@ -265,13 +265,12 @@ def run_montecarlo(
     if pid != 0:
         return RunResult(out, None, None, len(todo), len(done), compile_s, run_s)
 
-    kinds = None
     tables = []
     for c in range(n_chunks):
         p = storage.chunk_path(out, c, fmt)
         if not p.exists():
             raise RunError(f"{p}: missing after the run (a process did not finish its chunks)")
-        tables.append(storage.read_table(p, kinds))
+        tables.append(storage.read_table(p))
     table = storage.concat_tables(tables)
     storage.write_table(out / "samples.csv", table)
     if storage.have_parquet():

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from exdyn_jax._io import atomic_write_bytes, atomic_write_text
+from montecarlo.engine import FLAGS
 
 FORMATS = ("auto", "parquet", "csv")
 MANIFEST = "manifest.json"
@@ -102,10 +103,7 @@ def write_table(path: str | os.PathLike, table: Mapping[str, np.ndarray]) -> Pat
 
 
 # the types of a result table's columns that are not float
-RESULT_KINDS = {
-    "sample": "int", "soil_class": "str", "model": "str",
-    "diverged": "bool", "saturated": "bool", "unreachable": "bool", "failed": "bool",
-}
+RESULT_KINDS = {"sample": "int", "soil_class": "str", "model": "str", **{flag: "bool" for flag in FLAGS}}
 
 
 def read_table(path: str | os.PathLike, kinds: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
