@@ -54,6 +54,14 @@ only adds to ``k_s b h`` for one slice (see ``docs/identification-ls.md``);
 the fit lands on one of the equivalent machines, and its base parameters are
 what the data determine.
 
+Several digs, one machine (``soil_groups``): an ``(N,)`` integer array gives
+each sample's dig ``0..G-1``. The 18 machine constants stay shared and every
+dig gets its own ``k_s``, ``mu N``, ``eps``: ``z`` has ``18 + 3 G`` entries
+(:func:`physical_names`, e.g. ``"k_s[dig 1]"``) and the vmapped residual
+gathers each sample's soil constants by its dig. ``k_p``, ``N`` and the
+geometry are held as given (scalars, or ``(N,)`` leaves, e.g. each dig's
+slice ``h``).
+
 Enable float64 (``jax.config.update("jax_enable_x64", True)``) before calling.
 """
 
@@ -75,7 +83,7 @@ from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
-from identification.least_squares import _check_time, _row_weights, joint_torques
+from identification.least_squares import _check_time, _row_weights, check_soil_groups, joint_torques
 from identification.regressor import (
     FRICTION_NAMES,
     LINK_LABELS,
@@ -110,9 +118,39 @@ _DEFAULT_LEARNING_RATE = {"lbfgs": None, "adam": 1e-2}
 _LOADING_TOL = 1e-6
 
 
-def unconstrained_names() -> tuple[str, ...]:
-    """Names of the entries of ``z``: ``"log mass2"``, ..., ``"com_angle2"``, ..."""
-    return tuple(f"log {n}" if lg else n for n, lg in zip(PHYSICAL_NAMES, IS_LOG))
+N_MACHINE_PHYSICAL = 18  # the machine's constants, shared by all digs
+
+
+def physical_names(n_digs: int | None = None) -> tuple[str, ...]:
+    """Names of the physical constants: :data:`PHYSICAL_NAMES` (21) for one
+    soil, else the 18 machine constants and per dig ``"k_s[dig g]"``,
+    ``"mu N[dig g]"``, ``"eps[dig g]"`` (``18 + 3 G``)."""
+    if n_digs is None:
+        return PHYSICAL_NAMES
+    return PHYSICAL_NAMES[:N_MACHINE_PHYSICAL] + tuple(
+        f"{name}[dig {g}]" for g in range(n_digs) for name in SOIL_PHYSICAL_NAMES
+    )
+
+
+def physical_units(n_digs: int | None = None) -> tuple[str, ...]:
+    """Units of :func:`physical_names` (SI)."""
+    if n_digs is None:
+        return PHYSICAL_UNITS
+    return PHYSICAL_UNITS[:N_MACHINE_PHYSICAL] + PHYSICAL_UNITS[N_MACHINE_PHYSICAL:] * n_digs
+
+
+def _is_log_mask(size: int) -> np.ndarray:
+    """``IS_LOG`` for a vector of ``18 + 3 G`` constants (every soil constant is positive)."""
+    if size < N_MACHINE_PHYSICAL or (size - N_MACHINE_PHYSICAL) % 3:
+        raise ValueError(f"z: expected 18 + 3 G entries (G soils), got {size}")
+    return np.concatenate([IS_LOG[:N_MACHINE_PHYSICAL], np.ones(size - N_MACHINE_PHYSICAL, bool)])
+
+
+def unconstrained_names(n_digs: int | None = None) -> tuple[str, ...]:
+    """Names of the entries of ``z``: ``"log mass2"``, ..., ``"com_angle2"``, ...
+    (with ``n_digs``, the soil entries name their dig: ``"log k_s[dig 1]"``)."""
+    names = physical_names(n_digs)
+    return tuple(f"log {n}" if lg else n for n, lg in zip(names, _is_log_mask(len(names))))
 
 
 # ----------------------------------------------------------------------------- parameter maps
@@ -133,15 +171,17 @@ def physical_values(machine: Machine, soil: AlekseevaSoil | None = None) -> np.n
 
 
 def to_unconstrained(p):
-    """``z`` from physical values ``p`` ``(21,)``: log of the positive ones."""
+    """``z`` from physical values ``p`` ``(21,)`` (or ``(18 + 3 G,)``): log of the positive ones."""
     p = jnp.asarray(p)
-    return jnp.where(IS_LOG, jnp.log(jnp.where(IS_LOG, p, 1.0)), p)
+    is_log = _is_log_mask(p.shape[-1])
+    return jnp.where(is_log, jnp.log(jnp.where(is_log, p, 1.0)), p)
 
 
 def to_physical(z):
-    """Physical values ``(21,)`` from ``z``: exp of the log entries."""
+    """Physical values ``(21,)`` (or ``(18 + 3 G,)``) from ``z``: exp of the log entries."""
     z = jnp.asarray(z)
-    return jnp.where(IS_LOG, jnp.exp(jnp.where(IS_LOG, z, 0.0)), z)
+    is_log = _is_log_mask(z.shape[-1])
+    return jnp.where(is_log, jnp.exp(jnp.where(is_log, z, 0.0)), z)
 
 
 def machine_with_physical(machine: Machine, p) -> Machine:
@@ -165,11 +205,13 @@ def machine_with_physical(machine: Machine, p) -> Machine:
     return dataclasses.replace(machine, links=links, friction=friction)
 
 
-def soil_with_physical(soil: AlekseevaSoil, p) -> AlekseevaSoil:
+def soil_with_physical(soil: AlekseevaSoil, p, dig: int = 0) -> AlekseevaSoil:
     """``soil`` with ``k_s``, ``mu = (mu N) / N`` and ``eps`` from ``p[18:21]``
-    (``k_p``, ``N`` and the geometry are ``soil``'s)."""
+    (``k_p``, ``N`` and the geometry are ``soil``'s); with several digs
+    (``p`` ``(18 + 3 G,)``) those of dig ``dig``, ``p[18 + 3 dig : 21 + 3 dig]``."""
     p = jnp.asarray(p)
-    return dataclasses.replace(soil, k_s=p[18], mu=p[19] / soil.N, eps=p[20])
+    i = N_MACHINE_PHYSICAL + 3 * int(dig)
+    return dataclasses.replace(soil, k_s=p[i], mu=p[i + 1] / soil.N, eps=p[i + 2])
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -188,9 +230,12 @@ class EquationProblem:
         cut_length: ``(N,)`` m (zeros without a soil).
         tau: ``(N, 3)`` measured joint torques ``Gamma F_ram``, N m.
         weights: ``(N, 3)`` weights of the torque equations, 1/(N m).
-        z0: ``(21,)`` unconstrained start values (also the prior centre).
-        prior_precision: ``(21,)`` ``prior_weight / s^2`` (0 where no prior).
+        z0: ``(P,)`` unconstrained start values (also the prior centre);
+            ``P = 21``, or ``18 + 3 G`` with one soil per dig.
+        prior_precision: ``(P,)`` ``prior_weight / s^2`` (0 where no prior).
         free: static, indices into ``z`` of the fitted entries.
+        soil_group: ``(N,)`` integer dig of each sample (zeros for one soil).
+        n_digs: static, ``G`` with one soil per dig, else ``None``.
     """
 
     machine: Machine
@@ -205,6 +250,8 @@ class EquationProblem:
     z0: Any
     prior_precision: Any
     free: tuple[int, ...] = static_field()
+    soil_group: Any = None
+    n_digs: int | None = static_field(default=None)
 
     @property
     def n_equations(self) -> int:
@@ -213,7 +260,7 @@ class EquationProblem:
 
 
 def full_unconstrained(problem: EquationProblem, z_free):
-    """``z`` ``(21,)``: the start values with the fitted entries ``z_free`` set."""
+    """``z`` ``(P,)``: the start values with the fitted entries ``z_free`` set."""
     return jnp.asarray(problem.z0).at[jnp.asarray(problem.free)].set(z_free)
 
 
@@ -229,7 +276,21 @@ def predicted_torques(problem: EquationProblem, z_free):
         f_tip = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
         return inverse_dynamics(machine, q, qd, qdd, f_tip=f_tip)
 
-    return jax.vmap(one)(problem.q, problem.qd, problem.qdd, problem.cut_length, problem.soil, problem.contact)
+    if problem.n_digs is None or problem.soil is None:
+        return jax.vmap(one)(problem.q, problem.qd, problem.qdd, problem.cut_length, problem.soil, problem.contact)
+
+    # one soil per dig: each sample gathers the (k_s, mu N, eps) of its dig
+    per_dig = p[N_MACHINE_PHYSICAL:].reshape(problem.n_digs, 3)
+    per_sample = per_dig[problem.soil_group]  # (N, 3)
+
+    def one_dig(q, qd, qdd, cut, soil, contact, constants):
+        soil = dataclasses.replace(soil, k_s=constants[0], mu=constants[1] / soil.N, eps=constants[2])
+        f_tip = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
+        return inverse_dynamics(machine, q, qd, qdd, f_tip=f_tip)
+
+    return jax.vmap(one_dig)(
+        problem.q, problem.qd, problem.qdd, problem.cut_length, problem.soil, problem.contact, per_sample
+    )
 
 
 def equation_residual(problem: EquationProblem, z_free):
@@ -261,7 +322,7 @@ def _broadcast_leaves(tree, n: int, name: str):
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.result_type(float)), (n,)), tree)
 
 
-def _fit_indices(fit, soil) -> tuple[int, ...]:
+def _fit_indices(fit, soil, n_digs: int | None = None) -> tuple[int, ...]:
     if isinstance(fit, str):
         fit = (fit,)
     fit = tuple(fit)
@@ -273,24 +334,28 @@ def _fit_indices(fit, soil) -> tuple[int, ...]:
         fit = tuple(g for g in fit if g != "soil")
         if not fit:
             raise ValueError("fit: 'soil' alone needs a soil (soil=None was given)")
-    return tuple(sorted(i for g in fit for i in GROUPS[g]))
+    groups = dict(GROUPS)
+    if n_digs is not None:
+        groups["soil"] = tuple(range(N_MACHINE_PHYSICAL, N_MACHINE_PHYSICAL + 3 * n_digs))
+    return tuple(sorted(i for g in fit for i in groups[g]))
 
 
-def _prior_widths(prior, free) -> np.ndarray:
-    """``(21,)`` prior widths (inf where none) from None, a float or a mapping."""
-    widths = np.full(N_PHYSICAL, np.inf)
+def _prior_widths(prior, free, names: Sequence[str] = PHYSICAL_NAMES) -> np.ndarray:
+    """``(P,)`` prior widths (inf where none) from None, a float or a mapping."""
+    names = tuple(names)
+    widths = np.full(len(names), np.inf)
     if prior is None:
         return widths
     if isinstance(prior, Mapping):
         for key, value in prior.items():
-            if key not in PHYSICAL_NAMES:
-                raise ValueError(f"prior: unknown parameter {key!r}; names are {PHYSICAL_NAMES}")
-            widths[PHYSICAL_NAMES.index(key)] = float(value)
+            if key not in names:
+                raise ValueError(f"prior: unknown parameter {key!r}; names are {names}")
+            widths[names.index(key)] = float(value)
     else:
         widths[list(free)] = float(prior)
     bad = np.flatnonzero(~(widths > 0))
     if bad.size:
-        raise ValueError(f"prior: width of {PHYSICAL_NAMES[bad[0]]} must be positive, got {widths[bad[0]]}")
+        raise ValueError(f"prior: width of {names[bad[0]]} must be positive, got {widths[bad[0]]}")
     return widths
 
 
@@ -309,6 +374,7 @@ def equation_problem(
     prior=None,
     prior_weight: float = 1.0,
     weights=None,
+    soil_groups=None,
 ) -> EquationProblem:
     """Check the data and build the :class:`EquationProblem` (see
     :func:`fit_equation_error` for the arguments)."""
@@ -317,7 +383,13 @@ def equation_problem(
     _check_time(t, n)
     qd, qdd = _as_samples(qd, "qd", n), _as_samples(qdd, "qdd", n)
     _check_soil_inputs(soil, contact, cut_length, "fit_equation_error")
-    free = _fit_indices(fit, soil)
+    groups, n_digs = np.zeros(n, np.int64), None
+    if soil_groups is not None:
+        if soil is None:
+            raise ValueError("soil_groups: one soil per dig needs a soil (soil=None was given)")
+        groups, n_digs = check_soil_groups(soil_groups, n)
+    free = _fit_indices(fit, soil, n_digs)
+    names = physical_names(n_digs)
     dtype = jnp.result_type(float)
     if dtype != jnp.float64:
         warnings.warn("fit_equation_error: JAX is not in float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=3)
@@ -330,10 +402,15 @@ def equation_problem(
     else:
         w = _row_weights(weights, n).reshape(n, 3)
     cut = np.zeros(n)
+    p0 = physical_values(machine)
     if soil is not None:
+        # with one soil per dig, k_s, mu, eps may be (G,): each dig's start value
+        per_dig = ("k_s", "mu", "eps") if n_digs is not None else ()
         for field in ("k_p", "k_s", "mu", "N", "eps"):
-            if np.shape(getattr(soil, field)) != ():
-                raise ValueError(f"soil.{field}: must be a scalar (one soil's constants are fitted), got shape {np.shape(getattr(soil, field))}")
+            shape = np.shape(getattr(soil, field))
+            if shape != () and not (field in per_dig and shape == (n_digs,)):
+                want = f"a scalar or ({n_digs},) (one start value per dig)" if field in per_dig else "a scalar"
+                raise ValueError(f"soil.{field}: must be {want} (the soil's constants are fitted), got shape {shape}")
         if not np.asarray(soil.N) > 0:
             raise ValueError(f"soil.N: must be positive (mu = (mu N) / N), got {soil.N}")
         cut = np.asarray(cut_length, dtype=np.float64)
@@ -342,16 +419,23 @@ def equation_problem(
         bad = np.flatnonzero(~np.isfinite(cut) | (cut < 0))
         if bad.size:
             raise ValueError(f"cut_length[{bad[0]}]: must be finite and >= 0, got {cut[bad[0]]}")
-    p0 = physical_values(machine, soil)
+        if n_digs is None:
+            p0 = physical_values(machine, soil)
+        else:
+            starts = [np.broadcast_to(np.asarray(x, np.float64), (n_digs,)) for x in (soil.k_s, soil.mu * soil.N, soil.eps)]
+            p0 = np.concatenate([p0[:N_MACHINE_PHYSICAL], np.stack(starts, axis=1).reshape(-1)])
+            # the fitted constants come from z; the per-sample soil keeps scalars there
+            soil = dataclasses.replace(soil, k_s=np.float64(1.0), mu=np.float64(1.0), eps=np.float64(1.0))
+    is_log = _is_log_mask(len(names))
     for i in free:
-        if IS_LOG[i] and not p0[i] > 0:
+        if is_log[i] and not p0[i] > 0:
             raise ValueError(
-                f"machine/soil: start value of {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p0[i]}"
+                f"machine/soil: start value of {names[i]} must be positive for the log parametrisation, got {p0[i]}"
             )
     if not (np.isfinite(prior_weight) and prior_weight >= 0):
         raise ValueError(f"prior_weight: must be finite and >= 0, got {prior_weight}")
-    widths = _prior_widths(prior, free)
-    z0 = np.where(IS_LOG, np.log(np.where(IS_LOG & (p0 > 0), p0, 1.0)), p0)
+    widths = _prior_widths(prior, free, names)
+    z0 = np.where(is_log, np.log(np.where(is_log & (p0 > 0), p0, 1.0)), p0)
     return EquationProblem(
         machine=machine,
         soil=None if soil is None else _broadcast_leaves(soil, n, "soil"),
@@ -359,7 +443,7 @@ def equation_problem(
         q=jnp.asarray(q, dtype), qd=jnp.asarray(qd, dtype), qdd=jnp.asarray(qdd, dtype),
         cut_length=jnp.asarray(cut, dtype), tau=jnp.asarray(tau, dtype), weights=jnp.asarray(w, dtype),
         z0=jnp.asarray(z0, dtype), prior_precision=jnp.asarray(prior_weight / widths**2, dtype),
-        free=free,
+        free=free, soil_group=jnp.asarray(groups), n_digs=n_digs,
     )
 
 
@@ -424,8 +508,10 @@ class EquationFitResult:
         machine: the fitted :class:`~exdyn_jax.machine.Machine` (usable by every
             other part of the project).
         soil: the fitted :class:`~exdyn_jax.soil.AlekseevaSoil` (``k_p``, ``N``
-            and geometry as given), or None without a soil.
-        names: ``(21,)`` :data:`PHYSICAL_NAMES`; units in :data:`PHYSICAL_UNITS`.
+            and geometry as given), or None without a soil or with one soil
+            per dig (see ``soils``).
+        names: ``(P,)`` :func:`physical_names` (``P = 21``, or ``18 + 3 G``
+            with one soil per dig); units from :func:`physical_units`.
         fitted: indices of the entries that were fitted (the rest are held).
         estimate: ``(21,)`` physical values (held ones at their start values).
         z: ``(21,)`` unconstrained values (log of the positive constants).
@@ -454,6 +540,9 @@ class EquationFitResult:
             ``direction / column_norms``.
         column_norms: ``(k,)`` norms of the Jacobian's columns (1 for a zero column).
         undetermined: plain statements of what the data cannot determine.
+        n_digs: ``G`` with one soil per dig (``soil_groups``), else ``None``.
+        soils: ``(G,)`` tuple of fitted soils, one per dig (geometry as
+            given), or ``None``.
     """
 
     machine: Machine
@@ -479,21 +568,34 @@ class EquationFitResult:
     undetermined_directions: np.ndarray
     column_norms: np.ndarray
     undetermined: tuple[str, ...]
+    n_digs: int | None = None
+    soils: tuple[AlekseevaSoil, ...] | None = None
 
     def theta(self) -> np.ndarray:
         """The linear parameter vector ``(21,)`` of the fitted machine and soil
         (:func:`identification.regressor.parameter_vector`), for comparison
-        with the least-squares base parameters (``base.project(theta)``)."""
-        return parameter_vector(self.machine, self.soil)
+        with the least-squares base parameters (``base.project(theta)``).
+        With one soil per dig: ``(18 + 3 G,)``, the machine's 18 entries and
+        each dig's ``k_p (k_s, mu N, eps)``, in the order of
+        :func:`identification.least_squares.grouped_parameter_names`."""
+        if self.n_digs is None:
+            return parameter_vector(self.machine, self.soil)
+        machine_part = parameter_vector(self.machine)[:N_MACHINE_PHYSICAL]
+        if self.soils is None:
+            return np.concatenate([machine_part, np.zeros(3 * self.n_digs)])
+        k_p = np.asarray([np.asarray(s.k_p, np.float64) for s in self.soils])
+        constants = self.estimate[N_MACHINE_PHYSICAL:].reshape(self.n_digs, 3)
+        return np.concatenate([machine_part, (k_p[:, None] * constants).reshape(-1)])
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (``inf``/NaN become ``None``)."""
         f = lambda x: None if not np.isfinite(x) else float(x)
         return {
             "method": f"equation-{self.method}",
+            "n_digs": self.n_digs,
             "parameters": [
                 {"name": n, "unit": u, "estimate": f(e), "std_error": f(s), "fitted": i in self.fitted}
-                for i, (n, u, e, s) in enumerate(zip(self.names, PHYSICAL_UNITS, self.estimate, self.std_error))
+                for i, (n, u, e, s) in enumerate(zip(self.names, physical_units(self.n_digs), self.estimate, self.std_error))
             ],
             "loss": f(self.loss),
             "iterations": self.iterations,
@@ -556,6 +658,7 @@ def fit_equation_error(
     method: str = "lbfgs",
     tol: float = 1e-13,
     rtol: float = 1e-8,
+    soil_groups=None,
 ) -> EquationFitResult:
     """Fit the physical constants to recorded motion and ram forces.
 
@@ -571,14 +674,16 @@ def fit_equation_error(
             ``k_s``, ``mu N``, ``eps``; ``k_p``, ``N``, ``b``, ``h``, ``V_b``,
             ``direction_offset`` held), its :class:`~exdyn_jax.soil.SoilContact`
             and the ``(N,)`` cut length, m. Geometry and contact leaves may be
-            ``(N,)``; the fitted constants are scalars. ``soil=None``: no soil
+            ``(N,)``; the fitted constants are scalars (or ``(G,)`` start
+            values with ``soil_groups``). ``soil=None``: no soil
             terms (the ``"soil"`` group is then dropped from ``fit``).
         fit: groups to fit, any of ``"inertial"`` (12 link constants),
-            ``"friction"`` (6), ``"soil"`` (3); the rest are held.
+            ``"friction"`` (6), ``"soil"`` (3, or 3 G); the rest are held.
         prior: Gaussian prior widths around the start values: None (no prior),
             one number for every fitted entry, or ``{name: width}`` with names
-            from :data:`PHYSICAL_NAMES`. Width of ``log p`` (relative: 0.2 is
-            about 20 %) for the positive constants, rad for ``com_angle*``.
+            from :func:`physical_names` (:data:`PHYSICAL_NAMES` for one soil).
+            Width of ``log p`` (relative: 0.2 is about 20 %) for the positive
+            constants, rad for ``com_angle*``.
         prior_weight: factor on the prior term (1 with calibrated weights
             gives the posterior mode).
         weights: ``None`` (1 / RMS measured torque of each joint), ``(3,)`` or
@@ -591,9 +696,16 @@ def fit_equation_error(
             entry is at most ``tol``) or ``"adam"`` (``optax.adam``, runs all steps).
         tol: L-BFGS stopping tolerance on the gradient of the loss.
         rtol: relative singular-value tolerance of the undetermined directions.
+        soil_groups: ``None`` (one soil for all samples) or an ``(N,)``
+            integer array, each sample's dig ``0..G-1`` (no gaps): the machine
+            stays shared and every dig gets its own ``k_s``, ``mu N``, ``eps``
+            (``z`` grows by ``3 (G - 1)``; names from :func:`physical_names`).
+            The soil's ``k_s``, ``mu``, ``eps`` may then be ``(G,)``, each
+            dig's start value. Needs a soil.
 
     Returns:
-        :class:`EquationFitResult`.
+        :class:`EquationFitResult` (with groups: ``soil`` is None and
+        ``soils`` holds one fitted soil per dig).
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
@@ -605,7 +717,7 @@ def fit_equation_error(
         raise ValueError(f"learning_rate: must be positive, got {learning_rate}")
     problem = equation_problem(
         machine, t, q, qd, qdd, ram_forces, soil=soil, contact=contact, cut_length=cut_length,
-        fit=fit, prior=prior, prior_weight=prior_weight, weights=weights,
+        fit=fit, prior=prior, prior_weight=prior_weight, weights=weights, soil_groups=soil_groups,
     )
     free = list(problem.free)
     z_init = problem.z0[jnp.asarray(free)]
@@ -622,21 +734,28 @@ def fit_equation_error(
 
     z = np.asarray(full_unconstrained(problem, z_free))
     p = np.asarray(to_physical(z))
+    n_digs = problem.n_digs
+    names = physical_names(n_digs)
+    is_log = _is_log_mask(len(names))
     fitted_machine = machine_with_physical(machine, p)
-    fitted_soil = None if soil is None else soil_with_physical(soil, p)
+    fitted_soil, fitted_soils = None, None
+    if soil is not None and n_digs is None:
+        fitted_soil = soil_with_physical(soil, p)
+    elif soil is not None:
+        fitted_soils = tuple(soil_with_physical(soil, p, dig=g) for g in range(n_digs))
 
     residual = np.asarray(problem.tau - _predicted_jit(problem, z_free))
     r_data = np.asarray(_residual_jit(problem, z_free)).reshape(-1)
     J = np.asarray(_jacobian(problem, z_free))
     std_f, cov, corr, sigma2, dof, s, null, zero, norms = _uncertainty(J, r_data, problem.n_equations, rtol)
 
-    log_std = np.full(N_PHYSICAL, np.nan)
+    log_std = np.full(len(names), np.nan)
     log_std[free] = std_f
-    std = np.where(IS_LOG, p * log_std, log_std)
-    znames = unconstrained_names()
+    std = np.where(is_log, p * log_std, log_std)
+    znames = unconstrained_names(n_digs)
     free_names = [znames[i] for i in free]
     statements = [
-        f"{PHYSICAL_NAMES[i]}: not determined: it has no effect on the joint torques of these data"
+        f"{names[i]}: not determined: it has no effect on the joint torques of these data"
         for i, z_col in zip(free, zero) if z_col
     ]
     for d in null:
@@ -648,7 +767,7 @@ def fit_equation_error(
     return EquationFitResult(
         machine=fitted_machine,
         soil=fitted_soil,
-        names=PHYSICAL_NAMES,
+        names=names,
         fitted=tuple(free),
         estimate=p,
         z=z,
@@ -669,6 +788,8 @@ def fit_equation_error(
         undetermined_directions=null,
         column_norms=norms,
         undetermined=tuple(statements),
+        n_digs=n_digs,
+        soils=fitted_soils,
     )
 
 
@@ -686,6 +807,8 @@ __all__ = [
     "fit_equation_error",
     "full_unconstrained",
     "machine_with_physical",
+    "physical_names",
+    "physical_units",
     "physical_values",
     "predicted_torques",
     "soil_with_physical",

@@ -28,6 +28,17 @@ reports:
   ``rtol`` times the largest): the estimates and standard errors of the
   base parameters involved are NaN and infinity.
 
+Several digs, one machine (``soil_groups``): an ``(N,)`` integer array gives
+each sample's dig ``0..G-1``. The 18 inertial and friction parameters stay
+shared, and the 3 soil columns are split into ``3 G``: column ``k`` of dig
+``g`` is the soil column ``k`` on the samples of dig ``g`` and zero elsewhere
+(:func:`split_soil_columns`). The parameter vector is then
+``(18 + 3 G,)`` (:func:`grouped_parameter_names`, e.g. ``"k_p k_s [dig 1]"``;
+:func:`grouped_parameter_vector`), the base-parameter analysis runs on the
+split regressor, so every statement names its dig, and with one slice ``b h``
+per dig each dig's ``k_p mu N [dig g]`` folds into its own ``k_p k_s [dig g]``.
+``soil_groups=None`` is one soil for all samples (21 parameters).
+
 The solve is numpy float64 on the jit-compiled stacked regressor; enable
 float64 in JAX (``jax.config.update("jax_enable_x64", True)``) before calling.
 """
@@ -48,6 +59,12 @@ from exdyn_jax.rams import ram_jacobian
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, engagement
 
 from identification.regressor import (
+    N_FRICTION,
+    N_INERTIAL,
+    N_SOIL,
+    PARAMETER_NAMES,
+    PARAMETER_UNITS,
+    PREFERRED_ORDER,
     SOIL,
     SOIL_NAMES,
     BaseParameters,
@@ -60,6 +77,7 @@ from identification.regressor import (
 # A base parameter whose squared loading on the undetermined directions
 # exceeds this is reported as undetermined (NaN estimate, infinite error).
 _LOADING_TOL = 1e-6
+N_MACHINE = N_INERTIAL + N_FRICTION  # 18 parameters shared by all digs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +106,8 @@ class LSResult:
             ``(estimate, std_error)`` (N/m^2, N or N/m^3).
         n_samples: number of samples N.
         duration: ``t[-1] - t[0]``, s.
+        n_digs: ``G`` when the fit had one soil per dig (``soil_groups``),
+            else ``None`` (one soil shared by all samples).
     """
 
     base: BaseParameters
@@ -107,11 +127,27 @@ class LSResult:
     soil: dict[str, tuple[float, float]]
     n_samples: int
     duration: float
+    n_digs: int | None = None
 
     def relative_error(self, theta_true) -> np.ndarray:
-        """``(r,)`` ``|estimate - beta_true| / |beta_true|`` for a true ``theta`` ``(21,)``."""
+        """``(r,)`` ``|estimate - beta_true| / |beta_true|`` for a true ``theta``
+        (``(21,)``, or ``(18 + 3 G,)`` from :func:`grouped_parameter_vector`
+        for a fit with ``soil_groups``)."""
         truth = self.base.project(theta_true)
         return np.abs(self.estimate - truth) / np.abs(truth)
+
+    def soil_by_dig(self) -> dict[int, dict[str, tuple[float, float]]]:
+        """The soil entries per dig: ``{g: {name: (estimate, std_error)}}``
+        with the ``" [dig g]"`` tags removed from the names (a fit without
+        ``soil_groups`` gives ``{0: soil}``). A dig whose soil the data do not
+        determine has an empty dict."""
+        if self.n_digs is None:
+            return {0: dict(self.soil)}
+        out: dict[int, dict[str, tuple[float, float]]] = {g: {} for g in range(self.n_digs)}
+        for name, value in self.soil.items():
+            g = _dig_of_name(name)
+            out[g][name.replace(f" [dig {g}]", "")] = value
+        return out
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (floats and lists; ``inf``/NaN become ``None``)."""
@@ -130,6 +166,7 @@ class LSResult:
             "singular_values": [f(x) for x in self.singular_values],
             "condition_number": f(self.condition_number),
             "soil": {k: {"estimate": f(v[0]), "std_error": f(v[1])} for k, v in self.soil.items()},
+            "n_digs": self.n_digs,
             "undetermined": list(self.undetermined),
         }
 
@@ -179,14 +216,119 @@ def _check_time(t, n: int) -> np.ndarray:
     return t
 
 
-def _magnitudes(machine: Machine, soil) -> np.ndarray:
-    """``(21,)`` nominal parameter sizes: the machine's values and the soil's
-    products (their largest over the samples when the soil varies per sample)."""
+def _magnitudes(machine: Machine, soil, groups: np.ndarray | None = None, n_digs: int | None = None) -> np.ndarray:
+    """``(21,)`` (or ``(18 + 3 G,)`` with groups) nominal parameter sizes: the
+    machine's values and the soil's products (their largest over the samples,
+    of each dig with groups, when the soil varies per sample)."""
     mags = np.abs(parameter_vector(machine))
     if soil is not None:
         products = (soil.k_p * soil.k_s, soil.k_p * soil.mu * soil.N, soil.k_p * soil.eps)
         mags[SOIL] = [np.max(np.abs(np.asarray(p, dtype=np.float64))) for p in products]
-    return mags
+    if n_digs is None:
+        return mags
+    out = np.concatenate([mags[:N_MACHINE], np.zeros(N_SOIL * n_digs)])
+    for g in range(n_digs):
+        mask = groups == g
+        for k, p in enumerate(products):
+            p = np.abs(np.asarray(p, dtype=np.float64))
+            out[N_MACHINE + N_SOIL * g + k] = np.max(p[mask]) if p.shape == mask.shape else np.max(p)
+    return out
+
+
+# ----------------------------------------------------------------------------- several digs
+
+def check_soil_groups(soil_groups, n: int, *, n_digs: int | None = None) -> tuple[np.ndarray, int]:
+    """Validate a per-sample dig index and return ``(groups (N,) int64, G)``.
+
+    ``soil_groups`` must be an integer array of shape ``(n,)`` with values
+    ``>= 0``. Without ``n_digs`` (a fit) the digs must be numbered ``0..G-1``
+    without gaps, ``G`` = the largest value + 1; with ``n_digs`` (a prediction
+    from a fit with that many digs) every value must be below ``n_digs``, and
+    ``G = n_digs``. Errors name ``soil_groups`` and the first bad sample.
+    """
+    g = np.asarray(soil_groups)
+    if g.shape != (n,):
+        raise ValueError(f"soil_groups: expected shape ({n},) (one dig index per sample), got {g.shape}")
+    if g.dtype == bool or not np.issubdtype(g.dtype, np.integer):
+        raise ValueError(f"soil_groups: expected integers (each sample's dig 0..G-1), got dtype {g.dtype}")
+    g = g.astype(np.int64)
+    neg = np.flatnonzero(g < 0)
+    if neg.size:
+        raise ValueError(f"soil_groups[{neg[0]}]: dig indices must be >= 0, got {g[neg[0]]}")
+    if n_digs is not None:
+        over = np.flatnonzero(g >= n_digs)
+        if over.size:
+            raise ValueError(f"soil_groups[{over[0]}]: the fit has {n_digs} digs (0..{n_digs - 1}), got {g[over[0]]}")
+        return g, int(n_digs)
+    count = int(g.max()) + 1 if n else 0
+    missing = np.setdiff1d(np.arange(count), g)
+    if missing.size:
+        raise ValueError(
+            f"soil_groups: digs must be numbered 0..G-1 without gaps; no sample has dig {missing[0]} (largest is {count - 1})"
+        )
+    return g, count
+
+
+def _dig_of_name(name: str) -> int:
+    return int(name.rsplit("[dig ", 1)[1].split("]", 1)[0])
+
+
+def grouped_parameter_names(n_digs: int) -> tuple[str, ...]:
+    """Names of the ``18 + 3 G`` parameters of a fit with ``G`` digs: the 18
+    machine names, then per dig ``"k_p k_s [dig g]"``, ``"k_p mu N [dig g]"``,
+    ``"k_p eps [dig g]"``."""
+    return PARAMETER_NAMES[:N_MACHINE] + tuple(f"{name} [dig {g}]" for g in range(n_digs) for name in SOIL_NAMES)
+
+
+def grouped_parameter_units(n_digs: int) -> tuple[str, ...]:
+    """Units of :func:`grouped_parameter_names` (SI)."""
+    return PARAMETER_UNITS[:N_MACHINE] + PARAMETER_UNITS[N_MACHINE:] * n_digs
+
+
+def grouped_preferred_order(n_digs: int) -> tuple[int, ...]:
+    """:data:`~identification.regressor.PREFERRED_ORDER` for ``G`` digs: the
+    machine columns first, then each dig's soil columns in the same order
+    (``k_p k_s``, ``k_p eps``, ``k_p mu N`` last, so that with one slice it
+    folds into that dig's ``k_p k_s``)."""
+    soil_order = [i - N_MACHINE for i in PREFERRED_ORDER if i >= N_MACHINE]
+    return tuple(i for i in PREFERRED_ORDER if i < N_MACHINE) + tuple(
+        N_MACHINE + N_SOIL * g + k for g in range(n_digs) for k in soil_order
+    )
+
+
+def grouped_parameter_vector(machine: Machine, soils) -> np.ndarray:
+    """``theta`` ``(18 + 3 G,)`` of a machine and one Alekseeva soil per dig
+    (a sequence of ``G`` soils, scalar constants): the machine's 18 entries of
+    :func:`~identification.regressor.parameter_vector`, then each soil's
+    ``(k_p k_s, k_p mu N, k_p eps)``."""
+    soils = list(soils)
+    if not soils:
+        raise ValueError("soils: need one soil per dig, got none")
+    parts = [parameter_vector(machine)[:N_MACHINE]] + [parameter_vector(machine, s)[SOIL] for s in soils]
+    return np.concatenate(parts)
+
+
+def split_soil_columns(Y, soil_groups, n_digs: int) -> np.ndarray:
+    """The regressor of a fit with one soil per dig.
+
+    Args:
+        Y: ``(N, 3, 21)`` (or the stacked ``(3 N, 21)``) regressor.
+        soil_groups: ``(N,)`` integer dig of each sample, ``0..n_digs-1``.
+        n_digs: ``G``.
+
+    Returns:
+        ``(N, 3, 18 + 3 G)`` (or ``(3 N, 18 + 3 G)``): the machine columns
+        unchanged, and soil column ``k`` of dig ``g`` equal to ``Y[..., 18 + k]``
+        on the samples of dig ``g``, zero elsewhere.
+    """
+    Y = np.asarray(Y)
+    stacked = Y.ndim == 2
+    Y3 = Y.reshape(-1, 3, Y.shape[-1]) if stacked else Y
+    groups = np.asarray(soil_groups)
+    onehot = (groups[:, None] == np.arange(n_digs)[None, :]).astype(Y.dtype)  # (N, G)
+    soil = onehot[:, None, :, None] * Y3[:, :, None, SOIL]  # (N, 3, G, 3)
+    out = np.concatenate([Y3[..., :N_MACHINE], soil.reshape(Y3.shape[0], 3, N_SOIL * n_digs)], axis=-1)
+    return out.reshape(-1, out.shape[-1]) if stacked else out
 
 
 @jax.jit
@@ -195,24 +337,35 @@ def _engagements(machine: Machine, contact: SoilContact, q):
     return engagement(contact, z)
 
 
-def _max_engagement(machine: Machine, contact: SoilContact, q) -> float:
-    """Largest engagement over the samples (contact leaves may be per sample)."""
-    return float(jnp.max(_engagements(machine, contact, jnp.asarray(q, jnp.result_type(float)))))
+def _max_engagement(machine: Machine, contact: SoilContact, q, groups: np.ndarray | None = None, n_digs: int | None = None):
+    """Largest engagement over the samples (contact leaves may be per sample);
+    with groups, ``(G,)`` the largest of each dig."""
+    e = np.asarray(_engagements(machine, contact, jnp.asarray(q, jnp.result_type(float))))
+    if n_digs is None:
+        return float(np.max(e))
+    return np.array([np.max(e[groups == g]) for g in range(n_digs)])
 
 
-def _statements(base: BaseParameters, soil_given: bool, max_engagement: float | None) -> list[str]:
+def _statements(base: BaseParameters, soil_given: bool, max_engagement, n_digs: int | None = None) -> list[str]:
     names = base.parameter_names
     out = []
-    soil_idx = set(range(SOIL.start, SOIL.stop))
     negl = set(base.negligible)
-    if soil_given and soil_idx <= negl:
-        out.append(
-            f"the bucket does not engage the soil in these data (largest engagement {max_engagement:.3g}): "
-            f"{', '.join(SOIL_NAMES)} are not determined"
-        )
-        negl -= soil_idx
-    elif not soil_given:
-        negl -= soil_idx  # no soil model given: nothing to say about its products
+    if n_digs is None:
+        blocks = [(set(range(SOIL.start, SOIL.stop)), "", max_engagement)]
+    else:
+        blocks = [
+            (set(range(N_MACHINE + N_SOIL * g, N_MACHINE + N_SOIL * (g + 1))), f"dig {g}: ", max_engagement[g])
+            for g in range(n_digs)
+        ]
+    for soil_idx, lead, max_e in blocks:
+        if soil_given and soil_idx <= negl:
+            out.append(
+                f"{lead}the bucket does not engage the soil in these data (largest engagement {max_e:.3g}): "
+                f"{', '.join(names[j] for j in sorted(soil_idx))} are not determined"
+            )
+            negl -= soil_idx
+        elif not soil_given:
+            negl -= soil_idx  # no soil model given: nothing to say about its products
     for j in sorted(negl):
         out.append(f"{names[j]}: not determined: it has no effect on the joint torques of these data")
     for j in base.dependent:
@@ -323,6 +476,7 @@ def fit_least_squares(
     cut_length=None,
     weights=None,
     rtol: float = 1e-8,
+    soil_groups=None,
 ) -> LSResult:
     """Fit the base parameters to recorded motion and ram forces.
 
@@ -344,9 +498,13 @@ def fit_least_squares(
             ``residual_variance`` about 1 and the errors calibrated).
         rtol: tolerance of the base-parameter analysis and of the undetermined
             directions (relative, on unit-scaled columns).
+        soil_groups: ``None`` (one soil for all samples) or an ``(N,)``
+            integer array, each sample's dig ``0..G-1`` (no gaps): the machine
+            stays shared and every dig gets its own three soil products (see
+            the module docstring; :func:`split_soil_columns`). Needs a soil.
 
     Returns:
-        :class:`LSResult`.
+        :class:`LSResult` (``n_digs = G`` with groups).
     """
     q = _as_samples(q, "q")
     n = q.shape[0]
@@ -354,7 +512,16 @@ def fit_least_squares(
     qd, qdd = _as_samples(qd, "qd", n), _as_samples(qdd, "qdd", n)
     tau = joint_torques(machine, q, ram_forces).reshape(-1)
     w = _row_weights(weights, n)
+    groups, n_digs = None, None
+    if soil_groups is not None:
+        if soil is None:
+            raise ValueError("soil_groups: one soil per dig needs a soil (soil=None was given)")
+        groups, n_digs = check_soil_groups(soil_groups, n)
     Y = stacked_regressor(machine, q, qd, qdd, soil=soil, contact=contact, cut_length=cut_length)
+    names, order = PARAMETER_NAMES, PREFERRED_ORDER
+    if n_digs is not None:
+        Y = split_soil_columns(Y, groups, n_digs)
+        names, order = grouped_parameter_names(n_digs), grouped_preferred_order(n_digs)
     if Y.dtype != np.float64:
         warnings.warn("fit_least_squares: the regressor is not float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=2)
     if Y.shape[0] <= Y.shape[1]:
@@ -363,7 +530,7 @@ def fit_least_squares(
     # only its (22, 22) R factor (same norms, spans and residual norm).
     packed = np.linalg.qr(np.concatenate([w[:, None] * Y, (w * tau)[:, None]], axis=1), mode="r")
     Yw, tw = packed[:, :-1], packed[:, -1]
-    base = find_base_parameters(Yw, magnitudes=_magnitudes(machine, soil), rtol=rtol)
+    base = find_base_parameters(Yw, magnitudes=_magnitudes(machine, soil, groups, n_digs), names=names, order=order, rtol=rtol)
     r = base.count
     if r == 0:
         raise ValueError("fit_least_squares: the data determine no parameter (every regressor column is zero)")
@@ -371,15 +538,14 @@ def fit_least_squares(
     beta = sol.beta
     residual = (tau - Y[:, list(base.independent)] @ beta).reshape(n, 3)
 
-    max_e = _max_engagement(machine, contact, q) if soil is not None else None
-    statements = _statements(base, soil is not None, max_e)
+    max_e = _max_engagement(machine, contact, q, groups, n_digs) if soil is not None else None
+    statements = _statements(base, soil is not None, max_e, n_digs)
     for d, sv in zip(sol.null_directions, sol.null_singular_values):
         parts = [f"{d[i]:+.3g} [{base.names[i]}]" for i in np.argsort(-np.abs(d)) if abs(d[i]) > 1e-3]
         statements.append(f"these data do not determine the combination {' '.join(parts)} (scaled singular value {sv:.3g})")
-    soil_cols = set(range(SOIL.start, SOIL.stop))
     soil_out = {}
     for i, c in enumerate(base.independent):
-        if c in soil_cols:
+        if c >= N_MACHINE:
             soil_out[base.names[i]] = (float(sol.estimate[i]), float(sol.std_error[i]))
     return LSResult(
         base=base,
@@ -399,14 +565,31 @@ def fit_least_squares(
         soil=soil_out,
         n_samples=n,
         duration=float(t[-1] - t[0]),
+        n_digs=n_digs,
     )
 
 
-def predict_torques(result: LSResult, machine: Machine, q, qd, qdd, *, soil=None, contact=None, cut_length=None) -> np.ndarray:
+def predict_torques(
+    result: LSResult, machine: Machine, q, qd, qdd, *, soil=None, contact=None, cut_length=None, soil_groups=None
+) -> np.ndarray:
     """Joint torques ``(N, 3)`` (N m) the fitted base parameters predict for a
     motion (e.g. a held-out dig): ``Y_b beta``. Undetermined base parameters
-    make the prediction NaN only where their columns are non-zero."""
+    make the prediction NaN only where their columns are non-zero.
+
+    For a fit with one soil per dig (``result.n_digs`` set), ``soil_groups``
+    ``(N,)`` says which fitted dig's soil each sample is in (values below
+    ``n_digs``; not every dig needs to appear); a soil that was not fitted is
+    what :func:`identification.holdout.prediction_error` handles."""
     Y = stacked_regressor(machine, q, qd, qdd, soil=soil, contact=contact, cut_length=cut_length)
+    if result.n_digs is not None and soil is not None:
+        if soil_groups is None:
+            raise ValueError(f"soil_groups: the fit has one soil per dig ({result.n_digs} digs): say which dig each sample is in")
+        groups, _ = check_soil_groups(soil_groups, Y.shape[0] // 3, n_digs=result.n_digs)
+        Y = split_soil_columns(Y, groups, result.n_digs)
+    elif result.n_digs is not None:
+        Y = np.concatenate([Y[:, :N_MACHINE], np.zeros((Y.shape[0], N_SOIL * result.n_digs), Y.dtype)], axis=1)
+    elif soil_groups is not None:
+        raise ValueError("soil_groups: the fit had one soil for all samples (no soil_groups); leave it out")
     Wb = result.base.base_columns(Y)
     est = np.where(np.isnan(result.estimate), 0.0, result.estimate)
     pred = Wb @ est
@@ -417,4 +600,18 @@ def predict_torques(result: LSResult, machine: Machine, q, qd, qdd, *, soil=None
     return pred.reshape(-1, 3)
 
 
-__all__ = ["LSResult", "Solution", "fit_least_squares", "joint_torques", "predict_torques", "solve_least_squares"]
+__all__ = [
+    "N_MACHINE",
+    "LSResult",
+    "Solution",
+    "check_soil_groups",
+    "fit_least_squares",
+    "grouped_parameter_names",
+    "grouped_parameter_units",
+    "grouped_parameter_vector",
+    "grouped_preferred_order",
+    "joint_torques",
+    "predict_torques",
+    "solve_least_squares",
+    "split_soil_columns",
+]
