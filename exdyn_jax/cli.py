@@ -163,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     from montecarlo.cli import add_parser as add_montecarlo_parser
 
     add_montecarlo_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
+
+    from identification.cli import add_parser as add_identify_parser
+
+    add_identify_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
     return parser
 
 
@@ -413,6 +417,11 @@ def _write_outputs(out: Path, writer) -> list[str]:
         raise
 
 
+def _cut_geometry(soil) -> dict[str, float]:
+    """The sidecar keys of the cut's geometry (recorded-dig format, optional)."""
+    return {"cut_depth_m": float(soil.h), "cut_width_m": float(soil.b), "bucket_volume_m3": float(soil.V_b)}
+
+
 _RUN_LOG_EXTRAS = {
     "theta2_ref, theta3_ref, theta4_ref": "desired joint angles, rad",
     "x_edge, z_edge": "bucket-edge position, m",
@@ -532,6 +541,7 @@ def _dig_impl(args) -> int:
     )
     from exdyn_jax.records import record_from_simulation, write_record
     from exdyn_jax.scenario import run_scenario, summarize
+    from exdyn_jax.soil import AlekseevaSoil
 
     prog = "exdyn dig"
     try:
@@ -578,6 +588,10 @@ def _dig_impl(args) -> int:
                 machine_ref="true_machine.toml", ground_height=ground,
                 notes=f"synthetic sensor log of an exdyn dig; true soil in {'true_soil.toml' if s.soil is not None else '(free air)'}",
             )
+            if isinstance(s.soil, AlekseevaSoil):  # what identification takes as known of the cut
+                rec = dataclasses.replace(rec, meta={**rec.meta, **_cut_geometry(s.soil)})
+            elif s.soil is None:  # the edge may pass the ground line, but there is no soil
+                rec = dataclasses.replace(rec, meta={**rec.meta, "free_air": True})
             write_record(d / "record.csv", rec)
         names = sorted(p.name for p in d.iterdir())
         summary_doc["files"] = sorted([*names, "summary.json"])
@@ -605,7 +619,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if args.verb is None:
         parser.print_help(sys.stderr)
-        print("\nexdyn: error: choose a verb (dig, tune, montecarlo)", file=sys.stderr)
+        print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite)", file=sys.stderr)
         return 2
     if args.verb == "dig":
         return _dig(args)
@@ -617,6 +631,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from montecarlo.cli import run as montecarlo
 
         return montecarlo(args)
+    if args.verb in ("identify", "excite"):
+        from identification.cli import run as identify
+
+        return identify(args)
     raise AssertionError(args.verb)  # pragma: no cover
 
 

@@ -11,6 +11,14 @@
   physical parameters (log-parametrised, optional priors) by optax on the
   equation error, with Gauss-Newton standard errors.
 
-Not built yet: the simulation-error fit, experiment design, the benchmark and
-``exdyn identify`` (see the project's issue).
+* :mod:`identification.simulation_error`: the simulation-error fit by
+  multiple shooting through the open-loop rollout, with sensor terms.
+* :mod:`identification.design`: an exciting trajectory minimising the
+  condition number of the regressor within the machine's limits.
+* :mod:`identification.holdout`: many logs as one data set, held-out split,
+  prediction error.
+* :mod:`identification.identify`: the pipeline from logs to a fitted machine
+  and report (behind ``exdyn identify``; :mod:`identification.cli`).
+* :mod:`identification.examples`: synthetic logs with a known truth, and the
+  example shipped with the package.
 """

@@ -72,11 +72,11 @@ from exdyn_jax.soil import SoilContact, cut_length_rate
 
 __all__ = [
     "ANGLE_SOURCES",
-    "DigLog",
-    "LogError",
     "MPA_BELOW_PA",
     "PA_LOG_MIN",
     "SMOOTHING_METHODS",
+    "DigLog",
+    "LogError",
     "Smoothing",
     "Windows",
     "check_record",
@@ -163,7 +163,7 @@ class Smoothing:
             if self.lam is not None and self.cutoff_hz is not None and self.rate is None:
                 raise ValueError("Smoothing: give lam or cutoff_hz, not both")
 
-    def resolve(self, rate: float) -> "Smoothing":
+    def resolve(self, rate: float) -> Smoothing:
         """The filter's numbers at sample rate ``rate`` (Hz).
 
         Savitzky-Golay: ``window_samples`` (``window`` stays the span asked
@@ -315,7 +315,7 @@ def joint_angles_from_ram_lengths(machine: Machine, lengths, *, iterations: int 
 
 @jax.jit
 def _edge_kinematics(machine: Machine, q, qd):
-    one = lambda qq, qqd: (tip_position(machine, qq), tip_velocity(machine, qq, qqd))  # noqa: E731
+    one = lambda qq, qqd: (tip_position(machine, qq), tip_velocity(machine, qq, qqd))
     return jax.vmap(one)(q, qd)
 
 

@@ -73,6 +73,7 @@ from identification.regressor import (
     regressor_batch,
     soil_with_products,
 )
+from identification.simulation_error import SimulationFitResult
 
 _SOIL_CONSTANTS = ("k_p", "k_s", "mu", "N", "eps")
 _CONTACT_LEAVES = ("ground_height", "sharpness", "velocity_scale")
@@ -309,7 +310,7 @@ def fitted_parameters(result, machine: Machine | None = None, soil: AlekseevaSoi
     module docstring; undetermined base parameters are left out); ``soil``
     (optional) sets the scale of the soil products in that choice.
     """
-    if isinstance(result, EquationFitResult):
+    if isinstance(result, (EquationFitResult, SimulationFitResult)):
         theta = np.asarray(result.theta(), np.float64)
         return theta[:N_MACHINE], theta[N_MACHINE:].reshape(_result_digs(result), N_SOIL)
     if not isinstance(result, LSResult):
@@ -434,8 +435,8 @@ def prediction_error(
         vectors are per joint (boom, arm, bucket), non-finite numbers ``None``.
     """
     logs = _as_logs(logs, "prediction_error")
-    if not isinstance(result, (LSResult, EquationFitResult)):
-        raise TypeError(f"result: expected an LSResult or an EquationFitResult, got {type(result).__name__}")
+    if not isinstance(result, (LSResult, EquationFitResult, SimulationFitResult)):
+        raise TypeError(f"result: expected an LSResult, EquationFitResult or SimulationFitResult, got {type(result).__name__}")
     if machine is None:
         if isinstance(result, LSResult):
             raise ValueError("machine: an LSResult holds base parameters only; give the nominal machine it was fitted with")

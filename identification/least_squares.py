@@ -57,7 +57,6 @@ from exdyn_jax.kinematics import tip_position
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_jacobian
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, engagement
-
 from identification.regressor import (
     N_FRICTION,
     N_INERTIAL,
@@ -151,7 +150,7 @@ class LSResult:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (floats and lists; ``inf``/NaN become ``None``)."""
-        f = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
+        f = lambda x: None if not np.isfinite(x) else float(x)
         return {
             "method": "ls",
             "n_samples": self.n_samples,

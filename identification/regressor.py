@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -72,7 +72,13 @@ import numpy as np
 from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
-from exdyn_jax.soil import AlekseevaSoil, SoilContact, cut_length_rate, soil_model_name, tip_force
+from exdyn_jax.soil import (
+    AlekseevaSoil,
+    SoilContact,
+    cut_length_rate,
+    soil_model_name,
+    tip_force,
+)
 
 LINK_LABELS = ("2", "3", "4")  # the paper's numbering: boom, arm, bucket (theta2..theta4)
 
@@ -530,7 +536,7 @@ def find_base_parameters(
     # A small column that is proportional to a combination of kept ones is
     # folded, not dropped: its parameter may be far larger than its magnitude
     # says (a nominal k_p mu N of 0.1 N against 800 N in the ground).
-    unit = lambda cols: Y[:, cols] / norms[cols]  # noqa: E731
+    unit = lambda cols: Y[:, cols] / norms[cols]
     nonzero = [j for j in small if norms[j] > 0]
     if nonzero:
         fit = np.linalg.lstsq(unit(keep), unit(nonzero), rcond=None)[0]
@@ -599,7 +605,6 @@ def structural_base_parameters(
 
 
 __all__ = [
-    "BaseParameters",
     "FRICTION_NAMES",
     "INERTIAL_NAMES",
     "N_PARAMETERS",
@@ -607,6 +612,7 @@ __all__ = [
     "PARAMETER_UNITS",
     "PREFERRED_ORDER",
     "SOIL_NAMES",
+    "BaseParameters",
     "cut_length_from_motion",
     "find_base_parameters",
     "inertial_vector",

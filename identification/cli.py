@@ -1,0 +1,544 @@
+"""``exdyn identify``: fit a machine and soil to recorded digs, and ``exdyn excite``:
+design an exciting trajectory to record.
+
+Registered as verbs of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = (
+    "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
+    "eq. (86), to recorded digs (CSV + JSON sidecar, the recorded-dig format; e.g. from\n"
+    "'exdyn dig --record'). Without LOG arguments it fits the example logs shipped with the package\n"
+    "(three digs of a perturbed machine in sandy loam at cut depths 0.3, 0.4, 0.5 m, 200 Hz, noisy).\n\n"
+    "Methods: ls (linear least squares on the identifiable base parameters; the machine file comes\n"
+    "from the physically consistent fit on the same data), equation (physically consistent fit of\n"
+    "the physical constants on the equation error, optax L-BFGS, log-parametrised), simulation\n"
+    "(multiple-shooting fit of the simulated joint angles, driven by the logged ram forces,\n"
+    "Levenberg-Marquardt; for logs whose accelerations are too noisy for the other two).\n\n"
+    "The cut's slice depth h, width b and bucket volume V_b are taken as known per log: --cut-depth,\n"
+    "else the sidecar's cut_depth_m / cut_width_m / bucket_volume_m3, else (h) the depth the edge\n"
+    "reached, else the prior soil's.\n\n"
+    "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
+    "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
+    "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
+    "predictions.csv (measured and predicted ram forces per sample) and figures: forces.png,\n"
+    "residuals.png, angles.png (measured against simulated joint angles) and soil.png.\n\n"
+    "Exit status: 0 done, 2 bad input (nothing written)."
+)
+
+EXCITE_DESCRIPTION = (
+    "Design a periodic exciting joint trajectory (a Fourier series per joint, in free air) that\n"
+    "minimises the condition number of the column-scaled base regressor, within the joint, stroke and\n"
+    "ram-force limits, by gradient descent through the same regressor code. Record this motion on\n"
+    "the machine to identify its inertial and friction parameters well.\n\n"
+    "Writes into --out: excitation.csv (t, angles, rates, accelerations, ram lengths and forces),\n"
+    "excitation.json (condition numbers before and after, options, limit margins), excitation.png,\n"
+    "and excitation_path.csv, the bucket-edge path as waypoints: 'exdyn dig --soil none --waypoints\n"
+    "excitation_path.csv --record' records it in simulation.\n\n"
+    "Exit status: 0 done, 2 bad input (nothing written)."
+)
+
+
+def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
+    """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
+                         formatter_class=formatter)
+    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
+    g = p.add_argument_group("model")
+    g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="prior machine: preset name or a TOML/JSON machine file")
+    g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE|none",
+                   help="prior soil (Alekseeva, eq. 86): 'silty_clay_1996', a soil class NAME, a soil TOML file, or 'none' (no soil terms)")
+    g.add_argument("--fit", default="inertial,friction,soil", metavar="LIST", help="parameter groups to fit: inertial, friction, soil")
+    g.add_argument("--soil-per-dig", action="store_true", help="one set of soil constants per log (the machine stays shared)")
+    g.add_argument("--cut-depth", default=None, metavar="M[,M...]", help="slice depth h of each log's cut, m (one for all or one per log)")
+    g = p.add_argument_group("method")
+    g.add_argument("--method", choices=("ls", "equation", "simulation"), default="ls", help="estimator")
+    g.add_argument("--holdout", type=int, default=None, metavar="K",
+                   help="hold out the last K logs to measure the prediction error (default: 1 when there are at least 2 logs)")
+    g.add_argument("--prior", type=positive, default=None, metavar="WIDTH",
+                   help="Gaussian prior around the prior machine, relative width of every fitted constant (equation, simulation)")
+    g.add_argument("--prior-weight", type=non_negative, default=1.0, metavar="W", help="weight of the prior term")
+    g.add_argument("--steps", type=positive_int, default=None, metavar="N", help="iteration limit of the nonlinear fit")
+    g.add_argument("--window", type=positive, default=1.0, metavar="S", help="window of the simulation-error fit, s")
+    g.add_argument("--sensors", default="", metavar="LIST",
+                   help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
+    g.add_argument("--keep-stall", action="store_true",
+                   help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
+    g = p.add_argument_group("data")
+    g.add_argument("--rate", type=positive, default=None, metavar="HZ", help="resample every log to this rate (default: keep)")
+    g.add_argument("--smoothing", choices=("savgol", "spline"), default="savgol", help="how qd, qdd are obtained from the angles")
+    g.add_argument("--smoothing-window", type=positive, default=0.1, metavar="S", help="Savitzky-Golay window, s")
+    g.add_argument("--smoothing-order", type=positive_int, default=3, metavar="N", help="Savitzky-Golay polynomial order (>= 2)")
+    g.add_argument("--cutoff", type=positive, default=None, metavar="HZ", help="smoothing-spline cutoff, Hz (default 5)")
+    g.add_argument("--angle-source", choices=("angles", "strokes"), default="angles",
+                   help="joint angles from the angle columns or from the ram-length columns")
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/id", metavar="DIR", help="output folder")
+    g.add_argument("--no-figures", action="store_true", help="skip the figures")
+    g.add_argument("--no-progress", action="store_true", help="no progress messages")
+
+    e = verbs.add_parser("excite", help="design an exciting trajectory for identification", description=EXCITE_DESCRIPTION,
+                         formatter_class=formatter)
+    e.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
+    e.add_argument("--duration", type=positive, default=10.0, metavar="S", help="length of the trajectory, s (one period)")
+    e.add_argument("--sample-rate", type=positive, default=100.0, metavar="HZ", help="sample rate of the design and of excitation.csv")
+    e.add_argument("--harmonics", type=positive_int, default=5, metavar="N", help="Fourier harmonics per joint")
+    e.add_argument("--steps", type=positive_int, default=1000, metavar="N", help="optimiser steps (Adam)")
+    e.add_argument("--starts", type=positive_int, default=1, metavar="N", help="random starts (the best is kept)")
+    e.add_argument("--margin", type=non_negative, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
+    e.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    e.add_argument("--out", default="runs/excite", metavar="DIR", help="output folder")
+    return p
+
+
+# ----------------------------------------------------------------------------- preparing
+
+
+def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    from exdyn_jax.cli import UsageError
+
+    items = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in items if x not in allowed]
+    if bad:
+        raise UsageError(f"{option}: unknown entry {bad[0]!r} (choose from {', '.join(allowed)})")
+    return items
+
+
+def _prior_soil(text: str):
+    from exdyn_jax.cli import UsageError, _existing_file
+    from exdyn_jax.config_io import ConfigError, load_soil
+    from exdyn_jax.soil import AlekseevaSoil
+    from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
+
+    if text.lower() == "none":
+        return None, None
+    if text in PRESET_NAMES and not Path(text).exists():
+        return soil_preset(text, "alekseeva"), None
+    _existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
+    try:
+        cfg = load_soil(text)
+    except ConfigError as exc:
+        raise UsageError(f"--soil: {exc}") from None
+    if not isinstance(cfg.soil, AlekseevaSoil):
+        raise UsageError(f"--soil {text}: identification fits eq. (86) (model = \"alekseeva\"), the file has a {type(cfg.soil).__name__}")
+    return cfg.soil, cfg
+
+
+def _prepare(args):
+    """Check every option and load every log; UsageError before any work."""
+    from exdyn_jax.cli import UsageError, machine_option
+    from exdyn_jax.soil import SoilContact
+    from identification.data import LogError, Smoothing, load_logs
+    from identification.examples import example_logs
+    from identification.identify import FIT_GROUPS
+    from identification.simulation_error import SENSOR_TERMS
+
+    machine = machine_option(args.machine)
+    soil, soil_cfg = _prior_soil(args.soil)
+    fit = _list(args.fit, "--fit", FIT_GROUPS)
+    if not fit:
+        raise UsageError("--fit: give at least one of inertial, friction, soil")
+    if soil is None and "soil" in fit:
+        fit = tuple(g for g in fit if g != "soil")
+        if not fit:
+            raise UsageError("--fit soil needs a prior soil (--soil none was given)")
+    if args.soil_per_dig and soil is None:
+        raise UsageError("--soil-per-dig needs a prior soil (--soil none was given)")
+    sensors = _list(args.sensors, "--sensors", SENSOR_TERMS)
+    if sensors and args.method != "simulation":
+        raise UsageError("--sensors: sensor terms are fitted by --method simulation only")
+    if args.smoothing == "savgol" and args.smoothing_order < 2:
+        raise UsageError(f"--smoothing-order {args.smoothing_order}: must be >= 2 (qdd needs a quadratic)")
+    paths = [Path(p) for p in args.logs] or example_logs()
+    for p in paths:
+        if not p.is_file():
+            raise UsageError(f"LOG {p}: no such file")
+    cut_depths = None
+    if args.cut_depth is not None:
+        try:
+            cut_depths = [float(x) for x in args.cut_depth.split(",")]
+        except ValueError:
+            raise UsageError(f"--cut-depth {args.cut_depth!r}: expected numbers in m separated by commas") from None
+        if len(cut_depths) not in (1, len(paths)):
+            raise UsageError(f"--cut-depth: give one depth or one per log ({len(paths)}), got {len(cut_depths)}")
+        if any(not h > 0 for h in cut_depths):
+            raise UsageError(f"--cut-depth {args.cut_depth}: depths must be positive (m)")
+    if args.holdout is not None and not 0 <= args.holdout < len(paths):
+        raise UsageError(f"--holdout {args.holdout}: must leave at least one of the {len(paths)} logs to fit (0..{len(paths) - 1})")
+    if args.smoothing == "savgol":
+        smoothing = Smoothing(method="savgol", window=args.smoothing_window, order=args.smoothing_order)
+    else:
+        smoothing = Smoothing(method="spline", cutoff_hz=args.cutoff)
+    contact = None
+    if soil_cfg is not None:
+        contact = soil_cfg.make_contact(0.0)  # mode, sharpness, velocity scale; each log's ground line replaces the height
+    elif soil is not None:
+        contact = SoilContact(ground_height=0.0)
+    try:
+        logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
+    except LogError as exc:
+        raise UsageError(str(exc)) from None
+    if args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
+        raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    return machine, soil, fit, sensors, cut_depths, logs, paths, out
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def _soil_products(soil) -> dict[str, float]:
+    return {"k_p k_s": float(soil.k_p * soil.k_s), "k_p mu N": float(soil.k_p * soil.mu * soil.N), "k_p eps": float(soil.k_p * soil.eps)}
+
+
+def _predictions(ident) -> list[dict[str, Any]]:
+    """Per log (training then held out): measured and predicted ram forces and
+    torques with the fitted machine and soil, at the smoothed motion."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from exdyn_jax.dynamics import inverse_dynamics
+    from exdyn_jax.kinematics import tip_position, tip_velocity
+    from exdyn_jax.rams import ram_forces_for_torques
+    from exdyn_jax.soil import tip_force
+    from identification.least_squares import joint_torques
+
+    machine = ident.machine
+    out = []
+    held_soils = _held_soils(ident)
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, held_soils)):
+        for log, soil in zip(logs, soils):
+            contact = log.contact
+
+            def one(q, qd, qdd, cut, soil=soil, contact=contact):
+                if soil is None:
+                    return inverse_dynamics(machine, q, qd, qdd)
+                f = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
+                return inverse_dynamics(machine, q, qd, qdd, f_tip=f)
+
+            tau_pred = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(log.q), jnp.asarray(log.qd), jnp.asarray(log.qdd), jnp.asarray(log.cut_length)))
+            f_pred = np.asarray(jax.vmap(lambda q, tau: ram_forces_for_torques(machine, q, tau))(jnp.asarray(log.q), jnp.asarray(tau_pred)))
+            out.append({"kind": kind, "log": log, "tau_measured": joint_torques(machine, log.q, log.ram_force), "tau_predicted": tau_pred,
+                        "force_predicted": f_pred})
+    return out
+
+
+def _held_soils(ident):
+    if not ident.holdout:
+        return []
+    fitted = [s for s in ident.soils if s is not None]
+    if not fitted:
+        return [None] * len(ident.holdout)
+    import dataclasses
+
+    import numpy as np
+
+    from identification.identify import log_soil
+
+    mean = lambda f: np.float64(np.mean([float(getattr(s, f)) for s in fitted]))
+    base = dataclasses.replace(fitted[0], k_s=mean("k_s"), mu=mean("mu"), eps=mean("eps"))
+    depths = ident.options.get("cut_depths") or {}
+    return [log_soil(log, base, depths.get(i))[0] for i, log in enumerate(ident.holdout)]
+
+
+def _predictions_csv(preds) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = ("boom", "arm", "bucket")
+    w.writerow(["log", "kind", "t"] + [f"F_{n}_measured" for n in names] + [f"F_{n}_predicted" for n in names]
+               + [f"tau_{n}_measured" for n in names] + [f"tau_{n}_predicted" for n in names])
+    for i, p in enumerate(preds):
+        log = p["log"]
+        name = log.source.parent.name + "/" + log.source.name if log.source is not None else f"log{i}"
+        for k in range(len(log)):
+            w.writerow([name, p["kind"], repr(float(log.t[k]))] + [repr(float(x)) for x in log.ram_force[k]]
+                       + [repr(float(x)) for x in p["force_predicted"][k]] + [repr(float(x)) for x in p["tau_measured"][k]]
+                       + [repr(float(x)) for x in p["tau_predicted"][k]])
+    return buf.getvalue()
+
+
+def _report(ident, paths, logs, wall_s: float) -> dict[str, Any]:
+    import numpy as np
+
+    from exdyn_jax import __version__
+
+    f = lambda x: None if x is None or not np.isfinite(x) else float(x)
+    res = ident.result
+    estimator = res.as_dict()
+    report: dict[str, Any] = {
+        "exdyn_version": __version__,
+        "verb": "identify",
+        "method": ident.method,
+        "options": ident.options,
+        "logs": [{**log.to_dict(), "role": "held-out" if log in ident.holdout else "fit"} for log in logs],
+        "cut_geometry": ident.soil_sources,
+        "samples_used_by_equation_error": [int(np.sum(m)) for m in ident.masks],
+        "base_parameters": [
+            {"name": n, "estimate": f(e), "std_error": f(s),
+             "relative_std_error": f(s / abs(e)) if e and np.isfinite(e) and np.isfinite(s) else None}
+            for n, e, s in zip(ident.base_names, ident.base_estimate, ident.base_std_error)
+        ],
+        "least_squares": ident.ls.as_dict(),
+        "estimator": estimator,
+        "identifiability": {
+            "undetermined": list(getattr(res, "undetermined", ())),
+            "least_squares_undetermined": list(ident.ls.undetermined),
+            "singular_values": [f(x) for x in np.asarray(getattr(res, "singular_values", ident.ls.singular_values))],
+        },
+        "soil": [None if s is None else {"log": str(log.source) if log.source else None, **_soil_products(s)}
+                 for log, s in zip(ident.train, ident.soils)],
+        "held_out": ident.holdout_error,
+        "timing_s": {**{k: float(v) for k, v in ident.timing.items()}, "total": wall_s},
+    }
+    return report
+
+
+def _plot(ident, preds, d: Path) -> None:
+    import numpy as np
+
+    from exdyn_jax.names import JOINT_NAMES
+    from exdyn_jax.plotting import _new_figure, save_figure
+
+    ram_names = ("boom", "arm", "bucket")
+    # forces: measured against predicted, per ram, logs one after another
+    fig = _new_figure((10, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    offset = 0.0
+    for i, p in enumerate(preds):
+        log = p["log"]
+        t = log.t - log.t[0] + offset
+        for j, ax in enumerate(axes):
+            ax.plot(t, log.ram_force[:, j] / 1e3, color="0.6", lw=0.8, label="measured" if i == 0 else None)
+            ax.plot(t, p["force_predicted"][:, j] / 1e3, color="C1" if p["kind"] == "held-out" else "C0", lw=1.0,
+                    label=("predicted (held out)" if p["kind"] == "held-out" else "predicted (fit)") if (i == 0 or p["kind"] == "held-out" and preds[i - 1]["kind"] != "held-out") else None)
+        offset = t[-1] + 0.2
+        for ax in axes:
+            ax.axvline(offset - 0.1, color="0.85", lw=0.8)
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"F {ram_names[j]} (kN)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"ram forces: measured and predicted by the fitted machine ({ident.method})")
+    axes[-1].set_xlabel("time, logs one after another (s)")
+    save_figure(fig, d / "forces.png")
+
+    # residuals of the joint torques
+    fig = _new_figure((10, 6))
+    axes = fig.subplots(3, 2, gridspec_kw={"width_ratios": [3, 1]})
+    offset = 0.0
+    for p in preds:
+        log = p["log"]
+        t = log.t - log.t[0] + offset
+        r = (p["tau_measured"] - p["tau_predicted"]) / 1e3
+        for j in range(3):
+            axes[j, 0].plot(t, r[:, j], lw=0.6, color="C1" if p["kind"] == "held-out" else "C0")
+        offset = t[-1] + 0.2
+    allr = np.concatenate([(p["tau_measured"] - p["tau_predicted"]) / 1e3 for p in preds])
+    for j in range(3):
+        axes[j, 0].set_ylabel(f"{JOINT_NAMES[j]} (kN m)")
+        axes[j, 0].grid(alpha=0.3)
+        axes[j, 1].hist(allr[:, j], bins=60, color="C0")
+        axes[j, 1].set_yticks([])
+    axes[0, 0].set_title("joint-torque residual, measured - predicted (blue: fit, orange: held out)")
+    axes[-1, 0].set_xlabel("time, logs one after another (s)")
+    save_figure(fig, d / "residuals.png")
+
+    # joint angles: measured against the open-loop simulation of the fitted machine, in windows
+    sim = _simulated_angles(ident)
+    fig = _new_figure((10, 7))
+    axes = fig.subplots(3, 1, sharex=True)
+    offset = 0.0
+    for i, (log, q_sim, kind) in enumerate(sim):
+        t = log.t - log.t[0] + offset
+        for j, ax in enumerate(axes):
+            ax.plot(t, log.q_measured[:, j], color="0.6", lw=0.8, label="measured" if i == 0 else None)
+            ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.0,
+                    label="simulated from each window's start" if i == 0 else None)
+        offset = t[-1] + 0.2
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"{JOINT_NAMES[j]} (rad)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"joint angles: measured and simulated open loop by the fitted machine ({sim_window(ident):g} s windows)")
+    axes[-1].set_xlabel("time, logs one after another (s)")
+    save_figure(fig, d / "angles.png")
+
+    # soil products per dig
+    if any(s is not None for s in ident.soils):
+        fig = _new_figure((8, 4.5))
+        axes = fig.subplots(1, 3)
+        per_dig = ident.ls.soil_by_dig()
+        digs = [(log, s) for log, s in zip(ident.train, ident.soils) if s is not None]
+        labels = [(log.source.parent.name if log.source is not None else f"log {i}") for i, (log, _) in enumerate(digs)]
+        for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
+            vals = [_soil_products(s)[name] for _, s in digs]
+            axes[k].bar(range(len(vals)), vals, color="C0", alpha=0.7, label=f"fitted ({ident.method})")
+            ls_vals = [per_dig.get(g if ident.options["soil_per_dig"] else 0, {}) for g in range(len(vals))]
+            for g, entry in enumerate(ls_vals):
+                hit = next(((e, s) for n, (e, s) in entry.items() if n.startswith(name)), None)
+                if hit is not None and np.isfinite(hit[0]):
+                    axes[k].errorbar([g], [hit[0]], yerr=[2 * hit[1] if np.isfinite(hit[1]) else 0], fmt="o", color="C3",
+                                     label="least squares, 2 sigma" if g == 0 else None)
+            axes[k].set_xticks(range(len(vals)), labels, rotation=30, fontsize=8)
+            axes[k].set_title(name, fontsize=10)
+            axes[k].grid(alpha=0.3)
+        axes[0].legend(fontsize=7)
+        fig.suptitle("soil constants of eq. (86) per dig")
+        save_figure(fig, d / "soil.png")
+
+
+def sim_window(ident) -> float:
+    return float(ident.options.get("window_s", 1.0))
+
+
+def _simulated_angles(ident):
+    """Per log: the measured log, the angles of open-loop rollouts of the fitted
+    machine from the smoothed state at each window start, driven by the logged
+    forces, and the log's role."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from exdyn_jax.simulation import rollout
+
+    out = []
+    held_soils = _held_soils(ident)
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, held_soils)):
+        for log, soil in zip(logs, soils):
+            m = max(2, int(round(sim_window(ident) * log.sample_rate)))
+            pieces = []
+            for s in range(0, len(log) - 1, m):
+                e = min(s + m, len(log) - 1)
+                traj = rollout(ident.machine, jnp.asarray(log.q[s]), jnp.asarray(log.qd[s]), jnp.asarray(log.ram_force[s:e]),
+                               1.0 / log.sample_rate, soil, None if soil is None else log.contact, float(log.cut_length[s]))
+                pieces.append(np.asarray(traj.q)[:-1])
+            q_sim = np.concatenate(pieces)
+            out.append((log, q_sim, kind))
+    return out
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def run(args) -> int:
+    import jax
+
+    prev = bool(jax.config.read("jax_enable_x64"))
+    jax.config.update("jax_enable_x64", True)
+    try:
+        if args.verb == "excite":
+            return _excite(args)
+        return _run(args)
+    finally:
+        jax.config.update("jax_enable_x64", prev)
+
+
+def _run(args) -> int:
+    from exdyn_jax._io import atomic_write_text
+    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    from exdyn_jax.config_io import save_soil
+    from exdyn_jax.machine import save_machine
+    from identification.identify import IdentifyError, identify
+
+    prog = "exdyn identify"
+    t_start = time.perf_counter()
+    try:
+        machine, soil, fit, sensors, cut_depths, logs, paths, out = _prepare(args)
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.logs:
+        print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True))
+    try:
+        ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
+                         cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
+                         window_s=args.window, sensors=sensors, steps=args.steps, progress=say)
+    except IdentifyError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    say("writing outputs")
+    preds = _predictions(ident)
+    report = _report(ident, paths, logs, time.perf_counter() - t_start)
+
+    def writer(d: Path) -> None:
+        save_machine(ident.machine, d / "fitted_machine.toml")
+        fitted = [s for s in ident.soils if s is not None]
+        if fitted:
+            if args.soil_per_dig:
+                for log, s in zip(ident.train, ident.soils):
+                    if s is None:
+                        continue
+                    save_soil(d / f"soil_{log.source.parent.name if log.source else 'log'}_{log.source.stem if log.source else ''}.toml",
+                              s, ident.train[0].contact)
+            else:
+                save_soil(d / "fitted_soil.toml", fitted[0], ident.train[0].contact)
+        atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
+        if not args.no_figures:
+            _plot(ident, preds, d)
+        names = sorted(p.name for p in d.iterdir())
+        report["files"] = sorted([*names, "report.json"])
+        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+
+    names = _write_outputs(out, writer)
+    print(_summary_table(ident))
+    print(f"\nwrote {out}/: {' '.join(names)}")
+    return 0
+
+
+def _summary_table(ident) -> str:
+    import numpy as np
+
+    lines = [f"exdyn identify: {ident.method}, {len(ident.train)} logs fitted, {len(ident.holdout)} held out", "",
+             f"  {'base parameter':44s} {'estimate':>12s} {'std error':>10s}"]
+    for n, e, s in zip(ident.base_names, ident.base_estimate, ident.base_std_error):
+        rel = f"{100 * s / abs(e):9.2f}%" if np.isfinite(s) and np.isfinite(e) and e else "  undetermined"
+        lines.append(f"  {n[:44]:44s} {e:12.5g} {rel}")
+    if ident.holdout_error:
+        tq = ident.holdout_error.get("torque", {})
+        rel = tq.get("relative_rms")
+        if rel:
+            lines.append("")
+            lines.append("  held-out torque error (RMS / RMS measured): " + ", ".join(f"{x:.3f}" if x is not None else "-" for x in rel))
+    return "\n".join(lines)
+
+
+def _excite(args) -> int:
+    from exdyn_jax.cli import UsageError, _write_outputs, machine_option
+    from identification.design import (
+        ExcitationError,
+        design_excitation,
+        write_excitation,
+    )
+
+    prog = "exdyn excite"
+    try:
+        machine = machine_option(args.machine)
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out {out}: exists and is not a folder")
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        design = design_excitation(machine, duration=args.duration, sample_rate=args.sample_rate, n_harmonics=args.harmonics,
+                                   steps=args.steps, seed=args.seed, margin=args.margin, n_starts=args.starts)
+    except ExcitationError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    names = _write_outputs(out, lambda d: write_excitation(design, d))
+    print(f"condition number of the scaled base regressor: {design.condition_number_start:.4g} at the start, {design.condition_number:.4g} designed ({design.elapsed_s:.1f} s)")
+    print(f"\nwrote {out}/: {' '.join(names)}")
+    return 0

@@ -1,0 +1,574 @@
+"""From recorded digs to a fitted machine and soil: the pipeline behind ``exdyn identify``.
+
+:func:`identify` takes loaded logs (:func:`identification.data.load_logs`), a
+prior machine and a prior soil, and runs one estimator on the training logs:
+
+* ``"ls"``: linear least squares on the base parameters
+  (:func:`identification.least_squares.fit_least_squares`); the machine it
+  writes is the physically consistent machine of an equation-error fit on the
+  same data (a machine file needs masses and inertias, not their combinations);
+* ``"equation"``: the physically consistent equation-error fit
+  (:func:`identification.equation_error.fit_equation_error`);
+* ``"simulation"``: the multiple-shooting simulation-error fit
+  (:func:`identification.simulation_error.fit_simulation_error`).
+
+Whatever the estimator, the report gives the *base parameters* (the
+combinations the data determine, found by least squares on the training data)
+with standard errors, so that methods compare on the same footing, plus the
+estimator's own estimates, the identifiability statements and the prediction
+error on held-out logs.
+
+Known per log, not fitted: the cut's slice depth ``h``, width ``b`` and the
+bucket volume ``V_b`` (eq. 86). Each comes from, in order: the caller's
+``cut_depths``; the log's sidecar (``cut_depth_m``, ``cut_width_m``,
+``bucket_volume_m3``); for ``h`` only, the depth the edge reached below the
+ground line in the log; else the prior soil.
+
+Samples the equation-error estimators leave out (``exclude_stall``): where the
+edge is in the soil but nearly at rest (edge speed below ``stall_speed``). There
+the soil force's direction is set by the regularised velocity of eq. (86) and
+changes faster than the samples resolve (the plant is stiff), so the smoothed
+accelerations do not describe it. The first and last half smoothing window of
+each log go too (the filter is one-sided there). The simulation-error fit uses
+every sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exdyn_jax.kinematics import tip_velocity
+from exdyn_jax.machine import Machine
+from exdyn_jax.soil import AlekseevaSoil
+from identification.data import DigLog
+from identification.holdout import stack_logs
+
+METHODS = ("ls", "equation", "simulation")
+FIT_GROUPS = ("inertial", "friction", "soil")
+DEFAULT_STALL_SPEED = 0.05  # m/s: five times the soil's default velocity scale
+SIMULATION_STEP = 1e-3  # s: the RK4 step of the simulation-error fit is at most this (exdyn dig's default)
+
+
+class IdentifyError(ValueError):
+    """Bad options or data for :func:`identify` (names the option or log)."""
+
+
+# ----------------------------------------------------------------------------- per-log soil geometry
+
+
+def _label(log: DigLog, i: int) -> str:
+    return str(log.source) if log.source is not None else f"log {i}"
+
+
+def measured_cut_depth(log: DigLog) -> float | None:
+    """Depth the edge reached below the log's ground line, m (``None`` if it
+    never went below it)."""
+    depth = float(log.ground_height - np.min(log.tip[:, 1]))
+    return depth if depth > 0 else None
+
+
+def log_soil(log: DigLog, prior: AlekseevaSoil, cut_depth: float | None = None, index: int = 0) -> tuple[AlekseevaSoil, dict[str, Any]]:
+    """The prior soil with this log's cut geometry, and where each value came from.
+
+    Returns ``(soil, sources)`` with ``sources`` = ``{"h": (value, source), ...}``
+    (sources ``"option"``, ``"sidecar"``, ``"measured"``, ``"prior"``).
+    """
+    where = _label(log, index)
+    if is_free_air(log):
+        return prior, {f: {"value": float(getattr(prior, f)), "source": "free air (no soil)"} for f in ("h", "b", "V_b")}
+    out: dict[str, Any] = {}
+    values = {}
+    for field, key in (("h", "cut_depth_m"), ("b", "cut_width_m"), ("V_b", "bucket_volume_m3")):
+        side = log.meta.get(key)
+        if field == "h" and cut_depth is not None:
+            value, source = float(cut_depth), "option"
+        elif side is not None:
+            if isinstance(side, bool) or not isinstance(side, (int, float)) or not (math.isfinite(side) and side > 0):
+                raise IdentifyError(f"{where}: sidecar {key}: must be a positive number, got {side!r}")
+            value, source = float(side), "sidecar"
+        elif field == "h" and measured_cut_depth(log) is not None:
+            value, source = measured_cut_depth(log), "measured"
+        else:
+            value, source = float(getattr(prior, field)), "prior"
+        values[field] = np.float64(value)
+        out[field] = {"value": value, "source": source}
+    return dataclasses.replace(prior, **values), out
+
+
+FREE_AIR_GROUND = -1.0e6  # m: a ground line no edge reaches
+
+
+def is_free_air(log: DigLog) -> bool:
+    """Whether the log's sidecar says no soil was touched (``free_air: true``)."""
+    return bool(log.meta.get("free_air", False))
+
+
+def without_soil(log: DigLog) -> DigLog:
+    """A free-air log as the soil model must see it: ground line out of reach,
+    never engaged, no cut (whatever ground line its sidecar gives)."""
+    n = len(log)
+    contact = dataclasses.replace(log.contact, ground_height=FREE_AIR_GROUND)
+    return dataclasses.replace(log, contact=contact, ground_height=FREE_AIR_GROUND, engaged=np.zeros(n, bool), cut_length=np.zeros(n))
+
+
+# ----------------------------------------------------------------------------- stacking logs
+
+
+def _select(stacked, mask):
+    """The samples ``mask`` of a :class:`identification.holdout.StackedLogs`."""
+    m = np.asarray(mask, bool)
+    per = lambda x: np.asarray(x)[m] if np.ndim(x) >= 1 and np.shape(x)[0] == m.shape[0] else x
+    return stacked._replace(
+        t=stacked.t[m], q=stacked.q[m], qd=stacked.qd[m], qdd=stacked.qdd[m], ram_force=stacked.ram_force[m],
+        cut_length=stacked.cut_length[m], log_index=stacked.log_index[m],
+        soil_groups=None if stacked.soil_groups is None else stacked.soil_groups[m],
+        contact=jax.tree_util.tree_map(per, stacked.contact),
+        soil=None if stacked.soil is None else jax.tree_util.tree_map(per, stacked.soil),
+    )
+
+
+@jax.jit
+def _edge_speed(machine: Machine, q, qd):
+    v = jax.vmap(lambda a, b: tip_velocity(machine, a, b))(q, qd)
+    return jnp.hypot(v[:, 0], v[:, 1])
+
+
+def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, stall_speed: float = DEFAULT_STALL_SPEED) -> np.ndarray:
+    """``(N,)`` bool: the samples of ``log`` the equation-error estimators use
+    (see the module docstring)."""
+    n = len(log)
+    keep = np.ones(n, bool)
+    w = log.smoothing.window_samples or 1
+    half = w // 2
+    if half:
+        keep[:half] = False
+        keep[n - half:] = False
+    if exclude_stall:
+        speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
+        stall = log.engaged & (speed < stall_speed)
+        if half and stall.any():  # the smoothing spreads a stall over its window
+            stall = np.convolve(stall.astype(float), np.ones(2 * half + 1), mode="same") > 0
+        keep &= ~stall
+    return keep
+
+
+# ----------------------------------------------------------------------------- base parameters of any fit
+
+
+def _theta_from_physical(machine_physical, soil_physical, k_p):
+    """``theta`` (18 + 3 G) from physical values: ``machine_physical`` ``(18,)``
+    in the order of :data:`identification.equation_error.PHYSICAL_NAMES`,
+    ``soil_physical`` ``(G, 3)`` = (k_s, mu N, eps) per dig, ``k_p`` ``(G,)``."""
+    links = machine_physical[:12].reshape(3, 4)
+    m, r, sig, izz = links[:, 0], links[:, 1], links[:, 2], links[:, 3]
+    inertial = jnp.stack([m, m * r * jnp.cos(sig), m * r * jnp.sin(sig), izz + m * r * r], axis=1).reshape(-1)
+    soil = (k_p[:, None] * soil_physical).reshape(-1)
+    return jnp.concatenate([inertial, machine_physical[12:18], soil])
+
+
+def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit: Sequence[str], n_digs: int | None,
+                     *, prior_rel: float = 1e-4, max_steps: int = 200):
+    """The physical machine (and soil constants) whose base parameters are
+    ``beta``, nearest the prior where the data leave freedom.
+
+    Solves ``min_z sum_i ((B theta(z) - beta)_i / |beta_i|)^2 + prior_rel^2
+    |z - z0|^2`` over the fitted entries of the log-parametrised physical
+    constants ``z`` (optimistix Levenberg-Marquardt), so masses, distances,
+    inertias, friction and soil constants stay positive. Undetermined base
+    parameters (NaN) are left out.
+
+    Returns:
+        ``(machine, soil, p, mismatch)``: the fitted machine, the soil with the
+        fitted constants (``(G,)`` leaves with ``n_digs``) or None, the
+        physical values ``p`` and the largest relative mismatch
+        ``|B theta - beta| / |beta|`` left.
+    """
+    import optimistix as optx
+
+    from identification.equation_error import (
+        GROUPS,
+        N_MACHINE_PHYSICAL,
+        machine_with_physical,
+        physical_values,
+        to_physical,
+        to_unconstrained,
+    )
+
+    g = 1 if n_digs is None else n_digs
+    p0 = np.asarray(physical_values(machine, soil), dtype=np.float64)
+    p0 = np.concatenate([p0[:N_MACHINE_PHYSICAL], np.tile(p0[N_MACHINE_PHYSICAL:], g)]) if soil is not None else p0[:N_MACHINE_PHYSICAL]
+    z0 = np.asarray(to_unconstrained(jnp.asarray(p0)))
+    free = [i for grp in fit if grp != "soil" for i in GROUPS[grp]]
+    if "soil" in fit and soil is not None:
+        free += list(range(N_MACHINE_PHYSICAL, N_MACHINE_PHYSICAL + 3 * g))
+    free = np.asarray(sorted(free))
+    beta = np.asarray(beta, dtype=np.float64)
+    rows = np.isfinite(beta) & (beta != 0)
+    Bj = jnp.asarray(np.asarray(B)[rows])
+    target, scale = jnp.asarray(beta[rows]), jnp.asarray(np.abs(beta[rows]))
+    k_p = jnp.full(g, 1.0 if soil is None else float(soil.k_p))
+
+    def theta_of(z):
+        p = to_physical(z)
+        soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3))
+        return _theta_from_physical(p[:N_MACHINE_PHYSICAL], soil_p, k_p)[: Bj.shape[1]]
+
+    def residual(zf, _args):
+        z = jnp.asarray(z0).at[free].set(zf)
+        return jnp.concatenate([(Bj @ theta_of(z) - target) / scale, prior_rel * (zf - z0[free])])
+
+    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), jnp.asarray(z0[free]), max_steps=max_steps,
+                             throw=False)
+    z = jnp.asarray(z0).at[free].set(sol.value)
+    p = np.asarray(to_physical(z))
+    mismatch = float(np.max(np.abs(np.asarray(Bj @ theta_of(z)) - beta[rows]) / np.abs(beta[rows]))) if rows.any() else 0.0
+    fitted_machine = machine_with_physical(machine, jnp.asarray(p))
+    fitted_machine = jax.tree_util.tree_map(np.asarray, fitted_machine)
+    fitted_soil = None
+    if soil is not None:
+        sp = p[N_MACHINE_PHYSICAL:].reshape(g, 3)
+        pick = (lambda col: np.float64(sp[0, col])) if n_digs is None else (lambda col: sp[:, col].copy())
+        fitted_soil = dataclasses.replace(soil, k_s=pick(0), mu=pick(1) / soil.N, eps=pick(2))
+    return fitted_machine, fitted_soil, p, mismatch
+
+
+# ----------------------------------------------------------------------------- the result
+
+
+@dataclasses.dataclass
+class Identification:
+    """What :func:`identify` found (NumPy arrays, SI units).
+
+    Attributes:
+        method: ``"ls"``, ``"equation"`` or ``"simulation"``.
+        machine: the fitted :class:`~exdyn_jax.machine.Machine`.
+        soils: the fitted soil of each training log (the same constants for
+            all when the soil is shared), or ``None`` entries without a soil.
+        base_names: ``(r,)`` the base parameters (the combinations the data
+            determine), from least squares on the training data.
+        base_estimate, base_std_error: ``(r,)`` this method's values of them
+            (NaN / ``inf`` where undetermined).
+        result: the estimator's own result object.
+        ls: the least-squares result on the training data (the reference of
+            ``base_names``).
+        train, holdout: the training and held-out logs.
+        masks: per training log, the samples the equation-error fits used.
+        soil_sources: per training log, where ``h``, ``b``, ``V_b`` came from.
+        holdout_error: the held-out prediction error (``{}`` without held-out logs).
+        timing: wall times, s.
+        data: the training samples the equation-error fits used
+            (:class:`identification.holdout.StackedLogs`).
+        weights: ``(N, 3)`` their equation weights, 1/(N m) (None unweighted).
+    """
+
+    method: str
+    machine: Machine
+    soils: list
+    base_names: tuple[str, ...]
+    base_estimate: np.ndarray
+    base_std_error: np.ndarray
+    result: Any
+    ls: Any
+    train: list
+    holdout: list
+    masks: list
+    soil_sources: list
+    holdout_error: dict
+    timing: dict
+    options: dict
+    data: Any = None
+    weights: Any = None
+
+    def base_relative_error(self, theta_true) -> np.ndarray:
+        """``(r,)`` relative error of the base parameters against a true
+        ``theta`` (``(21,)`` for a shared soil, ``(18 + 3 G,)`` per dig)."""
+        truth = self.ls.base.project(theta_true)
+        return np.abs(self.base_estimate - truth) / np.abs(truth)
+
+
+def _f(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _split(logs: Sequence[DigLog], holdout) -> tuple[list[DigLog], list[DigLog], list[int]]:
+    n = len(logs)
+    if holdout is None:
+        held = [n - 1] if n >= 2 else []
+    elif isinstance(holdout, int):
+        if holdout < 0 or holdout >= n:
+            raise IdentifyError(f"holdout: {holdout} held-out logs out of {n} leaves none to fit (need 0 <= holdout < {n})")
+        held = list(range(n - holdout, n))
+    else:
+        held = sorted(set(int(i) for i in holdout))
+        bad = [i for i in held if not 0 <= i < n]
+        if bad:
+            raise IdentifyError(f"holdout: log index {bad[0]} out of range 0..{n - 1}")
+        if len(held) == n:
+            raise IdentifyError("holdout: every log is held out; none is left to fit")
+    train = [log for i, log in enumerate(logs) if i not in held]
+    return train, [logs[i] for i in held], held
+
+
+def identify(
+    logs: Sequence[DigLog],
+    machine: Machine,
+    soil: AlekseevaSoil | None = None,
+    *,
+    method: str = "ls",
+    fit: Sequence[str] = FIT_GROUPS,
+    soil_per_dig: bool = False,
+    holdout: int | Sequence[int] | None = None,
+    cut_depths: Sequence[float] | None = None,
+    exclude_stall: bool = True,
+    stall_speed: float = DEFAULT_STALL_SPEED,
+    reweight: bool = True,
+    prior: float | None = None,
+    prior_weight: float = 1.0,
+    window_s: float = 1.0,
+    sensors: Sequence[str] = (),
+    angle_noise: float = 1e-4,
+    steps: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Identification:
+    """Fit a machine (and soil) to recorded digs.
+
+    Args:
+        logs: loaded logs (one sample rate for ``"simulation"``).
+        machine: the prior machine: the start of the nonlinear fits and the
+            source of everything not fitted (kinematics, rams, gravity).
+        soil: the prior Alekseeva soil (start values of the soil constants;
+            ``k_p`` and ``N`` held); ``None`` fits without soil terms.
+        method: one of :data:`METHODS`.
+        fit: groups to fit (:data:`FIT_GROUPS`).
+        soil_per_dig: one set of soil constants per training log (else shared).
+        holdout: ``None`` holds out the last log when there are at least two;
+            an int holds out that many last logs; a sequence gives their indices.
+        cut_depths: per log, the slice depth ``h``, m (overrides the sidecar).
+        exclude_stall, stall_speed: see the module docstring (m/s).
+        reweight: weight each training log's joint equations by 1 / the RMS
+            of its least-squares residual and fit again (two-step weighted
+            least squares; the equation-error fit uses the same weights).
+        prior, prior_weight: Gaussian prior widths around the prior machine
+            (see :func:`identification.equation_error.fit_equation_error`).
+        window_s: window length of the simulation-error fit, s.
+        sensors: sensor terms of the simulation-error fit.
+        angle_noise: encoder noise, rad: the simulation-error fit's weights.
+        steps: iteration limit of the nonlinear fit (default: the estimator's).
+        progress: called with a line of text at each stage.
+
+    Raises:
+        IdentifyError: bad options, naming the option.
+    """
+    from identification.equation_error import fit_equation_error
+    from identification.least_squares import fit_least_squares
+
+    say = progress or (lambda _msg: None)
+    logs = [without_soil(log) if is_free_air(log) else log for log in logs]
+    if not logs:
+        raise IdentifyError("logs: no logs given")
+    if method not in METHODS:
+        raise IdentifyError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    fit = tuple(fit)
+    unknown = [g for g in fit if g not in FIT_GROUPS]
+    if unknown or not fit:
+        raise IdentifyError(f"fit: expected a non-empty list of {', '.join(FIT_GROUPS)}, got {','.join(fit) or '(empty)'}")
+    if "soil" in fit and soil is None:
+        raise IdentifyError("fit: 'soil' needs a prior soil (give soil=..., --soil)")
+    if soil is not None and not isinstance(soil, AlekseevaSoil):
+        raise IdentifyError(f"soil: the identification model is eq. (86) (Alekseeva); got a {type(soil).__name__}")
+    if cut_depths is not None:
+        cut_depths = list(cut_depths)
+        if len(cut_depths) not in (1, len(logs)):
+            raise IdentifyError(f"cut_depths: give one depth or one per log ({len(logs)}), got {len(cut_depths)}")
+        if any(not (math.isfinite(h) and h > 0) for h in cut_depths):
+            raise IdentifyError(f"cut_depths: must be positive depths in m, got {cut_depths}")
+        if len(cut_depths) == 1:
+            cut_depths = cut_depths * len(logs)
+    if not (math.isfinite(stall_speed) and stall_speed >= 0):
+        raise IdentifyError(f"stall_speed: must be >= 0 m/s, got {stall_speed}")
+    timing: dict[str, float] = {}
+    timing_notes: dict[str, float] = {}
+
+    # per-log soils (all logs, so the held-out ones are predicted with their own geometry)
+    soils_all, sources_all = [], []
+    for i, log in enumerate(logs):
+        if soil is None:
+            soils_all.append(None)
+            sources_all.append({})
+            continue
+        s, src = log_soil(log, soil, None if cut_depths is None else cut_depths[i], i)
+        soils_all.append(s)
+        sources_all.append(src)
+    train, held, held_idx = _split(logs, holdout)
+    train_soils = [s for i, s in enumerate(soils_all) if i not in held_idx]
+    held_soils = [soils_all[i] for i in held_idx]
+    # one soil per training dig; free-air logs never engage, so they join dig 0's group harmlessly
+    dig_of_log = np.cumsum([not is_free_air(log) for log in train]) - 1
+    n_digs = int(dig_of_log[-1] + 1) if (soil is not None and soil_per_dig) else None
+    if n_digs is not None and n_digs < 1:
+        raise IdentifyError("soil_per_dig: no training log touches the soil")
+    dig_of_log = np.maximum(dig_of_log, 0)
+    if soil_per_dig and soil is None:
+        raise IdentifyError("soil_per_dig: needs a prior soil")
+    if soil_per_dig and method == "simulation":
+        raise IdentifyError("soil_per_dig: the simulation-error fit shares one soil over all logs; use method 'ls' or 'equation'")
+    if method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
+        raise IdentifyError("method 'simulation': the logs have different sample rates; resample them to one")
+
+    masks = [equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed) for log in train]
+    data = stack_logs(train, soil=None if soil is None else train_soils, soil_groups=list(dig_of_log) if n_digs is not None else "shared")
+    keep = np.concatenate(masks)
+    used = _select(data, keep)
+    groups = used.soil_groups
+    say(f"data: {len(train)} training logs, {data.t.shape[0]} samples ({keep.mean():.0%} used by the equation error), "
+        f"{len(held)} held out")
+
+    # the least-squares reference: base parameters of the training data
+    t0 = time.perf_counter()
+    say("least squares: base parameters")
+    ls_kwargs = dict(soil=used.soil, contact=used.contact if soil is not None else None,
+                     cut_length=used.cut_length if soil is not None else None, soil_groups=groups)
+    ls = fit_least_squares(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **ls_kwargs)
+    weights = None
+    if reweight:
+        # logs differ in how well the model fits them (a free-air excitation
+        # against a dig with saturating rams): weight each log's joint
+        # equations by 1 / its residual RMS and fit again (two-step weighted
+        # least squares), so that the errors are calibrated per log
+        rms = np.stack([np.sqrt(np.mean(ls.residual[used.log_index == i] ** 2, axis=0)) for i in range(len(train))])
+        rms = np.maximum(rms, 1e-12 * np.max(rms))
+        weights = 1.0 / rms[used.log_index]
+        say("least squares: reweighted by each log's residual")
+        ls = fit_least_squares(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, weights=weights, **ls_kwargs)
+    timing["ls_s"] = time.perf_counter() - t0
+    B = ls.base.matrix()
+
+    def soil_start(s: AlekseevaSoil | None):
+        if s is None or n_digs is None:
+            return s
+        return dataclasses.replace(s, k_s=np.full(n_digs, float(s.k_s)), mu=np.full(n_digs, float(s.mu)), eps=np.full(n_digs, float(s.eps)))
+
+    eq_kwargs = dict(soil=soil_start(used.soil), contact=used.contact if soil is not None else None,
+                     cut_length=used.cut_length if soil is not None else None, fit=fit, prior=prior, prior_weight=prior_weight,
+                     soil_groups=groups, steps=steps, weights=weights)
+    result: Any
+    if method == "ls":
+        result = ls
+        base_est, base_se = ls.estimate, ls.std_error
+        t0 = time.perf_counter()
+        say("the physical machine nearest the prior with these base parameters")
+        fitted_machine, fitted_soil, _, mismatch = nearest_physical(machine, soil, B, ls.estimate, fit, n_digs)
+        timing["machine_s"] = time.perf_counter() - t0
+        timing_notes["machine_base_mismatch"] = mismatch
+    elif method == "equation":
+        t0 = time.perf_counter()
+        say("equation error: optax L-BFGS")
+        result = fit_equation_error(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **eq_kwargs)
+        timing["fit_s"] = time.perf_counter() - t0
+        fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
+        base_est, base_se = _base_from_physical(result, B, used.soil, n_digs)
+    else:
+        from identification.simulation_error import fit_simulation_error
+
+        t0 = time.perf_counter()
+        say("simulation error: multiple shooting, Levenberg-Marquardt")
+        dt = 1.0 / train[0].sample_rate
+        substeps = max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
+        kwargs = {} if steps is None else {"max_steps": steps}
+        result = fit_simulation_error(machine, train, soil=soil, contact=None if soil is None else train[0].contact, window_s=window_s,
+                                      fit=fit, sensors=tuple(sensors), prior=prior, prior_weight=prior_weight, angle_noise=angle_noise,
+                                      substeps=substeps, log_soils=None if soil is None else train_soils, **kwargs)
+        timing_notes["substeps"] = substeps
+        timing["fit_s"] = time.perf_counter() - t0
+        fitted_machine, fitted_soil = result.machine, result.soil
+        base_est, base_se = _base_from_physical(result, B, used.soil, n_digs)
+
+    fitted_soils = _per_log_soils(fitted_soil, train, train_soils, dig_of_log, n_digs)
+    # truth-free check of the fit: predicted against measured on held-out logs
+    holdout_error: dict[str, Any] = {}
+    if held:
+        from identification.holdout import prediction_error
+
+        say(f"held-out prediction: {len(held)} logs")
+        t0 = time.perf_counter()
+        holdout_error = prediction_error(ls if method == "ls" else result, held, machine=machine if method == "ls" else None,
+                                         soil=None if soil is None else held_soils, window_s=window_s)
+        timing["holdout_s"] = time.perf_counter() - t0
+    options = dict(method=method, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
+                   exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed), reweight=bool(reweight), prior=prior, prior_weight=float(prior_weight),
+                   window_s=float(window_s), sensors=list(sensors), **timing_notes)
+    return Identification(
+        method=method, machine=fitted_machine, soils=fitted_soils, base_names=tuple(ls.names), base_estimate=np.asarray(base_est),
+        base_std_error=np.asarray(base_se), result=result, ls=ls, train=train, holdout=held, masks=masks,
+        soil_sources=[src for i, src in enumerate(sources_all) if i not in held_idx], holdout_error=holdout_error, timing=timing,
+        options=options, data=used, weights=weights,
+    )
+
+
+def _per_log_soils(fitted_soil, train, train_soils, dig_of_log, n_digs):
+    """One fitted soil per training log (its own geometry; None in free air).
+    ``fitted_soil``: one soil (scalar or ``(G,)`` constants) or a tuple of G soils."""
+    out = []
+    for log, s, g in zip(train, train_soils, dig_of_log):
+        if fitted_soil is None or s is None or is_free_air(log):
+            out.append(None)
+            continue
+        src = fitted_soil[g] if isinstance(fitted_soil, (tuple, list)) else fitted_soil
+        pick = (lambda x: np.float64(np.asarray(x).reshape(-1)[g if np.size(x) > 1 else 0]))
+        out.append(dataclasses.replace(s, k_p=pick(src.k_p), k_s=pick(src.k_s), mu=pick(src.mu), N=pick(src.N), eps=pick(src.eps)))
+    return out
+
+
+def _base_from_physical(result, B: np.ndarray, soil, n_digs):
+    """Base parameters ``B theta(p)`` of a physical fit and their standard
+    errors by the delta method through ``z`` (the fit's log-parameters)."""
+    from identification.equation_error import IS_LOG, N_MACHINE_PHYSICAL
+
+    z = np.asarray(result.z, dtype=np.float64)
+    g = 1 if n_digs is None else n_digs
+    k_p = np.full(g, 1.0 if soil is None else float(np.asarray(soil.k_p).reshape(-1)[0]))
+    is_log = np.concatenate([IS_LOG[:N_MACHINE_PHYSICAL], np.ones(z.shape[0] - N_MACHINE_PHYSICAL, bool)])
+
+    def beta(zz):
+        p = jnp.where(is_log, jnp.exp(zz), zz)
+        soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3))
+        theta = _theta_from_physical(p[:N_MACHINE_PHYSICAL], soil_p, jnp.asarray(k_p))
+        return jnp.asarray(B) @ theta[: B.shape[1]]
+
+    est = np.asarray(beta(jnp.asarray(z)))
+    fitted = list(result.fitted)
+    k = len(fitted)  # the covariance may go on with sensor terms
+    cov = np.asarray(result.covariance)[:k, :k]
+    J = np.asarray(jax.jacfwd(beta)(jnp.asarray(z)))[:, fitted]
+    var = np.einsum("ij,jk,ik->i", J, cov, J)
+    se = np.sqrt(np.maximum(var, 0.0))
+    # a base parameter that moves along an undetermined direction of the fit is undetermined
+    und = np.asarray(result.undetermined_directions)
+    if und.size:
+        und = und[:, :k]
+        steps = und / np.asarray(result.column_norms)[None, :k]
+        moving = np.abs(J @ steps.T).max(axis=1) > 1e-6 * np.maximum(np.abs(est), 1e-300)
+        se = np.where(moving, np.inf, se)
+    return est, se
+
+
+__all__ = [
+    "DEFAULT_STALL_SPEED",
+    "FIT_GROUPS",
+    "METHODS",
+    "Identification",
+    "IdentifyError",
+    "equation_mask",
+    "identify",
+    "log_soil",
+    "measured_cut_depth",
+]

@@ -1,0 +1,1166 @@
+"""The simulation-error fit by multiple shooting (estimator c).
+
+For data whose accelerations are too noisy for the regressor fits (a, b),
+this module compares *angles*: the open-loop rollout of the model
+(:func:`exdyn_jax.simulation.rollout`, the simulator's own RK4), driven by the
+recorded ram forces, against the measured joint angles. The recorded digs are
+cut into windows (:func:`identification.data.split_windows`); every window is
+simulated from its own initial state, and the states at the window boundaries
+are tied together by continuity rows (multiple shooting), so that an error in
+the start values or the parameters cannot grow over the whole log.
+
+Unknowns ``x``:
+
+* the fitted physical constants ``z`` of :mod:`identification.equation_error`
+  (log of the positive constants, the centre-of-mass angles free; groups
+  ``"inertial"``, ``"friction"``, ``"soil"``);
+* sensor terms (any of :data:`SENSOR_TERMS`): encoder zero offsets ``(3,)``
+  rad (added to the simulated angles before they are compared with the
+  measured ones), per-ram force gain ``(3,)`` and bias ``(3,)`` N (the force
+  that drives the rollout is ``gain * F_logged + bias``) and one delay ``d``
+  (s) of the force channels behind the angle channels (the force applied at
+  sample ``k`` is the logged force at ``t_k + d``, linearly interpolated
+  between samples, so that the residual is differentiable in ``d``);
+* per window ``w``: its initial state ``s_w = (q0, qd0, cut0)`` (``cut0``, the
+  cut length ``sum(dx)`` of the soil model, only with a soil).
+
+Residual rows (all dimensionless):
+
+* data: ``(q_sim + offset - q_measured) / angle_noise`` at every sample of
+  every window, its first sample included;
+* continuity: ``continuity_weight * c * (end state of window w - s_{w+1})`` for
+  consecutive windows of one log, with ``c = [1/angle_noise (3), T/angle_noise
+  (3), 1/(angle_noise * 1 m)]`` (``T`` the window length: a rate error ``dqd``
+  moves the angles by about ``T dqd`` over a window);
+* pin: the cut length at the start of each log's first window is the log's
+  (``Windows.cut_length[w, 0]``, normally 0: the log starts with an empty
+  bucket), held by one row of the same weight; the cut length at the other
+  window starts is an unknown tied by continuity (the cut length a log carries
+  is integrated from smoothed angles with the log's contact, not the
+  simulator's state, and serves only as the start value);
+* priors ``sqrt(prior_weight) (z - z0) / s`` as in the equation-error fit.
+
+Start values: the nominal machine and soil, sensors neutral (offset 0, gain 1,
+bias 0, delay 0), window states from the smoothed ``q``, ``qd`` and the cut
+length of the log at each window start.
+
+Solvers (``solver=``):
+
+* ``"block"`` (default): Levenberg-Marquardt built on the block structure:
+  each window's rows depend only on its own state and the shared parameters,
+  so the Jacobian is ``jax.jvp``-pushed per window (``n_p + n_s`` directions
+  instead of ``n_p + W n_s``), the normal equations are assembled from the
+  blocks (``(n_p + W n_s)^2``, a few hundred squared), damped by Marquardt's
+  diagonal and solved by Cholesky, all in one jit-compiled ``lax.while_loop``.
+* ``"optimistix"``: ``optimistix.least_squares`` with
+  ``optimistix.LevenbergMarquardt`` on the stacked residual, which
+  materialises the dense Jacobian (forward mode over every unknown, every
+  window) and QR-factorises it each step. Same optimum; the docs
+  (``docs/identification-simulation.md``) give the costs measured.
+
+Uncertainty (Gauss-Newton at the optimum, marginal over the window states):
+the parameter columns of the Jacobian are projected off the window-state
+columns (``J_p - J_s X``, ``X`` the least-squares fit of ``J_p`` by ``J_s``
+from the block normal equations, refined once), which makes the
+normal matrix of the projection the Schur complement; it goes through the
+equation-error fit's own statistics (column scaling, SVD, ``rtol`` cut,
+``sigma^2`` from the data residual over its degrees of freedom
+``rows - (window unknowns - continuity rows) - rank``) and plain statements of
+the undetermined directions.
+
+Enable float64 (``jax.config.update("jax_enable_x64", True)``) before calling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.machine import Machine
+from exdyn_jax.names import JOINT_NAMES
+from exdyn_jax.simulation import rollout
+from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from identification.data import DigLog, Windows, split_windows
+from identification.equation_error import (
+    IS_LOG,
+    N_PHYSICAL,
+    PHYSICAL_NAMES,
+    PHYSICAL_UNITS,
+    _describe_direction,
+    _fit_indices,
+    _prior_widths,
+    _uncertainty,
+    machine_with_physical,
+    physical_values,
+    soil_with_physical,
+    to_physical,
+    unconstrained_names,
+)
+from identification.regressor import LINK_LABELS, parameter_vector
+
+SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
+SOLVERS = ("block", "optimistix")
+_SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
+_SENSOR_NAMES = {
+    "encoder_offset": tuple(f"encoder_offset{i}" for i in LINK_LABELS),
+    "force_gain": tuple(f"force_gain_{r}" for r in JOINT_NAMES),
+    "force_bias": tuple(f"force_bias_{r}" for r in JOINT_NAMES),
+    "delay": ("delay",),
+}
+_SENSOR_UNITS = {"encoder_offset": "rad", "force_gain": "-", "force_bias": "N", "delay": "s"}
+# internal unit of an encoder offset (the unknowns are O(1) for the solver's damping)
+_OFFSET_UNIT = 1e-3
+# a parameter whose squared loading on the undetermined directions exceeds this
+# gets an infinite standard error (as in equation_error)
+_LOADING_TOL = 1e-6
+
+
+def sensor_names(sensors: Sequence[str] = SENSOR_TERMS) -> tuple[str, ...]:
+    """Names of the sensor unknowns of ``sensors`` (in :data:`SENSOR_TERMS` order),
+    e.g. ``"encoder_offset2"``, ``"force_gain_boom"``, ``"delay"``."""
+    return tuple(n for term in SENSOR_TERMS if term in sensors for n in _SENSOR_NAMES[term])
+
+
+def sensor_units(sensors: Sequence[str] = SENSOR_TERMS) -> tuple[str, ...]:
+    """Units of :func:`sensor_names` (rad, dimensionless, N, s)."""
+    return tuple(_SENSOR_UNITS[term] for term in SENSOR_TERMS if term in sensors for _ in _SENSOR_NAMES[term])
+
+
+# ----------------------------------------------------------------------------- the problem
+
+
+@pytree_dataclass
+class SimulationProblem:
+    """Data and settings of one simulation-error fit (a pytree; build it with
+    :func:`simulation_problem`). ``W`` windows of ``M`` samples; ``n_s`` = 7
+    state entries per window with a soil (q, qd, cut), 6 without.
+
+    Attributes:
+        machine: the nominal machine (kinematics, rams, gravity, velocity scale).
+        soil: the Alekseeva soil (scalar leaves) or None; contact: its
+            :class:`~exdyn_jax.soil.SoilContact` or None.
+        t: ``(W, M)`` s. q_measured: ``(W, M, 3)`` rad.
+        weights: ``(W, M, 3)`` 1/rad, weights of the angle rows.
+        forces: ``(W, M + 2 pad, 3)`` logged ram forces, N, padded by ``pad``
+            samples each side (from the neighbouring windows of the same log,
+            else the edge sample repeated) for the delay.
+        states0: ``(W, n_s)`` start values of the window states.
+        cut_start: ``(W,)`` the logs' cut length at the window starts, m.
+        link: ``(W,)`` 1.0 where window ``w + 1`` continues window ``w``.
+        first: ``(W,)`` 1.0 where a window has no predecessor (its cut is pinned).
+        defect_scale: ``(n_s,)`` weights of the continuity and pin rows.
+        force_scale: ``(3,)`` N, the internal unit of the force biases (RMS logged force).
+        z0: ``(21,)`` unconstrained start values (prior centre).
+        prior_precision: ``(21,)`` ``prior_weight / s^2`` (0 where no prior).
+        dt: sample period, s.
+        log_index, start: ``(W,)`` int, where each window comes from.
+        window_geometry: ``(W, 4)`` the soil's ``b``, ``h``, ``V_b``,
+            ``direction_offset`` in each window (its log's cut), or None.
+        window_ground: ``(W,)`` the ground line of each window's log, m, or None.
+        free: static, indices into ``z`` of the fitted physical entries.
+        sensors: static, the fitted sensor terms (in :data:`SENSOR_TERMS` order).
+        substeps: static, RK4 steps per sample period.
+        pad: static, samples of force padding.
+    """
+
+    machine: Machine
+    soil: Any
+    contact: Any
+    t: Any
+    q_measured: Any
+    weights: Any
+    forces: Any
+    states0: Any
+    cut_start: Any
+    link: Any
+    first: Any
+    defect_scale: Any
+    force_scale: Any
+    z0: Any
+    prior_precision: Any
+    dt: Any
+    log_index: Any
+    start: Any
+    window_geometry: Any
+    window_ground: Any
+    free: tuple[int, ...] = static_field()
+    sensors: tuple[str, ...] = static_field()
+    substeps: int = static_field(default=1)
+    pad: int = static_field(default=0)
+
+    @property
+    def n_windows(self) -> int:
+        return int(np.shape(self.q_measured)[0])
+
+    @property
+    def n_samples(self) -> int:
+        """Samples per window ``M``."""
+        return int(np.shape(self.q_measured)[1])
+
+    @property
+    def n_state(self) -> int:
+        """State entries per window ``n_s``."""
+        return 6 if self.soil is None else 7
+
+    @property
+    def n_sensor(self) -> int:
+        return sum(_SENSOR_SIZES[t] for t in self.sensors)
+
+    @property
+    def n_parameters(self) -> int:
+        """Shared unknowns ``n_p``: fitted physical entries, then sensor entries."""
+        return len(self.free) + self.n_sensor
+
+    @property
+    def n_unknowns(self) -> int:
+        return self.n_parameters + self.n_windows * self.n_state
+
+
+def initial_unknowns(problem: SimulationProblem):
+    """Start vector ``x0`` ``(n_p + W n_s,)``: ``z0`` of the fitted entries,
+    neutral sensors, the window start states."""
+    z = jnp.asarray(problem.z0)[jnp.asarray(problem.free, dtype=int)]
+    return jnp.concatenate([z, jnp.zeros(problem.n_sensor, z.dtype), jnp.asarray(problem.states0).reshape(-1)])
+
+
+def split_unknowns(problem: SimulationProblem, x):
+    """``(z_free (k,), sensor (n_sensor,), states (W, n_s))`` from ``x``
+    (sensor entries in internal units: offsets in mrad, gain - 1, bias over
+    ``force_scale``, delay in samples)."""
+    k, n_p = len(problem.free), problem.n_parameters
+    return x[:k], x[k:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state)
+
+
+def sensor_values(problem: SimulationProblem, u) -> dict[str, Any]:
+    """Physical sensor terms from the internal sensor entries ``u``:
+    ``encoder_offset`` (3,) rad, ``force_gain`` (3,), ``force_bias`` (3,) N,
+    ``delay`` () s; the terms not fitted are neutral."""
+    dtype = jnp.result_type(float)
+    out = {
+        "encoder_offset": jnp.zeros(3, dtype), "force_gain": jnp.ones(3, dtype),
+        "force_bias": jnp.zeros(3, dtype), "delay": jnp.zeros((), dtype),
+    }
+    i = 0
+    for term in problem.sensors:
+        n = _SENSOR_SIZES[term]
+        v = u[i:i + n]
+        if term == "encoder_offset":
+            out[term] = _OFFSET_UNIT * v
+        elif term == "force_gain":
+            out[term] = 1.0 + v
+        elif term == "force_bias":
+            out[term] = problem.force_scale * v
+        else:
+            out[term] = problem.dt * v[0]
+        i += n
+    return out
+
+
+def _sensor_unit_scale(problem: SimulationProblem) -> np.ndarray:
+    """``(n_sensor,)`` physical units per internal unit (d physical / d u)."""
+    parts = []
+    for term in problem.sensors:
+        if term == "encoder_offset":
+            parts.append(np.full(3, _OFFSET_UNIT))
+        elif term == "force_gain":
+            parts.append(np.ones(3))
+        elif term == "force_bias":
+            parts.append(np.asarray(problem.force_scale, np.float64))
+        else:
+            parts.append(np.array([float(problem.dt)]))
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _model(problem: SimulationProblem, z_free):
+    z = jnp.asarray(problem.z0).at[jnp.asarray(problem.free, dtype=int)].set(z_free)
+    p = to_physical(z)
+    machine = machine_with_physical(problem.machine, p)
+    soil = None if problem.soil is None else soil_with_physical(problem.soil, p)
+    return machine, soil
+
+
+def _driving_forces(problem: SimulationProblem, sens, forces_padded):
+    """``(M, 3)`` forces that drive one window: delayed, gained, biased."""
+    m, pad = problem.n_samples, problem.pad
+    if "delay" in problem.sensors:
+        shift = jnp.clip(sens["delay"] / problem.dt, -(pad - 1), pad - 1)  # samples
+        i0 = jnp.floor(shift)
+        frac = shift - i0
+        base = pad + i0.astype(int)
+        lo = jax.lax.dynamic_slice_in_dim(forces_padded, base, m, axis=0)
+        hi = jax.lax.dynamic_slice_in_dim(forces_padded, base + 1, m, axis=0)
+        f = (1.0 - frac) * lo + frac * hi
+    else:
+        f = forces_padded[pad:pad + m]
+    return sens["force_gain"] * f + sens["force_bias"]
+
+
+def _window_env(problem: SimulationProblem, soil, geometry, ground):
+    """The soil and contact of one window: its log's cut geometry and ground line."""
+    if soil is None:
+        return None, None
+    soil = dataclasses.replace(soil, b=geometry[0], h=geometry[1], V_b=geometry[2], direction_offset=geometry[3])
+    return soil, dataclasses.replace(problem.contact, ground_height=ground)
+
+
+def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_padded, geometry, ground):
+    """Predicted measured angles ``(M, 3)`` and end state ``(n_s,)`` of one window."""
+    f = _driving_forces(problem, sens, forces_padded)
+    cut0 = state[6] if soil is not None else 0.0
+    soil, contact = _window_env(problem, soil, geometry, ground)
+    traj = rollout(
+        machine, state[:3], state[3:6], f[:-1], problem.dt, soil, contact, cut0, substeps=problem.substeps,
+    )
+    end = jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if soil is not None else []))
+    return traj.q + sens["encoder_offset"], end
+
+
+def _window_rows(problem: SimulationProblem, params, state, q_meas, weights, forces_padded, geometry, ground):
+    """Weighted angle rows ``(M * 3,)`` and end state ``(n_s,)`` of one window
+    for the shared unknowns ``params`` ``(n_p,)``."""
+    k = len(problem.free)
+    machine, soil = _model(problem, params[:k])
+    sens = sensor_values(problem, params[k:])
+    q_pred, end = _window_run(problem, machine, soil, sens, state, forces_padded, geometry, ground)
+    return (weights * (q_pred - q_meas)).reshape(-1), end
+
+
+def _all_windows(problem: SimulationProblem, params, states):
+    """Data rows ``(W, M * 3)`` and end states ``(W, n_s)``."""
+    fun = functools.partial(_window_rows, problem, params)
+    return jax.vmap(fun)(states, problem.q_measured, problem.weights, problem.forces, *_window_envs(problem))
+
+
+def _window_envs(problem: SimulationProblem):
+    """``(W, 4)`` geometry and ``(W,)`` ground lines (zeros without a soil)."""
+    w = problem.n_windows
+    if problem.window_geometry is None:
+        return jnp.zeros((w, 4)), jnp.zeros(w)
+    return problem.window_geometry, problem.window_ground
+
+
+def _extra_rows(problem: SimulationProblem, params, states, ends):
+    """Continuity ``(W n_s,)``, pin ``(W,)`` (with a soil) and prior ``(k,)`` rows."""
+    nxt = jnp.roll(states, -1, axis=0)
+    cont = (problem.link[:, None] * problem.defect_scale * (ends - nxt)).reshape(-1)
+    rows = [cont]
+    if problem.soil is not None:
+        rows.append(problem.first * problem.defect_scale[6] * (states[:, 6] - problem.cut_start))
+    free = jnp.asarray(problem.free, dtype=int)
+    rows.append(jnp.sqrt(problem.prior_precision[free]) * (params[:len(problem.free)] - problem.z0[free]))
+    return jnp.concatenate(rows)
+
+
+def stacked_residual(problem: SimulationProblem, x):
+    """All residual rows ``(W M 3 + W n_s [+ W] + k,)``: data rows (window-,
+    then sample-major), continuity rows, pin rows (with a soil), prior rows.
+    The fit minimises half its squared norm."""
+    n_p = problem.n_parameters
+    params, states = x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state)
+    data, ends = _all_windows(problem, params, states)
+    return jnp.concatenate([data.reshape(-1), _extra_rows(problem, params, states, ends)])
+
+
+def _cost(problem: SimulationProblem, x):
+    r = stacked_residual(problem, x)
+    return 0.5 * jnp.sum(r * r)
+
+
+# ----------------------------------------------------------------------------- block Jacobian
+
+
+def _window_blocks(problem: SimulationProblem, params, states):
+    """Per window: rows ``(W, R)``, end ``(W, n_s)`` and their Jacobians
+    ``(W, R + n_s, n_p + n_s)`` w.r.t. (shared unknowns, own state), by forward
+    mode (one jvp per direction, vmapped)."""
+    n_p, n_s = problem.n_parameters, problem.n_state
+
+    def one(state, q_meas, weights, forces_padded, geometry, ground):
+        def f(v):
+            rows, end = _window_rows(problem, v[:n_p], v[n_p:], q_meas, weights, forces_padded, geometry, ground)
+            return jnp.concatenate([rows, end])
+
+        v0 = jnp.concatenate([params, state])
+        basis = jnp.eye(n_p + n_s, dtype=v0.dtype)
+        out, jac = jax.vmap(lambda d: jax.jvp(f, (v0,), (d,)), out_axes=(None, 1))(basis)
+        return out, jac
+
+    out, jac = jax.vmap(one)(states, problem.q_measured, problem.weights, problem.forces, *_window_envs(problem))
+    r = problem.n_samples * 3
+    return out[:, :r], out[:, r:], jac
+
+
+def _extra_jacobian(problem: SimulationProblem, jac_end):
+    """Dense Jacobian ``(E, n_p + W n_s)`` of the continuity, pin and prior rows
+    from the end-state blocks ``jac_end`` ``(W, n_s, n_p + n_s)``."""
+    w, n_s, n_p, k = problem.n_windows, problem.n_state, problem.n_parameters, len(problem.free)
+    dtype = jac_end.dtype
+    scale = problem.link[:, None, None] * problem.defect_scale[None, :, None]  # (W, n_s, 1)
+    cp = (scale * jac_end[:, :, :n_p]).reshape(w * n_s, n_p)
+    own = scale * jac_end[:, :, n_p:]  # (W, n_s, n_s)
+    nxt = -scale * jnp.eye(n_s, dtype=dtype)[None]  # d/ds_{w+1}
+    eye_w = jnp.eye(w, dtype=dtype)
+    cs = (jnp.einsum("wab,wv->wavb", own, eye_w) + jnp.einsum("wab,wv->wavb", nxt, jnp.eye(w, k=1, dtype=dtype)))
+    blocks = [jnp.concatenate([cp, cs.reshape(w * n_s, w * n_s)], axis=1)]
+    if problem.soil is not None:
+        pin = jnp.zeros((w, n_p + w * n_s), dtype)
+        cols = n_p + jnp.arange(w) * n_s + 6
+        pin = pin.at[jnp.arange(w), cols].set(problem.first * problem.defect_scale[6])
+        blocks.append(pin)
+    free = jnp.asarray(problem.free, dtype=int)
+    prior = jnp.zeros((k, n_p + w * n_s), dtype).at[jnp.arange(k), jnp.arange(k)].set(jnp.sqrt(problem.prior_precision[free]))
+    blocks.append(prior)
+    return jnp.concatenate(blocks, axis=0)
+
+
+def _assemble(problem: SimulationProblem, x, blocks):
+    """``(H, g, cost)``: Gauss-Newton matrix ``J^T J`` ``(N, N)``, gradient
+    ``J^T r`` and ``0.5 ||r||^2`` at ``x`` from its window ``blocks``."""
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    params, states = x[:n_p], x[n_p:].reshape(w, n_s)
+    rows, ends, jac = blocks
+    r_len = rows.shape[1]
+    jr = jac[:, :r_len]  # (W, R, n_p + n_s)
+    gram = jnp.einsum("wri,wrj->wij", jr, jr)  # (W, n_p + n_s, n_p + n_s)
+    grad = jnp.einsum("wri,wr->wi", jr, rows)
+    h_pp = gram[:, :n_p, :n_p].sum(0)
+    h_ps = jnp.transpose(gram[:, :n_p, n_p:], (1, 0, 2)).reshape(n_p, w * n_s)
+    h_ss = jnp.einsum("wab,wv->wavb", gram[:, n_p:, n_p:], jnp.eye(w, dtype=x.dtype)).reshape(w * n_s, w * n_s)
+    H = jnp.block([[h_pp, h_ps], [h_ps.T, h_ss]])
+    g = jnp.concatenate([grad[:, :n_p].sum(0), grad[:, n_p:].reshape(-1)])
+    jx = _extra_jacobian(problem, jac[:, r_len:])
+    rx = _extra_rows(problem, params, states, ends)
+    cost = 0.5 * (jnp.sum(rows * rows) + jnp.sum(rx * rx))
+    return H + jx.T @ jx, g + jx.T @ rx, cost
+
+
+def _normal_equations(problem: SimulationProblem, x):
+    """:func:`_assemble` at ``x`` (evaluating the window blocks)."""
+    n_p = problem.n_parameters
+    blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
+    return _assemble(problem, x, blocks)
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int):
+    """Levenberg-Marquardt on the block normal equations.
+
+    Marquardt's diagonal scaling with Nielsen's damping update (damping kept
+    above 1e-9 so that the steps along directions the data barely see stay
+    bounded); every shared unknown moves by at most ``max_step`` per step (in
+    ``z`` a factor e: a log-parameter the data push towards zero must not jump
+    there in one step, where its column would vanish and it could never come
+    back). ``states_only`` (a traced bool) holds the shared unknowns (fits
+    the window states only). Each iteration evaluates one trial point (its
+    rows and Jacobian blocks at once, so the Jacobian graph is compiled once)
+    and keeps it if the cost fell by at least 1e-4 of the predicted
+    reduction. Stops when an accepted step moves every unknown by at most
+    ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or after
+    ``max_steps`` evaluations.
+
+    Returns ``(x, evaluations, accepted, converged, cost, blocks)`` with
+    ``blocks`` the window rows, end states and Jacobians at ``x``
+    (:func:`_window_blocks`)."""
+    n_p, n = problem.n_parameters, x0.shape[0]
+    dtype = x0.dtype
+    tiny = jnp.finfo(dtype).eps
+    held = (jnp.arange(n) < n_p) & states_only
+    keep = ~held
+    limit = jnp.where(jnp.arange(n) < n_p, max_step, jnp.inf)
+
+    def evaluate(x):
+        blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
+        H, g, c = _assemble(problem, x, blocks)
+        H = jnp.where(keep[:, None] & keep[None, :], H, 0.0) + jnp.diag(held.astype(dtype))
+        return blocks, H, jnp.where(keep, g, 0.0), c
+
+    def propose(x, H, g, lam):
+        d = jnp.diag(H)
+        d = jnp.maximum(d, tiny * jnp.max(d))  # a column without effect still gets damped
+        chol = jnp.linalg.cholesky(H + lam * jnp.diag(d))
+        step = jnp.clip(-jax.scipy.linalg.cho_solve((chol, True), g), -limit, limit)
+        return x + step, -(g @ step) - 0.5 * step @ (H @ step)
+
+    def cond(carry):
+        return (carry["k"] < max_steps) & ~carry["done"]
+
+    def body(c):
+        blocks, H, g, cost_trial = evaluate(c["trial"])
+        actual = c["cost"] - cost_trial
+        rho = actual / jnp.where(c["predicted"] > 0, c["predicted"], jnp.inf)
+        rho = jnp.where(jnp.isinf(c["cost"]), 1.0, rho)  # the start point
+        ok = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(g)) & (rho > 1e-4)
+        step = c["trial"] - c["x"]
+        small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(c["x"])) & (jnp.abs(actual) <= atol + rtol * cost_trial)
+        pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+        x, blocks, H, g, cost = pick((c["trial"], blocks, H, g, cost_trial), (c["x"], c["blocks"], c["H"], c["g"], c["cost"]))
+        lam, nu = c["lam"], c["nu"]
+        lam = jnp.where(ok, jnp.maximum(1e-9, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)), lam * nu)
+        nu = jnp.where(ok, 2.0, 2.0 * nu)
+        trial, predicted = propose(x, H, g, lam)
+        done = (ok & small) | (lam > 1e16)
+        return dict(x=x, blocks=blocks, H=H, g=g, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
+                    k=c["k"] + 1, done=done, accepted=c["accepted"] + ok.astype(int), converged=ok & small)
+
+    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(problem.n_windows, problem.n_state)))
+    init = dict(
+        x=x0, blocks=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes),
+        H=jnp.eye(n, dtype=dtype), g=jnp.zeros(n, dtype), cost=jnp.asarray(jnp.inf, dtype), trial=x0,
+        predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
+        k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
+    )
+    c = jax.lax.while_loop(cond, body, init)
+    return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
+def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float, max_steps: int):
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    sol = optx.least_squares(lambda x, pr: stacked_residual(pr, x), solver, x0, args=problem, max_steps=max_steps, throw=False)
+    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+_blocks_jit = jax.jit(_window_blocks)
+_extra_jacobian_jit = jax.jit(_extra_jacobian)
+_extra_rows_jit = jax.jit(_extra_rows)
+
+
+@jax.jit
+def _predict(problem: SimulationProblem, x):
+    z_free, u, states = split_unknowns(problem, x)
+    machine, soil = _model(problem, z_free)
+    sens = sensor_values(problem, u)
+    run = lambda s, f, g, h: _window_run(problem, machine, soil, sens, s, f, g, h)
+    return jax.vmap(run)(states, problem.forces, *_window_envs(problem))
+
+
+# ----------------------------------------------------------------------------- building the problem
+
+
+def _as_windows(logs_or_windows, window_s: float) -> Windows:
+    if isinstance(logs_or_windows, Windows):
+        return logs_or_windows
+    if isinstance(logs_or_windows, DigLog):
+        logs_or_windows = [logs_or_windows]
+    if isinstance(logs_or_windows, (list, tuple)) and logs_or_windows and all(isinstance(g, DigLog) for g in logs_or_windows):
+        if not (isinstance(window_s, (int, float)) and math.isfinite(window_s) and window_s > 0):
+            raise ValueError(f"window_s: must be a positive time in s, got {window_s!r}")
+        return split_windows(list(logs_or_windows), float(window_s))
+    raise TypeError(
+        "logs_or_windows: expected a DigLog, a non-empty sequence of DigLog or a Windows "
+        f"(identification.data), got {type(logs_or_windows).__name__}"
+    )
+
+
+def _links(win: Windows) -> tuple[np.ndarray, np.ndarray]:
+    """``link[w]``: window ``w + 1`` continues ``w`` (same log, shared boundary
+    sample); ``first[w]``: no window ends where ``w`` starts."""
+    li, st = np.asarray(win.log_index), np.asarray(win.start)
+    m = np.shape(win.q_measured)[1]
+    link = np.zeros(li.shape[0])
+    link[:-1] = (li[1:] == li[:-1]) & (st[1:] == st[:-1] + m - 1)
+    first = np.ones(li.shape[0])
+    first[1:] = 1.0 - link[:-1]
+    return link, first
+
+
+def _padded_forces(forces: np.ndarray, link: np.ndarray, first: np.ndarray, pad: int) -> np.ndarray:
+    """``(W, M + 2 pad, 3)``: each window's forces with ``pad`` samples of its
+    neighbours (same log), else its edge sample repeated."""
+    if pad == 0:
+        return forces
+    w, m, _ = forces.shape
+    left = np.repeat(forces[:, :1], pad, axis=1)
+    right = np.repeat(forces[:, -1:], pad, axis=1)
+    for i in range(w):
+        if not first[i]:
+            left[i] = forces[i - 1, m - 1 - pad:m - 1]
+        if link[i]:
+            right[i] = forces[i + 1, 1:1 + pad]
+    return np.concatenate([left, forces, right], axis=1)
+
+
+def _check_positive(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be a positive number, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name}: must be a positive number, got {value!r}")
+    return v
+
+
+def _sensor_terms(sensors) -> tuple[str, ...]:
+    if isinstance(sensors, str):
+        sensors = (sensors,)
+    sensors = tuple(sensors)
+    unknown = [s for s in sensors if s not in SENSOR_TERMS]
+    if unknown:
+        raise ValueError(f"sensors: expected a subset of {SENSOR_TERMS}, got {sensors!r}")
+    return tuple(t for t in SENSOR_TERMS if t in sensors)
+
+
+def simulation_problem(
+    machine: Machine,
+    logs_or_windows,
+    *,
+    soil: AlekseevaSoil | None = None,
+    contact: SoilContact | None = None,
+    window_s: float = 1.0,
+    fit: Sequence[str] = ("inertial", "friction", "soil"),
+    sensors: Sequence[str] = (),
+    prior: float | Mapping[str, float] | None = None,
+    prior_weight: float = 1.0,
+    angle_noise=1e-4,
+    continuity_weight: float = 1e3,
+    max_delay: float = 0.05,
+    substeps: int = 1,
+    log_soils: Sequence[AlekseevaSoil | None] | None = None,
+    log_grounds: Sequence[float] | None = None,
+) -> SimulationProblem:
+    """Check the inputs and build the :class:`SimulationProblem` (arguments as
+    :func:`fit_simulation_error`)."""
+    if not isinstance(machine, Machine):
+        raise TypeError(f"machine: expected an exdyn_jax Machine, got {type(machine).__name__}")
+    win = _as_windows(logs_or_windows, window_s)
+    logs_given = None if isinstance(logs_or_windows, Windows) else (
+        [logs_or_windows] if isinstance(logs_or_windows, DigLog) else list(logs_or_windows))
+    if soil is not None:
+        if not isinstance(soil, AlekseevaSoil):
+            raise TypeError(f"soil: the simulation-error fit needs an AlekseevaSoil (or None), got {type(soil).__name__}")
+        if contact is None:
+            raise ValueError("contact: a SoilContact is required with a soil")
+        for field in dataclasses.fields(soil):
+            if np.shape(getattr(soil, field.name)) != ():
+                raise ValueError(f"soil.{field.name}: must be a scalar (one soil for all windows), got shape {np.shape(getattr(soil, field.name))}")
+        if not np.asarray(soil.N) > 0:
+            raise ValueError(f"soil.N: must be positive (mu = (mu N) / N), got {soil.N}")
+    elif contact is not None and not isinstance(contact, SoilContact):
+        raise TypeError(f"contact: expected a SoilContact, got {type(contact).__name__}")
+    fit = (fit,) if isinstance(fit, str) else tuple(fit)
+    sensors = _sensor_terms(sensors)
+    if fit:
+        free = _fit_indices(fit, soil)
+    elif sensors:
+        free = ()
+    else:
+        raise ValueError("fit: empty, and no sensors to fit: nothing to estimate")
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise ValueError(f"substeps: must be an integer >= 1, got {substeps!r}")
+    continuity_weight = _check_positive("continuity_weight", continuity_weight)
+    if not (isinstance(prior_weight, (int, float)) and math.isfinite(prior_weight) and prior_weight >= 0):
+        raise ValueError(f"prior_weight: must be finite and >= 0, got {prior_weight!r}")
+    noise = np.asarray(angle_noise, dtype=np.float64)
+    if noise.shape not in ((), (3,)) or not np.all(np.isfinite(noise) & (noise > 0)):
+        raise ValueError(f"angle_noise: must be a positive angle in rad, scalar or (3,), got {angle_noise!r}")
+    noise = np.broadcast_to(noise, (3,))
+
+    q_meas = np.asarray(win.q_measured, np.float64)
+    w, m, _ = q_meas.shape
+    dt = float(win.dt)
+    if m < 3:
+        raise ValueError(f"window_s: windows of {m} samples are too short (need at least 3)")
+    pad = 0
+    if "delay" in sensors:
+        max_delay = _check_positive("max_delay", max_delay)
+        pad = math.ceil(max_delay / dt) + 1
+        if pad > m - 2:
+            raise ValueError(f"max_delay: {max_delay:g} s needs {pad} samples of padding, more than a window holds ({m} samples)")
+    link, first = _links(win)
+    forces = _padded_forces(np.asarray(win.ram_force, np.float64), link, first, pad)
+    force_rms = np.sqrt(np.mean(np.asarray(win.ram_force, np.float64) ** 2, axis=(0, 1)))
+    force_scale = np.where(force_rms > 0, force_rms, 1.0)
+
+    cut = np.zeros(w) if win.cut_length is None else np.asarray(win.cut_length, np.float64)[:, 0]
+    states0 = [np.asarray(win.q, np.float64)[:, 0], np.asarray(win.qd, np.float64)[:, 0]]
+    if soil is not None:
+        states0.append(cut[:, None])
+    states0 = np.concatenate(states0, axis=1)
+    window_T = (m - 1) * dt
+    scale = np.concatenate([1.0 / noise, window_T / noise] + ([[1.0 / noise.mean()]] if soil is not None else []))
+
+    p0 = physical_values(machine, soil)
+    for i in free:
+        if IS_LOG[i] and not p0[i] > 0:
+            raise ValueError(f"machine/soil: start value of {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p0[i]}")
+    widths = _prior_widths(prior, free)
+    z0 = np.where(IS_LOG, np.log(np.where(IS_LOG & (p0 > 0), p0, 1.0)), p0)
+    dtype = jnp.result_type(float)
+    if dtype != jnp.float64:
+        warnings.warn("fit_simulation_error: JAX is not in float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=3)
+    a = lambda v: jnp.asarray(v, dtype)
+    window_geometry = window_ground = None
+    if soil is not None:
+        n_logs = int(np.max(win.log_index)) + 1
+        if log_soils is not None and len(log_soils) != n_logs:
+            raise ValueError(f"log_soils: expected one soil (or None) per log ({n_logs}), got {len(log_soils)}")
+        if log_grounds is not None and len(log_grounds) != n_logs:
+            raise ValueError(f"log_grounds: expected one ground height per log ({n_logs}), got {len(log_grounds)}")
+        fields = ("b", "h", "V_b", "direction_offset")
+        per_log = [[float(getattr(soil if (log_soils is None or log_soils[i] is None) else log_soils[i], f)) for f in fields]
+                   for i in range(n_logs)]
+        if log_grounds is not None:
+            grounds = [float(g) for g in log_grounds]
+        elif logs_given is not None:
+            grounds = [float(log.contact.ground_height) for log in logs_given]
+        else:
+            grounds = [float(contact.ground_height)] * n_logs
+        window_geometry = a(np.asarray(per_log)[np.asarray(win.log_index)])
+        window_ground = a(np.asarray(grounds)[np.asarray(win.log_index)])
+    return SimulationProblem(
+        machine=machine, soil=soil, contact=contact if soil is not None else None,
+        t=a(win.t), q_measured=a(q_meas), weights=a(np.broadcast_to(1.0 / noise, q_meas.shape)), forces=a(forces),
+        states0=a(states0), cut_start=a(cut), link=a(link), first=a(first),
+        defect_scale=a(continuity_weight * scale), force_scale=a(force_scale),
+        z0=a(z0), prior_precision=a(prior_weight / widths**2), dt=a(dt),
+        log_index=np.asarray(win.log_index), start=np.asarray(win.start),
+        window_geometry=window_geometry, window_ground=window_ground,
+        free=tuple(int(i) for i in free), sensors=sensors, substeps=int(substeps), pad=pad,
+    )
+
+
+# ----------------------------------------------------------------------------- uncertainty
+
+
+def _marginal_jacobian(problem: SimulationProblem, blocks):
+    """The parameter columns of the full Jacobian projected off the window-state
+    columns, ``(rows, n_p)`` (data rows, then continuity, pin and prior rows),
+    and the data residual ``(W R,)``, from the window ``blocks`` at the solution."""
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    rows, _, jac = blocks
+    r_len = rows.shape[1]
+    A = jac[:, :r_len, n_p:]  # (W, R, n_s)
+    B = jac[:, :r_len, :n_p]  # (W, R, n_p)
+    jx = np.asarray(_extra_jacobian_jit(problem, jnp.asarray(jac[:, r_len:])))
+    jx_p, jx_s = jx[:, :n_p], jx[:, n_p:]
+    blocks = np.einsum("wra,wrb->wab", A, A)
+    h_ss = jx_s.T @ jx_s
+    for i in range(w):
+        h_ss[i * n_s:(i + 1) * n_s, i * n_s:(i + 1) * n_s] += blocks[i]
+    h_sp = np.einsum("wra,wrb->wab", A, B).reshape(w * n_s, n_p) + jx_s.T @ jx_p
+    # scale to unit diagonal: the continuity rows make h_ss stiff
+    d = np.sqrt(np.maximum(np.diag(h_ss), np.finfo(float).tiny))
+    chol = np.linalg.cholesky(h_ss / np.outer(d, d))
+
+    def solve(rhs):
+        y = np.linalg.solve(chol, rhs / d[:, None])
+        return np.linalg.solve(chol.T, y) / d[:, None]
+
+    X = solve(h_sp)
+    for _ in range(2):  # iterative refinement: the projection must be exact to rounding
+        red_data = B - np.einsum("wra,wab->wrb", A, X.reshape(w, n_s, n_p))
+        red_x = jx_p - jx_s @ X
+        back = np.einsum("wra,wrb->wab", A, red_data).reshape(w * n_s, n_p) + jx_s.T @ red_x
+        X = X + solve(back)
+    red_data = B - np.einsum("wra,wab->wrb", A, X.reshape(w, n_s, n_p))
+    red_x = jx_p - jx_s @ X
+    return np.concatenate([red_data.reshape(-1, n_p), red_x]), rows.reshape(-1)
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationFitResult:
+    """The simulation-error fit (numpy arrays, SI units).
+
+    Attributes:
+        machine, soil: the fitted machine and soil (``k_p``, ``N``, geometry
+            as given; None without a soil).
+        names: ``(21,)`` :data:`~identification.equation_error.PHYSICAL_NAMES`.
+        fitted: indices of the fitted physical entries.
+        estimate: ``(21,)`` physical values (held ones at their start values).
+        z: ``(21,)`` unconstrained values.
+        std_error, log_std_error: ``(21,)`` as in
+            :class:`~identification.equation_error.EquationFitResult` (``inf``
+            undetermined, NaN held), marginal over the window states.
+        sensor_names: names of the fitted sensor entries (:func:`sensor_names`).
+        sensor_estimate, sensor_std_error: ``(n_sensor,)`` physical units
+            (:func:`sensor_units`).
+        sensors: the terms as arrays: ``encoder_offset`` (3,) rad,
+            ``force_gain`` (3,), ``force_bias`` (3,) N, ``delay`` s (neutral
+            values for the terms not fitted).
+        parameter_names: ``(k + n_sensor,)`` the covariance's entries: the
+            unconstrained names of the fitted ``z``, then the sensor names.
+        covariance, correlation: ``(k + n_sensor,)`` square, of the fitted
+            ``z`` (log units) and the sensor terms (physical units), on the
+            determined subspace; NaN rows for undetermined entries in ``correlation``.
+        singular_values: ``(k + n_sensor,)`` of the column-scaled marginal
+            Jacobian (parameter columns projected off the window states), descending.
+        undetermined_directions: ``(d, k + n_sensor)`` unit vectors in the
+            column-scaled coordinates (divide by ``column_norms`` for a step).
+        column_norms: ``(k + n_sensor,)``.
+        undetermined: plain statements of what the data cannot determine.
+        q0, qd0: ``(W, 3)`` fitted initial state of each window (true angles,
+            without the encoder offset), rad, rad/s; cut0: ``(W,)`` m (zeros without a soil).
+        residual: ``(W, M, 3)`` predicted minus measured angles, rad.
+        residual_rms: ``(3,)`` per joint, rad.
+        max_defect: largest continuity defect ``{"q": rad, "qd": rad/s, "cut": m}``.
+        residual_variance: ``sigma^2`` of the weighted angle rows over ``dof``.
+        dof: degrees of freedom.
+        cost: ``0.5 ||r||^2`` at the end (all rows).
+        iterations: trial points evaluated, all stages; jacobians: steps accepted
+            (with the block solver each evaluation includes the Jacobian blocks).
+        converged: whether the solver met its tolerances.
+        solver: ``"block"`` or ``"optimistix"``.
+        problem: the :class:`SimulationProblem`; x: ``(n_p + W n_s,)`` the solution.
+    """
+
+    machine: Machine
+    soil: AlekseevaSoil | None
+    names: tuple[str, ...]
+    fitted: tuple[int, ...]
+    estimate: np.ndarray
+    z: np.ndarray
+    std_error: np.ndarray
+    log_std_error: np.ndarray
+    sensor_names: tuple[str, ...]
+    sensor_estimate: np.ndarray
+    sensor_std_error: np.ndarray
+    sensors: dict[str, np.ndarray]
+    parameter_names: tuple[str, ...]
+    covariance: np.ndarray
+    correlation: np.ndarray
+    singular_values: np.ndarray
+    undetermined_directions: np.ndarray
+    column_norms: np.ndarray
+    undetermined: tuple[str, ...]
+    q0: np.ndarray
+    qd0: np.ndarray
+    cut0: np.ndarray
+    residual: np.ndarray
+    residual_rms: np.ndarray
+    max_defect: dict[str, float]
+    residual_variance: float
+    dof: int
+    cost: float
+    iterations: int
+    jacobians: int
+    converged: bool
+    solver: str
+    problem: SimulationProblem
+    x: np.ndarray
+
+    def theta(self) -> np.ndarray:
+        """The linear parameter vector ``(21,)`` of the fitted machine and soil
+        (:func:`identification.regressor.parameter_vector`), for comparison
+        with least-squares base parameters (``base.project(theta)``)."""
+        return parameter_vector(self.machine, self.soil)
+
+    @property
+    def n_digs(self) -> None:
+        """One soil shared by all windows (the per-dig form is the equation-error fit's)."""
+        return None
+
+    @property
+    def soils(self) -> None:
+        return None
+
+    def base_parameters(self, base) -> tuple[np.ndarray, np.ndarray]:
+        """Estimates and standard errors ``(r,)`` of the base parameters
+        ``beta = base.project(theta)`` of a
+        :class:`~identification.regressor.BaseParameters`, by the delta method
+        through ``theta(z)`` (``inf`` where ``beta`` leans on an undetermined
+        direction of the fitted ``z``; sensor terms do not enter ``theta``)."""
+        k = len(self.fitted)
+        problem = self.problem
+        free = jnp.asarray(self.fitted, dtype=int)
+
+        def theta_of(z_free):
+            machine, soil = _model(problem, z_free)
+            return _theta_jax(machine, soil)
+
+        z_free = jnp.asarray(self.z)[free]
+        B = base.matrix()
+        beta = B @ self.theta()
+        if k == 0:
+            return beta, np.zeros_like(beta)
+        G = B @ np.asarray(jax.jacfwd(theta_of)(z_free))  # (r, k)
+        cov = self.covariance[:k, :k]
+        std = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", G, cov, G), 0.0))
+        if self.undetermined_directions.shape[0]:
+            # a base parameter that changes along an undetermined direction is not determined
+            steps = self.undetermined_directions[:, :k] / self.column_norms[:k]
+            size = np.linalg.norm(self.undetermined_directions / self.column_norms, axis=1)
+            lean = np.abs(G @ steps.T) / size > _LOADING_TOL * np.linalg.norm(G, axis=1, keepdims=True)
+            std = np.where(lean.any(axis=1), np.inf, std)
+        return beta, std
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (``inf``/NaN become ``None``)."""
+        f = lambda v: None if not np.isfinite(v) else float(v)
+        return {
+            "method": f"simulation-{self.solver}",
+            "parameters": [
+                {"name": n, "unit": u, "estimate": f(e), "std_error": f(s), "fitted": i in self.fitted}
+                for i, (n, u, e, s) in enumerate(zip(self.names, PHYSICAL_UNITS, self.estimate, self.std_error))
+            ],
+            "sensors": [
+                {"name": n, "unit": u, "estimate": f(e), "std_error": f(s)}
+                for n, u, e, s in zip(self.sensor_names, sensor_units(self.problem.sensors), self.sensor_estimate, self.sensor_std_error)
+            ],
+            "windows": {
+                "count": int(self.q0.shape[0]), "samples": int(self.residual.shape[1]),
+                "log_index": [int(i) for i in np.asarray(self.problem.log_index)],
+                "start": [int(i) for i in np.asarray(self.problem.start)],
+            },
+            "residual_rms_rad": [f(v) for v in self.residual_rms],
+            "max_defect": {k: f(v) for k, v in self.max_defect.items()},
+            "residual_variance": f(self.residual_variance),
+            "dof": self.dof,
+            "cost": f(self.cost),
+            "iterations": self.iterations,
+            "converged": bool(self.converged),
+            "singular_values": [f(v) for v in self.singular_values],
+            "correlation": [[f(v) for v in row] for row in self.correlation],
+            "undetermined": list(self.undetermined),
+        }
+
+
+def _theta_jax(machine: Machine, soil):
+    """:func:`identification.regressor.parameter_vector` in JAX (differentiable)."""
+    from identification.regressor import inertial_vector
+
+    parts = [inertial_vector(machine), machine.friction.viscous, machine.friction.coulomb]
+    if soil is None:
+        parts.append(jnp.zeros(3))
+    else:
+        parts.append(jnp.stack([soil.k_p * soil.k_s, soil.k_p * soil.mu * soil.N, soil.k_p * soil.eps]))
+    return jnp.concatenate([jnp.asarray(p, jnp.result_type(float)).reshape(-1) for p in parts])
+
+
+def simulate_windows(result_or_problem, x=None) -> dict[str, np.ndarray]:
+    """Predicted against measured angles of every window, for plots.
+
+    Args:
+        result_or_problem: a :class:`SimulationFitResult` (its solution is used)
+            or a :class:`SimulationProblem` (with ``x``, default the start values).
+        x: ``(n_p + W n_s,)`` unknowns, only with a problem.
+
+    Returns:
+        ``{"t": (W, M) s, "q_predicted": (W, M, 3) rad (with the encoder offset,
+        comparable with the measurement), "q_measured": (W, M, 3) rad,
+        "log_index": (W,), "start": (W,)}``.
+    """
+    if isinstance(result_or_problem, SimulationFitResult):
+        if x is not None:
+            raise ValueError("x: give it only with a SimulationProblem (a result carries its solution)")
+        problem, x = result_or_problem.problem, result_or_problem.x
+    elif isinstance(result_or_problem, SimulationProblem):
+        problem = result_or_problem
+        x = initial_unknowns(problem) if x is None else x
+    else:
+        raise TypeError(f"result_or_problem: expected a SimulationFitResult or SimulationProblem, got {type(result_or_problem).__name__}")
+    x = jnp.asarray(x, jnp.result_type(float))
+    if x.shape != (problem.n_unknowns,):
+        raise ValueError(f"x: expected shape ({problem.n_unknowns},), got {x.shape}")
+    q_pred, _ = _predict(problem, x)
+    return {
+        "t": np.asarray(problem.t), "q_predicted": np.asarray(q_pred), "q_measured": np.asarray(problem.q_measured),
+        "log_index": np.asarray(problem.log_index), "start": np.asarray(problem.start),
+    }
+
+
+# ----------------------------------------------------------------------------- the fit
+
+
+def fit_simulation_error(
+    machine: Machine,
+    logs_or_windows,
+    *,
+    soil: AlekseevaSoil | None = None,
+    contact: SoilContact | None = None,
+    window_s: float = 1.0,
+    fit: Sequence[str] = ("inertial", "friction", "soil"),
+    sensors: Sequence[str] = (),
+    prior: float | Mapping[str, float] | None = None,
+    prior_weight: float = 1.0,
+    angle_noise=1e-4,
+    continuity_weight: float = 1e3,
+    max_delay: float = 0.05,
+    substeps: int = 1,
+    log_soils: Sequence[AlekseevaSoil | None] | None = None,
+    log_grounds: Sequence[float] | None = None,
+    solver: str = "block",
+    max_steps: int = 100,
+    state_steps: int = 20,
+    max_step: float = 1.0,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    svd_rtol: float = 1e-7,
+) -> SimulationFitResult:
+    """Fit the physical constants (and sensor terms) to recorded angles by
+    multiple shooting through the open-loop rollout.
+
+    Args:
+        machine: the nominal machine: start point (and prior centre); its
+            kinematics, rams, gravity and friction velocity scale are known.
+        logs_or_windows: a :class:`~identification.data.DigLog`, a sequence of
+            them (cut into windows of ``window_s``), or
+            :class:`~identification.data.Windows` already cut. Uses
+            ``q_measured``, ``ram_force``, the smoothed ``q``, ``qd`` and
+            ``cut_length`` at the window starts (start values; the cut length
+            also pins each log's first window).
+        soil, contact: the Alekseeva soil (start values of ``k_s``, ``mu N``,
+            ``eps``; ``k_p``, ``N``, geometry held) and its contact (use
+            ``mode="smooth"``: the hard switch has no derivative), or None (free
+            air; ``"soil"`` is then dropped from ``fit``).
+        window_s: window length, s, when logs are given.
+        fit: groups of physical constants to fit (``"inertial"``,
+            ``"friction"``, ``"soil"``); may be empty when ``sensors`` are fitted.
+        sensors: sensor terms to fit, a subset of :data:`SENSOR_TERMS`.
+        prior, prior_weight: Gaussian priors on the physical constants as in
+            :func:`~identification.equation_error.fit_equation_error`.
+        angle_noise: encoder noise, rad, scalar or ``(3,)``: the angle rows are
+            divided by it (so ``residual_variance`` is about 1 when it is right).
+        continuity_weight: factor on the continuity and pin rows (relative to
+            an angle row).
+        max_delay: largest delay that can be fitted, s (force padding).
+        substeps: RK4 steps per sample period (the simulator's step: use the
+            same as the data were simulated with).
+        log_soils: per log, the soil whose cut geometry (``b``, ``h``, ``V_b``,
+            ``direction_offset``) that log's windows use (None: ``soil``'s);
+            the fitted constants are ``soil``'s, shared.
+        log_grounds: per log, its ground line z0, m (default: each log's
+            ``contact.ground_height`` when logs are given, else ``contact``'s).
+        solver: ``"block"`` (block Levenberg-Marquardt, default) or
+            ``"optimistix"`` (``optimistix.LevenbergMarquardt`` on the dense Jacobian).
+        max_steps: step limit of each of the two parameter stages.
+        state_steps: step limit of the first stage (window states alone).
+        max_step: largest change of a shared unknown per step (block solver;
+            ``z`` units: 1 is a factor e on a positive constant).
+        rtol, atol: stop when a step changes every unknown by at most
+            ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``
+            (``optimistix``'s Cauchy test for ``"optimistix"``).
+        svd_rtol: relative singular-value threshold of the undetermined directions.
+
+    Returns:
+        :class:`SimulationFitResult`.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps: must be an integer >= 1, got {max_steps!r}")
+    if isinstance(state_steps, bool) or not isinstance(state_steps, (int, np.integer)) or state_steps < 1:
+        raise ValueError(f"state_steps: must be an integer >= 1, got {state_steps!r}")
+    max_step = _check_positive("max_step", max_step)
+    rtol = _check_positive("rtol", rtol)
+    atol = _check_positive("atol", atol)
+    svd_rtol = _check_positive("svd_rtol", svd_rtol)
+    problem = simulation_problem(
+        machine, logs_or_windows, soil=soil, contact=contact, window_s=window_s, fit=fit, sensors=sensors,
+        prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, continuity_weight=continuity_weight,
+        max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds,
+    )
+    x0 = initial_unknowns(problem)
+    # soft continuity (as much as one angle sample) for the first two stages
+    soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
+    lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step)
+    x, s0, j0, _, _, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps))
+    if solver == "block":
+        # the soft stage need not be converged tightly: the last stage finishes the job
+        x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps))
+        x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps))
+        steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
+    else:
+        x, s1, _ = _run_optimistix(soft, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
+        x, s2, converged = _run_optimistix(problem, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
+        steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(s1) + int(s2)
+        n_p = problem.n_parameters
+        blocks = _blocks_jit(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
+    x = np.asarray(x)
+    steps, converged = int(steps), bool(converged)
+    blocks = tuple(np.asarray(b) for b in blocks)
+    states = x[problem.n_parameters:].reshape(problem.n_windows, problem.n_state)
+    extra = np.asarray(_extra_rows_jit(problem, jnp.asarray(x[:problem.n_parameters]), jnp.asarray(states), jnp.asarray(blocks[1])))
+    cost = 0.5 * float(np.sum(blocks[0] ** 2) + extra @ extra)
+    if not np.isfinite(cost):
+        raise FloatingPointError(f"fit_simulation_error: the cost is {cost} after {steps} steps (the rollout diverged)")
+    if not converged:
+        warnings.warn(f"fit_simulation_error: {solver} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
+    return _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
+
+
+def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, converged, solver, svd_rtol) -> SimulationFitResult:
+    k, n_s, w = len(problem.free), problem.n_state, problem.n_windows
+    z_free, u, states = (np.asarray(a) for a in split_unknowns(problem, jnp.asarray(x)))
+    z = np.asarray(problem.z0).copy()
+    z[list(problem.free)] = z_free
+    p = np.asarray(to_physical(z))
+    machine = machine_with_physical(problem.machine, p)
+    soil = None if problem.soil is None else soil_with_physical(problem.soil, p)
+
+    red, r_data = _marginal_jacobian(problem, blocks)
+    n_links = int(np.sum(np.asarray(problem.link)))
+    n_pins = int(np.sum(np.asarray(problem.first))) if problem.soil is not None else 0
+    n_rows = r_data.size - (w * n_s - n_links * n_s - n_pins)
+    names = [unconstrained_names()[i] for i in problem.free] + list(sensor_names(problem.sensors))
+    if n_rows - len(names) <= 0:
+        raise ValueError(f"logs_or_windows: {r_data.size} angle rows leave no degrees of freedom for {len(names)} parameters "
+                         f"and {w} window states: give longer windows or more data")
+    std_f, cov, corr, sigma2, dof, s, null, zero, norms = _uncertainty(red, r_data, n_rows, svd_rtol)
+
+    # the sensor entries: from internal to physical units
+    unit = np.concatenate([np.ones(k), _sensor_unit_scale(problem)])
+    cov = cov * np.outer(unit, unit)
+    std_f = std_f * unit
+    log_std = np.full(N_PHYSICAL, np.nan)
+    log_std[list(problem.free)] = std_f[:k]
+    std = np.where(IS_LOG, p * log_std, log_std)
+    sens = {key: np.asarray(v) for key, v in sensor_values(problem, jnp.asarray(u)).items()}
+    sens_est = np.concatenate([np.atleast_1d(sens[t]) for t in problem.sensors]) if problem.sensors else np.zeros(0)
+
+    statements = [
+        f"{names[i]}: not determined: it has no effect on the simulated angles of these data"
+        for i, z_col in enumerate(zero) if z_col
+    ]
+    for d in null:
+        if np.sum(d[~zero] ** 2) < 1e-12:
+            continue
+        statements.append(f"these data do not determine the combination {_describe_direction(d, names)}")
+
+    rows, ends = blocks[0], blocks[1]
+    residual = rows.reshape(problem.q_measured.shape) / np.asarray(problem.weights)  # predicted - measured
+    link = np.asarray(problem.link) > 0
+    defect = (ends[:-1] - states[1:])[link[:-1]] if w > 1 else np.zeros((0, n_s))
+    absmax = lambda a: float(np.max(np.abs(a))) if a.size else 0.0
+    max_defect = {"q": absmax(defect[:, :3]), "qd": absmax(defect[:, 3:6])}
+    if problem.soil is not None:
+        max_defect["cut"] = absmax(defect[:, 6])
+    return SimulationFitResult(
+        machine=machine, soil=soil, names=PHYSICAL_NAMES, fitted=tuple(problem.free), estimate=p, z=z,
+        std_error=std, log_std_error=log_std, sensor_names=sensor_names(problem.sensors), sensor_estimate=sens_est,
+        sensor_std_error=std_f[k:], sensors=sens, parameter_names=tuple(names), covariance=cov, correlation=corr,
+        singular_values=s, undetermined_directions=null, column_norms=norms, undetermined=tuple(statements),
+        q0=states[:, :3], qd0=states[:, 3:6], cut0=states[:, 6] if problem.soil is not None else np.zeros(w),
+        residual=residual, residual_rms=np.sqrt(np.mean(residual**2, axis=(0, 1))), max_defect=max_defect,
+        residual_variance=sigma2, dof=dof, cost=cost, iterations=steps, jacobians=n_jac, converged=converged,
+        solver=solver, problem=problem, x=np.asarray(x),
+    )
+
+
+__all__ = [
+    "SENSOR_TERMS",
+    "SOLVERS",
+    "SimulationFitResult",
+    "SimulationProblem",
+    "fit_simulation_error",
+    "initial_unknowns",
+    "sensor_names",
+    "sensor_units",
+    "sensor_values",
+    "simulate_windows",
+    "simulation_problem",
+    "split_unknowns",
+    "stacked_residual",
+]

@@ -1,0 +1,294 @@
+"""The simulation-error fit by multiple shooting (identification/simulation_error.py).
+
+Synthetic digs: the default dig plan in a dry sand (``soil_preset("dry_sand")``
+with ``mu N = 800 N``), run closed loop at 200 Hz (second-order gains, RK4 at the
+controller's 5 ms) by a machine whose 18 inertial and friction constants are
+each scaled by its own factor in 0.8-1.25 (``perturbed`` of
+tests/test_identification_ls.py). The soil's velocity regularisation is 0.2 m/s
+(the default 0.01 m/s makes the soil force too stiff for RK4 at 5 ms: the
+rollout chatters where the edge stops in the soil). The logs are written at
+the simulator's own rate, so ``rollout`` with the logged forces reproduces
+the states exactly. Every fit starts from the nominal ``koivo1996`` and a
+dense sand (``k_s`` 40 % high, ``eps`` 15 % high, ``mu N`` 4 times low).
+
+The fits share one compiled solver (same windows, same unknowns) where they can:
+compile time dominates on a loaded 2-core machine.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+from test_identification_ls import perturbed
+
+from exdyn_jax import koivo1996
+from exdyn_jax import scenario as sc
+from exdyn_jax.records import record_from_simulation
+from exdyn_jax.simulation import rollout, simulate
+from exdyn_jax.soil import FEESoil
+from exdyn_jax.soil_classes import soil_preset
+from identification import regressor as R
+from identification import simulation_error as S
+from identification.data import log_from_record, split_windows
+
+RATE = 200.0
+WINDOW = 0.1
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return koivo1996()
+
+
+@pytest.fixture(scope="module")
+def true_machine(nominal):
+    return perturbed(nominal)
+
+
+@pytest.fixture(scope="module")
+def true_soil():
+    return dataclasses.replace(soil_preset("dry_sand"), mu=np.float64(0.4), N=np.float64(2000.0))
+
+
+@pytest.fixture(scope="module")
+def start_soil():
+    return dataclasses.replace(soil_preset("dense_sand"), mu=np.float64(0.1), N=np.float64(2000.0))
+
+
+@pytest.fixture(scope="module")
+def scen(true_machine, true_soil):
+    s = sc.paper_scenario("second-order")
+    contact = dataclasses.replace(s.contact, velocity_scale=np.float64(0.2))
+    return dataclasses.replace(s, machine=true_machine, soil=true_soil, contact=contact, rate=RATE)
+
+
+@pytest.fixture(scope="module")
+def sim(scen):
+    ref = sc.plan_reference(scen)
+    res = simulate(scen.machine, scen.soil, scen.contact, scen.controller, ref)
+    assert not bool(res.summary.diverged)
+    return res
+
+
+def make_log(scen, sim, nominal, *, noise_q=0.0, noise_force=0.0, seed=0, offset=None, gain=None):
+    """A log at the simulator's rate; ``offset`` (3,) rad is added to the logged
+    angles, the logged forces are the applied ones over ``gain`` (3,)."""
+    rec = record_from_simulation(
+        scen.machine, sim, sample_rate=RATE, noise_q_std=noise_q, pressure_noise_rel=noise_force, seed=seed,
+        use_pressures=False, ground_height=float(scen.contact.ground_height),
+    )
+    if offset is not None:
+        rec = dataclasses.replace(rec, q=rec.q + np.asarray(offset))
+    if gain is not None:
+        rec = dataclasses.replace(rec, ram_force=rec.ram_force / np.asarray(gain))
+    return log_from_record(rec, machine=nominal, contact=scen.contact)
+
+
+@pytest.fixture(scope="module")
+def exact_log(scen, sim, nominal):
+    return make_log(scen, sim, nominal)
+
+
+@pytest.fixture(scope="module")
+def base(nominal, true_soil, scen):
+    return R.structural_base_parameters(nominal, soil=true_soil, contact=scen.contact)
+
+
+@pytest.fixture(scope="module")
+def exact_fit(nominal, exact_log, start_soil, scen):
+    return S.fit_simulation_error(nominal, exact_log, soil=start_soil, contact=scen.contact, window_s=WINDOW)
+
+
+def test_rollout_reproduces_the_closed_loop(scen, sim):
+    """The premise: the logged (applied) forces replayed open loop give the
+    closed loop's states exactly (same RK4, same step)."""
+    traj = rollout(scen.machine, sim.q[0], sim.qd[0], sim.ram_force[:-1], 1.0 / RATE, scen.soil, scen.contact, 0.0)
+    np.testing.assert_array_equal(np.asarray(traj.q), np.asarray(sim.q))
+    np.testing.assert_array_equal(np.asarray(traj.qd), np.asarray(sim.qd))
+
+
+def test_noise_free_dig_recovers_base_parameters_and_soil(exact_fit, base, true_machine, true_soil, exact_log):
+    out = exact_fit
+    assert out.converged and out.solver == "block"
+    assert np.all(out.residual_rms < 1e-9), out.residual_rms
+    assert out.max_defect["q"] < 1e-9 and out.max_defect["qd"] < 1e-8 and out.max_defect["cut"] < 1e-9
+    truth = base.project(R.parameter_vector(true_machine, true_soil))
+    beta = base.project(out.theta())
+    np.testing.assert_allclose(beta, truth, rtol=1e-6)
+    # the soil: what one slice b h determines
+    soil_rows = [i for i, n in enumerate(base.names) if n.startswith("k_p")]
+    assert len(soil_rows) == 2
+    np.testing.assert_allclose(beta[soil_rows], truth[soil_rows], rtol=1e-4)
+    assert np.all(out.estimate[S.IS_LOG] > 0)
+    # the window states are the simulator's
+    w = split_windows(exact_log, WINDOW)
+    np.testing.assert_allclose(out.q0, exact_log.q_measured[w.start], atol=1e-9)
+    summary = out.as_dict()
+    assert len(summary["parameters"]) == 21 and summary["windows"]["count"] == out.q0.shape[0] == 50
+    assert summary["iterations"] == out.iterations > 0
+
+
+def test_undetermined_directions_are_reported(exact_fit):
+    """17 base parameters of 21 physical constants: four directions the angles
+    cannot see (the masses that only act with the links inboard, and mu N
+    against k_s for one slice), with the boom's mass among them."""
+    out = exact_fit
+    assert out.singular_values.shape == (21,)
+    assert out.singular_values[16] > 1e-4 * out.singular_values[0] > 1e6 * out.singular_values[17]
+    assert out.undetermined_directions.shape == (4, 21)
+    assert len(out.undetermined) == 4 and all("do not determine the combination" in s for s in out.undetermined)
+    assert any("[log mass2]" in s for s in out.undetermined)
+    assert any("[log mu N]" in s and "[log k_s]" in s for s in out.undetermined)
+    mass2 = out.names.index("mass2")
+    assert np.isinf(out.std_error[mass2])
+    friction = [out.names.index(n) for n in R.FRICTION_NAMES]
+    assert np.all(np.isfinite(out.std_error[friction]))
+
+
+def test_noisy_angles_within_two_percent_and_three_sigma(scen, sim, nominal, start_soil, base, true_machine, true_soil):
+    """0.1 mrad encoder noise at 200 Hz: the well-determined base parameters
+    (relative standard error below 0.5 %) within 2 %, every one inside its
+    3-sigma interval, and the residual variance near 1 (the weights are
+    1 / noise)."""
+    log = make_log(scen, sim, nominal, noise_q=1e-4, seed=3)
+    out = S.fit_simulation_error(nominal, log, soil=start_soil, contact=scen.contact, window_s=WINDOW)
+    assert out.converged
+    assert 0.8 < out.residual_variance < 1.25
+    np.testing.assert_allclose(out.residual_rms, 1e-4, rtol=0.1)
+    truth = base.project(R.parameter_vector(true_machine, true_soil))
+    beta, std = out.base_parameters(base)
+    assert np.all(np.isfinite(std)) and np.all(std > 0)
+    z = (beta - truth) / std
+    assert np.all(np.abs(z) < 3.0), z
+    rel = np.abs(beta / truth - 1.0)
+    good = std / np.abs(truth) < 5e-3
+    assert good.sum() >= 14
+    assert np.all(rel[good] < 0.02), rel
+
+
+def test_sensor_terms_are_recovered(scen, sim, true_machine, true_soil):
+    """An encoder zero offset and a force-gain error put into the log are
+    recovered, with the machine and soil known."""
+    offset, gain = np.array([2e-3, -1.5e-3, 3e-3]), np.array([1.0, 1.04, 0.97])
+    log = make_log(scen, sim, true_machine, offset=offset, gain=gain)
+    out = S.fit_simulation_error(
+        true_machine, log, soil=true_soil, contact=scen.contact, window_s=WINDOW, fit=(),
+        sensors=("encoder_offset", "force_gain"),
+    )
+    assert out.converged and out.fitted == ()
+    assert out.sensor_names == ("encoder_offset2", "encoder_offset3", "encoder_offset4",
+                                "force_gain_boom", "force_gain_arm", "force_gain_bucket")
+    np.testing.assert_allclose(out.sensors["encoder_offset"], offset, atol=1e-9)
+    np.testing.assert_allclose(out.sensors["force_gain"], gain, rtol=1e-8)
+    np.testing.assert_allclose(out.sensor_estimate, np.concatenate([offset, gain]), rtol=1e-7, atol=1e-9)
+    assert np.all(np.isfinite(out.sensor_std_error))
+    np.testing.assert_allclose(out.theta(), R.parameter_vector(true_machine, true_soil), rtol=1e-14)
+    pred = S.simulate_windows(out)
+    assert pred["q_predicted"].shape == pred["q_measured"].shape == out.residual.shape
+    np.testing.assert_allclose(pred["q_predicted"], pred["q_measured"], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def tiny(scen, sim, nominal, start_soil):
+    """Two windows of 6 samples from the start of the drag, every sensor term."""
+    log = make_log(scen, sim, nominal)
+    k0 = int(1.4 * RATE)
+    win = split_windows(log, 5.0 / RATE)
+    pick = np.arange(k0 // 5, k0 // 5 + 2)
+    win = dataclasses.replace(win, **{f.name: (getattr(win, f.name)[pick] if np.ndim(getattr(win, f.name)) else getattr(win, f.name))
+                                     for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
+    return S.simulation_problem(nominal, win, soil=start_soil, contact=scen.contact, sensors=S.SENSOR_TERMS, max_delay=0.01,
+                                prior=0.5)
+
+
+@pytest.mark.slow  # three compiles of the residual (jvp, vjp, dense jacfwd): about 60 s on two loaded cores
+def test_residual_gradients(tiny):
+    problem = tiny
+    assert problem.n_windows == 2 and problem.n_samples == 6 and problem.link[0] == 1.0
+    assert problem.n_parameters == 21 + 10
+    x0 = S.initial_unknowns(problem)
+    # away from the start: a fractional delay of 0.3 samples, sensors off neutral
+    x = x0.at[jnp.arange(31)].add(0.02 * jnp.sin(jnp.arange(31.0))).at[30].set(0.3)
+    res = jax.jit(S.stacked_residual)
+    check_grads(lambda xx: res(problem, xx), (x,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+    # the block Jacobian the solver uses is the dense one
+    n_p = problem.n_parameters
+    H, g, cost = jax.jit(S._normal_equations)(problem, x)
+    J = jax.jacfwd(lambda xx: res(problem, xx))(x)
+    r = res(problem, x)
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(H))))
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(g))))
+    np.testing.assert_allclose(cost, 0.5 * r @ r, rtol=1e-12)
+    assert x.shape == (n_p + 2 * 7,)
+
+
+def test_delay_shifts_the_forces(tiny):
+    """A delay of exactly one sample drives each window with the next samples."""
+    problem = tiny
+    sens = S.sensor_values(problem, jnp.concatenate([jnp.zeros(9), jnp.ones(1)]))
+    assert float(sens["delay"]) == pytest.approx(1.0 / RATE)
+    f = S._driving_forces(problem, sens, problem.forces[0])
+    np.testing.assert_allclose(f, problem.forces[0][problem.pad + 1:problem.pad + 1 + problem.n_samples])
+
+
+@pytest.mark.slow  # compiling optimistix's solver: about 70 s on two loaded cores
+def test_optimistix_solver_agrees_with_the_block_solver(scen, sim, true_machine, true_soil, nominal):
+    """On a small problem (friction only, 0.5 s of free-air motion) both solvers
+    reach the true friction."""
+    log = make_log(scen, sim, nominal)
+    win = split_windows(log, WINDOW)
+    keep = np.arange(5)
+    win = dataclasses.replace(win, **{f.name: (getattr(win, f.name)[keep] if np.ndim(getattr(win, f.name)) else getattr(win, f.name))
+                                     for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
+    start = dataclasses.replace(true_machine, friction=nominal.friction)
+    kw = dict(soil=true_soil, contact=scen.contact, fit=("friction",))
+    a = S.fit_simulation_error(start, win, **kw, solver="block")
+    b = S.fit_simulation_error(start, win, **kw, solver="optimistix", rtol=1e-10, atol=1e-14)
+    assert a.solver == "block" and b.solver == "optimistix"
+    np.testing.assert_allclose(a.x, b.x, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(a.residual_rms, b.residual_rms, atol=1e-9)
+
+
+def test_input_errors(nominal, exact_log, start_soil, scen):
+    kw = dict(soil=start_soil, contact=scen.contact)
+    fit = S.fit_simulation_error
+    with pytest.raises(TypeError, match="machine: expected"):
+        fit("koivo1996", exact_log, **kw)
+    with pytest.raises(TypeError, match="logs_or_windows: expected"):
+        fit(nominal, np.zeros((10, 3)), **kw)
+    with pytest.raises(ValueError, match="window_s: must be a positive time"):
+        fit(nominal, exact_log, **kw, window_s=-1.0)
+    fee = FEESoil(*(np.float64(v) for v in (0.5, 1e3, 0.3, 0.0, 0.0, 0.8, 0.61, 0.5, 0.58, 1800.0, 0.1)))
+    with pytest.raises(TypeError, match="soil: the simulation-error fit needs an AlekseevaSoil"):
+        fit(nominal, exact_log, soil=fee, contact=scen.contact)
+    with pytest.raises(ValueError, match="contact: a SoilContact is required"):
+        fit(nominal, exact_log, soil=start_soil)
+    with pytest.raises(ValueError, match="soil.k_s: must be a scalar"):
+        fit(nominal, exact_log, soil=dataclasses.replace(start_soil, k_s=np.ones(2)), contact=scen.contact)
+    with pytest.raises(ValueError, match="fit: expected a non-empty subset"):
+        fit(nominal, exact_log, **kw, fit=("mass",))
+    with pytest.raises(ValueError, match="fit: empty, and no sensors"):
+        fit(nominal, exact_log, **kw, fit=())
+    with pytest.raises(ValueError, match="sensors: expected a subset"):
+        fit(nominal, exact_log, **kw, sensors=("gyro",))
+    with pytest.raises(ValueError, match="angle_noise: must be a positive angle"):
+        fit(nominal, exact_log, **kw, angle_noise=-1e-4)
+    with pytest.raises(ValueError, match="solver: expected one of"):
+        fit(nominal, exact_log, **kw, solver="newton")
+    with pytest.raises(ValueError, match="max_steps: must be an integer >= 1"):
+        fit(nominal, exact_log, **kw, max_steps=0)
+    with pytest.raises(ValueError, match="substeps: must be an integer >= 1"):
+        fit(nominal, exact_log, **kw, substeps=0)
+    with pytest.raises(ValueError, match="prior: unknown parameter 'm2'"):
+        fit(nominal, exact_log, **kw, prior={"m2": 0.1})
+    with pytest.raises(ValueError, match="continuity_weight: must be a positive number"):
+        fit(nominal, exact_log, **kw, continuity_weight=0.0)
+    with pytest.raises(ValueError, match="max_delay: .* more than a window holds"):
+        fit(nominal, exact_log, **kw, sensors=("delay",), max_delay=1.0)
+    with pytest.raises(ValueError, match="rtol: must be a positive number"):
+        fit(nominal, exact_log, **kw, rtol=0.0)
+    with pytest.raises(TypeError, match="result_or_problem: expected"):
+        S.simulate_windows(exact_log)

@@ -1,0 +1,226 @@
+"""``exdyn identify``: the shipped example end to end, the outputs, and every input error."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exdyn_jax import cli
+from exdyn_jax.config_io import load_soil
+from exdyn_jax.machine import load_machine
+from identification.examples import EXAMPLE_DIR, example_logs
+
+FILES = {"fitted_machine.toml", "fitted_soil.toml", "report.json", "predictions.csv", "forces.png", "residuals.png",
+         "angles.png", "soil.png"}
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def finite_or_none(tree, where="report"):
+    """Every number of a JSON tree is finite (undetermined values are null)."""
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            finite_or_none(v, f"{where}.{k}")
+    elif isinstance(tree, list):
+        for i, v in enumerate(tree):
+            finite_or_none(v, f"{where}[{i}]")
+    elif isinstance(tree, float):
+        assert math.isfinite(tree), where
+
+
+@pytest.fixture(scope="module")
+def ls_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("id") / "ls"
+    code, stdout, stderr = run_main(["identify", "--soil", "dry_sand", "--out", out])
+    assert code == 0, stderr
+    return out, stdout, stderr
+
+
+def test_shipped_example_is_installed():
+    paths = example_logs()
+    assert len(paths) == 4  # the free-air excitation, then three digs
+    assert json.loads(paths[0].with_suffix(".json").read_text())["free_air"] is True
+    for p in paths:
+        assert p.is_file() and p.with_suffix(".json").is_file()
+        assert (p.parent / "true_machine.toml").is_file()
+    for p in paths[1:]:
+        assert (p.parent / "true_soil.toml").is_file()
+        assert json.loads(p.with_suffix(".json").read_text())["cut_depth_m"] in (0.3, 0.4, 0.5)
+    assert EXAMPLE_DIR.is_dir()
+
+
+def test_example_fit_writes_every_output(ls_run):
+    out, stdout, stderr = ls_run
+    assert FILES <= {p.name for p in out.iterdir()}
+    assert "shipped example" in stderr and "least squares" in stderr  # progress lines
+    report = json.loads((out / "report.json").read_text())
+    finite_or_none(report)
+    assert report["method"] == "ls"
+    assert [log["role"] for log in report["logs"]] == ["fit", "fit", "fit", "held-out"]
+    # the sidecars give each dig's slice depth; the excitation has no soil
+    geometry = report["cut_geometry"]
+    assert geometry[0]["h"]["source"] == "free air (no soil)"
+    assert [g["h"]["value"] for g in geometry[1:]] == [0.3, 0.4]
+    assert all(g["h"]["source"] == "sidecar" for g in geometry[1:])
+    base = report["base_parameters"]
+    assert len(base) == 18  # 15 machine + 3 soil: two slices separate k_p k_s from k_p mu N
+    assert any(b["name"] == "k_p mu N" for b in base)
+    assert all(b["std_error"] is not None and b["std_error"] > 0 for b in base)
+    assert any("m2" in s for s in report["least_squares"]["undetermined"])  # the boom's mass is not identifiable
+    held = report["held_out"]
+    assert held["n_logs"] == 1 and len(held["torque"]["relative_rms"]) == 3
+    assert report["files"] == sorted(FILES | {"report.json"})
+    assert "held-out torque error" in stdout
+
+
+def test_fitted_files_are_usable(ls_run, tmp_path):
+    out, _, _ = ls_run
+    machine = load_machine(out / "fitted_machine.toml")
+    assert np.all(np.asarray(machine.links.mass) > 0)
+    soil = load_soil(out / "fitted_soil.toml")
+    assert float(soil.soil.k_s) > 0
+    code, _, stderr = run_main(["dig", "--machine", out / "fitted_machine.toml", "--soil", out / "fitted_soil.toml",
+                                "--duration", "0.5", "--out", tmp_path / "dig"])
+    assert code == 0, stderr
+
+
+def test_predictions_csv_has_every_sample(ls_run):
+    out, _, _ = ls_run
+    with open(out / "predictions.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    n = 0
+    for p in example_logs():
+        with open(p) as fh:
+            n += sum(1 for _ in fh) - 1
+    assert len(rows) == n
+    assert {r["kind"] for r in rows} == {"fit", "held-out"}
+    assert all(math.isfinite(float(r["F_arm_predicted"])) for r in rows)
+
+
+def _copy_example(tmp_path: Path) -> list[Path]:
+    out = []
+    for p in example_logs():
+        d = tmp_path / p.parent.name
+        shutil.copytree(p.parent, d)
+        out.append(d / p.name)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--fit", "inertial,mass"], "--fit: unknown entry 'mass'"),
+        (["--sensors", "delay"], "--sensors: sensor terms are fitted by --method simulation only"),
+        (["--method", "simulation", "--sensors", "gyro"], "--sensors: unknown entry 'gyro'"),
+        (["--soil", "none", "--soil-per-dig"], "--soil-per-dig needs a prior soil"),
+        (["--soil", "none", "--fit", "soil"], "--fit soil needs a prior soil"),
+        (["--cut-depth", "0.3,0.4"], "--cut-depth: give one depth or one per log (4), got 2"),
+        (["--cut-depth", "-0.3"], "--cut-depth -0.3: depths must be positive"),
+        (["--cut-depth", "deep"], "--cut-depth 'deep': expected numbers"),
+        (["--holdout", "4"], "--holdout 4: must leave at least one"),
+        (["--soil", "loam"], "--soil loam: no such file"),
+        (["--smoothing-order", "1"], "--smoothing-order 1: must be >= 2"),
+        (["--machine", "nosuch.toml"], "--machine"),
+    ],
+)
+def test_bad_options_write_nothing(tmp_path, extra, message):
+    out = tmp_path / "out"
+    code, _, stderr = run_main(["identify", *extra, "--out", out])
+    assert code == 2
+    assert message in stderr, stderr
+    assert not out.exists()
+
+
+def test_bad_logs_are_named(tmp_path):
+    out = tmp_path / "out"
+    code, _, stderr = run_main(["identify", tmp_path / "missing.csv", "--out", out])
+    assert code == 2 and "missing.csv: no such file" in stderr
+    logs = _copy_example(tmp_path)
+    lines = logs[1].read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[2] = "nan"
+    lines[5] = ",".join(cells)
+    logs[1].write_text("\n".join(lines) + "\n")
+    code, _, stderr = run_main(["identify", *logs, "--out", out])
+    assert code == 2
+    assert "dig_h30" in stderr and "theta3" in stderr, stderr
+    assert not out.exists()
+
+
+def test_non_alekseeva_prior_soil_is_refused(tmp_path):
+    from exdyn_jax.config_io import save_soil
+    from exdyn_jax.soil_classes import soil_preset
+
+    path = tmp_path / "fee.toml"
+    save_soil(path, soil_preset("dry_sand", "fee"))
+    code, _, stderr = run_main(["identify", "--soil", path, "--out", tmp_path / "out"])
+    assert code == 2 and "alekseeva" in stderr
+
+
+def test_help_names_the_methods():
+    code, stdout, _ = run_main(["identify", "--help"])
+    assert code == 0
+    for word in ("ls", "equation", "simulation", "fitted_machine.toml", "report.json", "--soil-per-dig", "--holdout"):
+        assert word in stdout
+
+
+def _crop(log, n):
+    """The first ``n`` samples of a log."""
+    import dataclasses
+
+    fields = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
+    out = {}
+    for k, v in fields.items():
+        out[k] = v[:n] if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == len(log) else v
+    return dataclasses.replace(log, **out)
+
+
+def test_simulation_method_through_the_pipeline():
+    """identify(method="simulation") on 2 s of the free-air excitation: the
+    base parameters come with finite errors and gravity's moment of the
+    whole arm is found from the nominal start (30 steps only: the test is of
+    the wiring, the fit's accuracy is tested in test_identification_simulation)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from exdyn_jax.machine import koivo1996
+    from identification.data import load_logs
+    from identification.identify import identify
+    from identification.regressor import parameter_vector
+
+    log = load_logs([example_logs()[0]], machine=koivo1996())[0]
+    assert log.meta.get("free_air") is True
+    short = _crop(log, 401)
+    ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30)
+    assert ident.method == "simulation" and ident.options["substeps"] == 5  # 200 Hz log, RK4 at 1 ms
+    truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
+    rel = ident.base_relative_error(parameter_vector(truth))
+    i = ident.base_names.index("m2 x2 + 5.16 m3 + 5.16 m4")
+    assert rel[i] < 2e-2  # from 13.5 % off at the nominal machine
+    assert np.all(np.isfinite(ident.base_estimate))
+    assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
+
+
+def test_excite_writes_a_recordable_design(tmp_path):
+    out = tmp_path / "excite"
+    code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out])
+    assert code == 0, stderr
+    assert {"excitation.csv", "excitation.json", "excitation.png", "excitation_path.csv"} <= {p.name for p in out.iterdir()}
+    info = json.loads((out / "excitation.json").read_text())
+    assert info["condition_number"] <= info["condition_number_start"]
+    assert "condition number" in stdout
+    code, _, stderr = run_main(["excite", "--machine", "nosuch", "--out", tmp_path / "bad"])
+    assert code == 2 and "--machine" in stderr and not (tmp_path / "bad").exists()
