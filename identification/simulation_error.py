@@ -750,11 +750,13 @@ def _marginal_jacobian(problem: SimulationProblem, blocks):
     h_sp = np.einsum("wra,wrb->wab", A, B).reshape(w * n_s, n_p) + jx_s.T @ jx_p
     # scale to unit diagonal: the continuity rows make h_ss stiff
     d = np.sqrt(np.maximum(np.diag(h_ss), np.finfo(float).tiny))
-    chol = np.linalg.cholesky(h_ss / np.outer(d, d))
+    # a pseudo-inverse: a window state with no effect at all (the cut length
+    # of a window that never touches the soil) is a zero direction, not an error
+    lam, vec = np.linalg.eigh(h_ss / np.outer(d, d))
+    inv = np.where(lam > 1e-13 * lam.max(), 1.0 / np.where(lam > 0, lam, 1.0), 0.0)
 
     def solve(rhs):
-        y = np.linalg.solve(chol, rhs / d[:, None])
-        return np.linalg.solve(chol.T, y) / d[:, None]
+        return (vec @ (inv[:, None] * (vec.T @ (rhs / d[:, None])))) / d[:, None]
 
     X = solve(h_sp)
     for _ in range(2):  # iterative refinement: the projection must be exact to rounding
