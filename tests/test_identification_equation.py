@@ -15,23 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
-from test_identification_ls import perturbed, record_dig, sub
+from test_identification_ls import record_dig, sub
 
-from exdyn_jax import koivo1996, validate_machine
+from exdyn_jax import validate_machine
 from exdyn_jax import scenario as sc
 from identification import equation_error as E
 from identification import regressor as R
 from identification.least_squares import fit_least_squares
-
-
-@pytest.fixture(scope="module")
-def nominal():
-    return koivo1996()
-
-
-@pytest.fixture(scope="module")
-def true_machine(nominal):
-    return perturbed(nominal)
 
 
 @pytest.fixture(scope="module")

@@ -50,16 +50,6 @@ def perturbed(machine, seed=1):
 
 
 @pytest.fixture(scope="module")
-def nominal():
-    return koivo1996()
-
-
-@pytest.fixture(scope="module")
-def true_machine(nominal):
-    return perturbed(nominal)
-
-
-@pytest.fixture(scope="module")
 def scen():
     return sc.paper_scenario()
 

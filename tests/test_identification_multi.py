@@ -23,9 +23,8 @@ import json
 import jax
 import numpy as np
 import pytest
-from test_identification_ls import perturbed, record_dig, sub
+from test_identification_ls import record_dig, sub
 
-from exdyn_jax import koivo1996
 from exdyn_jax import scenario as sc
 from exdyn_jax.kinematics import tip_position
 from identification import equation_error as E
@@ -47,16 +46,6 @@ from identification.least_squares import (
 )
 
 f64 = np.float64
-
-
-@pytest.fixture(scope="module")
-def nominal():
-    return koivo1996()
-
-
-@pytest.fixture(scope="module")
-def true_machine(nominal):
-    return perturbed(nominal)
 
 
 @pytest.fixture(scope="module")

@@ -22,9 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
-from test_identification_ls import perturbed
 
-from exdyn_jax import koivo1996
 from exdyn_jax import scenario as sc
 from exdyn_jax.records import record_from_simulation
 from exdyn_jax.simulation import rollout, simulate
@@ -36,16 +34,6 @@ from identification.data import log_from_record, split_windows
 
 RATE = 200.0
 WINDOW = 0.1
-
-
-@pytest.fixture(scope="module")
-def nominal():
-    return koivo1996()
-
-
-@pytest.fixture(scope="module")
-def true_machine(nominal):
-    return perturbed(nominal)
 
 
 @pytest.fixture(scope="module")
