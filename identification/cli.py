@@ -218,8 +218,7 @@ def _predictions(ident) -> list[dict[str, Any]]:
 
     machine = ident.machine
     out = []
-    held_soils = _held_soils(ident)
-    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, held_soils)):
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
         for log, soil in zip(logs, soils):
             contact = log.contact
 
@@ -234,24 +233,6 @@ def _predictions(ident) -> list[dict[str, Any]]:
             out.append({"kind": kind, "log": log, "tau_measured": joint_torques(machine, log.q, log.ram_force), "tau_predicted": tau_pred,
                         "force_predicted": f_pred})
     return out
-
-
-def _held_soils(ident):
-    if not ident.holdout:
-        return []
-    fitted = [s for s in ident.soils if s is not None]
-    if not fitted:
-        return [None] * len(ident.holdout)
-    import dataclasses
-
-    import numpy as np
-
-    from identification.identify import log_soil
-
-    mean = lambda f: np.float64(np.mean([float(getattr(s, f)) for s in fitted]))
-    base = dataclasses.replace(fitted[0], k_s=mean("k_s"), mu=mean("mu"), eps=mean("eps"))
-    depths = ident.options.get("cut_depths") or {}
-    return [log_soil(log, base, depths.get(i))[0] for i, log in enumerate(ident.holdout)]
 
 
 def _predictions_csv(preds) -> str:
@@ -414,8 +395,7 @@ def _simulated_angles(ident):
     from exdyn_jax.simulation import rollout
 
     out = []
-    held_soils = _held_soils(ident)
-    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, held_soils)):
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
         for log, soil in zip(logs, soils):
             m = max(2, int(round(sim_window(ident) * log.sample_rate)))
             pieces = []

@@ -163,15 +163,19 @@ def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, 
 # ----------------------------------------------------------------------------- base parameters of any fit
 
 
-def _theta_from_physical(machine_physical, soil_physical, k_p):
-    """``theta`` (18 + 3 G) from physical values: ``machine_physical`` ``(18,)``
-    in the order of :data:`identification.equation_error.PHYSICAL_NAMES`,
-    ``soil_physical`` ``(G, 3)`` = (k_s, mu N, eps) per dig, ``k_p`` ``(G,)``."""
-    links = machine_physical[:12].reshape(3, 4)
-    m, r, sig, izz = links[:, 0], links[:, 1], links[:, 2], links[:, 3]
-    inertial = jnp.stack([m, m * r * jnp.cos(sig), m * r * jnp.sin(sig), izz + m * r * r], axis=1).reshape(-1)
-    soil = (k_p[:, None] * soil_physical).reshape(-1)
-    return jnp.concatenate([inertial, machine_physical[12:18], soil])
+def _theta_of_z(machine: Machine, z, k_p):
+    """``theta`` (18 + 3 G) of the log-parametrised physical constants ``z``
+    (``(18 + 3 G,)``, or ``(18,)`` for no soil terms) and ``k_p`` ``(G,)``:
+    the machine's through :func:`identification.regressor.inertial_vector`,
+    the soil products ``k_p (k_s, mu N, eps)`` per dig."""
+    from identification.equation_error import N_MACHINE_PHYSICAL, machine_with_physical, to_physical
+    from identification.regressor import inertial_vector
+
+    p = to_physical(z)
+    g = k_p.shape[0]
+    soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3), p.dtype)
+    inertial = inertial_vector(machine_with_physical(machine, p))
+    return jnp.concatenate([inertial, p[12:N_MACHINE_PHYSICAL], (k_p[:, None] * soil_p).reshape(-1)])
 
 
 def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit: Sequence[str], n_digs: int | None,
@@ -217,9 +221,7 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
     k_p = jnp.full(g, 1.0 if soil is None else float(soil.k_p))
 
     def theta_of(z):
-        p = to_physical(z)
-        soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3))
-        return _theta_from_physical(p[:N_MACHINE_PHYSICAL], soil_p, k_p)[: Bj.shape[1]]
+        return _theta_of_z(machine, z, k_p)[: Bj.shape[1]]
 
     def residual(zf, _args):
         z = jnp.asarray(z0).at[free].set(zf)
@@ -267,6 +269,8 @@ class Identification:
         data: the training samples the equation-error fits used
             (:class:`identification.holdout.StackedLogs`).
         weights: ``(N, 3)`` their equation weights, 1/(N m) (None unweighted).
+        holdout_soils: per held-out log, its cut geometry with the fitted soil
+            constants (their mean over the digs of a per-dig fit), or None.
     """
 
     method: str
@@ -286,17 +290,13 @@ class Identification:
     options: dict
     data: Any = None
     weights: Any = None
+    holdout_soils: list = dataclasses.field(default_factory=list)
 
     def base_relative_error(self, theta_true) -> np.ndarray:
         """``(r,)`` relative error of the base parameters against a true
         ``theta`` (``(21,)`` for a shared soil, ``(18 + 3 G,)`` per dig)."""
         truth = self.ls.base.project(theta_true)
         return np.abs(self.base_estimate - truth) / np.abs(truth)
-
-
-def _f(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def _split(logs: Sequence[DigLog], holdout) -> tuple[list[DigLog], list[DigLog], list[int]]:
@@ -475,7 +475,7 @@ def identify(
         result = fit_equation_error(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **eq_kwargs)
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
-        base_est, base_se = _base_from_physical(result, B, used.soil, n_digs)
+        base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
     else:
         from identification.simulation_error import fit_simulation_error
 
@@ -490,9 +490,10 @@ def identify(
         timing_notes["substeps"] = substeps
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, result.soil
-        base_est, base_se = _base_from_physical(result, B, used.soil, n_digs)
+        base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
 
     fitted_soils = _per_log_soils(fitted_soil, train, train_soils, dig_of_log, n_digs)
+    holdout_soils = _holdout_soils(fitted_soils, held, held_soils)
     # truth-free check of the fit: predicted against measured on held-out logs
     holdout_error: dict[str, Any] = {}
     if held:
@@ -510,7 +511,7 @@ def identify(
         method=method, machine=fitted_machine, soils=fitted_soils, base_names=tuple(ls.names), base_estimate=np.asarray(base_est),
         base_std_error=np.asarray(base_se), result=result, ls=ls, train=train, holdout=held, masks=masks,
         soil_sources=[src for i, src in enumerate(sources_all) if i not in held_idx], holdout_error=holdout_error, timing=timing,
-        options=options, data=used, weights=weights,
+        options=options, data=used, weights=weights, holdout_soils=holdout_soils,
     )
 
 
@@ -528,21 +529,29 @@ def _per_log_soils(fitted_soil, train, train_soils, dig_of_log, n_digs):
     return out
 
 
-def _base_from_physical(result, B: np.ndarray, soil, n_digs):
+def _holdout_soils(fitted_soils, held, held_soils):
+    """Each held-out log's geometry with the fitted constants (averaged over
+    the digs of a per-dig fit: a held-out dig has no constants of its own)."""
+    fitted = [s for s in fitted_soils if s is not None]
+    out = []
+    for log, s in zip(held, held_soils):
+        if s is None or not fitted or is_free_air(log):
+            out.append(None)
+            continue
+        mean = {f: np.float64(np.mean([float(getattr(x, f)) for x in fitted])) for f in ("k_p", "k_s", "mu", "N", "eps")}
+        out.append(dataclasses.replace(s, **mean))
+    return out
+
+
+def _base_from_physical(machine: Machine, result, B: np.ndarray, soil, n_digs):
     """Base parameters ``B theta(p)`` of a physical fit and their standard
     errors by the delta method through ``z`` (the fit's log-parameters)."""
-    from identification.equation_error import IS_LOG, N_MACHINE_PHYSICAL
-
     z = np.asarray(result.z, dtype=np.float64)
     g = 1 if n_digs is None else n_digs
-    k_p = np.full(g, 1.0 if soil is None else float(np.asarray(soil.k_p).reshape(-1)[0]))
-    is_log = np.concatenate([IS_LOG[:N_MACHINE_PHYSICAL], np.ones(z.shape[0] - N_MACHINE_PHYSICAL, bool)])
+    k_p = jnp.full(g, 1.0 if soil is None else float(np.asarray(soil.k_p).reshape(-1)[0]))
 
     def beta(zz):
-        p = jnp.where(is_log, jnp.exp(zz), zz)
-        soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3))
-        theta = _theta_from_physical(p[:N_MACHINE_PHYSICAL], soil_p, jnp.asarray(k_p))
-        return jnp.asarray(B) @ theta[: B.shape[1]]
+        return jnp.asarray(B) @ _theta_of_z(machine, zz, k_p)[: B.shape[1]]
 
     est = np.asarray(beta(jnp.asarray(z)))
     fitted = list(result.fitted)
