@@ -428,6 +428,7 @@ _RUN_LOG_EXTRAS = {
     "x_edge_ref, z_edge_ref": "desired bucket-edge position, m",
     "F_boom_cmd, F_arm_cmd, F_bucket_cmd": "commanded ram forces before clipping, N",
     "fill": "bucket fill V_s / V_b",
+    "cut_length": "cut length sum(dx) of eq. (86), the soil state, m",
 }
 
 
@@ -448,6 +449,7 @@ def _run_log_columns(result):
     for j, n in enumerate(("boom", "arm", "bucket")):
         extras[f"F_{n}_cmd"] = a(result.ram_force_cmd)[:, j]
     extras["fill"] = a(result.fill)
+    extras["cut_length"] = a(result.cut)
     cols.update(extras)
     # keep the rows up to the first non-finite value (only possible after a divergence)
     n = cols["t"].shape[0]
@@ -569,11 +571,14 @@ def _dig_impl(args) -> int:
         plot_joint_tracking(result, d / "joints.png")
         plot_ram_forces(s.machine, result, d / "rams.png")
         plot_soil_force(result, d / "soil.png")
+        # what identification takes as known of the cut, or that there is no soil
+        # (the edge may pass the ground line in free air)
+        cut_meta = _cut_geometry(s.soil) if isinstance(s.soil, AlekseevaSoil) else {"free_air": True} if s.soil is None else {}
         write_record(
             d / "dig.csv", _run_log_columns(result), machine_ref, ground, s.rate,
             notes=f"exdyn dig run log (noise-free, controller rate); gains {run.gains_label}, soil {run.soil_label}",
             meta={"source": "simulation", "run_log": True, "diverged": summary["diverged"],
-                  "extra_columns": _RUN_LOG_EXTRAS},
+                  "extra_columns": _RUN_LOG_EXTRAS, "force_hold": "zero-order", **cut_meta},
         )
         save_gains(d / "gains.toml", s.controller.gains, mass_offset=float(s.controller.mass_offset),
                    meta={"source": "exdyn dig", "gains": run.gains_label})
@@ -588,10 +593,9 @@ def _dig_impl(args) -> int:
                 machine_ref="true_machine.toml", ground_height=ground,
                 notes=f"synthetic sensor log of an exdyn dig; true soil in {'true_soil.toml' if s.soil is not None else '(free air)'}",
             )
-            if isinstance(s.soil, AlekseevaSoil):  # what identification takes as known of the cut
-                rec = dataclasses.replace(rec, meta={**rec.meta, **_cut_geometry(s.soil)})
-            elif s.soil is None:  # the edge may pass the ground line, but there is no soil
-                rec = dataclasses.replace(rec, meta={**rec.meta, "free_air": True})
+            rec = dataclasses.replace(rec, meta={**rec.meta, **cut_meta})
+            if abs(args.record_rate - s.rate) <= 1e-9 * s.rate:  # each logged force held until the next sample
+                rec = dataclasses.replace(rec, meta={**rec.meta, "force_hold": "zero-order"})
             write_record(d / "record.csv", rec)
         names = sorted(p.name for p in d.iterdir())
         summary_doc["files"] = sorted([*names, "summary.json"])

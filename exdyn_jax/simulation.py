@@ -261,7 +261,8 @@ class SimResult(NamedTuple):
         ram_length ``(N, 3)`` m; ram_force ``(N, 3)`` N (applied, after
         clipping); ram_force_cmd ``(N, 3)`` N (before clipping); f_tip ``(N, 2)``
         N (soil force on the edge); fill ``(N,)``; saturated ``(N, 3)`` bool;
-        summary: :class:`SimSummary`.
+        summary: :class:`SimSummary`; cut ``(N,)`` m, the cut length
+        ``sum(dx)`` (the soil state; zeros without a soil).
     """
 
     t: Any
@@ -278,6 +279,7 @@ class SimResult(NamedTuple):
     fill: Any
     saturated: Any
     summary: SimSummary
+    cut: Any = None
 
 
 _ACC_SIZES = (("sum_e2", 3), ("max_tip", 2), ("peak", 3), ("ratio", 3), ("sat", 3), ("energy", 0), ("engaged", 0))
@@ -435,7 +437,7 @@ def _control_step(machine, nominal, env, controller: Controller, period, bounds,
     rec = None
     if record:
         fill = zero if env is None else soil_lib.bucket_fill(env.soil, state.cut, env.contact)
-        rec = (q, qd, tip, pt.lengths, forces, cmd, f_tip, fill, saturated)
+        rec = (q, qd, tip, pt.lengths, forces, cmd, f_tip, fill, saturated, state.cut)
     return new, meas_now, acc, rec
 
 
@@ -546,8 +548,8 @@ def simulate(
         rec = None
         if record:
             st = jnp.stack
-            q, qd, tip, L, F, cmd, f_tip, fill, sat = sig
-            rec = (st(q), st(qd), st(tip), st(L), st(F), st(cmd), st(f_tip), fill, st(sat))
+            q, qd, tip, L, F, cmd, f_tip, fill, sat, cut = sig
+            rec = (st(q), st(qd), st(tip), st(L), st(F), st(cmd), st(f_tip), fill, st(sat), cut)
         return _pack_carry(new, meas_now, acc), rec
 
     if checkpoint:
@@ -560,9 +562,9 @@ def simulate(
     final, _, acc = _unpack_carry(packed)
     summary = _summary(env, ref.t[0], period, n, final, acc)
     if not record:
-        return SimResult._make([None] * (len(SimResult._fields) - 1) + [summary])
-    q, qd, tip, L, F, cmd, f_tip, fill, sat = rec
-    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary)
+        return SimResult._make([None] * (len(SimResult._fields) - 2) + [summary, None])
+    q, qd, tip, L, F, cmd, f_tip, fill, sat, cut = rec
+    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary, cut)
 
 
 # ----------------------------------------------------------------------------- batches

@@ -24,7 +24,13 @@ DESCRIPTION = (
     "from the physically consistent fit on the same data), equation (physically consistent fit of\n"
     "the physical constants on the equation error, optax L-BFGS, log-parametrised), simulation\n"
     "(multiple-shooting fit of the simulated joint angles, driven by the logged ram forces,\n"
-    "Levenberg-Marquardt; for logs whose accelerations are too noisy for the other two).\n\n"
+    "Levenberg-Marquardt).\n\n"
+    "ls and equation use the integral (momentum) form of the equation of motion by default: the\n"
+    "change of D(q) qd over each --interval against the integrated ram torques, so only the rates\n"
+    "are differentiated from the angles (a log's rate columns are used where it has them, and its\n"
+    "cut_length column if any). --form acceleration uses one equation per sample with smoothed\n"
+    "accelerations. Samples where the edge stalls in the soil or a ram force switches between\n"
+    "samples are left out.\n\n"
     "The cut's slice depth h, width b and bucket volume V_b are taken as known per log: --cut-depth,\n"
     "else the sidecar's cut_depth_m / cut_width_m / bucket_volume_m3, else (h) the depth the edge\n"
     "reached, else the prior soil's.\n\n"
@@ -72,6 +78,18 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--window", type=positive, default=1.0, metavar="S", help="window of the simulation-error fit, s")
     g.add_argument("--sensors", default="", metavar="LIST",
                    help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
+    g.add_argument("--form", choices=("integral", "acceleration"), default="integral",
+                   help="equation of motion of ls and equation: 'integral' (momentum over intervals, rates only) or "
+                        "'acceleration' (per sample, smoothed accelerations)")
+    g.add_argument("--interval", type=positive, default=0.1, metavar="S", help="interval of the integral form, s")
+    g.add_argument("--force-hold", choices=("auto", "linear", "zero-order"), default="auto",
+                   help="how a logged force acts between samples in the integral form; auto: each log's sidecar "
+                        "force_hold, else linear")
+    g.add_argument("--reject", type=positive, default=None, metavar="K",
+                   help="leave out least-squares equations whose residual exceeds K robust standard deviations")
+    g.add_argument("--switch-fraction", type=non_negative, default=0.2, metavar="F",
+                   help="leave out samples where a ram force jumps by more than F times its push limit between "
+                        "samples (0: keep them)")
     g.add_argument("--keep-stall", action="store_true",
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
@@ -445,7 +463,9 @@ def _run(args) -> int:
     try:
         ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
                          cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
-                         window_s=args.window, sensors=sensors, steps=args.steps, progress=say)
+                         window_s=args.window, sensors=sensors, steps=args.steps, progress=say, form=args.form,
+                         interval_s=args.interval, hold=None if args.force_hold == "auto" else args.force_hold, reject=args.reject,
+                         switch_fraction=args.switch_fraction or None)
     except IdentifyError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -90,6 +90,7 @@ __all__ = [
     "split_windows",
 ]
 
+CUT_LENGTH_COLUMN = "cut_length"  # optional column: the soil state sum(dx), m (exdyn dig's run log has it)
 ANGLE_SOURCES = ("angles", "strokes")
 SMOOTHING_METHODS = ("savgol", "spline")
 #: A log whose largest chamber pressure (any column) is below this is not in Pa.
@@ -708,12 +709,36 @@ def resample(log: DigLog, rate: float, *, smoothing: Smoothing | None = None) ->
             log.t, float(rate), (log.q_measured, log.ram_length), (log.ram_force, log.f_tip, log.qd_measured))
     except LogError as exc:
         raise LogError(f"{log.source or '<log>'}: {exc}") from None
+    meta = _meta_on_grid(log.meta, log.t, t)
     return _build(
         t, q, force, f_tip, qd, lengths, machine=log.machine,
         smoothing=log.smoothing if smoothing is None else smoothing, contact=log.contact, cut0=float(log.cut_length[0]),
         ground_height=log.ground_height, source=log.source, machine_ref=log.machine_ref, angle_source=log.angle_source,
-        force_source=log.force_source, meta=log.meta,
+        force_source=log.force_source, meta=meta,
     )
+
+
+def _with_cut_column(log: DigLog, record: DigRecord, t_rec: np.ndarray) -> DigLog:
+    """A logged ``cut_length`` column (the simulator's soil state, in the
+    run log of ``exdyn dig``) replaces the cut length integrated from the
+    smoothed motion; ``meta["cut_length_from"]`` says which it is."""
+    cut = record.extra.get(CUT_LENGTH_COLUMN)
+    if cut is None:
+        return dataclasses.replace(log, meta={**log.meta, "cut_length_from": "motion"})
+    cut = np.asarray(cut, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(cut) | (cut < 0))
+    if bad.size:
+        rows = _row_numbers(record)
+        raise LogError(f"{_where(record)}: row {rows[bad[0]]}, column {CUT_LENGTH_COLUMN!r}: must be a finite length >= 0 m, got {cut[bad[0]]}")
+    return dataclasses.replace(log, cut_length=np.interp(log.t, t_rec, cut), meta={**log.meta, "cut_length_from": "column"})
+
+
+def _meta_on_grid(meta: dict, t_old: np.ndarray, t_new: np.ndarray) -> dict:
+    """The sidecar keys that stay true on a new time grid: a force held from
+    one sample to the next (``force_hold``) no longer is after resampling."""
+    if t_old.shape == t_new.shape and np.array_equal(t_old, t_new):
+        return dict(meta)
+    return {k: v for k, v in meta.items() if k != "force_hold"}
 
 
 # ----------------------------------------------------------------------------- loading
@@ -767,12 +792,14 @@ def log_from_record(
     qd_meas = None if record.qd is None else np.asarray(record.qd, dtype=np.float64)
     lengths = None if record.ram_length is None else np.asarray(record.ram_length, dtype=np.float64)
     try:
+        t_rec = t
         t, (q_meas, lengths), (force, f_tip, qd_meas) = _regrid(t, target, (q_meas, lengths), (force, f_tip, qd_meas))
-        return _build(
+        log = _build(
             t, q_meas, force, f_tip, qd_meas, lengths, machine=m, smoothing=smoothing, contact=contact, cut0=cut0,
             ground_height=ground, source=record.path, machine_ref=record.machine, angle_source=angle_source,
-            force_source="forces" if record.ram_force is not None else "pressures", meta=record.meta,
+            force_source="forces" if record.ram_force is not None else "pressures", meta=_meta_on_grid(record.meta, t_rec, t),
         )
+        return _with_cut_column(log, record, t_rec)
     except ValueError as exc:  # a log too short for the smoothing, or for the new rate
         raise LogError(f"{_where(record)}: {exc}") from None
 

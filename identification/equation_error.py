@@ -95,6 +95,7 @@ from identification.regressor import (
     _as_samples,
     _check_soil_inputs,
     _per_sample_axes,
+    inertial_vector,
     parameter_vector,
 )
 
@@ -217,6 +218,19 @@ def soil_with_physical(soil: AlekseevaSoil, p, dig: int = 0) -> AlekseevaSoil:
     p = jnp.asarray(p)
     i = N_MACHINE_PHYSICAL + 3 * int(dig)
     return dataclasses.replace(soil, k_s=p[i], mu=p[i + 1] / soil.N, eps=p[i + 2])
+
+
+def theta_of_unconstrained(machine: Machine, z, k_p):
+    """``theta`` ``(18 + 3 G,)`` of the log-parametrised physical constants
+    ``z`` (``(18 + 3 G,)``, or ``(18,)`` for no soil terms) and ``k_p``
+    ``(G,)``: the machine's through
+    :func:`identification.regressor.inertial_vector`, the soil products
+    ``k_p (k_s, mu N, eps)`` per dig (zeros for an ``(18,)`` ``z``)."""
+    p = to_physical(z)
+    g = k_p.shape[0]
+    soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3), p.dtype)
+    inertial = inertial_vector(machine_with_physical(machine, p))
+    return jnp.concatenate([inertial, p[12:N_MACHINE_PHYSICAL], (k_p[:, None] * soil_p).reshape(-1)])
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -455,9 +469,9 @@ def equation_problem(
 # ----------------------------------------------------------------------------- optimisers
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size"))
-def _run_lbfgs(problem: EquationProblem, z_init, tol, *, steps: int, learning_rate, memory_size: int = 20):
-    fun = functools.partial(equation_loss, problem)
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size", "loss"))
+def _run_lbfgs(problem, z_init, tol, *, steps: int, learning_rate, memory_size: int = 20, loss=None):
+    fun = functools.partial(equation_loss if loss is None else loss, problem)
     opt = optax.lbfgs(learning_rate=learning_rate, memory_size=memory_size)
     value_and_grad = optax.value_and_grad_from_state(fun)
     history = jnp.full((steps,), jnp.nan, z_init.dtype)
@@ -822,3 +836,201 @@ __all__ = [
     "to_unconstrained",
     "unconstrained_names",
 ]
+
+
+# ----------------------------------------------------------------------------- the fit on equation rows
+
+
+@pytree_dataclass
+class RowsProblem:
+    """A physical fit to linear equation rows ``Y theta = y``, compressed.
+
+    Any set of equations linear in ``theta`` (the integral form of
+    :mod:`identification.momentum`, or the acceleration form's stacked
+    regressor) reaches the fit only through the ``R`` factor of the QR
+    factorisation of the weighted ``[Y, y]``: ``||w (y - Y theta)||^2 =
+    ||R_11 theta - r_1||^2 + rho^2``. So a fit over thousands of equations is a
+    fit over ``P + 1`` rows, exactly.
+
+    Attributes:
+        machine: the nominal machine (its kinematics: ``theta(z)``).
+        R: ``(P + 1, P + 1)`` the triangular factor of ``[w Y, w y]``.
+        k_p: ``(G,)`` each dig's ``k_p`` (held).
+        z0, prior_precision, free: as in :class:`EquationProblem`.
+        n_equations: static, the number of equations ``M``.
+    """
+
+    machine: Machine
+    R: Any
+    k_p: Any
+    z0: Any
+    prior_precision: Any
+    free: tuple[int, ...] = static_field()
+    n_equations: int = static_field(default=0)
+
+
+def _rows_theta(problem: RowsProblem, z_free):
+    z = jnp.asarray(problem.z0).at[jnp.asarray(problem.free)].set(z_free)
+    p_cols = problem.R.shape[1] - 1
+    return theta_of_unconstrained(problem.machine, z, problem.k_p)[:p_cols]
+
+
+def rows_residual(problem: RowsProblem, z_free):
+    """``(P + 1 + k,)``: the compressed data residual ``R_11 theta(z) - r_1``,
+    the constant ``rho`` and the ``k`` prior rows."""
+    R = problem.R
+    data = R[:-1, :-1] @ _rows_theta(problem, z_free) - R[:-1, -1]
+    free = jnp.asarray(problem.free)
+    prior = jnp.sqrt(problem.prior_precision[free]) * (z_free - problem.z0[free])
+    return jnp.concatenate([data, R[-1:, -1], prior])
+
+
+def rows_loss(problem: RowsProblem, z_free):
+    """``0.5 (||w r||^2 + prior) / M``, as :func:`equation_loss`."""
+    r = rows_residual(problem, z_free)
+    return 0.5 * jnp.sum(r * r) / problem.n_equations
+
+
+_rows_jacobian = jax.jit(lambda problem, z: jax.jacfwd(functools.partial(rows_residual, problem))(z))
+_rows_theta_jit = jax.jit(_rows_theta)
+
+
+def fit_equation_error_rows(
+    machine: Machine,
+    Y,
+    y,
+    *,
+    soil: AlekseevaSoil | None = None,
+    weights=None,
+    fit: Sequence[str] = ("inertial", "friction", "soil"),
+    prior: float | Mapping[str, float] | None = None,
+    prior_weight: float = 1.0,
+    n_digs: int | None = None,
+    steps: int | None = None,
+    tol: float = 1e-13,
+    rtol: float = 1e-8,
+) -> EquationFitResult:
+    """The physically consistent fit (estimator b) on equations linear in ``theta``.
+
+    Minimises ``||w (y - Y theta(z))||^2`` plus the priors over the fitted
+    entries of ``z`` (the log-parametrised physical constants of the module
+    docstring) by ``optax.lbfgs``, on the compressed problem of
+    :class:`RowsProblem`; the Gauss-Newton statistics are those of the full
+    set of equations (``sigma^2 = ||w r||^2 / (M - rank)``).
+
+    Args:
+        machine: the nominal machine (start and prior centre; kinematics known).
+        Y: ``(M, 21)`` (``(M, 18 + 3 G)`` with ``n_digs``) equation rows,
+            e.g. :class:`identification.momentum.IntegralRows` ``.Y`` reshaped,
+            split per dig by :func:`identification.least_squares.split_soil_columns`.
+        y: ``(M,)`` right-hand sides (N m, or N m s for the integral form).
+        soil: the Alekseeva soil: start values of ``k_s``, ``mu N``, ``eps``
+            (scalars, or ``(G,)`` per dig), with ``k_p`` and ``N`` held
+            (scalars); ``None``: no soil terms.
+        weights: ``(M,)`` positive weights of the rows; default 1 / the RMS of
+            ``y`` over each third of the rows' joint (rows are joint-major
+            within each equation: row ``3 i + j`` is joint ``j``).
+        fit, prior, prior_weight, steps, tol, rtol: as for
+            :func:`fit_equation_error` (L-BFGS only).
+        n_digs: ``G`` soils (the columns of ``Y`` split per dig), or ``None``.
+
+    Returns:
+        :class:`EquationFitResult`; ``residual`` is ``(M / 3, 3)``, in the
+        rows' units.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    m = y.shape[0]
+    if Y.ndim != 2 or Y.shape[0] != m or m % 3:
+        raise ValueError(f"Y, y: expected (M, P) and (M,) with M a multiple of 3, got {Y.shape} and {y.shape}")
+    names = physical_names(n_digs)
+    g = 1 if n_digs is None else n_digs
+    want_cols = N_MACHINE_PHYSICAL + 3 * g
+    if Y.shape[1] != want_cols:
+        raise ValueError(f"Y: expected {want_cols} columns ({'one soil' if n_digs is None else f'{n_digs} digs'}), got {Y.shape[1]}")
+    bad = np.argwhere(~np.isfinite(Y))
+    if bad.size or not np.all(np.isfinite(y)):
+        raise ValueError("Y, y: must be finite")
+    if weights is None:
+        rms = np.sqrt(np.mean(y.reshape(-1, 3) ** 2, axis=0))
+        if np.any(rms == 0):
+            raise ValueError(f"y: joint {int(np.flatnonzero(rms == 0)[0])} has zero right-hand side throughout; give weights")
+        w = np.tile(1.0 / rms, m // 3)
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (m,) or not np.all(np.isfinite(w) & (w > 0)):
+            raise ValueError(f"weights: expected ({m},) positive finite values, got shape {w.shape}")
+    steps = _DEFAULT_STEPS["lbfgs"] if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: must be >= 1, got {steps}")
+    free = _fit_indices(fit, soil, n_digs)
+    p0 = physical_values(machine)
+    k_p = np.ones(g)
+    if soil is not None:
+        for field in ("k_p", "N"):
+            if np.shape(getattr(soil, field)) != ():
+                raise ValueError(f"soil.{field}: must be a scalar (it is held), got shape {np.shape(getattr(soil, field))}")
+        if not np.asarray(soil.N) > 0:
+            raise ValueError(f"soil.N: must be positive (mu = (mu N) / N), got {soil.N}")
+        starts = [np.broadcast_to(np.asarray(x, np.float64), (g,)) for x in (soil.k_s, soil.mu * soil.N, soil.eps)]
+        p0 = np.concatenate([p0[:N_MACHINE_PHYSICAL], np.stack(starts, axis=1).reshape(-1)])
+        k_p = np.full(g, float(soil.k_p))
+    else:
+        p0 = np.concatenate([p0[:N_MACHINE_PHYSICAL], np.zeros(3 * g)])
+    is_log = _is_log_mask(len(names))
+    for i in free:
+        if is_log[i] and not p0[i] > 0:
+            raise ValueError(f"machine/soil: start value of {names[i]} must be positive for the log parametrisation, got {p0[i]}")
+    if not (np.isfinite(prior_weight) and prior_weight >= 0):
+        raise ValueError(f"prior_weight: must be finite and >= 0, got {prior_weight}")
+    widths = _prior_widths(prior, free, names)
+    z0 = np.where(is_log, np.log(np.where(is_log & (p0 > 0), p0, 1.0)), p0)
+    R = np.linalg.qr(np.concatenate([w[:, None] * Y, (w * y)[:, None]], axis=1), mode="r")
+    dtype = jnp.result_type(float)
+    problem = RowsProblem(
+        machine=machine, R=jnp.asarray(R, dtype), k_p=jnp.asarray(k_p, dtype), z0=jnp.asarray(z0, dtype),
+        prior_precision=jnp.asarray(prior_weight / widths**2, dtype), free=free, n_equations=m,
+    )
+    z_init = problem.z0[jnp.asarray(free)]
+    z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=None, loss=rows_loss)
+    iterations = int(iterations)
+    loss = float(jax.jit(rows_loss)(problem, z_free))
+    if not np.isfinite(loss):
+        raise FloatingPointError(f"fit_equation_error_rows: the loss is {loss} after {iterations} iterations")
+
+    z = np.asarray(jnp.asarray(problem.z0).at[jnp.asarray(free)].set(z_free))
+    p = np.asarray(to_physical(z))
+    theta = np.asarray(_rows_theta_jit(problem, z_free))
+    residual = (y - Y @ theta).reshape(-1, 3)
+    r_all = np.asarray(rows_residual(problem, z_free))
+    J = np.asarray(_rows_jacobian(problem, z_free))
+    # the constant rho row has a zero Jacobian row; the data residual's norm is that of the first P + 1 entries
+    std_f, cov, corr, sigma2, dof, sv, null, zero, norms = _uncertainty(J, r_all[: R.shape[0]], m, rtol)
+    log_std = np.full(len(names), np.nan)
+    log_std[list(free)] = std_f
+    std = np.where(is_log, p * log_std, log_std)
+    znames = unconstrained_names(n_digs)
+    free_names = [znames[i] for i in free]
+    statements = [f"{names[i]}: not determined: it has no effect on these equations" for i, z_col in zip(free, zero) if z_col]
+    for d in null:
+        if np.sum(d[~zero] ** 2) < 1e-12:
+            continue
+        statements.append(f"these data do not determine the combination {_describe_direction(d, free_names)}")
+    fitted_machine = machine_with_physical(machine, p)
+    fitted_soil, fitted_soils = None, None
+    if soil is not None:
+        base_soil = dataclasses.replace(soil, k_s=np.float64(1.0), mu=np.float64(1.0), eps=np.float64(1.0))
+        if n_digs is None:
+            fitted_soil = soil_with_physical(base_soil, p)
+        else:
+            fitted_soils = tuple(soil_with_physical(base_soil, p, dig=d) for d in range(n_digs))
+    y_rms = np.sqrt(np.mean(y.reshape(-1, 3) ** 2, axis=0))
+    rms = np.sqrt(np.mean(residual**2, axis=0))
+    return EquationFitResult(
+        machine=fitted_machine, soil=fitted_soil, names=names, fitted=tuple(free), estimate=p, z=z, std_error=std,
+        log_std_error=log_std, covariance=cov, correlation=corr, loss=loss, loss_history=np.asarray(history)[:iterations],
+        iterations=iterations, method="lbfgs", residual=residual, residual_rms=rms,
+        relative_residual_rms=rms / np.where(y_rms > 0, y_rms, 1.0), residual_variance=sigma2, dof=dof,
+        singular_values=sv, undetermined_directions=null, column_norms=norms, undetermined=tuple(statements),
+        n_digs=n_digs, soils=fitted_soils,
+    )

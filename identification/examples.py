@@ -40,6 +40,12 @@ cut depths 0.3, 0.4 and 0.5 m; controller at 1 kHz, logs at 200 Hz,
 
 EXAMPLE_DEPTHS = (0.3, 0.4, 0.5)
 
+EXCITATION_PATH = Path(__file__).parent / "data" / "koivo1996_excitation_path.csv"
+"""A designed exciting trajectory of koivo1996 as an edge path (``t, x, z,
+phi``, 10 s at 100 Hz) for ``exdyn dig --soil none --waypoints``: what
+``excitation_waypoints(path, koivo1996())`` writes (the design's defaults),
+kept so that tests and users can record an excitation without designing one."""
+
 
 def perturbed_machine(machine: Machine, *, seed: int = 1, low: float = 0.8, high: float = 1.25) -> Machine:
     """``machine`` with every entry of :data:`PERTURBED_FIELDS` multiplied by

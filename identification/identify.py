@@ -28,9 +28,13 @@ Samples the equation-error estimators leave out (``exclude_stall``): where the
 edge is in the soil but nearly at rest (edge speed below ``stall_speed``). There
 the soil force's direction is set by the regularised velocity of eq. (86) and
 changes faster than the samples resolve (the plant is stiff), so the smoothed
-accelerations do not describe it. The first and last half smoothing window of
-each log go too (the filter is one-sided there). The simulation-error fit uses
-every sample.
+accelerations do not describe it. Where a ram switches (its force jumps by more
+than ``switch_fraction`` of its push limit from one sample to the next, as the
+rams of a stiff closed loop do when they bang between their limits), the
+samples around the jump go too: the motion between two samples is not what
+the samples show. The first and last half smoothing window of each log go
+too (the filter is one-sided there). The simulation-error fit uses every
+sample.
 """
 
 from __future__ import annotations
@@ -49,11 +53,16 @@ from exdyn_jax.kinematics import tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil
 from identification.data import DigLog
+from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
+from identification.momentum import HOLDS, integral_rows
 
 METHODS = ("ls", "equation", "simulation")
+FORMS = ("integral", "acceleration")
+DEFAULT_INTERVAL_S = 0.1  # s: integral-form interval (20 samples at 200 Hz)
 FIT_GROUPS = ("inertial", "friction", "soil")
 DEFAULT_STALL_SPEED = 0.05  # m/s: five times the soil's default velocity scale
+DEFAULT_SWITCH_FRACTION = 0.2  # a ram force jumping by this fraction of its push limit in one sample is switching
 SIMULATION_STEP = 1e-3  # s: the RK4 step of the simulation-error fit is at most this (exdyn dig's default)
 
 
@@ -141,9 +150,18 @@ def _edge_speed(machine: Machine, q, qd):
     return jnp.hypot(v[:, 0], v[:, 1])
 
 
-def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, stall_speed: float = DEFAULT_STALL_SPEED) -> np.ndarray:
+def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
+    if not half or not mask.any():
+        return mask
+    return np.convolve(mask.astype(float), np.ones(2 * half + 1), mode="same") > 0
+
+
+def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, stall_speed: float = DEFAULT_STALL_SPEED,
+                  switch_fraction: float | None = DEFAULT_SWITCH_FRACTION) -> np.ndarray:
     """``(N,)`` bool: the samples of ``log`` the equation-error estimators use
     (see the module docstring)."""
+    from exdyn_jax.rams import ram_force_limits
+
     n = len(log)
     keep = np.ones(n, bool)
     w = log.smoothing.window_samples or 1
@@ -154,28 +172,40 @@ def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, 
     if exclude_stall:
         speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
         stall = log.engaged & (speed < stall_speed)
-        if half and stall.any():  # the smoothing spreads a stall over its window
-            stall = np.convolve(stall.astype(float), np.ones(2 * half + 1), mode="same") > 0
-        keep &= ~stall
+        keep &= ~_dilate(stall, half)  # the smoothing spreads a stall over its window
+    if switch_fraction:
+        push = np.asarray(ram_force_limits(machine)[1], np.float64)
+        jump = np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push
+        switching = np.zeros(n, bool)
+        switching[:-1] |= jump.any(axis=1)
+        switching[1:] |= jump.any(axis=1)
+        keep &= ~_dilate(switching, max(half, 1))
     return keep
 
 
+def _with_logged_rates(machine: Machine, log: DigLog) -> DigLog:
+    """``log`` with its logged angles and rates as ``q``, ``qd`` (and the edge
+    signals recomputed from them) when it has rate columns, else as it is."""
+    from identification.data import edge_signals
+
+    if log.qd_measured is None:
+        return log
+    q, qd = np.asarray(log.q_measured, np.float64), np.asarray(log.qd_measured, np.float64)
+    tip, engaged, cut = edge_signals(machine, log.t, q, qd, log.contact, float(log.cut_length[0]))
+    if log.meta.get("cut_length_from") == "column":
+        cut = log.cut_length
+    return dataclasses.replace(log, q=q, qd=qd, tip=tip, engaged=engaged, cut_length=cut)
+
+
+def _segments(keep: np.ndarray, log_index: np.ndarray) -> np.ndarray:
+    """Segment ids of the kept samples: a new segment at each left-out sample
+    and at each new log, so that no integral-form interval spans either."""
+    idx = np.flatnonzero(keep)
+    new = (np.diff(idx) != 1) | (np.diff(log_index[idx]) != 0)
+    return np.concatenate([[0], np.cumsum(new)])
+
+
 # ----------------------------------------------------------------------------- base parameters of any fit
-
-
-def _theta_of_z(machine: Machine, z, k_p):
-    """``theta`` (18 + 3 G) of the log-parametrised physical constants ``z``
-    (``(18 + 3 G,)``, or ``(18,)`` for no soil terms) and ``k_p`` ``(G,)``:
-    the machine's through :func:`identification.regressor.inertial_vector`,
-    the soil products ``k_p (k_s, mu N, eps)`` per dig."""
-    from identification.equation_error import N_MACHINE_PHYSICAL, machine_with_physical, to_physical
-    from identification.regressor import inertial_vector
-
-    p = to_physical(z)
-    g = k_p.shape[0]
-    soil_p = p[N_MACHINE_PHYSICAL:].reshape(g, 3) if p.shape[0] > N_MACHINE_PHYSICAL else jnp.zeros((g, 3), p.dtype)
-    inertial = inertial_vector(machine_with_physical(machine, p))
-    return jnp.concatenate([inertial, p[12:N_MACHINE_PHYSICAL], (k_p[:, None] * soil_p).reshape(-1)])
 
 
 def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit: Sequence[str], n_digs: int | None,
@@ -221,7 +251,7 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
     k_p = jnp.full(g, 1.0 if soil is None else float(soil.k_p))
 
     def theta_of(z):
-        return _theta_of_z(machine, z, k_p)[: Bj.shape[1]]
+        return theta_of_unconstrained(machine, z, k_p)[: Bj.shape[1]]
 
     def residual(zf, _args):
         z = jnp.asarray(z0).at[free].set(zf)
@@ -330,6 +360,7 @@ def identify(
     cut_depths: Sequence[float] | None = None,
     exclude_stall: bool = True,
     stall_speed: float = DEFAULT_STALL_SPEED,
+    switch_fraction: float | None = DEFAULT_SWITCH_FRACTION,
     reweight: bool = True,
     prior: float | None = None,
     prior_weight: float = 1.0,
@@ -338,6 +369,10 @@ def identify(
     angle_noise: float = 1e-4,
     steps: int | None = None,
     progress: Callable[[str], None] | None = None,
+    form: str = "integral",
+    interval_s: float = DEFAULT_INTERVAL_S,
+    hold: str | None = None,
+    reject: float | None = None,
 ) -> Identification:
     """Fit a machine (and soil) to recorded digs.
 
@@ -354,6 +389,8 @@ def identify(
             an int holds out that many last logs; a sequence gives their indices.
         cut_depths: per log, the slice depth ``h``, m (overrides the sidecar).
         exclude_stall, stall_speed: see the module docstring (m/s).
+        switch_fraction: see the module docstring (a fraction of each ram's
+            push limit; ``None`` or 0 keeps switching samples).
         reweight: weight each training log's joint equations by 1 / the RMS
             of its least-squares residual and fit again (two-step weighted
             least squares; the equation-error fit uses the same weights).
@@ -364,12 +401,24 @@ def identify(
         angle_noise: encoder noise, rad: the simulation-error fit's weights.
         steps: iteration limit of the nonlinear fit (default: the estimator's).
         progress: called with a line of text at each stage.
+        form: the equation of motion least squares and the equation-error fit
+            use: ``"integral"`` (the momentum form over intervals of
+            ``interval_s``, :mod:`identification.momentum`: no accelerations)
+            or ``"acceleration"`` (one equation per sample, smoothed ``qdd``).
+        interval_s: integral-form interval, s (rounded to whole sample periods).
+        hold: how the logged force acts between samples in the integral form:
+            ``"linear"`` or ``"zero-order"``; ``None`` takes each log's
+            sidecar ``force_hold`` (``"zero-order"`` where ``exdyn dig --record``
+            logged at the controller's rate), else ``"linear"``.
+        reject: outlier threshold of least squares in robust standard
+            deviations (:func:`identification.least_squares.fit_least_squares`),
+            or ``None``.
 
     Raises:
         IdentifyError: bad options, naming the option.
     """
     from identification.equation_error import fit_equation_error
-    from identification.least_squares import fit_least_squares
+    from identification.least_squares import fit_least_squares, fit_least_squares_integral
 
     say = progress or (lambda _msg: None)
     logs = [without_soil(log) if is_free_air(log) else log for log in logs]
@@ -395,6 +444,16 @@ def identify(
             cut_depths = cut_depths * len(logs)
     if not (math.isfinite(stall_speed) and stall_speed >= 0):
         raise IdentifyError(f"stall_speed: must be >= 0 m/s, got {stall_speed}")
+    if switch_fraction is not None and not (math.isfinite(switch_fraction) and switch_fraction >= 0):
+        raise IdentifyError(f"switch_fraction: must be >= 0 (a fraction of the push limit) or None, got {switch_fraction}")
+    if form not in FORMS:
+        raise IdentifyError(f"form: expected one of {', '.join(FORMS)}, got {form!r}")
+    if not (math.isfinite(interval_s) and interval_s > 0):
+        raise IdentifyError(f"interval_s: must be a positive time in s, got {interval_s}")
+    if hold is not None and hold not in HOLDS:
+        raise IdentifyError(f"hold: expected one of {', '.join(HOLDS)} or None, got {hold!r}")
+    if reject is not None and not (math.isfinite(reject) and reject > 0):
+        raise IdentifyError(f"reject: must be a positive number of standard deviations or None, got {reject}")
     timing: dict[str, float] = {}
     timing_notes: dict[str, float] = {}
 
@@ -424,7 +483,10 @@ def identify(
     if method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise IdentifyError("method 'simulation': the logs have different sample rates; resample them to one")
 
-    masks = [equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed) for log in train]
+    if form == "integral":  # one derivative only: where a log has rate columns, they replace the smoothed rates
+        train = [_with_logged_rates(machine, log) for log in train]
+    masks = [equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
+             for log in train]
     data = stack_logs(train, soil=None if soil is None else train_soils, soil_groups=list(dig_of_log) if n_digs is not None else "shared")
     keep = np.concatenate(masks)
     used = _select(data, keep)
@@ -436,19 +498,39 @@ def identify(
     t0 = time.perf_counter()
     say("least squares: base parameters")
     ls_kwargs = dict(soil=used.soil, contact=used.contact if soil is not None else None,
-                     cut_length=used.cut_length if soil is not None else None, soil_groups=groups)
-    ls = fit_least_squares(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **ls_kwargs)
+                     cut_length=used.cut_length if soil is not None else None, soil_groups=groups, reject=reject)
+    if form == "integral":
+        rate = max(log.sample_rate for log in train)
+        interval = max(1, round(interval_s * rate))
+        holds = [hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear") for log in train]
+        rows = integral_rows(machine, used.t, used.q, used.qd, used.ram_force, soil=ls_kwargs["soil"], contact=ls_kwargs["contact"],
+                             cut_length=ls_kwargs["cut_length"], interval=interval, segments=_segments(keep, data.log_index),
+                             hold=np.asarray(holds, object)[used.log_index])
+        ls_kwargs.update(rows=rows)
+        timing_notes.update(interval_samples=interval, hold=sorted(set(holds)))
+
+        def fit_ls(weights=None):
+            return fit_least_squares_integral(machine, used.t, used.q, used.qd, used.ram_force, weights=weights, **ls_kwargs)
+    else:
+        def fit_ls(weights=None):
+            return fit_least_squares(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, weights=weights, **ls_kwargs)
+
+    ls = fit_ls()
     weights = None
     if reweight:
         # logs differ in how well the model fits them (a free-air excitation
         # against a dig with saturating rams): weight each log's joint
         # equations by 1 / its residual RMS and fit again (two-step weighted
         # least squares), so that the errors are calibrated per log
-        rms = np.stack([np.sqrt(np.mean(ls.residual[used.log_index == i] ** 2, axis=0)) for i in range(len(train))])
+        row_log = used.log_index if ls.rows is None else used.log_index[ls.rows[:, 0]]
+        kept = np.ones(row_log.shape[0], bool) if ls.kept is None else ls.kept
+        rms = np.stack([np.sqrt(np.mean(ls.residual[(row_log == i) & kept] ** 2, axis=0)) if np.any((row_log == i) & kept)
+                        else np.full(3, np.nan) for i in range(len(train))])
+        rms = np.where(np.isfinite(rms), rms, np.nanmax(rms))
         rms = np.maximum(rms, 1e-12 * np.max(rms))
         weights = 1.0 / rms[used.log_index]
         say("least squares: reweighted by each log's residual")
-        ls = fit_least_squares(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, weights=weights, **ls_kwargs)
+        ls = fit_ls(weights)
     timing["ls_s"] = time.perf_counter() - t0
     B = ls.base.matrix()
 
@@ -469,6 +551,22 @@ def identify(
         fitted_machine, fitted_soil, _, mismatch = nearest_physical(machine, soil, B, ls.estimate, fit, n_digs)
         timing["machine_s"] = time.perf_counter() - t0
         timing_notes["machine_base_mismatch"] = mismatch
+    elif method == "equation" and form == "integral":
+        from identification.equation_error import fit_equation_error_rows
+        from identification.least_squares import split_soil_columns
+
+        t0 = time.perf_counter()
+        say("equation error (integral form): optax L-BFGS")
+        kept = np.repeat(ls.kept, 3)
+        Yr = rows.Y.reshape(-1, rows.Y.shape[-1])
+        if n_digs is not None:
+            Yr = split_soil_columns(Yr, groups[rows.start], n_digs)
+        w_rows = None if weights is None else weights[rows.start].reshape(-1)[kept]
+        result = fit_equation_error_rows(machine, Yr[kept], rows.target.reshape(-1)[kept], soil=soil_start(soil), weights=w_rows,
+                                         fit=fit, prior=prior, prior_weight=prior_weight, n_digs=n_digs, steps=steps)
+        timing["fit_s"] = time.perf_counter() - t0
+        fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
+        base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
     elif method == "equation":
         t0 = time.perf_counter()
         say("equation error: optax L-BFGS")
@@ -504,8 +602,9 @@ def identify(
         holdout_error = prediction_error(ls if method == "ls" else result, held, machine=machine if method == "ls" else None,
                                          soil=None if soil is None else held_soils, window_s=window_s)
         timing["holdout_s"] = time.perf_counter() - t0
-    options = dict(method=method, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
-                   exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed), reweight=bool(reweight), prior=prior, prior_weight=float(prior_weight),
+    options = dict(method=method, form=form, interval_s=float(interval_s), reject=reject, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
+                   exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed),
+                   switch_fraction=switch_fraction, reweight=bool(reweight), prior=prior, prior_weight=float(prior_weight),
                    window_s=float(window_s), sensors=list(sensors), **timing_notes)
     return Identification(
         method=method, machine=fitted_machine, soils=fitted_soils, base_names=tuple(ls.names), base_estimate=np.asarray(base_est),
@@ -551,7 +650,7 @@ def _base_from_physical(machine: Machine, result, B: np.ndarray, soil, n_digs):
     k_p = jnp.full(g, 1.0 if soil is None else float(np.asarray(soil.k_p).reshape(-1)[0]))
 
     def beta(zz):
-        return jnp.asarray(B) @ _theta_of_z(machine, zz, k_p)[: B.shape[1]]
+        return jnp.asarray(B) @ theta_of_unconstrained(machine, zz, k_p)[: B.shape[1]]
 
     est = np.asarray(beta(jnp.asarray(z)))
     fitted = list(result.fitted)

@@ -77,6 +77,7 @@ from identification.regressor import (
 # exceeds this is reported as undetermined (NaN estimate, infinite error).
 _LOADING_TOL = 1e-6
 N_MACHINE = N_INERTIAL + N_FRICTION  # 18 parameters shared by all digs
+_MAX_REJECT_ROUNDS = 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,8 +94,10 @@ class LSResult:
         residual_variance: ``sigma^2`` of the weighted residual (N^2 m^2 when
             unweighted; about 1 when the weights are 1 / noise std).
         dof: degrees of freedom ``M - rank``.
-        residual: ``(N, 3)`` measured minus fitted joint torque, N m (unweighted).
-        residual_rms: ``(3,)`` RMS of ``residual`` per joint, N m.
+        residual: ``(N, 3)`` measured minus fitted joint torque, N m (unweighted);
+            ``(M, 3)`` N m s per interval for the integral form.
+        residual_rms: ``(3,)`` RMS of ``residual`` per joint over the kept
+            equations, N m (N m s for the integral form).
         singular_values: ``(r,)`` of the column-scaled weighted base regressor,
             descending (dimensionless).
         condition_number: largest over smallest singular value (``inf`` if one is 0).
@@ -107,6 +110,11 @@ class LSResult:
         duration: ``t[-1] - t[0]``, s.
         n_digs: ``G`` when the fit had one soil per dig (``soil_groups``),
             else ``None`` (one soil shared by all samples).
+        rows: ``(M, 2)`` first and last sample of each interval of the
+            integral form (:func:`fit_least_squares_integral`), else ``None``
+            (one row of ``residual`` per sample).
+        kept: ``(M,)`` bool, the equations the fit used (all but the
+            outliers left out by ``reject``), or ``None``.
     """
 
     base: BaseParameters
@@ -127,6 +135,8 @@ class LSResult:
     n_samples: int
     duration: float
     n_digs: int | None = None
+    rows: np.ndarray | None = None
+    kept: np.ndarray | None = None
 
     def relative_error(self, theta_true) -> np.ndarray:
         """``(r,)`` ``|estimate - beta_true| / |beta_true|`` for a true ``theta``
@@ -166,6 +176,8 @@ class LSResult:
             "condition_number": f(self.condition_number),
             "soil": {k: {"estimate": f(v[0]), "std_error": f(v[1])} for k, v in self.soil.items()},
             "n_digs": self.n_digs,
+            "form": "acceleration" if self.rows is None else "integral",
+            "equations_left_out": 0 if self.kept is None else int((~self.kept).sum()),
             "undetermined": list(self.undetermined),
         }
 
@@ -476,6 +488,7 @@ def fit_least_squares(
     weights=None,
     rtol: float = 1e-8,
     soil_groups=None,
+    reject: float | None = None,
 ) -> LSResult:
     """Fit the base parameters to recorded motion and ram forces.
 
@@ -501,6 +514,13 @@ def fit_least_squares(
             integer array, each sample's dig ``0..G-1`` (no gaps): the machine
             stays shared and every dig gets its own three soil products (see
             the module docstring; :func:`split_soil_columns`). Needs a soil.
+        reject: ``None`` (keep every equation) or a threshold in robust
+            standard deviations: fit, leave out the samples whose weighted
+            residual on any joint exceeds ``reject`` times 1.4826 times the
+            median absolute residual of that joint, fit again, until the set
+            stops changing (at most 20 rounds). For the few samples where the
+            smoothed motion cannot follow the force (a ram switching between
+            its limits from one control period to the next).
 
     Returns:
         :class:`LSResult` (``n_digs = G`` with groups).
@@ -511,37 +531,138 @@ def fit_least_squares(
     qd, qdd = _as_samples(qd, "qd", n), _as_samples(qdd, "qdd", n)
     tau = joint_torques(machine, q, ram_forces).reshape(-1)
     w = _row_weights(weights, n)
-    groups, n_digs = None, None
-    if soil_groups is not None:
-        if soil is None:
-            raise ValueError("soil_groups: one soil per dig needs a soil (soil=None was given)")
-        groups, n_digs = check_soil_groups(soil_groups, n)
+    groups, n_digs = _groups(soil, soil_groups, n)
     Y = stacked_regressor(machine, q, qd, qdd, soil=soil, contact=contact, cut_length=cut_length)
+    return _fit_rows(machine, Y, tau, w, groups, n_digs, q=q, t=t, soil=soil, contact=contact, rtol=rtol, reject=reject,
+                     what=f"{n} samples give")
+
+
+def fit_least_squares_integral(
+    machine: Machine,
+    t,
+    q,
+    qd,
+    ram_forces,
+    *,
+    soil: AlekseevaSoil | None = None,
+    contact: SoilContact | None = None,
+    cut_length=None,
+    weights=None,
+    rtol: float = 1e-8,
+    soil_groups=None,
+    interval: int = 10,
+    segments=None,
+    hold="linear",
+    reject: float | None = None,
+    rows=None,
+) -> LSResult:
+    """Fit the base parameters to the integral (momentum) form of the
+    equation of motion (:mod:`identification.momentum`): no accelerations.
+
+    The rows are the integral equations of consecutive intervals of
+    ``interval`` sample periods inside each run of equal ``segments`` ids
+    (:func:`identification.momentum.integral_rows`); everything else (base
+    parameters, statements, several digs, weights, outlier rejection) is as in
+    :func:`fit_least_squares`. An interval takes the dig (``soil_groups``)
+    and the weights of its first sample. ``LSResult.residual`` is then the
+    ``(M, 3)`` integrated torque residual of the intervals, N m s, and
+    ``LSResult.rows`` their first and last sample.
+
+    Args:
+        machine, t, q, qd, ram_forces, soil, contact, cut_length, weights,
+            rtol, soil_groups: as for :func:`fit_least_squares` (no ``qdd``).
+        interval: sample periods per interval (>= 1). Longer intervals average
+            more force noise against the same rate noise at their two ends.
+        segments: ``(N,)`` integers; an interval never joins samples of
+            different ids (logs, or runs between left-out samples). Default:
+            one segment.
+        hold: how the force acts between samples: ``"linear"`` or
+            ``"zero-order"``, or one of those per sample.
+        reject: outlier threshold (see :func:`fit_least_squares`).
+        rows: the :class:`~identification.momentum.IntegralRows` of these
+            samples when already built (then ``interval``, ``segments`` and
+            ``hold`` are not used).
+    """
+    from identification.momentum import integral_rows
+
+    q = _as_samples(q, "q")
+    n = q.shape[0]
+    t = _check_time(t, n)
+    qd = _as_samples(qd, "qd", n)
+    w_samples = _row_weights(weights, n).reshape(n, 3)
+    groups, n_digs = _groups(soil, soil_groups, n)
+    if rows is None:
+        rows = integral_rows(machine, t, q, qd, ram_forces, soil=soil, contact=contact, cut_length=cut_length,
+                             interval=interval, segments=segments, hold=hold)
+    m = rows.start.shape[0]
+    Y = rows.Y.reshape(3 * m, -1)
+    row_groups = None if groups is None else groups[rows.start]
+    w = w_samples[rows.start].reshape(-1)
+    return _fit_rows(machine, Y, rows.target.reshape(-1), w, row_groups, n_digs, q=q, t=t, soil=soil, contact=contact,
+                     rtol=rtol, reject=reject, what=f"{m} intervals give", engagement_groups=groups,
+                     rows=np.stack([rows.start, rows.stop], axis=1))
+
+
+def _groups(soil, soil_groups, n: int):
+    if soil_groups is None:
+        return None, None
+    if soil is None:
+        raise ValueError("soil_groups: one soil per dig needs a soil (soil=None was given)")
+    return check_soil_groups(soil_groups, n)
+
+
+def _outliers(residual_w: np.ndarray, keep: np.ndarray, reject: float) -> np.ndarray:
+    """``(M,)`` rows whose weighted residual on some joint exceeds ``reject``
+    robust standard deviations (1.4826 times the median absolute residual of
+    the kept rows, per joint)."""
+    scale = 1.4826 * np.median(np.abs(residual_w[keep]), axis=0)
+    scale = np.maximum(scale, 1e-12 * np.max(np.abs(residual_w[keep])))
+    return np.any(np.abs(residual_w) > reject * scale, axis=1)
+
+
+def _fit_rows(machine, Y, tau, w, groups, n_digs, *, q, t, soil, contact, rtol, reject, what,
+              engagement_groups=None, rows=None) -> LSResult:
+    """The weighted least-squares fit of rows ``Y beta = tau`` (3 rows per
+    sample or interval), with the base-parameter analysis and the statements."""
+    n = q.shape[0]
+    m = Y.shape[0] // 3
     names, order = PARAMETER_NAMES, PREFERRED_ORDER
     if n_digs is not None:
         Y = split_soil_columns(Y, groups, n_digs)
         names, order = grouped_parameter_names(n_digs), grouped_preferred_order(n_digs)
     if Y.dtype != np.float64:
-        warnings.warn("fit_least_squares: the regressor is not float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=2)
-    if Y.shape[0] <= Y.shape[1]:
-        raise ValueError(f"fit_least_squares: {n} samples give {Y.shape[0]} torque equations for {Y.shape[1]} parameters: need more samples")
-    # One QR of the weighted system [Y, tau]: the analysis and the solve need
-    # only its (22, 22) R factor (same norms, spans and residual norm).
-    packed = np.linalg.qr(np.concatenate([w[:, None] * Y, (w * tau)[:, None]], axis=1), mode="r")
-    Yw, tw = packed[:, :-1], packed[:, -1]
-    base = find_base_parameters(Yw, magnitudes=_magnitudes(machine, soil, groups, n_digs), names=names, order=order, rtol=rtol)
-    r = base.count
-    if r == 0:
-        raise ValueError("fit_least_squares: the data determine no parameter (every regressor column is zero)")
-    sol = solve_least_squares(base.base_columns(Yw), tw, rtol=rtol, rows=Y.shape[0])
-    beta = sol.beta
-    residual = (tau - Y[:, list(base.independent)] @ beta).reshape(n, 3)
+        warnings.warn("fit_least_squares: the regressor is not float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=3)
+    if reject is not None and not (np.isfinite(reject) and reject > 0):
+        raise ValueError(f"reject: must be a positive number of standard deviations or None, got {reject}")
+    mags = _magnitudes(machine, soil, groups if engagement_groups is None else engagement_groups, n_digs)
+    keep = np.ones(m, bool)
+    for _ in range(_MAX_REJECT_ROUNDS):
+        rows_kept = np.repeat(keep, 3)
+        if int(rows_kept.sum()) <= Y.shape[1]:
+            raise ValueError(f"fit_least_squares: {what} {int(rows_kept.sum())} torque equations for {Y.shape[1]} parameters: need more samples")
+        # One QR of the weighted system [Y, tau]: the analysis and the solve need
+        # only its (P + 1, P + 1) R factor (same norms, spans and residual norm).
+        packed = np.linalg.qr(np.concatenate([w[rows_kept, None] * Y[rows_kept], (w * tau)[rows_kept, None]], axis=1), mode="r")
+        Yw, tw = packed[:, :-1], packed[:, -1]
+        base = find_base_parameters(Yw, magnitudes=mags, names=names, order=order, rtol=rtol)
+        if base.count == 0:
+            raise ValueError("fit_least_squares: the data determine no parameter (every regressor column is zero)")
+        sol = solve_least_squares(base.base_columns(Yw), tw, rtol=rtol, rows=int(rows_kept.sum()))
+        residual = (tau - Y[:, list(base.independent)] @ sol.beta).reshape(m, 3)
+        if reject is None:
+            break
+        new_keep = ~_outliers((w * residual.reshape(-1)).reshape(m, 3), keep, reject)
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
 
-    max_e = _max_engagement(machine, contact, q, groups, n_digs) if soil is not None else None
+    max_e = _max_engagement(machine, contact, q, engagement_groups if engagement_groups is not None else groups, n_digs) if soil is not None else None
     statements = _statements(base, soil is not None, max_e, n_digs)
     for d, sv in zip(sol.null_directions, sol.null_singular_values):
         parts = [f"{d[i]:+.3g} [{base.names[i]}]" for i in np.argsort(-np.abs(d)) if abs(d[i]) > 1e-3]
         statements.append(f"these data do not determine the combination {' '.join(parts)} (scaled singular value {sv:.3g})")
+    if not keep.all():
+        statements.append(f"{int((~keep).sum())} of {m} equations left out as outliers (weighted residual over {reject:g} robust standard deviations)")
     soil_out = {}
     for i, c in enumerate(base.independent):
         if c >= N_MACHINE:
@@ -556,7 +677,7 @@ def fit_least_squares(
         residual_variance=sol.residual_variance,
         dof=sol.dof,
         residual=residual,
-        residual_rms=np.sqrt(np.mean(residual**2, axis=0)),
+        residual_rms=np.sqrt(np.mean(residual[keep] ** 2, axis=0)),
         singular_values=sol.singular_values,
         condition_number=sol.condition_number,
         undetermined=tuple(statements),
@@ -565,6 +686,8 @@ def fit_least_squares(
         n_samples=n,
         duration=float(t[-1] - t[0]),
         n_digs=n_digs,
+        rows=rows,
+        kept=keep,
     )
 
 
