@@ -9,18 +9,22 @@ and cached in ``--cache``. The prior is koivo1996 and the dry-sand class.
 
 Estimators, each through :func:`identification.identify.identify` on all logs:
 
-* (a) ``ls``: linear least squares on the base parameters (two-step weighted);
-* (b) ``equation``: the physically consistent equation-error fit (optax L-BFGS);
+* (a) ``ls``: linear least squares on the base parameters (two-step weighted),
+  in the integral form (the default) and in the acceleration form;
+* (b) ``equation``: the physically consistent equation-error fit (optax
+  L-BFGS), in both forms;
 * (c) ``simulation``: the multiple-shooting simulation-error fit;
 * the baseline: ``scipy.optimize.least_squares`` (trust-region reflective)
-  with finite-difference Jacobians (``jac="2-point"``) on the same residual as
-  (b) and as (c), from the same start (the approach of ``mujoco.sysid``).
+  with finite-difference Jacobians (``jac="2-point"``) from the same start
+  (the approach of ``mujoco.sysid``) on the same residuals: (b)'s in the
+  integral form (the weighted equations ``w (y - Y theta(z))``, uncompressed),
+  (b)'s in the acceleration form (inverse dynamics per sample) and (c)'s.
 
 Prints, per method, the wall time (compilation included; the first call of
 each estimator compiles) and the relative error of every base parameter
 against the truth, with how many lie inside their reported 3-sigma interval.
 
-    python benchmarks/bench_identify.py [--cache benchmarks/.cache/identify60] [--skip-scipy-simulation]
+    python benchmarks/bench_identify.py [--cache benchmarks/.cache/identify60] [--skip-simulation] [--skip-scipy-simulation]
 """
 
 from __future__ import annotations
@@ -55,9 +59,20 @@ def make_data(cache: Path) -> list[Path]:
     return record_digs(cache, truth, soils, names=names, seed=100, waypoints=[path] + [None] * len(depths))
 
 
+def ident_segments(ident) -> np.ndarray:
+    """The segment ids the pipeline gave the integral form (its samples between
+    left-out ones, per log)."""
+    from identification.identify import _segments
+
+    keep = np.concatenate(ident.masks)
+    log_index = np.concatenate([np.full(len(m), i) for i, m in enumerate(ident.masks)])
+    return _segments(keep, log_index)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", default="benchmarks/.cache/identify60", help="folder of the generated logs (made once)")
+    ap.add_argument("--skip-simulation", action="store_true", help="skip (c) and its baseline (about 15 minutes here)")
     ap.add_argument("--skip-scipy-simulation", action="store_true", help="skip the finite-difference baseline on the simulation residual")
     ap.add_argument("--scipy-max-nfev", type=int, default=200, help="iteration cap of the finite-difference baselines")
     args = ap.parse_args()
@@ -97,18 +112,53 @@ def main() -> None:
         rows.append((name, wall, rel, inside, extra))
 
     idents = {}
-    for method in ("ls", "equation", "simulation"):
+    runs = [("(a) ls", "ls", "integral"), ("(b) equation", "equation", "integral"),
+            ("(a) ls, acceleration form", "ls", "acceleration"), ("(b) equation, acceleration", "equation", "acceleration")]
+    if not args.skip_simulation:
+        runs.append(("(c) simulation", "simulation", "integral"))
+    for label, method, form in runs:
         t0 = time.perf_counter()
-        ident = identify(logs, prior_machine, prior_soil, method=method, holdout=0)
+        ident = identify(logs, prior_machine, prior_soil, method=method, holdout=0, form=form)
         wall = time.perf_counter() - t0
-        idents[method] = ident
-        report(f"({'abc'[len(idents) - 1]}) {method}", ident.ls.base, ident.base_estimate, ident.base_std_error, wall,
+        idents[label] = ident
+        report(label, idents["(a) ls"].ls.base, ident.base_estimate, ident.base_std_error, wall,
                f"fit {ident.timing.get('fit_s', ident.timing.get('ls_s')):.1f} s")
-    base = idents["ls"].ls.base
+    base = idents["(a) ls"].ls.base
     B = base.matrix()
 
-    # the finite-difference baseline on (b)'s residual: same data, weights, start
-    ident = idents["equation"]
+    # the finite-difference baseline on (b)'s integral-form residual: the same
+    # weighted equations, uncompressed, same start
+    ident = idents["(b) equation"]
+    ls_i = ident.ls
+    d = ident.data
+    from identification.momentum import integral_rows
+
+    rows = integral_rows(prior_machine, d.t, d.q, d.qd, d.ram_force, soil=d.soil, contact=d.contact, cut_length=d.cut_length,
+                         interval=ident.options["interval_samples"], segments=ident_segments(ident), hold="linear")
+    Yr, yr = rows.Y.reshape(-1, rows.Y.shape[-1]), rows.target.reshape(-1)
+    wr = ident.weights[rows.start].reshape(-1)
+    assert Yr.shape[0] == 3 * ls_i.rows.shape[0]
+    k_p = jnp.full(1, float(prior_soil.k_p))
+    z_start = np.asarray(ee.to_unconstrained(jnp.asarray(ee.physical_values(prior_machine, prior_soil))))
+    free = list(ident.result.fitted)
+
+    @jax.jit
+    def rows_residual(zf):
+        z = jnp.asarray(z_start).at[jnp.asarray(free)].set(zf)
+        return jnp.asarray(wr) * (jnp.asarray(yr) - jnp.asarray(Yr) @ ee.theta_of_unconstrained(prior_machine, z, k_p))
+
+    rows_residual(jnp.asarray(z_start[free])).block_until_ready()
+    t0 = time.perf_counter()
+    sol = least_squares(lambda z: np.asarray(rows_residual(jnp.asarray(z))), z_start[free], jac="2-point", method="trf",
+                        max_nfev=args.scipy_max_nfev, x_scale="jac")
+    wall = time.perf_counter() - t0
+    z = z_start.copy()
+    z[free] = sol.x
+    theta = np.asarray(ee.theta_of_unconstrained(prior_machine, jnp.asarray(z), k_p))
+    report("scipy FD on (b)'s residual", base, B @ theta, None, wall, f"{sol.nfev} evaluations, {Yr.shape[0]} equations")
+
+    # the finite-difference baseline on the acceleration-form (b)'s residual: same data, weights, start
+    ident = idents["(b) equation, acceleration"]
     d = ident.data
     problem = ee.equation_problem(prior_machine, d.t, d.q, d.qd, d.qdd, d.ram_force, soil=d.soil, contact=d.contact,
                                   cut_length=d.cut_length, weights=ident.weights)
@@ -123,12 +173,12 @@ def main() -> None:
     z[list(problem.free)] = sol.x
     p = np.asarray(ee.to_physical(z))
     theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
-    report("scipy FD on (b)'s residual", base, B @ theta, None, wall, f"{sol.nfev} evaluations, {sol.status=}")
+    report("scipy FD on (b) accel. residual", base, B @ theta, None, wall, f"{sol.nfev} evaluations, {sol.status=}")
 
-    if not args.skip_scipy_simulation:
+    if not (args.skip_simulation or args.skip_scipy_simulation):
         from identification import simulation_error as se
 
-        res_c = idents["simulation"].result
+        res_c = idents["(c) simulation"].result
         prob = res_c.problem
         fun = jax.jit(lambda x: se.stacked_residual(prob, x))
         x0 = np.asarray(se.initial_unknowns(prob))

@@ -512,6 +512,10 @@ def _summary_table(ident) -> str:
         if rel:
             lines.append("")
             lines.append("  held-out torque error (RMS / RMS measured): " + ", ".join(f"{x:.3f}" if x is not None else "-" for x in rel))
+        integ = (ident.holdout_error.get("integral") or {}).get("relative_rms")
+        if integ:
+            lines.append("  held-out integral-form error (RMS / RMS measured): "
+                         + ", ".join(f"{x:.3f}" if x is not None else "-" for x in integ))
     return "\n".join(lines)
 
 

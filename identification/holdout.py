@@ -404,6 +404,9 @@ def prediction_error(
     held_out_soil=None,
     window_s: float | None = None,
     substeps: int = 1,
+    interval: int | None = None,
+    masks=None,
+    hold="linear",
 ) -> dict[str, Any]:
     """Prediction error of a fitted result on held-out logs (JSON-ready).
 
@@ -425,6 +428,12 @@ def prediction_error(
             that length (:func:`identification.data.split_windows`; the logs
             must share one sample rate); ``None`` skips it.
         substeps: RK4 steps per sample period in the simulation.
+        interval: with a number of sample periods, also the error of the
+            integral (momentum) form over intervals of that length
+            (:func:`identification.momentum.integral_rows`); ``None`` skips it.
+        masks: per log, ``(n,)`` bool, the samples the integral form may use
+            (intervals never span a left-out one); default all.
+        hold: ``"linear"`` or ``"zero-order"``, one for all logs or one per log.
 
     Returns:
         ``{"method", "held_out_soil", "n_logs", "n_samples", "torque":
@@ -498,7 +507,11 @@ def prediction_error(
         },
         "logs": per_log,
         "simulation": None,
+        "integral": None,
     }
+    if interval is not None:
+        out["integral"] = _integral_error(machine, logs, soils, use_soils=[s if with_soil or choice == "refit" else None for s in soils],
+                                          theta_m=theta_m, products=used_products, interval=int(interval), masks=masks, hold=hold)
     if window_s is None:
         return out
 
@@ -533,6 +546,38 @@ def prediction_error(
         "per_log_rms_rad": per_log_rms,
     }
     return out
+
+
+def _integral_error(machine, logs, soils, *, use_soils, theta_m, products, interval: int, masks, hold) -> dict[str, Any]:
+    """Held-out error of the integral form with each log's soil products as
+    used for its torque error (N m s per interval)."""
+    from identification.momentum import integral_rows
+
+    holds = [hold] * len(logs) if isinstance(hold, str) else list(hold)
+    errors, targets = [], []
+    for i, log in enumerate(logs):
+        keep = np.ones(len(log), bool) if masks is None else np.asarray(masks[i], bool)
+        idx = np.flatnonzero(keep)
+        if idx.size < 2:
+            continue
+        seg = np.concatenate([[0], np.cumsum(np.diff(idx) != 1)])
+        s = use_soils[i]
+        rows = integral_rows(machine, log.t[idx], log.q[idx], log.qd[idx], log.ram_force[idx], soil=s,
+                             contact=None if s is None else log.contact, cut_length=None if s is None else log.cut_length[idx],
+                             interval=interval, segments=seg, hold=holds[i])
+        pred = rows.Y[..., :N_MACHINE] @ theta_m
+        if s is not None:
+            pred = pred + rows.Y[..., N_MACHINE:] @ products[i]
+        errors.append(rows.target - pred)
+        targets.append(rows.target)
+    if not errors:
+        return {"interval_samples": interval, "n_intervals": 0, "rms_Nms": None, "measured_rms_Nms": None, "relative_rms": None}
+    err, tgt = np.concatenate(errors), np.concatenate(targets)
+    rms, tgt_rms = np.sqrt(np.mean(err**2, axis=0)), np.sqrt(np.mean(tgt**2, axis=0))
+    return {
+        "interval_samples": interval, "n_intervals": int(err.shape[0]), "rms_Nms": _fl(rms), "measured_rms_Nms": _fl(tgt_rms),
+        "relative_rms": _fl(rms / np.where(tgt_rms > 0, tgt_rms, np.nan)),
+    }
 
 
 __all__ = ["Split", "StackedLogs", "fitted_parameters", "holdout_split", "prediction_error", "stack_logs"]

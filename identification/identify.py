@@ -599,8 +599,15 @@ def identify(
 
         say(f"held-out prediction: {len(held)} logs")
         t0 = time.perf_counter()
-        holdout_error = prediction_error(ls if method == "ls" else result, held, machine=machine if method == "ls" else None,
-                                         soil=None if soil is None else held_soils, window_s=window_s)
+        integral_kw, held_logs = {}, held
+        if form == "integral":
+            held_logs = [_with_logged_rates(machine, log) for log in held]
+            integral_kw = dict(
+                interval=interval, hold=[hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear") for log in held],
+                masks=[equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
+                       for log in held_logs])
+        holdout_error = prediction_error(ls if method == "ls" else result, held_logs, machine=machine if method == "ls" else None,
+                                         soil=None if soil is None else held_soils, window_s=window_s, **integral_kw)
         timing["holdout_s"] = time.perf_counter() - t0
     options = dict(method=method, form=form, interval_s=float(interval_s), reject=reject, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
                    exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed),

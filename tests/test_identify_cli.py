@@ -82,8 +82,14 @@ def test_example_fit_writes_every_output(ls_run):
     assert any("m2" in s for s in report["least_squares"]["undetermined"])  # the boom's mass is not identifiable
     held = report["held_out"]
     assert held["n_logs"] == 1 and len(held["torque"]["relative_rms"]) == 3
+    # the default integral form: its held-out error too, over 0.1 s intervals
+    assert report["options"]["form"] == "integral" and report["options"]["interval_samples"] == 20
+    assert report["least_squares"]["form"] == "integral"
+    integral = held["integral"]
+    assert integral["interval_samples"] == 20 and integral["n_intervals"] > 30  # 5 s, less the stall and switching samples
+    assert max(integral["relative_rms"]) < 0.1  # of the integrated torque over each interval (0.04 measured)
     assert report["files"] == sorted(FILES | {"report.json"})
-    assert "held-out torque error" in stdout
+    assert "held-out torque error" in stdout and "held-out integral-form error" in stdout
 
 
 def test_fitted_files_are_usable(ls_run, tmp_path):
