@@ -909,6 +909,7 @@ def fit_equation_error_rows(
     steps: int | None = None,
     tol: float = 1e-13,
     rtol: float = 1e-8,
+    blocks=None,
 ) -> EquationFitResult:
     """The physically consistent fit (estimator b) on equations linear in ``theta``.
 
@@ -933,6 +934,11 @@ def fit_equation_error_rows(
         fit, prior, prior_weight, steps, tol, rtol: as for
             :func:`fit_equation_error` (L-BFGS only).
         n_digs: ``G`` soils (the columns of ``Y`` split per dig), or ``None``.
+        blocks: ``(M / 3,)`` integer block of each row triple: the covariance
+            is then the batch-means sandwich over those blocks, as
+            least squares computes it for the integral form
+            (:func:`identification.least_squares.serial_blocks`); ``None``:
+            the rows are independent.
 
     Returns:
         :class:`EquationFitResult`; ``residual`` is ``(M / 3, 3)``, in the
@@ -1006,6 +1012,20 @@ def fit_equation_error_rows(
     J = np.asarray(_rows_jacobian(problem, z_free))
     # the constant rho row has a zero Jacobian row; the data residual's norm is that of the first P + 1 entries
     std_f, cov, corr, sigma2, dof, sv, null, zero, norms = _uncertainty(J, r_all[: R.shape[0]], m, rtol)
+    if blocks is not None:
+        from identification.least_squares import block_scores_outer
+
+        # scores of the full equations: d(w (y - Y theta))/dz^T w (y - Y theta), per row triple
+        dtheta = np.asarray(jax.jacfwd(functools.partial(_rows_theta, problem))(z_free))  # (P, k)
+        Jw = -(w[:, None] * Y) @ dtheta
+        g = np.einsum("mjk,mj->mk", Jw.reshape(m // 3, 3, -1), (w * residual.reshape(-1)).reshape(m // 3, 3))
+        S = block_scores_outer(g, np.asarray(blocks))
+        bread = cov / sigma2 if sigma2 > 0 else np.zeros_like(cov)
+        cov = bread @ S @ bread * (m / max(dof, 1))
+        finite = np.isfinite(std_f)
+        std_f = np.where(finite, np.sqrt(np.maximum(np.diag(cov), 0.0)), std_f)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = np.where(np.outer(finite, finite), cov / np.outer(std_f, std_f), np.nan)
     log_std = np.full(len(names), np.nan)
     log_std[list(free)] = std_f
     std = np.where(is_log, p * log_std, log_std)

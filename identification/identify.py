@@ -4,11 +4,15 @@
 prior machine and a prior soil, and runs one estimator on the training logs:
 
 * ``"ls"``: linear least squares on the base parameters
-  (:func:`identification.least_squares.fit_least_squares`); the machine it
-  writes is the physically consistent machine of an equation-error fit on the
-  same data (a machine file needs masses and inertias, not their combinations);
+  (:func:`identification.least_squares.fit_least_squares_integral`, or
+  :func:`~identification.least_squares.fit_least_squares` with
+  ``form="acceleration"``); the machine it writes is the physical machine
+  nearest the prior with those base parameters (a machine file needs masses
+  and inertias, not their combinations);
 * ``"equation"``: the physically consistent equation-error fit
-  (:func:`identification.equation_error.fit_equation_error`);
+  (:func:`identification.equation_error.fit_equation_error_rows` on the
+  integral form's equations, or
+  :func:`~identification.equation_error.fit_equation_error` per sample);
 * ``"simulation"``: the multiple-shooting simulation-error fit
   (:func:`identification.simulation_error.fit_simulation_error`).
 
@@ -553,7 +557,7 @@ def identify(
         timing_notes["machine_base_mismatch"] = mismatch
     elif method == "equation" and form == "integral":
         from identification.equation_error import fit_equation_error_rows
-        from identification.least_squares import split_soil_columns
+        from identification.least_squares import serial_blocks, split_soil_columns
 
         t0 = time.perf_counter()
         say("equation error (integral form): optax L-BFGS")
@@ -563,7 +567,8 @@ def identify(
             Yr = split_soil_columns(Yr, groups[rows.start], n_digs)
         w_rows = None if weights is None else weights[rows.start].reshape(-1)[kept]
         result = fit_equation_error_rows(machine, Yr[kept], rows.target.reshape(-1)[kept], soil=soil_start(soil), weights=w_rows,
-                                         fit=fit, prior=prior, prior_weight=prior_weight, n_digs=n_digs, steps=steps)
+                                         fit=fit, prior=prior, prior_weight=prior_weight, n_digs=n_digs, steps=steps,
+                                         blocks=serial_blocks(ls.rows, ls.kept))
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
         base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)

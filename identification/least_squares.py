@@ -78,6 +78,7 @@ from identification.regressor import (
 _LOADING_TOL = 1e-6
 N_MACHINE = N_INERTIAL + N_FRICTION  # 18 parameters shared by all digs
 _MAX_REJECT_ROUNDS = 20
+SERIAL_BLOCK = 10  # integral-form intervals per block of the serial (batch-means) covariance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -620,6 +621,63 @@ def _outliers(residual_w: np.ndarray, keep: np.ndarray, reject: float) -> np.nda
     return np.any(np.abs(residual_w) > reject * scale, axis=1)
 
 
+def serial_blocks(rows: np.ndarray, keep: np.ndarray, block: int = None) -> np.ndarray:
+    """Block id of each kept interval for the serial covariance: runs of
+    intervals that share their ends (``rows[i, 1] == rows[i + 1, 0]``), cut
+    into blocks of ``block`` intervals (default :data:`SERIAL_BLOCK`).
+
+    Args:
+        rows: ``(M, 2)`` first and last sample of each interval.
+        keep: ``(M,)`` bool, the intervals used.
+
+    Returns:
+        ``(K,)`` integers ``0..B-1`` for the ``K`` kept intervals, in order.
+    """
+    block = SERIAL_BLOCK if block is None else int(block)
+    kept = np.flatnonzero(keep)
+    joined = np.concatenate([[False], (rows[kept[1:], 0] == rows[kept[:-1], 1]) & (np.diff(kept) == 1)])
+    run = np.cumsum(~joined)
+    pos = np.arange(kept.size) - np.concatenate([[0], np.flatnonzero(np.diff(run)) + 1])[run - 1]
+    return np.unique(np.stack([run, pos // block], axis=1), axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def block_scores_outer(g: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """``S = sum_b G_b G_b^T`` with ``G_b`` the sum of the rows of ``g``
+    ``(K, r)`` in block ``b``: the meat of the batch-means sandwich."""
+    G = np.zeros((int(blocks.max()) + 1, g.shape[1]))
+    np.add.at(G, blocks, g)
+    return G.T @ G
+
+
+def _with_serial_covariance(sol: Solution, Xw: np.ndarray, rw: np.ndarray, rows: np.ndarray, keep: np.ndarray,
+                            block: int = SERIAL_BLOCK) -> Solution:
+    """``sol`` with the covariance of the integral form's equations.
+
+    Two consecutive intervals share an end: the same rate noise enters the
+    momentum of both, with opposite signs, so their residuals are correlated
+    and a sum of consecutive equations telescopes it away. Treating the
+    equations as independent overstates the errors (about twice on the
+    shipped example). The sandwich estimator over blocks of ``block``
+    consecutive intervals (batch means: the blocks' scores are nearly
+    independent, and their sum is positive semi-definite) gives
+    ``cov = A^+ S A^+ * M / dof`` with ``A^+ = cov_iid / sigma^2``,
+    ``S = sum_b G_b G_b^T`` and ``G_b = sum_(i in b) X_i^T r_i`` (weighted).
+    """
+    m = keep.shape[0]
+    kept = np.flatnonzero(keep)
+    g = np.einsum("mjr,mj->mr", Xw.reshape(m, 3, -1)[kept], rw.reshape(m, 3)[kept])
+    S = block_scores_outer(g, serial_blocks(rows, keep, block))
+    bread = sol.covariance / sol.residual_variance if sol.residual_variance > 0 else np.zeros_like(sol.covariance)
+    cov = bread @ S @ bread * (3 * kept.size / max(sol.dof, 1))
+    lost = ~np.isfinite(sol.std_error)
+    std = np.where(lost, np.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    corr[lost, :] = np.nan
+    corr[:, lost] = np.nan
+    return sol._replace(std_error=std, covariance=cov, correlation=corr)
+
+
 def _fit_rows(machine, Y, tau, w, groups, n_digs, *, q, t, soil, contact, rtol, reject, what,
               engagement_groups=None, rows=None) -> LSResult:
     """The weighted least-squares fit of rows ``Y beta = tau`` (3 rows per
@@ -656,6 +714,8 @@ def _fit_rows(machine, Y, tau, w, groups, n_digs, *, q, t, soil, contact, rtol, 
             break
         keep = new_keep
 
+    if rows is not None:  # the integral form: neighbouring intervals share an end, and its rate noise
+        sol = _with_serial_covariance(sol, w[:, None] * Y[:, list(base.independent)], w * residual.reshape(-1), rows, keep)
     max_e = _max_engagement(machine, contact, q, engagement_groups if engagement_groups is not None else groups, n_digs) if soil is not None else None
     statements = _statements(base, soil is not None, max_e, n_digs)
     for d, sv in zip(sol.null_directions, sol.null_singular_values):
