@@ -133,10 +133,10 @@ def main() -> None:
     d = ident.data
     from identification.momentum import integral_rows
 
-    rows = integral_rows(prior_machine, d.t, d.q, d.qd, d.ram_force, soil=d.soil, contact=d.contact, cut_length=d.cut_length,
-                         interval=ident.options["interval_samples"], segments=ident_segments(ident), hold="linear")
-    Yr, yr = rows.Y.reshape(-1, rows.Y.shape[-1]), rows.target.reshape(-1)
-    wr = ident.weights[rows.start].reshape(-1)
+    equations = integral_rows(prior_machine, d.t, d.q, d.qd, d.ram_force, soil=d.soil, contact=d.contact, cut_length=d.cut_length,
+                              interval=ident.options["interval_samples"], segments=ident_segments(ident), hold="linear")
+    Yr, yr = equations.Y.reshape(-1, equations.Y.shape[-1]), equations.target.reshape(-1)
+    wr = ident.weights[equations.start].reshape(-1)
     assert Yr.shape[0] == 3 * ls_i.rows.shape[0]
     k_p = jnp.full(1, float(prior_soil.k_p))
     z_start = np.asarray(ee.to_unconstrained(jnp.asarray(ee.physical_values(prior_machine, prior_soil))))

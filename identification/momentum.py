@@ -52,10 +52,10 @@ import numpy as np
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_jacobian
 from identification.regressor import (
+    _THETA_REF,
     N_FRICTION,
     N_INERTIAL,
     N_PARAMETERS,
-    _THETA_REF,
     _as_samples,
     _rigid_body_torque,
     regressor_batch,

@@ -67,7 +67,8 @@ def test_momentum_and_drift_rebuild_the_acceleration_form(true_machine, nominal,
         Y = np.asarray(R.regressor_batch(nominal, q, qd, qdd, soil=s, contact=c, cut_length=cl))
         _, W = M.momentum_regressors(nominal, q, qd, soil=s, contact=c, cut_length=cl)
         for k in range(q.shape[0]):
-            dP = jax.jvp(lambda a, b: M._momentum_one(nominal, a, b) @ jnp.asarray(theta[:18]), (q[k], qd[k]), (qd[k], qdd[k]))[1]
+            rigid = jnp.asarray(theta[:18])
+            dP = jax.jvp(lambda a, b, th=rigid: M._momentum_one(nominal, a, b) @ th, (q[k], qd[k]), (qd[k], qdd[k]))[1]
             lhs = Y[k] @ theta
             np.testing.assert_allclose(np.asarray(dP) + W[k] @ theta, lhs, rtol=1e-9, atol=1e-6 * np.abs(lhs).max())
 
@@ -111,9 +112,9 @@ def test_outliers_are_left_out(nominal, open_loop):
     clean = fit_least_squares_integral(nominal, t, q, qd, forces, **kw)
     plain = fit_least_squares_integral(nominal, t, q, qd, bad, **kw)
     robust = fit_least_squares_integral(nominal, t, q, qd, bad, reject=4.0, **kw)
-    assert np.all(robust.kept[[10, 40, 66]] == False)  # noqa: E712  the intervals holding them
+    assert not robust.kept[[10, 40, 66]].any()  # the intervals holding them
     assert robust.kept.sum() >= 80  # exact data: the rest is consistent to the quadrature error
-    close = lambda a, b: np.max(np.abs(a.estimate - b.estimate) / np.abs(b.estimate))  # noqa: E731
+    close = lambda a, b: np.max(np.abs(a.estimate - b.estimate) / np.abs(b.estimate))
     assert close(plain, clean) > 10.0 and close(robust, clean) < 1e-2  # some of these 0.5 s barely excites
     assert any("left out as outliers" in s for s in robust.undetermined)
     with pytest.raises(ValueError, match="reject"):
@@ -146,7 +147,12 @@ def run_logs(tmp_path_factory):
     air, then digs at 0.3, 0.4, 0.5 m in sandy loam; the noise-free run logs
     ``dig.csv`` (controller rate 1 kHz, RK4 at 0.1 ms)."""
     from exdyn_jax.machine import koivo1996
-    from identification.examples import EXCITATION_PATH, example_soil, perturbed_machine, record_digs
+    from identification.examples import (
+        EXCITATION_PATH,
+        example_soil,
+        perturbed_machine,
+        record_digs,
+    )
 
     out = tmp_path_factory.mktemp("runlogs")
     truth = perturbed_machine(koivo1996(), seed=1)
