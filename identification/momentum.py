@@ -21,12 +21,11 @@ least-squares machinery and every statement carry over; what changes is that
 only ``qd`` enters (one derivative, not two) and the interval integrates the
 force noise down.
 
-Both regressors come by forward-mode autodiff through
-:func:`exdyn_jax.dynamics.inverse_dynamics`: ``D(q) v`` is
-``inverse_dynamics(q, 0, v) - inverse_dynamics(q, 0, 0)`` (friction vanishes
-at rest), so ``P`` is its Jacobian in the parameters at ``v = qd``, and
-``Ddot qd`` is the directional derivative of ``D(q) qd`` along ``qd``
-(``jax.jvp`` in ``q``).
+Both regressors come by forward-mode autodiff: ``P`` is the Jacobian of
+:func:`exdyn_jax.dynamics.mass_matrix` times ``qd`` in the parameters,
+``Ddot qd`` the directional derivative of ``D(q) qd`` along ``qd``
+(``jax.jvp`` in ``q``), and the rest of ``W`` is the acceleration form's
+regressor at ``qdd = 0``.
 
 Quadrature over each sample period ``[t_k, t_k+1]``: the trapezoidal rule for
 ``W``; for the force side either the trapezoidal rule on ``Gamma F``
@@ -49,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exdyn_jax.dynamics import mass_matrix
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_jacobian
 from identification.regressor import (
@@ -57,23 +57,20 @@ from identification.regressor import (
     N_INERTIAL,
     N_PARAMETERS,
     _as_samples,
-    _rigid_body_torque,
+    _with_rigid_body_parameters,
     regressor_batch,
 )
 
 HOLDS = ("linear", "zero-order")
+_CHUNK = 1024  # samples per compiled call of the momentum regressors
 _N_RIGID = N_INERTIAL + N_FRICTION  # 18
 
 
 def _momentum_one(machine: Machine, q, qd):
-    """``(3, 18)``: ``D(q) qd`` per unit of each rigid-body parameter."""
+    """``(3, 18)``: ``D(q) qd`` per unit of each rigid-body parameter (zero
+    in the friction columns)."""
     theta = jnp.asarray(_THETA_REF, jnp.result_type(q, float))
-    rest = jnp.zeros_like(q)
-
-    def momentum(th):
-        return _rigid_body_torque(machine, th, q, rest, qd) - _rigid_body_torque(machine, th, q, rest, rest)
-
-    return jax.jacfwd(momentum)(theta)
+    return jax.jacfwd(lambda th: mass_matrix(_with_rigid_body_parameters(machine, th), q) @ qd)(theta)
 
 
 def _momentum_and_ddot_one(machine: Machine, q, qd):
@@ -107,11 +104,30 @@ def momentum_regressors(machine: Machine, q, qd, *, soil=None, contact=None, cut
         and ``W theta = G + B(qd) + S - C^T qd`` (N m).
     """
     q = _as_samples(q, "q")
-    qd = _as_samples(qd, "qd", q.shape[0])
+    n = q.shape[0]
+    qd = _as_samples(qd, "qd", n)
     dtype = jnp.result_type(float)
-    P, Ddot = _momentum_batch(machine, jnp.asarray(q, dtype), jnp.asarray(qd, dtype))
-    Y0 = regressor_batch(machine, q, qd, np.zeros_like(q), soil=soil, contact=contact, cut_length=cut_length)
-    return _pad(np.asarray(P)), np.asarray(Y0) - _pad(np.asarray(Ddot))
+    # fixed-size chunks (the last one padded): one compilation serves every
+    # number of samples, and the nested autodiff takes seconds to compile
+    pad = (-n) % _CHUNK
+    qp, qdp = (np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]) for x in (q, qd))
+    parts = [_momentum_batch(machine, jnp.asarray(qp[a:a + _CHUNK], dtype), jnp.asarray(qdp[a:a + _CHUNK], dtype))
+             for a in range(0, n + pad, _CHUNK)]
+    P = np.concatenate([np.asarray(p) for p, _ in parts])[:n]
+    Ddot = np.concatenate([np.asarray(d) for _, d in parts])[:n]
+
+    def chunk(tree, a):  # per-sample leaves (n,) padded and cut like q; shared leaves as they are
+        def leaf(x):
+            x = np.asarray(x)
+            return np.concatenate([x, np.repeat(x[-1:], pad)])[a:a + _CHUNK] if x.shape == (n,) else x
+        return None if tree is None else jax.tree_util.tree_map(leaf, tree)
+
+    Y0 = np.concatenate([
+        np.asarray(regressor_batch(machine, qp[a:a + _CHUNK], qdp[a:a + _CHUNK], np.zeros((_CHUNK, 3)), soil=chunk(soil, a),
+                                   contact=chunk(contact, a), cut_length=chunk(cut_length, a)))
+        for a in range(0, n + pad, _CHUNK)
+    ])[:n]
+    return _pad(P), Y0 - _pad(Ddot)
 
 
 class IntegralRows(NamedTuple):
