@@ -201,6 +201,12 @@ def _with_logged_rates(machine: Machine, log: DigLog) -> DigLog:
     return dataclasses.replace(log, q=q, qd=qd, tip=tip, engaged=engaged, cut_length=cut)
 
 
+def _log_hold(log: DigLog, hold: str | None) -> str:
+    """The force hold of a log in the integral form: ``hold`` when given,
+    else the sidecar's ``force_hold`` (``"zero-order"``), else ``"linear"``."""
+    return hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear")
+
+
 def _segments(keep: np.ndarray, log_index: np.ndarray) -> np.ndarray:
     """Segment ids of the kept samples: a new segment at each left-out sample
     and at each new log, so that no integral-form interval spans either."""
@@ -506,7 +512,7 @@ def identify(
     if form == "integral":
         rate = max(log.sample_rate for log in train)
         interval = max(1, round(interval_s * rate))
-        holds = [hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear") for log in train]
+        holds = [_log_hold(log, hold) for log in train]
         rows = integral_rows(machine, used.t, used.q, used.qd, used.ram_force, soil=ls_kwargs["soil"], contact=ls_kwargs["contact"],
                              cut_length=ls_kwargs["cut_length"], interval=interval, segments=_segments(keep, data.log_index),
                              hold=np.asarray(holds, object)[used.log_index])
@@ -608,7 +614,7 @@ def identify(
         if form == "integral":
             held_logs = [_with_logged_rates(machine, log) for log in held]
             integral_kw = dict(
-                interval=interval, hold=[hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear") for log in held],
+                interval=interval, hold=[_log_hold(log, hold) for log in held],
                 masks=[equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
                        for log in held_logs])
         holdout_error = prediction_error(ls if method == "ls" else result, held_logs, machine=machine if method == "ls" else None,
