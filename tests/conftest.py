@@ -1,8 +1,22 @@
+import os
+from pathlib import Path
+
 import jax
 import pytest
 
 # Tests run in float64: enabled here explicitly, never as an import side effect.
 jax.config.update("jax_enable_x64", True)
+
+# One on-disk compilation cache for the whole session: the two xdist workers,
+# the notebooks' kernels and the CLI's subprocesses compile the same
+# simulators, and each loads what another has already compiled. It lives in
+# the checkout (a clean clone starts cold), never in the user's home; the
+# environment variables carry it into subprocesses.
+_CACHE = Path(__file__).resolve().parents[1] / ".jax-cache-tests"
+os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 @pytest.fixture(scope="session")
