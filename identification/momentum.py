@@ -107,26 +107,32 @@ def momentum_regressors(machine: Machine, q, qd, *, soil=None, contact=None, cut
     n = q.shape[0]
     qd = _as_samples(qd, "qd", n)
     dtype = jnp.result_type(float)
-    # fixed-size chunks (the last one padded): one compilation serves every
-    # number of samples, and the nested autodiff takes seconds to compile
+    # fixed-size chunks (the last one padded with copies of the last sample):
+    # one compilation serves every number of samples, and the nested autodiff
+    # takes seconds to compile
     pad = (-n) % _CHUNK
-    qp, qdp = (np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]) for x in (q, qd))
-    parts = [_momentum_batch(machine, jnp.asarray(qp[a:a + _CHUNK], dtype), jnp.asarray(qdp[a:a + _CHUNK], dtype))
-             for a in range(0, n + pad, _CHUNK)]
-    P = np.concatenate([np.asarray(p) for p, _ in parts])[:n]
-    Ddot = np.concatenate([np.asarray(d) for _, d in parts])[:n]
 
-    def chunk(tree, a):  # per-sample leaves (n,) padded and cut like q; shared leaves as they are
-        def leaf(x):
-            x = np.asarray(x)
-            return np.concatenate([x, np.repeat(x[-1:], pad)])[a:a + _CHUNK] if x.shape == (n,) else x
-        return None if tree is None else jax.tree_util.tree_map(leaf, tree)
+    def padded(x):
+        return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])
 
-    Y0 = np.concatenate([
-        np.asarray(regressor_batch(machine, qp[a:a + _CHUNK], qdp[a:a + _CHUNK], np.zeros((_CHUNK, 3)), soil=chunk(soil, a),
-                                   contact=chunk(contact, a), cut_length=chunk(cut_length, a)))
-        for a in range(0, n + pad, _CHUNK)
-    ])[:n]
+    def padded_leaves(tree):  # per-sample leaves (n,) padded like q; shared leaves as they are
+        return None if tree is None else jax.tree_util.tree_map(lambda x: padded(np.asarray(x)) if np.shape(x) == (n,) else x, tree)
+
+    q, qd = padded(np.asarray(q, dtype)), padded(np.asarray(qd, dtype))
+    soil, contact, cut_length = (padded_leaves(x) for x in (soil, contact, cut_length))
+
+    def cut(tree, a):
+        return None if tree is None else jax.tree_util.tree_map(lambda x: x[a:a + _CHUNK] if np.shape(x) == (n + pad,) else x, tree)
+
+    P, Ddot, Y0 = [], [], []
+    for a in range(0, n + pad, _CHUNK):
+        p, d = _momentum_batch(machine, jnp.asarray(q[a:a + _CHUNK]), jnp.asarray(qd[a:a + _CHUNK]))
+        y0 = regressor_batch(machine, q[a:a + _CHUNK], qd[a:a + _CHUNK], np.zeros((_CHUNK, 3)), soil=cut(soil, a),
+                             contact=cut(contact, a), cut_length=cut(cut_length, a))
+        P.append(np.asarray(p))
+        Ddot.append(np.asarray(d))
+        Y0.append(np.asarray(y0))
+    P, Ddot, Y0 = (np.concatenate(x)[:n] for x in (P, Ddot, Y0))
     return _pad(P), Y0 - _pad(Ddot)
 
 

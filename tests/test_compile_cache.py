@@ -40,7 +40,7 @@ def _compile_in_fresh_process(env):
             "print(enable_compile_cache(min_compile_time_s=0.0))\n"
             "print(jax.jit(lambda x: jnp.sin(x) * jnp.cos(x) + 1.0)(0.3))\n")
     env = {k: v for k, v in env.items() if not k.startswith("JAX_COMPILATION_CACHE") and not k.startswith("JAX_PERSISTENT")}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+    proc = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120,
                           env={**env, "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == 0, proc.stderr
     return proc.stdout.splitlines()[0]
