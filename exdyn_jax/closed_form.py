@@ -4,7 +4,9 @@ These are the paper's Lagrangian expressions (Koivo et al. 1996, eqs. 16-18) in
 the corrected form of ``docs/paper-errata.md``, written out element by element.
 They are used as an independent cross-check of the recursive Newton-Euler of
 :mod:`exdyn_jax.dynamics` (the tests require agreement to rounding error); the
-simulator itself does not use them.
+simulator itself does not use them. :func:`tuning.experiments.closed_loop_equilibrium`
+does: a static pose needs only ``D`` and ``G``, and these few cosines trace and
+compile in a fraction of the time of the recursion.
 
 Parameters (from ``machine.links``)::
 
@@ -125,8 +127,11 @@ def closed_form_coriolis_matrix(machine: Machine, q, qd):
     )
 
 
-def closed_form_gravity(machine: Machine, q):
+def closed_form_gravity(machine: Machine, q, payload_mass=0.0):
     """Gravity torques ``G(q) = dV/dq`` of eq. (16), convention-free, ``(3,)`` N m.
+
+    ``payload_mass`` (kg) is soil in the bucket, a point mass at G4 (as in
+    :func:`exdyn_jax.dynamics.gravity_torques`): it adds to ``m4``.
 
     ``V = g sum_i m_i z_Gi`` with ``g = machine.gravity > 0``::
 
@@ -136,6 +141,7 @@ def closed_form_gravity(machine: Machine, q):
         G4 = g m4 L_O3G4 cos(th234+s4)
     """
     m2, m3, m4, l2, l3, L1, L2, L3, s9, s5, s4, I2, I3, I4 = _params(machine)
+    m4 = m4 + payload_mass
     q = jnp.asarray(q)
     g = machine.gravity
     t2 = q[0]

@@ -320,6 +320,27 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
     return f, load
 
 
+def _follow(tree, ref):
+    """``tree`` unchanged in value, but traced as depending on the scalar ``ref``.
+
+    Why: the scan's initial accumulators are constants, so under ``vmap`` they
+    start unbatched and under ``jvp`` without a tangent; the body makes them
+    batched and differentiated, and JAX then traces the body again (once per
+    transformation, and the inner RK4 scan again within each pass). Started
+    batched and with a tangent, like the state they follow, the tuner's
+    forward-mode simulation traces in about a second less. ``ref`` is read
+    only through ``isfinite`` and ``0 * ref`` where finite, so a non-finite
+    initial state still leaves the accumulators at their values.
+    """
+    ok = jnp.isfinite(ref)
+
+    def one(leaf):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            return leaf + jnp.where(ok, 0.0 * ref, 0.0).astype(leaf.dtype)
+        return jnp.where(ok, leaf, leaf)
+    return jax.tree.map(one, tree)
+
+
 def _loop_constants(machine: Machine, dtype, divergence_tolerance):
     """Joint bounds of the divergence test (``(3,)`` rad) and ram force limits (``(3,)`` N)."""
     lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
@@ -555,6 +576,7 @@ def simulate(
     if checkpoint:
         step = jax.checkpoint(step)
     packed0 = _pack_carry(state0, (state0.q, state0.qd), acc0)
+    packed0 = _follow(packed0, packed0[0][0])  # see _follow: saves re-tracing under vmap and jvp
     varying = _varying_axes((machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key))
     if varying:  # vmapped inside shard_map: the carry varies over the same mesh axes as the inputs
         packed0 = _as_varying(packed0, varying)

@@ -178,6 +178,10 @@ def test_closed_form_equals_rnea(machine):
         G = _G(machine, q)
         errs["G"] = max(errs["G"], _relerr(_cfG(machine, q), G))
         np.testing.assert_allclose(_cfG(machine, q), G, rtol=1e-10, atol=1e-10 * float(np.max(np.abs(G))))
+        # soil in the bucket: a point mass at G4 in both
+        Gp = dyn.gravity_torques(machine, q, payload_mass=150.0)
+        np.testing.assert_allclose(_cfG(machine, q, 150.0), Gp, rtol=1e-10, atol=1e-10 * float(np.max(np.abs(Gp))))
+        assert np.all(np.abs(np.asarray(Gp) - G) > 1.0)
     assert max(errs.values()) < 1e-10, errs
 
 

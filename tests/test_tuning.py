@@ -12,13 +12,15 @@ import pytest
 
 from exdyn_jax.cli import main
 from exdyn_jax.config_io import load_gains
-from exdyn_jax.controller import second_order_gains
+from exdyn_jax.controller import Gains, nominal_machine, second_order_gains
+from exdyn_jax.dynamics import gravity_torques, mass_matrix
 from exdyn_jax.machine import koivo1996
 from exdyn_jax.reference import default_dig_plan
 from exdyn_jax.soil import silty_clay_1996
 from exdyn_jax.step_response import second_order_step
 from tuning.experiments import (
     ExperimentError,
+    closed_loop_equilibrium,
     dig_poses,
     make_experiments,
     simulate_steps,
@@ -153,6 +155,38 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     hold = make_experiments(m, {"drag-middle": poses["drag-middle"]}, sizes=(1e-12, 1e-12, 1e-12), payloads=(20.0,))
     q = np.asarray(simulate_steps(m, soil, gains, hold, duration=0.1).q)
     assert np.max(np.abs(q - q[:, :1])) < 1e-9
+
+
+@pytest.mark.parametrize("space", ["acceleration", "torque"])
+@pytest.mark.parametrize("settling, payload", [(0.1, 20.0), (0.5, 300.0)])
+def test_closed_loop_equilibrium_balances_gravity_and_differentiates(space, settling, payload):
+    """The rest pose solves the statics of the simulator's own recursion (not the
+    closed forms it is computed with), and its derivative with respect to the
+    gains is the implicit one (finite differences agree, forward and reverse)."""
+    from jax.test_util import check_grads
+
+    m = koivo1996()
+    q_d = np.asarray(dig_poses(m, default_dig_plan(silty_clay_1996()))["drag-end"])
+    gains = second_order_gains(0.1, settling, kf=0.9, space=space, machine=m, q_operating=q_d)
+    offset = 0.15
+    q = np.asarray(closed_loop_equilibrium(m, gains, offset, q_d, payload))
+    nominal = nominal_machine(m, offset)
+    kp = np.asarray(gains.kp)
+    if space == "acceleration":
+        command = np.asarray(mass_matrix(nominal, q)) @ (kp * (q_d - q)) + np.asarray(gravity_torques(nominal, q))
+    else:
+        command = kp * (q_d - q) + np.asarray(gravity_torques(nominal, q_d))
+    g = np.asarray(gravity_torques(m, q, payload_mass=payload))
+    assert np.max(np.abs(q - q_d)) > 1e-5  # a real static offset (soft gains, heavy payload: about 10 mrad)
+    np.testing.assert_allclose(command, g, rtol=0, atol=1e-9 * np.max(np.abs(g)))
+    # both rows at once: a step's start and end
+    both = np.asarray(closed_loop_equilibrium(m, gains, offset, np.stack([q_d, q_d + 1e-3]), payload))
+    np.testing.assert_array_equal(both[0], q)
+
+    def rest(log_kp):
+        return closed_loop_equilibrium(m, Gains(jax.numpy.exp(log_kp), gains.kd, gains.kf, space), offset, q_d, payload)
+
+    check_grads(rest, (np.log(kp),), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-9, rtol=1e-5)
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.controller import Controller, Gains, nominal_machine
-from exdyn_jax.dynamics import gravity_torques, mass_matrix
+from exdyn_jax.closed_form import closed_form_gravity, closed_form_mass_matrix
 from exdyn_jax.kinematics import inverse_kinematics, tip_position
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
@@ -243,8 +243,22 @@ def _payload_cut(soil: AlekseevaSoil, payload):
     return payload / (soil.density * soil.b * soil.h)
 
 
-def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, payload=0.0, iterations: int = 8):
-    """Rest pose ``(3,)`` of the closed loop holding the reference ``q_d``.
+def _solve3(a, b):
+    """``a^-1 b`` for one ``(3, 3)`` matrix by its adjugate (Cramer's rule).
+
+    The Newton matrices here are dominated by ``D_hat Kp`` (well conditioned),
+    and a dozen multiplies trace and compile in a fraction of the time of
+    ``jnp.linalg.solve`` (an LU custom call with pivoting and a custom linear
+    solve for its derivatives)."""
+    c0 = jnp.cross(a[1], a[2])
+    c1 = jnp.cross(a[2], a[0])
+    c2 = jnp.cross(a[0], a[1])
+    det = a[0] @ c0
+    return (c0 * b[0] + c1 * b[1] + c2 * b[2]) / det
+
+
+def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, payload=0.0, iterations: int = 3):
+    """Rest pose ``(..., 3)`` of the closed loop holding the reference ``q_d`` ``(..., 3)``.
 
     At rest the soil exerts no force (its direction is regularised to zero) and
     friction vanishes, so the pose solves ``tau_cmd(q) = G(q)`` with the plant's
@@ -254,40 +268,56 @@ def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, pa
     (the offset is micro- to milliradians, so a few iterations reach machine
     precision). Differentiable: the derivative is the implicit one (one Newton
     step with live parameters after the frozen solve).
+
+    ``D`` and ``G`` come from the closed forms of :mod:`exdyn_jax.closed_form`
+    (equal to the simulator's recursion to rounding): the tuner's set solves two
+    of these per experiment, and the recursion made them cost more tracing and
+    compilation than the simulation itself. Leading axes of ``q_d`` are
+    vectorised over (one trace for a step's start and end).
     """
     accel = gains.space == "acceleration"
 
-    def residual_and_jacobian(params, q, with_jacobian=True):
+    def equations(params):
+        """The residual ``R(q)`` ``(3,)`` N m and its Jacobian for one set of parameters."""
         machine_, kp, offset, q_ref, load = params
         nominal = nominal_machine(machine_, offset)
+        if accel:
+            # G is linear in the masses, so G_hat(q) - G(q) is the gravity of the
+            # mass differences: offset * m, and the payload taken away at G4
+            diff = dataclasses.replace(machine_, links=dataclasses.replace(machine_.links, mass=machine_.links.mass * offset))
+            mismatch = lambda qq: closed_form_gravity(diff, qq, -load)
+        else:  # torque space: the model's gravity is taken at the reference
+            g_hat = closed_form_gravity(nominal, q_ref)
+            mismatch = lambda qq: g_hat - closed_form_gravity(machine_, qq, load)
 
-        def gravity_mismatch(qq):  # G_hat - G at qq (torque space: G_hat at the reference)
-            g_hat = gravity_torques(nominal, qq if accel else q_ref)
-            return g_hat - gravity_torques(machine_, qq, payload_mass=load)
+        def d_hat(q):
+            return closed_form_mass_matrix(nominal, q) if accel else jnp.eye(3, dtype=q.dtype)
 
-        d_hat = mass_matrix(nominal, q) if accel else jnp.eye(3, dtype=q.dtype)
-        residual = d_hat @ (kp * (q_ref - q)) + gravity_mismatch(q)
-        if not with_jacobian:
-            return residual, None
-        # Jacobian without the dD_hat/dq e term (e is micro- to milliradians at the solution)
-        return residual, -d_hat * kp[None, :] + jax.jacfwd(gravity_mismatch)(q)
+        def residual(q):
+            return d_hat(q) @ (kp * (q_ref - q)) + mismatch(q)
 
-    def newton(_, carry):
-        q, _ = carry
-        r, jac = residual_and_jacobian(frozen, q)
-        return q - jnp.linalg.solve(jac, r), jac
+        return residual, jax.jacfwd(residual)
 
-    params = (machine, jnp.asarray(gains.kp), mass_offset, jnp.asarray(q_d), payload)
-    frozen = jax.lax.stop_gradient(params)
-    # Solve with the parameters frozen (a loop: traced and compiled once, and no
-    # derivative is carried through it) ...
-    q0 = frozen[3]
-    q, jac = jax.lax.fori_loop(0, iterations, newton, (q0, jnp.eye(3, dtype=q0.dtype)))
-    # ... then one more Newton step with the (converged) frozen Jacobian and the
-    # live residual: the same value (the residual is zero there) and, by the
-    # implicit function theorem, the derivative -J^-1 dR/dparams of the rest pose.
-    r, _ = residual_and_jacobian(params, q, with_jacobian=False)
-    return q - jnp.linalg.solve(jac, r)
+    def solve(machine_, kp, offset, q_ref, load):
+        params = (machine_, kp, offset, q_ref, load)
+        residual, jacobian = equations(jax.lax.stop_gradient(params))
+        # Newton with the parameters frozen (unrolled: a few closed-form steps,
+        # and no derivative is carried through them) ...
+        q = jax.lax.stop_gradient(q_ref)
+        for _ in range(iterations):
+            jac = jacobian(q)
+            q = q - _solve3(jac, residual(q))
+        # ... then one more Newton step with the last frozen Jacobian and the live
+        # residual: the same value (the residual is zero there) and, by the
+        # implicit function theorem, the derivative -J^-1 dR/dparams of the rest pose.
+        live_residual, _ = equations(params)
+        return q - _solve3(jac, live_residual(q))
+
+    q_d = jnp.asarray(q_d)
+    fn = solve
+    for _ in range(q_d.ndim - 1):
+        fn = jax.vmap(fn, in_axes=(None, None, None, 0, None))
+    return fn(machine, jnp.asarray(gains.kp), mass_offset, q_d, payload)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -321,8 +351,7 @@ class StepResponses(NamedTuple):
 def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, joint_onehot, rate, n, substeps):
     dtype = jnp.result_type(q_op)
     q_d = q_op + step
-    q_start = closed_loop_equilibrium(machine, gains, mass_offset, q_op, payload)
-    q_end = closed_loop_equilibrium(machine, gains, mass_offset, q_d, payload)
+    q_start, q_end = closed_loop_equilibrium(machine, gains, mass_offset, jnp.stack([q_op, q_d]), payload)
     # the ground line is placed once, relative to the edge at rest: geometry, not a
     # function of the gains (its tangent would reach every soil-force evaluation)
     z_edge = jax.lax.stop_gradient(tip_position(machine, q_start)[1])
