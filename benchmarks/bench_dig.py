@@ -16,6 +16,7 @@ Results are recorded in ``docs/benchmarks.md``.
 from __future__ import annotations
 
 import argparse
+import os
 import dataclasses
 import statistics
 import time
@@ -51,7 +52,12 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     ap.add_argument("--batch", type=int, default=0, help="also time a vmap over this many soils (k_s varied)")
     ap.add_argument("--no-gradient", action="store_true", help="skip the reverse-mode rows")
+    ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args(argv)
+    if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
+        from exdyn_jax.xla_options import use_fast_compile
+
+        use_fast_compile()
 
     device = jax.devices()[0]
     scen = paper_scenario("paper-acceleration")
@@ -59,6 +65,7 @@ def main(argv=None):
     n = int(round(args.duration * scen.rate))
     ref64 = Reference(*(a[: n + 1] for a in ref64))
     steps = ref64.q.shape[0]
+    print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device={device.platform}:{device.device_kind} steps={steps} (dt=1 ms, RK4, soil, rams, controller)")
 
     forward_s = {}

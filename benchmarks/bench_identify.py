@@ -30,6 +30,7 @@ against the truth, with how many lie inside their reported 3-sigma interval.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -75,7 +76,12 @@ def main() -> None:
     ap.add_argument("--skip-simulation", action="store_true", help="skip (c) and its baseline (about 15 minutes here)")
     ap.add_argument("--skip-scipy-simulation", action="store_true", help="skip the finite-difference baseline on the simulation residual")
     ap.add_argument("--scipy-max-nfev", type=int, default=200, help="iteration cap of the finite-difference baselines")
+    ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args()
+    if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
+        from exdyn_jax.xla_options import use_fast_compile
+
+        use_fast_compile()
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     from scipy.optimize import least_squares
@@ -99,6 +105,7 @@ def main() -> None:
     prior_machine, prior_soil = koivo1996(), soil_preset("dry_sand", "alekseeva")
     logs = load_logs(paths, machine=prior_machine, contact=contact)
     seconds = sum(log.duration for log in logs)
+    print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64, "
           f"{len(logs)} logs, {seconds:.1f} s of data, {sum(len(log) for log in logs)} samples at {logs[0].sample_rate:g} Hz")
     theta_true = parameter_vector(truth, true_soil_cfg.soil)

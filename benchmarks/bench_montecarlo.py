@@ -52,7 +52,12 @@ def main(argv=None):
     ap.add_argument("--numpy-batches", default="256,4096", help="batches of the NumPy baseline ('' to skip)")
     ap.add_argument("--mujoco-batches", default="256,4096", help="batches of the MuJoCo baseline ('' to skip)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="MuJoCo rollout threads")
+    ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args(argv)
+    if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
+        from exdyn_jax.xla_options import use_fast_compile
+
+        use_fast_compile()
 
     import jax
 
@@ -71,6 +76,7 @@ def main(argv=None):
     steps = int(round(args.duration * scen.rate)) + 1
     base = DigBase(scen.machine, scen.plan, scen.contact, scen.controller, controller_soil=scen.soil,
                    rate=scen.rate, duration=args.duration, soil_defaults=dict(k_p=1.0005, mu=0.1, N=1.0))
+    print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device={dev.platform}:{dev.device_kind} x {len(devices)}  steps/dig={steps} (1 ms, RK4, Alekseeva soil, rams, "
           f"computed torque + PD, mass offset 10 %)  chunk={args.chunk}")
     print(f"{'engine':34s} {'dtype':8s} {'batch':>6s} {'compile s':>9s} {'run s':>8s} {'M steps/s':>9s} {'digs/s (5 s)':>12s} {'RSS MiB':>8s}")

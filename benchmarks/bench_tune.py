@@ -11,6 +11,7 @@ simulation, apart), iterations / simulations, and the worst metrics per joint.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 
 import jax
@@ -20,7 +21,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline-evaluations", type=int, default=600)
     ap.add_argument("--start", default="second-order", help="starting gains: the second-order design (Kf = 0.9) or a named design")
+    ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args()
+    if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
+        from exdyn_jax.xla_options import use_fast_compile
+
+        use_fast_compile()
     jax.config.update("jax_enable_x64", True)
     from exdyn_jax.machine import koivo1996
     from exdyn_jax.reference import default_dig_plan
@@ -39,6 +45,7 @@ def main() -> None:
         from exdyn_jax.scenario import drag_pose, named_gains
 
         start = named_gains(args.start, machine, drag_pose(machine, default_dig_plan(soil)))
+    print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64, {len(experiments)} experiments, start {args.start}")
     tuned = tune(machine, soil, experiments, start, spec)
     base = nelder_mead(machine, soil, experiments, start, spec, max_evaluations=args.baseline_evaluations)

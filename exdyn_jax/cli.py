@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="exdyn",
         description="Differentiable simulator of a hydraulic excavator digging soil (Koivo et al. 1996).",
-        epilog="Run 'exdyn dig' for the paper's experiment, 'exdyn tune' to tune the gains, 'exdyn montecarlo' for many digs over sampled soils; 'exdyn VERB --help' lists the options. Compiled programs are cached in ~/.cache/exdyn-jax/xla (EXDYN_COMPILE_CACHE=DIR moves it, =off turns it off).",
+        epilog="Run 'exdyn dig' for the paper's experiment, 'exdyn tune' to tune the gains, 'exdyn montecarlo' for many digs over sampled soils; 'exdyn VERB --help' lists the options. Compiled programs are cached in ~/.cache/exdyn-jax/xla (EXDYN_COMPILE_CACHE=DIR moves it, =off turns it off). XLA:CPU starts with settings that compile faster (EXDYN_FAST_COMPILE=off keeps its defaults).",
         formatter_class=_Formatter,
     )
     from exdyn_jax import __version__
@@ -625,6 +625,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite)", file=sys.stderr)
         return 2
+    # XLA:CPU's older kernel emitters compile our programs a third to a half
+    # faster at the same speed (EXDYN_FAST_COMPILE=off); read when the backend starts
+    from exdyn_jax.xla_options import use_fast_compile
+
+    use_fast_compile()
     # compiled programs are kept on disk, so that a second run with the same
     # shapes starts in a fraction of the compile time (EXDYN_COMPILE_CACHE=off)
     from exdyn_jax.compile_cache import enable_compile_cache

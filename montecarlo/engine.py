@@ -37,6 +37,7 @@ from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
 from exdyn_jax.simulation import simulate_batch
 from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
 from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
+from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from montecarlo.spec import NON_SOIL_PARAMETERS, SOIL_QUANTITIES
 
 RAMS = ("boom", "arm", "bucket")
@@ -156,7 +157,8 @@ class DigBatch:
         self.shared_reference = None
         if not self.per_plan:
             self.shared_reference = self._reference(b.plan)
-        self._fn = jax.jit(self._build())
+        # throughput first: XLA's fusion emitters even where the CLI compiles for speed of compilation
+        self._fn = jax.jit(self._build(), compiler_options=BATCH_COMPILER_OPTIONS)
 
     # -- one chunk (or one device's share of it) --------------------------------------
 

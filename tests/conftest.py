@@ -4,8 +4,13 @@ from pathlib import Path
 import jax
 import pytest
 
+from exdyn_jax.xla_options import use_fast_compile
+
 # Tests run in float64: enabled here explicitly, never as an import side effect.
 jax.config.update("jax_enable_x64", True)
+# The XLA:CPU settings the CLI uses (faster compiles, same results); set before
+# the backend starts, and inherited by the notebooks' kernels and subprocesses.
+use_fast_compile()
 
 # One on-disk compilation cache for the whole session: the two xdist workers,
 # the notebooks' kernels and the CLI's subprocesses compile the same

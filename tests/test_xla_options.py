@@ -1,0 +1,59 @@
+"""The XLA:CPU settings the CLI starts with: what they add, when they apply,
+and that the simulator's results do not depend on them."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags
+
+
+def test_flags_are_added_once_and_never_override_the_user():
+    assert fast_compile_xla_flags("") == " ".join(FAST_COMPILE_FLAGS)
+    user = "--xla_force_host_platform_device_count=2"
+    assert fast_compile_xla_flags(user) == f"{user} {' '.join(FAST_COMPILE_FLAGS)}"
+    once = fast_compile_xla_flags(user)
+    assert fast_compile_xla_flags(once) == once
+    mine = "--xla_cpu_use_fusion_emitters=true"
+    assert fast_compile_xla_flags(mine) == mine
+
+
+_PROBE = r"""
+import json, os, sys
+from exdyn_jax.xla_options import use_fast_compile
+import jax
+if sys.argv[1] == "late":
+    jax.numpy.zeros(1).block_until_ready()  # the backend has started
+applied = use_fast_compile()
+jax.config.update("jax_enable_x64", True)
+from exdyn_jax.reference import Reference
+from exdyn_jax.scenario import paper_scenario, plan_reference
+from exdyn_jax.simulation import simulate
+s = paper_scenario("paper-acceleration")
+ref = Reference(*(a[:1500] for a in plan_reference(s)))  # 1.5 s: into the soil
+res = simulate(s.machine, s.soil, s.contact, s.controller, ref)
+print(json.dumps({"applied": applied, "flags": os.environ.get("XLA_FLAGS", ""),
+                  "q": [float.hex(float(v)) for v in res.q[-1]] + [float.hex(float(res.ram_force[-1, 0]))]}))
+"""
+
+
+def _probe(when: str, **env) -> dict:
+    full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EXDYN_FAST_COMPILE")}
+    full.update(env)
+    out = subprocess.run([sys.executable, "-c", _PROBE, when], env=full, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_applies_before_the_backend_starts_and_keeps_results_bitwise():
+    fast = _probe("early")
+    assert fast["applied"] and fast["flags"] == " ".join(FAST_COMPILE_FLAGS)
+    off = _probe("early", EXDYN_FAST_COMPILE="off")
+    assert not off["applied"] and off["flags"] == ""
+    late = _probe("late")
+    assert not late["applied"] and late["flags"] == ""
+    # the same dig, bit for bit, with either emitter
+    assert fast["q"] == off["q"] == late["q"]
