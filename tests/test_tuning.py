@@ -281,8 +281,31 @@ def test_adam_lowers_the_objective_on_the_nominal_steps():
     m, soil = koivo1996(), silty_clay_1996()
     ex = nominal_experiments(m, default_dig_plan(soil))
     start = second_order_gains(0.25, 0.1, kf=0.5)  # about 25 % overshoot: far from the spec
-    res = tune(m, soil, ex, start, TuningSpec(), options=TunerOptions(method="adam", iterations=8, learning_rate=0.05, duration=0.2))
+    opts = TunerOptions(method="adam", iterations=8, learning_rate=0.05, duration=0.2, design_start=False)  # Adam's own steps only
+    res = tune(m, soil, ex, start, TuningSpec(), options=opts)
     obj = res.history.objective
     assert len(obj) == 8 or res.met
     assert min(obj) < 0.5 * obj[0]
     assert max(res.metrics.overshoot) < max(res.initial_metrics.overshoot)
+
+
+@pytest.mark.parametrize("start", ["paper-acceleration", "second-order-torque"])
+def test_tune_meets_the_spec_from_the_paper_gains_and_in_torque_space(start):
+    """From the printed gains (poles near the 1 kHz sampling limit: tens of per
+    cent overshoot) the search continues from the second-order design; in torque
+    space the exact values drive the last milliseconds of settling."""
+    from exdyn_jax.scenario import drag_pose, named_gains
+    from tuning.experiments import nominal_experiments
+    from tuning.tuner import tune
+
+    m, soil = koivo1996(), silty_clay_1996()
+    plan = default_dig_plan(soil)
+    ex = nominal_experiments(m, plan)
+    gains = named_gains(start, m, drag_pose(m, plan))
+    res = tune(m, soil, ex, gains, TuningSpec())
+    assert res.met, res.message
+    assert res.gains.space == gains.space
+    assert np.all(np.abs(res.metrics.overshoot - 10.0) <= 0.5)
+    assert np.all(res.metrics.settling_time <= 0.100)
+    if start == "paper-acceleration":
+        assert max(res.initial_metrics.overshoot) > 20.0  # the printed gains are far from the spec

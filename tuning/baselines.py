@@ -27,7 +27,7 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, gains_from_log, project, search_space, verify
+from tuning.tuner import TunerOptions, _residuals, design_for_spec, gains_from_log, project, search_space, verify
 
 
 def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
@@ -87,13 +87,16 @@ def nelder_mead(
     initial_step: float = 0.1,
     kf_max: float = TunerOptions.kf_max,
     shared_kf: bool = TunerOptions.shared_kf,
+    design_start: bool = TunerOptions.design_start,
     progress: bool | Callable = False,
 ) -> BaselineResult:
     """Gradient-free search (scipy Nelder-Mead) of the log-gains on the exact objective.
 
     ``initial_step`` is the size of the initial simplex in log-gain units (0.1:
     about 10 % per gain). The force gains are clamped at ``kf_max`` and, with
-    ``shared_kf``, searched as one gain, as in the tuner.
+    ``shared_kf``, searched as one gain, as in the tuner. With ``design_start``
+    the second-order design for the spec is simulated too and the simplex
+    starts from the better of the two, as the tuner does.
     """
     from scipy.optimize import minimize
 
@@ -136,8 +139,14 @@ def nelder_mead(
             raise _Reached
         return value if math.isfinite(value) else 1e12
 
-    simplex = np.vstack([x0] + [x0 + initial_step * e for e in np.eye(len(x0))])
     try:
+        if design_start:  # the tuner's rule: the second-order design too, and go on from the better
+            theta_d = np.asarray(search_space(design_for_spec(machine, experiments, spec, initial), kf_max, shared_kf)[0])
+            if not np.allclose(theta_d, theta0, rtol=0, atol=1e-9):
+                x_d = np.linalg.lstsq(tie, theta_d.reshape(-1), rcond=None)[0]
+                if evaluate(x0) > evaluate(x_d):
+                    x0 = x_d
+        simplex = np.vstack([x0] + [x0 + initial_step * e for e in np.eye(len(x0))])
         minimize(evaluate, x0, method="Nelder-Mead", options={"maxfev": max_evaluations, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
     except _Reached:
         pass

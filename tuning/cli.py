@@ -66,6 +66,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--per-joint-kf", action="store_true",
                    help="tune a force gain per joint (default: one shared Kf; unequal ones destabilise the dig's force loop)")
     g.add_argument("--iterations", type=positive_int, default=60, metavar="N", help="most iterations (simulations of the set)")
+    g.add_argument("--no-design-start", action="store_true",
+                   help="search from --start only (default: the second-order design for the spec is tried as the second iterate, and the search goes on from the better)")
     g.add_argument("--compare", default="paper-acceleration,paper-torque", metavar="LIST",
                    help=f"named gains also verified on the set and reported, comma-separated from {', '.join(GAIN_CHOICES)} ('none': no comparison)")
     g.add_argument("--baseline", action="store_true", help="also run the gradient-free baseline (scipy Nelder-Mead) on the same objective")
@@ -288,7 +290,7 @@ def _run(args) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
-                           shared_kf=not args.per_joint_kf)
+                           shared_kf=not args.per_joint_kf, design_start=not args.no_design_start)
     progress = not args.no_progress
     result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
     compared = {}
@@ -299,7 +301,7 @@ def _run(args) -> int:
     if args.baseline:
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
                                max_evaluations=args.baseline_evaluations, kf_max=args.kf_max,
-                               shared_kf=not args.per_joint_kf, progress=progress)
+                               shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, progress=progress)
     dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from exdyn_jax.controller import Gains
+from exdyn_jax.controller import Gains, second_order_gains
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import (
@@ -120,6 +120,16 @@ class TunerOptions:
             0.84, 0.9) gives 4.2e-6 rad^2 and saturates the arm and bucket rams,
             (0.9, 0.9, 0.9) gives 3.5e-8 (the measured soil load is then
             compensated along its own direction, 0.9 J^T F).
+        exact_values: the residuals take the *exact* overshoot and settling
+            time of each iterate (what the spec is checked on) with the smooth
+            metrics' derivatives (default). With the smooth values alone the
+            steps stall where the smooth settling time is inside its target and
+            the exact one a few ms outside (torque space: 60 iterations without
+            meeting the spec, against 10 with exact values).
+        design_start: also simulate the second-order design for the spec (in
+            the start's space, with its force gains) as the second iterate and
+            continue from the better of the two (default). From far-off starts,
+            such as the paper's printed gains, the local steps find no way down.
     """
 
     method: str = "gauss-newton"
@@ -139,6 +149,8 @@ class TunerOptions:
     stop_when_met: bool = True
     kf_max: float = 0.9
     shared_kf: bool = True
+    exact_values: bool = True
+    design_start: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -306,6 +318,16 @@ def verify(machine, soil, gains, experiments, spec: TuningSpec, *, contact=None,
     return check, metrics, res
 
 
+def design_for_spec(machine: Machine, experiments: StepExperiments, spec: TuningSpec, like: Gains) -> Gains:
+    """The second-order design for ``spec`` in the space of ``like``, with its
+    force gains (torque space: scaled by ``D`` at the first nominal experiment's
+    pose, or the first experiment's)."""
+    nominal = [i for i, flag in enumerate(experiments.nominal) if flag]
+    q_op = np.asarray(experiments.q_operating)[nominal[0] if nominal else 0]
+    design = second_order_gains(spec.overshoot / 100.0, spec.settling_time, space=like.space, machine=machine, q_operating=q_op, band=spec.band)
+    return Gains(kp=design.kp, kd=design.kd, kf=np.broadcast_to(np.asarray(like.kf, float), (3,)), space=like.space)
+
+
 def project(theta, kf_max: float):
     """Clamp the force log-gains (row 2) at ``log(kf_max)``."""
     theta = jnp.asarray(theta)
@@ -396,11 +418,18 @@ def tune(
         nonlocal compile_time
         jac, aux = _metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration, options.rate)
         metrics, y, target, ratio, diverged = aux
-        r, jr = residuals_and_jacobian(metrics, jac, th)
-        y, target, r_np = np.asarray(y), np.asarray(target), np.asarray(r)
+        y, target = np.asarray(y), np.asarray(target)
+        exact = exact_metrics(t, y, target, band=spec.band)
+        if options.exact_values:
+            # the residuals take the exact overshoot and settling time (what the
+            # spec is checked on) and the smooth metrics' derivatives
+            smooth = np.asarray(metrics)
+            metrics = np.stack([exact.overshoot, exact.settling_or_horizon(options.duration), smooth[:, 2]], axis=1)
+            metrics = np.where(np.isfinite(metrics), metrics, smooth)
+        r, jr = residuals_and_jacobian(jnp.asarray(metrics), jac, th)
+        r_np = np.asarray(r)
         if math.isnan(compile_time):
             compile_time = time.perf_counter() - t_start
-        exact = exact_metrics(t, y, target, band=spec.band)
         check = check_spec(spec, experiments, exact, options.duration)
         return _Evaluation(th, r, jr, 0.5 * float(r_np @ r_np), check, exact, y, target, np.asarray(ratio), np.asarray(diverged))
 
@@ -437,6 +466,17 @@ def tune(
     best = current
     done = record(current, 1) and options.stop_when_met
     it = 1
+    if options.design_start and not done and it < options.iterations:
+        # far-off starts (the paper's printed gains put the poles near the 1 kHz
+        # sampling limit) leave the local steps nowhere to go: the textbook design
+        # for the spec is one more simulation, and the search continues from the better
+        theta_design = search_space(design_for_spec(machine, experiments, spec, initial), options.kf_max, options.shared_kf)[0]
+        if not np.allclose(np.asarray(theta_design), np.asarray(theta), rtol=0, atol=1e-9):  # the start is not the design itself
+            candidate = evaluate(theta_design)
+            it += 1
+            done = record(candidate, it) and options.stop_when_met
+            if better(candidate, current):
+                current = best = candidate
     if options.method == "adam":
         optimizer = optax.adam(options.learning_rate)
         z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta).reshape(-1), rcond=None)[0])
