@@ -22,7 +22,11 @@ three gains (three tangents per experiment, carried alongside the simulation).
 The dependence of an experiment on the *other* joints' gains (through the small
 motion of the held joints) is left out of the gradient (a finite-difference
 check agrees within about 5 %); the rest poses, which move with ``Kp``, are
-differentiated. The verification is exact. The steps are Levenberg-Marquardt steps on the residual
+differentiated. The verification is exact. The residuals take the exact
+overshoot and settling time of the same simulation as their values (what the
+spec is checked on) and the smooth metrics' derivatives. Unless the start is
+the second-order design for the spec, that design is simulated as the second
+iterate and the search goes on from the better of the two. The steps are Levenberg-Marquardt steps on the residual
 vector (default) or Adam steps (optax) on half its squared norm; after each, the
 exact metrics of the same simulation (:func:`tuning.metrics.exact_metrics`) are
 checked against the spec, and the run stops as soon as it holds. The result is
@@ -479,7 +483,7 @@ def tune(
                 current = best = candidate
     if options.method == "adam":
         optimizer = optax.adam(options.learning_rate)
-        z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta).reshape(-1), rcond=None)[0])
+        z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(current.theta).reshape(-1), rcond=None)[0])  # the start or the design
         opt_state = optimizer.init(z)
         while not done and it < options.iterations:
             grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian).reshape(-1) @ jnp.asarray(tie)
