@@ -209,28 +209,28 @@ def _residuals(metrics, theta, nominal, joint_onehot, spec: TuningSpec, opts: Tu
     s_t = 0.05 * spec.settling_time
     tol = spec.overshoot_tolerance
     big = 1e6
-    out = []
-    for j in range(3):
-        on = joint_onehot[:, j] > 0
-        nom = on & nominal
-        n_nom = jnp.maximum(jnp.sum(nom), 1)
-        has_nom, has_any = jnp.any(nom), jnp.any(on)
-        os_nom = jnp.sum(jnp.where(nom, os_, 0.0)) / n_nom
-        ts_nom = jnp.sum(jnp.where(nom, ts, 0.0)) / n_nom
-        worst_os = smooth_max(jnp.where(on, os_, -big), opts.temperature_overshoot)
-        worst_ts = smooth_max(jnp.where(on, ts, -big), opts.temperature_settling)
-        dev = (os_nom - spec.overshoot) / tol
-        r = [
-            jax.nn.relu(jnp.abs(dev) - opts.overshoot_band) * 4.0,
-            opts.centre_weight * dev,
-            jax.nn.relu((ts_nom - (1 - opts.settling_margin) * spec.settling_time) / s_t),
-            jax.nn.relu((worst_os - (spec.robust_overshoot - opts.overshoot_margin)) / tol) * 4.0,
-            jax.nn.relu((worst_ts - (1 - opts.settling_margin) * spec.robust_settling_time) / s_t),
-            opts.late_weight * jnp.sum(jnp.where(on, late, 0.0)) / jnp.maximum(jnp.sum(on), 1),
-        ]
-        mask = [has_nom, has_nom, has_nom, has_any, has_any, has_any]
-        out += [jnp.where(m, v, 0.0) for v, m in zip(r, mask)]
-    return jnp.stack(out)
+    # all three joints at once, (3, E) masks: a third of the operations of a
+    # loop over joints, and the compile of this small program drops with them
+    on = jnp.asarray(joint_onehot).T > 0
+    nom = on & jnp.asarray(nominal)[None, :]
+    n_nom = jnp.maximum(jnp.sum(nom, axis=1), 1)
+    n_on = jnp.maximum(jnp.sum(on, axis=1), 1)
+    has_nom, has_any = jnp.any(nom, axis=1), jnp.any(on, axis=1)
+    os_nom = jnp.sum(jnp.where(nom, os_[None, :], 0.0), axis=1) / n_nom
+    ts_nom = jnp.sum(jnp.where(nom, ts[None, :], 0.0), axis=1) / n_nom
+    worst_os = smooth_max(jnp.where(on, os_[None, :], -big), opts.temperature_overshoot)
+    worst_ts = smooth_max(jnp.where(on, ts[None, :], -big), opts.temperature_settling)
+    dev = (os_nom - spec.overshoot) / tol
+    r = jnp.stack([
+        jax.nn.relu(jnp.abs(dev) - opts.overshoot_band) * 4.0,
+        opts.centre_weight * dev,
+        jax.nn.relu((ts_nom - (1 - opts.settling_margin) * spec.settling_time) / s_t),
+        jax.nn.relu((worst_os - (spec.robust_overshoot - opts.overshoot_margin)) / tol) * 4.0,
+        jax.nn.relu((worst_ts - (1 - opts.settling_margin) * spec.robust_settling_time) / s_t),
+        opts.late_weight * jnp.sum(jnp.where(on, late[None, :], 0.0), axis=1) / n_on,
+    ], axis=1)  # (3 joints, 6)
+    mask = jnp.stack([has_nom, has_nom, has_nom, has_any, has_any, has_any], axis=1)
+    return jnp.where(mask, r, 0.0).reshape(-1)
 
 
 @dataclasses.dataclass
@@ -412,7 +412,7 @@ def tune(
     def residuals_and_jacobian(metrics, jac, th):
         res = lambda m: _residuals(m, th, nominal, onehot, spec, options)
         r = res(metrics)
-        dr_dm = jax.jacfwd(res)(metrics)  # (R, E, K)
+        dr_dm = jax.jacrev(res)(metrics)  # (R, E, K): 18 cotangents rather than 3E tangents
         # chain rule through each experiment's own-joint Jacobian, onto its joint's column
         return r, jnp.einsum("rek,ekg,ej->rgj", dr_dm, jac, onehot)
 
