@@ -27,7 +27,7 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, design_for_spec, gains_from_log, project, search_space, verify
+from tuning.tuner import TunerOptions, _residuals, design_theta, gains_from_log, project, search_space, verify
 
 
 def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
@@ -141,8 +141,8 @@ def nelder_mead(
 
     try:
         if design_start:  # the tuner's rule: the second-order design too, and go on from the better
-            theta_d = np.asarray(search_space(design_for_spec(machine, experiments, spec, initial), kf_max, shared_kf)[0])
-            if not np.allclose(theta_d, theta0, rtol=0, atol=1e-9):
+            theta_d = design_theta(machine, experiments, spec, initial, theta0, kf_max, shared_kf)
+            if theta_d is not None:
                 x_d = np.linalg.lstsq(tie, theta_d.reshape(-1), rcond=None)[0]
                 if evaluate(x0) > evaluate(x_d):
                     x0 = x_d

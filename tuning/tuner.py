@@ -332,6 +332,14 @@ def design_for_spec(machine: Machine, experiments: StepExperiments, spec: Tuning
     return Gains(kp=design.kp, kd=design.kd, kf=np.broadcast_to(np.asarray(like.kf, float), (3,)), space=like.space)
 
 
+def design_theta(machine: Machine, experiments: StepExperiments, spec: TuningSpec, initial: Gains, theta0, kf_max: float, shared_kf: bool):
+    """Log-gains ``(3, 3)`` of :func:`design_for_spec` in the search space, or
+    None when the start ``theta0`` already is that design (the design-start
+    rule of the tuner and of the Nelder-Mead baseline)."""
+    theta = np.asarray(search_space(design_for_spec(machine, experiments, spec, initial), kf_max, shared_kf)[0])
+    return None if np.allclose(theta, np.asarray(theta0), rtol=0, atol=1e-9) else theta
+
+
 def project(theta, kf_max: float):
     """Clamp the force log-gains (row 2) at ``log(kf_max)``."""
     theta = jnp.asarray(theta)
@@ -474,9 +482,9 @@ def tune(
         # far-off starts (the paper's printed gains put the poles near the 1 kHz
         # sampling limit) leave the local steps nowhere to go: the textbook design
         # for the spec is one more simulation, and the search continues from the better
-        theta_design = search_space(design_for_spec(machine, experiments, spec, initial), options.kf_max, options.shared_kf)[0]
-        if not np.allclose(np.asarray(theta_design), np.asarray(theta), rtol=0, atol=1e-9):  # the start is not the design itself
-            candidate = evaluate(theta_design)
+        theta_design = design_theta(machine, experiments, spec, initial, theta, options.kf_max, options.shared_kf)
+        if theta_design is not None:
+            candidate = evaluate(jnp.asarray(theta_design))
             it += 1
             done = record(candidate, it) and options.stop_when_met
             if better(candidate, current):
@@ -549,4 +557,4 @@ def tune(
     )
 
 
-__all__ = ["project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
