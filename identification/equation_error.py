@@ -83,6 +83,7 @@ from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
+from identification.progress import ProgressFn, run_in_blocks
 from identification.least_squares import (
     _check_time,
     _row_weights,
@@ -469,16 +470,50 @@ def equation_problem(
 # ----------------------------------------------------------------------------- optimisers
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size", "loss"))
-def _run_lbfgs(problem, z_init, tol, *, steps: int, learning_rate, memory_size: int = 20, loss=None):
+def _run_lbfgs(problem, z_init, tol, *, steps: int, learning_rate, memory_size: int = 20, loss=None,
+               progress: ProgressFn | None = None, stage: str = "L-BFGS"):
+    """``optax.lbfgs`` on ``loss`` (default :func:`equation_loss`) from ``z_init``
+    until the largest gradient entry is at most ``tol`` or after ``steps``
+    iterations. Returns ``(z, iterations, history)``, ``history`` the ``(steps,)``
+    loss per iteration (NaN after the last). With ``progress``, reports a
+    :class:`~identification.progress.FitProgress` between blocks of iterations
+    (:func:`identification.progress.run_in_blocks`)."""
+    static = dict(steps=steps, learning_rate=learning_rate, memory_size=memory_size, loss=loss)
+    carry = _lbfgs_start(problem, z_init, **static)
+
+    def status(c):
+        _, _, k, history, gnorm = c
+        k = int(k)
+        return k, float(history[k - 1]) if k else float("inf"), not float(gnorm) > float(tol)
+
+    carry = run_in_blocks(lambda c, limit: _lbfgs_advance(problem, c, jnp.asarray(limit), tol, **static), carry,
+                          max_steps=int(steps), status=status, stage=stage, progress=progress)
+    z, _, k, history, _ = carry
+    return z, k, history
+
+
+def _lbfgs_parts(problem, learning_rate, memory_size, loss):
     fun = functools.partial(equation_loss if loss is None else loss, problem)
-    opt = optax.lbfgs(learning_rate=learning_rate, memory_size=memory_size)
-    value_and_grad = optax.value_and_grad_from_state(fun)
+    return fun, optax.lbfgs(learning_rate=learning_rate, memory_size=memory_size)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size", "loss"))
+def _lbfgs_start(problem, z_init, *, steps: int, learning_rate, memory_size: int, loss):
+    _, opt = _lbfgs_parts(problem, learning_rate, memory_size, loss)
     history = jnp.full((steps,), jnp.nan, z_init.dtype)
+    return z_init, opt.init(z_init), jnp.asarray(0), history, jnp.asarray(jnp.inf, z_init.dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size", "loss"))
+def _lbfgs_advance(problem, carry, limit, tol, *, steps: int, learning_rate, memory_size: int, loss):
+    """L-BFGS iterations from ``carry`` until its counter reaches ``limit`` (a
+    run-time value: one compiled loop for every block) or the gradient test holds."""
+    fun, opt = _lbfgs_parts(problem, learning_rate, memory_size, loss)
+    value_and_grad = optax.value_and_grad_from_state(fun)
 
     def cond(carry):
         _, _, k, _, gnorm = carry
-        return (k < steps) & (gnorm > tol)
+        return (k < limit) & (gnorm > tol)
 
     def body(carry):
         z, state, k, history, _ = carry
@@ -486,9 +521,7 @@ def _run_lbfgs(problem, z_init, tol, *, steps: int, learning_rate, memory_size: 
         updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
         return optax.apply_updates(z, updates), state, k + 1, history.at[k].set(value), jnp.max(jnp.abs(grad))
 
-    init = (z_init, opt.init(z_init), jnp.asarray(0), history, jnp.asarray(jnp.inf, z_init.dtype))
-    z, _, k, history, _ = jax.lax.while_loop(cond, body, init)
-    return z, k, history
+    return jax.lax.while_loop(cond, body, carry)
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "learning_rate"))
@@ -678,6 +711,7 @@ def fit_equation_error(
     tol: float = 1e-13,
     rtol: float = 1e-8,
     soil_groups=None,
+    progress: ProgressFn | None = None,
 ) -> EquationFitResult:
     """Fit the physical constants to recorded motion and ram forces.
 
@@ -721,6 +755,9 @@ def fit_equation_error(
             (``z`` grows by ``3 (G - 1)``; names from :func:`physical_names`).
             The soil's ``k_s``, ``mu``, ``eps`` may then be ``(G,)``, each
             dig's start value. Needs a soil.
+        progress: L-BFGS only: called with an
+            :class:`~identification.progress.FitProgress` about twice a second
+            while it iterates, and at the end.
 
     Returns:
         :class:`EquationFitResult` (with groups: ``soil`` is None and
@@ -741,7 +778,7 @@ def fit_equation_error(
     free = list(problem.free)
     z_init = problem.z0[jnp.asarray(free)]
     if method == "lbfgs":
-        z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=learning_rate)
+        z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=learning_rate, progress=progress)
         iterations = int(iterations)
         history = np.asarray(history)[:iterations]
     else:
@@ -910,6 +947,7 @@ def fit_equation_error_rows(
     tol: float = 1e-13,
     rtol: float = 1e-8,
     blocks=None,
+    progress: ProgressFn | None = None,
 ) -> EquationFitResult:
     """The physically consistent fit (estimator b) on equations linear in ``theta``.
 
@@ -939,6 +977,7 @@ def fit_equation_error_rows(
             least squares computes it for the integral form
             (:func:`identification.least_squares.serial_blocks`); ``None``:
             the rows are independent.
+        progress: as for :func:`fit_equation_error`.
 
     Returns:
         :class:`EquationFitResult`; ``residual`` is ``(M / 3, 3)``, in the
@@ -998,7 +1037,7 @@ def fit_equation_error_rows(
         prior_precision=jnp.asarray(prior_weight / widths**2, dtype), free=free, n_equations=m,
     )
     z_init = problem.z0[jnp.asarray(free)]
-    z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=None, loss=rows_loss)
+    z_free, iterations, history = _run_lbfgs(problem, z_init, tol, steps=steps, learning_rate=None, loss=rows_loss, progress=progress)
     iterations = int(iterations)
     loss = float(jax.jit(rows_loss)(problem, z_free))
     if not np.isfinite(loss):

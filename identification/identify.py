@@ -410,7 +410,9 @@ def identify(
         sensors: sensor terms of the simulation-error fit.
         angle_noise: encoder noise, rad: the simulation-error fit's weights.
         steps: iteration limit of the nonlinear fit (default: the estimator's).
-        progress: called with a line of text at each stage.
+        progress: called with a line of text at each stage, and while the
+            iterative fits run (L-BFGS, Levenberg-Marquardt) with their step and
+            cost, at most once a second per stage.
         form: the equation of motion least squares and the equation-error fit
             use: ``"integral"`` (the momentum form over intervals of
             ``interval_s``, :mod:`identification.momentum`: no accelerations)
@@ -429,8 +431,11 @@ def identify(
     """
     from identification.equation_error import fit_equation_error
     from identification.least_squares import fit_least_squares, fit_least_squares_integral
+    from identification.progress import throttled
 
     say = progress or (lambda _msg: None)
+    # the iterative fits report their steps through the same channel, at most once a second
+    steps_progress = None if progress is None else throttled(progress)
     logs = [without_soil(log) if is_free_air(log) else log for log in logs]
     if not logs:
         raise IdentifyError("logs: no logs given")
@@ -574,14 +579,14 @@ def identify(
         w_rows = None if weights is None else weights[rows.start].reshape(-1)[kept]
         result = fit_equation_error_rows(machine, Yr[kept], rows.target.reshape(-1)[kept], soil=soil_start(soil), weights=w_rows,
                                          fit=fit, prior=prior, prior_weight=prior_weight, n_digs=n_digs, steps=steps,
-                                         blocks=serial_blocks(ls.rows, ls.kept))
+                                         blocks=serial_blocks(ls.rows, ls.kept), progress=steps_progress)
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
         base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
     elif method == "equation":
         t0 = time.perf_counter()
         say("equation error: optax L-BFGS")
-        result = fit_equation_error(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **eq_kwargs)
+        result = fit_equation_error(machine, used.t, used.q, used.qd, used.qdd, used.ram_force, **eq_kwargs, progress=steps_progress)
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
         base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
@@ -595,7 +600,8 @@ def identify(
         kwargs = {} if steps is None else {"max_steps": steps}
         result = fit_simulation_error(machine, train, soil=soil, contact=None if soil is None else train[0].contact, window_s=window_s,
                                       fit=fit, sensors=tuple(sensors), prior=prior, prior_weight=prior_weight, angle_noise=angle_noise,
-                                      substeps=substeps, log_soils=None if soil is None else train_soils, **kwargs)
+                                      substeps=substeps, log_soils=None if soil is None else train_soils, progress=steps_progress,
+                                      **kwargs)
         timing_notes["substeps"] = substeps
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, result.soil

@@ -106,7 +106,11 @@ from identification.equation_error import (
     to_physical,
     unconstrained_names,
 )
+from identification.progress import FitProgress, ProgressFn, run_in_blocks
 from identification.regressor import LINK_LABELS, parameter_vector
+
+# The three stages of the fit, as named in the progress reports.
+STAGES = ("window states", "all unknowns, soft continuity", "all unknowns, full continuity")
 
 SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
 SOLVERS = ("block", "optimistix")
@@ -451,8 +455,8 @@ def _normal_equations(problem: SimulationProblem, x):
     return _assemble(problem, x, blocks)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
-def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int):
+def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int,
+                  progress: ProgressFn | None = None, stage: str = "Levenberg-Marquardt"):
     """Levenberg-Marquardt on the block normal equations.
 
     Marquardt's diagonal scaling with Nielsen's damping update (damping kept
@@ -468,15 +472,51 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or after
     ``max_steps`` evaluations.
 
+    The loop (:func:`_lm_advance`) takes its step limit at run time, so one
+    compiled program serves every stage and every ``max_steps``; with
+    ``progress`` it runs in blocks of steps and reports a
+    :class:`~identification.progress.FitProgress` named ``stage`` after each
+    (:func:`identification.progress.run_in_blocks`).
+
     Returns ``(x, evaluations, accepted, converged, cost, blocks)`` with
     ``blocks`` the window rows, end states and Jacobians at ``x``
     (:func:`_window_blocks`)."""
-    n_p, n = problem.n_parameters, x0.shape[0]
-    dtype = x0.dtype
+    carry = _lm_start(problem, jnp.asarray(x0))
+    states_only = jnp.asarray(states_only)
+
+    def advance(c, limit):
+        return _lm_advance(problem, c, jnp.asarray(limit), rtol, atol, max_step, states_only)
+
+    def status(c):
+        return int(c["k"]), float(c["cost"]), bool(c["done"])
+
+    c = run_in_blocks(advance, carry, max_steps=int(max_steps), status=status, stage=stage, progress=progress)
+    return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
+
+
+@jax.jit
+def _lm_start(problem: SimulationProblem, x0):
+    """The Levenberg-Marquardt loop state before the first evaluation."""
+    n_p, n, dtype = problem.n_parameters, x0.shape[0], x0.dtype
+    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(problem.n_windows, problem.n_state)))
+    return dict(
+        x=x0, blocks=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes),
+        H=jnp.eye(n, dtype=dtype), g=jnp.zeros(n, dtype), cost=jnp.asarray(jnp.inf, dtype), trial=x0,
+        predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
+        k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
+    )
+
+
+@jax.jit
+def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only):
+    """Levenberg-Marquardt steps from ``carry`` until its counter reaches ``limit``
+    or it stops (see :func:`_run_block_lm`)."""
+    n_p, n = problem.n_parameters, carry["x"].shape[0]
+    dtype = carry["x"].dtype
     tiny = jnp.finfo(dtype).eps
     held = (jnp.arange(n) < n_p) & states_only
     keep = ~held
-    limit = jnp.where(jnp.arange(n) < n_p, max_step, jnp.inf)
+    bound = jnp.where(jnp.arange(n) < n_p, max_step, jnp.inf)
 
     def evaluate(x):
         blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
@@ -488,11 +528,11 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
         d = jnp.diag(H)
         d = jnp.maximum(d, tiny * jnp.max(d))  # a column without effect still gets damped
         chol = jnp.linalg.cholesky(H + lam * jnp.diag(d))
-        step = jnp.clip(-jax.scipy.linalg.cho_solve((chol, True), g), -limit, limit)
+        step = jnp.clip(-jax.scipy.linalg.cho_solve((chol, True), g), -bound, bound)
         return x + step, -(g @ step) - 0.5 * step @ (H @ step)
 
     def cond(carry):
-        return (carry["k"] < max_steps) & ~carry["done"]
+        return (carry["k"] < limit) & ~carry["done"]
 
     def body(c):
         blocks, H, g, cost_trial = evaluate(c["trial"])
@@ -512,15 +552,7 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
         return dict(x=x, blocks=blocks, H=H, g=g, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
                     k=c["k"] + 1, done=done, accepted=c["accepted"] + ok.astype(int), converged=ok & small)
 
-    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(problem.n_windows, problem.n_state)))
-    init = dict(
-        x=x0, blocks=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes),
-        H=jnp.eye(n, dtype=dtype), g=jnp.zeros(n, dtype), cost=jnp.asarray(jnp.inf, dtype), trial=x0,
-        predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
-        k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
-    )
-    c = jax.lax.while_loop(cond, body, init)
-    return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
+    return jax.lax.while_loop(cond, body, carry)
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
@@ -531,6 +563,7 @@ def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float,
 
 
 _blocks_jit = jax.jit(_window_blocks)
+_cost_jit = jax.jit(_cost)
 _extra_jacobian_jit = jax.jit(_extra_jacobian)
 _extra_rows_jit = jax.jit(_extra_rows)
 
@@ -1000,6 +1033,7 @@ def fit_simulation_error(
     rtol: float = 1e-10,
     atol: float = 1e-12,
     svd_rtol: float = 1e-7,
+    progress: ProgressFn | None = None,
 ) -> SimulationFitResult:
     """Fit the physical constants (and sensor terms) to recorded angles by
     multiple shooting through the open-loop rollout.
@@ -1045,6 +1079,9 @@ def fit_simulation_error(
             ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``
             (``optimistix``'s Cauchy test for ``"optimistix"``).
         svd_rtol: relative singular-value threshold of the undetermined directions.
+        progress: called with an :class:`~identification.progress.FitProgress`
+            (stage, step, cost) about twice a second while each stage runs, and
+            at its end (the stages are :data:`STAGES`).
 
     Returns:
         :class:`SimulationFitResult`.
@@ -1067,16 +1104,21 @@ def fit_simulation_error(
     x0 = initial_unknowns(problem)
     # soft continuity (as much as one angle sample) for the first two stages
     soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
-    lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step)
-    x, s0, j0, _, _, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps))
+    lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
+    x, s0, j0, _, _, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0])
     if solver == "block":
         # the soft stage need not be converged tightly: the last stage finishes the job
-        x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps))
-        x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps))
+        x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
+                                           progress=progress, stage=STAGES[1])
+        x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2])
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
     else:
         x, s1, _ = _run_optimistix(soft, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
+        if progress is not None:
+            progress(FitProgress(STAGES[1], int(s1), int(max_steps), float(_cost_jit(soft, x)), True))
         x, s2, converged = _run_optimistix(problem, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
+        if progress is not None:
+            progress(FitProgress(STAGES[2], int(s2), int(max_steps), float(_cost_jit(problem, x)), True))
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(s1) + int(s2)
         n_p = problem.n_parameters
         blocks = _blocks_jit(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
@@ -1154,6 +1196,7 @@ def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, conver
 __all__ = [
     "SENSOR_TERMS",
     "SOLVERS",
+    "STAGES",
     "SimulationFitResult",
     "SimulationProblem",
     "fit_simulation_error",

@@ -45,10 +45,18 @@ def arguments(machine, d):
 
 
 @pytest.fixture(scope="module")
-def fitted(nominal, data, scen):
-    return E.fit_equation_error(
-        *arguments(nominal, data), soil=scen.soil, contact=scen.contact, cut_length=data["cut"], method="lbfgs"
+def fitted_and_progress(nominal, data, scen):
+    events = []
+    out = E.fit_equation_error(
+        *arguments(nominal, data), soil=scen.soil, contact=scen.contact, cut_length=data["cut"], method="lbfgs",
+        progress=events.append,
     )
+    return out, events
+
+
+@pytest.fixture(scope="module")
+def fitted(fitted_and_progress):
+    return fitted_and_progress[0]
 
 
 def theta_of_z(problem, z_free):
@@ -157,6 +165,21 @@ def test_fit_groups_hold_the_others(true_machine, true_soil, data, scen, nominal
     np.testing.assert_allclose(out.estimate[held], E.physical_values(true_machine, true_soil)[held], rtol=1e-14)
     assert np.all(np.isnan(out.std_error[held]))
     assert out.undetermined == () and np.all(out.relative_residual_rms < 1e-6)
+
+
+def test_progress_is_reported_and_changes_nothing(fitted_and_progress, nominal, data, scen):
+    """L-BFGS runs in blocks of iterations between the reports; the iterates
+    are those of one uninterrupted run."""
+    out, events = fitted_and_progress
+    assert len(events) >= 2 and all(e.stage == "L-BFGS" for e in events)
+    steps = [e.step for e in events]
+    assert steps == sorted(set(steps)) and steps[-1] == out.iterations
+    assert events[-1].done and not any(e.done for e in events[:-1])
+    assert events[-1].max_steps == E._DEFAULT_STEPS["lbfgs"]
+    np.testing.assert_allclose(events[-1].cost, out.loss_history[-1], rtol=0, atol=0)
+    quiet = E.fit_equation_error(*arguments(nominal, data), soil=scen.soil, contact=scen.contact, cut_length=data["cut"], method="lbfgs")
+    assert quiet.iterations == out.iterations
+    np.testing.assert_array_equal(quiet.z, out.z)
 
 
 def test_adam_descends(nominal, data, scen):

@@ -86,8 +86,15 @@ def base(nominal, true_soil, scen):
 
 
 @pytest.fixture(scope="module")
-def exact_fit(nominal, exact_log, start_soil, scen):
-    return S.fit_simulation_error(nominal, exact_log, soil=start_soil, contact=scen.contact, window_s=WINDOW)
+def exact_fit_and_progress(nominal, exact_log, start_soil, scen):
+    events = []
+    out = S.fit_simulation_error(nominal, exact_log, soil=start_soil, contact=scen.contact, window_s=WINDOW, progress=events.append)
+    return out, events
+
+
+@pytest.fixture(scope="module")
+def exact_fit(exact_fit_and_progress):
+    return exact_fit_and_progress[0]
 
 
 def test_rollout_reproduces_the_closed_loop(scen, sim):
@@ -117,6 +124,33 @@ def test_noise_free_dig_recovers_base_parameters_and_soil(exact_fit, base, true_
     summary = out.as_dict()
     assert len(summary["parameters"]) == 21 and summary["windows"]["count"] == out.q0.shape[0] == 50
     assert summary["iterations"] == out.iterations > 0
+
+
+def test_progress_is_reported_per_stage_and_changes_nothing(exact_fit_and_progress):
+    """Each stage reports its steps as it goes; running in blocks of steps gives
+    the iterates of one uninterrupted loop."""
+    out, events = exact_fit_and_progress
+    stages = [e.stage for e in events]
+    assert [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s] == list(S.STAGES)
+    last = {}
+    for stage in S.STAGES:
+        mine = [e for e in events if e.stage == stage]
+        steps = [e.step for e in mine]
+        assert steps == sorted(set(steps)) and mine[-1].done and not any(e.done for e in mine[:-1])
+        costs = [e.cost for e in mine if np.isfinite(e.cost)]
+        assert costs and all(b <= a for a, b in zip(costs, costs[1:]))  # Levenberg-Marquardt keeps only descents
+        last[stage] = mine[-1]
+    assert sum(e.step for e in last.values()) == out.iterations
+    np.testing.assert_allclose(last[S.STAGES[2]].cost, out.cost, rtol=1e-9)
+    # the same compiled loop, in one call and in blocks, from the start of the last stage
+    problem = out.problem
+    x0 = S.initial_unknowns(problem)
+    run = lambda progress: S._run_block_lm(problem, x0, 1e-10, 1e-12, 1.0, False, max_steps=6, progress=progress)
+    seen = []
+    a, b = run(None), run(seen.append)
+    assert [e.step for e in seen][-1] == 6 and len(seen) >= 2
+    np.testing.assert_array_equal(a[0], b[0])
+    assert int(a[1]) == int(b[1]) == 6 and float(a[4]) == float(b[4])
 
 
 def test_undetermined_directions_are_reported(exact_fit):
