@@ -192,7 +192,10 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
     Args:
         machine: the machine.
         q0, qd0: initial joint angles and rates ``(3,)``.
-        ram_forces: ``(N, 3)`` ram forces (N), held over each sample period.
+        ram_forces: ``(N, 3)`` ram forces (N), held over each sample period;
+            or ``(N, substeps, 3)``, one force held over each RK4 sub-step (for
+            example interpolated between the samples of a log recorded at a
+            lower rate than its controller ran).
         dt: sample period, s; each period takes ``substeps`` RK4 steps.
         soil, contact: an Alekseeva soil and its :class:`~exdyn_jax.soil.SoilContact`
             (both or neither; neither = free air).
@@ -206,9 +209,16 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
     state0 = _as_tuple_state(q0, jnp.asarray(qd0, q0.dtype), cut0)
     h = dt / substeps
     forces = jnp.asarray(ram_forces, q0.dtype)
+    if forces.ndim == 3 and forces.shape[1] != substeps:
+        raise ValueError(f"ram_forces: (N, substeps, 3) needs {substeps} forces per period, got shape {forces.shape}")
 
     def step(state, f):
-        new = _integrate_period(machine, env, state, (f[0], f[1], f[2]), h, substeps)
+        if f.ndim == 1:  # held over the period
+            new = _integrate_period(machine, env, state, (f[0], f[1], f[2]), h, substeps)
+        else:  # one force per sub-step
+            new = state
+            for j in range(substeps):  # static, small
+                new = rk4_step(machine, env, new, (f[j, 0], f[j, 1], f[j, 2]), h)
         return new, new
 
     if checkpoint:

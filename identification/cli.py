@@ -75,7 +75,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="Gaussian prior around the prior machine, relative width of every fitted constant (equation, simulation)")
     g.add_argument("--prior-weight", type=non_negative, default=1.0, metavar="W", help="weight of the prior term")
     g.add_argument("--steps", type=positive_int, default=None, metavar="N", help="iteration limit of the nonlinear fit")
-    g.add_argument("--window", type=positive, default=1.0, metavar="S", help="window of the simulation-error fit, s")
+    g.add_argument("--window", type=positive, default=0.1, metavar="S",
+                   help="window of the simulation-error fit, s (default 0.1: longer open-loop windows drift far from the "
+                        "data and can diverge in the soil)")
     g.add_argument("--sensors", default="", metavar="LIST",
                    help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
     g.add_argument("--form", choices=("integral", "acceleration"), default="integral",
@@ -83,8 +85,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "'acceleration' (per sample, smoothed accelerations)")
     g.add_argument("--interval", type=positive, default=0.1, metavar="S", help="interval of the integral form, s")
     g.add_argument("--force-hold", choices=("auto", "linear", "zero-order"), default="auto",
-                   help="how a logged force acts between samples in the integral form; auto: each log's sidecar "
-                        "force_hold, else linear")
+                   help="how a logged force acts between samples, in the integral form and in the simulation-error "
+                        "rollouts; auto: each log's sidecar force_hold, else linear")
     g.add_argument("--reject", type=positive, default=None, metavar="K",
                    help="leave out least-squares equations whose residual exceeds K robust standard deviations")
     g.add_argument("--switch-fraction", type=non_negative, default=0.2, metavar="F",

@@ -87,6 +87,7 @@ __all__ = [
     "log_from_record",
     "resample",
     "smooth_and_differentiate",
+    "select_windows",
     "split_windows",
 ]
 
@@ -916,6 +917,19 @@ class Windows:
     cut_length: Any
     engaged: Any
     dt: Any
+
+
+def select_windows(win: Windows, keep) -> Windows:
+    """The windows where ``keep`` ``(W,)`` is true, in order. A window whose
+    predecessor is left out starts a new chain of continuity (the simulation-
+    error fit links windows only where one ends where the next starts)."""
+    keep = np.asarray(keep, bool)
+    if keep.shape != np.shape(win.start):
+        raise ValueError(f"keep: expected shape {np.shape(win.start)}, got {keep.shape}")
+    if not keep.any():
+        raise LogError("keep: no window left")
+    pick = lambda a: a if a is None or np.ndim(a) == 0 else np.asarray(a)[keep]
+    return Windows(**{f.name: pick(getattr(win, f.name)) for f in dataclasses.fields(win)})
 
 
 def split_windows(logs: DigLog | Sequence[DigLog], length_s: float) -> Windows:

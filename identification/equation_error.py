@@ -83,7 +83,7 @@ from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
-from identification.progress import ProgressFn, run_in_blocks
+from identification.progress import ProgressFn, run_in_blocks, strongly_typed
 from identification.least_squares import (
     _check_time,
     _row_weights,
@@ -501,7 +501,7 @@ def _lbfgs_parts(problem, learning_rate, memory_size, loss):
 def _lbfgs_start(problem, z_init, *, steps: int, learning_rate, memory_size: int, loss):
     _, opt = _lbfgs_parts(problem, learning_rate, memory_size, loss)
     history = jnp.full((steps,), jnp.nan, z_init.dtype)
-    return z_init, opt.init(z_init), jnp.asarray(0), history, jnp.asarray(jnp.inf, z_init.dtype)
+    return strongly_typed((z_init, opt.init(z_init), jnp.asarray(0), history, jnp.asarray(jnp.inf, z_init.dtype)))
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "learning_rate", "memory_size", "loss"))

@@ -37,8 +37,9 @@ than ``switch_fraction`` of its push limit from one sample to the next, as the
 rams of a stiff closed loop do when they bang between their limits), the
 samples around the jump go too: the motion between two samples is not what
 the samples show. The first and last half smoothing window of each log go
-too (the filter is one-sided there). The simulation-error fit uses every
-sample.
+too (the filter is one-sided there). The simulation-error fit leaves out
+the windows with a stall in them (:func:`simulation_window_mask`), for the
+same reason: there the open-loop rollout is too sensitive to linearise.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ import numpy as np
 from exdyn_jax.kinematics import tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil
-from identification.data import DigLog
+from identification.data import DigLog, LogError, select_windows, split_windows
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
@@ -201,9 +202,35 @@ def _with_logged_rates(machine: Machine, log: DigLog) -> DigLog:
     return dataclasses.replace(log, q=q, qd=qd, tip=tip, engaged=engaged, cut_length=cut)
 
 
+def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *, exclude_stall: bool = True,
+                           stall_speed: float = DEFAULT_STALL_SPEED) -> np.ndarray:
+    """``(W,)`` bool: the windows the simulation-error fit uses.
+
+    With ``exclude_stall``, a window is left out if the edge is in the soil and
+    slower than ``stall_speed`` anywhere in it or within half a smoothing window
+    of it. There the soil force's direction follows the regularised edge
+    velocity and turns within a fraction of a millisecond: the open-loop
+    rollout of such a window is so sensitive to its start state (measured:
+    end-state derivatives of 1e13 after the first stage on the 60 s benchmark)
+    that one of them stalls Levenberg-Marquardt for every other window."""
+    keep = np.ones(np.shape(windows.start), bool)
+    if not exclude_stall:
+        return keep
+    m = np.shape(windows.t)[1]
+    for i, log in enumerate(logs):
+        speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
+        half = (log.smoothing.window_samples or 1) // 2
+        stall = _dilate(log.engaged & (speed < stall_speed), max(half, 1))
+        for w in np.flatnonzero(np.asarray(windows.log_index) == i):
+            a = int(windows.start[w])
+            keep[w] = not stall[a:a + m].any()
+    return keep
+
+
 def _log_hold(log: DigLog, hold: str | None) -> str:
-    """The force hold of a log in the integral form: ``hold`` when given,
-    else the sidecar's ``force_hold`` (``"zero-order"``), else ``"linear"``."""
+    """The force hold of a log (the integral form's and the simulation-error
+    rollout's): ``hold`` when given, else the sidecar's ``force_hold``
+    (``"zero-order"``), else ``"linear"``."""
     return hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear")
 
 
@@ -374,7 +401,7 @@ def identify(
     reweight: bool = True,
     prior: float | None = None,
     prior_weight: float = 1.0,
-    window_s: float = 1.0,
+    window_s: float = 0.1,
     sensors: Sequence[str] = (),
     angle_noise: float = 1e-4,
     steps: int | None = None,
@@ -418,7 +445,8 @@ def identify(
             ``interval_s``, :mod:`identification.momentum`: no accelerations)
             or ``"acceleration"`` (one equation per sample, smoothed ``qdd``).
         interval_s: integral-form interval, s (rounded to whole sample periods).
-        hold: how the logged force acts between samples in the integral form:
+        hold: how the logged force acts between samples in the integral form
+            and in the simulation-error fit's rollouts:
             ``"linear"`` or ``"zero-order"``; ``None`` takes each log's
             sidecar ``force_hold`` (``"zero-order"`` where ``exdyn dig --record``
             logged at the controller's rate), else ``"linear"``.
@@ -598,10 +626,27 @@ def identify(
         dt = 1.0 / train[0].sample_rate
         substeps = max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
         kwargs = {} if steps is None else {"max_steps": steps}
-        result = fit_simulation_error(machine, train, soil=soil, contact=None if soil is None else train[0].contact, window_s=window_s,
-                                      fit=fit, sensors=tuple(sensors), prior=prior, prior_weight=prior_weight, angle_noise=angle_noise,
-                                      substeps=substeps, log_soils=None if soil is None else train_soils, progress=steps_progress,
-                                      **kwargs)
+        try:
+            windows = split_windows(train, window_s)
+        except LogError as exc:
+            raise IdentifyError(f"window_s: {exc}") from exc
+        keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed)
+        if not keep.any():
+            raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil; "
+                                "use --keep-stall or other logs")
+        timing_notes["simulation_windows"] = {"used": int(keep.sum()), "of": int(keep.size)}
+        say(f"simulation error: {int(keep.sum())} of {keep.size} windows of {window_s:g} s"
+            + (f" ({int((~keep).sum())} left out: the edge stalls in the soil)" if not keep.all() else ""))
+        try:
+            result = fit_simulation_error(machine, select_windows(windows, keep), soil=soil,
+                                          contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
+                                          prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, substeps=substeps,
+                                          log_soils=None if soil is None else train_soils,
+                                          log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
+                                          progress=steps_progress, force_hold=[_log_hold(log, hold) for log in train], **kwargs)
+        except FloatingPointError as exc:  # the rollouts diverge from the start: say which logs
+            names = "; ".join(f"log {i} = {log.source or '(in memory)'}" for i, log in enumerate(train))
+            raise IdentifyError(f"{exc} ({names})") from exc
         timing_notes["substeps"] = substeps
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, result.soil

@@ -82,6 +82,20 @@ def run_in_blocks(advance: Callable[[Any, int], Any], state, *, max_steps: int, 
             block *= 2
 
 
+def strongly_typed(tree):
+    """``tree`` with every leaf's weak type made strong (same dtype and values).
+
+    A loop's start state must have exactly the types of the state the loop
+    returns, or the second block would compile the loop again: JAX promotes a
+    weakly typed start value (``jnp.asarray(0)``) to the strong type the body
+    gives it, and the returned state then no longer matches the first call's.
+    Use inside the jitted function that builds the start state."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(a)), tree)
+
+
 def throttled(say: Callable[[str], None], every_s: float = 1.0) -> ProgressFn:
     """A :data:`ProgressFn` that prints a line through ``say`` at most every
     ``every_s`` seconds, and always the last report of a stage."""
@@ -97,4 +111,4 @@ def throttled(say: Callable[[str], None], every_s: float = 1.0) -> ProgressFn:
     return report
 
 
-__all__ = ["BLOCK_SECONDS", "FitProgress", "ProgressFn", "run_in_blocks", "throttled"]
+__all__ = ["BLOCK_SECONDS", "FitProgress", "ProgressFn", "run_in_blocks", "strongly_typed", "throttled"]

@@ -106,7 +106,9 @@ from identification.equation_error import (
     to_physical,
     unconstrained_names,
 )
-from identification.progress import FitProgress, ProgressFn, run_in_blocks
+from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
+from identification.block_normal import solve as block_solve
+from identification.progress import FitProgress, ProgressFn, run_in_blocks, strongly_typed
 from identification.regressor import LINK_LABELS, parameter_vector
 
 # The three stages of the fit, as named in the progress reports.
@@ -161,7 +163,9 @@ class SimulationProblem:
         states0: ``(W, n_s)`` start values of the window states.
         cut_start: ``(W,)`` the logs' cut length at the window starts, m.
         link: ``(W,)`` 1.0 where window ``w + 1`` continues window ``w``.
-        first: ``(W,)`` 1.0 where a window has no predecessor (its cut is pinned).
+        first: ``(W,)`` 1.0 where a window starts its log: its cut length is
+            pinned to the log's (a window that follows left-out windows
+            starts a new chain of continuity, with its cut length free).
         defect_scale: ``(n_s,)`` weights of the continuity and pin rows.
         force_scale: ``(3,)`` N, the internal unit of the force biases (RMS logged force).
         z0: ``(21,)`` unconstrained start values (prior centre).
@@ -171,6 +175,9 @@ class SimulationProblem:
         window_geometry: ``(W, 4)`` the soil's ``b``, ``h``, ``V_b``,
             ``direction_offset`` in each window (its log's cut), or None.
         window_ground: ``(W,)`` the ground line of each window's log, m, or None.
+        force_slope: ``(W,)`` 1.0 where the logged force is interpolated
+            linearly between samples (one force per RK4 sub-step), 0.0 where
+            it is held over each sample period (``force_hold``).
         free: static, indices into ``z`` of the fitted physical entries.
         sensors: static, the fitted sensor terms (in :data:`SENSOR_TERMS` order).
         substeps: static, RK4 steps per sample period.
@@ -197,6 +204,7 @@ class SimulationProblem:
     start: Any
     window_geometry: Any
     window_ground: Any
+    force_slope: Any
     free: tuple[int, ...] = static_field()
     sensors: tuple[str, ...] = static_field()
     substeps: int = static_field(default=1)
@@ -317,25 +325,30 @@ def _window_env(problem: SimulationProblem, soil, geometry, ground):
     return soil, dataclasses.replace(problem.contact, ground_height=ground)
 
 
-def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_padded, geometry, ground):
-    """Predicted measured angles ``(M, 3)`` and end state ``(n_s,)`` of one window."""
+def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_padded, geometry, ground, slope):
+    """Predicted measured angles ``(M, 3)`` and end state ``(n_s,)`` of one window.
+
+    The force of each sample period is the logged sample's, held (``slope``
+    0), or interpolated linearly towards the next sample (``slope`` 1) at the
+    middle of each RK4 sub-step."""
     f = _driving_forces(problem, sens, forces_padded)
     cut0 = state[6] if soil is not None else 0.0
     soil, contact = _window_env(problem, soil, geometry, ground)
-    traj = rollout(
-        machine, state[:3], state[3:6], f[:-1], problem.dt, soil, contact, cut0, substeps=problem.substeps,
-    )
+    s = problem.substeps
+    frac = (jnp.arange(s, dtype=f.dtype) + 0.5) / s  # sub-step middles, in sample periods
+    sub = f[:-1, None, :] + slope * frac[None, :, None] * (f[1:] - f[:-1])[:, None, :]  # (M - 1, substeps, 3)
+    traj = rollout(machine, state[:3], state[3:6], sub, problem.dt, soil, contact, cut0, substeps=s)
     end = jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if soil is not None else []))
     return traj.q + sens["encoder_offset"], end
 
 
-def _window_rows(problem: SimulationProblem, params, state, q_meas, weights, forces_padded, geometry, ground):
+def _window_rows(problem: SimulationProblem, params, state, q_meas, weights, forces_padded, geometry, ground, slope):
     """Weighted angle rows ``(M * 3,)`` and end state ``(n_s,)`` of one window
     for the shared unknowns ``params`` ``(n_p,)``."""
     k = len(problem.free)
     machine, soil = _model(problem, params[:k])
     sens = sensor_values(problem, params[k:])
-    q_pred, end = _window_run(problem, machine, soil, sens, state, forces_padded, geometry, ground)
+    q_pred, end = _window_run(problem, machine, soil, sens, state, forces_padded, geometry, ground, slope)
     return (weights * (q_pred - q_meas)).reshape(-1), end
 
 
@@ -346,11 +359,12 @@ def _all_windows(problem: SimulationProblem, params, states):
 
 
 def _window_envs(problem: SimulationProblem):
-    """``(W, 4)`` geometry and ``(W,)`` ground lines (zeros without a soil)."""
+    """``(W, 4)`` geometry and ``(W,)`` ground lines (zeros without a soil), and
+    the ``(W,)`` force slopes."""
     w = problem.n_windows
     if problem.window_geometry is None:
-        return jnp.zeros((w, 4)), jnp.zeros(w)
-    return problem.window_geometry, problem.window_ground
+        return jnp.zeros((w, 4)), jnp.zeros(w), problem.force_slope
+    return problem.window_geometry, problem.window_ground, problem.force_slope
 
 
 def _extra_rows(problem: SimulationProblem, params, states, ends):
@@ -389,9 +403,9 @@ def _window_blocks(problem: SimulationProblem, params, states):
     mode (one jvp per direction, vmapped)."""
     n_p, n_s = problem.n_parameters, problem.n_state
 
-    def one(state, q_meas, weights, forces_padded, geometry, ground):
+    def one(state, q_meas, weights, forces_padded, geometry, ground, slope):
         def f(v):
-            rows, end = _window_rows(problem, v[:n_p], v[n_p:], q_meas, weights, forces_padded, geometry, ground)
+            rows, end = _window_rows(problem, v[:n_p], v[n_p:], q_meas, weights, forces_padded, geometry, ground, slope)
             return jnp.concatenate([rows, end])
 
         v0 = jnp.concatenate([params, state])
@@ -448,6 +462,48 @@ def _assemble(problem: SimulationProblem, x, blocks):
     return H + jx.T @ jx, g + jx.T @ rx, cost
 
 
+def _assemble_blocks(problem: SimulationProblem, x, blocks):
+    """``(BlockNormal, cost)``: the Gauss-Newton matrix and gradient of
+    :func:`_assemble` in block form (:mod:`identification.block_normal`),
+    without ever forming the ``(W n_s)^2`` state block."""
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    k = len(problem.free)
+    dtype = x.dtype
+    params, states = x[:n_p], x[n_p:].reshape(w, n_s)
+    rows, ends, jac = blocks
+    r_len = rows.shape[1]
+    jr, je = jac[:, :r_len], jac[:, r_len:]  # data rows and end state against (p, s_w)
+    gram = jnp.einsum("wri,wrj->wij", jr, jr)
+    grad = jnp.einsum("wri,wr->wi", jr, rows)
+    # continuity rows of window w: scale * (end_w - s_{w+1}); none after the last window
+    scale = problem.link[:, None] * problem.defect_scale[None, :]  # (W, n_s)
+    scale = scale * (jnp.arange(w) < w - 1)[:, None]
+    rc = scale * (ends - jnp.concatenate([states[1:], jnp.zeros_like(states[:1])]))
+    cp = scale[:, :, None] * je[:, :, :n_p]  # (W, n_s, n_p)
+    cs = scale[:, :, None] * je[:, :, n_p:]  # (W, n_s, n_s) against s_w; against s_{w+1}: -diag(scale)
+    shift = lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])  # window w gets window w - 1's
+    hpp = gram[:, :n_p, :n_p].sum(0) + jnp.einsum("wsp,wsq->pq", cp, cp)
+    hps = gram[:, :n_p, n_p:] + jnp.einsum("wsp,wst->wpt", cp, cs) - shift(cp * scale[:, :, None]).swapaxes(1, 2)
+    hss = gram[:, n_p:, n_p:] + jnp.einsum("wsa,wsb->wab", cs, cs) + jax.vmap(jnp.diag)(shift(scale**2))
+    hsn = -cs.swapaxes(1, 2) * scale[:, None, :]
+    gp = grad[:, :n_p].sum(0) + jnp.einsum("wsp,ws->p", cp, rc)
+    gs = grad[:, n_p:] + jnp.einsum("wsa,ws->wa", cs, rc) - shift(scale * rc)
+    cost = jnp.sum(rows * rows) + jnp.sum(rc * rc)
+    if problem.soil is not None:  # pin rows on the cut length at each log's start
+        c_pin = problem.first * problem.defect_scale[6]
+        r_pin = c_pin * (states[:, 6] - problem.cut_start)
+        hss = hss.at[:, 6, 6].add(c_pin**2)
+        gs = gs.at[:, 6].add(c_pin * r_pin)
+        cost = cost + jnp.sum(r_pin * r_pin)
+    free = jnp.asarray(problem.free, dtype=int)
+    root = jnp.sqrt(problem.prior_precision[free])
+    r_prior = root * (params[:k] - problem.z0[free])
+    hpp = hpp.at[jnp.arange(k), jnp.arange(k)].add(root**2)
+    gp = gp.at[:k].add(root * r_prior)
+    cost = 0.5 * (cost + jnp.sum(r_prior * r_prior))
+    return BlockNormal(hpp, hps, hss, hsn.astype(dtype), gp, gs), cost
+
+
 def _normal_equations(problem: SimulationProblem, x):
     """:func:`_assemble` at ``x`` (evaluating the window blocks)."""
     n_p = problem.n_parameters
@@ -494,62 +550,84 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
 
 
+def _held_normal(normal: BlockNormal, states_only):
+    """``normal`` with the shared unknowns held when ``states_only`` (a traced
+    bool): their rows and columns replaced by those of the identity, their
+    gradient by zero, so that the step leaves them where they are."""
+    n_p = normal.hpp.shape[0]
+    eye = jnp.eye(n_p, dtype=normal.hpp.dtype)
+    return normal._replace(
+        hpp=jnp.where(states_only, eye, normal.hpp), hps=jnp.where(states_only, 0.0, normal.hps),
+        gp=jnp.where(states_only, 0.0, normal.gp),
+    )
+
+
 @jax.jit
 def _lm_start(problem: SimulationProblem, x0):
     """The Levenberg-Marquardt loop state before the first evaluation."""
-    n_p, n, dtype = problem.n_parameters, x0.shape[0], x0.dtype
-    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(problem.n_windows, problem.n_state)))
-    return dict(
+    n_p, dtype = problem.n_parameters, x0.dtype
+    w, n_s = problem.n_windows, problem.n_state
+    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(w, n_s)))
+    zeros = lambda *shape: jnp.zeros(shape, dtype)
+    normal = BlockNormal(jnp.eye(n_p, dtype=dtype), zeros(w, n_p, n_s), jnp.broadcast_to(jnp.eye(n_s, dtype=dtype), (w, n_s, n_s)),
+                         zeros(w, n_s, n_s), zeros(n_p), zeros(w, n_s))
+    return strongly_typed(dict(
         x=x0, blocks=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes),
-        H=jnp.eye(n, dtype=dtype), g=jnp.zeros(n, dtype), cost=jnp.asarray(jnp.inf, dtype), trial=x0,
+        normal=normal, cost=jnp.asarray(jnp.inf, dtype), trial=x0,
         predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
         k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
-    )
+    ))
 
 
 @jax.jit
 def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only):
     """Levenberg-Marquardt steps from ``carry`` until its counter reaches ``limit``
-    or it stops (see :func:`_run_block_lm`)."""
+    or it stops (see :func:`_run_block_lm`). The normal equations stay in block
+    form (:mod:`identification.block_normal`): each step costs ``O(W)`` in the
+    number of windows, not ``O(W^3)``."""
     n_p, n = problem.n_parameters, carry["x"].shape[0]
+    w, n_s = problem.n_windows, problem.n_state
     dtype = carry["x"].dtype
     tiny = jnp.finfo(dtype).eps
-    held = (jnp.arange(n) < n_p) & states_only
-    keep = ~held
     bound = jnp.where(jnp.arange(n) < n_p, max_step, jnp.inf)
 
     def evaluate(x):
-        blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
-        H, g, c = _assemble(problem, x, blocks)
-        H = jnp.where(keep[:, None] & keep[None, :], H, 0.0) + jnp.diag(held.astype(dtype))
-        return blocks, H, jnp.where(keep, g, 0.0), c
+        blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(w, n_s))
+        normal, c = _assemble_blocks(problem, x, blocks)
+        return blocks, _held_normal(normal, states_only), c
 
-    def propose(x, H, g, lam):
-        d = jnp.diag(H)
-        d = jnp.maximum(d, tiny * jnp.max(d))  # a column without effect still gets damped
-        chol = jnp.linalg.cholesky(H + lam * jnp.diag(d))
-        step = jnp.clip(-jax.scipy.linalg.cho_solve((chol, True), g), -bound, bound)
-        return x + step, -(g @ step) - 0.5 * step @ (H @ step)
+    def propose(x, normal, lam):
+        d_p, d_s = diagonal(normal)
+        top = jnp.maximum(jnp.max(d_p), jnp.max(d_s))
+        # a column without effect still gets damped
+        d_p, d_s = jnp.maximum(d_p, tiny * top), jnp.maximum(d_s, tiny * top)
+        dp, ds = block_solve(normal, lam * d_p, lam * d_s)
+        step = jnp.clip(jnp.concatenate([dp, ds.reshape(-1)]), -bound, bound)
+        sp, ss = step[:n_p], step[n_p:].reshape(w, n_s)
+        hp, hs = matvec(normal, sp, ss)
+        g = jnp.concatenate([normal.gp, normal.gs.reshape(-1)])
+        return x + step, -(g @ step) - 0.5 * (sp @ hp + jnp.sum(ss * hs))
 
     def cond(carry):
         return (carry["k"] < limit) & ~carry["done"]
 
     def body(c):
-        blocks, H, g, cost_trial = evaluate(c["trial"])
+        blocks, normal, cost_trial = evaluate(c["trial"])
         actual = c["cost"] - cost_trial
         rho = actual / jnp.where(c["predicted"] > 0, c["predicted"], jnp.inf)
         rho = jnp.where(jnp.isinf(c["cost"]), 1.0, rho)  # the start point
-        ok = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(g)) & (rho > 1e-4)
+        ok = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(normal.gp)) & jnp.all(jnp.isfinite(normal.gs)) & (rho > 1e-4)
         step = c["trial"] - c["x"]
         small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(c["x"])) & (jnp.abs(actual) <= atol + rtol * cost_trial)
         pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
-        x, blocks, H, g, cost = pick((c["trial"], blocks, H, g, cost_trial), (c["x"], c["blocks"], c["H"], c["g"], c["cost"]))
+        x, blocks, normal, cost = pick((c["trial"], blocks, normal, cost_trial), (c["x"], c["blocks"], c["normal"], c["cost"]))
         lam, nu = c["lam"], c["nu"]
         lam = jnp.where(ok, jnp.maximum(1e-9, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)), lam * nu)
         nu = jnp.where(ok, 2.0, 2.0 * nu)
-        trial, predicted = propose(x, H, g, lam)
-        done = (ok & small) | (lam > 1e16)
-        return dict(x=x, blocks=blocks, H=H, g=g, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
+        trial, predicted = propose(x, normal, lam)
+        # a start point whose rollouts are not finite ends the loop: nothing to descend from
+        done = (ok & small) | (lam > 1e16) | (jnp.isinf(c["cost"]) & ~ok)
+        return dict(x=x, blocks=blocks, normal=normal, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
                     k=c["k"] + 1, done=done, accepted=c["accepted"] + ok.astype(int), converged=ok & small)
 
     return jax.lax.while_loop(cond, body, carry)
@@ -564,7 +642,6 @@ def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float,
 
 _blocks_jit = jax.jit(_window_blocks)
 _cost_jit = jax.jit(_cost)
-_extra_jacobian_jit = jax.jit(_extra_jacobian)
 _extra_rows_jit = jax.jit(_extra_rows)
 
 
@@ -573,7 +650,7 @@ def _predict(problem: SimulationProblem, x):
     z_free, u, states = split_unknowns(problem, x)
     machine, soil = _model(problem, z_free)
     sens = sensor_values(problem, u)
-    run = lambda s, f, g, h: _window_run(problem, machine, soil, sens, s, f, g, h)
+    run = lambda s, f, g, h, k: _window_run(problem, machine, soil, sens, s, f, g, h, k)
     return jax.vmap(run)(states, problem.forces, *_window_envs(problem))
 
 
@@ -623,6 +700,21 @@ def _padded_forces(forces: np.ndarray, link: np.ndarray, first: np.ndarray, pad:
     return np.concatenate([left, forces, right], axis=1)
 
 
+FORCE_HOLDS = ("zero-order", "linear")
+
+
+def _force_slopes(force_hold, win: Windows) -> np.ndarray:
+    """``(W,)`` 1.0 for windows whose log's force is interpolated linearly, 0.0 for held."""
+    n_logs = int(np.max(win.log_index)) + 1
+    holds = [force_hold] * n_logs if isinstance(force_hold, str) else list(force_hold)
+    if len(holds) != n_logs:
+        raise ValueError(f"force_hold: expected one of {FORCE_HOLDS} or one per log ({n_logs}), got {len(holds)}")
+    for h in holds:
+        if h not in FORCE_HOLDS:
+            raise ValueError(f"force_hold: expected one of {FORCE_HOLDS}, got {h!r}")
+    return np.asarray([1.0 if h == "linear" else 0.0 for h in holds])[np.asarray(win.log_index)]
+
+
 def _check_positive(name: str, value) -> float:
     try:
         v = float(value)
@@ -660,6 +752,7 @@ def simulation_problem(
     substeps: int = 1,
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
+    force_hold: str | Sequence[str] = "zero-order",
 ) -> SimulationProblem:
     """Check the inputs and build the :class:`SimulationProblem` (arguments as
     :func:`fit_simulation_error`)."""
@@ -753,11 +846,12 @@ def simulation_problem(
     return SimulationProblem(
         machine=machine, soil=soil, contact=contact if soil is not None else None,
         t=a(win.t), q_measured=a(q_meas), weights=a(np.broadcast_to(1.0 / noise, q_meas.shape)), forces=a(forces),
-        states0=a(states0), cut_start=a(cut), link=a(link), first=a(first),
+        states0=a(states0), cut_start=a(cut), link=a(link), first=a(first * (np.asarray(win.start) == 0)),
         defect_scale=a(continuity_weight * scale), force_scale=a(force_scale),
         z0=a(z0), prior_precision=a(prior_weight / widths**2), dt=a(dt),
         log_index=np.asarray(win.log_index), start=np.asarray(win.start),
         window_geometry=window_geometry, window_ground=window_ground,
+        force_slope=a(_force_slopes(force_hold, win)),
         free=tuple(int(i) for i in free), sensors=sensors, substeps=int(substeps), pad=pad,
     )
 
@@ -765,41 +859,68 @@ def simulation_problem(
 # ----------------------------------------------------------------------------- uncertainty
 
 
-def _marginal_jacobian(problem: SimulationProblem, blocks):
+def _marginal_jacobian(problem: SimulationProblem, blocks, x):
     """The parameter columns of the full Jacobian projected off the window-state
     columns, ``(rows, n_p)`` (data rows, then continuity, pin and prior rows),
-    and the data residual ``(W R,)``, from the window ``blocks`` at the solution."""
+    and the data residual ``(W R,)``, from the window ``blocks`` at the solution ``x``."""
+    red = _projected_rows(problem, tuple(jnp.asarray(b) for b in blocks), jnp.asarray(x))
+    return np.asarray(red), np.asarray(blocks[0]).reshape(-1)
+
+
+@jax.jit
+def _projected_rows(problem: SimulationProblem, blocks, x):
+    """:func:`_marginal_jacobian`'s projection, in block form.
+
+    ``X`` (``(W, n_s, n_p)``) is the least-squares fit of the parameter columns
+    by the state columns, ``T X = C^T`` with ``T = J_s^T J_s`` the block
+    tridiagonal state part of the normal matrix and ``C^T = J_s^T J_p``; the
+    projected rows are ``J_p - J_s X``. ``T`` is scaled to unit diagonal (the
+    continuity rows make it stiff), a state without any effect (zero
+    diagonal) gets a unit pivot and so a zero row of ``X``, and two rounds of
+    iterative refinement make the projection exact to rounding."""
     n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
     rows, _, jac = blocks
     r_len = rows.shape[1]
-    A = jac[:, :r_len, n_p:]  # (W, R, n_s)
-    B = jac[:, :r_len, :n_p]  # (W, R, n_p)
-    jx = np.asarray(_extra_jacobian_jit(problem, jnp.asarray(jac[:, r_len:])))
-    jx_p, jx_s = jx[:, :n_p], jx[:, n_p:]
-    blocks = np.einsum("wra,wrb->wab", A, A)
-    h_ss = jx_s.T @ jx_s
-    for i in range(w):
-        h_ss[i * n_s:(i + 1) * n_s, i * n_s:(i + 1) * n_s] += blocks[i]
-    h_sp = np.einsum("wra,wrb->wab", A, B).reshape(w * n_s, n_p) + jx_s.T @ jx_p
-    # scale to unit diagonal: the continuity rows make h_ss stiff
-    d = np.sqrt(np.maximum(np.diag(h_ss), np.finfo(float).tiny))
-    # a pseudo-inverse: a window state with no effect at all (the cut length
-    # of a window that never touches the soil) is a zero direction, not an error
-    lam, vec = np.linalg.eigh(h_ss / np.outer(d, d))
-    inv = np.where(lam > 1e-13 * lam.max(), 1.0 / np.where(lam > 0, lam, 1.0), 0.0)
+    A, B = jac[:, :r_len, n_p:], jac[:, :r_len, :n_p]  # data rows against s_w and p
+    cs, cp = jac[:, r_len:, n_p:], jac[:, r_len:, :n_p]  # end state against s_w and p
+    scale = problem.link[:, None] * problem.defect_scale[None, :] * (jnp.arange(w) < w - 1)[:, None]
+    cs, cp = scale[:, :, None] * cs, scale[:, :, None] * cp  # continuity rows; against s_{w+1}: -diag(scale)
+    has_pin = problem.soil is not None
+    c_pin = problem.first * problem.defect_scale[6] if has_pin else None
+    normal, _ = _assemble_blocks(problem, x, blocks)
+    d = jnp.sqrt(jnp.diagonal(normal.hss, axis1=1, axis2=2))  # (W, n_s)
+    unit = jnp.where(d > 0, d, 1.0)
+    t_diag = normal.hss / (unit[:, :, None] * unit[:, None, :]) + jax.vmap(jnp.diag)(jnp.where(d > 0, 0.0, 1.0))
+    nxt_unit = jnp.concatenate([unit[1:], jnp.ones_like(unit[:1])])
+    t_up = normal.hsn / (unit[:, :, None] * nxt_unit[:, None, :])
 
-    def solve(rhs):
-        return (vec @ (inv[:, None] * (vec.T @ (rhs / d[:, None])))) / d[:, None]
+    def solve(rhs):  # T^{-1} rhs, rhs (W, n_s, n_p)
+        return tridiagonal_solve(t_diag, t_up, rhs / unit[:, :, None]) / unit[:, :, None]
 
-    X = solve(h_sp)
+    shift_next = lambda a: jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])  # window w gets window w + 1's
+    shift_prev = lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])  # window w gets window w - 1's
+
+    def reduced(X):
+        data = B - jnp.einsum("wra,wap->wrp", A, X)
+        cont = cp - jnp.einsum("wsa,wap->wsp", cs, X) + scale[:, :, None] * shift_next(X)
+        pin = -c_pin[:, None] * X[:, 6, :] if has_pin else None
+        return data, cont, pin
+
+    def back(data, cont, pin):  # J_s^T (reduced rows)
+        out = jnp.einsum("wra,wrp->wap", A, data) + jnp.einsum("wsa,wsp->wap", cs, cont) - shift_prev(scale[:, :, None] * cont)
+        if has_pin:
+            out = out.at[:, 6, :].add(c_pin[:, None] * pin)
+        return out
+
+    X = solve(jnp.swapaxes(normal.hps, 1, 2))
     for _ in range(2):  # iterative refinement: the projection must be exact to rounding
-        red_data = B - np.einsum("wra,wab->wrb", A, X.reshape(w, n_s, n_p))
-        red_x = jx_p - jx_s @ X
-        back = np.einsum("wra,wrb->wab", A, red_data).reshape(w * n_s, n_p) + jx_s.T @ red_x
-        X = X + solve(back)
-    red_data = B - np.einsum("wra,wab->wrb", A, X.reshape(w, n_s, n_p))
-    red_x = jx_p - jx_s @ X
-    return np.concatenate([red_data.reshape(-1, n_p), red_x]), rows.reshape(-1)
+        X = X + solve(back(*reduced(X)))
+    data, cont, pin = reduced(X)
+    k = len(problem.free)
+    free = jnp.asarray(problem.free, dtype=int)
+    prior = jnp.zeros((k, n_p), x.dtype).at[jnp.arange(k), jnp.arange(k)].set(jnp.sqrt(problem.prior_precision[free]))
+    parts = [data.reshape(-1, n_p), cont.reshape(-1, n_p)] + ([pin] if has_pin else []) + [prior]
+    return jnp.concatenate(parts)
 
 
 # ----------------------------------------------------------------------------- result
@@ -1026,6 +1147,7 @@ def fit_simulation_error(
     substeps: int = 1,
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
+    force_hold: str | Sequence[str] = "zero-order",
     solver: str = "block",
     max_steps: int = 100,
     state_steps: int = 20,
@@ -1069,6 +1191,12 @@ def fit_simulation_error(
             the fitted constants are ``soil``'s, shared.
         log_grounds: per log, its ground line z0, m (default: each log's
             ``contact.ground_height`` when logs are given, else ``contact``'s).
+        force_hold: how the logged force acts between samples: ``"zero-order"``
+            (held over each sample period, as a controller running at the log's
+            rate holds it: exact for ``exdyn dig --record`` logs at the
+            controller's rate) or ``"linear"`` (interpolated between samples,
+            one force per RK4 sub-step: for logs sampled slower than the
+            controller ran); one value, or one per log.
         solver: ``"block"`` (block Levenberg-Marquardt, default) or
             ``"optimistix"`` (``optimistix.LevenbergMarquardt`` on the dense Jacobian).
         max_steps: step limit of each of the two parameter stages.
@@ -1099,13 +1227,15 @@ def fit_simulation_error(
     problem = simulation_problem(
         machine, logs_or_windows, soil=soil, contact=contact, window_s=window_s, fit=fit, sensors=sensors,
         prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, continuity_weight=continuity_weight,
-        max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds,
+        max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds, force_hold=force_hold,
     )
     x0 = initial_unknowns(problem)
     # soft continuity (as much as one angle sample) for the first two stages
     soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
     lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
-    x, s0, j0, _, _, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0])
+    x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0])
+    if not np.isfinite(float(cost0)):
+        raise FloatingPointError(_nonfinite_message(problem, x0))
     if solver == "block":
         # the soft stage need not be converged tightly: the last stage finishes the job
         x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
@@ -1135,6 +1265,22 @@ def fit_simulation_error(
     return _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
 
 
+def _nonfinite_message(problem: SimulationProblem, x) -> str:
+    """Which windows' rollouts are not finite at ``x``, and from when."""
+    q_pred, _ = _predict(problem, jnp.asarray(x))
+    bad_sample = ~np.all(np.isfinite(np.asarray(q_pred)), axis=2)  # (W, M)
+    bad = np.flatnonzero(bad_sample.any(axis=1))
+    t = np.asarray(problem.t)
+    where = []
+    for w in bad[:3]:
+        k = int(np.argmax(bad_sample[w]))
+        where.append(f"window {w} (log {int(problem.log_index[w])}, t = {t[w, 0]:.3f}-{t[w, -1]:.3f} s) from t = {t[w, k]:.3f} s")
+    more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+    return (f"fit_simulation_error: the open-loop rollouts from the start values are not finite in {len(bad)} of "
+            f"{problem.n_windows} windows: {'; '.join(where)}{more}. The start machine drifts too far over a window: use "
+            f"shorter windows (window_s, --window), more RK4 substeps, or a start machine nearer the data")
+
+
 def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, converged, solver, svd_rtol) -> SimulationFitResult:
     k, n_s, w = len(problem.free), problem.n_state, problem.n_windows
     z_free, u, states = (np.asarray(a) for a in split_unknowns(problem, jnp.asarray(x)))
@@ -1144,7 +1290,7 @@ def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, conver
     machine = machine_with_physical(problem.machine, p)
     soil = None if problem.soil is None else soil_with_physical(problem.soil, p)
 
-    red, r_data = _marginal_jacobian(problem, blocks)
+    red, r_data = _marginal_jacobian(problem, blocks, x)
     n_links = int(np.sum(np.asarray(problem.link)))
     n_pins = int(np.sum(np.asarray(problem.first))) if problem.soil is not None else 0
     n_rows = r_data.size - (w * n_s - n_links * n_s - n_pins)
@@ -1194,6 +1340,7 @@ def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, conver
 
 
 __all__ = [
+    "FORCE_HOLDS",
     "SENSOR_TERMS",
     "SOLVERS",
     "STAGES",

@@ -153,6 +153,50 @@ def test_progress_is_reported_per_stage_and_changes_nothing(exact_fit_and_progre
     assert int(a[1]) == int(b[1]) == 6 and float(a[4]) == float(b[4])
 
 
+def test_nonfinite_start_stops_at_once_and_names_the_window(exact_fit):
+    """Rollouts that are not finite from the start values end the fit's first
+    stage after one evaluation, and the error says which window and from when."""
+    problem = exact_fit.problem
+    n_p, n_s = problem.n_parameters, problem.n_state
+    x0 = np.asarray(S.initial_unknowns(problem)).copy()
+    x0[n_p + 7 * n_s + 3] = np.nan  # window 7's boom rate
+    out = S._run_block_lm(problem, jnp.asarray(x0), 1e-10, 1e-12, 1.0, True, max_steps=20)
+    assert int(out[1]) == 1 and int(out[2]) == 0 and not np.isfinite(float(out[4]))
+    msg = S._nonfinite_message(problem, x0)
+    assert f"not finite in 1 of {problem.n_windows} windows: window 7 (log 0, t = 0.700-0.800 s) from t = 0.705 s" in msg, msg
+    assert "shorter windows" in msg
+
+
+def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_machine, true_soil, nominal):
+    """The controller runs at 1 kHz, the log has every fifth sample (200 Hz):
+    holding each logged force over its 5 ms period is a model error of the
+    rollout; interpolating it linearly per 1 ms sub-step follows the true
+    machine about 3.5 times closer (true parameters and window states)."""
+    s = sc.paper_scenario("second-order")
+    contact = dataclasses.replace(s.contact, velocity_scale=np.float64(0.2))
+    scen = dataclasses.replace(s, machine=true_machine, soil=true_soil, contact=contact, rate=1000.0, duration=2.0)
+    res = simulate(true_machine, true_soil, contact, scen.controller, sc.plan_reference(scen))
+    rec = record_from_simulation(true_machine, res, sample_rate=RATE, noise_q_std=0.0, pressure_noise_rel=0.0, use_pressures=False,
+                                 ground_height=float(contact.ground_height))
+    log = log_from_record(rec, machine=nominal, contact=contact)
+    err = {}
+    for hold in S.FORCE_HOLDS:
+        problem = S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, substeps=5, force_hold=hold)
+        n_p = problem.n_parameters
+        k = 5 * np.asarray(problem.start)  # 1 kHz sample of each window's start
+        states = np.concatenate([np.asarray(res.q)[k], np.asarray(res.qd)[k], np.asarray(res.cut)[k, None]], axis=1)
+        x = np.concatenate([np.asarray(S.initial_unknowns(problem))[:n_p], states.reshape(-1)])
+        pred = S.simulate_windows(problem, x)
+        d = pred["q_predicted"] - pred["q_measured"]
+        err[hold] = (float(np.sqrt(np.mean(d**2))), float(np.max(np.abs(d))))
+    # measured: RMS 0.123 -> 0.035 mrad, largest 1.97 -> 0.55 mrad
+    assert err["linear"][0] < 0.4 * err["zero-order"][0] and err["linear"][1] < 0.4 * err["zero-order"][1], err
+    with pytest.raises(ValueError, match="force_hold: expected one of"):
+        S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, force_hold="cubic")
+    with pytest.raises(ValueError, match=r"force_hold: expected .* one per log \(1\), got 2"):
+        S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, force_hold=["linear"] * 2)
+
+
 def test_undetermined_directions_are_reported(exact_fit):
     """17 base parameters of 21 physical constants: four directions the angles
     cannot see (the masses that only act with the links inboard, and mu N

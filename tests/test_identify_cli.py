@@ -215,9 +215,45 @@ def test_simulation_method_through_the_pipeline():
     truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
     rel = ident.base_relative_error(parameter_vector(truth))
     i = ident.base_names.index("m2 x2 + 5.16 m3 + 5.16 m4")
-    assert rel[i] < 2e-2  # from 13.5 % off at the nominal machine
+    # from 13.5 % off at the nominal machine; 2 s of noisy data leave it a few per cent off
+    # (2.6 % measured with the log's linear force hold, 1.1-1.9 % holding each sample)
+    assert rel[i] < 3e-2
+    assert np.all(np.asarray(ident.result.problem.force_slope) == 1.0)  # no force_hold in the sidecar: linear
     assert np.all(np.isfinite(ident.base_estimate))
     assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
+
+
+def test_simulation_windows_leave_out_stalls():
+    """The shipped digs: windows with the edge stalled in the soil (within half
+    a smoothing window) are left out, the others kept, and a kept window
+    after a left-out one is not linked to its predecessor."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from exdyn_jax.machine import koivo1996
+    from identification import simulation_error as S
+    from identification.data import load_logs, select_windows, split_windows
+    from identification.identify import DEFAULT_STALL_SPEED, _edge_speed, simulation_window_mask
+
+    machine = koivo1996()
+    logs = load_logs(example_logs(), machine=machine)
+    win = split_windows(logs, 0.1)
+    keep = simulation_window_mask(machine, logs, win)
+    assert np.all(simulation_window_mask(machine, logs, win, exclude_stall=False))
+    m = win.t.shape[1]
+    for w in range(keep.size):
+        log = logs[int(win.log_index[w])]
+        half = max((log.smoothing.window_samples or 1) // 2, 1)
+        a, b = int(win.start[w]) - half, int(win.start[w]) + m + half
+        speed = np.asarray(_edge_speed(machine, log.q, log.qd))[max(a, 0):b]
+        stalled = bool(np.any(np.asarray(log.engaged)[max(a, 0):b] & (speed < DEFAULT_STALL_SPEED)))
+        assert keep[w] == (not stalled), w
+    assert 0 < (~keep).sum() < keep.size  # the digs stall somewhere, the free-air excitation never
+    assert np.all(keep[np.asarray(win.log_index) == 0])
+    link, _ = S._links(select_windows(win, keep))
+    kept = np.flatnonzero(keep)
+    gap = np.diff(kept) > 1
+    assert np.all(link[:-1][gap] == 0)
 
 
 def test_excite_writes_a_recordable_design(tmp_path):

@@ -345,6 +345,29 @@ def test_rollout_matches_solve_ivp(scen, default_runs, with_soil, a):
         assert np.all(traj.cut == 0)
 
 
+def test_rollout_takes_one_force_per_substep(scen, default_runs):
+    """``(N, substeps, 3)`` forces: the same force in every sub-step is the held
+    force exactly; a force that changes between sub-steps acts where it is
+    given (the 5 ms periods of a 200 Hz log, replayed with the closed loop's
+    1 ms forces, reproduce the closed loop's states)."""
+    r = default_runs["paper-acceleration"]
+    a, n = 2000, 60  # 60 ms of the drag, in 5 ms periods of 5 sub-steps
+    forces = np.asarray(r.ram_force[a:a + 5 * n]).reshape(n, 5, 3)
+    q0, qd0 = r.q[a], r.qd[a]
+    cut0 = float(r.fill[a] * scen.soil.V_b / (scen.soil.b * scen.soil.h))
+    args = (scen.machine, q0, qd0)
+    env = (5e-3, scen.soil, scen.contact, cut0)
+    held = jax.device_get(rollout(*args, forces[:, 0], *env, substeps=5))
+    same = jax.device_get(rollout(*args, np.repeat(forces[:, :1], 5, axis=1), *env, substeps=5))
+    np.testing.assert_array_equal(same.q, held.q)
+    np.testing.assert_array_equal(same.cut, held.cut)
+    per_step = jax.device_get(rollout(*args, forces, *env, substeps=5))
+    np.testing.assert_allclose(per_step.q[1:], np.asarray(r.q)[a + 5:a + 5 * n + 1:5], rtol=0, atol=1e-6)
+    assert np.max(np.abs(held.q[1:] - np.asarray(r.q)[a + 5:a + 5 * n + 1:5])) > 1e-5  # holding is an error here
+    with pytest.raises(ValueError, match="ram_forces: .* needs 5 forces per period"):
+        rollout(*args, forces[:, :4], *env, substeps=5)
+
+
 # ----------------------------------------------------------------------------- gradients
 
 GRAD_SLICE = slice(1800, 2201)  # 0.4 s of the drag, edge 0.5 m deep, the cut grows from 0 to ~0.4 m
