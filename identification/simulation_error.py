@@ -741,7 +741,7 @@ def simulation_problem(
     *,
     soil: AlekseevaSoil | None = None,
     contact: SoilContact | None = None,
-    window_s: float = 1.0,
+    window_s: float = 0.1,
     fit: Sequence[str] = ("inertial", "friction", "soil"),
     sensors: Sequence[str] = (),
     prior: float | Mapping[str, float] | None = None,
@@ -1136,7 +1136,7 @@ def fit_simulation_error(
     *,
     soil: AlekseevaSoil | None = None,
     contact: SoilContact | None = None,
-    window_s: float = 1.0,
+    window_s: float = 0.1,
     fit: Sequence[str] = ("inertial", "friction", "soil"),
     sensors: Sequence[str] = (),
     prior: float | Mapping[str, float] | None = None,
@@ -1173,7 +1173,8 @@ def fit_simulation_error(
             ``eps``; ``k_p``, ``N``, geometry held) and its contact (use
             ``mode="smooth"``: the hard switch has no derivative), or None (free
             air; ``"soil"`` is then dropped from ``fit``).
-        window_s: window length, s, when logs are given.
+        window_s: window length, s, when logs are given (default 0.1: long open-loop
+            windows drift far from the data from a poor start and can diverge in the soil).
         fit: groups of physical constants to fit (``"inertial"``,
             ``"friction"``, ``"soil"``); may be empty when ``sensors`` are fitted.
         sensors: sensor terms to fit, a subset of :data:`SENSOR_TERMS`.
