@@ -223,6 +223,17 @@ def test_simulation_method_through_the_pipeline():
     assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
 
 
+def test_equation_fit_shows_its_steps(tmp_path):
+    """While L-BFGS iterates, the CLI prints its step and cost (at most once a
+    second) and the stage's last report."""
+    code, _, stderr = run_main(["identify", "--soil", "dry_sand", "--method", "equation", "--no-figures", "--out", tmp_path / "eq"])
+    assert code == 0, stderr
+    lines = [line for line in stderr.splitlines() if "L-BFGS: step" in line]
+    assert lines and lines[-1].endswith("(done)") and "of at most 1000, cost " in lines[-1], stderr
+    steps = [int(line.split("step ")[1].split(" ")[0]) for line in lines]
+    assert steps == sorted(steps)
+
+
 def test_simulation_windows_leave_out_stalls():
     """The shipped digs: windows with the edge stalled in the soil (within half
     a smoothing window) are left out, the others kept, and a kept window
