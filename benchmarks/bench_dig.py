@@ -52,6 +52,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     ap.add_argument("--batch", type=int, default=0, help="also time a vmap over this many soils (k_s varied)")
     ap.add_argument("--no-gradient", action="store_true", help="skip the reverse-mode rows")
+    ap.add_argument("--chunk-ab", action="store_true",
+                    help="also time the float64 forward run with a plain scan (chunk=1) against the default chunked scan, interleaved")
     ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args(argv)
     if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
@@ -86,12 +88,23 @@ def main(argv=None):
 
     m, soil, contact, ctrl, ref = scen.machine, scen.soil, scen.contact, scen.controller, ref64
 
+    if args.chunk_ab:
+        fargs = (m, soil, contact, ctrl, ref)
+        progs = {c: simulate.lower(*fargs, record=False, chunk=c).compile() for c in (1, None)}
+        times = {c: [] for c in progs}
+        for _ in range(max(3, args.repeats)):
+            for c, prog in progs.items():
+                times[c].append(_time(prog, fargs, 1))
+        for c, ts in times.items():
+            label = "plain scan (chunk=1)" if c == 1 else "chunked (default)"
+            print(f"chunk-ab float64 {label:22s} run={statistics.median(ts) * 1e3:8.2f} ms")
+
     if args.batch:
         # a batch of digs over soils: the Monte-Carlo shape of the work
         k_s = jnp.linspace(0.5, 1.5, args.batch) * soil.k_s
 
         def batch_mse(ks):
-            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False).summary.mse  # noqa: E731
+            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False, chunk=1).summary.mse  # noqa: E731
             return jax.vmap(one)(ks)
 
         t0 = time.perf_counter()

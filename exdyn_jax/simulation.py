@@ -330,6 +330,59 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
     return f, load
 
 
+# XLA:CPU runs a loop body's kernels one after the other, without the cost of
+# its concurrent scheduler, only if every buffer they touch is at most 512
+# bytes (ThunkExecutor's execute_sequential_buffer_threshold). Slicing each
+# step's row out of the (N, K) table of per-step inputs touches the whole
+# table. An inner scan over chunks of a few rows touches only the chunk.
+_SEQUENTIAL_BYTES = 512
+
+
+def _chunk_rows(table) -> int:
+    """Rows of the per-step input ``table`` ``(N, K)`` per inner scan: as many as
+    fit in XLA:CPU's sequential-execution threshold, or 1 (no chunks)."""
+    rows = _SEQUENTIAL_BYTES // (table.shape[1] * table.dtype.itemsize)
+    return rows if rows >= 2 else 1
+
+
+def _scan_in_chunks(step, carry, xs, chunk: int, unroll: int = 1):
+    """``lax.scan(step, carry, xs)`` as an outer scan over chunks of ``chunk``
+    steps and an inner scan over each chunk; the same results to the bit.
+
+    The steps are padded to a whole number of chunks by repeating the last
+    input; a padded step leaves the carry as it was, and its outputs are
+    dropped. Measured on the paper's 5 s dig (same process, interleaved,
+    ``benchmarks/bench_dig.py --chunk-ab``): the forward run 43.9 -> 35.1 ms,
+    recording 36.7 -> 32.2 ms; the checkpointed gradient of a 1 s dig is the
+    same within noise (220 against 212 ms)."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if chunk <= 1 or n < 2 * chunk:
+        return jax.lax.scan(step, carry, xs, unroll=unroll)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+
+    def blocks(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
+        return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    live = (jnp.arange(n_chunks * chunk) < n).reshape(n_chunks, chunk)
+
+    def inner(c, inputs):
+        x, ok = inputs
+        new, y = step(c, x)
+        if pad:
+            new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, c)
+        return new, y
+
+    def outer(c, inputs):
+        return jax.lax.scan(inner, c, inputs, unroll=unroll)
+
+    carry, ys = jax.lax.scan(outer, carry, (jax.tree_util.tree_map(blocks, xs), live))
+    ys = jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:n], ys)
+    return carry, ys
+
+
 def _follow(tree, ref):
     """``tree`` unchanged in value, but traced as depending on the scalar ``ref``.
 
@@ -497,7 +550,7 @@ def _summary(env, t0, period, n: int, final: PlantState, acc) -> SimSummary:
     )
 
 
-@functools.partial(jax.jit, static_argnames=("substeps", "record", "checkpoint", "unroll"))
+@functools.partial(jax.jit, static_argnames=("substeps", "record", "checkpoint", "unroll", "chunk"))
 def simulate(
     machine: Machine,
     soil,
@@ -515,6 +568,7 @@ def simulate(
     record: bool = True,
     checkpoint: bool = False,
     unroll: int = 1,
+    chunk: int | None = None,
 ) -> SimResult:
     """Simulate the closed-loop dig.
 
@@ -538,6 +592,11 @@ def simulate(
         record: store the signals (static); ``False`` keeps only the summary.
         checkpoint: rematerialise each step in reverse mode (static; saves memory).
         unroll: ``lax.scan`` unroll factor (static).
+        chunk: steps per inner scan (static). ``None`` picks the most that keep
+            XLA:CPU's loop body on its sequential executor (see
+            :func:`_scan_in_chunks`; 4 for the paper's dig in float64), 1 is a
+            plain scan. Pass 1 under ``vmap``: batched, the chunks no longer fit,
+            and they only add compile time.
 
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
@@ -590,7 +649,7 @@ def simulate(
     varying = _varying_axes((machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key))
     if varying:  # vmapped inside shard_map: the carry varies over the same mesh axes as the inputs
         packed0 = _as_varying(packed0, varying)
-    packed, rec = jax.lax.scan(step, packed0, xs, unroll=unroll)
+    packed, rec = _scan_in_chunks(step, packed0, xs, _chunk_rows(xs[1]) if chunk is None else int(chunk), unroll=unroll)
     final, _, acc = _unpack_carry(packed)
     summary = _summary(env, ref.t[0], period, n, final, acc)
     if not record:

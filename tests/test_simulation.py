@@ -345,6 +345,26 @@ def test_rollout_matches_solve_ivp(scen, default_runs, with_soil, a):
         assert np.all(traj.cut == 0)
 
 
+def test_chunked_scan_is_the_plain_scan(scen, ref):
+    """The chunks of steps the simulator scans by default (for XLA:CPU's
+    sequential executor) give the plain scan's results bit for bit, with a
+    padded last chunk (1001 steps in chunks of 4), recorded or not, with
+    sensor noise and delay (more input columns, smaller chunks)."""
+    from exdyn_jax.simulation import _chunk_rows, _reference_columns
+
+    short = Reference(*[jnp.asarray(f[1000:2001]) for f in ref])
+    assert _chunk_rows(_reference_columns(short)) >= 2
+    noisy = dataclasses.replace(scen.controller, noise_q=jnp.float64(1e-4), noise_qd=jnp.float64(1e-3), delay=1)
+    for ctrl, key in ((scen.controller, None), (noisy, jax.random.PRNGKey(3))):
+        for record in (True, False):
+            a = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record, chunk=1)
+            b = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record)
+            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+            if record:
+                assert b.q.shape == (1001, 3)
+
+
 def test_rollout_takes_one_force_per_substep(scen, default_runs):
     """``(N, substeps, 3)`` forces: the same force in every sub-step is the held
     force exactly; a force that changes between sub-steps acts where it is

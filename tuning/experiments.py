@@ -364,7 +364,8 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
     ref = Reference(t=t, cartesian=jnp.broadcast_to(cart, (n, 3)), cartesian_rate=zeros, q=jnp.broadcast_to(q_d, (n, 3)), qd=zeros, qdd=zeros)
     ctrl = Controller(gains=gains, mass_offset=mass_offset)
     res = simulate(
-        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload), substeps=substeps
+        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload), substeps=substeps,
+        chunk=1,  # vmapped over the experiments: a plain scan (see simulate's chunk)
     )
     y = res.q @ joint_onehot - q_start @ joint_onehot
     target = (q_end - q_start) @ joint_onehot
