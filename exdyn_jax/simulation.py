@@ -213,12 +213,10 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
         raise ValueError(f"ram_forces: (N, substeps, 3) needs {substeps} forces per period, got shape {forces.shape}")
 
     def step(state, f):
-        if f.ndim == 1:  # held over the period
-            new = _integrate_period(machine, env, state, (f[0], f[1], f[2]), h, substeps)
-        else:  # one force per sub-step
-            new = state
-            for j in range(substeps):  # static, small
-                new = rk4_step(machine, env, new, (f[j, 0], f[j, 1], f[j, 2]), h)
+        new = state
+        for j in range(substeps):  # static, small
+            fj = f if f.ndim == 1 else f[j]  # held over the period, or one force per sub-step
+            new = rk4_step(machine, env, new, (fj[0], fj[1], fj[2]), h)
         return new, new
 
     if checkpoint:

@@ -83,13 +83,13 @@ from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
-from identification.progress import ProgressFn, run_in_blocks, strongly_typed
 from identification.least_squares import (
     _check_time,
     _row_weights,
     check_soil_groups,
     joint_torques,
 )
+from identification.progress import ProgressFn, run_in_blocks, strongly_typed
 from identification.regressor import (
     FRICTION_NAMES,
     LINK_LABELS,

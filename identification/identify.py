@@ -161,6 +161,12 @@ def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
     return np.convolve(mask.astype(float), np.ones(2 * half + 1), mode="same") > 0
 
 
+def _stalled(machine: Machine, log: DigLog, stall_speed: float) -> np.ndarray:
+    """``(N,)`` bool: the edge is in the soil and slower than ``stall_speed`` (m/s)."""
+    speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
+    return log.engaged & (speed < stall_speed)
+
+
 def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, stall_speed: float = DEFAULT_STALL_SPEED,
                   switch_fraction: float | None = DEFAULT_SWITCH_FRACTION) -> np.ndarray:
     """``(N,)`` bool: the samples of ``log`` the equation-error estimators use
@@ -175,9 +181,7 @@ def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, 
         keep[:half] = False
         keep[n - half:] = False
     if exclude_stall:
-        speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
-        stall = log.engaged & (speed < stall_speed)
-        keep &= ~_dilate(stall, half)  # the smoothing spreads a stall over its window
+        keep &= ~_dilate(_stalled(machine, log, stall_speed), half)  # the smoothing spreads a stall over its window
     if switch_fraction:
         push = np.asarray(ram_force_limits(machine)[1], np.float64)
         jump = np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push
@@ -218,9 +222,8 @@ def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *,
         return keep
     m = np.shape(windows.t)[1]
     for i, log in enumerate(logs):
-        speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
         half = (log.smoothing.window_samples or 1) // 2
-        stall = _dilate(log.engaged & (speed < stall_speed), max(half, 1))
+        stall = _dilate(_stalled(machine, log, stall_speed), max(half, 1))
         for w in np.flatnonzero(np.asarray(windows.log_index) == i):
             a = int(windows.start[w])
             keep[w] = not stall[a:a + m].any()

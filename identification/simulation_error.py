@@ -90,6 +90,8 @@ from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
+from identification.block_normal import solve as block_solve
 from identification.data import DigLog, Windows, split_windows
 from identification.equation_error import (
     IS_LOG,
@@ -106,9 +108,12 @@ from identification.equation_error import (
     to_physical,
     unconstrained_names,
 )
-from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
-from identification.block_normal import solve as block_solve
-from identification.progress import FitProgress, ProgressFn, run_in_blocks, strongly_typed
+from identification.progress import (
+    FitProgress,
+    ProgressFn,
+    run_in_blocks,
+    strongly_typed,
+)
 from identification.regressor import LINK_LABELS, parameter_vector
 
 # The three stages of the fit, as named in the progress reports.
@@ -462,35 +467,50 @@ def _assemble(problem: SimulationProblem, x, blocks):
     return H + jx.T @ jx, g + jx.T @ rx, cost
 
 
+def _shift_prev(a):
+    """Window ``w`` gets window ``w - 1``'s entry (zero for the first)."""
+    return jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])
+
+
+def _shift_next(a):
+    """Window ``w`` gets window ``w + 1``'s entry (zero for the last)."""
+    return jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])
+
+
+def _continuity_weights(problem: SimulationProblem):
+    """``(W, n_s)`` weights of each window's continuity rows ``scale * (end_w -
+    s_{w+1})`` (zero where no window follows), and ``(W,)`` weights of the pin
+    rows on the cut length (None without a soil)."""
+    w = problem.n_windows
+    scale = problem.link[:, None] * problem.defect_scale[None, :] * (jnp.arange(w) < w - 1)[:, None]
+    c_pin = None if problem.soil is None else problem.first * problem.defect_scale[6]
+    return scale, c_pin
+
+
 def _assemble_blocks(problem: SimulationProblem, x, blocks):
     """``(BlockNormal, cost)``: the Gauss-Newton matrix and gradient of
     :func:`_assemble` in block form (:mod:`identification.block_normal`),
     without ever forming the ``(W n_s)^2`` state block."""
     n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
     k = len(problem.free)
-    dtype = x.dtype
     params, states = x[:n_p], x[n_p:].reshape(w, n_s)
     rows, ends, jac = blocks
     r_len = rows.shape[1]
     jr, je = jac[:, :r_len], jac[:, r_len:]  # data rows and end state against (p, s_w)
     gram = jnp.einsum("wri,wrj->wij", jr, jr)
     grad = jnp.einsum("wri,wr->wi", jr, rows)
-    # continuity rows of window w: scale * (end_w - s_{w+1}); none after the last window
-    scale = problem.link[:, None] * problem.defect_scale[None, :]  # (W, n_s)
-    scale = scale * (jnp.arange(w) < w - 1)[:, None]
-    rc = scale * (ends - jnp.concatenate([states[1:], jnp.zeros_like(states[:1])]))
+    scale, c_pin = _continuity_weights(problem)
+    rc = scale * (ends - _shift_next(states))  # continuity rows
     cp = scale[:, :, None] * je[:, :, :n_p]  # (W, n_s, n_p)
     cs = scale[:, :, None] * je[:, :, n_p:]  # (W, n_s, n_s) against s_w; against s_{w+1}: -diag(scale)
-    shift = lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])  # window w gets window w - 1's
     hpp = gram[:, :n_p, :n_p].sum(0) + jnp.einsum("wsp,wsq->pq", cp, cp)
-    hps = gram[:, :n_p, n_p:] + jnp.einsum("wsp,wst->wpt", cp, cs) - shift(cp * scale[:, :, None]).swapaxes(1, 2)
-    hss = gram[:, n_p:, n_p:] + jnp.einsum("wsa,wsb->wab", cs, cs) + jax.vmap(jnp.diag)(shift(scale**2))
+    hps = gram[:, :n_p, n_p:] + jnp.einsum("wsp,wst->wpt", cp, cs) - _shift_prev(cp * scale[:, :, None]).swapaxes(1, 2)
+    hss = gram[:, n_p:, n_p:] + jnp.einsum("wsa,wsb->wab", cs, cs) + jax.vmap(jnp.diag)(_shift_prev(scale**2))
     hsn = -cs.swapaxes(1, 2) * scale[:, None, :]
     gp = grad[:, :n_p].sum(0) + jnp.einsum("wsp,ws->p", cp, rc)
-    gs = grad[:, n_p:] + jnp.einsum("wsa,ws->wa", cs, rc) - shift(scale * rc)
+    gs = grad[:, n_p:] + jnp.einsum("wsa,ws->wa", cs, rc) - _shift_prev(scale * rc)
     cost = jnp.sum(rows * rows) + jnp.sum(rc * rc)
-    if problem.soil is not None:  # pin rows on the cut length at each log's start
-        c_pin = problem.first * problem.defect_scale[6]
+    if c_pin is not None:  # pin rows on the cut length at each log's start
         r_pin = c_pin * (states[:, 6] - problem.cut_start)
         hss = hss.at[:, 6, 6].add(c_pin**2)
         gs = gs.at[:, 6].add(c_pin * r_pin)
@@ -501,7 +521,7 @@ def _assemble_blocks(problem: SimulationProblem, x, blocks):
     hpp = hpp.at[jnp.arange(k), jnp.arange(k)].add(root**2)
     gp = gp.at[:k].add(root * r_prior)
     cost = 0.5 * (cost + jnp.sum(r_prior * r_prior))
-    return BlockNormal(hpp, hps, hss, hsn.astype(dtype), gp, gs), cost
+    return BlockNormal(hpp, hps, hss, hsn, gp, gs), cost
 
 
 def _normal_equations(problem: SimulationProblem, x):
@@ -878,15 +898,14 @@ def _projected_rows(problem: SimulationProblem, blocks, x):
     continuity rows make it stiff), a state without any effect (zero
     diagonal) gets a unit pivot and so a zero row of ``X``, and two rounds of
     iterative refinement make the projection exact to rounding."""
-    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    n_p = problem.n_parameters
     rows, _, jac = blocks
     r_len = rows.shape[1]
     A, B = jac[:, :r_len, n_p:], jac[:, :r_len, :n_p]  # data rows against s_w and p
     cs, cp = jac[:, r_len:, n_p:], jac[:, r_len:, :n_p]  # end state against s_w and p
-    scale = problem.link[:, None] * problem.defect_scale[None, :] * (jnp.arange(w) < w - 1)[:, None]
+    scale, c_pin = _continuity_weights(problem)
     cs, cp = scale[:, :, None] * cs, scale[:, :, None] * cp  # continuity rows; against s_{w+1}: -diag(scale)
-    has_pin = problem.soil is not None
-    c_pin = problem.first * problem.defect_scale[6] if has_pin else None
+    has_pin = c_pin is not None
     normal, _ = _assemble_blocks(problem, x, blocks)
     d = jnp.sqrt(jnp.diagonal(normal.hss, axis1=1, axis2=2))  # (W, n_s)
     unit = jnp.where(d > 0, d, 1.0)
@@ -897,17 +916,14 @@ def _projected_rows(problem: SimulationProblem, blocks, x):
     def solve(rhs):  # T^{-1} rhs, rhs (W, n_s, n_p)
         return tridiagonal_solve(t_diag, t_up, rhs / unit[:, :, None]) / unit[:, :, None]
 
-    shift_next = lambda a: jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])  # window w gets window w + 1's
-    shift_prev = lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])  # window w gets window w - 1's
-
     def reduced(X):
         data = B - jnp.einsum("wra,wap->wrp", A, X)
-        cont = cp - jnp.einsum("wsa,wap->wsp", cs, X) + scale[:, :, None] * shift_next(X)
+        cont = cp - jnp.einsum("wsa,wap->wsp", cs, X) + scale[:, :, None] * _shift_next(X)
         pin = -c_pin[:, None] * X[:, 6, :] if has_pin else None
         return data, cont, pin
 
     def back(data, cont, pin):  # J_s^T (reduced rows)
-        out = jnp.einsum("wra,wrp->wap", A, data) + jnp.einsum("wsa,wsp->wap", cs, cont) - shift_prev(scale[:, :, None] * cont)
+        out = jnp.einsum("wra,wrp->wap", A, data) + jnp.einsum("wsa,wsp->wap", cs, cont) - _shift_prev(scale[:, :, None] * cont)
         if has_pin:
             out = out.at[:, 6, :].add(c_pin[:, None] * pin)
         return out
