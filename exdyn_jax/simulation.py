@@ -156,11 +156,22 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
     # the stage carry is one flat array: XLA:CPU emits a kernel per carry element
     def stage(carry, coef):
         trial, total = carry[:7], carry[7:]
-        k = _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
+        k = _stage_derivative(trial, machine, env, ram_forces)
         return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
 
     out, _ = jax.lax.scan(stage, jnp.concatenate([x0, x0]), jnp.stack([offsets, weights], axis=1))
     return _unflat(out[7:])
+
+
+# Rematerialised in reverse mode (the forward pass is unchanged): otherwise the
+# stage scan stacks every intermediate of the right-hand side, about 280
+# scalars, as a (4,) residual, and XLA:CPU copies each of them between the
+# forward and the backward stage loops, a kernel apiece every step. Saving
+# only the stage's 7 inputs made the 1 s dig's gradient 2.2 times faster
+# (checkpointed 271 -> 122 ms) and its compile 21 -> 13 s.
+@functools.partial(jax.checkpoint, prevent_cse=False)  # inside a scan, which already keeps it apart
+def _stage_derivative(trial, machine: Machine, env: Environment | None, ram_forces):
+    return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
 
 
 def _flat(state: PlantState):
