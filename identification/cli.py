@@ -78,6 +78,10 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--window", type=positive, default=0.1, metavar="S",
                    help="window of the simulation-error fit, s (default 0.1: longer open-loop windows drift far from the "
                         "data and can diverge in the soil)")
+    g.add_argument("--start", choices=("auto", "ls", "prior"), default="auto",
+                   help="start of the simulation-error fit: 'ls', the physical machine nearest the prior with the "
+                        "least-squares base parameters; 'prior', the prior machine and soil; 'auto' (default), the one of "
+                        "the two with the lower cost at the start")
     g.add_argument("--sensors", default="", metavar="LIST",
                    help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
     g.add_argument("--form", choices=("integral", "acceleration"), default="integral",
@@ -467,7 +471,7 @@ def _run(args) -> int:
                          cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
                          window_s=args.window, sensors=sensors, steps=args.steps, progress=say, form=args.form,
                          interval_s=args.interval, hold=None if args.force_hold == "auto" else args.force_hold, reject=args.reject,
-                         switch_fraction=args.switch_fraction or None)
+                         switch_fraction=args.switch_fraction or None, start=args.start)
     except IdentifyError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

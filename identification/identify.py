@@ -63,6 +63,8 @@ from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
 
 METHODS = ("ls", "equation", "simulation")
+STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
+MISFIT_VARIANCE = 10.0  # above this residual variance (in angle-noise units) the simulation-error fit warns
 FORMS = ("integral", "acceleration")
 DEFAULT_INTERVAL_S = 0.1  # s: integral-form interval (20 samples at 200 Hz)
 FIT_GROUPS = ("inertial", "friction", "soil")
@@ -413,6 +415,7 @@ def identify(
     interval_s: float = DEFAULT_INTERVAL_S,
     hold: str | None = None,
     reject: float | None = None,
+    start: str = "auto",
 ) -> Identification:
     """Fit a machine (and soil) to recorded digs.
 
@@ -456,6 +459,12 @@ def identify(
         reject: outlier threshold of least squares in robust standard
             deviations (:func:`identification.least_squares.fit_least_squares`),
             or ``None``.
+        start: where the simulation-error fit starts (one of :data:`STARTS`):
+            ``"ls"``, the physical machine and soil nearest the prior with the
+            least-squares fit's base parameters (which every method computes
+            first); ``"prior"``, the prior machine and soil; ``"auto"``
+            (default), whichever of the two has the lower cost at the start.
+            The prior stays centred on ``machine`` and ``soil`` either way.
 
     Raises:
         IdentifyError: bad options, naming the option.
@@ -472,6 +481,8 @@ def identify(
         raise IdentifyError("logs: no logs given")
     if method not in METHODS:
         raise IdentifyError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if start not in STARTS:
+        raise IdentifyError(f"start: expected one of {', '.join(STARTS)}, got {start!r}")
     fit = tuple(fit)
     unknown = [g for g in fit if g not in FIT_GROUPS]
     if unknown or not fit:
@@ -640,17 +651,45 @@ def identify(
         timing_notes["simulation_windows"] = {"used": int(keep.sum()), "of": int(keep.size)}
         say(f"simulation error: {int(keep.sum())} of {keep.size} windows of {window_s:g} s"
             + (f" ({int((~keep).sum())} left out: the edge stalls in the soil)" if not keep.all() else ""))
+        start_values: Any = None
+        if start != "prior":
+            # the nonlinear fit from the linear one's estimate: nearer the optimum
+            # than the prior when the data determine it well, so fewer steps
+            # (on little data it can be farther: "auto" keeps the better of the two)
+            t1 = time.perf_counter()
+            start_machine, start_soil, _, mismatch = nearest_physical(machine, soil, B, ls.estimate, fit, None)
+            start_values = (start_machine, start_soil) if start == "ls" else [(machine, soil), (start_machine, start_soil)]
+            timing["start_s"] = time.perf_counter() - t1
+            timing_notes["start_base_mismatch"] = mismatch
         try:
             result = fit_simulation_error(machine, select_windows(windows, keep), soil=soil,
                                           contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
                                           prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, substeps=substeps,
                                           log_soils=None if soil is None else train_soils,
                                           log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
-                                          progress=steps_progress, force_hold=[_log_hold(log, hold) for log in train], **kwargs)
+                                          progress=steps_progress, force_hold=[_log_hold(log, hold) for log in train],
+                                          start=start_values, **kwargs)
         except FloatingPointError as exc:  # the rollouts diverge from the start: say which logs
             names = "; ".join(f"log {i} = {log.source or '(in memory)'}" for i, log in enumerate(train))
             raise IdentifyError(f"{exc} ({names})") from exc
         timing_notes["substeps"] = substeps
+        if start == "auto":
+            costs = result.start_costs
+            chosen = "ls" if costs[1] < costs[0] else "prior"
+            timing_notes["start_chosen"] = chosen
+            timing_notes["start_costs"] = {"prior": costs[0], "ls": costs[1]}
+            say(f"simulation error: started from the {'least-squares' if chosen == 'ls' else 'prior'} machine "
+                f"(cost at the start {min(costs):.6g} against {max(costs):.6g})")
+        if result.residual_variance > MISFIT_VARIANCE:
+            # the angle rows' model (white encoder noise only) does not hold: most often
+            # noise on the logged forces, which drives the open-loop rollouts off the path
+            rms = ", ".join(f"{1e3 * v:.3g}" for v in result.residual_rms)
+            note = (f"the simulated angles miss the logged ones by {rms} mrad RMS (residual variance "
+                    f"{result.residual_variance:.3g} times the angle noise's): the rollouts cannot follow these logs, "
+                    "and the errors assume they can. Noise on the logged forces does this; the integral-form fits "
+                    "('ls', 'equation') do not integrate the forces and suit such logs better")
+            timing_notes["misfit"] = note
+            say(f"simulation error: warning: {note}")
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, result.soil
         base_est, base_se = _base_from_physical(machine, result, B, used.soil, n_digs)
@@ -677,7 +716,7 @@ def identify(
     options = dict(method=method, form=form, interval_s=float(interval_s), reject=reject, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
                    exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed),
                    switch_fraction=switch_fraction, reweight=bool(reweight), prior=prior, prior_weight=float(prior_weight),
-                   window_s=float(window_s), sensors=list(sensors), **timing_notes)
+                   window_s=float(window_s), sensors=list(sensors), start=start if method == "simulation" else None, **timing_notes)
     return Identification(
         method=method, machine=fitted_machine, soils=fitted_soils, base_names=tuple(ls.names), base_estimate=np.asarray(base_est),
         base_std_error=np.asarray(base_se), result=result, ls=ls, train=train, holdout=held, masks=masks,

@@ -121,6 +121,11 @@ STAGES = ("window states", "all unknowns, soft continuity", "all unknowns, full 
 
 SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
 SOLVERS = ("block", "optimistix")
+# The soft-continuity stage also stops when an accepted step lowers its cost by
+# less than this fraction: with noisy forces it otherwise creeps along a flat
+# valley to its step limit (measured: 20 s of the benchmark's logs, cost
+# 573 238 at step 22 and 573 182 at step 100), and the last stage finishes the job.
+SOFT_FTOL = 1e-5
 _SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
 _SENSOR_NAMES = {
     "encoder_offset": tuple(f"encoder_offset{i}" for i in LINK_LABELS),
@@ -173,7 +178,9 @@ class SimulationProblem:
             starts a new chain of continuity, with its cut length free).
         defect_scale: ``(n_s,)`` weights of the continuity and pin rows.
         force_scale: ``(3,)`` N, the internal unit of the force biases (RMS logged force).
-        z0: ``(21,)`` unconstrained start values (prior centre).
+        z0: ``(21,)`` unconstrained values of the given machine and soil: the
+            prior centre, and the held (not fitted) entries.
+        z_start: ``(21,)`` unconstrained start values (``z0`` unless a ``start`` is given).
         prior_precision: ``(21,)`` ``prior_weight / s^2`` (0 where no prior).
         dt: sample period, s.
         log_index, start: ``(W,)`` int, where each window comes from.
@@ -203,6 +210,7 @@ class SimulationProblem:
     defect_scale: Any
     force_scale: Any
     z0: Any
+    z_start: Any
     prior_precision: Any
     dt: Any
     log_index: Any
@@ -244,9 +252,9 @@ class SimulationProblem:
 
 
 def initial_unknowns(problem: SimulationProblem):
-    """Start vector ``x0`` ``(n_p + W n_s,)``: ``z0`` of the fitted entries,
+    """Start vector ``x0`` ``(n_p + W n_s,)``: ``z_start`` of the fitted entries,
     neutral sensors, the window start states."""
-    z = jnp.asarray(problem.z0)[jnp.asarray(problem.free, dtype=int)]
+    z = jnp.asarray(problem.z_start)[jnp.asarray(problem.free, dtype=int)]
     return jnp.concatenate([z, jnp.zeros(problem.n_sensor, z.dtype), jnp.asarray(problem.states0).reshape(-1)])
 
 
@@ -532,7 +540,7 @@ def _normal_equations(problem: SimulationProblem, x):
 
 
 def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int,
-                  progress: ProgressFn | None = None, stage: str = "Levenberg-Marquardt"):
+                  progress: ProgressFn | None = None, stage: str = "Levenberg-Marquardt", ftol: float = 0.0):
     """Levenberg-Marquardt on the block normal equations.
 
     Marquardt's diagonal scaling with Nielsen's damping update (damping kept
@@ -545,8 +553,9 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     rows and Jacobian blocks at once, so the Jacobian graph is compiled once)
     and keeps it if the cost fell by at least 1e-4 of the predicted
     reduction. Stops when an accepted step moves every unknown by at most
-    ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or after
-    ``max_steps`` evaluations.
+    ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or when
+    an accepted step lowers the cost by at most ``ftol`` of it (0 disables
+    that test), or after ``max_steps`` evaluations.
 
     The loop (:func:`_lm_advance`) takes its step limit at run time, so one
     compiled program serves every stage and every ``max_steps``; with
@@ -561,7 +570,7 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     states_only = jnp.asarray(states_only)
 
     def advance(c, limit):
-        return _lm_advance(problem, c, jnp.asarray(limit), rtol, atol, max_step, states_only)
+        return _lm_advance(problem, c, jnp.asarray(limit), rtol, atol, max_step, states_only, ftol)
 
     def status(c):
         return int(c["k"]), float(c["cost"]), bool(c["done"])
@@ -600,7 +609,7 @@ def _lm_start(problem: SimulationProblem, x0):
 
 
 @jax.jit
-def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only):
+def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only, ftol=0.0):
     """Levenberg-Marquardt steps from ``carry`` until its counter reaches ``limit``
     or it stops (see :func:`_run_block_lm`). The normal equations stay in block
     form (:mod:`identification.block_normal`): each step costs ``O(W)`` in the
@@ -639,6 +648,8 @@ def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, 
         ok = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(normal.gp)) & jnp.all(jnp.isfinite(normal.gs)) & (rho > 1e-4)
         step = c["trial"] - c["x"]
         small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(c["x"])) & (jnp.abs(actual) <= atol + rtol * cost_trial)
+        # the cost has stopped falling: a creep along a flat valley of the cost
+        small = small | (jnp.isfinite(c["cost"]) & (actual <= ftol * cost_trial))
         pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
         x, blocks, normal, cost = pick((c["trial"], blocks, normal, cost_trial), (c["x"], c["blocks"], c["normal"], c["cost"]))
         lam, nu = c["lam"], c["nu"]
@@ -773,6 +784,7 @@ def simulation_problem(
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
     force_hold: str | Sequence[str] = "zero-order",
+    start: tuple[Machine, AlekseevaSoil | None] | None = None,
 ) -> SimulationProblem:
     """Check the inputs and build the :class:`SimulationProblem` (arguments as
     :func:`fit_simulation_error`)."""
@@ -841,6 +853,9 @@ def simulation_problem(
             raise ValueError(f"machine/soil: start value of {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p0[i]}")
     widths = _prior_widths(prior, free)
     z0 = np.where(IS_LOG, np.log(np.where(IS_LOG & (p0 > 0), p0, 1.0)), p0)
+    z_start = z0
+    if start is not None:
+        z_start = _start_values(start, soil, free, z0)
     dtype = jnp.result_type(float)
     if dtype != jnp.float64:
         warnings.warn("fit_simulation_error: JAX is not in float64 (enable jax_enable_x64); accuracy is limited to float32", stacklevel=3)
@@ -868,12 +883,32 @@ def simulation_problem(
         t=a(win.t), q_measured=a(q_meas), weights=a(np.broadcast_to(1.0 / noise, q_meas.shape)), forces=a(forces),
         states0=a(states0), cut_start=a(cut), link=a(link), first=a(first * (np.asarray(win.start) == 0)),
         defect_scale=a(continuity_weight * scale), force_scale=a(force_scale),
-        z0=a(z0), prior_precision=a(prior_weight / widths**2), dt=a(dt),
+        z0=a(z0), z_start=a(z_start), prior_precision=a(prior_weight / widths**2), dt=a(dt),
         log_index=np.asarray(win.log_index), start=np.asarray(win.start),
         window_geometry=window_geometry, window_ground=window_ground,
         force_slope=a(_force_slopes(force_hold, win)),
         free=tuple(int(i) for i in free), sensors=sensors, substeps=int(substeps), pad=pad,
     )
+
+
+def _start_values(start, soil, free, z0):
+    """``z`` of ``start = (machine, soil)`` on the fitted entries, ``z0`` elsewhere."""
+    if not (isinstance(start, tuple) and len(start) == 2 and isinstance(start[0], Machine)):
+        raise TypeError(f"start: expected (Machine, AlekseevaSoil or None), got {type(start).__name__}")
+    start_machine, start_soil = start
+    if (start_soil is None) != (soil is None) or (start_soil is not None and not isinstance(start_soil, AlekseevaSoil)):
+        raise TypeError("start: its soil must be an AlekseevaSoil when the fit has a soil, and None when it has not")
+    if start_soil is not None:
+        for field in dataclasses.fields(start_soil):
+            if np.shape(getattr(start_soil, field.name)) != ():
+                raise ValueError(f"start: soil.{field.name} must be a scalar, got shape {np.shape(getattr(start_soil, field.name))}")
+    p = physical_values(start_machine, start_soil)
+    z = np.array(z0, dtype=np.float64)
+    for i in free:
+        if IS_LOG[i] and not p[i] > 0:
+            raise ValueError(f"start: {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p[i]}")
+        z[i] = np.log(p[i]) if IS_LOG[i] else p[i]
+    return z
 
 
 # ----------------------------------------------------------------------------- uncertainty
@@ -986,6 +1021,8 @@ class SimulationFitResult:
         converged: whether the solver met its tolerances.
         solver: ``"block"`` or ``"optimistix"``.
         problem: the :class:`SimulationProblem`; x: ``(n_p + W n_s,)`` the solution.
+        start_costs: with several ``start`` candidates, the soft-continuity
+            cost at each (the fit started from the lowest); else ``()``.
     """
 
     machine: Machine
@@ -1022,6 +1059,7 @@ class SimulationFitResult:
     solver: str
     problem: SimulationProblem
     x: np.ndarray
+    start_costs: tuple[float, ...] = ()
 
     def theta(self) -> np.ndarray:
         """The linear parameter vector ``(21,)`` of the fitted machine and soil
@@ -1164,6 +1202,7 @@ def fit_simulation_error(
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
     force_hold: str | Sequence[str] = "zero-order",
+    start: tuple[Machine, AlekseevaSoil | None] | Sequence[tuple[Machine, AlekseevaSoil | None]] | None = None,
     solver: str = "block",
     max_steps: int = 100,
     state_steps: int = 20,
@@ -1177,8 +1216,9 @@ def fit_simulation_error(
     multiple shooting through the open-loop rollout.
 
     Args:
-        machine: the nominal machine: start point (and prior centre); its
-            kinematics, rams, gravity and friction velocity scale are known.
+        machine: the nominal machine: prior centre (and start point, unless
+            ``start`` is given); its kinematics, rams, gravity and friction
+            velocity scale are known.
         logs_or_windows: a :class:`~identification.data.DigLog`, a sequence of
             them (cut into windows of ``window_s``), or
             :class:`~identification.data.Windows` already cut. Uses
@@ -1214,6 +1254,14 @@ def fit_simulation_error(
             controller's rate) or ``"linear"`` (interpolated between samples,
             one force per RK4 sub-step: for logs sampled slower than the
             controller ran); one value, or one per log.
+        start: ``(machine, soil)`` whose fitted constants start the fit (for
+            example the least-squares fit's nearest physical machine); a list
+            of such pairs, of which the fit starts from the one with the lowest
+            soft-continuity cost at the window states' start values (one
+            evaluation each; ``exdyn identify`` offers the prior and least
+            squares' machine); ``None`` starts from ``machine`` and ``soil``.
+            The prior stays centred on ``machine`` and ``soil``, and the
+            constants not fitted are theirs.
         solver: ``"block"`` (block Levenberg-Marquardt, default) or
             ``"optimistix"`` (``optimistix.LevenbergMarquardt`` on the dense Jacobian).
         max_steps: step limit of each of the two parameter stages.
@@ -1245,18 +1293,32 @@ def fit_simulation_error(
         machine, logs_or_windows, soil=soil, contact=contact, window_s=window_s, fit=fit, sensors=sensors,
         prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, continuity_weight=continuity_weight,
         max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds, force_hold=force_hold,
+        start=start if isinstance(start, tuple) else None,
     )
-    x0 = initial_unknowns(problem)
     # soft continuity (as much as one angle sample) for the first two stages
     soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
     lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
+    start_costs: tuple[float, ...] = ()
+    if start is not None and not isinstance(start, tuple):
+        candidates = list(start)
+        if not candidates:
+            raise ValueError("start: an empty list of start candidates")
+        starts = [jnp.asarray(_start_values(c, problem.soil, problem.free, np.asarray(problem.z0))) for c in candidates]
+        # one evaluation each, by the compiled loop the first stage runs anyway
+        start_costs = tuple(float(_run_block_lm(dataclasses.replace(soft, z_start=z), initial_unknowns(dataclasses.replace(soft, z_start=z)),
+                                                rtol, atol, max_step, True, max_steps=1)[4]) for z in starts)
+        finite = [c if np.isfinite(c) else np.inf for c in start_costs]
+        best = int(np.argmin(finite))
+        problem = dataclasses.replace(problem, z_start=starts[best])
+        soft = dataclasses.replace(soft, z_start=starts[best])
+    x0 = initial_unknowns(problem)
     x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0])
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
     if solver == "block":
         # the soft stage need not be converged tightly: the last stage finishes the job
         x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
-                                           progress=progress, stage=STAGES[1])
+                                           progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
         x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2])
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
     else:
@@ -1279,7 +1341,8 @@ def fit_simulation_error(
         raise FloatingPointError(f"fit_simulation_error: the cost is {cost} after {steps} steps (the rollout diverged)")
     if not converged:
         warnings.warn(f"fit_simulation_error: {solver} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
-    return _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
+    out = _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
+    return dataclasses.replace(out, start_costs=start_costs)
 
 
 def _nonfinite_message(problem: SimulationProblem, x) -> str:

@@ -291,6 +291,26 @@ def test_residual_gradients(tiny):
     assert x.shape == (n_p + 2 * 7,)
 
 
+def test_start_moves_the_start_not_the_prior(scen, sim, nominal, true_machine, true_soil, start_soil):
+    """``start`` sets the fitted constants' start values; the prior centre and the
+    constants not fitted stay those of the machine and soil given."""
+    log = make_log(scen, sim, nominal)
+    kw = dict(soil=start_soil, contact=scen.contact, window_s=0.1, fit=("inertial", "friction"), prior=0.5)
+    plain = S.simulation_problem(nominal, log, **kw)
+    moved = S.simulation_problem(nominal, log, **kw, start=(true_machine, true_soil))
+    np.testing.assert_array_equal(moved.z0, plain.z0)
+    z_true = np.asarray(S.simulation_problem(true_machine, log, **{**kw, "soil": true_soil}).z0)
+    free = np.asarray(moved.free)
+    np.testing.assert_allclose(np.asarray(moved.z_start)[free], z_true[free], rtol=1e-15)
+    held = np.setdiff1d(np.arange(np.size(moved.z0)), free)  # the soil constants are not fitted here
+    assert held.size and np.array_equal(np.asarray(moved.z_start)[held], np.asarray(plain.z0)[held])
+    np.testing.assert_allclose(S.initial_unknowns(moved)[:free.size], z_true[free], rtol=1e-15)
+    with pytest.raises(TypeError, match="start: expected"):
+        S.simulation_problem(nominal, log, **kw, start=true_machine)
+    with pytest.raises(TypeError, match="start: its soil must be"):
+        S.simulation_problem(nominal, log, **kw, start=(true_machine, None))
+
+
 def test_delay_shifts_the_forces(tiny):
     """A delay of exactly one sample drives each window with the next samples."""
     problem = tiny

@@ -210,8 +210,10 @@ def test_simulation_method_through_the_pipeline():
     log = load_logs([example_logs()[0]], machine=koivo1996())[0]
     assert log.meta.get("free_air") is True
     short = _crop(log, 401)
-    ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30)
+    ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
+                     start="prior")
     assert ident.method == "simulation" and ident.options["substeps"] == 5  # 200 Hz log, RK4 at 1 ms
+    assert ident.options["start"] == "prior" and "start_s" not in ident.timing
     truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
     rel = ident.base_relative_error(parameter_vector(truth))
     i = ident.base_names.index("m2 x2 + 5.16 m3 + 5.16 m4")
@@ -221,6 +223,21 @@ def test_simulation_method_through_the_pipeline():
     assert np.all(np.asarray(ident.result.problem.force_slope) == 1.0)  # no force_hold in the sidecar: linear
     assert np.all(np.isfinite(ident.base_estimate))
     assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
+    # the default start: the lower-cost of the prior and least squares' nearest physical machine
+    # (here least squares', cost 3.5e6 against 2.9e7 at the start values)
+    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30)
+    costs = auto.options["start_costs"]
+    assert auto.options["start"] == "auto" and auto.timing["start_s"] > 0 and np.isfinite([costs["prior"], costs["ls"]]).all()
+    assert auto.options["start_chosen"] == min(costs, key=costs.get)
+    assert auto.result.start_costs == (costs["prior"], costs["ls"])
+    np.testing.assert_array_equal(np.asarray(auto.result.problem.z0), np.asarray(ident.result.problem.z0))  # prior unchanged
+    assert auto.options["start_chosen"] == "ls"
+    free = list(auto.result.problem.free)
+    assert not np.allclose(np.asarray(auto.result.problem.z_start)[free], np.asarray(auto.result.problem.z0)[free])
+    from identification.identify import IdentifyError
+
+    with pytest.raises(IdentifyError, match="start: expected one of"):
+        identify([short], koivo1996(), None, method="simulation", start="zero")
 
 
 def test_equation_fit_shows_its_steps(tmp_path):
