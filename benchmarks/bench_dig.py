@@ -104,7 +104,7 @@ def main(argv=None):
         k_s = jnp.linspace(0.5, 1.5, args.batch) * soil.k_s
 
         def batch_mse(ks):
-            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False, chunk=1).summary.mse  # noqa: E731
+            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False, chunk=1, pack=False).summary.mse  # noqa: E731
             return jax.vmap(one)(ks)
 
         t0 = time.perf_counter()

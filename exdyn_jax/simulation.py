@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from exdyn_jax import _packed
 from exdyn_jax import soil as soil_lib
 from exdyn_jax._trig import runtime_identity
 from exdyn_jax.controller import (
@@ -141,7 +142,7 @@ def plant_derivative(machine: Machine, env: Environment | None, state: PlantStat
     return PlantState(qd, qdd, cut_rate)
 
 
-def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_forces, dt) -> PlantState:
+def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_forces, dt, *, packed=None) -> PlantState:
     """One classical Runge-Kutta step of length ``dt`` (s) with held ram forces.
 
     The four stages run as a ``lax.scan`` over the stage coefficients, so the
@@ -156,7 +157,10 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
     # the stage carry is one flat array: XLA:CPU emits a kernel per carry element
     def stage(carry, coef):
         trial, total = carry[:7], carry[7:]
-        k = _stage_derivative(trial, machine, env, ram_forces)
+        if packed is None:
+            k = _stage_derivative(trial, machine, env, ram_forces)
+        else:  # (vectors, others, layout, pick): see exdyn_jax._packed
+            k = _packed_stage_derivative(trial, packed[0], packed[1], ram_forces, packed[2], packed[3])
         return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
 
     out, _ = jax.lax.scan(stage, jnp.concatenate([x0, x0]), jnp.stack([offsets, weights], axis=1))
@@ -174,6 +178,17 @@ def _stage_derivative(trial, machine: Machine, env: Environment | None, ram_forc
     return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
 
 
+@functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(4, 5))
+def _packed_stage_derivative(trial, vectors, others, ram_forces, layout, pick):
+    machine, env = pick(_packed.unpack(vectors, others, layout))
+    return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
+
+
+def _pick_plant(consts):
+    """``(machine, env)`` of the constants ``simulate`` packs."""
+    return consts[0], consts[2]
+
+
 def _flat(state: PlantState):
     return jnp.stack([*state.q, *state.qd, state.cut])
 
@@ -182,9 +197,9 @@ def _unflat(x) -> PlantState:
     return PlantState((x[0], x[1], x[2]), (x[3], x[4], x[5]), x[6])
 
 
-def _integrate_period(machine, env, state, ram_forces, dt, substeps: int):
+def _integrate_period(machine, env, state, ram_forces, dt, substeps: int, packed=None):
     for _ in range(substeps):  # static, small
-        state = rk4_step(machine, env, state, ram_forces, dt)
+        state = rk4_step(machine, env, state, ram_forces, dt, packed=packed)
     return state
 
 
@@ -559,7 +574,7 @@ def _summary(env, t0, period, n: int, final: PlantState, acc) -> SimSummary:
     )
 
 
-@functools.partial(jax.jit, static_argnames=("substeps", "record", "checkpoint", "unroll", "chunk"))
+@functools.partial(jax.jit, static_argnames=("substeps", "record", "checkpoint", "unroll", "chunk", "pack"))
 def simulate(
     machine: Machine,
     soil,
@@ -578,6 +593,7 @@ def simulate(
     checkpoint: bool = False,
     unroll: int = 1,
     chunk: int | None = None,
+    pack: bool = True,
 ) -> SimResult:
     """Simulate the closed-loop dig.
 
@@ -606,6 +622,12 @@ def simulate(
             :func:`_scan_in_chunks`; 4 for the paper's dig in float64), 1 is a
             plain scan. Pass 1 under ``vmap``: batched, the chunks no longer fit,
             and they only add compile time.
+        pack: hand the loops the machine, controller and soil as a few short
+            vectors (static; :mod:`exdyn_jax._packed`), so that reverse mode
+            accumulates their cotangents as vectors: the checkpointed gradient
+            of the paper's 5 s dig 377 -> 273 ms, the forward run the same.
+            Pass False under ``vmap`` (batched, the vectors no longer fit: the
+            tuner's vmapped forward-mode program ran 0.31 -> 0.42-0.55 s).
 
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
@@ -631,17 +653,24 @@ def simulate(
     xs = (jnp.arange(n, dtype=jnp.int32), jnp.concatenate([ref_columns, _load_columns(machine, soil, contact, controller, ref, nominal_soil, key)], axis=1))
     n_ref = ref_columns.shape[1]
 
-    def integrate(state, pt, soil_terms, forces):
-        return _integrate_period(machine, env, state, forces, h, substeps)
+    # The loops' constants as a few vectors: one cotangent accumulator each in
+    # reverse mode instead of one per scalar (see exdyn_jax._packed).
+    consts = (machine, nominal, env, controller, bounds, h)
+    vectors, others, layout = _packed.pack(consts) if pack else ({}, consts, None)
 
     # The carry is packed into three flat arrays: XLA:CPU emits one fusion per
     # carry element, so a tuple of ~40 scalars costs ~40 kernel launches a step.
     def step(packed, inputs):
         k, row = inputs
+        m_s, nominal_s, env_s, controller_s, bounds_s, h_s = _packed.unpack(vectors, others, layout) if pack else others
+
+        def integrate(state, pt, soil_terms, forces):
+            return _integrate_period(m_s, env_s, state, forces, h_s, substeps, packed=(vectors, others, layout, _pick_plant) if pack else None)
+
         x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy)
         state, meas_prev, acc = _unpack_carry(packed)
         new, meas_now, acc, sig = _control_step(
-            machine, nominal, env, controller, period, bounds, x, state, meas_prev, acc,
+            m_s, nominal_s, env_s, controller_s, period, bounds_s, x, state, meas_prev, acc,
             n=n, noisy=noisy, record=record, integrate=integrate,
         )
         rec = None

@@ -365,6 +365,42 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
                 assert b.q.shape == (1001, 3)
 
 
+def test_packed_constants_change_nothing(scen, ref):
+    """The loops' constants packed into short vectors (``pack``, the default)
+    give the unpacked run's results bit for bit, and the same reverse-mode
+    gradient with respect to every machine leaf and the gains (to rounding:
+    the cotangents are summed in another order)."""
+    short = Reference(*[jnp.asarray(f[1000:1201]) for f in ref])
+    args = (scen.machine, scen.soil, scen.contact, scen.controller, short)
+    a, b = simulate(*args, pack=False), simulate(*args)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    def loss(machine, gains, pack):
+        ctrl = dataclasses.replace(scen.controller, gains=gains)
+        return simulate(machine, scen.soil, scen.contact, ctrl, short, record=False, checkpoint=True, pack=pack).summary.mse
+
+    grads = [jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)(scen.machine, scen.controller.gains, p) for p in (False, True)]
+    for x, y in zip(*(jax.tree_util.tree_leaves(g) for g in grads)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-9, atol=1e-300)  # summation order
+
+
+def test_pack_round_trip():
+    """``_packed.pack``/``unpack``: leaves across chunk boundaries, two float
+    dtypes kept apart, integer and boolean leaves passed through."""
+    from exdyn_jax import _packed
+
+    tree = {"a": jnp.arange(5.0), "b": (jnp.float32(2.5), jnp.arange(6, dtype=jnp.int32)), "c": jnp.ones((3, 2)), "d": jnp.bool_(True),
+            "e": jnp.float64(-1.0)}
+    vectors, others, layout = _packed.pack(tree, chunk=4)
+    assert set(vectors) == {"float64", "float32"} and all(v.shape[0] <= 4 for vs in vectors.values() for v in vs)
+    assert sum(v.shape[0] for v in vectors["float64"]) == 5 + 6 + 1
+    back = _packed.unpack(vectors, others, layout)
+    for x, y in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
+        assert np.asarray(x).dtype == np.asarray(y).dtype and np.shape(x) == np.shape(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_rollout_takes_one_force_per_substep(scen, default_runs):
     """``(N, substeps, 3)`` forces: the same force in every sub-step is the held
     force exactly; a force that changes between sub-steps acts where it is

@@ -366,6 +366,7 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
     res = simulate(
         machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload), substeps=substeps,
         chunk=1,  # vmapped over the experiments: a plain scan (see simulate's chunk)
+        pack=False,  # and the constants as they are (see simulate's pack)
     )
     y = res.q @ joint_onehot - q_start @ joint_onehot
     target = (q_end - q_start) @ joint_onehot
