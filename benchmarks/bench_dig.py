@@ -54,6 +54,9 @@ def main(argv=None):
     ap.add_argument("--no-gradient", action="store_true", help="skip the reverse-mode rows")
     ap.add_argument("--chunk-ab", action="store_true",
                     help="also time the float64 forward run with a plain scan (chunk=1) against the default chunked scan, interleaved")
+    ap.add_argument("--pack-ab", action="store_true",
+                    help="also time the float64 forward run and checkpointed gradient with the loops' constants unpacked "
+                         "(pack=False) against packed (the default), interleaved")
     ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args(argv)
     if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
@@ -98,6 +101,26 @@ def main(argv=None):
         for c, ts in times.items():
             label = "plain scan (chunk=1)" if c == 1 else "chunked (default)"
             print(f"chunk-ab float64 {label:22s} run={statistics.median(ts) * 1e3:8.2f} ms")
+
+    if args.pack_ab:
+        def pack_loss(machine, gains, pack):
+            c = dataclasses.replace(ctrl, gains=gains)
+            return simulate(machine, soil, contact, c, ref, record=False, checkpoint=True, pack=pack).summary.mse
+
+        programs = {}
+        for pack in (False, True):
+            fwd = simulate.lower(m, soil, contact, ctrl, ref, record=False, pack=pack).compile()
+            grad = jax.jit(jax.grad(pack_loss, argnums=(0, 1)), static_argnums=2).lower(m, ctrl.gains, pack).compile()
+            programs[pack] = ((fwd, (m, soil, contact, ctrl, ref)), (grad, (m, ctrl.gains)))
+        times = {pack: ([], []) for pack in programs}
+        for _ in range(max(3, args.repeats)):
+            for pack, progs in programs.items():
+                for j, (prog, pargs) in enumerate(progs):
+                    times[pack][j].append(_time(prog, pargs, 1))
+        for pack, (tf, tg) in times.items():
+            f, g = statistics.median(tf), statistics.median(tg)
+            print(f"pack-ab  float64 pack={str(pack):5s} forward run={f * 1e3:8.2f} ms  gradient checkpoint=True run={g * 1e3:8.2f} ms  "
+                  f"ratio={g / f:5.2f}")
 
     if args.batch:
         # a batch of digs over soils: the Monte-Carlo shape of the work
