@@ -679,7 +679,7 @@ def identify(
             timing_notes["start_chosen"] = chosen
             timing_notes["start_costs"] = {"prior": costs[0], "ls": costs[1]}
             say(f"simulation error: started from the {'least-squares' if chosen == 'ls' else 'prior'} machine "
-                f"(cost at the start {min(costs):.6g} against {max(costs):.6g})")
+                f"(start candidates: 1 the prior, 2 least squares'; cost {min(costs):.6g} against {max(costs):.6g})")
         if result.residual_variance > MISFIT_VARIANCE:
             # the angle rows' model (white encoder noise only) does not hold: most often
             # noise on the logged forces, which drives the open-loop rollouts off the path

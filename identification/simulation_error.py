@@ -1274,7 +1274,9 @@ def fit_simulation_error(
         svd_rtol: relative singular-value threshold of the undetermined directions.
         progress: called with an :class:`~identification.progress.FitProgress`
             (stage, step, cost) about twice a second while each stage runs, and
-            at its end (the stages are :data:`STAGES`).
+            at its end (the stages are :data:`STAGES`); with several ``start``
+            candidates, first one report each, ``"start candidate i of n"``, with
+            its cost.
 
     Returns:
         :class:`SimulationFitResult`.
@@ -1307,6 +1309,9 @@ def fit_simulation_error(
         # one evaluation each, by the compiled loop the first stage runs anyway
         start_costs = tuple(float(_run_block_lm(dataclasses.replace(soft, z_start=z), initial_unknowns(dataclasses.replace(soft, z_start=z)),
                                                 rtol, atol, max_step, True, max_steps=1)[4]) for z in starts)
+        if progress is not None:  # before the stages: which start, and why, is known now
+            for i, c in enumerate(start_costs):
+                progress(FitProgress(f"start candidate {i + 1} of {len(start_costs)}", 1, 1, c, True))
         finite = [c if np.isfinite(c) else np.inf for c in start_costs]
         best = int(np.argmin(finite))
         problem = dataclasses.replace(problem, z_start=starts[best])

@@ -225,7 +225,11 @@ def test_simulation_method_through_the_pipeline():
     assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
     # the default start: the lower-cost of the prior and least squares' nearest physical machine
     # (here least squares', cost 3.5e6 against 2.9e7 at the start values)
-    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30)
+    lines: list[str] = []
+    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
+                    progress=lines.append)
+    first_stage = next(i for i, line in enumerate(lines) if line.startswith("  window states:"))
+    assert [line.split(":")[0] for line in lines[:first_stage] if "start candidate" in line] == ["  start candidate 1 of 2", "  start candidate 2 of 2"]
     costs = auto.options["start_costs"]
     assert auto.options["start"] == "auto" and auto.timing["start_s"] > 0 and np.isfinite([costs["prior"], costs["ls"]]).all()
     assert auto.options["start_chosen"] == min(costs, key=costs.get)
