@@ -158,9 +158,9 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
     def stage(carry, coef):
         trial, total = carry[:7], carry[7:]
         if packed is None:
-            k = _stage_derivative(trial, machine, env, ram_forces)
+            k = _stage_derivative(trial, (machine, env), ram_forces, None, None)
         else:  # (vectors, others, layout, pick): see exdyn_jax._packed
-            k = _packed_stage_derivative(trial, packed[0], packed[1], ram_forces, packed[2], packed[3])
+            k = _stage_derivative(trial, packed[:2], ram_forces, packed[2], packed[3])
         return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
 
     out, _ = jax.lax.scan(stage, jnp.concatenate([x0, x0]), jnp.stack([offsets, weights], axis=1))
@@ -173,14 +173,11 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
 # forward and the backward stage loops, a kernel apiece every step. Saving
 # only the stage's 7 inputs made the 1 s dig's gradient 2.2 times faster
 # (checkpointed 271 -> 122 ms) and its compile 21 -> 13 s.
-@functools.partial(jax.checkpoint, prevent_cse=False)  # inside a scan, which already keeps it apart
-def _stage_derivative(trial, machine: Machine, env: Environment | None, ram_forces):
-    return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
-
-
-@functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(4, 5))
-def _packed_stage_derivative(trial, vectors, others, ram_forces, layout, pick):
-    machine, env = pick(_packed.unpack(vectors, others, layout))
+# ``operands`` is ``(machine, env)``, or with a ``layout`` the packed
+# ``(vectors, others)`` of exdyn_jax._packed, from which ``pick`` takes them.
+@functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(3, 4))  # inside a scan, which already keeps it apart
+def _stage_derivative(trial, operands, ram_forces, layout, pick):
+    machine, env = operands if layout is None else pick(_packed.unpack(*operands, layout))
     return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
 
 

@@ -1022,7 +1022,8 @@ class SimulationFitResult:
         solver: ``"block"`` or ``"optimistix"``.
         problem: the :class:`SimulationProblem`; x: ``(n_p + W n_s,)`` the solution.
         start_costs: with several ``start`` candidates, the soft-continuity
-            cost at each (the fit started from the lowest); else ``()``.
+            cost at each (``inf`` where its rollouts are not finite; the fit
+            started from the lowest, the first of equal ones); else ``()``.
     """
 
     machine: Machine
@@ -1306,14 +1307,16 @@ def fit_simulation_error(
         if not candidates:
             raise ValueError("start: an empty list of start candidates")
         starts = [jnp.asarray(_start_values(c, problem.soil, problem.free, np.asarray(problem.z0))) for c in candidates]
-        # one evaluation each, by the compiled loop the first stage runs anyway
-        start_costs = tuple(float(_run_block_lm(dataclasses.replace(soft, z_start=z), initial_unknowns(dataclasses.replace(soft, z_start=z)),
-                                                rtol, atol, max_step, True, max_steps=1)[4]) for z in starts)
+        costs = []
+        for z in starts:  # one evaluation each, by the compiled loop the first stage runs anyway
+            trial = dataclasses.replace(soft, z_start=z)
+            cost = float(_run_block_lm(trial, initial_unknowns(trial), rtol, atol, max_step, True, max_steps=1)[4])
+            costs.append(cost if np.isfinite(cost) else np.inf)  # a diverging start ranks last
+        start_costs = tuple(costs)
         if progress is not None:  # before the stages: which start, and why, is known now
             for i, c in enumerate(start_costs):
                 progress(FitProgress(f"start candidate {i + 1} of {len(start_costs)}", 1, 1, c, True))
-        finite = [c if np.isfinite(c) else np.inf for c in start_costs]
-        best = int(np.argmin(finite))
+        best = int(np.argmin(start_costs))  # the first of equal costs
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
     x0 = initial_unknowns(problem)
