@@ -26,13 +26,29 @@ _COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.4801587289476
         -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
 
 
+@jax.custom_jvp
 def sincos(x):
     """``(sin x, cos x)`` from one shared range reduction and two short polynomials.
 
     Accurate to about 1 ulp for ``|x| < 1e5`` rad in float64 (joint angles are a
-    few rad); differentiable (the derivative of the polynomial agrees with the
-    true derivative to rounding). Not a general-purpose replacement.
+    few rad). Not a general-purpose replacement. Its derivative is the exact
+    one, ``(cos x, -sin x) dx``, by a custom rule: differentiating the
+    polynomials and the quadrant selection instead gave the reverse pass of a
+    dig some 40 more operations per sine-cosine pair (with the rule for the
+    inertia-matrix solve, ``dynamics.cholesky_solve_scalar``, the checkpointed
+    gradient of a 1 s dig 42.4 -> 38.2 ms).
     """
+    return _sincos(x)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+def _sincos(x):
     x = jnp.asarray(x)
     n = jnp.round(x * (2.0 / np.pi))
     r = (x - n * _PIO2_HI) - n * _PIO2_LO
@@ -45,7 +61,7 @@ def sincos(x):
         pc = pc * z + c
     s = r + r * z * ps
     c = 1.0 - 0.5 * z + z * z * pc
-    k = lax.stop_gradient(n).astype(jnp.int32) & 3
+    k = n.astype(jnp.int32) & 3
     sin = jnp.where(k == 0, s, jnp.where(k == 1, c, jnp.where(k == 2, -s, -c)))
     cos = jnp.where(k == 0, c, jnp.where(k == 1, -s, jnp.where(k == 2, -c, s)))
     return sin, cos

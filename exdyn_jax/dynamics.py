@@ -24,6 +24,7 @@ and work under ``jit``, ``vmap`` and ``grad``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry
@@ -110,10 +111,36 @@ def mass_matrix_scalar(machine: Machine, geo: ChainGeometry, payload_mass=0.0):
     return D[0, 0], D[0, 1], D[0, 2], D[1, 1], D[1, 2], D[2, 2]
 
 
+@jax.custom_jvp
 def cholesky_solve_scalar(D, b):
     """Solve ``D x = b`` for symmetric positive definite ``D`` given as its unique
     entries ``(D00, D01, D02, D11, D12, D22)`` and ``b`` a 3-tuple, by an
-    unrolled Cholesky factorisation (cheap under ``vmap``; no LAPACK call)."""
+    unrolled Cholesky factorisation (cheap under ``vmap``; no LAPACK call).
+
+    Differentiated as a linear solve, ``dx = D^-1 (db - dD x)`` with the same
+    factor, rather than through the factorisation's square roots and
+    divisions: fewer operations in forward and reverse mode, and the same
+    derivative to rounding.
+    """
+    return _cholesky_substitute(_cholesky_factor(D), b)
+
+
+@cholesky_solve_scalar.defjvp
+def _cholesky_solve_jvp(primals, tangents):
+    D, b = primals
+    dD, db = tangents
+    factor = _cholesky_factor(D)
+    x = _cholesky_substitute(factor, b)
+    d00, d01, d02, d11, d12, d22 = dD
+    r = (
+        db[0] - (d00 * x[0] + d01 * x[1] + d02 * x[2]),
+        db[1] - (d01 * x[0] + d11 * x[1] + d12 * x[2]),
+        db[2] - (d02 * x[0] + d12 * x[1] + d22 * x[2]),
+    )
+    return x, _cholesky_substitute(factor, r)
+
+
+def _cholesky_factor(D):
     d00, d01, d02, d11, d12, d22 = D
     l00 = jnp.sqrt(d00)
     l10 = d01 / l00
@@ -121,6 +148,11 @@ def cholesky_solve_scalar(D, b):
     l11 = jnp.sqrt(d11 - l10 * l10)
     l21 = (d12 - l20 * l10) / l11
     l22 = jnp.sqrt(d22 - l20 * l20 - l21 * l21)
+    return l00, l10, l20, l11, l21, l22
+
+
+def _cholesky_substitute(factor, b):
+    l00, l10, l20, l11, l21, l22 = factor
     y0 = b[0] / l00
     y1 = (b[1] - l10 * y0) / l11
     y2 = (b[2] - l20 * y0 - l21 * y1) / l22
