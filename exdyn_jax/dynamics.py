@@ -162,19 +162,89 @@ def _cholesky_substitute(factor, b):
     return x0, x1, x2
 
 
+@jax.custom_jvp
+def adjugate_solve_scalar(D, b):
+    """Solve ``D x = b`` for symmetric positive definite 3x3 ``D`` given as its
+    unique entries ``(D00, D01, D02, D11, D12, D22)`` and ``b`` a 3-tuple.
+
+    By the adjugate, ``x = adj(D) b / det(D)``: one division and no square
+    root. For one trajectory (unbatched) it is the faster solve: XLA:CPU ends
+    a fused kernel at every division or root that has several readers and
+    recomputes the kernel's inputs in each, so :func:`cholesky_solve_scalar`
+    (three roots, nine divisions) split each RK4 stage of the dig into 18
+    kernels and about 2 970 scalar operations, the adjugate into 5 kernels
+    and about 930. Batched it is the slower one (the batch engine ran 5.7 ->
+    1.8 M steps/s with it): without those kernel boundaries XLA recomputes the
+    inertia matrix and the bias torques for every entry of the solution, and
+    for a batch each recomputation costs a whole vector of work. The inertia
+    matrix of an excavator is well conditioned (condition number about
+    200-350 along the paper's dig), so the two solves agree to ``cond * eps``.
+
+    Differentiated as a linear solve, ``dx = D^-1 (db - dD x)`` with the same
+    adjugate and determinant, rather than through the arithmetic of the
+    solve.
+    """
+    adj, inv_det = _adjugate(D)
+    return _apply_inverse(adj, inv_det, b)
+
+
+@adjugate_solve_scalar.defjvp
+def _adjugate_solve_jvp(primals, tangents):
+    D, b = primals
+    dD, db = tangents
+    adj, inv_det = _adjugate(D)
+    x = _apply_inverse(adj, inv_det, b)
+    d00, d01, d02, d11, d12, d22 = dD
+    r = (
+        db[0] - (d00 * x[0] + d01 * x[1] + d02 * x[2]),
+        db[1] - (d01 * x[0] + d11 * x[1] + d12 * x[2]),
+        db[2] - (d02 * x[0] + d12 * x[1] + d22 * x[2]),
+    )
+    return x, _apply_inverse(adj, inv_det, r)
+
+
+def _adjugate(D):
+    """Unique entries of ``adj(D)`` (symmetric) and ``1 / det(D)``."""
+    d00, d01, d02, d11, d12, d22 = D
+    a00 = d11 * d22 - d12 * d12
+    a01 = d02 * d12 - d01 * d22
+    a02 = d01 * d12 - d02 * d11
+    a11 = d00 * d22 - d02 * d02
+    a12 = d01 * d02 - d00 * d12
+    a22 = d00 * d11 - d01 * d01
+    det = d00 * a00 + d01 * a01 + d02 * a02
+    return (a00, a01, a02, a11, a12, a22), 1.0 / det
+
+
+def _apply_inverse(adj, inv_det, b):
+    a00, a01, a02, a11, a12, a22 = adj
+    return (
+        (a00 * b[0] + a01 * b[1] + a02 * b[2]) * inv_det,
+        (a01 * b[0] + a11 * b[1] + a12 * b[2]) * inv_det,
+        (a02 * b[0] + a12 * b[1] + a22 * b[2]) * inv_det,
+    )
+
+
 def friction_scalar(machine: Machine, qd):
     """Joint friction on a 3-tuple of rates, N m."""
     fr = machine.friction
     return tuple(fr.viscous[i] * qd[i] + fr.coulomb[i] * jnp.tanh(qd[i] / fr.velocity_scale) for i in range(3))
 
 
-def forward_dynamics_scalar(machine: Machine, geo: ChainGeometry, qd, tau, *, f_tip=None, payload_mass=0.0):
-    """Joint accelerations (3-tuple, rad/s^2) on scalars; friction included."""
+def forward_dynamics_scalar(machine: Machine, geo: ChainGeometry, qd, tau, *, f_tip=None, payload_mass=0.0,
+                            solve=None):
+    """Joint accelerations (3-tuple, rad/s^2) on scalars; friction included.
+
+    ``solve(D, b)``: the inertia-matrix solve, :func:`cholesky_solve_scalar`
+    (the default, for batches) or :func:`adjugate_solve_scalar` (for one
+    trajectory).
+    """
+    solve = cholesky_solve_scalar if solve is None else solve
     zero = (0.0 * qd[0],) * 3
     h = rnea_scalar(machine, geo, qd, zero, f_tip=f_tip, payload_mass=payload_mass)
     b = friction_scalar(machine, qd)
     D = mass_matrix_scalar(machine, geo, payload_mass)
-    return cholesky_solve_scalar(D, tuple(tau[i] - h[i] - b[i] for i in range(3)))
+    return solve(D, tuple(tau[i] - h[i] - b[i] for i in range(3)))
 
 
 # ----------------------------------------------------------------------------- array API

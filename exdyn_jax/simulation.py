@@ -41,7 +41,7 @@ from exdyn_jax.controller import (
     feedforward_torque,
     nominal_machine,
 )
-from exdyn_jax.dynamics import forward_dynamics_scalar
+from exdyn_jax.dynamics import adjugate_solve_scalar, forward_dynamics_scalar
 from exdyn_jax.kinematics import (
     ChainGeometry,
     chain_geometry,
@@ -128,17 +128,18 @@ def _soil_at(env: Environment | None, pt: _Point, qd, cut, barrier=None):
     return runtime_identity(barrier, (f, rate, payload))
 
 
-def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces) -> PlantState:
+def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces, *, solve=None) -> PlantState:
     """Time derivative of the plant state for held ram forces (3-tuple or ``(3,)``, N).
 
     ``state.q`` and ``state.qd`` may be 3-tuples of scalars or ``(3,)`` arrays;
-    the result has 3-tuples.
+    the result has 3-tuples. ``solve``: the inertia-matrix solve (see
+    :func:`~exdyn_jax.dynamics.forward_dynamics_scalar`).
     """
     q, qd = tuple(state.q[i] for i in range(3)), tuple(state.qd[i] for i in range(3))
     pt = _point(machine, q)
     f_tip, cut_rate, payload = _soil_terms(env, pt, qd, state.cut)
     tau = tuple(pt.levers[i] * ram_forces[i] for i in range(3))
-    qdd = forward_dynamics_scalar(machine, pt.geo, qd, tau, f_tip=f_tip, payload_mass=payload)
+    qdd = forward_dynamics_scalar(machine, pt.geo, qd, tau, f_tip=f_tip, payload_mass=payload, solve=solve)
     return PlantState(qd, qdd, cut_rate)
 
 
@@ -175,10 +176,15 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
 # (checkpointed 271 -> 122 ms) and its compile 21 -> 13 s.
 # ``operands`` is ``(machine, env)``, or with a ``layout`` the packed
 # ``(vectors, others)`` of exdyn_jax._packed, from which ``pick`` takes them.
+# The packed constants are the single-trajectory program, which solves for the
+# accelerations by the adjugate; the plain one may be vmapped, and keeps the
+# Cholesky factorisation (see exdyn_jax.dynamics.adjugate_solve_scalar).
 @functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(3, 4))  # inside a scan, which already keeps it apart
 def _stage_derivative(trial, operands, ram_forces, layout, pick):
-    machine, env = operands if layout is None else pick(_packed.unpack(*operands, layout))
-    return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces))
+    if layout is None:
+        return _flat(plant_derivative(*operands, _unflat(trial), ram_forces))
+    machine, env = pick(_packed.unpack(*operands, layout))
+    return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces, solve=adjugate_solve_scalar))
 
 
 def _pick_plant(consts):
@@ -619,12 +625,16 @@ def simulate(
             :func:`_scan_in_chunks`; 4 for the paper's dig in float64), 1 is a
             plain scan. Pass 1 under ``vmap``: batched, the chunks no longer fit,
             and they only add compile time.
-        pack: hand the loops the machine, controller and soil as a few short
-            vectors (static; :mod:`exdyn_jax._packed`), so that reverse mode
-            accumulates their cotangents as vectors: the checkpointed gradient
-            of the paper's 5 s dig 377 -> 273 ms, the forward run the same.
-            Pass False under ``vmap`` (batched, the vectors no longer fit: the
-            tuner's vmapped forward-mode program ran 0.31 -> 0.42-0.55 s).
+        pack: the single-trajectory program (static). The loops get the
+            machine, controller and soil as a few short vectors
+            (:mod:`exdyn_jax._packed`), so that reverse mode accumulates their
+            cotangents as vectors (the checkpointed gradient of the paper's
+            5 s dig 377 -> 273 ms), and the plant solves for its accelerations
+            by the adjugate (:func:`~exdyn_jax.dynamics.adjugate_solve_scalar`:
+            the forward run about 25 % faster). Pass False under ``vmap``:
+            batched, the vectors no longer fit (the tuner's vmapped
+            forward-mode program ran 0.31 -> 0.42-0.55 s) and the Cholesky
+            solve is the faster one. The two agree to rounding.
 
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.

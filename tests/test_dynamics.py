@@ -9,6 +9,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax import lax
 from jax.test_util import check_grads
 
@@ -492,6 +493,29 @@ def test_check_grads_forward_dynamics(machine):
     # second order in the velocity (Coriolis terms are quadratic, friction is tanh)
     fv = jax.jit(lambda qd: dyn.forward_dynamics(machine, q, qd, tau))
     check_grads(fv, (qd,), order=2, modes=("fwd", "rev"), eps=1e-6)
+
+
+@pytest.mark.parametrize("solve", [dyn.cholesky_solve_scalar, dyn.adjugate_solve_scalar], ids=["cholesky", "adjugate"])
+def test_inertia_solves_and_their_derivative_rules(machine, solve):
+    """Both 3x3 solves of the forward dynamics (Cholesky for batches, adjugate
+    for one trajectory) equal LAPACK's on the machine's inertia matrix over its
+    workspace, with and without payload, and their custom derivative rules
+    (``dx = D^-1 (db - dD x)``) equal finite differences in both modes, to
+    second order."""
+    q = _samples(machine, 40, seed=3)[0]
+    for i, qi in enumerate(q):
+        D = np.asarray(dyn.mass_matrix(machine, qi, payload_mass=800.0 * (i % 2)))
+        b = np.array([1.2e5, -3.0e4, 7.0e3]) * (1 + 0.1 * i)
+        x = np.asarray(solve(tuple(D[j, k] for j, k in _UPPER), tuple(b)))
+        np.testing.assert_allclose(x, np.linalg.solve(D, b), rtol=1e-12, atol=0)
+    D = np.asarray(dyn.mass_matrix(machine, q[0]))
+    entries = tuple(jnp.asarray(D[j, k]) for j, k in _UPPER)
+    rhs = (jnp.asarray(1.5e5), jnp.asarray(-2.0e4), jnp.asarray(8.0e3))
+    f = jax.jit(lambda d, b: jnp.stack(solve(d, b)))
+    check_grads(f, (entries, rhs), order=2, modes=("fwd", "rev"), eps=1e-3)
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 # ----------------------------------------------------------------------------- payload

@@ -366,15 +366,20 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
 
 
 def test_packed_constants_change_nothing(scen, ref):
-    """The loops' constants packed into short vectors (``pack``, the default)
-    give the unpacked run's results bit for bit, and the same reverse-mode
-    gradient with respect to every machine leaf and the gains (to rounding:
-    the cotangents are summed in another order)."""
+    """The single-trajectory program (``pack``, the default: the loops'
+    constants packed into short vectors, the inertia matrix solved by its
+    adjugate) gives the plain program's results to rounding, the same flags
+    and step counts exactly, and the same reverse-mode gradient with respect
+    to every machine leaf and the gains."""
     short = Reference(*[jnp.asarray(f[1000:1201]) for f in ref])
     args = (scen.machine, scen.soil, scen.contact, scen.controller, short)
     a, b = simulate(*args, pack=False), simulate(*args)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(y, x, rtol=1e-11, atol=1e-14)
+        else:
+            np.testing.assert_array_equal(y, x)
 
     def loss(machine, gains, pack):
         ctrl = dataclasses.replace(scen.controller, gains=gains)
@@ -382,7 +387,7 @@ def test_packed_constants_change_nothing(scen, ref):
 
     grads = [jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)(scen.machine, scen.controller.gains, p) for p in (False, True)]
     for x, y in zip(*(jax.tree_util.tree_leaves(g) for g in grads)):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-9, atol=1e-300)  # summation order
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-8, atol=1e-300)  # solve and summation order
 
 
 def test_pack_round_trip():
