@@ -99,10 +99,12 @@ def exact_fit(exact_fit_and_progress):
 
 def test_rollout_reproduces_the_closed_loop(scen, sim):
     """The premise: the logged (applied) forces replayed open loop give the
-    closed loop's states exactly (same RK4, same step)."""
+    closed loop's states (same RK4, same step) to rounding: the closed loop
+    solves its inertia matrix by the adjugate, the rollout, which
+    identification vmaps, by the Cholesky factorisation."""
     traj = rollout(scen.machine, sim.q[0], sim.qd[0], sim.ram_force[:-1], 1.0 / RATE, scen.soil, scen.contact, 0.0)
-    np.testing.assert_array_equal(np.asarray(traj.q), np.asarray(sim.q))
-    np.testing.assert_array_equal(np.asarray(traj.qd), np.asarray(sim.qd))
+    np.testing.assert_allclose(np.asarray(traj.q), np.asarray(sim.q), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(traj.qd), np.asarray(sim.qd), rtol=0, atol=1e-10)
 
 
 def test_noise_free_dig_recovers_base_parameters_and_soil(exact_fit, base, true_machine, true_soil, exact_log):
