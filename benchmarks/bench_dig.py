@@ -55,8 +55,9 @@ def main(argv=None):
     ap.add_argument("--chunk-ab", action="store_true",
                     help="also time the float64 forward run with a plain scan (chunk=1) against the default chunked scan, interleaved")
     ap.add_argument("--pack-ab", action="store_true",
-                    help="also time the float64 forward run and checkpointed gradient with the loops' constants unpacked "
-                         "(pack=False) against packed (the default), interleaved")
+                    help="also time the float64 forward run and checkpointed gradient of the plain program (pack=False: "
+                         "constants unpacked, Cholesky solve) against the single-trajectory one (the default: packed "
+                         "constants, adjugate solve), interleaved")
     ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args(argv)
     if not args.xla_defaults:  # before the first computation: XLA reads its flags when the backend starts
