@@ -32,11 +32,11 @@ def sincos(x):
 
     Accurate to about 1 ulp for ``|x| < 1e5`` rad in float64 (joint angles are a
     few rad). Not a general-purpose replacement. Its derivative is the exact
-    one, ``(cos x, -sin x) dx``, by a custom rule: differentiating the
-    polynomials and the quadrant selection instead gave the reverse pass of a
-    dig some 40 more operations per sine-cosine pair (with the rule for the
-    inertia-matrix solve, ``dynamics.cholesky_solve_scalar``, the checkpointed
-    gradient of a 1 s dig 42.4 -> 38.2 ms).
+    one, ``(cos x, -sin x) dx``, by a custom rule, instead of the derivative
+    of the polynomials and of the quadrant selection (measured on the
+    checkpointed gradient of a 1 s dig, interleaved: 42.4 ms with neither
+    this rule nor that of ``dynamics.cholesky_solve_scalar``, 39.7 ms with
+    the solve's, 38.2 ms with both).
     """
     return _sincos(x)
 

@@ -176,9 +176,10 @@ def adjugate_solve_scalar(D, b):
     and about 930. Batched it is the slower one (the batch engine ran 5.7 ->
     1.8 M steps/s with it): without those kernel boundaries XLA recomputes the
     inertia matrix and the bias torques for every entry of the solution, and
-    for a batch each recomputation costs a whole vector of work. The inertia
-    matrix of an excavator is well conditioned (condition number about
-    200-350 along the paper's dig), so the two solves agree to ``cond * eps``.
+    for a batch each recomputation costs a whole vector of work. The default
+    machine's inertia matrix is well conditioned (condition number about
+    200-350 along the paper's dig), and both solves agree with LAPACK's to
+    1e-12 on it (``tests/test_dynamics.py``).
 
     Differentiated as a linear solve, ``dx = D^-1 (db - dD x)`` with the same
     adjugate and determinant, rather than through the arithmetic of the

@@ -631,7 +631,8 @@ def simulate(
             cotangents as vectors (the checkpointed gradient of the paper's
             5 s dig 377 -> 273 ms), and the plant solves for its accelerations
             by the adjugate (:func:`~exdyn_jax.dynamics.adjugate_solve_scalar`:
-            the forward run about 25 % faster). Pass False under ``vmap``:
+            the forward run 12-18 % faster in three interleaved A/Bs of the
+            solve alone on the 1 s dig). Pass False under ``vmap``:
             batched, the vectors no longer fit (the tuner's vmapped
             forward-mode program ran 0.31 -> 0.42-0.55 s) and the Cholesky
             solve is the faster one. The two agree to rounding.
