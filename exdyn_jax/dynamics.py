@@ -127,17 +127,23 @@ def cholesky_solve_scalar(D, b):
 
 @cholesky_solve_scalar.defjvp
 def _cholesky_solve_jvp(primals, tangents):
+    return _linear_solve_jvp(_cholesky_factor, _cholesky_substitute, primals, tangents)
+
+
+def _linear_solve_jvp(factor_of, substitute, primals, tangents):
+    """JVP of ``x = D^-1 b`` for either solve: ``dx = D^-1 (db - dD x)``, by
+    ``substitute`` with the factor of ``D`` the primal solve used."""
     D, b = primals
     dD, db = tangents
-    factor = _cholesky_factor(D)
-    x = _cholesky_substitute(factor, b)
+    factor = factor_of(D)
+    x = substitute(factor, b)
     d00, d01, d02, d11, d12, d22 = dD
     r = (
         db[0] - (d00 * x[0] + d01 * x[1] + d02 * x[2]),
         db[1] - (d01 * x[0] + d11 * x[1] + d12 * x[2]),
         db[2] - (d02 * x[0] + d12 * x[1] + d22 * x[2]),
     )
-    return x, _cholesky_substitute(factor, r)
+    return x, substitute(factor, r)
 
 
 def _cholesky_factor(D):
@@ -185,23 +191,12 @@ def adjugate_solve_scalar(D, b):
     adjugate and determinant, rather than through the arithmetic of the
     solve.
     """
-    adj, inv_det = _adjugate(D)
-    return _apply_inverse(adj, inv_det, b)
+    return _apply_inverse(_adjugate(D), b)
 
 
 @adjugate_solve_scalar.defjvp
 def _adjugate_solve_jvp(primals, tangents):
-    D, b = primals
-    dD, db = tangents
-    adj, inv_det = _adjugate(D)
-    x = _apply_inverse(adj, inv_det, b)
-    d00, d01, d02, d11, d12, d22 = dD
-    r = (
-        db[0] - (d00 * x[0] + d01 * x[1] + d02 * x[2]),
-        db[1] - (d01 * x[0] + d11 * x[1] + d12 * x[2]),
-        db[2] - (d02 * x[0] + d12 * x[1] + d22 * x[2]),
-    )
-    return x, _apply_inverse(adj, inv_det, r)
+    return _linear_solve_jvp(_adjugate, _apply_inverse, primals, tangents)
 
 
 def _adjugate(D):
@@ -217,8 +212,8 @@ def _adjugate(D):
     return (a00, a01, a02, a11, a12, a22), 1.0 / det
 
 
-def _apply_inverse(adj, inv_det, b):
-    a00, a01, a02, a11, a12, a22 = adj
+def _apply_inverse(factor, b):
+    (a00, a01, a02, a11, a12, a22), inv_det = factor
     return (
         (a00 * b[0] + a01 * b[1] + a02 * b[2]) * inv_det,
         (a01 * b[0] + a11 * b[1] + a12 * b[2]) * inv_det,

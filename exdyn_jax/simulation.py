@@ -665,18 +665,19 @@ def simulate(
     # reverse mode instead of one per scalar (see exdyn_jax._packed).
     consts = (machine, nominal, env, controller, bounds, h)
     vectors, others, layout = _packed.pack(consts) if pack else ({}, consts, None)
+    plant_consts = (vectors, others, layout, _pick_plant) if pack else None  # what rk4_step's stages unpack
 
     # The carry is packed into three flat arrays: XLA:CPU emits one fusion per
     # carry element, so a tuple of ~40 scalars costs ~40 kernel launches a step.
-    def step(packed, inputs):
+    def step(carry, inputs):
         k, row = inputs
         m_s, nominal_s, env_s, controller_s, bounds_s, h_s = _packed.unpack(vectors, others, layout) if pack else others
 
         def integrate(state, pt, soil_terms, forces):
-            return _integrate_period(m_s, env_s, state, forces, h_s, substeps, packed=(vectors, others, layout, _pick_plant) if pack else None)
+            return _integrate_period(m_s, env_s, state, forces, h_s, substeps, packed=plant_consts)
 
         x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy)
-        state, meas_prev, acc = _unpack_carry(packed)
+        state, meas_prev, acc = _unpack_carry(carry)
         new, meas_now, acc, sig = _control_step(
             m_s, nominal_s, env_s, controller_s, period, bounds_s, x, state, meas_prev, acc,
             n=n, noisy=noisy, record=record, integrate=integrate,
