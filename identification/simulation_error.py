@@ -574,10 +574,11 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     ``z`` a factor e: a log-parameter the data push towards zero must not jump
     there in one step, where its column would vanish and it could never come
     back). ``states_only`` (a traced bool) holds the shared unknowns (fits
-    the window states only). Each iteration evaluates one trial point (its
-    rows and Jacobian blocks at once, so the Jacobian graph is compiled once)
-    and keeps it if the cost fell by at least 1e-4 of the predicted
-    reduction. Stops when an accepted step moves every unknown by at most
+    the window states only). Each iteration evaluates the cost of one trial
+    point (its rollouts alone) and keeps the point if the cost fell by at
+    least 1e-4 of the predicted reduction; only then are its Jacobian blocks
+    pushed forward (in a ``lax.cond``), so a rejected trial costs a primal
+    rollout of every window, about a twentieth of an accepted one. Stops when an accepted step moves every unknown by at most
     ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or when
     an accepted step lowers the cost by at most ``ftol`` of it, or when it
     lowers it by at most ``gtol`` of it and the next trial step's predicted
@@ -668,17 +669,22 @@ def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, 
         return (carry["k"] < limit) & ~carry["done"]
 
     def body(c):
-        blocks, normal, cost_trial = evaluate(c["trial"])
+        # the trial point's cost alone (its rollouts): a rejected trial costs no Jacobian
+        cost_trial = _cost(problem, c["trial"])
         actual = c["cost"] - cost_trial
         rho = actual / jnp.where(c["predicted"] > 0, c["predicted"], jnp.inf)
         rho = jnp.where(jnp.isinf(c["cost"]), 1.0, rho)  # the start point
-        ok = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(normal.gp)) & jnp.all(jnp.isfinite(normal.gs)) & (rho > 1e-4)
+        ok = jnp.isfinite(cost_trial) & (rho > 1e-4)
+        # the Jacobian blocks only where the step is taken (a conditional: one branch runs)
+        blocks, normal, cost_new = jax.lax.cond(
+            ok, lambda: evaluate(c["trial"]), lambda: (c["blocks"], c["normal"], c["cost"]))
+        ok = ok & jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(normal.gp)) & jnp.all(jnp.isfinite(normal.gs))
         step = c["trial"] - c["x"]
         small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(c["x"])) & (jnp.abs(actual) <= atol + rtol * cost_trial)
         # the cost has stopped falling: a creep along a flat valley of the cost
         small = small | (jnp.isfinite(c["cost"]) & (actual <= ftol * cost_trial))
         pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
-        x, blocks, normal, cost = pick((c["trial"], blocks, normal, cost_trial), (c["x"], c["blocks"], c["normal"], c["cost"]))
+        x, blocks, normal, cost = pick((c["trial"], blocks, normal, cost_new), (c["x"], c["blocks"], c["normal"], c["cost"]))
         lam, nu = c["lam"], c["nu"]
         lam = jnp.where(ok, jnp.maximum(1e-9, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)), lam * nu)
         nu = jnp.where(ok, 2.0, 2.0 * nu)
@@ -1469,7 +1475,21 @@ def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, conver
     if n_rows - len(names) <= 0:
         raise ValueError(f"logs_or_windows: {r_data.size} angle rows leave no degrees of freedom for {len(names)} parameters "
                          f"and {w} window states: give longer windows or more data")
-    std_f, cov, corr, sigma2, dof, s, null, zero, norms = _uncertainty(red, r_data, n_rows, svd_rtol)
+    if np.all(np.isfinite(red)):
+        std_f, cov, corr, sigma2, dof, s, null, zero, norms = _uncertainty(red, r_data, n_rows, svd_rtol)
+    else:
+        # The window states' block of the normal matrix is not positive definite in
+        # floating point at x (a fit that went astray: sensitivities of 1e10 and more
+        # in some windows), so the marginal statistics are not defined. The estimates
+        # are returned, their standard errors as NaN, and the user is told.
+        n = len(names)
+        warnings.warn(f"fit_simulation_error: no standard errors: the window states' sensitivities at the end point "
+                      f"({'converged' if converged else 'not converged'}, cost {cost:.6g}) are too ill-conditioned to "
+                      f"marginalise; check the fit's residuals, or start nearer the data", stacklevel=3)
+        std_f, cov, corr = np.full(n, np.nan), np.full((n, n), np.nan), np.full((n, n), np.nan)
+        dof = n_rows - n
+        sigma2 = float(r_data @ r_data) / max(dof, 1)
+        s, null, zero, norms = np.full(n, np.nan), np.zeros((0, n)), np.zeros(n, bool), np.ones(n)
 
     # the sensor entries: from internal to physical units
     unit = np.concatenate([np.ones(k), _sensor_unit_scale(problem)])

@@ -155,6 +155,42 @@ def test_progress_is_reported_per_stage_and_changes_nothing(exact_fit_and_progre
     assert int(a[1]) == int(b[1]) == 6 and float(a[4]) == float(b[4])
 
 
+def test_rejected_trials_keep_the_jacobian_of_the_accepted_point(exact_fit):
+    """The loop evaluates a trial's cost alone and pushes the Jacobian forward
+    only at an accepted point: with trials rejected on the way (a start far
+    from the optimum, an undamped first step), the blocks it returns are those
+    of its final point, and its cost is the residual's there."""
+    problem = exact_fit.problem
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    x0 = np.asarray(S.initial_unknowns(problem)).copy()
+    x0[:len(problem.free)] += 0.3  # every fitted constant 35 % off
+    x, evaluations, accepted, _, cost, blocks = S._run_block_lm(problem, jnp.asarray(x0), 1e-10, 1e-12, 1.0, False, max_steps=12)
+    assert int(evaluations) == 12 and 0 < int(accepted) < 12, (int(evaluations), int(accepted))
+    fresh = S._blocks_jit(problem, x[:n_p], x[n_p:].reshape(w, n_s))
+    for got, want in zip(blocks, fresh):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(want))))
+    np.testing.assert_allclose(float(cost), float(S._cost_jit(problem, x)), rtol=1e-12)
+
+
+def test_statistics_undefined_at_an_ill_conditioned_end_point_are_nan_with_a_warning(exact_fit, monkeypatch):
+    """Where the window states' normal block cannot be factorised at the end
+    point (a fit gone astray: window sensitivities of 1e10 and more), the
+    projection is not finite: the result keeps its estimates, reports NaN
+    standard errors and says why, instead of failing inside the SVD."""
+    out = exact_fit
+    problem, x = out.problem, out.x
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    blocks = tuple(np.asarray(b) for b in S._blocks_jit(problem, jnp.asarray(x[:n_p]), jnp.asarray(x[n_p:].reshape(w, n_s))))
+    marginal = S._marginal_jacobian
+    monkeypatch.setattr(S, "_marginal_jacobian", lambda *a: (np.full_like(marginal(*a)[0], np.nan), marginal(*a)[1]))
+    with pytest.warns(UserWarning, match="no standard errors"):
+        bad = S._result(problem, x, blocks, cost=out.cost, steps=1, n_jac=1, converged=False, solver="block", svd_rtol=1e-7)
+    np.testing.assert_array_equal(bad.estimate, out.estimate)
+    assert np.all(np.isnan(bad.std_error[list(bad.fitted)])) and np.all(np.isnan(bad.covariance))
+    assert np.isfinite(bad.residual_variance) and not bad.converged
+    assert bad.as_dict()["parameters"][bad.fitted[0]]["std_error"] is None
+
+
 def test_nonfinite_start_stops_at_once_and_names_the_window(exact_fit):
     """Rollouts that are not finite from the start values end the fit's first
     stage after one evaluation, and the error says which window and from when."""
