@@ -578,8 +578,9 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     point (its rollouts alone) and keeps the point if the cost fell by at
     least 1e-4 of the predicted reduction; only then are its Jacobian blocks
     pushed forward (in a ``lax.cond``), so a rejected trial costs a primal
-    rollout of every window, about a twentieth of an accepted one. Stops when an accepted step moves every unknown by at most
-    ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``, or when
+    rollout of every window, about a twentieth of an accepted one. Stops
+    when an accepted step moves every unknown by at most ``atol + rtol |x|``
+    and the cost by at most ``atol + rtol cost``, or when
     an accepted step lowers the cost by at most ``ftol`` of it, or when it
     lowers it by at most ``gtol`` of it and the next trial step's predicted
     reduction is at most ``gtol`` of it too (0 disables either test), or after

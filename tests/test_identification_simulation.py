@@ -181,8 +181,8 @@ def test_statistics_undefined_at_an_ill_conditioned_end_point_are_nan_with_a_war
     problem, x = out.problem, out.x
     n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
     blocks = tuple(np.asarray(b) for b in S._blocks_jit(problem, jnp.asarray(x[:n_p]), jnp.asarray(x[n_p:].reshape(w, n_s))))
-    marginal = S._marginal_jacobian
-    monkeypatch.setattr(S, "_marginal_jacobian", lambda *a: (np.full_like(marginal(*a)[0], np.nan), marginal(*a)[1]))
+    red, r_data = S._marginal_jacobian(problem, blocks, x)
+    monkeypatch.setattr(S, "_marginal_jacobian", lambda *a: (np.full_like(red, np.nan), r_data))
     with pytest.warns(UserWarning, match="no standard errors"):
         bad = S._result(problem, x, blocks, cost=out.cost, steps=1, n_jac=1, converged=False, solver="block", svd_rtol=1e-7)
     np.testing.assert_array_equal(bad.estimate, out.estimate)
