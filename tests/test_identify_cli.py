@@ -229,7 +229,8 @@ def test_simulation_method_through_the_pipeline():
     # the default start: the lower-cost of the prior and least squares' nearest physical machine
     # (here least squares', cost 3.5e6 against 2.9e7 at the start values)
     lines: list[str] = []
-    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
+    # (3 steps: only the choice of start is checked here)
+    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=3,
                     progress=lines.append)
     first_stage = next(i for i, line in enumerate(lines) if line.startswith("  window states:"))
     assert [line.split(":")[0] for line in lines[:first_stage] if "start candidate" in line] == ["  start candidate 1 of 2", "  start candidate 2 of 2"]

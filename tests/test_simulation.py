@@ -349,28 +349,35 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
     """The chunks of steps the simulator scans by default (for XLA:CPU's
     sequential executor) give the plain scan's results bit for bit, with a
     padded last chunk (1001 steps in chunks of 4), recorded or not, with
-    sensor noise and delay (more input columns, smaller chunks)."""
+    sensor noise and delay (more input columns, smaller chunks). Two pairs of
+    programs (recorded without noise, summary only with it): each pair compiles
+    in 10-25 s on two cores."""
     from exdyn_jax.simulation import _chunk_rows, _reference_columns
 
     short = Reference(*[jnp.asarray(f[1000:2001]) for f in ref])
     assert _chunk_rows(_reference_columns(short)) >= 2
     noisy = dataclasses.replace(scen.controller, noise_q=jnp.float64(1e-4), noise_qd=jnp.float64(1e-3), delay=1)
-    for ctrl, key in ((scen.controller, None), (noisy, jax.random.PRNGKey(3))):
-        for record in (True, False):
-            a = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record, chunk=1)
-            b = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record)
-            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-            if record:
-                assert b.q.shape == (1001, 3)
+    for ctrl, key, record in ((scen.controller, None, True), (noisy, jax.random.PRNGKey(3), False)):
+        a = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record, chunk=1)
+        b = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record)
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        if record:
+            assert b.q.shape == (1001, 3)
+        else:
+            assert b.q is None
 
 
 def test_packed_constants_change_nothing(scen, ref):
     """The single-trajectory program (``pack``, the default: the loops'
     constants packed into short vectors, the inertia matrix solved by its
     adjugate) gives the plain program's results to rounding, the same flags
-    and step counts exactly, and the same reverse-mode gradient with respect
-    to every machine leaf and the gains."""
+    and step counts exactly, and the same derivative of the loss along a
+    random direction in every machine leaf and the gains (forward mode: one
+    random direction tells two gradients apart with probability one, and
+    compiles in half the time of a reverse-mode gradient; the reverse-mode
+    gradient of the packed program is checked against finite differences in
+    ``test_gradients_match_finite_differences``)."""
     short = Reference(*[jnp.asarray(f[1000:1201]) for f in ref])
     args = (scen.machine, scen.soil, scen.contact, scen.controller, short)
     a, b = simulate(*args, pack=False), simulate(*args)
@@ -385,9 +392,16 @@ def test_packed_constants_change_nothing(scen, ref):
         ctrl = dataclasses.replace(scen.controller, gains=gains)
         return simulate(machine, scen.soil, scen.contact, ctrl, short, record=False, checkpoint=True, pack=pack).summary.mse
 
-    grads = [jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)(scen.machine, scen.controller.gains, p) for p in (False, True)]
-    for x, y in zip(*(jax.tree_util.tree_leaves(g) for g in grads)):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-8, atol=1e-300)  # solve and summation order
+    primals = (scen.machine, scen.controller.gains)
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    assert all(jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in leaves)
+    rng = np.random.default_rng(0)  # each leaf moved by a random fraction of itself
+    direction = jax.tree_util.tree_unflatten(tree, [jnp.asarray(rng.normal(size=np.shape(x)) * np.abs(x)) for x in leaves])
+    derivs = [jax.jit(lambda p, d, pack=pack: jax.jvp(lambda m, g: loss(m, g, pack), p, d))(primals, direction) for pack in (False, True)]
+    (v0, d0), (v1, d1) = [(float(v), float(d)) for v, d in derivs]
+    assert np.isfinite(d0) and abs(d0) > 1e-3 * v0  # the direction moves the loss
+    np.testing.assert_allclose(v1, v0, rtol=1e-10)
+    np.testing.assert_allclose(d1, d0, rtol=1e-8)  # solve and summation order
 
 
 def test_pack_round_trip():

@@ -143,7 +143,8 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     response ends at the equilibrium of the stepped reference."""
     m, soil = koivo1996(), silty_clay_1996()
     poses = dig_poses(m, default_dig_plan(soil))
-    ex = make_experiments(m, {"drag-middle": poses["drag-middle"]}, mass_offsets=(0.1,), payloads=(0.0, 20.0), depths=(None,))
+    kinds = dict(mass_offsets=(0.1,), payloads=(0.0, 20.0), depths=(None,))
+    ex = make_experiments(m, {"drag-middle": poses["drag-middle"]}, **kinds)
     gains = second_order_gains(0.1, 0.1, kf=0.9)
     res = simulate_steps(m, soil, gains, ex, duration=0.6)
     y, target = np.asarray(res.y), np.asarray(res.target)
@@ -152,8 +153,9 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     np.testing.assert_allclose(y[:, -1], target, rtol=1e-5)
     # the mass mismatch leaves a static offset, so the final value is not exactly the step
     assert np.all(np.abs(target / ex.size - 1) < 1e-3)
-    hold = make_experiments(m, {"drag-middle": poses["drag-middle"]}, sizes=(1e-12, 1e-12, 1e-12), payloads=(20.0,))
-    q = np.asarray(simulate_steps(m, soil, gains, hold, duration=0.1).q)
+    # the same set of experiments and duration: the compiled program is reused
+    hold = make_experiments(m, {"drag-middle": poses["drag-middle"]}, sizes=(1e-12, 1e-12, 1e-12), **kinds)
+    q = np.asarray(simulate_steps(m, soil, gains, hold, duration=0.6).q)
     assert np.max(np.abs(q - q[:, :1])) < 1e-9
 
 
