@@ -47,3 +47,22 @@ def true_machine(nominal):
     from test_identification_ls import perturbed
 
     return perturbed(nominal)
+
+
+# --- the order of the modules
+
+#: The modules that take longest on a clean clone (cold compilation cache, two
+#: workers: 100-270 s each, measured 2026-12-19), longest first. With
+#: ``-n 2 --dist loadscope`` a module runs whole on one worker, in the order
+#: collected; in file-name order ``test_simulation.py``, its batch sibling and
+#: ``test_tuning.py`` came last, and one worker could end long after the other.
+LONGEST_FIRST = (
+    "test_simulation.py", "test_montecarlo_run.py", "test_tuning.py", "test_identify_cli.py",
+    "test_identification_simulation.py", "test_notebooks.py", "test_identification_momentum.py",
+    "test_simulation_batch.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
