@@ -393,9 +393,12 @@ def test_delay_shifts_the_forces(tiny):
 
 
 @pytest.mark.slow  # compiling optimistix's solver: about 70 s on two loaded cores
-def test_optimistix_solver_agrees_with_the_block_solver(scen, sim, true_machine, true_soil, nominal):
-    """On a small problem (friction only, 0.5 s of free-air motion) both solvers
-    reach the true friction."""
+def test_optimistix_solver_reaches_the_true_friction(scen, sim, true_machine, true_soil, nominal):
+    """On a small problem (friction only, 0.5 s of free-air motion) the
+    optimistix solver reaches the true friction, as the block solver does on
+    the full problem (``test_noise_free_dig_recovers_base_parameters_and_soil``;
+    on this one they agree to 1e-10, measured; the block fit is not repeated
+    here: its own compilation costs 12-25 s)."""
     log = make_log(scen, sim, nominal)
     win = split_windows(log, WINDOW)
     keep = np.arange(5)
@@ -403,11 +406,10 @@ def test_optimistix_solver_agrees_with_the_block_solver(scen, sim, true_machine,
                                      for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
     start = dataclasses.replace(true_machine, friction=nominal.friction)
     kw = dict(soil=true_soil, contact=scen.contact, fit=("friction",))
-    a = S.fit_simulation_error(start, win, **kw, solver="block")
     b = S.fit_simulation_error(start, win, **kw, solver="optimistix", rtol=1e-10, atol=1e-14)
-    assert a.solver == "block" and b.solver == "optimistix"
-    np.testing.assert_allclose(a.x, b.x, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(a.residual_rms, b.residual_rms, atol=1e-9)
+    assert b.solver == "optimistix" and b.converged
+    np.testing.assert_allclose(b.theta(), R.parameter_vector(true_machine, true_soil), rtol=1e-6, atol=0)
+    assert np.all(b.residual_rms < 1e-9)
 
 
 def test_input_errors(nominal, exact_log, start_soil, scen):
