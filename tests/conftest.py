@@ -55,7 +55,9 @@ def true_machine(nominal):
 #: workers: 100-270 s each, measured 2026-12-19), longest first. With
 #: ``-n 2 --dist loadscope`` a module runs whole on one worker, in the order
 #: collected; in file-name order ``test_simulation.py``, its batch sibling and
-#: ``test_tuning.py`` came last, and one worker could end long after the other.
+#: ``test_tuning.py`` came last. Measured on CI's clean clone, the order gained
+#: little (pytest 1082 -> 1072 s, inside the machine's run-to-run spread): it
+#: guards against a long module starting when the other worker is nearly done.
 LONGEST_FIRST = (
     "test_simulation.py", "test_montecarlo_run.py", "test_tuning.py", "test_identify_cli.py",
     "test_identification_simulation.py", "test_notebooks.py", "test_identification_momentum.py",

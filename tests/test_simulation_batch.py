@@ -33,7 +33,6 @@ from exdyn_jax import scenario as sc
 from exdyn_jax.controller import Controller, second_order_gains
 from exdyn_jax.reference import Reference, sample_reference
 from exdyn_jax.simulation import SimSummary, simulate, simulate_batch
-from exdyn_jax.xla_options import fast_compile_xla_flags
 
 ANGLE_FIELDS = ("mse_joint", "mse", "rms")  # compared through sqrt, in rad
 FORCE_LIMIT = 1e6  # N: an upper bound of the default machine's ram force limits
@@ -268,9 +267,9 @@ def test_shard_map_over_two_host_devices(tmp_path):
     one device gives."""
     script = tmp_path / "sharded.py"
     script.write_text(_SHARDED)
-    # two host devices, and the XLA settings the tests run with (the script calls simulate_batch
-    # directly, so nothing else sets them: with XLA's defaults its two programs compile slower)
-    flags = fast_compile_xla_flags(f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
+    # two host devices on top of the tests' XLA flags (conftest's fast-compile flags: the script
+    # calls simulate_batch directly, and with XLA's defaults its two programs compile slower)
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
