@@ -8,8 +8,23 @@ from exdyn_jax.xla_options import use_fast_compile
 
 # Tests run in float64: enabled here explicitly, never as an import side effect.
 jax.config.update("jax_enable_x64", True)
-# The XLA:CPU settings the CLI uses (faster compiles, same results); set before
-# the backend starts, and inherited by the notebooks' kernels and subprocesses.
+#: XLA:CPU flags of the tests alone, on top of the CLI's: skip LLVM's costly
+#: optimisation passes. The code runs slower (the 5 s dig 20 % slower, its
+#: gradient 4 %) but compiles a quarter faster, and compilation is most of the
+#: suite's time on a clean clone; the results are the same to the bit
+#: (test_xla_options checks the dig; docs/benchmarks.md gives the gradients).
+TEST_XLA_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
+
+
+def _with_test_flags(current: str) -> str:
+    present = {tok.split("=", 1)[0] for tok in current.split()}
+    return " ".join([current.strip(), *(f for f in TEST_XLA_FLAGS if f.split("=", 1)[0] not in present)]).strip()
+
+
+# The XLA:CPU settings the CLI uses (faster compiles, same results) and the
+# tests' own; set before the backend starts, and inherited by the notebooks'
+# kernels and subprocesses.
+os.environ["XLA_FLAGS"] = _with_test_flags(os.environ.get("XLA_FLAGS", ""))
 use_fast_compile()
 
 # One on-disk compilation cache for the whole session: the two xdist workers,

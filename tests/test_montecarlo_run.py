@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 from exdyn_jax.cli import main
 from montecarlo import storage
@@ -49,9 +50,8 @@ SPEC = textwrap.dedent(
 
 
 def _env(devices: int | None = None):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
-    return env
+    # the tests' compile setting alone (no device count or other flag of the worker); the CLI adds its own
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(TEST_XLA_FLAGS)}
 
 
 def _cli(args, **kw):

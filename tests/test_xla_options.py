@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+from conftest import TEST_XLA_FLAGS
+
 from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags
 
 
@@ -55,5 +57,7 @@ def test_applies_before_the_backend_starts_and_keeps_results_bitwise():
     assert not off["applied"] and off["flags"] == ""
     late = _probe("late")
     assert not late["applied"] and late["flags"] == ""
-    # the same dig, bit for bit, with either emitter
-    assert fast["q"] == off["q"] == late["q"]
+    tests = _probe("early", XLA_FLAGS=" ".join(TEST_XLA_FLAGS))  # the test suite's setting (conftest)
+    assert tests["applied"] and tests["flags"] == " ".join(TEST_XLA_FLAGS + FAST_COMPILE_FLAGS)
+    # the same dig, bit for bit, with either emitter, and without LLVM's costly passes
+    assert fast["q"] == off["q"] == late["q"] == tests["q"]
