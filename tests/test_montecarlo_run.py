@@ -128,27 +128,6 @@ def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, sp
     _assert_same(_table(reference_run), _table(out))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path):
-    out = tmp_path / "two-processes"
-    port = _free_port()
-    common = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
-              "--no-progress", "--no-figures", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-    procs = [_cli([*common, "--process-id", str(i)]) for i in range(2)]
-    results = [p.communicate(timeout=300) for p in procs]
-    for p, (o, e) in zip(procs, results):
-        assert p.returncode == 0, e
-    s = json.loads((out / "summary.json").read_text())
-    assert s["run"]["processes"] == 2
-    assert s["run"]["chunks_run"] == 2  # process 0 ran chunks 0 and 2 of 4; process 1 the others
-    _assert_same(_table(reference_run), _table(out))
-
-
 def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     import montecarlo.runner as runner_module
 
@@ -185,6 +164,27 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
     capsys.readouterr()
     assert main(["montecarlo", *args, "--seed", "3", "--resume"]) == 2
     assert "seed" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path):
+    out = tmp_path / "two-processes"
+    port = _free_port()
+    common = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+              "--no-progress", "--no-figures", "--devices", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [_cli([*common, "--process-id", str(i)]) for i in range(2)]
+    results = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, results):
+        assert p.returncode == 0, e
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["processes"] == 2
+    assert s["run"]["chunks_run"] == 2  # process 0 ran chunks 0 and 2 of 4; process 1 the others
+    _assert_same(_table(reference_run), _table(out))
 
 
 def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):

@@ -283,7 +283,7 @@ def test_adam_lowers_the_objective_on_the_nominal_steps():
     m, soil = koivo1996(), silty_clay_1996()
     ex = nominal_experiments(m, default_dig_plan(soil))
     start = second_order_gains(0.25, 0.1, kf=0.5)  # about 25 % overshoot: far from the spec
-    opts = TunerOptions(method="adam", iterations=8, learning_rate=0.05, duration=0.2, design_start=False)  # Adam's own steps only
+    opts = TunerOptions(method="adam", iterations=8, learning_rate=0.05, design_start=False)  # Adam's own steps only; the default horizon: the paper-gains test below reuses the compiled program
     res = tune(m, soil, ex, start, TuningSpec(), options=opts)
     obj = res.history.objective
     assert len(obj) == 8 or res.met
