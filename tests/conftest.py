@@ -9,10 +9,12 @@ from exdyn_jax.xla_options import use_fast_compile
 # Tests run in float64: enabled here explicitly, never as an import side effect.
 jax.config.update("jax_enable_x64", True)
 #: XLA:CPU flags of the tests alone, on top of the CLI's: skip LLVM's costly
-#: optimisation passes. The code runs slower (the 5 s dig 20 % slower, its
-#: gradient 4 %) but compiles a quarter faster, and compilation is most of the
-#: suite's time on a clean clone; the results are the same to the bit
-#: (test_xla_options checks the dig; docs/benchmarks.md gives the gradients).
+#: optimisation passes. Compilation is most of the suite's time on a clean
+#: clone; the dig's programs compile a quarter faster (forward 4.1 -> 3.2 s,
+#: checkpointed gradient 23-25 -> 16 s) and run 2-20 % slower, with the same
+#: results to the bit (test_xla_options checks the dig; the gradient's check is
+#: benchmarks/bench_test_flags.py, figures in docs/benchmarks.md). Not for the
+#: product: there the run time counts.
 TEST_XLA_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
 
 
