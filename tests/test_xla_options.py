@@ -8,9 +8,10 @@ import os
 import subprocess
 import sys
 
+import jax
 from conftest import TEST_XLA_FLAGS
 
-from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags
+from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags, use_fast_compile
 
 
 def test_flags_are_added_once_and_never_override_the_user():
@@ -24,11 +25,9 @@ def test_flags_are_added_once_and_never_override_the_user():
 
 
 _PROBE = r"""
-import json, os, sys
+import json, os
 from exdyn_jax.xla_options import use_fast_compile
 import jax
-if sys.argv[1] == "late":
-    jax.numpy.zeros(1).block_until_ready()  # the backend has started
 applied = use_fast_compile()
 jax.config.update("jax_enable_x64", True)
 from exdyn_jax.reference import Reference
@@ -42,22 +41,30 @@ print(json.dumps({"applied": applied, "flags": os.environ.get("XLA_FLAGS", ""),
 """
 
 
-def _probe(when: str, **env) -> dict:
+def _probe(**env) -> dict:
     full = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EXDYN_FAST_COMPILE")}
     full.update(env)
-    out = subprocess.run([sys.executable, "-c", _PROBE, when], env=full, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", _PROBE], env=full, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def test_applies_before_the_backend_starts_and_keeps_results_bitwise():
-    fast = _probe("early")
+    fast = _probe()
     assert fast["applied"] and fast["flags"] == " ".join(FAST_COMPILE_FLAGS)
-    off = _probe("early", EXDYN_FAST_COMPILE="off")
+    off = _probe(EXDYN_FAST_COMPILE="off")
     assert not off["applied"] and off["flags"] == ""
-    late = _probe("late")
-    assert not late["applied"] and late["flags"] == ""
-    tests = _probe("early", XLA_FLAGS=" ".join(TEST_XLA_FLAGS))  # the test suite's setting (conftest)
+    tests = _probe(XLA_FLAGS=" ".join(TEST_XLA_FLAGS))  # the test suite's setting (conftest)
     assert tests["applied"] and tests["flags"] == " ".join(TEST_XLA_FLAGS + FAST_COMPILE_FLAGS)
     # the same dig, bit for bit, with either emitter, and without LLVM's costly passes
-    assert fast["q"] == off["q"] == late["q"] == tests["q"]
+    assert fast["q"] == off["q"] == tests["q"]
+
+
+def test_too_late_once_the_backend_has_started(monkeypatch):
+    """In this process (the tests') the backend runs already: the flags cannot
+    apply any more, and nothing changes."""
+    monkeypatch.delenv("EXDYN_FAST_COMPILE", raising=False)  # not turned off: too late is the reason
+    jax.numpy.zeros(1).block_until_ready()
+    before = os.environ.get("XLA_FLAGS")
+    assert use_fast_compile() is False
+    assert os.environ.get("XLA_FLAGS") == before
