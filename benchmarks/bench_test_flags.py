@@ -19,6 +19,7 @@ Results are recorded in ``docs/benchmarks.md``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -52,8 +53,7 @@ def main(argv=None):
     fargs = (m, soil, contact, ctrl, ref)
 
     def loss(machine, gains):
-        c = ctrl.__class__(gains=gains, mass_offset=ctrl.mass_offset, noise_q=ctrl.noise_q, noise_qd=ctrl.noise_qd, delay=ctrl.delay)
-        return simulate(machine, soil, contact, c, ref, record=False, checkpoint=True).summary.mse
+        return simulate(machine, soil, contact, dataclasses.replace(ctrl, gains=gains), ref, record=False, checkpoint=True).summary.mse
 
     builds = {"cli": {}, "tests": {"xla_llvm_disable_expensive_passes": True}}
     programs = {}

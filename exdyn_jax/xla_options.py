@@ -41,11 +41,11 @@ BATCH_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
 _OFF = {"0", "off", "no", "false"}
 
 
-def fast_compile_xla_flags(current: str = "") -> str:
-    """``current`` (an ``XLA_FLAGS`` value) with the fast-compile flags added,
-    except those whose option it already sets."""
+def fast_compile_xla_flags(current: str = "", flags=FAST_COMPILE_FLAGS) -> str:
+    """``current`` (an ``XLA_FLAGS`` value) with ``flags`` (default: the
+    fast-compile flags) added, except those whose option it already sets."""
     present = {tok.split("=", 1)[0] for tok in current.split()}
-    extra = [flag for flag in FAST_COMPILE_FLAGS if flag.split("=", 1)[0] not in present]
+    extra = [flag for flag in flags if flag.split("=", 1)[0] not in present]
     return " ".join([current.strip(), *extra]).strip()
 
 

@@ -4,7 +4,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from exdyn_jax.xla_options import use_fast_compile
+from exdyn_jax.xla_options import fast_compile_xla_flags, use_fast_compile
 
 # Tests run in float64: enabled here explicitly, never as an import side effect.
 jax.config.update("jax_enable_x64", True)
@@ -18,15 +18,10 @@ jax.config.update("jax_enable_x64", True)
 TEST_XLA_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
 
 
-def _with_test_flags(current: str) -> str:
-    present = {tok.split("=", 1)[0] for tok in current.split()}
-    return " ".join([current.strip(), *(f for f in TEST_XLA_FLAGS if f.split("=", 1)[0] not in present)]).strip()
-
-
 # The XLA:CPU settings the CLI uses (faster compiles, same results) and the
 # tests' own; set before the backend starts, and inherited by the notebooks'
 # kernels and subprocesses.
-os.environ["XLA_FLAGS"] = _with_test_flags(os.environ.get("XLA_FLAGS", ""))
+os.environ["XLA_FLAGS"] = fast_compile_xla_flags(os.environ.get("XLA_FLAGS", ""), TEST_XLA_FLAGS)
 use_fast_compile()
 
 # One on-disk compilation cache for the whole session: the two xdist workers,

@@ -49,7 +49,7 @@ SPEC = textwrap.dedent(
 )
 
 
-def _env(devices: int | None = None):
+def _env():
     # the tests' compile setting alone (no device count or other flag of the worker); the CLI adds its own
     return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(TEST_XLA_FLAGS)}
 

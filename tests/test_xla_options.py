@@ -22,6 +22,9 @@ def test_flags_are_added_once_and_never_override_the_user():
     assert fast_compile_xla_flags(once) == once
     mine = "--xla_cpu_use_fusion_emitters=true"
     assert fast_compile_xla_flags(mine) == mine
+    # other flags by the same rule (the tests add theirs so)
+    assert fast_compile_xla_flags(user, TEST_XLA_FLAGS) == f"{user} {' '.join(TEST_XLA_FLAGS)}"
+    assert fast_compile_xla_flags(" ".join(TEST_XLA_FLAGS), TEST_XLA_FLAGS) == " ".join(TEST_XLA_FLAGS)
 
 
 _PROBE = r"""
