@@ -57,6 +57,7 @@ import numpy as np
 
 from exdyn_jax.machine import Machine
 from exdyn_jax.simulation import rollout
+from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from identification.data import DigLog, split_windows
 from identification.equation_error import EquationFitResult
@@ -375,7 +376,7 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
     return "dig", [int(g) for g in digs]
 
 
-@functools.partial(jax.jit, static_argnames=("substeps",))
+@functools.partial(jax.jit, static_argnames=("substeps",), compiler_options=BATCH_COMPILER_OPTIONS)  # vmapped: see simulation_error._batch_jit
 def _window_rollouts(machine: Machine, soils, contacts, q0, qd0, forces, dt, cut0, *, substeps: int):
     def one(soil, contact, q_start, qd_start, f, c0):
         return rollout(machine, q_start, qd_start, f, dt, soil, contact, c0, substeps=substeps).q

@@ -89,6 +89,7 @@ from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.simulation import rollout
+from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
 from identification.block_normal import solve as block_solve
@@ -430,6 +431,15 @@ def _cost(problem: SimulationProblem, x):
     return 0.5 * jnp.sum(r * r)
 
 
+# Every program below runs one computation over all windows at once (vmapped),
+# like the Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise
+# those wide kernels better than the older emitters that the exdyn commands pick
+# for the single-trajectory programs: on the 60 s benchmark's 527 windows the
+# window Jacobians ran 2.5 s instead of 4.6 s and compiled in 26 s instead of 44 s
+# (docs/identification-simulation.md, "Compiled like the batch engine").
+_batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
+
+
 # ----------------------------------------------------------------------------- block Jacobian
 
 
@@ -620,7 +630,7 @@ def _held_normal(normal: BlockNormal, states_only):
     )
 
 
-@jax.jit
+@_batch_jit
 def _lm_start(problem: SimulationProblem, x0):
     """The Levenberg-Marquardt loop state before the first evaluation."""
     n_p, dtype = problem.n_parameters, x0.dtype
@@ -637,7 +647,7 @@ def _lm_start(problem: SimulationProblem, x0):
     ))
 
 
-@jax.jit
+@_batch_jit
 def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only, ftol=0.0, gtol=0.0):
     """Levenberg-Marquardt steps from ``carry`` until its counter reaches ``limit``
     or it stops (see :func:`_run_block_lm`). The normal equations stay in block
@@ -700,19 +710,19 @@ def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, 
     return jax.lax.while_loop(cond, body, carry)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
+@functools.partial(_batch_jit, static_argnames=("max_steps", "rtol", "atol"))
 def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float, max_steps: int):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     sol = optx.least_squares(lambda x, pr: stacked_residual(pr, x), solver, x0, args=problem, max_steps=max_steps, throw=False)
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
-_blocks_jit = jax.jit(_window_blocks)
-_cost_jit = jax.jit(_cost)
-_extra_rows_jit = jax.jit(_extra_rows)
+_blocks_jit = _batch_jit(_window_blocks)
+_cost_jit = _batch_jit(_cost)
+_extra_rows_jit = _batch_jit(_extra_rows)
 
 
-@jax.jit
+@_batch_jit
 def _predict(problem: SimulationProblem, x):
     z_free, u, states = split_unknowns(problem, x)
     machine, soil = _model(problem, z_free)
@@ -934,7 +944,7 @@ def simulation_problem(
     return dataclasses.replace(problem, weights=whiten, defect_scale=defect, whitened=True)
 
 
-@jax.jit
+@_batch_jit
 def _force_noise_weights(problem: SimulationProblem, force_noise):
     """Weights for logged forces with white noise of relative size ``force_noise``.
 
@@ -1003,7 +1013,7 @@ def _marginal_jacobian(problem: SimulationProblem, blocks, x):
     return np.asarray(red), np.asarray(blocks[0]).reshape(-1)
 
 
-@jax.jit
+@_batch_jit
 def _projected_rows(problem: SimulationProblem, blocks, x):
     """:func:`_marginal_jacobian`'s projection, in block form.
 
