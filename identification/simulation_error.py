@@ -122,20 +122,24 @@ STAGES = ("window states", "all unknowns, soft continuity", "all unknowns, full 
 
 SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
 SOLVERS = ("block", "optimistix")
-# The soft-continuity stage also stops when an accepted step lowers its cost by
-# less than this fraction: with noisy forces it otherwise creeps along a flat
-# valley to its step limit (measured: 20 s of the benchmark's logs, cost
-# 573 238 at step 22 and 573 182 at step 100), and the last stage finishes the job.
+# The first two stages (window states; soft continuity) also stop when an
+# accepted step lowers their cost by less than this fraction: with noisy forces
+# they otherwise creep along a flat valley to their step limits (measured: 20 s
+# of the benchmark's logs, cost 573 238 at step 22 and 573 182 at step 100; on
+# all 60 s with force_noise=0.005 the states' stage lowered its cost by 2 in
+# its last 14 of 20 steps), and the last stage finishes the job.
 SOFT_FTOL = 1e-5
 # The last stage also stops when an accepted step lowered the cost by less than
 # this fraction of it and the next step promises no more: with noisy logs it
-# otherwise creeps on to its step limit while the estimates stay put (measured:
-# 20 s of the benchmark's logs with force_noise=0.005, cost 41 560.8 at step 23
-# and 41 559.1 at step 100; it now stops after 38 steps, every base parameter
-# the same to 3 digits). The predicted reduction is that of the damped step, and the
-# damping shrinks after every good step, so a heavily damped early step does
-# not end the fit.
-FINAL_GTOL = 1e-6
+# otherwise creeps on to its step limit while the estimates stay put. Measured
+# on all 60 s of the benchmark's logs with force_noise=0.005: the last stage's
+# cost fell by 0.1-0.6 a step from step 26 to its end at step 58 (at 1e-6);
+# at this tolerance it stops at step 29, every determined constant within 0.10
+# of its standard error of where it would have crept to
+# (docs/identification-simulation.md, "Fewer evaluations"). The predicted
+# reduction is that of the damped step, and the damping shrinks after every
+# good step, so a heavily damped early step does not end the fit.
+FINAL_GTOL = 5e-6
 _SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
 _SENSOR_NAMES = {
     "encoder_offset": tuple(f"encoder_offset{i}" for i in LINK_LABELS),
@@ -1339,7 +1343,9 @@ def fit_simulation_error(
             whitened by the covariance that noise adds to them, and the
             continuity rows are weighted by the defects it causes (where
             that is below ``continuity_weight``): see ``_force_noise_weights``
-            and ``docs/identification-simulation.md``.
+            and ``docs/identification-simulation.md``. The fit then skips
+            its soft-continuity stage: the continuity rows are weighted by
+            their noise from the start.
         max_delay: largest delay that can be fitted, s (force padding).
         substeps: RK4 steps per sample period (the simulator's step: use the
             same as the data were simulated with).
@@ -1419,20 +1425,25 @@ def fit_simulation_error(
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
     x0 = initial_unknowns(problem)
-    x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0])
+    x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0], ftol=SOFT_FTOL)
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
     if solver == "block":
         # the soft stage need not be converged tightly: the last stage finishes the job
-        x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
-                                           progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
+        if problem.whitened:  # the continuity rows are weighted by their noise already: no soft stage
+            s1 = j1 = 0
+        else:
+            x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
+                                               progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
         x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2],
                                              gtol=FINAL_GTOL)
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
     else:
-        x, s1, _ = _run_optimistix(soft, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
-        if progress is not None:
-            progress(FitProgress(STAGES[1], int(s1), int(max_steps), float(_cost_jit(soft, x)), True))
+        s1 = 0
+        if not problem.whitened:
+            x, s1, _ = _run_optimistix(soft, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
+            if progress is not None:
+                progress(FitProgress(STAGES[1], int(s1), int(max_steps), float(_cost_jit(soft, x)), True))
         x, s2, converged = _run_optimistix(problem, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
         if progress is not None:
             progress(FitProgress(STAGES[2], int(s2), int(max_steps), float(_cost_jit(problem, x)), True))

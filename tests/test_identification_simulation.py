@@ -305,6 +305,13 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     assert 0.8 < data_noisy < 1.25 and 0.5 < cont_noisy < 2.5, (data_noisy, cont_noisy)  # measured 1.00 and 1.35
     with pytest.raises(ValueError, match="force_noise"):
         S.simulation_problem(true_machine, win, **kw, force_noise=-0.01)
+    # the fit with the model has no soft-continuity stage: its continuity rows
+    # carry their noise weights from the start (a few steps from the truth)
+    events = []
+    out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append)
+    assert [e.stage for e in events if e.done] == [S.STAGES[0], S.STAGES[2]]
+    assert out.problem.whitened and out.iterations <= 2 + 3
+    assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)
 
 
 def test_sensor_terms_are_recovered(scen, sim, true_machine, true_soil):
