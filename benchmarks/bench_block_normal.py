@@ -15,7 +15,14 @@ The window blocks are random (the cost does not depend on their values); both
 give the same step (the relative difference is printed). Compile time is
 printed separately from run time.
 
-    python benchmarks/bench_block_normal.py [--window 0.1] [--repeats 3]
+``--emitters`` also times, at the start values, what each step of the fit
+evaluates: the window Jacobians (``simulation_error._window_blocks``, forward
+mode, ``n_p + n_s`` directions per window) and the cost (the rollouts alone),
+compiled with the process's settings (the exdyn commands': XLA:CPU's older
+kernel emitters) and with the batch engine's ``BATCH_COMPILER_OPTIONS``
+(the fusion emitters, what the fit compiles with), interleaved in one process.
+
+    python benchmarks/bench_block_normal.py [--window 0.1] [--repeats 3] [--emitters]
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ def main() -> None:
     ap.add_argument("--cache", default="benchmarks/.cache/identify60", help="folder of the generated logs (made once)")
     ap.add_argument("--window", type=float, default=0.1, help="window length, s")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--emitters", action="store_true",
+                    help="also time the window Jacobians and the cost with the process's and the batch engine's compiler options")
     args = ap.parse_args()
     from exdyn_jax.xla_options import use_fast_compile
 
@@ -91,6 +100,50 @@ def main() -> None:
         print(f"{name:5s}  compile {compile_s:6.2f} s  run {statistics.median(runs) * 1e3:9.1f} ms")
     diff = np.linalg.norm(steps["block"] - steps["dense"]) / np.linalg.norm(steps["dense"])
     print(f"relative difference of the steps: {diff:.1e}")
+    if args.emitters:
+        time_emitters(problem, x, args.repeats)
+
+
+def time_emitters(problem, x, repeats: int) -> None:
+    """The window Jacobians and the cost at ``x``, compiled with the process's
+    settings and with the batch engine's compiler options, timed interleaved."""
+    import jax
+    import numpy as np
+
+    from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
+    from identification import simulation_error as S
+
+    n_p = problem.n_parameters
+    states = x[n_p:].reshape(problem.n_windows, problem.n_state)
+    programs = {"jacobians": (S._window_blocks, (problem, x[:n_p], states)), "cost": (S._cost, (problem, x))}
+    settings = {"process settings": None, "BATCH_COMPILER_OPTIONS": BATCH_COMPILER_OPTIONS}
+    compiled, outputs = {}, {}
+    for prog, (fn, args) in programs.items():
+        for label, options in settings.items():
+            t0 = time.perf_counter()
+            compiled[prog, label] = jax.jit(fn, compiler_options=options).lower(*args).compile()
+            print(f"{prog:9s}  {label:22s}  compile {time.perf_counter() - t0:6.2f} s", flush=True)
+            outputs[prog, label] = jax.tree_util.tree_leaves(compiled[prog, label](*args))
+    runs = {key: [] for key in compiled}
+    for _ in range(repeats):
+        for key, fn in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*programs[key[0]][1]))
+            runs[key].append(time.perf_counter() - t0)
+    for (prog, label), ts in runs.items():
+        print(f"{prog:9s}  {label:22s}  run {statistics.median(ts) * 1e3:9.1f} ms  (runs: {', '.join(f'{t * 1e3:.0f}' for t in ts)})")
+    # per window: rounding differences grow without bound in the few windows whose
+    # rollouts run away from these start values (the prior machine, stall windows included)
+    w = problem.n_windows
+    for prog in programs:
+        a, b = (outputs[prog, label] for label in settings)
+        if prog == "cost":
+            print(f"cost: relative difference between the two builds {abs(float(a[0]) / float(b[0]) - 1.0):.1e}")
+            continue
+        per_window = np.max([np.max(np.abs(np.asarray(u) - np.asarray(v)).reshape(w, -1), axis=1)
+                             / np.maximum(np.max(np.abs(np.asarray(v)).reshape(w, -1), axis=1), 1e-300) for u, v in zip(a, b)], axis=0)
+        print(f"{prog}: difference between the two builds per window, relative to its largest entry: median "
+              f"{np.median(per_window):.1e}, {np.sum(per_window > 1e-8)} of {w} windows above 1e-8, largest {per_window.max():.1e}")
 
 
 if __name__ == "__main__":

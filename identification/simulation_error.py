@@ -1533,8 +1533,8 @@ def _result(problem: SimulationProblem, x, blocks, *, cost, steps, n_jac, conver
         statements.append(f"these data do not determine the combination {_describe_direction(d, names)}")
 
     rows, ends = blocks[0], blocks[1]
-    if problem.whitened:
-        residual = np.asarray(_predict(problem, jnp.asarray(x))[0]) - np.asarray(problem.q_measured)  # predicted - measured
+    if problem.whitened:  # the rows are L^-1 (predicted - measured): undo the whitening (no rollout to compile)
+        residual = np.linalg.solve(np.asarray(problem.weights), rows[:, :, None])[:, :, 0].reshape(problem.q_measured.shape)
     else:
         residual = rows.reshape(problem.q_measured.shape) / np.asarray(problem.weights)
     link = np.asarray(problem.link) > 0

@@ -312,6 +312,9 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     assert [e.stage for e in events if e.done] == [S.STAGES[0], S.STAGES[2]]
     assert out.problem.whitened and out.iterations <= 2 + 3
     assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)
+    # its residual is the angles' misfit, not the whitened rows
+    pred = S.simulate_windows(out)
+    np.testing.assert_allclose(out.residual, pred["q_predicted"] - pred["q_measured"], rtol=0, atol=1e-10)
 
 
 def test_sensor_terms_are_recovered(scen, sim, true_machine, true_soil):
