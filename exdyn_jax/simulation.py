@@ -241,11 +241,15 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
     if forces.ndim == 3 and forces.shape[1] != substeps:
         raise ValueError(f"ram_forces: (N, substeps, 3) needs {substeps} forces per period, got shape {forces.shape}")
 
+    def sub_step(state, f):
+        return rk4_step(machine, env, state, (f[0], f[1], f[2]), h), None
+
     def step(state, f):
-        new = state
-        for j in range(substeps):  # static, small
-            fj = f if f.ndim == 1 else f[j]  # held over the period, or one force per sub-step
-            new = rk4_step(machine, env, new, (fj[0], fj[1], fj[2]), h)
+        if substeps == 1:
+            new, _ = sub_step(state, f if f.ndim == 1 else f[0])
+        else:  # a loop, not unrolled: one copy of the plant in the compiled program, half the
+            # compile time of the simulation-error fit's window programs at the same run time
+            new, _ = jax.lax.scan(sub_step, state, f if f.ndim == 2 else jnp.broadcast_to(f, (substeps, f.shape[0])))
         return new, new
 
     if checkpoint:
