@@ -29,6 +29,10 @@ lie inside their reported 3-sigma interval; then the solvers of (b) and
 scipy's on the same compiled residuals, compilation apart.
 
     python benchmarks/bench_identify.py [--cache benchmarks/.cache/identify60] [--skip-simulation] [--skip-scipy-simulation]
+                                        [--skip-plain-simulation]
+
+``--skip-plain-simulation`` leaves out (c) with the forces taken as exact
+(10 minutes here on these force-noisy logs), keeping (c) with their noise modelled.
 """
 
 from __future__ import annotations
@@ -80,6 +84,8 @@ def main() -> None:
     ap.add_argument("--cache", default="benchmarks/.cache/identify60", help="folder of the generated logs (made once)")
     ap.add_argument("--skip-simulation", action="store_true", help="skip (c) and its baseline (about 15 minutes here)")
     ap.add_argument("--skip-scipy-simulation", action="store_true", help="skip the finite-difference baseline on the simulation residual")
+    ap.add_argument("--skip-plain-simulation", action="store_true",
+                    help="skip (c) with the forces taken as exact (keeps (c) with their noise modelled; implies --skip-scipy-simulation)")
     ap.add_argument("--scipy-max-nfev", type=int, default=200, help="iteration cap of the finite-difference baselines")
     ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args()
@@ -143,8 +149,8 @@ def main() -> None:
             ("(b) equation, accel., L-BFGS", "equation", "acceleration", "lbfgs", None)]
     if not args.skip_simulation:
         # the data set's pressure noise is 0.5 %: (c) with the forces taken as exact, and with that noise modelled
-        runs += [("(c) simulation", "simulation", "integral", "lm", None),
-                 ("(c) simulation, force noise", "simulation", "integral", "lm", 0.005)]
+        runs += [] if args.skip_plain_simulation else [("(c) simulation", "simulation", "integral", "lm", None)]
+        runs += [("(c) simulation, force noise", "simulation", "integral", "lm", 0.005)]
     for label, method, form, optimizer, force_noise in runs:
         walls, fits = [], []
         jax.clear_caches()  # cold: every program this method needs is compiled in its first call
@@ -249,7 +255,7 @@ def main() -> None:
         solvers.append(("scipy TRF, 2-point FD", label, c_s, r_s, f"{n_eval} residual evaluations, status {sol.status}",
                         rel_error(base, B @ theta_of(sol.x))))
 
-    if not (args.skip_simulation or args.skip_scipy_simulation):
+    if not (args.skip_simulation or args.skip_scipy_simulation or args.skip_plain_simulation):
         from identification import simulation_error as se
 
         res_c = idents["(c) simulation"].result
