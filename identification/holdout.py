@@ -57,8 +57,8 @@ import numpy as np
 
 from exdyn_jax.machine import Machine
 from exdyn_jax.simulation import rollout
-from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from identification.data import DigLog, split_windows
 from identification.equation_error import EquationFitResult
 from identification.least_squares import (

@@ -89,8 +89,8 @@ from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.simulation import rollout
-from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
 from identification.block_normal import solve as block_solve
 from identification.data import DigLog, Windows, split_windows
@@ -438,9 +438,10 @@ def _cost(problem: SimulationProblem, x):
 # Every program below runs one computation over all windows at once (vmapped),
 # like the Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise
 # those wide kernels better than the older emitters that the exdyn commands pick
-# for the single-trajectory programs: on the 60 s benchmark's 527 windows the
-# window Jacobians ran 2.5 s instead of 4.6 s and compiled in 26 s instead of 44 s
-# (docs/identification-simulation.md, "Compiled like the batch engine").
+# for the single-trajectory programs: on the 60 s benchmark's 600 windows the
+# window Jacobians ran 3.0 s instead of 4.3 s and compiled in 22 s instead of 29 s
+# (benchmarks/bench_block_normal.py --emitters; docs/identification-simulation.md,
+# "Compiled like the batch engine; fewer evaluations").
 _batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
 
 
