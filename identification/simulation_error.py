@@ -447,11 +447,40 @@ _batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
 
 # ----------------------------------------------------------------------------- block Jacobian
 
+# Lanes (windows x tangent directions) that one batched kernel of the window
+# Jacobians works on. The batch's temporaries must stay in the cores' L2
+# caches: all 527 windows of the 60 s benchmark at once (28 directions, 14 756
+# lanes) ran the Jacobians in 1.8-2.5 s, chunks of about 100 windows in
+# 1.4-2.1 s, to the bit the same (docs/identification-simulation.md).
+CHUNK_LANES = 3072
 
-def _window_blocks(problem: SimulationProblem, params, states):
+
+def _vmap_in_chunks(fn, xs, lanes_per_item: int, chunk_lanes: int | None = None):
+    """``jax.vmap(fn)(*xs)``, the items taken in equal chunks of about
+    ``chunk_lanes / lanes_per_item`` (default :data:`CHUNK_LANES`; a
+    ``lax.map`` over the chunks, each vmapped); the same results to the bit.
+    The items are padded to a whole number of chunks by repeating the last
+    one, and the padding is dropped."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    n_chunks = max(1, -(-(n * lanes_per_item) // (chunk_lanes or CHUNK_LANES)))
+    if n_chunks == 1:
+        return jax.vmap(fn)(*xs)
+    size = -(-n // n_chunks)
+    total = n_chunks * size
+
+    def chunked(a):
+        a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (total - n,) + a.shape[1:])])
+        return a.reshape((n_chunks, size) + a.shape[1:])
+
+    out = jax.lax.map(lambda c: jax.vmap(fn)(*c), jax.tree_util.tree_map(chunked, xs))
+    return jax.tree_util.tree_map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
+
+
+def _window_blocks(problem: SimulationProblem, params, states, chunk_lanes: int | None = None):
     """Per window: rows ``(W, R)``, end ``(W, n_s)`` and their Jacobians
     ``(W, R + n_s, n_p + n_s)`` w.r.t. (shared unknowns, own state), by forward
-    mode (one jvp per direction, vmapped)."""
+    mode (one jvp per direction, vmapped; the windows in chunks, see
+    :func:`_vmap_in_chunks`)."""
     n_p, n_s = problem.n_parameters, problem.n_state
 
     def one(state, q_meas, weights, forces_padded, geometry, ground, slope):
@@ -464,7 +493,8 @@ def _window_blocks(problem: SimulationProblem, params, states):
         out, jac = jax.vmap(lambda d: jax.jvp(f, (v0,), (d,)), out_axes=(None, 1))(basis)
         return out, jac
 
-    out, jac = jax.vmap(one)(states, problem.q_measured, problem.weights, problem.forces, *_window_envs(problem))
+    xs = (states, problem.q_measured, problem.weights, problem.forces, *_window_envs(problem))
+    out, jac = _vmap_in_chunks(one, xs, n_p + n_s, chunk_lanes)
     r = problem.n_samples * 3
     return out[:, :r], out[:, r:], jac
 
@@ -972,7 +1002,7 @@ def _force_noise_weights(problem: SimulationProblem, force_noise):
             return jnp.concatenate([q.reshape(-1), end])
         return jax.jacfwd(run)(forces_padded)  # (3 M + n_s, M + 2 pad, 3)
 
-    jac = jax.vmap(sensitivity)(problem.states0, problem.forces, *_window_envs(problem))
+    jac = _vmap_in_chunks(sensitivity, (problem.states0, problem.forces, *_window_envs(problem)), problem.forces[0].size)
     w, r = problem.n_windows, 3 * problem.n_samples
     jac = jac.reshape(w, r + problem.n_state, -1)
     floor = 1e-6 * problem.force_scale  # a force logged as zero still has some noise

@@ -16,6 +16,7 @@ compile time dominates on a loaded 2-core machine.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -350,6 +351,28 @@ def tiny(scen, sim, nominal, start_soil):
                                      for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
     return S.simulation_problem(nominal, win, soil=start_soil, contact=scen.contact, sensors=S.SENSOR_TERMS, max_delay=0.01,
                                 prior=0.5)
+
+
+def test_window_jacobians_in_chunks_are_the_vmapped_ones(scen, sim, nominal, start_soil):
+    """The window Jacobians are computed in chunks of windows (the last chunk
+    padded) to keep their temporaries in cache: the same blocks to the bit as
+    all windows vmapped at once."""
+    log = make_log(scen, sim, nominal)
+    win = split_windows(log, 5.0 / RATE)
+    pick = np.arange(56, 59)  # three windows of 6 samples in the drag
+    win = dataclasses.replace(win, **{f.name: (getattr(win, f.name)[pick] if np.ndim(getattr(win, f.name)) else getattr(win, f.name))
+                                     for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
+    problem = S.simulation_problem(nominal, win, soil=start_soil, contact=scen.contact)
+    x = S.initial_unknowns(problem)
+    n_p, n_s = problem.n_parameters, problem.n_state
+    lanes = n_p + n_s
+    args = (problem, x[:n_p], x[n_p:].reshape(problem.n_windows, n_s))
+    plain = jax.jit(functools.partial(S._window_blocks, chunk_lanes=10 * lanes))(*args)
+    chunked = jax.jit(functools.partial(S._window_blocks, chunk_lanes=2 * lanes))(*args)  # two chunks of two
+    for a, b in zip(plain, chunked):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.isfinite(np.asarray(plain[2]))) and np.any(np.asarray(plain[2]) != 0)
 
 
 @pytest.mark.slow  # three compiles of the residual (jvp, vjp, dense jacfwd): about 60 s on two loaded cores
