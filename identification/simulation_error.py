@@ -435,7 +435,7 @@ def _cost(problem: SimulationProblem, x):
     return 0.5 * jnp.sum(r * r)
 
 
-# Every program below runs one computation over all windows at once (vmapped),
+# Every program below that runs in the fit's loop computes over all windows at once (vmapped),
 # like the Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise
 # those wide kernels better than the older emitters that the exdyn commands pick
 # for the single-trajectory programs: on the 60 s benchmark's 600 windows the
@@ -610,7 +610,7 @@ def _normal_equations(problem: SimulationProblem, x):
 
 def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int,
                   progress: ProgressFn | None = None, stage: str = "Levenberg-Marquardt", ftol: float = 0.0,
-                  gtol: float = 0.0):
+                  gtol: float = 0.0, carry=None):
     """Levenberg-Marquardt on the block normal equations.
 
     Marquardt's diagonal scaling with Nielsen's damping update (damping kept
@@ -637,10 +637,14 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     :class:`~identification.progress.FitProgress` named ``stage`` after each
     (:func:`identification.progress.run_in_blocks`).
 
+    ``carry``: a loop state to go on from (``x0`` is then unused), such as
+    :func:`_first_evaluation`'s on the same problem.
+
     Returns ``(x, evaluations, accepted, converged, cost, blocks)`` with
     ``blocks`` the window rows, end states and Jacobians at ``x``
     (:func:`_window_blocks`)."""
-    carry = _lm_start(problem, jnp.asarray(x0))
+    if carry is None:
+        carry = _lm_start(problem, jnp.asarray(x0))
     states_only = jnp.asarray(states_only)
 
     def advance(c, limit):
@@ -651,6 +655,13 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
 
     c = run_in_blocks(advance, carry, max_steps=int(max_steps), status=status, stage=stage, progress=progress)
     return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
+
+
+def _first_evaluation(problem: SimulationProblem, x0, rtol, atol, max_step):
+    """The loop state after the first evaluation of the window-states stage
+    (its cost, Jacobian blocks and first trial step) from ``x0``."""
+    carry = _lm_start(problem, jnp.asarray(x0))
+    return _lm_advance(problem, carry, jnp.asarray(1), rtol, atol, max_step, jnp.asarray(True), 0.0, 0.0)
 
 
 def _held_normal(normal: BlockNormal, states_only):
@@ -670,12 +681,14 @@ def _lm_start(problem: SimulationProblem, x0):
     """The Levenberg-Marquardt loop state before the first evaluation."""
     n_p, dtype = problem.n_parameters, x0.dtype
     w, n_s = problem.n_windows, problem.n_state
-    shapes = jax.eval_shape(lambda: _window_blocks(problem, x0[:n_p], x0[n_p:].reshape(w, n_s)))
+    r = 3 * problem.n_samples
     zeros = lambda *shape: jnp.zeros(shape, dtype)
+    # the shapes of _window_blocks' outputs (tracing it for them took 2-4 s)
+    blocks = (zeros(w, r), zeros(w, n_s), zeros(w, r + n_s, n_p + n_s))
     normal = BlockNormal(jnp.eye(n_p, dtype=dtype), zeros(w, n_p, n_s), jnp.broadcast_to(jnp.eye(n_s, dtype=dtype), (w, n_s, n_s)),
                          zeros(w, n_s, n_s), zeros(n_p), zeros(w, n_s))
     return strongly_typed(dict(
-        x=x0, blocks=jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes),
+        x=x0, blocks=blocks,
         normal=normal, cost=jnp.asarray(jnp.inf, dtype), trial=x0,
         predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
         k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
@@ -979,7 +992,10 @@ def simulation_problem(
     return dataclasses.replace(problem, weights=whiten, defect_scale=defect, whitened=True)
 
 
-@_batch_jit
+# Run once per fit, so compiled with the process's settings: its compile time
+# counts more than its run (60 s benchmark: 6.7-7.4 s + 5.5 s against 11 s + 4 s
+# with the batch engine's options and chunks).
+@jax.jit
 def _force_noise_weights(problem: SimulationProblem, force_noise):
     """Weights for logged forces with white noise of relative size ``force_noise``.
 
@@ -1002,7 +1018,7 @@ def _force_noise_weights(problem: SimulationProblem, force_noise):
             return jnp.concatenate([q.reshape(-1), end])
         return jax.jacfwd(run)(forces_padded)  # (3 M + n_s, M + 2 pad, 3)
 
-    jac = _vmap_in_chunks(sensitivity, (problem.states0, problem.forces, *_window_envs(problem)), problem.forces[0].size)
+    jac = jax.vmap(sensitivity)(problem.states0, problem.forces, *_window_envs(problem))
     w, r = problem.n_windows, 3 * problem.n_samples
     jac = jac.reshape(w, r + problem.n_state, -1)
     floor = 1e-6 * problem.force_scale  # a force logged as zero still has some noise
@@ -1443,10 +1459,11 @@ def fit_simulation_error(
         if not candidates:
             raise ValueError("start: an empty list of start candidates")
         starts = [jnp.asarray(_start_values(c, problem.soil, problem.free, np.asarray(problem.z0))) for c in candidates]
-        costs = []
+        costs, carries = [], []
         for z in starts:  # one evaluation each, by the compiled loop the first stage runs anyway
             trial = dataclasses.replace(soft, z_start=z)
-            cost = float(_run_block_lm(trial, initial_unknowns(trial), rtol, atol, max_step, True, max_steps=1)[4])
+            carries.append(_first_evaluation(trial, initial_unknowns(trial), rtol, atol, max_step))
+            cost = float(carries[-1]["cost"])
             costs.append(cost if np.isfinite(cost) else np.inf)  # a diverging start ranks last
         start_costs = tuple(costs)
         if progress is not None:  # before the stages: which start, and why, is known now
@@ -1455,8 +1472,12 @@ def fit_simulation_error(
         best = int(np.argmin(start_costs))  # the first of equal costs
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
+        first = carries[best]  # the first stage goes on from its evaluation
+    else:
+        first = None
     x0 = initial_unknowns(problem)
-    x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0], ftol=SOFT_FTOL)
+    x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0], ftol=SOFT_FTOL,
+                                carry=first)
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
     if solver == "block":
