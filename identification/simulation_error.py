@@ -435,13 +435,13 @@ def _cost(problem: SimulationProblem, x):
     return 0.5 * jnp.sum(r * r)
 
 
-# Every program below that runs in the fit's loop computes over all windows at once (vmapped),
-# like the Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise
-# those wide kernels better than the older emitters that the exdyn commands pick
-# for the single-trajectory programs: on the 60 s benchmark's 600 windows the
-# window Jacobians ran 3.0 s instead of 4.3 s and compiled in 22 s instead of 29 s
-# (benchmarks/bench_block_normal.py --emitters; docs/identification-simulation.md,
-# "Compiled like the batch engine; fewer evaluations").
+# The fit's programs below compute over all windows at once (vmapped), like the
+# Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise those wide
+# kernels better than the older emitters that the exdyn commands pick for the
+# single-trajectory programs: on the 60 s benchmark's 600 windows the window
+# Jacobians ran 2.5 s instead of 3.6 s (compiled in 11.8 s against 9.2 s;
+# benchmarks/bench_block_normal.py --emitters, docs/benchmarks.md). The
+# force-noise weights, run once per fit, are the exception (see there).
 _batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
 
 
