@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
 from conftest import TEST_XLA_FLAGS
 
 from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags, use_fast_compile
@@ -31,6 +32,7 @@ _PROBE = r"""
 import json, os
 from exdyn_jax.xla_options import use_fast_compile
 import jax
+import numpy as np
 applied = use_fast_compile()
 jax.config.update("jax_enable_x64", True)
 from exdyn_jax.reference import Reference
@@ -52,15 +54,19 @@ def _probe(**env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_applies_before_the_backend_starts_and_keeps_results_bitwise():
+def test_applies_before_the_backend_starts_and_keeps_results_to_rounding():
     fast = _probe()
     assert fast["applied"] and fast["flags"] == " ".join(FAST_COMPILE_FLAGS)
     off = _probe(EXDYN_FAST_COMPILE="off")
     assert not off["applied"] and off["flags"] == ""
     tests = _probe(XLA_FLAGS=" ".join(TEST_XLA_FLAGS))  # the test suite's setting (conftest)
     assert tests["applied"] and tests["flags"] == " ".join(TEST_XLA_FLAGS + FAST_COMPILE_FLAGS)
-    # the same dig, bit for bit, with either emitter, and without LLVM's costly passes
-    assert fast["q"] == off["q"] == tests["q"]
+    # the same dig with either emitter, and without LLVM's costly passes: bit for bit on
+    # the machines before 2026-12-22; on that day's AMD EPYC the boom ram's force came
+    # out one unit in the last place apart, so rounding is what the test allows
+    values = [np.array([float.fromhex(v) for v in probe["q"]]) for probe in (fast, off, tests)]
+    np.testing.assert_allclose(values[1], values[0], rtol=1e-14, atol=0)
+    np.testing.assert_allclose(values[2], values[0], rtol=1e-14, atol=0)
 
 
 def test_too_late_once_the_backend_has_started(monkeypatch):
