@@ -119,6 +119,16 @@ def pressures_to_forces(machine, p_head, p_rod) -> np.ndarray:
     return np.asarray(p_head, dtype=float) * a_head - np.asarray(p_rod, dtype=float) * a_rod
 
 
+def pressure_force_scale(machine, p_head, p_rod) -> np.ndarray:
+    """``sqrt((p_head A_head)^2 + (p_rod A_rod)^2)`` ``(N, 3)`` N: how much a
+    ram force from two chamber pressures moves with a relative error of each
+    pressure sensor (the two errors independent). Where one chamber is near
+    the return pressure and the other nearly balances it, this is many times
+    the net force."""
+    a_head, a_rod = _areas(machine)
+    return np.hypot(np.asarray(p_head, dtype=float) * a_head, np.asarray(p_rod, dtype=float) * a_rod)
+
+
 def forces_to_pressures(machine, forces, return_pressure: float = RETURN_PRESSURE) -> tuple[np.ndarray, np.ndarray]:
     """Chamber pressures ``(p_head, p_rod)`` (each ``(N, 3)`` Pa) that give ``forces``.
 

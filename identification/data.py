@@ -65,6 +65,7 @@ from exdyn_jax.records import (
     COLS_Q,
     DigRecord,
     RecordError,
+    pressure_force_scale,
     pressures_to_forces,
     read_record,
 )
@@ -376,6 +377,10 @@ class DigLog:
         machine_ref: the sidecar's machine reference (preset name or file).
         angle_source: ``"angles"`` or ``"strokes"``.
         force_source: ``"forces"`` or ``"pressures"``.
+        force_noise_scale: ``(N, 3)`` N, what a relative error of the force
+            sensors scales with, for logs with pressures
+            (:func:`exdyn_jax.records.pressure_force_scale`: both chambers'
+            sensors); ``None`` for logged forces (the force itself).
         contact: the contact settings used for ``cut_length``.
         meta: the sidecar's other keys (e.g. ``source``, ``synthetic``).
     """
@@ -402,6 +407,7 @@ class DigLog:
     force_source: str
     contact: SoilContact
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    force_noise_scale: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -659,7 +665,7 @@ def _time_grid(t: np.ndarray, rate: float) -> np.ndarray:
 
 def _build(
     t, q_meas, force, f_tip, qd_meas, lengths, *, machine, smoothing, contact, cut0, ground_height, source, machine_ref,
-    angle_source, force_source, meta,
+    angle_source, force_source, meta, force_noise_scale=None,
 ) -> DigLog:
     q, qd, qdd, resolved = smooth_and_differentiate(t, q_meas, smoothing)
     tip, engaged, cut = edge_signals(machine, t, q, qd, contact, cut0)
@@ -668,6 +674,7 @@ def _build(
         ram_length=lengths, tip=tip, engaged=engaged, cut_length=cut, ground_height=float(ground_height),
         sample_rate=float(resolved.rate), source=source, smoothing=resolved, machine=machine, machine_ref=machine_ref,
         angle_source=angle_source, force_source=force_source, contact=contact, meta=dict(meta),
+        force_noise_scale=force_noise_scale,
     )
 
 
@@ -706,8 +713,8 @@ def resample(log: DigLog, rate: float, *, smoothing: Smoothing | None = None) ->
     if not (math.isfinite(rate) and rate > 0):
         raise LogError(f"{log.source or '<log>'}: resample rate must be a positive number of Hz, got {rate!r}")
     try:
-        t, (q, lengths), (force, f_tip, qd) = _regrid(
-            log.t, float(rate), (log.q_measured, log.ram_length), (log.ram_force, log.f_tip, log.qd_measured))
+        t, (q, lengths), (force, f_tip, qd, noise_scale) = _regrid(
+            log.t, float(rate), (log.q_measured, log.ram_length), (log.ram_force, log.f_tip, log.qd_measured, log.force_noise_scale))
     except LogError as exc:
         raise LogError(f"{log.source or '<log>'}: {exc}") from None
     meta = _meta_on_grid(log.meta, log.t, t)
@@ -715,7 +722,7 @@ def resample(log: DigLog, rate: float, *, smoothing: Smoothing | None = None) ->
         t, q, force, f_tip, qd, lengths, machine=log.machine,
         smoothing=log.smoothing if smoothing is None else smoothing, contact=log.contact, cut0=float(log.cut_length[0]),
         ground_height=log.ground_height, source=log.source, machine_ref=log.machine_ref, angle_source=log.angle_source,
-        force_source=log.force_source, meta=meta,
+        force_source=log.force_source, meta=meta, force_noise_scale=noise_scale,
     )
 
 
@@ -792,13 +799,18 @@ def log_from_record(
     f_tip = None if record.f_tip is None else np.asarray(record.f_tip, dtype=np.float64)
     qd_meas = None if record.qd is None else np.asarray(record.qd, dtype=np.float64)
     lengths = None if record.ram_length is None else np.asarray(record.ram_length, dtype=np.float64)
+    noise_scale = None
+    if record.ram_force is None:  # forces from two pressure sensors per ram: their relative errors add in quadrature
+        noise_scale = pressure_force_scale(m, record.pressure_head, record.pressure_rod)
     try:
         t_rec = t
-        t, (q_meas, lengths), (force, f_tip, qd_meas) = _regrid(t, target, (q_meas, lengths), (force, f_tip, qd_meas))
+        t, (q_meas, lengths), (force, f_tip, qd_meas, noise_scale) = _regrid(
+            t, target, (q_meas, lengths), (force, f_tip, qd_meas, noise_scale))
         log = _build(
             t, q_meas, force, f_tip, qd_meas, lengths, machine=m, smoothing=smoothing, contact=contact, cut0=cut0,
             ground_height=ground, source=record.path, machine_ref=record.machine, angle_source=angle_source,
             force_source="forces" if record.ram_force is not None else "pressures", meta=_meta_on_grid(record.meta, t_rec, t),
+            force_noise_scale=noise_scale,
         )
         return _with_cut_column(log, record, t_rec)
     except ValueError as exc:  # a log too short for the smoothing, or for the new rate
@@ -900,6 +912,9 @@ class Windows:
         q, qd, qdd: ``(W, M, 3)`` smoothed angles and their derivatives.
         q_measured: ``(W, M, 3)`` angles before smoothing, rad.
         ram_force: ``(W, M, 3)`` N.
+        force_noise_scale: ``(W, M, 3)`` N, what a relative error of the force
+            sensors scales with (:attr:`DigLog.force_noise_scale`, else
+            ``|ram_force|``).
         f_tip: ``(W, M, 2)`` N, or ``None`` unless every log has it.
         cut_length: ``(W, M)`` m. engaged: ``(W, M)`` bool.
         dt: sample period, s (the same for all logs).
@@ -917,6 +932,7 @@ class Windows:
     cut_length: Any
     engaged: Any
     dt: Any
+    force_noise_scale: Any = None
 
 
 def select_windows(win: Windows, keep) -> Windows:
@@ -970,4 +986,12 @@ def split_windows(logs: DigLog | Sequence[DigLog], length_s: float) -> Windows:
         log_index=np.asarray([i for i, _ in picks]), start=np.asarray([s for _, s in picks]), t=stack("t"), q=stack("q"),
         qd=stack("qd"), qdd=stack("qdd"), q_measured=stack("q_measured"), ram_force=stack("ram_force"),
         f_tip=stack("f_tip"), cut_length=stack("cut_length"), engaged=stack("engaged"), dt=np.float64(1.0 / rate),
+        force_noise_scale=np.stack([_force_noise_scale(logs[i])[s:s + m] for i, s in picks]),
     )
+
+
+def _force_noise_scale(log: DigLog) -> np.ndarray:
+    """``(N, 3)`` N: :attr:`DigLog.force_noise_scale`, else the force's size."""
+    if log.force_noise_scale is not None:
+        return np.asarray(log.force_noise_scale, np.float64)
+    return np.abs(np.asarray(log.ram_force, np.float64))

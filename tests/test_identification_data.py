@@ -98,6 +98,14 @@ def test_pressures_to_forces_match_the_simulator(dig, files):
     np.testing.assert_array_equal(log.t, result.t)
     np.testing.assert_array_equal(log.q_measured, result.q)
     assert log.sample_rate == pytest.approx(1000.0, rel=1e-9)
+    # the size a relative error of each pressure sensor moves the force by: both chambers
+    # (the low one at the return pressure), never below the net force
+    p_head, p_rod = forces_to_pressures(log.machine, result.ram_force)
+    a_head, a_rod = np.asarray(log.machine.rams.head_area), np.asarray(log.machine.rams.rod_area)
+    want = np.sqrt((p_head * a_head) ** 2 + (p_rod * a_rod) ** 2)
+    np.testing.assert_allclose(log.force_noise_scale, want, rtol=1e-9)
+    assert np.all(log.force_noise_scale >= np.abs(log.ram_force) * (1 - 1e-12))
+    assert np.max(log.force_noise_scale / np.maximum(np.abs(log.ram_force), 1.0)) > 2.0  # near a force's zero crossing
 
 
 @pytest.mark.parametrize("smoothing, q_tol, qd_tol", [(SAVGOL, 1e-7, 1e-4), (SPLINE, 1e-5, 5e-4)], ids=["savgol", "spline"])
@@ -234,6 +242,7 @@ def test_resample(dig, files):
     # the new samples coincide with old ones: kept
     np.testing.assert_allclose(down.q_measured, result.q[::5], rtol=0, atol=1e-12)
     np.testing.assert_allclose(down.ram_force, result.ram_force[::5], rtol=1e-12, atol=1e-6)
+    np.testing.assert_allclose(down.force_noise_scale, log.force_noise_scale[::5], rtol=1e-12)
     # same window in s, fewer samples
     # (2.8 periods would be 3 samples; order 5 needs 7)
     assert down.smoothing.window == log.smoothing.window and down.smoothing.window_samples == 7
@@ -284,6 +293,10 @@ def test_several_files_load_together_and_split_into_windows(dig, files):
     np.testing.assert_array_equal(w.start, list(range(0, 1500, 250)) * 2)
     np.testing.assert_array_equal(w.q[0, -1], w.q[1, 0])  # consecutive windows share a sample
     np.testing.assert_array_equal(w.ram_force[7], logs[1].ram_force[250:501])
+    # the forces' noise size: from the pressures for the first log, the force itself for the second
+    np.testing.assert_array_equal(w.force_noise_scale[0], logs[0].force_noise_scale[:251])
+    assert logs[1].force_noise_scale is None
+    np.testing.assert_array_equal(w.force_noise_scale[7], np.abs(logs[1].ram_force[250:501]))
     assert float(w.dt) == pytest.approx(1e-3)
     # a window drives the open-loop rollout (multiple shooting): from the window's
     # first state, its recorded forces (from the pressures) reproduce its angles
