@@ -596,6 +596,8 @@ def _dig_impl(args) -> int:
             rec = dataclasses.replace(rec, meta={**rec.meta, **cut_meta})
             if abs(args.record_rate - s.rate) <= 1e-9 * s.rate:  # each logged force held until the next sample
                 rec = dataclasses.replace(rec, meta={**rec.meta, "force_hold": "zero-order"})
+            else:  # between samples the controller's held outputs: a staircase
+                rec = dataclasses.replace(rec, meta={**rec.meta, "force_hold": "linear-held", "controller_rate_hz": float(s.rate)})
             write_record(d / "record.csv", rec)
         names = sorted(p.name for p in d.iterdir())
         summary_doc["files"] = sorted([*names, "summary.json"])

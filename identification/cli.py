@@ -77,9 +77,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--prior-weight", type=non_negative, default=1.0, metavar="W", help="weight of the prior term")
     g.add_argument("--steps", type=positive_int, default=None, metavar="N", help="iteration limit of the nonlinear fit")
     g.add_argument("--force-noise", type=positive, default=None, metavar="REL",
-                   help="--method simulation: relative noise of the logged forces per sample (e.g. 0.005 for 0.5 %% "
-                        "pressure noise); the angle and continuity rows are then weighted by what that noise does to "
-                        "the rollouts (default: forces taken as exact)")
+                   help="--method simulation: relative noise of the force sensors per sample (e.g. 0.005 for 0.5 %% "
+                        "pressure noise; with pressure columns, of each pressure sensor); the angle and continuity rows "
+                        "are then weighted by what that noise does to the rollouts (default: forces taken as exact)")
     g.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
                    help="optimiser of --method equation: lm (optimistix Levenberg-Marquardt), lbfgs or adam (optax; adam "
                         "with --form acceleration only) (default: lm)")
@@ -96,14 +96,16 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="equation of motion of ls and equation: 'integral' (momentum over intervals, rates only) or "
                         "'acceleration' (per sample, smoothed accelerations)")
     g.add_argument("--interval", type=positive, default=0.1, metavar="S", help="interval of the integral form, s")
-    g.add_argument("--force-hold", choices=("auto", "linear", "zero-order"), default="auto",
+    g.add_argument("--force-hold", choices=("auto", "linear", "zero-order", "linear-held"), default="auto",
                    help="how a logged force acts between samples, in the integral form and in the simulation-error "
-                        "rollouts; auto: each log's sidecar force_hold, else linear")
+                        "rollouts: linear (a continuously varying force), zero-order (held until the next sample), "
+                        "linear-held (a faster controller's held outputs on the line between samples); auto: each "
+                        "log's sidecar force_hold, else linear")
     g.add_argument("--reject", type=positive, default=None, metavar="K",
                    help="leave out least-squares equations whose residual exceeds K robust standard deviations")
     g.add_argument("--switch-fraction", type=non_negative, default=0.2, metavar="F",
-                   help="leave out samples where a ram force jumps by more than F times its push limit between "
-                        "samples (0: keep them)")
+                   help="leave out samples (ls, equation) and windows (simulation) where a ram force jumps by more "
+                        "than F times its push limit between samples (0: keep them)")
     g.add_argument("--keep-stall", action="store_true",
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")

@@ -408,6 +408,7 @@ def prediction_error(
     interval: int | None = None,
     masks=None,
     hold="linear",
+    hold_period=1e-3,
 ) -> dict[str, Any]:
     """Prediction error of a fitted result on held-out logs (JSON-ready).
 
@@ -434,7 +435,10 @@ def prediction_error(
             (:func:`identification.momentum.integral_rows`); ``None`` skips it.
         masks: per log, ``(n,)`` bool, the samples the integral form may use
             (intervals never span a left-out one); default all.
-        hold: ``"linear"`` or ``"zero-order"``, one for all logs or one per log.
+        hold: ``"linear"``, ``"zero-order"`` or ``"linear-held"``, one for all
+            logs or one per log; hold_period: s, the controller's hold period
+            for ``"linear-held"``, one or one per log (see
+            :func:`identification.momentum.integral_rows`).
 
     Returns:
         ``{"method", "held_out_soil", "n_logs", "n_samples", "torque":
@@ -512,7 +516,8 @@ def prediction_error(
     }
     if interval is not None:
         out["integral"] = _integral_error(machine, logs, soils, use_soils=[s if with_soil or choice == "refit" else None for s in soils],
-                                          theta_m=theta_m, products=used_products, interval=int(interval), masks=masks, hold=hold)
+                                          theta_m=theta_m, products=used_products, interval=int(interval), masks=masks, hold=hold,
+                                          hold_period=hold_period)
     if window_s is None:
         return out
 
@@ -549,12 +554,14 @@ def prediction_error(
     return out
 
 
-def _integral_error(machine, logs, soils, *, use_soils, theta_m, products, interval: int, masks, hold) -> dict[str, Any]:
+def _integral_error(machine, logs, soils, *, use_soils, theta_m, products, interval: int, masks, hold,
+                    hold_period) -> dict[str, Any]:
     """Held-out error of the integral form with each log's soil products as
     used for its torque error (N m s per interval)."""
     from identification.momentum import integral_rows
 
     holds = [hold] * len(logs) if isinstance(hold, str) else list(hold)
+    periods = list(np.broadcast_to(np.asarray(hold_period, dtype=np.float64), (len(logs),)))
     errors, targets = [], []
     for i, log in enumerate(logs):
         keep = np.ones(len(log), bool) if masks is None else np.asarray(masks[i], bool)
@@ -565,7 +572,7 @@ def _integral_error(machine, logs, soils, *, use_soils, theta_m, products, inter
         s = use_soils[i]
         rows = integral_rows(machine, log.t[idx], log.q[idx], log.qd[idx], log.ram_force[idx], soil=s,
                              contact=None if s is None else log.contact, cut_length=None if s is None else log.cut_length[idx],
-                             interval=interval, segments=seg, hold=holds[i])
+                             interval=interval, segments=seg, hold=holds[i], hold_period=periods[i])
         pred = rows.Y[..., :N_MACHINE] @ theta_m
         if s is not None:
             pred = pred + rows.Y[..., N_MACHINE:] @ products[i]

@@ -38,8 +38,10 @@ rams of a stiff closed loop do when they bang between their limits), the
 samples around the jump go too: the motion between two samples is not what
 the samples show. The first and last half smoothing window of each log go
 too (the filter is one-sided there). The simulation-error fit leaves out
-the windows with a stall in them (:func:`simulation_window_mask`), for the
-same reason: there the open-loop rollout is too sensitive to linearise.
+the windows with a stall in them (:func:`simulation_window_mask`): there the
+open-loop rollout is too sensitive to linearise; and the windows in which a
+ram switches: the rollout is driven by the logged samples, and how the force
+went between two of them is not in the log.
 """
 
 from __future__ import annotations
@@ -211,7 +213,8 @@ def _with_logged_rates(machine: Machine, log: DigLog) -> DigLog:
 
 
 def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *, exclude_stall: bool = True,
-                           stall_speed: float = DEFAULT_STALL_SPEED) -> np.ndarray:
+                           stall_speed: float = DEFAULT_STALL_SPEED,
+                           switch_fraction: float | None = DEFAULT_SWITCH_FRACTION) -> np.ndarray:
     """``(W,)`` bool: the windows the simulation-error fit uses.
 
     With ``exclude_stall``, a window is left out if the edge is in the soil and
@@ -220,25 +223,53 @@ def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *,
     velocity and turns within a fraction of a millisecond: the open-loop
     rollout of such a window is so sensitive to its start state (measured:
     end-state derivatives of 1e13 after the first stage on the 60 s benchmark)
-    that one of them stalls Levenberg-Marquardt for every other window."""
+    that one of them stalls Levenberg-Marquardt for every other window.
+
+    With ``switch_fraction`` (as :func:`equation_mask`), a window is left out if
+    a ram force jumps by more than that fraction of its push limit between two
+    of its samples. When and how a ram switched between two samples is not in
+    the log, so a rollout driven by the samples (held or interpolated) pushes
+    the machine with the wrong force for part of a sample period. On the 60 s
+    benchmark's noise-free logs, the 5 % of windows with the largest misfit
+    held about 80 % of the fit's cost, and every one of them had such a jump."""
+    from exdyn_jax.rams import ram_force_limits
+
     keep = np.ones(np.shape(windows.start), bool)
-    if not exclude_stall:
-        return keep
     m = np.shape(windows.t)[1]
+    push = np.asarray(ram_force_limits(machine)[1], np.float64)
     for i, log in enumerate(logs):
-        half = (log.smoothing.window_samples or 1) // 2
-        stall = _dilate(_stalled(machine, log, stall_speed), max(half, 1))
-        for w in np.flatnonzero(np.asarray(windows.log_index) == i):
-            a = int(windows.start[w])
-            keep[w] = not stall[a:a + m].any()
+        mine = np.flatnonzero(np.asarray(windows.log_index) == i)
+        if exclude_stall:
+            half = (log.smoothing.window_samples or 1) // 2
+            stall = _dilate(_stalled(machine, log, stall_speed), max(half, 1))
+            for w in mine:
+                a = int(windows.start[w])
+                keep[w] &= not stall[a:a + m].any()
+        if switch_fraction:
+            # jump[j]: the force changes too much from sample j to j + 1
+            jump = (np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push).any(axis=1)
+            for w in mine:
+                a = int(windows.start[w])
+                keep[w] &= not jump[a:a + m - 1].any()
     return keep
 
 
 def _log_hold(log: DigLog, hold: str | None) -> str:
     """The force hold of a log (the integral form's and the simulation-error
     rollout's): ``hold`` when given, else the sidecar's ``force_hold``
-    (``"zero-order"``), else ``"linear"``."""
-    return hold or ("zero-order" if log.meta.get("force_hold") == "zero-order" else "linear")
+    (``"zero-order"`` or ``"linear-held"``), else ``"linear"``."""
+    return hold or (log.meta["force_hold"] if log.meta.get("force_hold") in HOLDS else "linear")
+
+
+def _hold_period(log: DigLog) -> float:
+    """s: how long the log's controller held each output (``"linear-held"``):
+    one over the sidecar's ``controller_rate_hz``, else :data:`SIMULATION_STEP`."""
+    rate = log.meta.get("controller_rate_hz")
+    if rate is None:
+        return SIMULATION_STEP
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (math.isfinite(rate) and rate > 0):
+        raise IdentifyError(f"{log.source or 'log'}: sidecar controller_rate_hz: expected a positive number (Hz), got {rate!r}")
+    return 1.0 / float(rate)
 
 
 def _segments(keep: np.ndarray, log_index: np.ndarray) -> np.ndarray:
@@ -437,7 +468,9 @@ def identify(
         cut_depths: per log, the slice depth ``h``, m (overrides the sidecar).
         exclude_stall, stall_speed: see the module docstring (m/s).
         switch_fraction: see the module docstring (a fraction of each ram's
-            push limit; ``None`` or 0 keeps switching samples).
+            push limit; ``None`` or 0 keeps switching samples); the
+            simulation-error fit leaves out the windows with such a jump
+            (:func:`simulation_window_mask`).
         reweight: weight each training log's joint equations by 1 / the RMS
             of its least-squares residual and fit again (two-step weighted
             least squares; the equation-error fit uses the same weights).
@@ -457,9 +490,15 @@ def identify(
         interval_s: integral-form interval, s (rounded to whole sample periods).
         hold: how the logged force acts between samples in the integral form
             and in the simulation-error fit's rollouts:
-            ``"linear"`` or ``"zero-order"``; ``None`` takes each log's
-            sidecar ``force_hold`` (``"zero-order"`` where ``exdyn dig --record``
-            logged at the controller's rate), else ``"linear"``.
+            ``"linear"``, ``"zero-order"`` or ``"linear-held"``
+            (:func:`identification.momentum.integral_rows`,
+            :func:`identification.simulation_error.fit_simulation_error`);
+            ``None`` takes each log's sidecar ``force_hold`` (``exdyn dig
+            --record`` writes ``"zero-order"`` when it logs at the controller's
+            rate, ``"linear-held"`` with ``controller_rate_hz`` below it),
+            else ``"linear"``. A ``"linear-held"`` log's controller holds each
+            output for one over its sidecar's ``controller_rate_hz`` (default
+            1 ms); the rollouts then take one RK4 sub-step per such period.
         reject: outlier threshold of least squares in robust standard
             deviations (:func:`identification.least_squares.fit_least_squares`),
             or ``None``.
@@ -581,9 +620,10 @@ def identify(
         rate = max(log.sample_rate for log in train)
         interval = max(1, round(interval_s * rate))
         holds = [_log_hold(log, hold) for log in train]
+        periods = np.asarray([_hold_period(log) for log in train])
         rows = integral_rows(machine, used.t, used.q, used.qd, used.ram_force, soil=ls_kwargs["soil"], contact=ls_kwargs["contact"],
                              cut_length=ls_kwargs["cut_length"], interval=interval, segments=_segments(keep, data.log_index),
-                             hold=np.asarray(holds, object)[used.log_index])
+                             hold=np.asarray(holds, object)[used.log_index], hold_period=periods[used.log_index])
         ls_kwargs.update(rows=rows)
         timing_notes.update(interval_samples=interval, hold=sorted(set(holds)))
 
@@ -673,6 +713,12 @@ def identify(
         say("simulation error: multiple shooting, Levenberg-Marquardt")
         dt = 1.0 / train[0].sample_rate
         substeps = max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
+        held_steps = {round(dt / _hold_period(log)) for log in train if _log_hold(log, hold) == "linear-held"}
+        if len(held_steps) > 1:
+            raise IdentifyError(f"logs: the 'linear-held' logs' controllers hold for different numbers of sample sub-periods "
+                                f"({sorted(held_steps)}); the rollouts take one sub-step per hold period, one count for all logs")
+        if held_steps:  # one RK4 sub-step per period the controller held its output
+            substeps = max(1, held_steps.pop())
         kwargs = {} if steps is None else {"max_steps": steps}
         if force_noise is not None:
             kwargs["force_noise"] = force_noise
@@ -680,13 +726,20 @@ def identify(
             windows = split_windows(train, window_s)
         except LogError as exc:
             raise IdentifyError(f"window_s: {exc}") from exc
-        keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed)
+        keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                      switch_fraction=switch_fraction)
         if not keep.any():
-            raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil; "
-                                "use --keep-stall or other logs")
-        timing_notes["simulation_windows"] = {"used": int(keep.sum()), "of": int(keep.size)}
+            raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil "
+                                "or a ram switching; use --keep-stall, --switch-fraction 0 or other logs")
+        stalls = ~simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                         switch_fraction=None)
+        switches = ~keep & ~stalls
+        timing_notes["simulation_windows"] = {"used": int(keep.sum()), "of": int(keep.size), "stall": int(stalls.sum()),
+                                              "switching": int(switches.sum())}
+        why = [f"{int(n.sum())} with the edge stalled in the soil" if n is stalls else f"{int(n.sum())} with a ram switching"
+               for n in (stalls, switches) if n.any()]
         say(f"simulation error: {int(keep.sum())} of {keep.size} windows of {window_s:g} s"
-            + (f" ({int((~keep).sum())} left out: the edge stalls in the soil)" if not keep.all() else ""))
+            + (f" ({' and '.join(why)} left out)" if why else ""))
         start_values: Any = None
         if start != "prior":
             # the nonlinear fit from the linear one's estimate: nearer the optimum
@@ -743,7 +796,7 @@ def identify(
         if form == "integral":
             held_logs = [_with_logged_rates(machine, log) for log in held]
             integral_kw = dict(
-                interval=interval, hold=[_log_hold(log, hold) for log in held],
+                interval=interval, hold=[_log_hold(log, hold) for log in held], hold_period=[_hold_period(log) for log in held],
                 masks=[equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
                        for log in held_logs])
         holdout_error = prediction_error(ls if method == "ls" else result, held_logs, machine=machine if method == "ls" else None,

@@ -203,9 +203,11 @@ class SimulationProblem:
         window_geometry: ``(W, 4)`` the soil's ``b``, ``h``, ``V_b``,
             ``direction_offset`` in each window (its log's cut), or None.
         window_ground: ``(W,)`` the ground line of each window's log, m, or None.
-        force_slope: ``(W,)`` 1.0 where the logged force is interpolated
-            linearly between samples (one force per RK4 sub-step), 0.0 where
-            it is held over each sample period (``force_hold``).
+        force_slope: ``(W, 2)`` per window, how its logged force drives the
+            RK4 sub-steps (``force_hold``): the slope (1.0 interpolated
+            linearly towards the next sample, 0.0 held over each sample
+            period) and where in each sub-step the line is read (0.5 its
+            middle for ``"linear"``, 0.0 its start for ``"linear-held"``).
         free: static, indices into ``z`` of the fitted physical entries.
         sensors: static, the fitted sensor terms (in :data:`SENSOR_TERMS` order).
         substeps: static, RK4 steps per sample period.
@@ -362,14 +364,15 @@ def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_p
     """Predicted measured angles ``(M, 3)`` and end state ``(n_s,)`` of one window.
 
     The force of each sample period is the logged sample's, held (``slope``
-    0), or interpolated linearly towards the next sample (``slope`` 1) at the
-    middle of each RK4 sub-step."""
+    ``(0, 0)``), or interpolated linearly towards the next sample (``slope``
+    ``(1, phase)``), read at ``phase`` of each RK4 sub-step (its middle, 0.5,
+    or its start, 0)."""
     f = _driving_forces(problem, sens, forces_padded)
     cut0 = state[6] if soil is not None else 0.0
     soil, contact = _window_env(problem, soil, geometry, ground)
     s = problem.substeps
-    frac = (jnp.arange(s, dtype=f.dtype) + 0.5) / s  # sub-step middles, in sample periods
-    sub = f[:-1, None, :] + slope * frac[None, :, None] * (f[1:] - f[:-1])[:, None, :]  # (M - 1, substeps, 3)
+    frac = (jnp.arange(s, dtype=f.dtype) + slope[1]) / s  # where each sub-step reads the line, in sample periods
+    sub = f[:-1, None, :] + slope[0] * frac[None, :, None] * (f[1:] - f[:-1])[:, None, :]  # (M - 1, substeps, 3)
     traj = rollout(machine, state[:3], state[3:6], sub, problem.dt, soil, contact, cut0, substeps=s)
     end = jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if soil is not None else []))
     return traj.q + sens["encoder_offset"], end
@@ -395,7 +398,7 @@ def _all_windows(problem: SimulationProblem, params, states):
 
 def _window_envs(problem: SimulationProblem):
     """``(W, 4)`` geometry and ``(W,)`` ground lines (zeros without a soil), and
-    the ``(W,)`` force slopes."""
+    the ``(W, 2)`` force slopes and phases."""
     w = problem.n_windows
     if problem.window_geometry is None:
         return jnp.zeros((w, 4)), jnp.zeros(w), problem.force_slope
@@ -825,11 +828,13 @@ def _padded_forces(forces: np.ndarray, link: np.ndarray, first: np.ndarray, pad:
     return np.concatenate([left, forces, right], axis=1)
 
 
-FORCE_HOLDS = ("zero-order", "linear")
+FORCE_HOLDS = ("zero-order", "linear", "linear-held")
+# (slope, phase) of each hold: see SimulationProblem.force_slope
+_HOLD_SLOPES = {"zero-order": (0.0, 0.0), "linear": (1.0, 0.5), "linear-held": (1.0, 0.0)}
 
 
 def _force_slopes(force_hold, win: Windows) -> np.ndarray:
-    """``(W,)`` 1.0 for windows whose log's force is interpolated linearly, 0.0 for held."""
+    """``(W, 2)`` each window's (slope, phase) from its log's ``force_hold``."""
     n_logs = int(np.max(win.log_index)) + 1
     holds = [force_hold] * n_logs if isinstance(force_hold, str) else list(force_hold)
     if len(holds) != n_logs:
@@ -837,7 +842,7 @@ def _force_slopes(force_hold, win: Windows) -> np.ndarray:
     for h in holds:
         if h not in FORCE_HOLDS:
             raise ValueError(f"force_hold: expected one of {FORCE_HOLDS}, got {h!r}")
-    return np.asarray([1.0 if h == "linear" else 0.0 for h in holds])[np.asarray(win.log_index)]
+    return np.asarray([_HOLD_SLOPES[h] for h in holds])[np.asarray(win.log_index)]
 
 
 def _check_positive(name: str, value) -> float:
@@ -933,6 +938,8 @@ def simulation_problem(
             raise ValueError(f"max_delay: {max_delay:g} s needs {pad} samples of padding, more than a window holds ({m} samples)")
     link, first = _links(win)
     forces = _padded_forces(np.asarray(win.ram_force, np.float64), link, first, pad)
+    noise_scale = np.abs(np.asarray(win.ram_force, np.float64)) if win.force_noise_scale is None else win.force_noise_scale
+    noise_scale = _padded_forces(np.asarray(noise_scale, np.float64), link, first, pad)
     force_rms = np.sqrt(np.mean(np.asarray(win.ram_force, np.float64) ** 2, axis=(0, 1)))
     force_scale = np.where(force_rms > 0, force_rms, 1.0)
 
@@ -988,7 +995,7 @@ def simulation_problem(
     )
     if force_noise is None:
         return problem
-    whiten, defect = _force_noise_weights(problem, jnp.asarray(force_noise, dtype))
+    whiten, defect = _force_noise_weights(problem, jnp.asarray(force_noise, dtype), a(noise_scale))
     return dataclasses.replace(problem, weights=whiten, defect_scale=defect, whitened=True)
 
 
@@ -996,14 +1003,16 @@ def simulation_problem(
 # counts more than its run (60 s benchmark: 6.7-7.4 s + 5.5 s against 11 s + 4 s
 # with the batch engine's options and chunks).
 @jax.jit
-def _force_noise_weights(problem: SimulationProblem, force_noise):
-    """Weights for logged forces with white noise of relative size ``force_noise``.
+def _force_noise_weights(problem: SimulationProblem, force_noise, noise_scale):
+    """Weights for logged forces with white noise of relative size ``force_noise``
+    of ``noise_scale`` (``(W, M + 2 pad, 3)`` N: the forces' size, or for
+    forces from chamber pressures :func:`exdyn_jax.records.pressure_force_scale`).
 
     Noise ``n`` on a window's forces moves its predicted angles by ``G n`` and
     its end state by ``H n`` (to first order; ``G``, ``H`` by forward mode at
     the start values). So the angle rows have covariance ``C = diag(angle
     noise^2) + G S G^T`` (``S`` the forces' noise variances, ``(force_noise
-    |F|)^2`` per sample and ram) and are whitened by ``L^-1``, ``L`` the
+    noise_scale)^2`` per sample and ram) and are whitened by ``L^-1``, ``L`` the
     Cholesky factor of ``C``; the continuity rows get ``1 / sqrt(diag(H S
     H^T))``, the process noise of the defects, where that is below their full
     weight. Returns the ``(W, 3 M, 3 M)`` whitening matrices and the ``(W,
@@ -1022,7 +1031,7 @@ def _force_noise_weights(problem: SimulationProblem, force_noise):
     w, r = problem.n_windows, 3 * problem.n_samples
     jac = jac.reshape(w, r + problem.n_state, -1)
     floor = 1e-6 * problem.force_scale  # a force logged as zero still has some noise
-    sigma = force_noise * jnp.maximum(jnp.abs(problem.forces), floor).reshape(w, -1)  # (W, (M + 2 pad) 3)
+    sigma = force_noise * jnp.maximum(noise_scale, floor).reshape(w, -1)  # (W, (M + 2 pad) 3)
     g, h = jac[:, :r] * sigma[:, None, :], jac[:, r:] * sigma[:, None, :]
     angle_var = (1.0 / problem.weights**2).reshape(w, r)
     cov = jnp.einsum("wik,wjk->wij", g, g) + jax.vmap(jnp.diag)(angle_var)
@@ -1073,8 +1082,19 @@ def _projected_rows(problem: SimulationProblem, blocks, x):
     tridiagonal state part of the normal matrix and ``C^T = J_s^T J_p``; the
     projected rows are ``J_p - J_s X``. ``T`` is scaled to unit diagonal (the
     continuity rows make it stiff), a state without any effect (zero
-    diagonal) gets a unit pivot and so a zero row of ``X``, and two rounds of
-    iterative refinement make the projection exact to rounding."""
+    diagonal) gets a unit pivot and so a zero row of ``X``, and rounds of
+    iterative refinement make the projection exact to rounding.
+
+    The cut lengths' diagonal gets a ridge of ``1e-14`` (in the unit-diagonal
+    scaling), and the refinement runs six rounds. Where a stretch of linked
+    windows starts after a left-out window (no pin row) or ends at one and
+    lies in free air, or nearly so, its cut lengths act on nothing, or on
+    almost nothing, and their common shift leaves ``T`` singular to rounding
+    (pivots of -1e-16 and less were measured on the 60 s benchmark with its
+    switching windows left out). Along such a direction ``C^T`` is as small,
+    so leaving it out changes nothing; elsewhere the refinement removes the
+    ridge's effect (the smallest other eigenvalues of the scaled ``T``
+    measured were 1e-13: a factor 1e-2 per round)."""
     n_p = problem.n_parameters
     rows, _, jac = blocks
     r_len = rows.shape[1]
@@ -1086,7 +1106,8 @@ def _projected_rows(problem: SimulationProblem, blocks, x):
     normal, _ = _assemble_blocks(problem, x, blocks)
     d = jnp.sqrt(jnp.diagonal(normal.hss, axis1=1, axis2=2))  # (W, n_s)
     unit = jnp.where(d > 0, d, 1.0)
-    t_diag = normal.hss / (unit[:, :, None] * unit[:, None, :]) + jax.vmap(jnp.diag)(jnp.where(d > 0, 0.0, 1.0))
+    ridge = jnp.where(jnp.arange(d.shape[1]) == 6, 1e-14, 0.0) if problem.soil is not None else 0.0
+    t_diag = normal.hss / (unit[:, :, None] * unit[:, None, :]) + jax.vmap(jnp.diag)(jnp.where(d > 0, ridge, 1.0))
     nxt_unit = jnp.concatenate([unit[1:], jnp.ones_like(unit[:1])])
     t_up = normal.hsn / (unit[:, :, None] * nxt_unit[:, None, :])
 
@@ -1106,7 +1127,7 @@ def _projected_rows(problem: SimulationProblem, blocks, x):
         return out
 
     X = solve(jnp.swapaxes(normal.hps, 1, 2))
-    for _ in range(2):  # iterative refinement: the projection must be exact to rounding
+    for _ in range(6):  # iterative refinement: the projection must be exact to rounding
         X = X + solve(back(*reduced(X)))
     data, cont, pin = reduced(X)
     k = len(problem.free)
@@ -1386,7 +1407,11 @@ def fit_simulation_error(
             an angle row).
         force_noise: relative standard deviation of the logged forces' white
             noise per sample (0.005 for 0.5 % pressure noise), or None (the
-            forces are taken as exact). Given, each window's angle rows are
+            forces are taken as exact). For forces from chamber pressures it
+            is each pressure sensor's (the force's noise is then
+            ``force_noise * sqrt((p_head A_head)^2 + (p_rod A_rod)^2)``,
+            :attr:`~identification.data.Windows.force_noise_scale`), else the
+            force sensor's. Given, each window's angle rows are
             whitened by the covariance that noise adds to them, and the
             continuity rows are weighted by the defects it causes (where
             that is below ``continuity_weight``): see ``_force_noise_weights``
@@ -1404,9 +1429,14 @@ def fit_simulation_error(
         force_hold: how the logged force acts between samples: ``"zero-order"``
             (held over each sample period, as a controller running at the log's
             rate holds it: exact for ``exdyn dig --record`` logs at the
-            controller's rate) or ``"linear"`` (interpolated between samples,
-            one force per RK4 sub-step: for logs sampled slower than the
-            controller ran); one value, or one per log.
+            controller's rate), ``"linear"`` (a force that varies continuously,
+            interpolated between samples; each RK4 sub-step gets the line's
+            value at its middle) or ``"linear-held"`` (a controller faster than
+            the log that holds its output over each sub-step, such as
+            ``exdyn dig --record`` logs below the controller's rate with one
+            sub-step per control period: each sub-step gets the line's value
+            at its start, so the first gets the logged sample itself); one
+            value, or one per log.
         start: ``(machine, soil)`` whose fitted constants start the fit (for
             example the least-squares fit's nearest physical machine); a list
             of such pairs, of which the fit starts from the one with the lowest

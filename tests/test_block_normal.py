@@ -124,3 +124,35 @@ def test_projection_off_the_states_equals_dense_least_squares(two_log_problem):
     assert red.shape == want.shape
     np.testing.assert_allclose(red, want, rtol=1e-9, atol=1e-9 * np.abs(Jp).max())
     np.testing.assert_array_equal(r_data, np.asarray(blocks[0]).reshape(-1))
+
+
+def test_projection_with_cut_lengths_that_act_on_nothing(two_log_problem):
+    """A run of windows in free air after a left-out window (not linked to its
+    predecessor, no pin row): their common cut-length shift moves no row, so
+    the states' normal matrix is singular. The projection is still the dense
+    least-squares one, and finite."""
+    w0 = two_log_problem.n_windows
+    link = np.asarray(two_log_problem.link).copy()
+    link[2] = 0.0  # window 3 follows a gap
+    problem = dataclasses.replace(two_log_problem, link=jnp.asarray(link))
+    rng = np.random.default_rng(7)
+    w, n_s, n_p, r = w0, problem.n_state, problem.n_parameters, problem.n_samples * 3
+    x = S.initial_unknowns(problem)
+    jac = rng.normal(size=(w, r + n_s, n_p + n_s))
+    free_air = np.arange(w) >= 3
+    free_air &= np.asarray(problem.log_index) == problem.log_index[3]  # to the end of that log
+    jac[free_air, :, n_p + 6] = 0.0  # the cut length moves no angle and no other end state ...
+    jac[free_air, r + 6, :] = 0.0
+    jac[free_air, r + 6, n_p + 6] = 1.0  # ... and comes out as it went in
+    blocks = (jnp.asarray(rng.normal(size=(w, r))), jnp.asarray(rng.normal(size=(w, n_s))), jnp.asarray(jac))
+    red, _ = S._marginal_jacobian(problem, blocks, x)
+    data = np.zeros((w * r, n_p + w * n_s))
+    for i in range(w):
+        data[i * r:(i + 1) * r, :n_p] = jac[i, :r, :n_p]
+        data[i * r:(i + 1) * r, n_p + i * n_s:n_p + (i + 1) * n_s] = jac[i, :r, n_p:]
+    J = np.concatenate([data, np.asarray(S._extra_jacobian(problem, blocks[2][:, r:]))])
+    Jp, Js = J[:, :n_p], J[:, n_p:]
+    assert np.linalg.matrix_rank(Js) < Js.shape[1]  # the shift is a null direction of the states
+    want = Jp - Js @ np.linalg.lstsq(Js, Jp, rcond=None)[0]
+    assert np.all(np.isfinite(red))
+    np.testing.assert_allclose(red, want, rtol=1e-8, atol=1e-8 * np.abs(Jp).max())

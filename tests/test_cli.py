@@ -99,6 +99,9 @@ def test_run_log_and_sensor_log(dig):
     assert {"theta2_ref", "x_edge", "z_edge_ref", "F_boom_cmd", "fill"} <= set(log.extra)
     rec = read_record(out / "record.csv")
     assert len(rec) == 201 and rec.sample_rate == 200.0 and rec.has_pressures and rec.ram_force is None
+    # below the controller's rate: its held outputs between the samples, and its rate
+    assert rec.meta["force_hold"] == "linear-held" and rec.meta["controller_rate_hz"] == 1000.0
+    assert log.meta["force_hold"] == "zero-order" and "controller_rate_hz" not in log.meta
     np.testing.assert_allclose(rec.t, log.t[::5])
     assert np.abs(rec.q - log.q[::5]).max() < 1e-3  # 1e-4 rad encoder noise
     m = rec.load_machine()  # true_machine.toml beside the record

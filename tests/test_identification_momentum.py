@@ -104,6 +104,27 @@ def test_rows_of_an_exact_rollout(true_machine, nominal, open_loop):
     assert np.all(out.residual_rms < 1e-6 * target_rms.max()), out.residual_rms / target_rms.max()
 
 
+def test_linear_held_rows_of_a_log_below_the_controller_rate(true_machine, nominal, open_loop):
+    """The 1 kHz held forces logged every fifth sample (200 Hz): the
+    ``"linear-held"`` quadrature (a staircase of five 1 ms steps on the line
+    between samples) fits the exact rollout far closer than the trapezoid of
+    ``"linear"``; with one hold period per sample period it is the zero-order
+    hold's."""
+    t, q, qd, forces = (a[::5] for a in open_loop)
+    theta = R.parameter_vector(true_machine)
+    rel = {}
+    for hold in ("linear", "linear-held"):
+        rows = M.integral_rows(nominal, t, q, qd, forces, interval=2, hold=hold, hold_period=1e-3)
+        err = np.einsum("mjp,p->mj", rows.Y, theta) - rows.target
+        rel[hold] = np.abs(err).max() / np.abs(rows.target).max()
+    assert rel["linear-held"] < 0.2 * rel["linear"], rel  # measured 1.4e-5 against 1.8e-4
+    one = M.integral_rows(nominal, t, q, qd, forces, interval=2, hold="linear-held", hold_period=5e-3)
+    held = M.integral_rows(nominal, t, q, qd, forces, interval=2, hold="zero-order")
+    np.testing.assert_allclose(one.target, held.target, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="hold_period"):
+        M.integral_rows(nominal, t, q, qd, forces, hold="linear-held", hold_period=0.0)
+
+
 def test_outliers_are_left_out(nominal, open_loop):
     t, q, qd, forces = open_loop
     bad = forces.copy()

@@ -209,7 +209,9 @@ def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_
     """The controller runs at 1 kHz, the log has every fifth sample (200 Hz):
     holding each logged force over its 5 ms period is a model error of the
     rollout; interpolating it linearly per 1 ms sub-step follows the true
-    machine about 3.5 times closer (true parameters and window states)."""
+    machine about 3.5 times closer (true parameters and window states), and
+    reading the line at each sub-step's start (``"linear-held"``: the
+    controller's staircase) closer again."""
     s = sc.paper_scenario("second-order")
     contact = dataclasses.replace(s.contact, velocity_scale=np.float64(0.2))
     scen = dataclasses.replace(s, machine=true_machine, soil=true_soil, contact=contact, rate=1000.0, duration=2.0)
@@ -227,8 +229,9 @@ def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_
         pred = S.simulate_windows(problem, x)
         d = pred["q_predicted"] - pred["q_measured"]
         err[hold] = (float(np.sqrt(np.mean(d**2))), float(np.max(np.abs(d))))
-    # measured: RMS 0.123 -> 0.035 mrad, largest 1.97 -> 0.55 mrad
+    # measured: RMS 0.123 -> 0.035 -> 0.0035 mrad, largest 1.97 -> 0.55 -> 0.039 mrad
     assert err["linear"][0] < 0.4 * err["zero-order"][0] and err["linear"][1] < 0.4 * err["zero-order"][1], err
+    assert err["linear-held"][0] < 0.2 * err["linear"][0] and err["linear-held"][1] < 0.2 * err["linear"][1], err
     with pytest.raises(ValueError, match="force_hold: expected one of"):
         S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, force_hold="cubic")
     with pytest.raises(ValueError, match=r"force_hold: expected .* one per log \(1\), got 2"):

@@ -197,6 +197,46 @@ def _crop(log, n):
     return dataclasses.replace(log, **out)
 
 
+@pytest.mark.slow  # a whole simulation-error fit of 25 s of logs: about 35 s on two cores
+def test_simulation_fit_of_the_noisy_example_within_its_error_bars():
+    """The shipped example (25 s at 200 Hz from a 1 kHz controller, 0.1 mrad
+    encoder and 0.5 % pressure noise) by the simulation-error fit with the
+    pressure noise modelled: every base parameter and soil product inside
+    its 3-sigma interval, the well-determined base parameters (relative
+    standard error below 0.5 %) within 2 %, the soil products within 5 %, and
+    the residual variance near 1 (measured: largest |z| 2.0, largest error
+    2.0 % on the boom's Coulomb friction, standard error 1.1 %; 1.9 % on
+    k_p mu N; variance 1.27)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from exdyn_jax.machine import koivo1996
+    from exdyn_jax.soil import SoilContact
+    from exdyn_jax.soil_classes import soil_preset
+    from identification.data import load_logs
+    from identification.identify import identify
+    from identification.regressor import SOIL_NAMES, parameter_vector
+
+    truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
+    true_soil = load_soil(EXAMPLE_DIR / "dig_h30" / "true_soil.toml")
+    contact = SoilContact(**{**true_soil.contact, "ground_height": 0.0})
+    logs = load_logs(example_logs(), machine=koivo1996(), contact=contact)
+    ident = identify(logs, koivo1996(), soil_preset("dry_sand", "alekseeva"), method="simulation", holdout=0, force_noise=0.005)
+    assert ident.result.converged
+    assert np.all(np.asarray(ident.result.problem.force_slope) == [1.0, 0.0])  # the sidecars' linear-held
+    windows = ident.options["simulation_windows"]
+    assert windows["switching"] > 0 and windows["stall"] > 0 and windows["used"] < windows["of"]
+    assert 0.8 < ident.result.residual_variance < 1.6
+    beta_true = ident.ls.base.project(parameter_vector(truth, true_soil.soil))
+    z = (ident.base_estimate - beta_true) / ident.base_std_error
+    rel = np.abs(ident.base_estimate / beta_true - 1.0)
+    assert np.all(np.abs(z) < 3.0), dict(zip(ident.base_names, np.round(z, 2)))
+    soil = np.isin(ident.base_names, SOIL_NAMES)
+    good = ~soil & (ident.base_std_error / np.abs(beta_true) < 5e-3)
+    assert good.sum() >= 12
+    assert np.all(rel[good] < 0.02) and np.all(rel[soil] < 0.05), dict(zip(ident.base_names, np.round(rel, 4)))
+
+
 def test_simulation_method_through_the_pipeline():
     """identify(method="simulation") on 2 s of the free-air excitation: the
     base parameters come with finite errors and gravity's moment of the
@@ -221,9 +261,9 @@ def test_simulation_method_through_the_pipeline():
     rel = ident.base_relative_error(parameter_vector(truth))
     i = ident.base_names.index("m2 x2 + 5.16 m3 + 5.16 m4")
     # from 13.5 % off at the nominal machine; 2 s of noisy data leave it a few per cent off
-    # (2.6 % measured with the log's linear force hold, 1.1-1.9 % holding each sample)
+    # (2.3 % measured with the sidecar's linear-held force hold, 2.6 % with linear, 1.1-1.9 % holding each sample)
     assert rel[i] < 3e-2
-    assert np.all(np.asarray(ident.result.problem.force_slope) == 1.0)  # no force_hold in the sidecar: linear
+    assert np.all(np.asarray(ident.result.problem.force_slope) == [1.0, 0.0])  # the sidecar's hold: linear-held
     assert np.all(np.isfinite(ident.base_estimate))
     assert ident.result.residual_rms.shape == (3,) and np.all(ident.result.residual_rms < 1e-3)
     # the default start: the lower-cost of the prior and least squares' nearest physical machine
@@ -311,23 +351,30 @@ def test_acceleration_form_equation_fit_on_the_compressed_regressor():
     assert adam.result.method == "adam" and adam.result.iterations == 20
 
 
-def test_simulation_windows_leave_out_stalls():
+def test_simulation_windows_leave_out_stalls_and_switches():
     """The shipped digs: windows with the edge stalled in the soil (within half
-    a smoothing window) are left out, the others kept, and a kept window
-    after a left-out one is not linked to its predecessor."""
+    a smoothing window) or with a ram force jumping by more than the switch
+    fraction of its push limit between two of their samples are left out, the
+    others kept, and a kept window after a left-out one is not linked to its
+    predecessor."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from exdyn_jax.machine import koivo1996
     from identification import simulation_error as S
     from identification.data import load_logs, select_windows, split_windows
-    from identification.identify import DEFAULT_STALL_SPEED, _edge_speed, simulation_window_mask
+    from exdyn_jax.rams import ram_force_limits
+    from identification.identify import DEFAULT_STALL_SPEED, DEFAULT_SWITCH_FRACTION, _edge_speed, simulation_window_mask
 
     machine = koivo1996()
     logs = load_logs(example_logs(), machine=machine)
     win = split_windows(logs, 0.1)
     keep = simulation_window_mask(machine, logs, win)
-    assert np.all(simulation_window_mask(machine, logs, win, exclude_stall=False))
+    stall_only = simulation_window_mask(machine, logs, win, switch_fraction=None)
+    switch_only = simulation_window_mask(machine, logs, win, exclude_stall=False)
+    assert np.all(simulation_window_mask(machine, logs, win, exclude_stall=False, switch_fraction=None))
+    np.testing.assert_array_equal(keep, stall_only & switch_only)
+    push = np.asarray(ram_force_limits(machine)[1])
     m = win.t.shape[1]
     for w in range(keep.size):
         log = logs[int(win.log_index[w])]
@@ -335,9 +382,12 @@ def test_simulation_windows_leave_out_stalls():
         a, b = int(win.start[w]) - half, int(win.start[w]) + m + half
         speed = np.asarray(_edge_speed(machine, log.q, log.qd))[max(a, 0):b]
         stalled = bool(np.any(np.asarray(log.engaged)[max(a, 0):b] & (speed < DEFAULT_STALL_SPEED)))
-        assert keep[w] == (not stalled), w
-    assert 0 < (~keep).sum() < keep.size  # the digs stall somewhere, the free-air excitation never
-    assert np.all(keep[np.asarray(win.log_index) == 0])
+        assert stall_only[w] == (not stalled), w
+        force = np.asarray(log.ram_force)[int(win.start[w]):int(win.start[w]) + m]
+        assert switch_only[w] == (not np.any(np.abs(np.diff(force, axis=0)) > DEFAULT_SWITCH_FRACTION * push)), w
+    assert 0 < (~stall_only).sum() < keep.size  # the digs stall somewhere, the free-air excitation never
+    assert 0 < (~switch_only).sum() < keep.size  # the rams bang between their limits somewhere in the digs
+    assert np.all(stall_only[np.asarray(win.log_index) == 0])
     link, _ = S._links(select_windows(win, keep))
     kept = np.flatnonzero(keep)
     gap = np.diff(kept) > 1
