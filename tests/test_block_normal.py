@@ -102,6 +102,19 @@ def test_assembled_blocks_equal_the_dense_normal_equations(two_log_problem):
     np.testing.assert_allclose(cost_b, cost, rtol=1e-13)
 
 
+def _dense_jacobian(problem, blocks):
+    """``(J_p, J_s)`` of the dense Jacobian from window blocks: the data rows of
+    window ``w`` against ``(p, s_w)``, then the continuity, pin and prior rows."""
+    w, n_s, n_p, r = problem.n_windows, problem.n_state, problem.n_parameters, problem.n_samples * 3
+    jac = np.asarray(blocks[2])
+    data = np.zeros((w * r, n_p + w * n_s))
+    for i in range(w):
+        data[i * r:(i + 1) * r, :n_p] = jac[i, :r, :n_p]
+        data[i * r:(i + 1) * r, n_p + i * n_s:n_p + (i + 1) * n_s] = jac[i, :r, n_p:]
+    J = np.concatenate([data, np.asarray(S._extra_jacobian(problem, blocks[2][:, r:]))])
+    return J[:, :n_p], J[:, n_p:]
+
+
 def test_projection_off_the_states_equals_dense_least_squares(two_log_problem):
     """The uncertainty's projected parameter columns ``J_p - J_s X`` (block
     tridiagonal solve) equal the dense least-squares projection."""
@@ -112,14 +125,7 @@ def test_projection_off_the_states_equals_dense_least_squares(two_log_problem):
     blocks = (jnp.asarray(rng.normal(size=(w, r))), jnp.asarray(rng.normal(size=(w, n_s))),
               jnp.asarray(rng.normal(size=(w, r + n_s, n_p + n_s))))
     red, r_data = S._marginal_jacobian(problem, blocks, x)
-    # dense Jacobian: data rows of window w against (p, s_w), then the extra rows
-    jac = np.asarray(blocks[2])
-    data = np.zeros((w * r, n_p + w * n_s))
-    for i in range(w):
-        data[i * r:(i + 1) * r, :n_p] = jac[i, :r, :n_p]
-        data[i * r:(i + 1) * r, n_p + i * n_s:n_p + (i + 1) * n_s] = jac[i, :r, n_p:]
-    J = np.concatenate([data, np.asarray(S._extra_jacobian(problem, blocks[2][:, r:]))])
-    Jp, Js = J[:, :n_p], J[:, n_p:]
+    Jp, Js = _dense_jacobian(problem, blocks)
     want = Jp - Js @ np.linalg.lstsq(Js, Jp, rcond=None)[0]
     assert red.shape == want.shape
     np.testing.assert_allclose(red, want, rtol=1e-9, atol=1e-9 * np.abs(Jp).max())
@@ -146,12 +152,7 @@ def test_projection_with_cut_lengths_that_act_on_nothing(two_log_problem):
     jac[free_air, r + 6, n_p + 6] = 1.0  # ... and comes out as it went in
     blocks = (jnp.asarray(rng.normal(size=(w, r))), jnp.asarray(rng.normal(size=(w, n_s))), jnp.asarray(jac))
     red, _ = S._marginal_jacobian(problem, blocks, x)
-    data = np.zeros((w * r, n_p + w * n_s))
-    for i in range(w):
-        data[i * r:(i + 1) * r, :n_p] = jac[i, :r, :n_p]
-        data[i * r:(i + 1) * r, n_p + i * n_s:n_p + (i + 1) * n_s] = jac[i, :r, n_p:]
-    J = np.concatenate([data, np.asarray(S._extra_jacobian(problem, blocks[2][:, r:]))])
-    Jp, Js = J[:, :n_p], J[:, n_p:]
+    Jp, Js = _dense_jacobian(problem, blocks)
     assert np.linalg.matrix_rank(Js) < Js.shape[1]  # the shift is a null direction of the states
     want = Jp - Js @ np.linalg.lstsq(Js, Jp, rcond=None)[0]
     assert np.all(np.isfinite(red))
