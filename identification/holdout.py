@@ -74,7 +74,7 @@ from identification.regressor import (
     regressor_batch,
     soil_with_products,
 )
-from identification.simulation_error import SimulationFitResult
+from identification.simulation_error import SimulationFitResult, hold_slope, substep_forces
 
 _SOIL_CONSTANTS = ("k_p", "k_s", "mu", "N", "eps")
 _CONTACT_LEAVES = ("ground_height", "sharpness", "velocity_scale")
@@ -377,11 +377,11 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
 
 
 @functools.partial(jax.jit, static_argnames=("substeps",), compiler_options=BATCH_COMPILER_OPTIONS)  # vmapped: see simulation_error._batch_jit
-def _window_rollouts(machine: Machine, soils, contacts, q0, qd0, forces, dt, cut0, *, substeps: int):
-    def one(soil, contact, q_start, qd_start, f, c0):
-        return rollout(machine, q_start, qd_start, f, dt, soil, contact, c0, substeps=substeps).q
+def _window_rollouts(machine: Machine, soils, contacts, q0, qd0, forces, slopes, dt, cut0, *, substeps: int):
+    def one(soil, contact, q_start, qd_start, f, slope, c0):
+        return rollout(machine, q_start, qd_start, substep_forces(f, slope, substeps), dt, soil, contact, c0, substeps=substeps).q
 
-    return jax.vmap(one)(soils, contacts, q0, qd0, forces, cut0)
+    return jax.vmap(one)(soils, contacts, q0, qd0, forces, slopes, cut0)
 
 
 def _stack_trees(trees):
@@ -436,8 +436,11 @@ def prediction_error(
         masks: per log, ``(n,)`` bool, the samples the integral form may use
             (intervals never span a left-out one); default all.
         hold: ``"linear"``, ``"zero-order"`` or ``"linear-held"``, one for all
-            logs or one per log; hold_period: s, the controller's hold period
-            for ``"linear-held"``, one or one per log (see
+            logs or one per log: how the logged force acted between samples,
+            in the integral form and in the simulated windows (as in
+            :func:`identification.simulation_error.fit_simulation_error`);
+            hold_period: s, the controller's hold period for
+            ``"linear-held"``, one or one per log (see
             :func:`identification.momentum.integral_rows`).
 
     Returns:
@@ -532,9 +535,11 @@ def prediction_error(
     else:
         win_soils = win_contacts = None
     dtype = jnp.result_type(float)
+    holds = [hold] * len(logs) if isinstance(hold, str) else list(hold)
+    slopes = np.asarray([hold_slope(holds[i]) for i in w_log])
     q_sim = np.asarray(_window_rollouts(
         fitted_machine, win_soils, win_contacts, jnp.asarray(windows.q[:, 0], dtype), jnp.asarray(windows.qd[:, 0], dtype),
-        jnp.asarray(windows.ram_force[:, :-1], dtype), jnp.asarray(windows.dt, dtype),
+        jnp.asarray(windows.ram_force, dtype), jnp.asarray(slopes, dtype), jnp.asarray(windows.dt, dtype),
         jnp.asarray(windows.cut_length[:, 0], dtype), substeps=int(substeps),
     ))  # (W, M, 3)
     diff = q_sim - np.asarray(windows.q_measured)
@@ -547,7 +552,7 @@ def prediction_error(
         sel = diff[finite & (w_log == i)]
         per_log_rms.append(_fl(np.sqrt(np.mean(sel**2, axis=(0, 1)))) if sel.size else None)
     out["simulation"] = {
-        "window_s": float(window_s), "n_windows": int(diff.shape[0]), "substeps": int(substeps),
+        "window_s": float(window_s), "n_windows": int(diff.shape[0]), "substeps": int(substeps), "hold": sorted(set(holds)),
         "rms_rad": _fl(sim_rms), "max_abs_rad": _fl(sim_max), "non_finite_windows": int((~finite).sum()),
         "per_log_rms_rad": per_log_rms,
     }

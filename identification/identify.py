@@ -261,6 +261,20 @@ def _log_hold(log: DigLog, hold: str | None) -> str:
     return hold or (log.meta["force_hold"] if log.meta.get("force_hold") in HOLDS else "linear")
 
 
+def _rollout_substeps(logs: Sequence[DigLog], hold: str | None) -> int:
+    """RK4 sub-steps per sample period of the open-loop rollouts (one sample
+    rate for all logs): one per control period where the logs are
+    ``"linear-held"``, else steps of at most :data:`SIMULATION_STEP`."""
+    dt = 1.0 / logs[0].sample_rate
+    held_steps = {round(dt / _hold_period(log)) for log in logs if _log_hold(log, hold) == "linear-held"}
+    if len(held_steps) > 1:
+        raise IdentifyError(f"logs: the 'linear-held' logs' controllers hold for different numbers of sample sub-periods "
+                            f"({sorted(held_steps)}); the rollouts take one sub-step per hold period, one count for all logs")
+    if held_steps:  # one RK4 sub-step per period the controller held its output
+        return max(1, held_steps.pop())
+    return max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
+
+
 def _hold_period(log: DigLog) -> float:
     """s: how long the log's controller held each output (``"linear-held"``):
     one over the sidecar's ``controller_rate_hz``, else :data:`SIMULATION_STEP`."""
@@ -711,14 +725,7 @@ def identify(
 
         t0 = time.perf_counter()
         say("simulation error: multiple shooting, Levenberg-Marquardt")
-        dt = 1.0 / train[0].sample_rate
-        substeps = max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
-        held_steps = {round(dt / _hold_period(log)) for log in train if _log_hold(log, hold) == "linear-held"}
-        if len(held_steps) > 1:
-            raise IdentifyError(f"logs: the 'linear-held' logs' controllers hold for different numbers of sample sub-periods "
-                                f"({sorted(held_steps)}); the rollouts take one sub-step per hold period, one count for all logs")
-        if held_steps:  # one RK4 sub-step per period the controller held its output
-            substeps = max(1, held_steps.pop())
+        substeps = _rollout_substeps(train, hold)
         kwargs = {} if steps is None else {"max_steps": steps}
         if force_noise is not None:
             kwargs["force_noise"] = force_noise
@@ -796,11 +803,13 @@ def identify(
         if form == "integral":
             held_logs = [_with_logged_rates(machine, log) for log in held]
             integral_kw = dict(
-                interval=interval, hold=[_log_hold(log, hold) for log in held], hold_period=[_hold_period(log) for log in held],
+                interval=interval, hold_period=[_hold_period(log) for log in held],
                 masks=[equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
                        for log in held_logs])
+        # each log's hold (integral form and simulated windows); the windows' sub-steps as the fit's rollouts'
+        sim_kw = dict(hold=[_log_hold(log, hold) for log in held], substeps=_rollout_substeps(held, hold))
         holdout_error = prediction_error(ls if method == "ls" else result, held_logs, machine=machine if method == "ls" else None,
-                                         soil=None if soil is None else held_soils, window_s=window_s, **integral_kw)
+                                         soil=None if soil is None else held_soils, window_s=window_s, **integral_kw, **sim_kw)
         timing["holdout_s"] = time.perf_counter() - t0
     options = dict(method=method, form=form, interval_s=float(interval_s), reject=reject, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
                    exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed),

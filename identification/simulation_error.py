@@ -371,9 +371,7 @@ def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_p
     cut0 = state[6] if soil is not None else 0.0
     soil, contact = _window_env(problem, soil, geometry, ground)
     s = problem.substeps
-    frac = (jnp.arange(s, dtype=f.dtype) + slope[1]) / s  # where each sub-step reads the line, in sample periods
-    sub = f[:-1, None, :] + slope[0] * frac[None, :, None] * (f[1:] - f[:-1])[:, None, :]  # (M - 1, substeps, 3)
-    traj = rollout(machine, state[:3], state[3:6], sub, problem.dt, soil, contact, cut0, substeps=s)
+    traj = rollout(machine, state[:3], state[3:6], substep_forces(f, slope, s), problem.dt, soil, contact, cut0, substeps=s)
     end = jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if soil is not None else []))
     return traj.q + sens["encoder_offset"], end
 
@@ -831,6 +829,23 @@ def _padded_forces(forces: np.ndarray, link: np.ndarray, first: np.ndarray, pad:
 FORCE_HOLDS = ("zero-order", "linear", "linear-held")
 # (slope, phase) of each hold: see SimulationProblem.force_slope
 _HOLD_SLOPES = {"zero-order": (0.0, 0.0), "linear": (1.0, 0.5), "linear-held": (1.0, 0.0)}
+
+
+def hold_slope(hold: str) -> tuple[float, float]:
+    """``(slope, phase)`` of a force hold of :data:`FORCE_HOLDS` (see
+    :attr:`SimulationProblem.force_slope` and :func:`substep_forces`)."""
+    if hold not in _HOLD_SLOPES:
+        raise ValueError(f"force_hold: expected one of {FORCE_HOLDS}, got {hold!r}")
+    return _HOLD_SLOPES[hold]
+
+
+def substep_forces(f, slope, substeps: int):
+    """The force of each RK4 sub-step, ``(M - 1, substeps, 3)``, from ``M``
+    logged samples ``f`` ``(M, 3)`` and a hold's ``slope`` ``(slope, phase)``
+    (:func:`hold_slope`): the sample's, or the line towards the next sample
+    read at ``phase`` of each sub-step."""
+    frac = (jnp.arange(substeps, dtype=f.dtype) + slope[1]) / substeps  # where each sub-step reads the line
+    return f[:-1, None, :] + slope[0] * frac[None, :, None] * (f[1:] - f[:-1])[:, None, :]
 
 
 def _force_slopes(force_hold, win: Windows) -> np.ndarray:
@@ -1645,6 +1660,7 @@ __all__ = [
     "SimulationFitResult",
     "SimulationProblem",
     "fit_simulation_error",
+    "hold_slope",
     "initial_unknowns",
     "sensor_names",
     "sensor_units",
@@ -1653,4 +1669,5 @@ __all__ = [
     "simulation_problem",
     "split_unknowns",
     "stacked_residual",
+    "substep_forces",
 ]

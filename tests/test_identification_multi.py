@@ -221,7 +221,8 @@ def test_held_out_prediction_error(logs, soils, nominal, scen, ls_per_dig, ee_pe
     train = stack_logs([logs["A"], logs["C"]], soil=[soils["A"], soils["C"]], soil_groups="shared")
     shared = fit_least_squares(nominal, *train.fit_arguments(), **train.fit_options())
     held = [logs["D"]]
-    good = prediction_error(shared, held, machine=nominal, soil=soils["D"], window_s=0.1)
+    # logged at the controller's rate: each force held until the next sample
+    good = prediction_error(shared, held, machine=nominal, soil=soils["D"], window_s=0.1, hold="zero-order")
     json.dumps(good)
     assert good["held_out_soil"] == "shared" and good["n_samples"] == len(logs["D"]) == train.t.shape[0]
     assert logs["D"].engaged.mean() > 0.5  # the held-out part digs
@@ -229,12 +230,16 @@ def test_held_out_prediction_error(logs, soils, nominal, scen, ls_per_dig, ee_pe
     sim = good["simulation"]
     assert sim["n_windows"] == 6 and sim["non_finite_windows"] == 0
     assert max(sim["rms_rad"]) < 1e-7, sim
+    # read as a force varying linearly between samples, the rollouts miss the held forces
+    linear = prediction_error(shared, held, machine=nominal, soil=soils["D"], window_s=0.1, hold="linear")["simulation"]
+    assert linear["hold"] == ["linear"] and sim["hold"] == ["zero-order"]
+    assert max(linear["rms_rad"]) > 10 * max(sim["rms_rad"]), (linear["rms_rad"], sim["rms_rad"])
 
     # a wrong machine: the fit's soil, but the nominal machine's base parameters
     machine_rows = np.array([c < 18 for c in shared.base.independent])
     nominal_beta = shared.base.project(R.parameter_vector(nominal, scen.soil))
     wrong_fit = dataclasses.replace(shared, estimate=np.where(machine_rows, nominal_beta, shared.estimate))
-    wrong = prediction_error(wrong_fit, held, machine=nominal, soil=soils["D"], window_s=0.1)
+    wrong = prediction_error(wrong_fit, held, machine=nominal, soil=soils["D"], window_s=0.1, hold="zero-order")
     assert min(wrong["torque"]["relative_rms"]) > 1e-3, wrong["torque"]
     assert max(wrong["torque"]["relative_rms"]) > 1e4 * max(good["torque"]["relative_rms"])
     assert max(wrong["simulation"]["rms_rad"]) > 1e4 * max(sim["rms_rad"])

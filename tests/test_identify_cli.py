@@ -88,6 +88,9 @@ def test_example_fit_writes_every_output(ls_run):
     integral = held["integral"]
     assert integral["interval_samples"] == 20 and integral["n_intervals"] > 30  # 5 s, less the stall and switching samples
     assert max(integral["relative_rms"]) < 0.1  # of the integrated torque over each interval (0.04 measured)
+    # the simulated windows as the simulation-error fit's rollouts: the sidecar's hold, 1 ms sub-steps
+    simulated = held["simulation"]
+    assert simulated["hold"] == ["linear-held"] and simulated["substeps"] == 5
     assert report["files"] == sorted(FILES | {"report.json"})
     assert "held-out torque error" in stdout and "held-out integral-form error" in stdout
 
