@@ -7,7 +7,7 @@ force_noise=0.005, holdout=0)`` once, cold, on the 60 s benchmark logs of
 * every progress report with its time since the call started (the start
   candidates, each stage's steps);
 * the wall time of each stage (from the reports);
-* the largest tracing and compilation times, per program (JAX's
+* the largest tracing and compilation times, per program, and how often (JAX's
   ``/jax/core/compile/*`` monitoring events);
 * the evaluations, whether the fit converged, and the median and largest
   relative error of the base parameters and soil products.
@@ -50,10 +50,13 @@ def main(argv=None):
     from identification.regressor import parameter_vector
 
     compile_s: dict[tuple[str, str], float] = collections.defaultdict(float)
+    compile_n: dict[tuple[str, str], int] = collections.defaultdict(int)
 
     def listen(event, duration, **kw):
         if event.startswith("/jax/core/compile/"):
-            compile_s[(event.rsplit("/", 1)[-1].replace("_duration", ""), str(kw.get("fun_name")))] += duration
+            key = (event.rsplit("/", 1)[-1].replace("_duration", ""), str(kw.get("fun_name")))
+            compile_s[key] += duration
+            compile_n[key] += 1
 
     jax.monitoring.register_event_duration_secs_listener(listen)
 
@@ -64,6 +67,8 @@ def main(argv=None):
     logs = load_logs(paths, machine=koivo1996(), contact=contact)
     print(f"device {jax.devices()[0].platform}, float64, {len(paths)} logs")
 
+    compile_s.clear()  # the fit's programs only, not those that made the logs
+    compile_n.clear()
     t0 = time.perf_counter()
     ends: dict[str, float] = {}
 
@@ -89,13 +94,13 @@ def main(argv=None):
     print("(the first row after least squares includes building the problem, the force-noise weights among it,")
     print(" and compiling the fit's loop)")
     print()
-    print("tracing and compiling, largest first (s, event, program)")
+    print("tracing and compiling, largest first (s in all, times, event, program)")
     for (event, fun), seconds in sorted(compile_s.items(), key=lambda kv: -kv[1])[: args.top]:
-        print(f"{seconds:8.2f}  {event:<28} {fun}")
+        print(f"{seconds:8.2f} {compile_n[event, fun]:>3}  {event:<28} {fun}")
     r = ident.result
     rel = ident.base_relative_error(parameter_vector(truth, true_soil.soil))
     print()
-    print(f"evaluations {r.iterations}, converged {r.converged}; base parameters and soil products: "
+    print(f"evaluations {r.iterations} ({r.jacobians} with Jacobians), converged {r.converged}; base parameters and soil products: "
           f"median relative error {np.median(rel):.2e}, largest {np.max(rel):.2e}")
 
 

@@ -47,6 +47,7 @@ went between two of them is not in the log.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -59,7 +60,7 @@ import numpy as np
 from exdyn_jax.kinematics import tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil
-from identification.data import DigLog, LogError, select_windows, split_windows
+from identification.data import DigLog, LogError, Windows, select_windows, split_windows
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
@@ -275,6 +276,29 @@ def _rollout_substeps(logs: Sequence[DigLog], hold: str | None) -> int:
     return max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
 
 
+def _simulation_windows(machine: Machine, train: Sequence[DigLog], window_s: float, *, exclude_stall: bool, stall_speed: float,
+                        switch_fraction: float | None) -> tuple[Windows, dict[str, int], list[str]]:
+    """The simulation-error fit's windows of ``train`` (those with the edge
+    stalled in the soil or a ram switching left out), their counts for the
+    report, and what was left out, in words."""
+    try:
+        windows = split_windows(train, window_s)
+    except LogError as exc:
+        raise IdentifyError(f"window_s: {exc}") from exc
+    keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                  switch_fraction=switch_fraction)
+    if not keep.any():
+        raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil "
+                            "or a ram switching; use --keep-stall, --switch-fraction 0 or other logs")
+    stalls = ~simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                     switch_fraction=None)
+    switches = ~keep & ~stalls
+    counts = {"used": int(keep.sum()), "of": int(keep.size), "stall": int(stalls.sum()), "switching": int(switches.sum())}
+    why = [f"{int(n.sum())} with the edge stalled in the soil" if n is stalls else f"{int(n.sum())} with a ram switching"
+           for n in (stalls, switches) if n.any()]
+    return select_windows(windows, keep), counts, why
+
+
 def _hold_period(log: DigLog) -> float:
     """s: how long the log's controller held each output (``"linear-held"``):
     one over the sidecar's ``controller_rate_hz``, else :data:`SIMULATION_STEP`."""
@@ -314,16 +338,7 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
         physical values ``p`` and the largest relative mismatch
         ``|B theta - beta| / |beta|`` left.
     """
-    import optimistix as optx
-
-    from identification.equation_error import (
-        GROUPS,
-        N_MACHINE_PHYSICAL,
-        machine_with_physical,
-        physical_values,
-        to_physical,
-        to_unconstrained,
-    )
+    from identification.equation_error import GROUPS, N_MACHINE_PHYSICAL, physical_values, to_unconstrained
 
     g = 1 if n_digs is None else n_digs
     p0 = np.asarray(physical_values(machine, soil), dtype=np.float64)
@@ -338,20 +353,10 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
     Bj = jnp.asarray(np.asarray(B)[rows])
     target, scale = jnp.asarray(beta[rows]), jnp.asarray(np.abs(beta[rows]))
     k_p = jnp.full(g, 1.0 if soil is None else float(soil.k_p))
-
-    def theta_of(z):
-        return theta_of_unconstrained(machine, z, k_p)[: Bj.shape[1]]
-
-    def residual(zf, _args):
-        z = jnp.asarray(z0).at[free].set(zf)
-        return jnp.concatenate([(Bj @ theta_of(z) - target) / scale, prior_rel * (zf - z0[free])])
-
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), jnp.asarray(z0[free]), max_steps=max_steps,
-                             throw=False)
-    z = jnp.asarray(z0).at[free].set(sol.value)
-    p = np.asarray(to_physical(z))
-    mismatch = float(np.max(np.abs(np.asarray(Bj @ theta_of(z)) - beta[rows]) / np.abs(beta[rows]))) if rows.any() else 0.0
-    fitted_machine = machine_with_physical(machine, jnp.asarray(p))
+    p, fitted_machine, predicted = _nearest_physical_solve(machine, Bj, target, scale, jnp.asarray(z0), k_p, prior_rel,
+                                                           free=tuple(int(i) for i in free), max_steps=int(max_steps))
+    p = np.asarray(p)
+    mismatch = float(np.max(np.abs(np.asarray(predicted) - beta[rows]) / np.abs(beta[rows]))) if rows.any() else 0.0
     fitted_machine = jax.tree_util.tree_map(np.asarray, fitted_machine)
     fitted_soil = None
     if soil is not None:
@@ -359,6 +364,31 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
         pick = (lambda col: np.float64(sp[0, col])) if n_digs is None else (lambda col: sp[:, col].copy())
         fitted_soil = dataclasses.replace(soil, k_s=pick(0), mu=pick(1) / soil.N, eps=pick(2))
     return fitted_machine, fitted_soil, p, mismatch
+
+
+@functools.partial(jax.jit, static_argnames=("free", "max_steps"))
+def _nearest_physical_solve(machine: Machine, Bj, target, scale, z0, k_p, prior_rel, *, free: tuple[int, ...], max_steps: int):
+    """:func:`nearest_physical`'s solve as one compiled program (run op by op,
+    each small step compiles on its own: seconds beside a background
+    compilation). Returns the physical values ``p``, the machine with them,
+    and its base parameters ``Bj theta``."""
+    import optimistix as optx
+
+    from identification.equation_error import machine_with_physical, to_physical
+
+    idx = jnp.asarray(free, dtype=int)
+
+    def theta_of(z):
+        return theta_of_unconstrained(machine, z, k_p)[: Bj.shape[1]]
+
+    def residual(zf, _args):
+        z = z0.at[idx].set(zf)
+        return jnp.concatenate([(Bj @ theta_of(z) - target) / scale, prior_rel * (zf - z0[idx])])
+
+    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), z0[idx], max_steps=max_steps, throw=False)
+    z = z0.at[idx].set(sol.value)
+    p = to_physical(z)
+    return p, machine_with_physical(machine, p), Bj @ theta_of(z)
 
 
 # ----------------------------------------------------------------------------- the result
@@ -625,6 +655,19 @@ def identify(
     say(f"data: {len(train)} training logs, {data.t.shape[0]} samples ({keep.mean():.0%} used by the equation error), "
         f"{len(held)} held out")
 
+    if method == "simulation":
+        from identification.simulation_error import precompile_simulation_fit
+
+        sim_windows, sim_counts, sim_why = _simulation_windows(machine, train, window_s, exclude_stall=exclude_stall,
+                                                               stall_speed=stall_speed, switch_fraction=switch_fraction)
+        sim_problem = dict(soil=soil, contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
+                           prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, substeps=_rollout_substeps(train, hold),
+                           log_soils=None if soil is None else train_soils,
+                           log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
+                           force_hold=[_log_hold(log, hold) for log in train], force_noise=force_noise)
+        # the fit's loop compiles in the background while least squares finds its start
+        precompile_simulation_fit(machine, sim_windows, **sim_problem)
+
     # the least-squares reference: base parameters of the training data
     t0 = time.perf_counter()
     say("least squares: base parameters")
@@ -725,28 +768,10 @@ def identify(
 
         t0 = time.perf_counter()
         say("simulation error: multiple shooting, Levenberg-Marquardt")
-        substeps = _rollout_substeps(train, hold)
         kwargs = {} if steps is None else {"max_steps": steps}
-        if force_noise is not None:
-            kwargs["force_noise"] = force_noise
-        try:
-            windows = split_windows(train, window_s)
-        except LogError as exc:
-            raise IdentifyError(f"window_s: {exc}") from exc
-        keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                      switch_fraction=switch_fraction)
-        if not keep.any():
-            raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil "
-                                "or a ram switching; use --keep-stall, --switch-fraction 0 or other logs")
-        stalls = ~simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                         switch_fraction=None)
-        switches = ~keep & ~stalls
-        timing_notes["simulation_windows"] = {"used": int(keep.sum()), "of": int(keep.size), "stall": int(stalls.sum()),
-                                              "switching": int(switches.sum())}
-        why = [f"{int(n.sum())} with the edge stalled in the soil" if n is stalls else f"{int(n.sum())} with a ram switching"
-               for n in (stalls, switches) if n.any()]
-        say(f"simulation error: {int(keep.sum())} of {keep.size} windows of {window_s:g} s"
-            + (f" ({' and '.join(why)} left out)" if why else ""))
+        timing_notes["simulation_windows"] = sim_counts
+        say(f"simulation error: {sim_counts['used']} of {sim_counts['of']} windows of {window_s:g} s"
+            + (f" ({' and '.join(sim_why)} left out)" if sim_why else ""))
         start_values: Any = None
         if start != "prior":
             # the nonlinear fit from the linear one's estimate: nearer the optimum
@@ -758,17 +783,11 @@ def identify(
             timing["start_s"] = time.perf_counter() - t1
             timing_notes["start_base_mismatch"] = mismatch
         try:
-            result = fit_simulation_error(machine, select_windows(windows, keep), soil=soil,
-                                          contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
-                                          prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, substeps=substeps,
-                                          log_soils=None if soil is None else train_soils,
-                                          log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
-                                          progress=steps_progress, force_hold=[_log_hold(log, hold) for log in train],
-                                          start=start_values, **kwargs)
+            result = fit_simulation_error(machine, sim_windows, **sim_problem, progress=steps_progress, start=start_values, **kwargs)
         except FloatingPointError as exc:  # the rollouts diverge from the start: say which logs
             names = "; ".join(f"log {i} = {log.source or '(in memory)'}" for i, log in enumerate(train))
             raise IdentifyError(f"{exc} ({names})") from exc
-        timing_notes["substeps"] = substeps
+        timing_notes["substeps"] = sim_problem["substeps"]
         if start == "auto":
             costs = result.start_costs
             chosen = "ls" if costs[1] < costs[0] else "prior"

@@ -91,6 +91,7 @@ from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
+from identification import background_compile
 from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
 from identification.block_normal import solve as block_solve
 from identification.data import DigLog, Windows, split_windows
@@ -766,6 +767,60 @@ def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float,
     return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
+def _compile_loop(problem: SimulationProblem):
+    """Compile :func:`_lm_start` and :func:`_lm_advance` for problems shaped
+    like ``problem``, by running the loop for no step (the argument types of
+    :func:`_first_evaluation` and :func:`_run_block_lm`'s calls)."""
+    carry = _lm_start(problem, initial_unknowns(problem))
+    jax.block_until_ready(_lm_advance(problem, carry, jnp.asarray(0), 1.0, 1.0, 1.0, jnp.asarray(True), 0.0, 0.0))
+
+
+def _loop_key(problem: SimulationProblem):
+    return "simulation_error._lm_advance", background_compile.signature(problem)
+
+
+def _loop_shaped(problem: SimulationProblem, whitened: bool) -> SimulationProblem:
+    """``problem`` (before the force-noise weights) with the weights' shapes
+    the fit will have: with ``whitened``, ``(W, 3 M, 3 M)`` whitening matrices
+    and ``(W, n_s)`` continuity weights (zeros: only the shapes matter)."""
+    if not whitened:
+        return problem
+    w, r, dtype = problem.n_windows, 3 * problem.n_samples, problem.states0.dtype
+    return dataclasses.replace(problem, weights=jnp.zeros((w, r, r), dtype), defect_scale=jnp.zeros((w, problem.n_state), dtype),
+                               whitened=True)
+
+
+def precompile_simulation_fit(machine: Machine, logs_or_windows, **options):
+    """Start compiling :func:`fit_simulation_error`'s loop (block solver) in a
+    background thread, and return at once.
+
+    The loop's compilation is the largest single cost of a fit (10 s of the
+    60 s benchmark's 35 s on a 2-core CPU). Started early, it runs beside the
+    caller's own work: ``exdyn identify`` starts it before the least-squares
+    fit that gives the simulation fit its start. A later
+    :func:`fit_simulation_error` whose problem has the same shapes waits for
+    it instead of compiling a copy; its values do not matter.
+
+    Args:
+        machine, logs_or_windows: as :func:`fit_simulation_error`'s.
+        **options: its problem arguments (``soil``, ``contact``, ``window_s``,
+            ``fit``, ``sensors``, ``substeps``, ``force_noise``... as
+            :func:`simulation_problem`); ``start`` is ignored.
+
+    Returns:
+        a :class:`concurrent.futures.Future` whose result is None. An error
+        in the background is not raised: the fit then compiles for itself.
+    """
+    options = {k: v for k, v in options.items() if k != "start"}
+    problem, _, force_noise = _unweighted_problem(machine, logs_or_windows, **options)
+    return _start_loop_compilation(problem, force_noise is not None)
+
+
+def _start_loop_compilation(problem: SimulationProblem, whitened: bool):
+    shaped = _loop_shaped(problem, whitened)
+    return background_compile.start(_loop_key(shaped), _compile_loop, shaped)
+
+
 _blocks_jit = _batch_jit(_window_blocks)
 _cost_jit = _batch_jit(_cost)
 _extra_rows_jit = _batch_jit(_extra_rows)
@@ -880,7 +935,18 @@ def _sensor_terms(sensors) -> tuple[str, ...]:
     return tuple(t for t in SENSOR_TERMS if t in sensors)
 
 
-def simulation_problem(
+def simulation_problem(machine: Machine, logs_or_windows, **options) -> SimulationProblem:
+    """Check the inputs and build the :class:`SimulationProblem` (keyword
+    arguments as :func:`fit_simulation_error`: ``soil``, ``contact``,
+    ``window_s``, ``fit``, ``sensors``, ``prior``, ``prior_weight``,
+    ``angle_noise``, ``continuity_weight``, ``max_delay``, ``substeps``,
+    ``log_soils``, ``log_grounds``, ``force_hold``, ``start`` (one pair),
+    ``force_noise``)."""
+    problem, noise_scale, force_noise = _unweighted_problem(machine, logs_or_windows, **options)
+    return problem if force_noise is None else _with_force_noise(problem, force_noise, noise_scale)
+
+
+def _unweighted_problem(
     machine: Machine,
     logs_or_windows,
     *,
@@ -900,9 +966,10 @@ def simulation_problem(
     force_hold: str | Sequence[str] = "zero-order",
     start: tuple[Machine, AlekseevaSoil | None] | None = None,
     force_noise: float | None = None,
-) -> SimulationProblem:
-    """Check the inputs and build the :class:`SimulationProblem` (arguments as
-    :func:`fit_simulation_error`)."""
+):
+    """:func:`simulation_problem` before the force-noise weights: ``(problem,
+    noise_scale, force_noise)``, the problem with per-sample angle weights, the
+    ``(W, M + 2 pad, 3)`` force-noise scale, and the checked ``force_noise``."""
     if not isinstance(machine, Machine):
         raise TypeError(f"machine: expected an exdyn_jax Machine, got {type(machine).__name__}")
     win = _as_windows(logs_or_windows, window_s)
@@ -1008,9 +1075,13 @@ def simulation_problem(
         force_slope=a(_force_slopes(force_hold, win)),
         free=tuple(int(i) for i in free), sensors=sensors, substeps=int(substeps), pad=pad,
     )
-    if force_noise is None:
-        return problem
-    whiten, defect = _force_noise_weights(problem, jnp.asarray(force_noise, dtype), a(noise_scale))
+    return problem, noise_scale, force_noise
+
+
+def _with_force_noise(problem: SimulationProblem, force_noise: float, noise_scale) -> SimulationProblem:
+    """``problem`` with the weights of :func:`_force_noise_weights`."""
+    dtype = problem.states0.dtype
+    whiten, defect = _force_noise_weights(problem, jnp.asarray(force_noise, dtype), jnp.asarray(noise_scale, dtype))
     return dataclasses.replace(problem, weights=whiten, defect_scale=defect, whitened=True)
 
 
@@ -1489,12 +1560,18 @@ def fit_simulation_error(
     rtol = _check_positive("rtol", rtol)
     atol = _check_positive("atol", atol)
     svd_rtol = _check_positive("svd_rtol", svd_rtol)
-    problem = simulation_problem(
+    problem, noise_scale, force_noise = _unweighted_problem(
         machine, logs_or_windows, soil=soil, contact=contact, window_s=window_s, fit=fit, sensors=sensors,
         prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, continuity_weight=continuity_weight,
         max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds, force_hold=force_hold,
         start=start if isinstance(start, tuple) else None, force_noise=force_noise,
     )
+    if solver == "block":  # the loop compiles beside the force-noise weights (or was started by the caller)
+        _start_loop_compilation(problem, force_noise is not None)
+    if force_noise is not None:
+        problem = _with_force_noise(problem, force_noise, noise_scale)
+    if solver == "block":
+        background_compile.wait(_loop_key(problem))
     # soft continuity (as much as one angle sample) for the first two stages
     soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
     lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
@@ -1662,6 +1739,7 @@ __all__ = [
     "fit_simulation_error",
     "hold_slope",
     "initial_unknowns",
+    "precompile_simulation_fit",
     "sensor_names",
     "sensor_units",
     "sensor_values",

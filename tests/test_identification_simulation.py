@@ -308,10 +308,18 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     assert 0.8 < data_noisy < 1.25 and 0.5 < cont_noisy < 2.5, (data_noisy, cont_noisy)  # measured 1.00 and 1.35
     with pytest.raises(ValueError, match="force_noise"):
         S.simulation_problem(true_machine, win, **kw, force_noise=-0.01)
+    # the loop compiled ahead, in the background, for the weighted problem's shapes
+    assert S._loop_key(S._loop_shaped(plain, True)) == S._loop_key(noisy)
+    assert S._loop_key(S._loop_shaped(plain, False)) == S._loop_key(plain)
+    before = S._lm_advance._cache_size()
+    assert S.precompile_simulation_fit(true_machine, win, **kw, force_noise=0.005, start=[(true_machine, true_soil)]).result() is None
+    compiled = S._lm_advance._cache_size()
+    assert compiled - before <= 1
     # the fit with the model has no soft-continuity stage: its continuity rows
     # carry their noise weights from the start (a few steps from the truth)
     events = []
     out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append)
+    assert S._lm_advance._cache_size() == compiled  # the fit ran the program compiled ahead
     assert [e.stage for e in events if e.done] == [S.STAGES[0], S.STAGES[2]]
     assert out.problem.whitened and out.iterations <= 2 + 3
     assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)

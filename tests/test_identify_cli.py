@@ -256,8 +256,11 @@ def test_simulation_method_through_the_pipeline():
     log = load_logs([example_logs()[0]], machine=koivo1996())[0]
     assert log.meta.get("free_air") is True
     short = _crop(log, 401)
+    from identification import background_compile
+
     ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
                      start="prior")
+    assert background_compile.pending() == 0  # the loop identify compiled ahead was the fit's
     assert ident.method == "simulation" and ident.options["substeps"] == 5  # 200 Hz log, RK4 at 1 ms
     assert ident.options["start"] == "prior" and "start_s" not in ident.timing
     truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
