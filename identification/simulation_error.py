@@ -1151,10 +1151,26 @@ def _start_values(start, soil, free, z0):
 # ----------------------------------------------------------------------------- uncertainty
 
 
+def _statistics_key(problem: SimulationProblem):
+    return "simulation_error._projected_rows", background_compile.signature(problem)
+
+
+def _compile_statistics(problem: SimulationProblem):
+    """Compile the end of the fit, :func:`_extra_rows` and
+    :func:`_projected_rows`, for ``problem``'s shapes (they fill the jits'
+    caches; the fit's calls later find them)."""
+    w, n_s, n_p, r = problem.n_windows, problem.n_state, problem.n_parameters, 3 * problem.n_samples
+    shaped = lambda *shape: jax.ShapeDtypeStruct(shape, problem.states0.dtype)
+    _extra_rows_jit.lower(problem, shaped(n_p), shaped(w, n_s), shaped(w, n_s)).compile()
+    blocks = (shaped(w, r), shaped(w, n_s), shaped(w, r + n_s, n_p + n_s))
+    _projected_rows.lower(problem, blocks, shaped(n_p + w * n_s)).compile()
+
+
 def _marginal_jacobian(problem: SimulationProblem, blocks, x):
     """The parameter columns of the full Jacobian projected off the window-state
     columns, ``(rows, n_p)`` (data rows, then continuity, pin and prior rows),
     and the data residual ``(W R,)``, from the window ``blocks`` at the solution ``x``."""
+    background_compile.wait(_statistics_key(problem))
     red = _projected_rows(problem, tuple(jnp.asarray(b) for b in blocks), jnp.asarray(x))
     return np.asarray(red), np.asarray(blocks[0]).reshape(-1)
 
@@ -1603,6 +1619,8 @@ def fit_simulation_error(
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
     if solver == "block":
+        # the statistics' programs compile while the last stage runs
+        background_compile.start(_statistics_key(problem), _compile_statistics, problem)
         # the soft stage need not be converged tightly: the last stage finishes the job
         if problem.whitened:  # the continuity rows are weighted by their noise already: no soft stage
             s1 = j1 = 0
@@ -1628,6 +1646,7 @@ def fit_simulation_error(
     steps, converged = int(steps), bool(converged)
     blocks = tuple(np.asarray(b) for b in blocks)
     states = x[problem.n_parameters:].reshape(problem.n_windows, problem.n_state)
+    background_compile.wait(_statistics_key(problem))
     extra = np.asarray(_extra_rows_jit(problem, jnp.asarray(x[:problem.n_parameters]), jnp.asarray(states), jnp.asarray(blocks[1])))
     cost = 0.5 * float(np.sum(blocks[0] ** 2) + extra @ extra)
     if not np.isfinite(cost):

@@ -28,6 +28,7 @@ from exdyn_jax.records import record_from_simulation
 from exdyn_jax.simulation import rollout, simulate
 from exdyn_jax.soil import FEESoil
 from exdyn_jax.soil_classes import soil_preset
+from identification import background_compile
 from identification import regressor as R
 from identification import simulation_error as S
 from identification.data import log_from_record, split_windows
@@ -311,7 +312,7 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     # the loop compiled ahead, in the background, for the weighted problem's shapes
     assert S._loop_key(S._loop_shaped(plain, True)) == S._loop_key(noisy)
     assert S._loop_key(S._loop_shaped(plain, False)) == S._loop_key(plain)
-    before = S._lm_advance._cache_size()
+    before, pending = S._lm_advance._cache_size(), background_compile.pending()
     assert S.precompile_simulation_fit(true_machine, win, **kw, force_noise=0.005, start=[(true_machine, true_soil)]).result() is None
     compiled = S._lm_advance._cache_size()
     assert compiled - before <= 1
@@ -320,6 +321,7 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     events = []
     out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append)
     assert S._lm_advance._cache_size() == compiled  # the fit ran the program compiled ahead
+    assert background_compile.pending() == pending  # and collected what was started (the loop, the statistics)
     assert [e.stage for e in events if e.done] == [S.STAGES[0], S.STAGES[2]]
     assert out.problem.whitened and out.iterations <= 2 + 3
     assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)

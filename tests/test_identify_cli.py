@@ -258,9 +258,11 @@ def test_simulation_method_through_the_pipeline():
     short = _crop(log, 401)
     from identification import background_compile
 
+    pending = background_compile.pending()
     ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
                      start="prior")
-    assert background_compile.pending() == 0  # the loop identify compiled ahead was the fit's
+    # what identify and the fit compiled ahead (the loop, the statistics) was what the fit ran
+    assert background_compile.pending() == pending
     assert ident.method == "simulation" and ident.options["substeps"] == 5  # 200 Hz log, RK4 at 1 ms
     assert ident.options["start"] == "prior" and "start_s" not in ident.timing
     truth = load_machine(EXAMPLE_DIR / "excitation" / "true_machine.toml")
