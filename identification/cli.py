@@ -240,6 +240,32 @@ def _soil_products(soil) -> dict[str, float]:
     return {"k_p k_s": float(soil.k_p * soil.k_s), "k_p mu N": float(soil.k_p * soil.mu * soil.N), "k_p eps": float(soil.k_p * soil.eps)}
 
 
+def _predicted_torques(machine, soil, contact, q, qd, qdd, cut):
+    """Torques ``(N, 3)`` N m the fitted ``machine`` (and ``soil``, or None in
+    free air) predicts at a log's smoothed motion, and the ram forces
+    ``(N, 3)`` N that give them. Compiled once per log length and soil or
+    none (see :func:`_predictions`)."""
+    import jax
+
+    from exdyn_jax.dynamics import inverse_dynamics
+    from exdyn_jax.kinematics import tip_position, tip_velocity
+    from exdyn_jax.rams import ram_forces_for_torques
+    from exdyn_jax.soil import tip_force
+
+    def one(q, qd, qdd, cut):
+        if soil is None:
+            tau = inverse_dynamics(machine, q, qd, qdd)
+        else:
+            f = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
+            tau = inverse_dynamics(machine, q, qd, qdd, f_tip=f)
+        return tau, ram_forces_for_torques(machine, q, tau)
+
+    return jax.vmap(one)(q, qd, qdd, cut)
+
+
+_predicted_torques_jit = None
+
+
 def _predictions(ident) -> list[dict[str, Any]]:
     """Per log (training then held out): measured and predicted ram forces and
     torques with the fitted machine and soil, at the smoothed motion."""
@@ -247,28 +273,21 @@ def _predictions(ident) -> list[dict[str, Any]]:
     import jax.numpy as jnp
     import numpy as np
 
-    from exdyn_jax.dynamics import inverse_dynamics
-    from exdyn_jax.kinematics import tip_position, tip_velocity
-    from exdyn_jax.rams import ram_forces_for_torques
-    from exdyn_jax.soil import tip_force
     from identification.least_squares import joint_torques
 
-    machine = ident.machine
+    global _predicted_torques_jit
+    if _predicted_torques_jit is None:
+        # one program for every log of a length (the machine, soil and contact
+        # are its arguments), not one per log: 11 logs took 8-11 s, as long as
+        # a whole least-squares fit, when each log compiled its own
+        _predicted_torques_jit = jax.jit(_predicted_torques)
     out = []
     for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
         for log, soil in zip(logs, soils):
-            contact = log.contact
-
-            def one(q, qd, qdd, cut, soil=soil, contact=contact):
-                if soil is None:
-                    return inverse_dynamics(machine, q, qd, qdd)
-                f = tip_force(soil, contact, tip_position(machine, q), tip_velocity(machine, q, qd), cut)
-                return inverse_dynamics(machine, q, qd, qdd, f_tip=f)
-
-            tau_pred = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(log.q), jnp.asarray(log.qd), jnp.asarray(log.qdd), jnp.asarray(log.cut_length)))
-            f_pred = np.asarray(jax.vmap(lambda q, tau: ram_forces_for_torques(machine, q, tau))(jnp.asarray(log.q), jnp.asarray(tau_pred)))
-            out.append({"kind": kind, "log": log, "tau_measured": joint_torques(machine, log.q, log.ram_force), "tau_predicted": tau_pred,
-                        "force_predicted": f_pred})
+            args = (jnp.asarray(log.q), jnp.asarray(log.qd), jnp.asarray(log.qdd), jnp.asarray(log.cut_length))
+            tau_pred, f_pred = _predicted_torques_jit(ident.machine, soil, None if soil is None else log.contact, *args)
+            out.append({"kind": kind, "log": log, "tau_measured": joint_torques(ident.machine, log.q, log.ram_force),
+                        "tau_predicted": np.asarray(tau_pred), "force_predicted": np.asarray(f_pred)})
     return out
 
 

@@ -117,6 +117,13 @@ def test_predictions_csv_has_every_sample(ls_run):
     assert len(rows) == n
     assert {r["kind"] for r in rows} == {"fit", "held-out"}
     assert all(math.isfinite(float(r["F_arm_predicted"])) for r in rows)
+    # the fitted machine at the logs' motion: most samples' forces to a few
+    # per cent of their RMS (the rest are the rams switching between limits)
+    fit = [r for r in rows if r["kind"] == "fit"]
+    for ram in ("boom", "arm", "bucket"):
+        measured = np.array([float(r[f"F_{ram}_measured"]) for r in fit])
+        predicted = np.array([float(r[f"F_{ram}_predicted"]) for r in fit])
+        assert np.median(np.abs(predicted - measured)) < 0.05 * np.sqrt(np.mean(measured**2)), ram
 
 
 def _copy_example(tmp_path: Path) -> list[Path]:
