@@ -64,6 +64,7 @@ from identification.data import DigLog, LogError, Windows, select_windows, split
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
+from identification.sample_chunks import in_chunks
 
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
@@ -157,9 +158,16 @@ def _select(stacked, mask):
 
 
 @jax.jit
-def _edge_speed(machine: Machine, q, qd):
+def _edge_speed_chunk(machine: Machine, part):
+    q, qd = part
     v = jax.vmap(lambda a, b: tip_velocity(machine, a, b))(q, qd)
     return jnp.hypot(v[:, 0], v[:, 1])
+
+
+def _edge_speed(machine: Machine, q, qd) -> np.ndarray:
+    """``(N,)`` speed of the bucket edge, m/s, at ``q``, ``qd`` ``(N, 3)``
+    (compiled once for every log length)."""
+    return in_chunks(_edge_speed_chunk, machine, (np.asarray(q), np.asarray(qd)), np.shape(q)[0])
 
 
 def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
@@ -170,7 +178,7 @@ def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
 
 def _stalled(machine: Machine, log: DigLog, stall_speed: float) -> np.ndarray:
     """``(N,)`` bool: the edge is in the soil and slower than ``stall_speed`` (m/s)."""
-    speed = np.asarray(_edge_speed(machine, jnp.asarray(log.q), jnp.asarray(log.qd)))
+    speed = _edge_speed(machine, log.q, log.qd)
     return log.engaged & (speed < stall_speed)
 
 

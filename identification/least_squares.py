@@ -55,8 +55,8 @@ import numpy as np
 
 from exdyn_jax.kinematics import tip_position
 from exdyn_jax.machine import Machine
-from exdyn_jax.rams import ram_jacobian
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, engagement
+from identification.momentum import ram_torques_and_jacobians
 from identification.regressor import (
     N_FRICTION,
     N_INERTIAL,
@@ -183,20 +183,14 @@ class LSResult:
         }
 
 
-@jax.jit
-def _ram_torques(machine: Machine, q, ram_forces):
-    # Gamma = (dL/dq)^T; diagonal for this linkage, used in full so that the
-    # torques stay right for a linkage where a ram spans two joints
-    return jax.vmap(lambda qq, ff: ram_jacobian(machine, qq).T @ ff)(q, ram_forces)
-
-
 def joint_torques(machine: Machine, q, ram_forces) -> np.ndarray:
-    """``Gamma(q) F_ram`` for ``N`` samples, ``(N, 3)`` N m (jit-compiled;
-    ``Gamma = ram_jacobian(machine, q)^T``). ``q``, ``ram_forces``: ``(N, 3)`` rad, N."""
+    """``Gamma(q) F_ram`` for ``N`` samples, ``(N, 3)`` N m (jit-compiled, once
+    for every ``N``; ``Gamma = ram_jacobian(machine, q)^T``, used in full so that
+    the torques stay right for a linkage where a ram spans two joints).
+    ``q``, ``ram_forces``: ``(N, 3)`` rad, N."""
     q = _as_samples(q, "q")
     f = _as_samples(ram_forces, "ram_forces", q.shape[0])
-    dtype = jnp.result_type(float)
-    return np.asarray(_ram_torques(machine, jnp.asarray(q, dtype), jnp.asarray(f, dtype)))
+    return ram_torques_and_jacobians(machine, q, f)[1]
 
 
 def _row_weights(weights, n: int) -> np.ndarray:

@@ -69,9 +69,10 @@ from identification.regressor import (
     _with_rigid_body_parameters,
     regressor_batch,
 )
+from identification.sample_chunks import SAMPLE_CHUNK, in_chunks
 
 HOLDS = ("linear", "zero-order", "linear-held")
-_CHUNK = 1024  # samples per compiled call of the momentum regressors
+_CHUNK = SAMPLE_CHUNK  # samples per compiled call of the momentum regressors (and of regressor_batch: one chunk)
 _N_RIGID = N_INERTIAL + N_FRICTION  # 18
 
 
@@ -187,9 +188,20 @@ def interval_bounds(segments, interval: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @jax.jit
-def _ram_torque_batch(machine: Machine, q, f):
+def _ram_torque_batch(machine: Machine, part):
+    q, f = part
     gamma = jax.vmap(lambda qq: ram_jacobian(machine, qq).T)(q)  # (N, 3, 3)
     return gamma, jnp.einsum("nij,nj->ni", gamma, f)
+
+
+def ram_torques_and_jacobians(machine: Machine, q, ram_forces) -> tuple[np.ndarray, np.ndarray]:
+    """``Gamma(q)`` ``(N, 3, 3)`` and the joint torques ``Gamma(q) F_ram``
+    ``(N, 3)`` N m of ``N`` samples (``q``, ``ram_forces``: ``(N, 3)`` rad, N;
+    ``Gamma = ram_jacobian(machine, q)^T``), numpy. Compiled once for every
+    ``N`` (:mod:`identification.sample_chunks`)."""
+    dtype = jnp.result_type(float)
+    q, f = np.asarray(q, dtype), np.asarray(ram_forces, dtype)
+    return in_chunks(_ram_torque_batch, machine, (q, f), q.shape[0])
 
 
 def integral_rows(
@@ -251,7 +263,7 @@ def integral_rows(
         raise ValueError("integral_rows: no interval of two or more samples in the data")
     P, W = momentum_regressors(machine, q, qd, soil=soil, contact=contact, cut_length=cut_length)
     dtype = jnp.result_type(float)
-    gamma, tau = (np.asarray(x) for x in _ram_torque_batch(machine, jnp.asarray(q, dtype), jnp.asarray(f, dtype)))
+    gamma, tau = ram_torques_and_jacobians(machine, q, f)
     dt = np.diff(t)
     # per sample period k -> k+1 (the period after the last sample is never used)
     w_step = 0.5 * (W[1:] + W[:-1]) * dt[:, None, None]

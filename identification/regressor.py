@@ -79,6 +79,7 @@ from exdyn_jax.soil import (
     soil_model_name,
     tip_force,
 )
+from identification.sample_chunks import in_chunks, per_sample_leaves
 
 LINK_LABELS = ("2", "3", "4")  # the paper's numbering: boom, arm, bucket (theta2..theta4)
 
@@ -331,7 +332,9 @@ def _as_samples(x, name: str, n: int | None = None) -> np.ndarray:
 
 
 def regressor_batch(machine: Machine, q, qd, qdd, *, soil: AlekseevaSoil | None = None, contact: SoilContact | None = None, cut_length=None):
-    """The regressor of ``N`` samples, ``(N, 3, 21)`` (vmapped and jit-compiled).
+    """The regressor of ``N`` samples, ``(N, 3, 21)`` numpy (vmapped and
+    jit-compiled, in chunks of :data:`identification.sample_chunks.SAMPLE_CHUNK`
+    samples: one compilation for every ``N``).
 
     Args:
         q, qd, qdd: ``(N, 3)`` rad, rad/s, rad/s^2.
@@ -357,13 +360,19 @@ def regressor_batch(machine: Machine, q, qd, qdd, *, soil: AlekseevaSoil | None 
         bad = np.flatnonzero(~np.isfinite(cut) | (cut < 0))
         if bad.size:
             raise ValueError(f"cut_length[{bad[0]}]: must be finite and >= 0, got {cut[bad[0]]}")
-        s_axes = tuple(jax.tree_util.tree_leaves(_per_sample_axes(soil, n, "soil"), is_leaf=lambda x: x is None))
-        c_axes = tuple(jax.tree_util.tree_leaves(_per_sample_axes(contact, n, "contact"), is_leaf=lambda x: x is None))
+        _per_sample_axes(soil, n, "soil"), _per_sample_axes(contact, n, "contact")  # the errors, before any work
+        # every leaf per sample: one program whether a value is shared or not
+        soil, contact = per_sample_leaves(soil, n), per_sample_leaves(contact, n)
+        s_axes = (0,) * len(jax.tree_util.tree_leaves(soil))
+        c_axes = (0,) * len(jax.tree_util.tree_leaves(contact))
     dtype = jnp.result_type(float)
-    return _regressor_batch(
-        machine, jnp.asarray(q, dtype), jnp.asarray(qd, dtype), jnp.asarray(qdd, dtype),
-        soil, contact, None if cut is None else jnp.asarray(cut, dtype), soil_axes=s_axes, contact_axes=c_axes,
-    )
+    a = lambda x: None if x is None else np.asarray(x, dtype)
+    per_sample = (a(q), a(qd), a(qdd), soil, contact, a(cut))
+
+    def call(machine, part):
+        return _regressor_batch(machine, *part, soil_axes=s_axes, contact_axes=c_axes)
+
+    return in_chunks(call, machine, per_sample, n)  # one compilation for every number of samples
 
 
 def stacked_regressor(machine: Machine, q, qd, qdd, *, soil=None, contact=None, cut_length=None) -> np.ndarray:

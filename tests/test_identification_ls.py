@@ -25,7 +25,7 @@ from exdyn_jax import koivo1996, validate_machine
 from exdyn_jax import scenario as sc
 from exdyn_jax.dynamics import forward_dynamics, inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
-from exdyn_jax.rams import ram_lever_arms
+from exdyn_jax.rams import ram_lengths, ram_lever_arms
 from exdyn_jax.simulation import rollout, simulate
 from exdyn_jax.soil import FEESoil, SoilContact, identifiable_products, tip_force
 from identification import regressor as R
@@ -187,6 +187,34 @@ def test_regressor_per_sample_soil_matches_separate_batches(nominal, scen):
     np.testing.assert_allclose(Y, np.concatenate([Y_a, Y_b]), rtol=1e-14, atol=1e-12)
     with pytest.raises(ValueError, match=r"soil: each leaf must be a scalar or have one value per sample \(20,\)"):
         R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h[:5]), contact=scen.contact, cut_length=cut)
+
+
+def test_regressor_batch_compiles_once_for_every_length_and_soil_form(nominal, scen):
+    """One compiled program serves every number of samples and a soil whose
+    leaves are shared or per sample (a held-out log of another length than
+    the training data cost 2.5 s of compilation before), with the same rows
+    as one sample at a time; so do the joint torques."""
+    q, qd, qdd, cut = R.random_states(nominal, 1500, seed=6, soil=scen.soil)
+    forces = np.random.default_rng(6).normal(scale=1e5, size=(1500, 3))
+    R.regressor_batch(nominal, q[:7], qd[:7], qdd[:7], soil=scen.soil, contact=scen.contact, cut_length=cut[:7])
+    joint_torques(nominal, q[:7], forces[:7])
+    before = R._regressor_batch._cache_size()
+    from identification.momentum import _ram_torque_batch
+    torques_before = _ram_torque_batch._cache_size()
+    h = np.where(np.arange(1500) % 2 == 0, scen.soil.h, 0.3)
+    Y = np.asarray(R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h), contact=scen.contact,
+                                     cut_length=cut))  # two chunks, the second padded
+    Y_one = np.asarray(R.regressor_batch(nominal, q[:1], qd[:1], qdd[:1], soil=scen.soil, contact=scen.contact, cut_length=cut[:1]))
+    tau = joint_torques(nominal, q, forces)
+    assert R._regressor_batch._cache_size() == before and _ram_torque_batch._cache_size() == torques_before
+    assert Y.shape == (1500, 3, 21) and tau.shape == (1500, 3)
+    for k in (0, 1, 1023, 1024, 1499):
+        soil_k = dataclasses.replace(scen.soil, h=h[k])
+        want = np.asarray(R.regressor(nominal, q[k], qd[k], qdd[k], soil=soil_k, contact=scen.contact, cut_length=cut[k]))
+        np.testing.assert_allclose(Y[k], want, rtol=1e-13, atol=1e-12)
+    np.testing.assert_array_equal(Y_one[0], Y[0])
+    gamma = np.asarray(jax.vmap(lambda a: jax.jacfwd(lambda x: ram_lengths(nominal, x))(a).T)(jnp.asarray(q[[0, 1499]])))
+    np.testing.assert_allclose(tau[[0, 1499]], np.einsum("nij,nj->ni", gamma, forces[[0, 1499]]), rtol=1e-12)
 
 
 def test_regressor_input_errors(nominal, scen):
