@@ -23,13 +23,14 @@ Estimators, each through :func:`identification.identify.identify` on all logs:
   (b)'s in the acceleration form (inverse dynamics per sample) and (c)'s.
 
 Prints, per method, the wall time of a first call (after ``jax.clear_caches()``,
-so compilation included) and of a second one (compiled; not for (c)), and
+so compilation included) and of a second one (compiled; for (c) only with
+``--warm-simulation``), and
 the relative error of every base parameter against the truth, with how many
 lie inside their reported 3-sigma interval; then the solvers of (b) and
 scipy's on the same compiled residuals, compilation apart.
 
     python benchmarks/bench_identify.py [--cache benchmarks/.cache/identify60] [--skip-simulation] [--skip-scipy-simulation]
-                                        [--skip-plain-simulation]
+                                        [--skip-plain-simulation] [--warm-simulation]
 
 ``--skip-plain-simulation`` leaves out (c) with the forces taken as exact
 (10 minutes here on these force-noisy logs), keeping (c) with their noise modelled.
@@ -86,6 +87,8 @@ def main() -> None:
     ap.add_argument("--skip-scipy-simulation", action="store_true", help="skip the finite-difference baseline on the simulation residual")
     ap.add_argument("--skip-plain-simulation", action="store_true",
                     help="skip (c) with the forces taken as exact (keeps (c) with their noise modelled; implies --skip-scipy-simulation)")
+    ap.add_argument("--warm-simulation", action="store_true",
+                    help="call (c) a second time too, its programs compiled (as a repeat run with the compilation cache filled)")
     ap.add_argument("--scipy-max-nfev", type=int, default=200, help="iteration cap of the finite-difference baselines")
     ap.add_argument("--xla-defaults", action="store_true", help="keep XLA's default compiler settings (by default the ones exdyn uses, exdyn_jax.xla_options)")
     args = ap.parse_args()
@@ -154,7 +157,7 @@ def main() -> None:
     for label, method, form, optimizer, force_noise in runs:
         walls, fits = [], []
         jax.clear_caches()  # cold: every program this method needs is compiled in its first call
-        for _ in range(1 if method == "simulation" else 2):  # the first call compiles; the second runs compiled
+        for _ in range(1 if method == "simulation" and not args.warm_simulation else 2):  # the first call compiles; the second runs compiled
             t0 = time.perf_counter()
             ident = identify(logs, prior_machine, prior_soil, method=method, holdout=0, form=form, optimizer=optimizer,
                              force_noise=force_noise)
