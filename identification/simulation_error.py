@@ -1286,8 +1286,9 @@ class SimulationFitResult:
         converged: whether the solver met its tolerances.
         solver: ``"block"`` or ``"optimistix"``.
         problem: the :class:`SimulationProblem`; x: ``(n_p + W n_s,)`` the solution.
-        start_costs: with several ``start`` candidates, the soft-continuity
-            cost at each (``inf`` where its rollouts are not finite; the fit
+        start_costs: with several ``start`` candidates, the window-states
+            stage's cost at each (soft continuity, or with ``force_noise`` the
+            full weights; ``inf`` where its rollouts are not finite; the fit
             started from the lowest, the first of equal ones); else ``()``.
     """
 
@@ -1517,9 +1518,9 @@ def fit_simulation_error(
             whitened by the covariance that noise adds to them, and the
             continuity rows are weighted by the defects it causes (where
             that is below ``continuity_weight``): see ``_force_noise_weights``
-            and ``docs/identification-simulation.md``. The fit then skips
-            its soft-continuity stage: the continuity rows are weighted by
-            their noise from the start.
+            and ``docs/identification-simulation.md``. The fit then softens
+            no stage's continuity (and skips the soft-continuity stage): the
+            continuity rows are weighted by their noise from the start.
         max_delay: largest delay that can be fitted, s (force padding).
         substeps: RK4 steps per sample period (the simulator's step: use the
             same as the data were simulated with).
@@ -1542,7 +1543,8 @@ def fit_simulation_error(
         start: ``(machine, soil)`` whose fitted constants start the fit (for
             example the least-squares fit's nearest physical machine); a list
             of such pairs, of which the fit starts from the one with the lowest
-            soft-continuity cost at the window states' start values (one
+            cost of the window-states stage (soft continuity; with
+            ``force_noise``, the full weights) at the window states' start values (one
             evaluation each; ``exdyn identify`` offers the prior and least
             squares' machine); ``None`` starts from ``machine`` and ``soil``.
             The prior stays centred on ``machine`` and ``soil``, and the
@@ -1588,8 +1590,13 @@ def fit_simulation_error(
         problem = _with_force_noise(problem, force_noise, noise_scale)
     if solver == "block":
         background_compile.wait(_loop_key(problem))
-    # soft continuity (as much as one angle sample) for the first two stages
-    soft = dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
+    # soft continuity (as much as one angle sample) for the first two stages;
+    # with the forces' noise modelled, the continuity rows are weighted by the
+    # defects that noise causes, and the window-states stage keeps those
+    # weights: softened, it let the states part at the windows' joins, and the
+    # last stage began by pulling them together again (60 s benchmark: 26
+    # evaluations with 15 Jacobians, against 22 with 9; the same accuracy)
+    soft = problem if problem.whitened else dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
     lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
     start_costs: tuple[float, ...] = ()
     if start is not None and not isinstance(start, tuple):
