@@ -316,13 +316,16 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     assert S.precompile_simulation_fit(true_machine, win, **kw, force_noise=0.005, start=[(true_machine, true_soil)]).result() is None
     compiled = S._lm_advance._cache_size()
     assert compiled - before <= 1
-    # the fit with the model has no soft-continuity stage: its continuity rows
-    # carry their noise weights from the start (a few steps from the truth)
+    # the fit with the model softens no stage: its continuity rows carry their
+    # noise weights from the start (a few steps from the truth), so the start
+    # candidate's cost, the window-states stage's, is the weighted problem's
     events = []
-    out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append)
+    out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append,
+                                 start=[(true_machine, true_soil)])
     assert S._lm_advance._cache_size() == compiled  # the fit ran the program compiled ahead
     assert background_compile.pending() == pending  # and collected what was started (the loop, the statistics)
-    assert [e.stage for e in events if e.done] == [S.STAGES[0], S.STAGES[2]]
+    assert [e.stage for e in events if e.done and not e.stage.startswith("start candidate")] == [S.STAGES[0], S.STAGES[2]]
+    np.testing.assert_allclose(out.start_costs[0], float(S._cost_jit(noisy, S.initial_unknowns(noisy))), rtol=1e-12)
     assert out.problem.whitened and out.iterations <= 2 + 3
     assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)
     # its residual is the angles' misfit, not the whitened rows
