@@ -20,7 +20,11 @@ Estimators, each through :func:`identification.identify.identify` on all logs:
   with finite-difference Jacobians (``jac="2-point"``) from the same start
   (the approach of ``mujoco.sysid``) on the same residuals: (b)'s in the
   integral form (the weighted equations ``w (y - Y theta(z))``, uncompressed),
-  (b)'s in the acceleration form (inverse dynamics per sample) and (c)'s.
+  (b)'s in the acceleration form (inverse dynamics per sample) and (c)'s (the
+  plain one's, or with ``--skip-plain-simulation`` the force-noise one's;
+  with the Jacobian's sparsity, ``simulation_error.jacobian_sparsity``, so
+  that one finite-difference Jacobian costs tens of evaluations, not one per
+  unknown, and ``max_nfev`` from ``--scipy-max-nfev``).
 
 Prints, per method, the wall time of a first call (after ``jax.clear_caches()``,
 so compilation included) and of a second one (compiled; for (c) only with
@@ -86,7 +90,7 @@ def main() -> None:
     ap.add_argument("--skip-simulation", action="store_true", help="skip (c) and its baseline (about 15 minutes here)")
     ap.add_argument("--skip-scipy-simulation", action="store_true", help="skip the finite-difference baseline on the simulation residual")
     ap.add_argument("--skip-plain-simulation", action="store_true",
-                    help="skip (c) with the forces taken as exact (keeps (c) with their noise modelled; implies --skip-scipy-simulation)")
+                    help="skip (c) with the forces taken as exact (keeps (c) with their noise modelled; the baseline then runs on its residual)")
     ap.add_argument("--warm-simulation", action="store_true",
                     help="call (c) a second time too, its programs compiled (as a repeat run with the compilation cache filled)")
     ap.add_argument("--scipy-max-nfev", type=int, default=200, help="iteration cap of the finite-difference baselines")
@@ -258,24 +262,29 @@ def main() -> None:
         solvers.append(("scipy TRF, 2-point FD", label, c_s, r_s, f"{n_eval} residual evaluations, status {sol.status}",
                         rel_error(base, B @ theta_of(sol.x))))
 
-    if not (args.skip_simulation or args.skip_scipy_simulation or args.skip_plain_simulation):
+    sim_label = next((lb for lb in ("(c) simulation", "(c) simulation, force noise") if lb in idents), None)
+    if sim_label is not None and not args.skip_scipy_simulation:
         from identification import simulation_error as se
 
-        res_c = idents["(c) simulation"].result
+        res_c = idents[sim_label].result
         prob = res_c.problem
         fun = jax.jit(lambda x: se.stacked_residual(prob, x))
-        x0 = np.asarray(se.initial_unknowns(prob))
+        x0 = np.asarray(se.initial_unknowns(prob))  # the start (the least-squares machine) our fit took
         fun(jnp.asarray(x0)).block_until_ready()
+        # the Jacobian's structure: the differences perturb many window states at once
+        # (dense, one Jacobian would be one evaluation per unknown, thousands)
+        sparsity = se.jacobian_sparsity(prob)
         t0 = time.perf_counter()
         sol = least_squares(lambda x: np.asarray(fun(jnp.asarray(x))), x0, jac="2-point", method="trf", max_nfev=args.scipy_max_nfev,
-                            x_scale="jac")
+                            x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
         wall = time.perf_counter() - t0
         z_free, _, _ = (np.asarray(a) for a in se.split_unknowns(prob, jnp.asarray(sol.x)))
         z = np.asarray(prob.z0).copy()
         z[list(prob.free)] = z_free
         p = np.asarray(ee.to_physical(z))
         theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
-        report("scipy FD on (c)'s residual", base, B @ theta, None, wall, None, f"{sol.nfev} evaluations, {x0.size} unknowns")
+        report(f"scipy FD on {sim_label[:3]}'s residual", base, B @ theta, None, wall, None,
+               f"{sol.nfev} evaluations, {x0.size} unknowns, status {sol.status}, cost {sol.cost:.6g} (ours {res_c.cost:.6g})")
 
     names = base.names
     print()

@@ -432,6 +432,35 @@ def stacked_residual(problem: SimulationProblem, x):
     return jnp.concatenate([data.reshape(-1), _extra_rows(problem, params, states, ends)])
 
 
+def jacobian_sparsity(problem: SimulationProblem) -> np.ndarray:
+    """Which entries of the Jacobian of :func:`stacked_residual` can be
+    nonzero: ``(rows, n_p + W n_s)`` bool, rows in its order.
+
+    A window's data rows depend on the shared unknowns and its own state; its
+    continuity rows on those and the next window's state; its pin row on its
+    own cut length; the prior rows on the fitted constants. For solvers that
+    take the structure, such as ``scipy.optimize.least_squares(...,
+    jac_sparsity=...)``, whose finite differences then perturb many window
+    states at once."""
+    n_p, n_s, w = problem.n_parameters, problem.n_state, problem.n_windows
+    r, k = 3 * problem.n_samples, len(problem.free)
+    n = n_p + w * n_s
+    own = np.zeros((w, n), bool)  # per window: the shared unknowns and its own state
+    own[:, :n_p] = True
+    for i in range(w):
+        own[i, n_p + i * n_s: n_p + (i + 1) * n_s] = True
+    nxt = np.zeros((w, n), bool)
+    nxt[:, n_p:] = np.roll(own[:, n_p:], n_s, axis=1)  # the next window's state (the last wraps, as the rows do)
+    blocks = [np.repeat(own, r, axis=0), np.repeat(own | nxt, n_s, axis=0)]
+    if problem.soil is not None:
+        pin = np.zeros((w, n), bool)
+        pin[np.arange(w), n_p + np.arange(w) * n_s + 6] = True
+        blocks.append(pin)
+    prior = np.zeros((k, n), bool)
+    prior[np.arange(k), np.arange(k)] = True
+    return np.concatenate(blocks + [prior])
+
+
 def _cost(problem: SimulationProblem, x):
     r = stacked_residual(problem, x)
     return 0.5 * jnp.sum(r * r)
@@ -1765,6 +1794,7 @@ __all__ = [
     "fit_simulation_error",
     "hold_slope",
     "initial_unknowns",
+    "jacobian_sparsity",
     "precompile_simulation_fit",
     "sensor_names",
     "sensor_units",

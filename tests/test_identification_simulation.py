@@ -173,6 +173,26 @@ def test_rejected_trials_keep_the_jacobian_of_the_accepted_point(exact_fit):
     np.testing.assert_allclose(float(cost), float(S._cost_jit(problem, x)), rtol=1e-12)
 
 
+def test_jacobian_sparsity_covers_the_jacobian(exact_fit):
+    """``jacobian_sparsity``: every nonzero of the residual's Jacobian lies in
+    the pattern, and every block of the pattern holds nonzeros (the pattern is
+    the structure, not a superset of everything)."""
+    problem, x = exact_fit.problem, jnp.asarray(exact_fit.x)
+    jac = np.asarray(jax.jacfwd(lambda v: S.stacked_residual(problem, v))(x))
+    pattern = S.jacobian_sparsity(problem)
+    assert pattern.shape == jac.shape and pattern.dtype == bool
+    assert not np.any((jac != 0) & ~pattern)
+    n_p, n_s, w, r = problem.n_parameters, problem.n_state, problem.n_windows, 3 * problem.n_samples
+    data = jac[: w * r].reshape(w, r, -1)
+    for i in range(w):  # a window's rows see its own state and, the data rows, the shared unknowns
+        assert np.any(data[i][:, n_p + i * n_s: n_p + (i + 1) * n_s])
+    assert np.any(data[:, :, :n_p])
+    linked = np.flatnonzero(np.asarray(problem.link)[:-1] > 0)
+    cont = jac[w * r: w * r + w * n_s].reshape(w, n_s, -1)
+    for i in linked:  # a linked window's continuity rows see the next window's state
+        assert np.any(cont[i][:, n_p + (i + 1) * n_s: n_p + (i + 2) * n_s])
+
+
 def test_statistics_undefined_at_an_ill_conditioned_end_point_are_nan_with_a_warning(exact_fit, monkeypatch):
     """Where the window states' normal block cannot be factorised at the end
     point (a fit gone astray: window sensitivities of 1e10 and more), the
