@@ -70,6 +70,7 @@ from exdyn_jax.records import (
     read_record,
 )
 from exdyn_jax.soil import SoilContact, cut_length_rate
+from identification.sample_chunks import in_chunks
 
 __all__ = [
     "ANGLE_SOURCES",
@@ -317,9 +318,9 @@ def joint_angles_from_ram_lengths(machine: Machine, lengths, *, iterations: int 
 
 
 @jax.jit
-def _edge_kinematics(machine: Machine, q, qd):
+def _edge_kinematics(machine: Machine, part):
     one = lambda qq, qqd: (tip_position(machine, qq), tip_velocity(machine, qq, qqd))
-    return jax.vmap(one)(q, qd)
+    return jax.vmap(one)(*part)
 
 
 def edge_signals(machine: Machine, t, q, qd, contact: SoilContact, cut0: float = 0.0):
@@ -338,7 +339,8 @@ def edge_signals(machine: Machine, t, q, qd, contact: SoilContact, cut0: float =
         ``contact.mode``); ``cut_length`` integrates ``cut_length_rate`` (the
         horizontal edge speed while engaged) by the trapezoidal rule.
     """
-    tip, vel = _edge_kinematics(machine, jnp.asarray(q), jnp.asarray(qd))
+    q, qd = np.asarray(q), np.asarray(qd)
+    tip, vel = in_chunks(_edge_kinematics, machine, (q, qd), q.shape[0])  # one compilation for every log length
     tip, vel = np.asarray(tip, dtype=np.float64), np.asarray(vel, dtype=np.float64)
     engaged = tip[:, 1] < float(np.asarray(contact.ground_height))
     rate = np.asarray(cut_length_rate(contact, tip[:, 1], vel[:, 0]), dtype=np.float64)

@@ -35,13 +35,15 @@ def in_chunks(fn: Callable[[Any, Any], Any], shared: Any, per_sample: Any, n: in
         shared: passed whole to every call (the machine, say).
         per_sample: a pytree whose every leaf has ``n`` rows (``(n, ...)``);
             None leaves stay None.
-        n: the number of samples (>= 1).
+        n: the number of samples (0 makes one call on the empty inputs).
         chunk: samples per call.
 
     Returns:
         ``fn``'s outputs as numpy arrays with ``n`` rows: the chunks'
         concatenated, the padding dropped.
     """
+    if n == 0:  # nothing to pad from: the empty call itself
+        return jax.tree_util.tree_map(np.asarray, fn(shared, per_sample))
     pad = (-n) % chunk
 
     def padded(x):

@@ -26,6 +26,8 @@ def test_chunks_give_the_whole_call_and_compile_once():
         np.testing.assert_allclose(out["norm"], np.sum(x**2, axis=1), rtol=1e-15)
         assert isinstance(out["sum"], np.ndarray) and out["sum"].shape == (n, 2)
     assert calls == [(4, 2)]  # one trace for every n
+    empty = in_chunks(fn, 3.0, (np.zeros((0, 2)), np.zeros(0)), 0, chunk=4)
+    assert empty["sum"].shape == (0, 2) and empty["norm"].shape == (0,)
 
 
 def test_per_sample_leaves_repeats_scalars_only():
