@@ -82,6 +82,7 @@ __all__ = [
     "Smoothing",
     "Windows",
     "check_record",
+    "edge_kinematics",
     "edge_signals",
     "joint_angles_from_ram_lengths",
     "load_log",
@@ -323,6 +324,15 @@ def _edge_kinematics(machine: Machine, part):
     return jax.vmap(one)(*part)
 
 
+def edge_kinematics(machine: Machine, q, qd) -> tuple[np.ndarray, np.ndarray]:
+    """Bucket-edge position ``(N, 2)`` m and velocity ``(N, 2)`` m/s at ``q``,
+    ``qd`` ``(N, 3)`` rad, rad/s (float64 numpy; compiled once for every
+    number of samples, :mod:`identification.sample_chunks`)."""
+    q, qd = np.asarray(q), np.asarray(qd)
+    tip, vel = in_chunks(_edge_kinematics, machine, (q, qd), q.shape[0])
+    return np.asarray(tip, dtype=np.float64), np.asarray(vel, dtype=np.float64)
+
+
 def edge_signals(machine: Machine, t, q, qd, contact: SoilContact, cut0: float = 0.0):
     """Bucket-edge position, engagement mask and cut length along a log.
 
@@ -339,9 +349,7 @@ def edge_signals(machine: Machine, t, q, qd, contact: SoilContact, cut0: float =
         ``contact.mode``); ``cut_length`` integrates ``cut_length_rate`` (the
         horizontal edge speed while engaged) by the trapezoidal rule.
     """
-    q, qd = np.asarray(q), np.asarray(qd)
-    tip, vel = in_chunks(_edge_kinematics, machine, (q, qd), q.shape[0])  # one compilation for every log length
-    tip, vel = np.asarray(tip, dtype=np.float64), np.asarray(vel, dtype=np.float64)
+    tip, vel = edge_kinematics(machine, q, qd)
     engaged = tip[:, 1] < float(np.asarray(contact.ground_height))
     rate = np.asarray(cut_length_rate(contact, tip[:, 1], vel[:, 0]), dtype=np.float64)
     dt = np.diff(np.asarray(t, dtype=np.float64))

@@ -57,14 +57,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.kinematics import tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil
-from identification.data import DigLog, LogError, Windows, select_windows, split_windows
+from identification.data import DigLog, LogError, Windows, edge_kinematics, select_windows, split_windows
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
-from identification.sample_chunks import in_chunks
 
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
@@ -157,17 +155,10 @@ def _select(stacked, mask):
     )
 
 
-@jax.jit
-def _edge_speed_chunk(machine: Machine, part):
-    q, qd = part
-    v = jax.vmap(lambda a, b: tip_velocity(machine, a, b))(q, qd)
-    return jnp.hypot(v[:, 0], v[:, 1])
-
-
 def _edge_speed(machine: Machine, q, qd) -> np.ndarray:
-    """``(N,)`` speed of the bucket edge, m/s, at ``q``, ``qd`` ``(N, 3)``
-    (compiled once for every log length)."""
-    return in_chunks(_edge_speed_chunk, machine, (np.asarray(q), np.asarray(qd)), np.shape(q)[0])
+    """``(N,)`` speed of the bucket edge, m/s, at ``q``, ``qd`` ``(N, 3)``."""
+    vel = edge_kinematics(machine, q, qd)[1]
+    return np.hypot(vel[:, 0], vel[:, 1])
 
 
 def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
@@ -241,9 +232,20 @@ def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *,
     the machine with the wrong force for part of a sample period. On the 60 s
     benchmark's noise-free logs, the 5 % of windows with the largest misfit
     held about 80 % of the fit's cost, and every one of them had such a jump."""
+    stalled, switching = _window_exclusions(machine, logs, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                            switch_fraction=switch_fraction)
+    return ~(stalled | switching)
+
+
+def _window_exclusions(machine: Machine, logs: Sequence[DigLog], windows, *, exclude_stall: bool, stall_speed: float,
+                       switch_fraction: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(W,)`` bool each: the windows with the edge stalled in the soil (all
+    False without ``exclude_stall``) and those with a ram switching (all
+    False without ``switch_fraction``); see :func:`simulation_window_mask`."""
     from exdyn_jax.rams import ram_force_limits
 
-    keep = np.ones(np.shape(windows.start), bool)
+    stalled = np.zeros(np.shape(windows.start), bool)
+    switching = np.zeros(np.shape(windows.start), bool)
     m = np.shape(windows.t)[1]
     push = np.asarray(ram_force_limits(machine)[1], np.float64)
     for i, log in enumerate(logs):
@@ -253,14 +255,14 @@ def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *,
             stall = _dilate(_stalled(machine, log, stall_speed), max(half, 1))
             for w in mine:
                 a = int(windows.start[w])
-                keep[w] &= not stall[a:a + m].any()
+                stalled[w] = stall[a:a + m].any()
         if switch_fraction:
             # jump[j]: the force changes too much from sample j to j + 1
             jump = (np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push).any(axis=1)
             for w in mine:
                 a = int(windows.start[w])
-                keep[w] &= not jump[a:a + m - 1].any()
-    return keep
+                switching[w] = jump[a:a + m - 1].any()
+    return stalled, switching
 
 
 def _log_hold(log: DigLog, hold: str | None) -> str:
@@ -293,14 +295,13 @@ def _simulation_windows(machine: Machine, train: Sequence[DigLog], window_s: flo
         windows = split_windows(train, window_s)
     except LogError as exc:
         raise IdentifyError(f"window_s: {exc}") from exc
-    keep = simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                  switch_fraction=switch_fraction)
+    stalls, switching = _window_exclusions(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
+                                           switch_fraction=switch_fraction)
+    keep = ~(stalls | switching)
     if not keep.any():
         raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil "
                             "or a ram switching; use --keep-stall, --switch-fraction 0 or other logs")
-    stalls = ~simulation_window_mask(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                     switch_fraction=None)
-    switches = ~keep & ~stalls
+    switches = switching & ~stalls  # counted once: a window with both is a stall
     counts = {"used": int(keep.sum()), "of": int(keep.size), "stall": int(stalls.sum()), "switching": int(switches.sum())}
     why = [f"{int(n.sum())} with the edge stalled in the soil" if n is stalls else f"{int(n.sum())} with a ram switching"
            for n in (stalls, switches) if n.any()]

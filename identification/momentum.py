@@ -69,10 +69,9 @@ from identification.regressor import (
     _with_rigid_body_parameters,
     regressor_batch,
 )
-from identification.sample_chunks import SAMPLE_CHUNK, in_chunks
+from identification.sample_chunks import in_chunks
 
 HOLDS = ("linear", "zero-order", "linear-held")
-_CHUNK = SAMPLE_CHUNK  # samples per compiled call of the momentum regressors (and of regressor_batch: one chunk)
 _N_RIGID = N_INERTIAL + N_FRICTION  # 18
 
 
@@ -89,8 +88,8 @@ def _momentum_and_ddot_one(machine: Machine, q, qd):
 
 
 @jax.jit
-def _momentum_batch(machine: Machine, q, qd):
-    return jax.vmap(_momentum_and_ddot_one, in_axes=(None, 0, 0))(machine, q, qd)
+def _momentum_batch(machine: Machine, part):
+    return jax.vmap(_momentum_and_ddot_one, in_axes=(None, 0, 0))(machine, *part)
 
 
 def _pad(a):
@@ -117,32 +116,11 @@ def momentum_regressors(machine: Machine, q, qd, *, soil=None, contact=None, cut
     n = q.shape[0]
     qd = _as_samples(qd, "qd", n)
     dtype = jnp.result_type(float)
-    # fixed-size chunks (the last one padded with copies of the last sample):
-    # one compilation serves every number of samples, and the nested autodiff
-    # takes seconds to compile
-    pad = (-n) % _CHUNK
-
-    def padded(x):
-        return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])
-
-    def padded_leaves(tree):  # per-sample leaves (n,) padded like q; shared leaves as they are
-        return None if tree is None else jax.tree_util.tree_map(lambda x: padded(np.asarray(x)) if np.shape(x) == (n,) else x, tree)
-
-    q, qd = padded(np.asarray(q, dtype)), padded(np.asarray(qd, dtype))
-    soil, contact, cut_length = (padded_leaves(x) for x in (soil, contact, cut_length))
-
-    def cut(tree, a):
-        return None if tree is None else jax.tree_util.tree_map(lambda x: x[a:a + _CHUNK] if np.shape(x) == (n + pad,) else x, tree)
-
-    P, Ddot, Y0 = [], [], []
-    for a in range(0, n + pad, _CHUNK):
-        p, d = _momentum_batch(machine, jnp.asarray(q[a:a + _CHUNK]), jnp.asarray(qd[a:a + _CHUNK]))
-        y0 = regressor_batch(machine, q[a:a + _CHUNK], qd[a:a + _CHUNK], np.zeros((_CHUNK, 3)), soil=cut(soil, a),
-                             contact=cut(contact, a), cut_length=cut(cut_length, a))
-        P.append(np.asarray(p))
-        Ddot.append(np.asarray(d))
-        Y0.append(np.asarray(y0))
-    P, Ddot, Y0 = (np.concatenate(x)[:n] for x in (P, Ddot, Y0))
+    q, qd = np.asarray(q, dtype), np.asarray(qd, dtype)
+    # fixed-size chunks (identification.sample_chunks): one compilation serves
+    # every number of samples, and the nested autodiff takes seconds to compile
+    P, Ddot = in_chunks(_momentum_batch, machine, (q, qd), n)
+    Y0 = regressor_batch(machine, q, qd, np.zeros((n, 3)), soil=soil, contact=contact, cut_length=cut_length)
     return _pad(P), Y0 - _pad(Ddot)
 
 

@@ -62,7 +62,6 @@ rounding, which float32 makes 1e-7.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 
 import jax
@@ -310,13 +309,11 @@ def _per_sample_axes(tree, n: int, name: str):
     return jax.tree_util.tree_map(axis, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("soil_axes", "contact_axes"))
-def _regressor_batch(machine, q, qd, qdd, soil, contact, cut_length, *, soil_axes, contact_axes):
-    s_ax = None if soil is None else jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(soil), soil_axes)
-    c_ax = None if contact is None else jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(contact), contact_axes)
-    cut_ax = None if cut_length is None else 0
-    fn = jax.vmap(_regressor_one, in_axes=(None, 0, 0, 0, s_ax, c_ax, cut_ax))
-    return fn(machine, q, qd, qdd, soil, contact, cut_length)
+@jax.jit
+def _regressor_batch(machine, part):
+    """``part``: ``(q, qd, qdd, soil, contact, cut_length)``, every leaf per
+    sample (soil, contact and cut length all None in free air)."""
+    return jax.vmap(_regressor_one, in_axes=(None, 0, 0, 0, 0, 0, 0))(machine, *part)
 
 
 def _as_samples(x, name: str, n: int | None = None) -> np.ndarray:
@@ -352,7 +349,6 @@ def regressor_batch(machine: Machine, q, qd, qdd, *, soil: AlekseevaSoil | None 
     n = q.shape[0]
     qd, qdd = _as_samples(qd, "qd", n), _as_samples(qdd, "qdd", n)
     cut = None
-    s_axes = c_axes = None
     if soil is not None:
         cut = np.asarray(cut_length, dtype=np.float64)
         if cut.shape != (n,):
@@ -360,19 +356,14 @@ def regressor_batch(machine: Machine, q, qd, qdd, *, soil: AlekseevaSoil | None 
         bad = np.flatnonzero(~np.isfinite(cut) | (cut < 0))
         if bad.size:
             raise ValueError(f"cut_length[{bad[0]}]: must be finite and >= 0, got {cut[bad[0]]}")
-        _per_sample_axes(soil, n, "soil"), _per_sample_axes(contact, n, "contact")  # the errors, before any work
+        _per_sample_axes(soil, n, "soil")  # the errors, before any work
+        _per_sample_axes(contact, n, "contact")
         # every leaf per sample: one program whether a value is shared or not
         soil, contact = per_sample_leaves(soil, n), per_sample_leaves(contact, n)
-        s_axes = (0,) * len(jax.tree_util.tree_leaves(soil))
-        c_axes = (0,) * len(jax.tree_util.tree_leaves(contact))
     dtype = jnp.result_type(float)
     a = lambda x: None if x is None else np.asarray(x, dtype)
-    per_sample = (a(q), a(qd), a(qdd), soil, contact, a(cut))
-
-    def call(machine, part):
-        return _regressor_batch(machine, *part, soil_axes=s_axes, contact_axes=c_axes)
-
-    return in_chunks(call, machine, per_sample, n)  # one compilation for every number of samples
+    # one compilation for every number of samples
+    return in_chunks(_regressor_batch, machine, (a(q), a(qd), a(qdd), soil, contact, a(cut)), n)
 
 
 def stacked_regressor(machine: Machine, q, qd, qdd, *, soil=None, contact=None, cut_length=None) -> np.ndarray:
