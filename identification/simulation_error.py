@@ -1107,6 +1107,46 @@ def _unweighted_problem(
     return problem, noise_scale, force_noise
 
 
+def _force_sensitivity(problem: SimulationProblem, machine, soil, sens, state, forces_padded, geometry, ground, slope):
+    """Jacobian ``(3 M + n_s, M + 2 pad, 3)`` of one window's predicted angles
+    and end state (:func:`_window_run`) with respect to its logged forces.
+
+    By the chain rule over the sample periods rather than by pushing every
+    logged force forward through the whole window: along the window's rollout,
+    each period's state-transition and input Jacobians (``x_{k+1}`` against
+    ``x_k`` and the forces at both ends of the period: ``n_s + 6`` directions
+    instead of ``3 (M + 2 pad)``) are composed by ``G_{k+1} = Phi_k G_k +
+    B_k``. Each period is the same :func:`~exdyn_jax.simulation.rollout` as the
+    window's, so the result is the forward-mode Jacobian of
+    :func:`_window_run` to rounding (tested)."""
+    m, n_s, s = problem.n_samples, problem.n_state, problem.substeps
+    drive = functools.partial(_driving_forces, problem, sens)
+    f = drive(forces_padded)  # (M, 3)
+    drive_jac = jax.jacfwd(drive)(forces_padded).reshape(3 * m, -1)  # linear in the forces: cheap
+    soil_w, contact_w = _window_env(problem, soil, geometry, ground)
+    with_soil = soil is not None
+
+    def period(v):  # v = (x_k, f_k, f_k+1) -> x_k+1
+        x = v[:n_s]
+        forces = substep_forces(v[n_s:].reshape(2, 3), slope, s)
+        traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0, substeps=s)
+        return jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if with_soil else []))
+
+    basis = jnp.eye(n_s + 6, dtype=f.dtype)
+
+    def advance(carry, inputs):  # g: d x_k / d f, (n_s, M, 3)
+        x, g = carry
+        f_start, f_end, k = inputs
+        v = jnp.concatenate([x, f_start, f_end])
+        x_next, jac = jax.vmap(lambda d: jax.jvp(period, (v,), (d,)), out_axes=(None, 1))(basis)  # (n_s,), (n_s, n_s + 6)
+        g = jnp.einsum("ij,jmc->imc", jac[:, :n_s], g).at[:, k].add(jac[:, n_s:n_s + 3]).at[:, k + 1].add(jac[:, n_s + 3:])
+        return (x_next, g), g[:3]
+
+    (_, g_end), g_angles = jax.lax.scan(advance, (state, jnp.zeros((n_s, m, 3), f.dtype)), (f[:-1], f[1:], jnp.arange(m - 1)))
+    d_angles = jnp.concatenate([jnp.zeros((1, 3, m, 3), f.dtype), g_angles]).reshape(3 * m, 3 * m)  # the first sample is the state
+    return (jnp.concatenate([d_angles, g_end.reshape(n_s, 3 * m)]) @ drive_jac).reshape(3 * m + n_s, *forces_padded.shape)
+
+
 def _with_force_noise(problem: SimulationProblem, force_noise: float, noise_scale) -> SimulationProblem:
     """``problem`` with the weights of :func:`_force_noise_weights`."""
     dtype = problem.states0.dtype
@@ -1124,23 +1164,21 @@ def _force_noise_weights(problem: SimulationProblem, force_noise, noise_scale):
     forces from chamber pressures :func:`exdyn_jax.records.pressure_force_scale`).
 
     Noise ``n`` on a window's forces moves its predicted angles by ``G n`` and
-    its end state by ``H n`` (to first order; ``G``, ``H`` by forward mode at
-    the start values). So the angle rows have covariance ``C = diag(angle
-    noise^2) + G S G^T`` (``S`` the forces' noise variances, ``(force_noise
-    noise_scale)^2`` per sample and ram) and are whitened by ``L^-1``, ``L`` the
-    Cholesky factor of ``C``; the continuity rows get ``1 / sqrt(diag(H S
-    H^T))``, the process noise of the defects, where that is below their full
-    weight. Returns the ``(W, 3 M, 3 M)`` whitening matrices and the ``(W,
-    n_s)`` continuity weights. The noise of the sample two windows share, and
-    the correlation of a window's angle rows with its defect, are left out."""
+    its end state by ``H n`` (to first order; ``G``, ``H`` at the start values,
+    :func:`_force_sensitivity`). So the angle rows have covariance ``C =
+    diag(angle noise^2) + G S G^T`` (``S`` the forces' noise variances,
+    ``(force_noise noise_scale)^2`` per sample and ram) and are whitened by
+    ``L^-1``, ``L`` the Cholesky factor of ``C``; the continuity rows get ``1 /
+    sqrt(diag(H S H^T))``, the process noise of the defects, where that is
+    below their full weight. Returns the ``(W, 3 M, 3 M)`` whitening matrices
+    and the ``(W, n_s)`` continuity weights. The noise of the sample two
+    windows share, and the correlation of a window's angle rows with its
+    defect, are left out."""
     machine, soil = _model(problem, problem.z_start[jnp.asarray(problem.free, dtype=int)])
     sens = sensor_values(problem, jnp.zeros(problem.n_sensor, problem.states0.dtype))
 
     def sensitivity(state, forces_padded, geometry, ground, slope):
-        def run(forces):
-            q, end = _window_run(problem, machine, soil, sens, state, forces, geometry, ground, slope)
-            return jnp.concatenate([q.reshape(-1), end])
-        return jax.jacfwd(run)(forces_padded)  # (3 M + n_s, M + 2 pad, 3)
+        return _force_sensitivity(problem, machine, soil, sens, state, forces_padded, geometry, ground, slope)
 
     jac = jax.vmap(sensitivity)(problem.states0, problem.forces, *_window_envs(problem))
     w, r = problem.n_windows, 3 * problem.n_samples

@@ -297,6 +297,43 @@ def test_noisy_angles_within_two_percent_and_three_sigma(scen, sim, nominal, sta
     assert np.all(rel[good] < 0.02), rel
 
 
+@pytest.mark.parametrize("with_soil", [True, False])
+def test_force_sensitivity_is_forward_mode_through_the_window(scen, sim, true_machine, true_soil, with_soil):
+    """The force-noise weights' Jacobian of a window's angles and end state
+    with respect to its logged forces, composed period by period
+    (``_force_sensitivity``), equals forward mode through the whole window
+    (``jax.jacfwd`` of ``_window_run``): with a soil and in free air, with
+    RK4 sub-steps, a linear force hold and padded forces (the delay term)."""
+    log = make_log(scen, sim, true_machine, noise_q=1e-4, noise_force=0.005, seed=5)
+    win = split_windows(log, WINDOW)
+    kw = dict(soil=true_soil, contact=scen.contact) if with_soil else {}
+    problem = S.simulation_problem(true_machine, win, **kw, sensors=S.SENSOR_TERMS, max_delay=0.01, substeps=2,
+                                   force_hold="linear-held")
+    assert problem.pad > 0 and problem.substeps == 2 and (problem.soil is not None) == with_soil
+    machine, soil = S._model(problem, problem.z_start[jnp.asarray(problem.free)])
+    sens = S.sensor_values(problem, jnp.zeros(problem.n_sensor))
+    envs = S._window_envs(problem)
+    picks = [0, problem.n_windows // 2, problem.n_windows - 1]
+
+    def window(i):
+        return problem.states0[i], problem.forces[i], envs[0][i], envs[1][i], envs[2][i]
+
+    def direct(state, forces, geometry, ground, slope):
+        def run(f):
+            q, end = S._window_run(problem, machine, soil, sens, state, f, geometry, ground, slope)
+            return jnp.concatenate([q.reshape(-1), end])
+        return jax.jacfwd(run)(forces)
+
+    for i in picks:
+        want = np.asarray(jax.jit(direct)(*window(i)))
+        got = np.asarray(jax.jit(lambda *a: S._force_sensitivity(problem, machine, soil, sens, *a))(*window(i)))
+        assert got.shape == want.shape == (3 * problem.n_samples + problem.n_state, problem.n_samples + 2 * problem.pad, 3)
+        scale = np.max(np.abs(want), axis=(1, 2), keepdims=True)  # per output row
+        assert np.all(scale[:3] == 0)  # the first sample is the window's state
+        rel = np.max(np.abs(got - want), axis=(1, 2)) / np.where(scale[:, 0, 0] > 0, scale[:, 0, 0], 1.0)
+        assert np.all(rel < 1e-12), rel  # measured 1.3e-15 to 2.8e-15
+
+
 def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine, true_soil):
     """``force_noise``: at the true machine, soil and window states of a log
     with 0.5 % force noise (and 0.1 mrad encoder noise), the whitened angle
