@@ -133,14 +133,15 @@ SOFT_FTOL = 1e-5
 # The last stage also stops when an accepted step lowered the cost by less than
 # this fraction of it and the next step promises no more: with noisy logs it
 # otherwise creeps on to its step limit while the estimates stay put. Measured
-# on all 60 s of the benchmark's logs with force_noise=0.005: the last stage's
-# cost fell by 0.1-0.6 a step from step 26 to its end at step 58 (at 1e-6);
-# at this tolerance it stops at step 29, every determined constant within 0.10
-# of its standard error of where it would have crept to
-# (docs/identification-simulation.md, "Fewer evaluations"). The predicted
-# reduction is that of the damped step, and the damping shrinks after every
-# good step, so a heavily damped early step does not end the fit.
-FINAL_GTOL = 5e-6
+# on all 60 s of the benchmark's logs with force_noise 0.005, 0.00501, 0.00499
+# and 0.00502 against the same fits crept on to their step limits (107-120
+# evaluations): at 5e-5 the base parameters end within 0.003 of their standard
+# errors of those, as at 5e-6, in 18-34 evaluations instead of 20-35; at 1e-4
+# within 0.08, at 2e-4 up to 0.44 (docs/identification-simulation.md, "The
+# last stage's stop"). The predicted reduction is that of the damped step, and
+# the damping shrinks after every good step, so a heavily damped early step
+# does not end the fit.
+FINAL_GTOL = 5e-5
 _SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
 _SENSOR_NAMES = {
     "encoder_offset": tuple(f"encoder_offset{i}" for i in LINK_LABELS),
