@@ -133,15 +133,25 @@ SOFT_FTOL = 1e-5
 # The last stage also stops when an accepted step lowered the cost by less than
 # this fraction of it and the next step promises no more: with noisy logs it
 # otherwise creeps on to its step limit while the estimates stay put. Measured
-# on all 60 s of the benchmark's logs with force_noise 0.005, 0.00501, 0.00499
-# and 0.00502 against the same fits crept on to their step limits (107-120
-# evaluations): at 5e-5 the base parameters end within 0.003 of their standard
-# errors of those, as at 5e-6, in 18-34 evaluations instead of 20-35; at 1e-4
-# within 0.08, at 2e-4 up to 0.44 (docs/identification-simulation.md, "The
-# last stage's stop"). The predicted reduction is that of the damped step, and
-# the damping shrinks after every good step, so a heavily damped early step
-# does not end the fit.
-FINAL_GTOL = 5e-5
+# on all 60 s of the benchmark's logs with force_noise=0.005: the last stage's
+# cost fell by 0.1-0.6 a step from step 26 to its end at step 58 (at 1e-6);
+# at this tolerance it stops at step 29, every determined constant within 0.10
+# of its standard error of where it would have crept to
+# (docs/identification-simulation.md, "Fewer evaluations"). The predicted
+# reduction is that of the damped step, and the damping shrinks after every
+# good step, so a heavily damped early step does not end the fit.
+FINAL_GTOL = 5e-6
+# The same test when the forces' noise is modelled (``force_noise``): there
+# the last stage creeps by moving the window states, not the shared unknowns.
+# Measured on the 60 s benchmark with force_noise 0.005, 0.00501, 0.00499 and
+# 0.00502 against the same fits crept on to their step limits (107-120
+# evaluations): at 5e-5 the base parameters end within 0.003 of their
+# standard errors of those, as at 5e-6, in 18-34 evaluations instead of
+# 20-35; at 1e-4 within 0.08, at 2e-4 up to 0.44. Without the noise model the
+# creep is real progress (at 5e-5 that fit stopped at 56 evaluations, 2.3 %
+# above the cost it reaches), so FINAL_GTOL stays for it
+# (docs/identification-simulation.md, "The last stage's stop").
+FINAL_GTOL_NOISE = 5e-5
 _SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
 _SENSOR_NAMES = {
     "encoder_offset": tuple(f"encoder_offset{i}" for i in LINK_LABELS),
@@ -1703,7 +1713,7 @@ def fit_simulation_error(
             x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
                                                progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
         x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2],
-                                             gtol=FINAL_GTOL)
+                                             gtol=FINAL_GTOL_NOISE if problem.whitened else FINAL_GTOL)
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
     else:
         s1 = 0
