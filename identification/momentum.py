@@ -240,7 +240,6 @@ def integral_rows(
     if start.size == 0:
         raise ValueError("integral_rows: no interval of two or more samples in the data")
     P, W = momentum_regressors(machine, q, qd, soil=soil, contact=contact, cut_length=cut_length)
-    dtype = jnp.result_type(float)
     gamma, tau = ram_torques_and_jacobians(machine, q, f)
     dt = np.diff(t)
     # per sample period k -> k+1 (the period after the last sample is never used)

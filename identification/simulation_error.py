@@ -384,8 +384,12 @@ def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_p
     soil, contact = _window_env(problem, soil, geometry, ground)
     s = problem.substeps
     traj = rollout(machine, state[:3], state[3:6], substep_forces(f, slope, s), problem.dt, soil, contact, cut0, substeps=s)
-    end = jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if soil is not None else []))
-    return traj.q + sens["encoder_offset"], end
+    return traj.q + sens["encoder_offset"], _end_state(traj, soil is not None)
+
+
+def _end_state(traj, with_soil: bool):
+    """The last state ``(n_s,)`` of a rollout: angles, rates and, with a soil, the cut length."""
+    return jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if with_soil else []))
 
 
 def _window_rows(problem: SimulationProblem, params, state, q_meas, weights, forces_padded, geometry, ground, slope):
@@ -1141,7 +1145,7 @@ def _force_sensitivity(problem: SimulationProblem, machine, soil, sens, state, f
         x = v[:n_s]
         forces = substep_forces(v[n_s:].reshape(2, 3), slope, s)
         traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0, substeps=s)
-        return jnp.concatenate([traj.q[-1], traj.qd[-1]] + ([traj.cut[-1:]] if with_soil else []))
+        return _end_state(traj, with_soil)
 
     basis = jnp.eye(n_s + 6, dtype=f.dtype)
 
@@ -1166,8 +1170,9 @@ def _with_force_noise(problem: SimulationProblem, force_noise: float, noise_scal
 
 
 # Run once per fit, so compiled with the process's settings: its compile time
-# counts more than its run (60 s benchmark: 6.7-7.4 s + 5.5 s against 11 s + 4 s
-# with the batch engine's options and chunks).
+# counts more than its run (60 s benchmark, the force Jacobian composed period
+# by period: compile 3.1-3.5 s + run 0.94 s, against 4.9-5.3 s + 0.59-0.66 s
+# with the batch engine's options).
 @jax.jit
 def _force_noise_weights(problem: SimulationProblem, force_noise, noise_scale):
     """Weights for logged forces with white noise of relative size ``force_noise``
@@ -1188,9 +1193,7 @@ def _force_noise_weights(problem: SimulationProblem, force_noise, noise_scale):
     machine, soil = _model(problem, problem.z_start[jnp.asarray(problem.free, dtype=int)])
     sens = sensor_values(problem, jnp.zeros(problem.n_sensor, problem.states0.dtype))
 
-    def sensitivity(state, forces_padded, geometry, ground, slope):
-        return _force_sensitivity(problem, machine, soil, sens, state, forces_padded, geometry, ground, slope)
-
+    sensitivity = functools.partial(_force_sensitivity, problem, machine, soil, sens)
     jac = jax.vmap(sensitivity)(problem.states0, problem.forces, *_window_envs(problem))
     w, r = problem.n_windows, 3 * problem.n_samples
     jac = jac.reshape(w, r + problem.n_state, -1)
