@@ -703,6 +703,13 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
     return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
 
 
+def _start_cost(problem: SimulationProblem, x0, rtol, atol, max_step):
+    """The cost at ``x0`` alone (its windows' rollouts, no Jacobian), by the
+    compiled loop: its first trial, flagged as a probe that takes no step."""
+    carry = dict(_lm_start(problem, jnp.asarray(x0)), probe=jnp.asarray(True))
+    return _lm_advance(problem, carry, jnp.asarray(1), rtol, atol, max_step, jnp.asarray(True), 0.0, 0.0)["trial_cost"]
+
+
 def _first_evaluation(problem: SimulationProblem, x0, rtol, atol, max_step):
     """The loop state after the first evaluation of the window-states stage
     (its cost, Jacobian blocks and first trial step) from ``x0``."""
@@ -738,6 +745,7 @@ def _lm_start(problem: SimulationProblem, x0):
         normal=normal, cost=jnp.asarray(jnp.inf, dtype), trial=x0,
         predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
         k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
+        probe=jnp.asarray(False), trial_cost=jnp.asarray(jnp.inf, dtype),
     ))
 
 
@@ -779,7 +787,8 @@ def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, 
         actual = c["cost"] - cost_trial
         rho = actual / jnp.where(c["predicted"] > 0, c["predicted"], jnp.inf)
         rho = jnp.where(jnp.isinf(c["cost"]), 1.0, rho)  # the start point
-        ok = jnp.isfinite(cost_trial) & (rho > 1e-4)
+        # a probe (see _start_cost) only wants the cost: it takes no step
+        ok = jnp.isfinite(cost_trial) & (rho > 1e-4) & ~c["probe"]
         # the Jacobian blocks only where the step is taken (a conditional: one branch runs)
         blocks, normal, cost_new = jax.lax.cond(
             ok, lambda: evaluate(c["trial"]), lambda: (c["blocks"], c["normal"], c["cost"]))
@@ -799,7 +808,8 @@ def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, 
         # a start point whose rollouts are not finite ends the loop: nothing to descend from
         done = (ok & small) | (lam > 1e16) | (jnp.isinf(c["cost"]) & ~ok)
         return dict(x=x, blocks=blocks, normal=normal, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
-                    k=c["k"] + 1, done=done, accepted=c["accepted"] + ok.astype(int), converged=ok & small)
+                    k=c["k"] + 1, done=done | c["probe"], accepted=c["accepted"] + ok.astype(int), converged=ok & small,
+                    probe=c["probe"], trial_cost=cost_trial)
 
     return jax.lax.while_loop(cond, body, carry)
 
@@ -1685,11 +1695,10 @@ def fit_simulation_error(
         if not candidates:
             raise ValueError("start: an empty list of start candidates")
         starts = [jnp.asarray(_start_values(c, problem.soil, problem.free, np.asarray(problem.z0))) for c in candidates]
-        costs, carries = [], []
-        for z in starts:  # one evaluation each, by the compiled loop the first stage runs anyway
+        costs = []
+        for z in starts:  # the cost of each, by the compiled loop the first stage runs anyway
             trial = dataclasses.replace(soft, z_start=z)
-            carries.append(_first_evaluation(trial, initial_unknowns(trial), rtol, atol, max_step))
-            cost = float(carries[-1]["cost"])
+            cost = float(_start_cost(trial, initial_unknowns(trial), rtol, atol, max_step))
             costs.append(cost if np.isfinite(cost) else np.inf)  # a diverging start ranks last
         start_costs = tuple(costs)
         if progress is not None:  # before the stages: which start, and why, is known now
@@ -1698,7 +1707,10 @@ def fit_simulation_error(
         best = int(np.argmin(start_costs))  # the first of equal costs
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
-        first = carries[best]  # the first stage goes on from its evaluation
+        # the first stage starts from the best one's first evaluation, the only
+        # Jacobian of the candidates (60 s benchmark: 0.5 s of a 10 s fit saved
+        # against one for each)
+        first = _first_evaluation(soft, initial_unknowns(soft), rtol, atol, max_step)
     else:
         first = None
     x0 = initial_unknowns(problem)

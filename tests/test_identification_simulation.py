@@ -334,7 +334,7 @@ def test_force_sensitivity_is_forward_mode_through_the_window(scen, sim, true_ma
         assert np.all(rel < 1e-12), rel  # measured 1.3e-15 to 2.8e-15
 
 
-def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine, true_soil):
+def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine, true_soil, nominal, start_soil):
     """``force_noise``: at the true machine, soil and window states of a log
     with 0.5 % force noise (and 0.1 mrad encoder noise), the whitened angle
     rows and the noise-weighted continuity rows each have a mean square near
@@ -375,14 +375,23 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     assert compiled - before <= 1
     # the fit with the model softens no stage: its continuity rows carry their
     # noise weights from the start (a few steps from the truth), so the start
-    # candidate's cost, the window-states stage's, is the weighted problem's
+    # candidates' costs, the window-states stage's, are the weighted problem's
     events = []
+    candidates = [(nominal, start_soil), (true_machine, true_soil)]
     out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append,
-                                 start=[(true_machine, true_soil)])
+                                 start=candidates)
     assert S._lm_advance._cache_size() == compiled  # the fit ran the program compiled ahead
     assert background_compile.pending() == pending  # and collected what was started (the loop, the statistics)
     assert [e.stage for e in events if e.done and not e.stage.startswith("start candidate")] == [S.STAGES[0], S.STAGES[2]]
-    np.testing.assert_allclose(out.start_costs[0], float(S._cost_jit(noisy, S.initial_unknowns(noisy))), rtol=1e-12)
+    for got, cand in zip(out.start_costs, candidates):  # each candidate ranked by its cost alone
+        at = dataclasses.replace(noisy, z_start=jnp.asarray(S._start_values(cand, noisy.soil, noisy.free, np.asarray(noisy.z0))))
+        np.testing.assert_allclose(got, float(S._cost_jit(at, S.initial_unknowns(at))), rtol=1e-12)
+    assert out.start_costs[1] < out.start_costs[0]
+    # and the fit goes on from the better one exactly as if it had been given alone
+    alone = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3,
+                                   start=(true_machine, true_soil))
+    assert alone.iterations == out.iterations
+    np.testing.assert_array_equal(alone.estimate, out.estimate)
     assert out.problem.whitened and out.iterations <= 2 + 3
     assert np.all(np.isfinite(out.estimate)) and np.isfinite(out.cost)
     # its residual is the angles' misfit, not the whitened rows
