@@ -31,7 +31,9 @@ so compilation included) and of a second one (compiled; for (c) only with
 ``--warm-simulation``), and
 the relative error of every base parameter against the truth, with how many
 lie inside their reported 3-sigma interval; then the solvers of (b) and
-scipy's on the same compiled residuals, compilation apart.
+scipy's on the same compiled residuals, compilation apart (for (c): the fit's
+stages, :func:`identification.simulation_error.solve_stages`, on the fitted
+problem from its start, against scipy on its residual from the same start).
 
     python benchmarks/bench_identify.py [--cache benchmarks/.cache/identify60] [--skip-simulation] [--skip-scipy-simulation]
                                         [--skip-plain-simulation] [--warm-simulation]
@@ -268,9 +270,25 @@ def main() -> None:
 
         res_c = idents[sim_label].result
         prob = res_c.problem
+        # ours on the same problem from the same start: the fit's stages alone
+        # (no least squares, weights or statistics), its loop compiled
+        t0 = time.perf_counter()
+        se._compile_loop(prob)
+        c_s = time.perf_counter() - t0
+        r_s, (x_ours, evals, jacobians, _, _) = median_time(lambda: se.solve_stages(prob), repeats=3)
+        z_free, _, _ = (np.asarray(a) for a in se.split_unknowns(prob, jnp.asarray(x_ours)))
+        z = np.asarray(prob.z0).copy()
+        z[list(prob.free)] = z_free
+        p = np.asarray(ee.to_physical(z))
+        theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
+        sim_resid = f"{sim_label[:3]}'s windows ({prob.n_windows}), same start"
+        solvers.append(("ours: block LM, forward-mode Jacobian", sim_resid, c_s, r_s,
+                        f"{evals} evaluations, {jacobians} Jacobians", rel_error(base, B @ theta)))
         fun = jax.jit(lambda x: se.stacked_residual(prob, x))
         x0 = np.asarray(se.initial_unknowns(prob))  # the start (the least-squares machine) our fit took
+        t0 = time.perf_counter()
         fun(jnp.asarray(x0)).block_until_ready()
+        c_fd = time.perf_counter() - t0
         # the Jacobian's structure: the differences perturb many window states at once
         # (dense, one Jacobian would be one evaluation per unknown, thousands)
         sparsity = se.jacobian_sparsity(prob)
@@ -285,6 +303,9 @@ def main() -> None:
         theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
         report(f"scipy FD on {sim_label[:3]}'s residual", base, B @ theta, None, wall, None,
                f"{sol.nfev} evaluations, {x0.size} unknowns, status {sol.status}, cost {sol.cost:.6g} (ours {res_c.cost:.6g})")
+        solvers.append(("scipy TRF, 2-point FD (sparse)", sim_resid, c_fd, wall,
+                        f"one run: {sol.nfev} evaluations + {sol.njev} difference Jacobians, cost {sol.cost:.6g} "
+                        f"(ours {res_c.cost:.6g})", rel_error(base, B @ theta)))
 
     names = base.names
     print()

@@ -1688,7 +1688,6 @@ def fit_simulation_error(
     # last stage began by pulling them together again (60 s benchmark: 26
     # evaluations with 15 Jacobians, against 22 with 9; the same accuracy)
     soft = problem if problem.whitened else dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
-    lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
     start_costs: tuple[float, ...] = ()
     if start is not None and not isinstance(start, tuple):
         candidates = list(start)
@@ -1713,6 +1712,49 @@ def fit_simulation_error(
         first = _first_evaluation(soft, initial_unknowns(soft), rtol, atol, max_step)
     else:
         first = None
+    x, steps, n_jac, converged, blocks = solve_stages(problem, soft, solver=solver, first=first, rtol=rtol, atol=atol,
+                                                      max_step=max_step, state_steps=state_steps, max_steps=max_steps,
+                                                      progress=progress)
+    x = np.asarray(x)
+    steps, converged = int(steps), bool(converged)
+    blocks = tuple(np.asarray(b) for b in blocks)
+    states = x[problem.n_parameters:].reshape(problem.n_windows, problem.n_state)
+    background_compile.wait(_statistics_key(problem))
+    extra = np.asarray(_extra_rows_jit(problem, jnp.asarray(x[:problem.n_parameters]), jnp.asarray(states), jnp.asarray(blocks[1])))
+    cost = 0.5 * float(np.sum(blocks[0] ** 2) + extra @ extra)
+    if not np.isfinite(cost):
+        raise FloatingPointError(f"fit_simulation_error: the cost is {cost} after {steps} steps (the rollout diverged)")
+    if not converged:
+        warnings.warn(f"fit_simulation_error: {solver} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
+    out = _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
+    return dataclasses.replace(out, start_costs=start_costs)
+
+
+def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = None, *, solver: str = "block", first=None,
+                 rtol: float = 1e-10, atol: float = 1e-12, max_step: float = 1.0, state_steps: int = 20, max_steps: int = 100,
+                 progress: ProgressFn | None = None):
+    """The fit's stages from ``problem``'s start values (:func:`initial_unknowns`):
+    the window states alone, then (forces taken as exact) all unknowns with
+    the continuity softened, then all unknowns with ``problem``'s own weights
+    (see :func:`fit_simulation_error`, whose options these are).
+
+    Args:
+        problem: the weighted problem (with its force-noise weights, if any).
+        soft: the problem of the first two stages (default ``problem``).
+        first: a loop state to go on from in the first stage, such as
+            :func:`_first_evaluation`'s on ``soft``.
+
+    Returns:
+        ``(x, evaluations, Jacobians, converged, blocks)``, ``blocks`` the
+        window rows, end states and Jacobians at ``x``. With the block
+        solver, the statistics' programs start compiling in the background
+        after the first stage.
+
+    Raises:
+        FloatingPointError: the rollouts are not finite at the start values
+        (naming the windows)."""
+    soft = problem if soft is None else soft
+    lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
     x0 = initial_unknowns(problem)
     x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0], ftol=SOFT_FTOL,
                                 carry=first)
@@ -1742,19 +1784,7 @@ def fit_simulation_error(
         steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(s1) + int(s2)
         n_p = problem.n_parameters
         blocks = _blocks_jit(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
-    x = np.asarray(x)
-    steps, converged = int(steps), bool(converged)
-    blocks = tuple(np.asarray(b) for b in blocks)
-    states = x[problem.n_parameters:].reshape(problem.n_windows, problem.n_state)
-    background_compile.wait(_statistics_key(problem))
-    extra = np.asarray(_extra_rows_jit(problem, jnp.asarray(x[:problem.n_parameters]), jnp.asarray(states), jnp.asarray(blocks[1])))
-    cost = 0.5 * float(np.sum(blocks[0] ** 2) + extra @ extra)
-    if not np.isfinite(cost):
-        raise FloatingPointError(f"fit_simulation_error: the cost is {cost} after {steps} steps (the rollout diverged)")
-    if not converged:
-        warnings.warn(f"fit_simulation_error: {solver} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
-    out = _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
-    return dataclasses.replace(out, start_costs=start_costs)
+    return x, steps, n_jac, converged, blocks
 
 
 def _nonfinite_message(problem: SimulationProblem, x) -> str:
@@ -1865,6 +1895,7 @@ __all__ = [
     "sensor_values",
     "simulate_windows",
     "simulation_problem",
+    "solve_stages",
     "split_unknowns",
     "stacked_residual",
     "substep_forces",
