@@ -88,3 +88,19 @@ def _touch(v):
     if jnp.issubdtype(jnp.result_type(v), jnp.inexact):
         return v + 0.0
     return v ^ jnp.zeros_like(v)
+
+
+@jax.custom_jvp
+def primal_identity(flag, tree):
+    """:func:`runtime_identity` on the values only: in forward mode the
+    tangents pass straight through (no barrier), so that a batch of tangent
+    directions reads the values materialised once per trajectory instead of
+    recomputing them in every direction's lane, while the tangent arithmetic
+    still fuses freely."""
+    return runtime_identity(flag, tree)
+
+
+@primal_identity.defjvp
+def _primal_identity_jvp(primals, tangents):
+    flag, tree = primals
+    return runtime_identity(flag, tree), tangents[1]

@@ -34,14 +34,14 @@ import jax.numpy as jnp
 
 from exdyn_jax import _packed
 from exdyn_jax import soil as soil_lib
-from exdyn_jax._trig import runtime_identity
+from exdyn_jax._trig import primal_identity, runtime_identity
 from exdyn_jax.controller import (
     Controller,
     control_torque_scalar,
     feedforward_torque,
     nominal_machine,
 )
-from exdyn_jax.dynamics import adjugate_solve_scalar, forward_dynamics_scalar
+from exdyn_jax.dynamics import adjugate_solve_scalar, cholesky_solve_scalar, forward_dynamics_scalar
 from exdyn_jax.kinematics import (
     ChainGeometry,
     chain_geometry,
@@ -84,20 +84,28 @@ class _Point(NamedTuple):
     jz: tuple
 
 
-def _point(machine: Machine, q, barrier=None) -> _Point:
+def _point(machine: Machine, q, barrier=None, *, rams_too: bool = False) -> _Point:
     """Kinematics and ram levers at joint angles ``q`` (3-tuple of scalars).
 
     ``barrier`` (an unbatched run-time ``True``, or ``None``) materialises the
     chain geometry once, so that XLA:CPU does not recompute it inside every
-    fusion that reads it (see :func:`exdyn_jax._trig.runtime_identity`).
+    fusion that reads it (see :func:`exdyn_jax._trig.runtime_identity`), and
+    with ``rams_too`` the ram lengths, levers and tip Jacobian as well. Its
+    tangents in forward mode pass it unmaterialised
+    (:func:`exdyn_jax._trig.primal_identity`): a vmap over tangent directions
+    then reads the values once per trajectory and fuses their tangents freely
+    (the identification's window Jacobians ran 9 % faster so than with no
+    barrier, 10 % slower with the tangents materialised too).
     """
     geo = chain_geometry(machine, *q)
     if barrier is not None:
         # joint O1 is the constant origin: kept out, so that XLA still sees the zeros
-        c, s, joints, coms = runtime_identity(barrier, (geo.c, geo.s, geo.joints[1:], geo.coms))
+        c, s, joints, coms = primal_identity(barrier, (geo.c, geo.s, geo.joints[1:], geo.coms))
         geo = ChainGeometry(c, s, (geo.joints[0], *joints), coms)
     lengths, levers = ram_lengths_and_levers(machine, geo)
     jx, jz = chain_tip_jacobian(geo)
+    if barrier is not None and rams_too:
+        lengths, levers, jx, jz = primal_identity(barrier, (lengths, levers, jx, jz))
     return _Point(geo, levers, lengths, jx, jz)
 
 
@@ -123,32 +131,47 @@ def _soil_at(env: Environment | None, pt: _Point, qd, cut, barrier=None):
     if barrier is None or env is None or env.soil is None:
         return f, rate, payload
     if isinstance(payload, (int, float)):  # a Python zero: XLA should keep seeing it
-        f, rate = runtime_identity(barrier, (f, rate))
+        f, rate = primal_identity(barrier, (f, rate))
         return f, rate, payload
-    return runtime_identity(barrier, (f, rate, payload))
+    return primal_identity(barrier, (f, rate, payload))
 
 
-def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces, *, solve=None) -> PlantState:
+def plant_derivative(machine: Machine, env: Environment | None, state: PlantState, ram_forces, *, solve=None,
+                     barrier=None) -> PlantState:
     """Time derivative of the plant state for held ram forces (3-tuple or ``(3,)``, N).
 
     ``state.q`` and ``state.qd`` may be 3-tuples of scalars or ``(3,)`` arrays;
     the result has 3-tuples. ``solve``: the inertia-matrix solve (see
-    :func:`~exdyn_jax.dynamics.forward_dynamics_scalar`).
+    :func:`~exdyn_jax.dynamics.forward_dynamics_scalar`). ``barrier``: see
+    :func:`_point` (for batches).
     """
     q, qd = tuple(state.q[i] for i in range(3)), tuple(state.qd[i] for i in range(3))
-    pt = _point(machine, q)
-    f_tip, cut_rate, payload = _soil_terms(env, pt, qd, state.cut)
+    pt = _point(machine, q, barrier, rams_too=True)
+    f_tip, cut_rate, payload = _soil_at(env, pt, qd, state.cut, barrier)
     tau = tuple(pt.levers[i] * ram_forces[i] for i in range(3))
+    if barrier is not None:
+        solve = _behind_barrier(barrier, cholesky_solve_scalar if solve is None else solve)
     qdd = forward_dynamics_scalar(machine, pt.geo, qd, tau, f_tip=f_tip, payload_mass=payload, solve=solve)
     return PlantState(qd, qdd, cut_rate)
 
 
-def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_forces, dt, *, packed=None) -> PlantState:
+def _behind_barrier(barrier, solve):
+    """``solve`` with its inputs (the inertia matrix, the torques) and its
+    solution materialised (see :func:`_point`)."""
+    def solve_once(D, b):
+        return primal_identity(barrier, solve(*primal_identity(barrier, (D, b))))
+
+    return solve_once
+
+
+def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_forces, dt, *, packed=None,
+             barrier=None) -> PlantState:
     """One classical Runge-Kutta step of length ``dt`` (s) with held ram forces.
 
     The four stages run as a ``lax.scan`` over the stage coefficients, so the
     plant's right-hand side is traced and compiled once rather than four times
     (compile time drops about fourfold; the run time is the same).
+    ``barrier``: see :func:`_point` (for batches; not with ``packed``).
     """
     dtype = jnp.result_type(state.cut)
     offsets = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype=dtype) * dt  # where the next stage is
@@ -159,7 +182,7 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
     def stage(carry, coef):
         trial, total = carry[:7], carry[7:]
         if packed is None:
-            k = _stage_derivative(trial, (machine, env), ram_forces, None, None)
+            k = _stage_derivative(trial, (machine, env), ram_forces, None, None, barrier)
         else:  # (vectors, others, layout, pick): see exdyn_jax._packed
             k = _stage_derivative(trial, packed[:2], ram_forces, packed[2], packed[3])
         return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
@@ -180,9 +203,9 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
 # accelerations by the adjugate; the plain one may be vmapped, and keeps the
 # Cholesky factorisation (see exdyn_jax.dynamics.adjugate_solve_scalar).
 @functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(3, 4))  # inside a scan, which already keeps it apart
-def _stage_derivative(trial, operands, ram_forces, layout, pick):
+def _stage_derivative(trial, operands, ram_forces, layout, pick, barrier=None):
     if layout is None:
-        return _flat(plant_derivative(*operands, _unflat(trial), ram_forces))
+        return _flat(plant_derivative(*operands, _unflat(trial), ram_forces, barrier=barrier))
     machine, env = pick(_packed.unpack(*operands, layout))
     return _flat(plant_derivative(machine, env, _unflat(trial), ram_forces, solve=adjugate_solve_scalar))
 
@@ -214,8 +237,9 @@ def _as_tuple_state(q, qd, cut) -> PlantState:
 # ----------------------------------------------------------------------------- open loop
 
 
-@functools.partial(jax.jit, static_argnames=("substeps", "checkpoint"))
-def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, cut0=0.0, *, substeps: int = 1, checkpoint: bool = False):
+@functools.partial(jax.jit, static_argnames=("substeps", "checkpoint", "fusion_barrier"))
+def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, cut0=0.0, *, substeps: int = 1, checkpoint: bool = False,
+            fusion_barrier: bool = False):
     """Open-loop simulation driven by a sampled ram-force history.
 
     Args:
@@ -229,6 +253,16 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
         soil, contact: an Alekseeva soil and its :class:`~exdyn_jax.soil.SoilContact`
             (both or neither; neither = free air).
         cut0: initial cut length, m.
+        substeps: static, RK4 steps per sample period.
+        checkpoint: static, rematerialise each period in reverse mode.
+        fusion_barrier: static; for a ``vmap`` over many rollouts (the
+            identification's windows): the chain geometry, the ram levers
+            and tip Jacobian, the soil terms and the inertia-matrix solve's
+            inputs and solution of every right-hand side pass a run-time
+            identity (:func:`exdyn_jax._trig.primal_identity`), so that
+            XLA:CPU computes them once instead of inside every fused kernel
+            that reads them (their tangents pass freely). The same results
+            to rounding.
 
     Returns:
         :class:`PlantState` of arrays with ``N + 1`` rows (the initial state first).
@@ -241,10 +275,14 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
     if forces.ndim == 3 and forces.shape[1] != substeps:
         raise ValueError(f"ram_forces: (N, substeps, 3) needs {substeps} forces per period, got shape {forces.shape}")
 
-    def sub_step(state, f):
-        return rk4_step(machine, env, state, (f[0], f[1], f[2]), h), None
+    def step(state, xs):
+        f, index = xs
+        # a run-time True that no vmap batches: the period's index
+        barrier = (index >= 0) if fusion_barrier else None
 
-    def step(state, f):
+        def sub_step(state, f):
+            return rk4_step(machine, env, state, (f[0], f[1], f[2]), h, barrier=barrier), None
+
         if substeps == 1:
             new, _ = sub_step(state, f if f.ndim == 1 else f[0])
         else:  # a loop, not unrolled: one copy of the plant in the compiled program, half the
@@ -254,7 +292,7 @@ def rollout(machine: Machine, q0, qd0, ram_forces, dt, soil=None, contact=None, 
 
     if checkpoint:
         step = jax.checkpoint(step)
-    _, traj = jax.lax.scan(step, state0, forces)
+    _, traj = jax.lax.scan(step, state0, (forces, jnp.arange(forces.shape[0])))
     traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), state0, traj)
     return PlantState(jnp.stack(traj.q, axis=-1), jnp.stack(traj.qd, axis=-1), traj.cut)
 

@@ -379,7 +379,8 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
 @functools.partial(jax.jit, static_argnames=("substeps",), compiler_options=BATCH_COMPILER_OPTIONS)  # vmapped: see simulation_error._batch_jit
 def _window_rollouts(machine: Machine, soils, contacts, q0, qd0, forces, slopes, dt, cut0, *, substeps: int):
     def one(soil, contact, q_start, qd_start, f, slope, c0):
-        return rollout(machine, q_start, qd_start, substep_forces(f, slope, substeps), dt, soil, contact, c0, substeps=substeps).q
+        return rollout(machine, q_start, qd_start, substep_forces(f, slope, substeps), dt, soil, contact, c0, substeps=substeps,
+                       fusion_barrier=True).q  # vmapped over the windows
 
     return jax.vmap(one)(soils, contacts, q0, qd0, forces, slopes, cut0)
 

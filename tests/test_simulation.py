@@ -443,6 +443,41 @@ def test_rollout_takes_one_force_per_substep(scen, default_runs):
         rollout(*args, forces[:, :4], *env, substeps=5)
 
 
+def test_rollout_fusion_barrier_changes_values_by_rounding_only(scen, default_runs):
+    """``rollout(..., fusion_barrier=True)`` vmapped over windows (as the
+    identification runs it): the angles and their forward-mode tangents along
+    a mass and a window's start angle are the plain rollout's to rounding;
+    the barriers (geometry, ram levers and tip Jacobian, soil terms, the
+    solve's inputs and solution) stay
+    in the compiled program, on the values only (the tangents' program has
+    no more conditionals than the values')."""
+    r = default_runs["paper-acceleration"]
+    starts = np.array([1800, 1900, 2000, 2100])
+    forces = jnp.asarray(np.stack([np.asarray(r.ram_force)[a:a + 50:5] for a in starts]))  # (4, 10, 3): 5 ms periods
+    q0, qd0 = jnp.asarray(np.asarray(r.q)[starts]), jnp.asarray(np.asarray(r.qd)[starts])
+    cut0 = jnp.asarray(np.asarray(r.fill)[starts] * float(scen.soil.V_b / (scen.soil.b * scen.soil.h)))
+    m = scen.machine
+
+    def angles(mass_scale, dq, barrier):
+        machine = dataclasses.replace(m, links=dataclasses.replace(m.links, mass=m.links.mass * mass_scale))
+        one = lambda a, b, f, c: rollout(machine, a.at[1].add(dq), b, f, 5e-3, scen.soil, scen.contact, c,  # noqa: E731
+                                         substeps=5, fusion_barrier=barrier).q
+        return jax.vmap(one)(q0, qd0, forces, cut0)
+
+    def tangents(barrier):
+        return jax.jvp(lambda s, d: angles(s, d, barrier), (jnp.ones(3), 0.0), (jnp.asarray([0.0, 0.0, 1.0]), 1.0))
+
+    plain, with_barrier = jax.jit(lambda: tangents(False))(), jax.jit(lambda: tangents(True))()
+    for a, b in zip(plain, with_barrier):
+        scale = np.max(np.abs(np.asarray(a)))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12 * scale)
+    assert np.max(np.abs(np.asarray(plain[1]))) > 0  # the tangents are not trivially zero
+    conds = lambda f: jax.jit(f).lower(jnp.ones(3), 0.0).compile().as_text().count(" conditional(")  # noqa: E731
+    values = conds(lambda s, d: angles(s, d, True))
+    assert values == 5 and conds(lambda s, d: angles(s, d, False)) == 0  # one per site, in the one RK4 stage body
+    assert conds(lambda s, d: jax.jvp(lambda s2, d2: angles(s2, d2, True), (s, d), (jnp.ones(3), 1.0))[1]) == values
+
+
 # ----------------------------------------------------------------------------- gradients
 
 GRAD_SLICE = slice(1800, 2201)  # 0.4 s of the drag, edge 0.5 m deep, the cut grows from 0 to ~0.4 m
