@@ -276,11 +276,15 @@ def main() -> None:
         se._compile_loop(prob)
         c_s = time.perf_counter() - t0
         r_s, (x_ours, evals, jacobians, _, _) = median_time(lambda: se.solve_stages(prob), repeats=3)
-        z_free, _, _ = (np.asarray(a) for a in se.split_unknowns(prob, jnp.asarray(x_ours)))
-        z = np.asarray(prob.z0).copy()
-        z[list(prob.free)] = z_free
-        p = np.asarray(ee.to_physical(z))
-        theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
+
+        def theta_of_unknowns(x):  # the parameter vector of the fitted constants in x
+            z_free, _, _ = (np.asarray(a) for a in se.split_unknowns(prob, jnp.asarray(x)))
+            z = np.asarray(prob.z0).copy()
+            z[list(prob.free)] = z_free
+            p = np.asarray(ee.to_physical(z))
+            return parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
+
+        theta = theta_of_unknowns(x_ours)
         sim_resid = f"{sim_label[:3]}'s windows ({prob.n_windows}), same start"
         solvers.append(("ours: block LM, forward-mode Jacobian", sim_resid, c_s, r_s,
                         f"{evals} evaluations, {jacobians} Jacobians", rel_error(base, B @ theta)))
@@ -296,11 +300,7 @@ def main() -> None:
         sol = least_squares(lambda x: np.asarray(fun(jnp.asarray(x))), x0, jac="2-point", method="trf", max_nfev=args.scipy_max_nfev,
                             x_scale="jac", jac_sparsity=sparsity, tr_solver="lsmr")
         wall = time.perf_counter() - t0
-        z_free, _, _ = (np.asarray(a) for a in se.split_unknowns(prob, jnp.asarray(sol.x)))
-        z = np.asarray(prob.z0).copy()
-        z[list(prob.free)] = z_free
-        p = np.asarray(ee.to_physical(z))
-        theta = parameter_vector(ee.machine_with_physical(prior_machine, p), ee.soil_with_physical(prior_soil, p))
+        theta = theta_of_unknowns(sol.x)
         report(f"scipy FD on {sim_label[:3]}'s residual", base, B @ theta, None, wall, None,
                f"{sol.nfev} evaluations, {x0.size} unknowns, status {sol.status}, cost {sol.cost:.6g} (ours {res_c.cost:.6g})")
         solvers.append(("scipy TRF, 2-point FD (sparse)", sim_resid, c_fd, wall,

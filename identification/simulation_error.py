@@ -1158,7 +1158,8 @@ def _force_sensitivity(problem: SimulationProblem, machine, soil, sens, state, f
     def period(v):  # v = (x_k, f_k, f_k+1) -> x_k+1
         x = v[:n_s]
         forces = substep_forces(v[n_s:].reshape(2, 3), slope, s)
-        traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0, substeps=s)
+        traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0, substeps=s,
+                       fusion_barrier=True)  # as the window's (one period: XLA folds the barrier's predicate)
         return _end_state(traj, with_soil)
 
     basis = jnp.eye(n_s + 6, dtype=f.dtype)
@@ -1711,8 +1712,7 @@ def fit_simulation_error(
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
         # the first stage starts from the best one's first evaluation, the only
-        # Jacobian of the candidates (60 s benchmark: 0.5 s of a 10 s fit saved
-        # against one for each)
+        # Jacobian of the candidates (60 s benchmark: 1.50 -> 0.87 s for the two)
         first = _first_evaluation(soft, initial_unknowns(soft), rtol, atol, max_step)
     else:
         first = None
