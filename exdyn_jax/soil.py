@@ -123,7 +123,7 @@ def silty_clay_1996() -> AlekseevaSoil:
     """The paper's silty clay (Appendix IV, ``docs/machine-koivo1996.md``), exactly.
 
     Note k_s = 5500 N/m^2 is far below real silty clay and N = 1 N makes the
-    friction term negligible (``docs/soil.md``); kept as printed to reproduce the
+    friction term negligible (``docs/soil-models.md``); kept as printed to reproduce the
     paper's experiment.
     """
     return AlekseevaSoil(
@@ -694,7 +694,7 @@ def soil_force(machine: Machine, soil: Soil, contact: SoilContact, q, qd, cut_le
 
 
 def identifiable_products(soil: AlekseevaSoil) -> dict[str, Any]:
-    """The combinations that force data can identify (``docs/soil.md``).
+    """The combinations that force data can identify (``docs/soil-models.md``).
 
     Eq. (86) is linear in ``k_p k_s`` (N/m^2), ``k_p mu N`` (N) and ``k_p eps``
     (N/m^3) once b, h, V_b and the cut length are known; the individual factors

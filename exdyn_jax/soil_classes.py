@@ -1,4 +1,4 @@
-"""Soil classes (the table of ``docs/soil.md``) as data, and soil presets for every model.
+"""Soil classes (the table of ``docs/soil-models.md``) as data, and soil presets for every model.
 
 A :class:`SoilClass` holds, per property, the range ``(lo, hi)`` a Monte-Carlo
 run samples from (SI units, angles in rad). :func:`make_soil` turns soil
@@ -23,7 +23,7 @@ full table and the reasons):
   below the table's delta for the lowest phi.
 * ``adhesion_ratio`` s (``c_a = s c``): 0.3-0.7, clays 0.3-0.8.
 * ``k_s``: 15 kPa per blow of the class's blow-count range. That one factor
-  puts every Zelenin category's blow counts inside ``soil.md``'s k_s band for
+  puts every Zelenin category's blow counts inside the published k_s band (``docs/soil-models.md``) for
   that category (I 15-60 in 10-60 kPa, II 75-120 in 50-150, III 135-240 in
   120-300, IV 255-525 in 250-500+); it is Zelenin's resistance per cut area of
   the default 0.61 m bucket at a 16 cm cut.
@@ -84,7 +84,7 @@ MODEL_PROPERTIES: Mapping[str, tuple[str, ...]] = types.MappingProxyType(
 )
 
 # Zelenin's soil categories: blow-count range and the Alekseeva-form k_s band
-# (Pa) that docs/soil.md gives for each (category IV is open-ended, "500+").
+# (Pa) that docs/soil-models.md gives for each (category IV is open-ended, "500+").
 ZELENIN_CATEGORIES: Mapping[str, tuple[tuple[float, float], tuple[float, float]]] = types.MappingProxyType(
     {
         "I": ((1.0, 4.0), (10e3, 60e3)),
@@ -154,7 +154,7 @@ class SoilClass:
         return {key: out[key] for key in SOIL_PROPERTIES}
 
 
-# The published table (docs/soil.md) in its own units: density kg/m^3, phi and delta deg,
+# The published table (docs/soil-models.md) in its own units: density kg/m^3, phi and delta deg,
 # cohesion kPa, Zelenin's blow count; plus the clay split described in the module docstring.
 _TABLE = (
     # name, description, density, phi, cohesion, delta (table), blow count, clay

@@ -29,7 +29,7 @@ parameter (cut depth, ground height, controller and plant factors)::
 Per sample the class is drawn from the class mixture, the model from the model
 mixture, then every soil property from its distribution for that class: by
 default uniform over the class's range, with ``delta = delta_ratio * phi`` and
-``adhesion = adhesion_ratio * cohesion`` (the correlations of ``soil.md``)
+``adhesion = adhesion_ratio * cohesion`` (the correlations of ``docs/soil-models.md``)
 unless ``delta`` / ``adhesion`` are given a distribution themselves. The format,
 every key and every check are described in ``docs/montecarlo-spec.md``.
 

@@ -61,7 +61,7 @@ CUT = 0.8
 
 
 def fee_hand(rho, phi, delta, beta, c, ca, gamma, d, w, q):
-    """McKyes' F written out from docs/soil.md (plain numpy), N; inf where the wedge is impossible."""
+    """McKyes' F written out from docs/soil-models.md (plain numpy), N; inf where the wedge is impossible."""
     cot = lambda a: 1.0 / np.tan(a)  # noqa: E731
     den = np.cos(beta + delta) + np.sin(beta + delta) * cot(rho + phi)
     n_gamma = (cot(beta) + cot(rho)) / (2 * den)
@@ -178,9 +178,9 @@ def test_zelenin_formula():
 
 # ----------------------------------------------------------------------------- presets
 
-# docs/soil.md: Alekseeva-form k_s of Zelenin's categories, Pa (IV is "500+": taken as 500)
+# docs/soil-models.md: Alekseeva-form k_s of Zelenin's categories, Pa (IV is "500+": taken as 500)
 CATEGORY_KS = {"I": (10e3, 60e3), "II": (50e3, 150e3), "III": (120e3, 300e3), "IV": (250e3, 500e3)}
-# each class's categories, from soil.md's category list and its table's blow counts
+# each class's categories, from the published category list and its table's blow counts
 CLASS_CATEGORIES = {
     "dry_sand": ("I",),  # sand, C 1-4
     "dense_sand": ("I", "II"),  # C 2-5
@@ -231,7 +231,7 @@ def test_class_names_and_ranges():
 
 @pytest.mark.parametrize("name", list(SOIL_CLASSES))
 def test_preset_resistance_per_cut_area_in_published_band(name):
-    """F_r(0) / (b h) at the preset's depth (0.5 m) for each model, against soil.md's k_s band of
+    """F_r(0) / (b h) at the preset's depth (0.5 m) for each model, against the published k_s band of
     the class's Zelenin categories: Alekseeva and Zelenin inside it, the FEE inside it or up to
     FEE_BELOW_BAND below its lower end."""
     lo = min(CATEGORY_KS[k][0] for k in CLASS_CATEGORIES[name])
