@@ -32,7 +32,8 @@ from exdyn_jax._pytree import replace
 from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
 from exdyn_jax.rams import gamma_matrix, ram_forces_for_torques, ram_jacobian, ram_lengths
 from exdyn_jax.reference import DigPlan, default_dig_plan, dig_path, sample_reference
-from exdyn_jax.simulation import rollout, simulate
+from exdyn_jax.simulation import SimResult, SimSummary, rollout, simulate, simulate_batch
+from exdyn_jax.scenario import Scenario, paper_scenario, run_scenario
 from exdyn_jax.soil import (
     SOIL_MODELS,
     AlekseevaSoil,
@@ -73,6 +74,12 @@ __all__ = [
     "second_order_gains",
     "silty_clay_1996",
     "simulate",
+    "simulate_batch",
+    "SimResult",
+    "SimSummary",
+    "Scenario",
+    "paper_scenario",
+    "run_scenario",
     "soil_force",
     "tip_force",
     "Machine",

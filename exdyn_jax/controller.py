@@ -37,6 +37,23 @@ from exdyn_jax.dynamics import friction_scalar, friction_torques, mass_matrix, r
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
+__all__ = [
+    "SPACES",
+    "PAPER_KP",
+    "PAPER_KD",
+    "GainsError",
+    "Gains",
+    "paper_gains",
+    "damping_for_overshoot",
+    "second_order_gains",
+    "Controller",
+    "nominal_machine",
+    "feedforward_torque",
+    "control_torque_scalar",
+    "control_torque",
+]
+
+
 SPACES = ("torque", "acceleration")
 
 #: Printed gains of the paper (App. IV): K_p = 638 863, K_v = 800.

@@ -31,6 +31,29 @@ from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
 
+__all__ = [
+    "rnea_scalar",
+    "mass_matrix_scalar",
+    "cholesky_solve_scalar",
+    "adjugate_solve_scalar",
+    "friction_scalar",
+    "forward_dynamics_scalar",
+    "rnea",
+    "mass_matrix",
+    "gravity_torques",
+    "coriolis_torques",
+    "bias_forces",
+    "friction_torques",
+    "inverse_dynamics",
+    "forward_dynamics",
+    "forward_dynamics_joint_major",
+    "com_positions",
+    "kinetic_energy",
+    "potential_energy",
+    "energies",
+]
+
+
 def _masses(machine: Machine, payload_mass):
     """Link masses (3-tuple, kg) with the optional payload point mass at G4.
 

@@ -46,6 +46,24 @@ from exdyn_jax.dynamics import friction_torques
 from exdyn_jax.kinematics import dh_parameters, frames
 from exdyn_jax.machine import Machine
 
+__all__ = [
+    "DH_ALPHA",
+    "full_rnea",
+    "full_mass_matrix",
+    "full_gravity_torques",
+    "full_coriolis_torques",
+    "full_bias_forces",
+    "full_friction_torques",
+    "full_inverse_dynamics",
+    "cholesky_solve",
+    "full_forward_dynamics",
+    "full_com_positions",
+    "full_kinetic_energy",
+    "full_potential_energy",
+    "full_energies",
+]
+
+
 Array = jax.Array
 
 _N = 4  # number of joints (and moving links) of the full model

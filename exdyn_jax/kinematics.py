@@ -22,6 +22,28 @@ from exdyn_jax._trig import runtime_identity, sincos
 from exdyn_jax.machine import Machine
 
 
+__all__ = [
+    "ReachError",
+    "dh_transform",
+    "dh_parameters",
+    "frames",
+    "tip_position_3d",
+    "PlanarChain",
+    "ChainGeometry",
+    "chain_geometry",
+    "chain_tip_jacobian",
+    "bucket_angle",
+    "joint_positions",
+    "tip_position",
+    "tip_jacobian",
+    "tip_velocity",
+    "inverse_kinematics_unchecked",
+    "inverse_kinematics",
+    "check_joint_targets",
+    "inverse_kinematics_3d",
+]
+
+
 class ReachError(ValueError):
     """An inverse-kinematics target is out of reach or outside the joint limits."""
 

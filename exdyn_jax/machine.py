@@ -33,6 +33,27 @@ from exdyn_jax._io import atomic_write_text
 from exdyn_jax._pytree import pytree_dataclass, static_field
 
 
+__all__ = [
+    "MachineError",
+    "Links",
+    "Linkage",
+    "Rams",
+    "Joints",
+    "Friction",
+    "Swing",
+    "Machine",
+    "koivo1996",
+    "koivo1996_centroidal",
+    "PRESETS",
+    "preset",
+    "validate_machine",
+    "machine_to_dict",
+    "machine_from_dict",
+    "save_machine",
+    "load_machine",
+]
+
+
 class MachineError(ValueError):
     """A machine description is invalid; the message names the field (and file)."""
 

@@ -3,6 +3,13 @@
 Kept free of JAX imports so that ``exdyn --help`` starts instantly.
 """
 
+__all__ = [
+    "GAIN_CHOICES",
+    "PAPER_MSE",
+    "JOINT_NAMES",
+]
+
+
 #: Named controller-gain designs accepted by ``exdyn dig --gains`` and
 #: :func:`exdyn_jax.scenario.named_gains`.
 GAIN_CHOICES = ("paper-acceleration", "paper-torque", "second-order", "second-order-torque")

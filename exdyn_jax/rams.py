@@ -21,6 +21,27 @@ from exdyn_jax.kinematics import ChainGeometry, _unpack, chain_geometry
 from exdyn_jax.machine import Machine
 
 
+__all__ = [
+    "RamPins",
+    "four_bar_pin_xz",
+    "four_bar_pin",
+    "ram_pins",
+    "relative_trig",
+    "ram_lengths_and_levers",
+    "ram_lengths",
+    "ram_jacobian",
+    "ram_lever_arms",
+    "gamma_matrix",
+    "ram_velocities",
+    "ram_torques",
+    "ram_forces_for_torques",
+    "ram_force_limits",
+    "clip_ram_forces",
+    "stroke_margin",
+    "link_force_PK",
+]
+
+
 class RamPins(NamedTuple):
     """All pin positions of the ram linkage, each ``(2,)`` in the x0-z0 plane, m.
 

@@ -53,6 +53,20 @@ from exdyn_jax.rams import ram_lengths_and_levers
 from exdyn_jax.reference import Reference
 
 
+__all__ = [
+    "PlantState",
+    "Environment",
+    "plant_derivative",
+    "rk4_step",
+    "rollout",
+    "SimSummary",
+    "SimResult",
+    "desired_load",
+    "simulate",
+    "simulate_batch",
+]
+
+
 class PlantState(NamedTuple):
     """State of the plant: joint angles ``q`` rad, rates ``qd`` rad/s, and the
     soil state ``cut`` (the cut length sum(dx), m).

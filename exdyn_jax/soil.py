@@ -78,6 +78,41 @@ from exdyn_jax._trig import sincos
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 
+__all__ = [
+    "AlekseevaSoil",
+    "silty_clay_1996",
+    "GRAVITY",
+    "GEOMETRY_FIELDS",
+    "SOIL_MODELS",
+    "FEESoil",
+    "ZeleninSoil",
+    "MixedSoil",
+    "mixed_soil",
+    "soil_model_name",
+    "FEE_ANGLE_RANGE",
+    "fee_failure_angle",
+    "fee_factors",
+    "fee_force",
+    "fee_surcharge",
+    "zelenin_force",
+    "SoilContact",
+    "engagement",
+    "cut_length_rate",
+    "soil_volume",
+    "bucket_fill",
+    "payload_mass",
+    "resistance_magnitude",
+    "force_components",
+    "digging_angle",
+    "tip_force",
+    "tip_force_xz",
+    "soil_joint_torques",
+    "load_torques",
+    "soil_force",
+    "identifiable_products",
+]
+
+
 _MODES = ("smooth", "hard")
 
 

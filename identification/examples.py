@@ -21,6 +21,21 @@ import numpy as np
 from exdyn_jax.machine import Machine, machine_from_dict, machine_to_dict
 from exdyn_jax.soil import AlekseevaSoil
 
+__all__ = [
+    "PERTURBED_FIELDS",
+    "EXAMPLE_DIR",
+    "EXAMPLE_DEPTHS",
+    "EXCITATION_PATH",
+    "perturbed_machine",
+    "example_soil",
+    "record_digs",
+    "excitation_waypoints",
+    "make_example",
+    "EXAMPLE_NAMES",
+    "example_logs",
+]
+
+
 # what a perturbation scales: (section, field) of the machine's TOML layout
 PERTURBED_FIELDS = (
     ("links", "mass"),

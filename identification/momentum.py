@@ -71,6 +71,16 @@ from identification.regressor import (
 )
 from identification.sample_chunks import in_chunks
 
+__all__ = [
+    "HOLDS",
+    "momentum_regressors",
+    "IntegralRows",
+    "interval_bounds",
+    "ram_torques_and_jacobians",
+    "integral_rows",
+]
+
+
 HOLDS = ("linear", "zero-order", "linear-held")
 _N_RIGID = N_INERTIAL + N_FRICTION  # 18
 
