@@ -153,6 +153,8 @@ def main(argv=None):
                 if "old" in outputs and path != "old":
                     rel, worst = 0.0, ""
                     for name, a, b in zip(outputs["old"]._fields, outputs[path], outputs["old"]):
+                        if a is None or b is None:  # reference_outside: a PathReference's only
+                            continue
                         a, b = np.asarray(a, float), np.asarray(b, float)
                         ok = np.isfinite(b) & np.isfinite(a)
                         if ok.any():

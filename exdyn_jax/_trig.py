@@ -67,6 +67,59 @@ def _sincos(x):
     return sin, cos
 
 
+# fdlibm's atan: the breakpoints' arctangents (high and low parts) and the
+# odd polynomial on |t| < 7/16
+_ATAN_HI = (4.63647609000806093515e-01, 7.85398163397448278999e-01, 9.82793723247329054082e-01, 1.57079632679489655800e00)
+_ATAN_LO = (2.26987774529616870924e-17, 3.06161699786838301793e-17, 1.39033110312309984516e-17, 6.12323399573676603587e-17)
+_ATAN = (3.33333333333329318027e-01, -1.99999999998764832476e-01, 1.42857142725034663711e-01,
+         -1.11111104054623557880e-01, 9.09088713343650656196e-02, -7.69187620504482999495e-02,
+         6.66107313738753120669e-02, -5.83357013379057348645e-02, 4.97687799461593236017e-02,
+         -3.65315727442169155270e-02, 1.62858201153657823623e-02)
+_PI_LO = 1.2246467991473531772e-16
+
+
+def _atan_positive(a):
+    """``atan(a)`` for ``a >= 0`` (``inf`` included): fdlibm's reduction to one of
+    five intervals, done with selects and one division so that it vectorises."""
+    one = jnp.ones_like(a)
+    i = (a >= 7 / 16).astype(jnp.int32) + (a >= 11 / 16) + (a >= 19 / 16) + (a >= 39 / 16)  # 0: no reduction
+    num = jnp.select([i == 0, i == 1, i == 2, i == 3], [a, 2 * a - 1, a - 1, a - 1.5], -one)
+    den = jnp.select([i == 0, i == 1, i == 2, i == 3], [one, 2 + a, a + 1, 1 + 1.5 * a], a)
+    t = num / den
+    z = t * t
+    w = z * z
+    s1 = z * (_ATAN[0] + w * (_ATAN[2] + w * (_ATAN[4] + w * (_ATAN[6] + w * (_ATAN[8] + w * _ATAN[10])))))
+    s2 = w * (_ATAN[1] + w * (_ATAN[3] + w * (_ATAN[5] + w * (_ATAN[7] + w * _ATAN[9]))))
+    hi = jnp.select([i == 1, i == 2, i == 3], [jnp.full_like(a, c) for c in _ATAN_HI[:3]], jnp.full_like(a, _ATAN_HI[3]))
+    lo = jnp.select([i == 1, i == 2, i == 3], [jnp.full_like(a, c) for c in _ATAN_LO[:3]], jnp.full_like(a, _ATAN_LO[3]))
+    return jnp.where(i == 0, t - t * (s1 + s2), hi - ((t * (s1 + s2) - lo) - t))
+
+
+@jax.custom_jvp
+def atan2(y, x):
+    """``arctan2(y, x)`` in (-pi, pi] from fdlibm's arctangent kernel (about
+    1 ulp in float64), written as selects and polynomials.
+
+    Why: XLA:CPU's ``atan2`` (and ``acos``, which it rewrites to one) runs about
+    twenty times slower per element than a multiply-add chain, and ``atan2``
+    sits in the inner loop of a batch that evaluates each sample's reference in
+    its time loop. The derivative is the exact one by a custom rule.
+    """
+    y, x = jnp.asarray(y), jnp.asarray(x)
+    ay, ax = jnp.abs(y), jnp.abs(x)
+    both_zero = (ay == 0) & (ax == 0)
+    a = _atan_positive(jnp.where(both_zero, 0.0, ay / jnp.where(both_zero, 1.0, ax)))
+    # x < 0 (or -0): the angle from the negative axis, pi - a, with pi's low part
+    r = jnp.where(jnp.signbit(x), np.pi - (a - _PI_LO), a)
+    return jnp.where(jnp.signbit(y), -r, r)
+
+
+@atan2.defjvp
+def _atan2_jvp(primals, tangents):
+    (y, x), (dy, dx) = primals, tangents
+    return atan2(y, x), (x * dy - y * dx) / (x * x + y * y)
+
+
 def runtime_identity(flag, tree):
     """An identity XLA cannot see through: a fusion barrier on CPU.
 

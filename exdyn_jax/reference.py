@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass
+from exdyn_jax._trig import atan2, runtime_identity, sincos
 from exdyn_jax.kinematics import ReachError, _ik_raw, _is_traced, check_joint_targets
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths
@@ -366,6 +367,107 @@ def sample_reference(
     return Reference(t, p, pd, q, qd, qdd)
 
 
+class PathReference(NamedTuple):
+    """A reference kept as its Cartesian path: the batch simulator
+    (:func:`exdyn_jax.simulation.simulate_batch`) evaluates it at each controller
+    instant inside its time loop (:func:`reference_at`), the values
+    :func:`sample_reference` would store, so that a batch of dig plans needs a
+    few numbers per sample instead of an ``(N, 17)`` table.
+
+    Attributes:
+        t: ``(N,)`` the controller instants, s (one grid for every sample).
+        path: the :class:`PiecewisePath`; in a batch typically only its
+            ``coeffs`` carry the batch axis (the breaks follow the durations).
+    """
+
+    t: Any
+    path: PiecewisePath
+
+
+def path_reference(path: PiecewisePath, rate: float = 1000.0, duration: float | None = None) -> PathReference:
+    """:class:`PathReference` on the instants of :func:`sample_reference` (same
+    ``rate`` and ``duration``); nothing is checked (see :func:`reference_outside`)."""
+    if duration is None:
+        duration = float(np.asarray(path.breaks[-1]) - np.asarray(path.breaks[0]))
+    if not (rate > 0 and duration > 0):
+        raise TrajectoryError(f"rate and duration must be positive, got rate={rate} Hz, duration={duration} s")
+    n = int(round(duration * rate)) + 1
+    t = path.breaks[0] + jnp.arange(n) / rate if _is_traced(path) else jnp.asarray(np.asarray(path.breaks)[0] + np.arange(n) / rate)
+    return PathReference(t=t, path=path)
+
+
+class ReferencePoint(NamedTuple):
+    """One instant of a reference (:func:`reference_at`): ``cartesian``,
+    ``cartesian_rate``, ``q``, ``qd``, ``qdd`` (each ``(3,)``, as in
+    :class:`Reference`) and ``c3``, the IK's cosine of theta3 (``|c3| > 1``: out
+    of reach)."""
+
+    cartesian: Any
+    cartesian_rate: Any
+    q: Any
+    qd: Any
+    qdd: Any
+    c3: Any
+
+
+def _ik_polynomial(machine: Machine, x, z, phi, barrier=None):
+    """:func:`exdyn_jax.kinematics`' closed-form IK (the same branch, theta3 < 0)
+    with ``sin``/``cos`` from one shared reduction and ``atan2`` from polynomials
+    (:mod:`exdyn_jax._trig`), so that it vectorises inside a batched time loop;
+    equal to it to about an ulp. ``theta3 = -acos(c3)`` is taken as
+    ``atan2(-sqrt((1 - c3)(1 + c3)), c3)``, whose sine and cosine are then known."""
+    lk = machine.links
+    a2, a3, a4 = lk.length[0], lk.length[1], lk.length[2]
+    s_phi, c_phi = sincos(phi)
+    xw = x - lk.a1 - a4 * c_phi
+    zw = z - a4 * s_phi
+    c3 = (xw**2 + zw**2 - a2**2 - a3**2) / (2 * a2 * a3)
+    s3 = -jnp.sqrt((1 - c3) * (1 + c3))  # NaN out of reach, as acos
+    # the barriers (see exdyn_jax._trig.runtime_identity) keep XLA from copying
+    # these polynomials, and their derivatives, into every kernel that reads them
+    xw, zw, c3, s3 = runtime_identity(barrier, (xw, zw, c3, s3))
+    theta3 = atan2(s3, c3)
+    theta2 = atan2(zw, xw) - atan2(a3 * s3, a2 + a3 * c3)
+    theta3, theta2 = runtime_identity(barrier, (theta3, theta2))
+    theta4 = phi - theta2 - theta3
+    return jnp.stack([theta2, theta3, theta4], axis=-1), c3
+
+
+def reference_at(machine: Machine, path: PiecewisePath, t, barrier=None) -> ReferencePoint:
+    """The reference of ``path`` at the scalar time ``t``: the row
+    :func:`sample_reference` stores there (to about an ulp: the IK's
+    trigonometry is computed by polynomials that vectorise, for evaluation
+    inside a batched time loop), with exact derivatives by nested forward mode.
+    ``barrier``: see :func:`exdyn_jax._trig.runtime_identity` (for large batches)."""
+
+    def point(tt):
+        p = runtime_identity(barrier, evaluate_path(path, tt))
+        q, c3 = _ik_polynomial(machine, p[0], p[1], p[2], barrier)
+        return q, p, c3
+
+    def point_and_rate(tt):
+        return jax.jvp(point, (tt,), (jnp.ones_like(tt),))
+
+    ((q, p, c3), (qd, pd, _)), (_, (qdd, _, _)) = jax.jvp(point_and_rate, (t,), (jnp.ones_like(t),))
+    return ReferencePoint(p, pd, q, qd, qdd, c3)
+
+
+def reference_outside(machine: Machine, cartesian, q, *, c3=None, tolerance: float = 1e-9):
+    """``True`` where a reference point ``(..., 3)`` is out of reach, beyond a joint
+    limit (by more than ``tolerance`` rad) or beyond a ram stroke (by more than
+    1e-6 m): the test of :func:`check_reference`, traceable and without raising.
+    ``c3``: the IK's cosine of theta3 at the point, if the caller has it."""
+    cartesian, q = jnp.asarray(cartesian), jnp.asarray(q)
+    if c3 is None:
+        _, c3 = _ik_raw(machine, cartesian[..., 0], cartesian[..., 1], cartesian[..., 2])
+    lengths = ram_lengths(machine, q)
+    lo, hi = jnp.asarray(machine.joints.lower), jnp.asarray(machine.joints.upper)
+    lmin, lmax = jnp.asarray(machine.rams.length_min), jnp.asarray(machine.rams.length_max)
+    bad = ~(jnp.abs(c3) <= 1.0)
+    bad = bad | jnp.any((q < lo - tolerance) | (q > hi + tolerance) | ~jnp.isfinite(q), axis=-1)
+    return bad | jnp.any((lengths < lmin - 1e-6) | (lengths > lmax + 1e-6), axis=-1)
+
+
 @jax.jit
 def _reach_and_strokes(machine: Machine, cartesian, q):
     # cos(theta3) of the IK tells "out of reach" from "out of limits"
@@ -386,9 +488,11 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
 
 __all__ = [
     "DigPlan",
+    "PathReference",
     "PiecewisePath",
     "ReachError",
     "Reference",
+    "ReferencePoint",
     "TrajectoryError",
     "check_reference",
     "default_dig_plan",
@@ -397,6 +501,9 @@ __all__ = [
     "evaluate_path",
     "load_path_csv",
     "min_jerk_path",
+    "path_reference",
+    "reference_at",
+    "reference_outside",
     "sample_reference",
     "spline_path",
     "validate_plan",

@@ -50,7 +50,7 @@ from exdyn_jax.kinematics import (
 )
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths_and_levers
-from exdyn_jax.reference import Reference
+from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 
 
 __all__ = [
@@ -330,6 +330,10 @@ class SimSummary(NamedTuple):
         dig_time: time the edge spent in the soil (engagement > 0.5), s.
         diverged: whether the run diverged.
         divergence_time: time of divergence, s (``inf`` if none).
+        reference_outside: for a :class:`~exdyn_jax.reference.PathReference`
+            (:func:`simulate_batch`), whether the reference left the reach, a
+            joint limit or a ram stroke at some instant; ``None`` otherwise (a
+            sampled reference is checked when it is made).
     """
 
     mse_joint: Any
@@ -344,6 +348,7 @@ class SimSummary(NamedTuple):
     dig_time: Any
     diverged: Any
     divergence_time: Any
+    reference_outside: Any = None
 
 
 class SimResult(NamedTuple):
@@ -920,7 +925,12 @@ def simulate_batch(
             ``0`` at its leaves, e.g. ``(None, soil_axes, None, None, None)`` with
             ``soil_axes = dataclasses.replace(jax.tree_util.tree_map(lambda _:
             None, soil), k_s=0)``. A batched reference gives each sample its own
-            dig plan (all of one length ``N``, one rate per sample).
+            dig plan (all of one length ``N``, one rate per sample). A
+            :class:`~exdyn_jax.reference.PathReference` is evaluated inside the
+            time loop instead (its path may be batched, its ``t`` is shared),
+            together with the controller's desired load along it, and the
+            summary's ``reference_outside`` says whether it left the reach, a
+            joint limit or a ram stroke.
         nominal_soil: the controller's soil model, shared by every sample
             (default: each sample's true soil).
         q0, qd0, cut0: initial state shared by every sample (default: each
@@ -940,15 +950,20 @@ def simulate_batch(
     into per-sample work in every step (all five arguments batched measured 1.5x
     slower than only ``k_s`` batched, same samples).
 
-    Memory: the per-step inputs that depend on the soil or the controller (the
-    desired load, in torque space also the feed-forward, and the sensor noise)
-    are precomputed per sample when anything they depend on is batched:
-    ``3 N B`` numbers each (123 MB for a 5 s dig at 1 kHz and B = 1024 in
-    float64). Split larger batches into chunks.
+    Memory: with a sampled :class:`~exdyn_jax.reference.Reference`, the per-step
+    inputs that depend on the soil or the controller (the desired load, in
+    torque space also the feed-forward, and the sensor noise) are precomputed
+    per sample when anything they depend on is batched: ``3 N B`` numbers each
+    (123 MB for a 5 s dig at 1 kHz and B = 1024 in float64), and a batched
+    reference ``11 N B`` more. With a ``PathReference`` only the sensor noise
+    is precomputed. Split larger batches into chunks.
     """
     args = (machine, soil, contact, controller, reference)
     axes = _leaf_axes(in_axes, args)
-    if jnp.ndim(reference.q) != (3 if _batched(axes[4]) else 2):
+    if isinstance(reference, PathReference):
+        if _batched(axes[4].t) or jnp.ndim(reference.t) != 1:
+            raise ValueError("simulate_batch: a PathReference's t is one (N,) grid shared by every sample (in_axes None)")
+    elif jnp.ndim(reference.q) != (3 if _batched(axes[4]) else 2):
         raise ValueError(
             f"simulate_batch: reference.q has shape {jnp.shape(reference.q)}; expected (N, 3), or (B, N, 3) "
             "when in_axes batches the reference"
@@ -969,6 +984,11 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
                     *, axes_spec, batch: int, substeps: int, fusion_barrier: bool):
     m_ax, s_ax, c_ax, k_ax, r_ax = (jax.tree_util.tree_unflatten(tree, leaves) for tree, leaves in axes_spec)
     ref = reference
+    planned = isinstance(ref, PathReference)
+    if planned:
+        return _simulate_planned_batch(machine, soil, contact, controller, ref, nominal_soil, q0, qd0, cut0, key,
+                                       divergence_tolerance, axes=(m_ax, s_ax, c_ax, k_ax, r_ax), batch=batch,
+                                       substeps=substeps, fusion_barrier=fusion_barrier)
     dtype = jnp.result_type(ref.q)
     n = ref.q.shape[-2]
     noisy = key is not None
@@ -1039,3 +1059,113 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         return _summary(env, r.t[0], r.t[1] - r.t[0], n, fin, a)
 
     return jax.vmap(summarize, in_axes=(s_ax, c_ax, r_ax, 0, 0))(soil, contact, ref, final, acc)
+
+
+def _planned_inputs(machine, soil, contact, controller: Controller, path, t, period, plan_carry, nominal_soil, *,
+                    torque_space: bool, barrier=None):
+    """One sample's per-step inputs from its path at instant ``t`` (what
+    :func:`_reference_columns` and :func:`_load_columns` store for a sampled
+    reference) and the planned-path carry: ``(x, plan_carry)``.
+
+    ``plan_carry`` = ``(rate_sum, outside)``: the sum of the desired cut-length
+    rates before this instant (the desired cut length is it times the period,
+    as :func:`desired_load` integrates it) and whether the reference has left
+    its limits so far."""
+    rate_sum, outside = plan_carry
+    p, pd, q_d, qd_d, qdd_d, c3 = runtime_identity(barrier, tuple(reference_at(machine, path, t, barrier)))
+    nominal = nominal_machine(machine, controller.mass_offset)
+    ctrl_soil = soil if nominal_soil is None else nominal_soil
+    if soil is None:  # free air: no desired load (as desired_load without a soil)
+        load = jnp.zeros(3, q_d.dtype)
+    else:
+        # behind a barrier: each of the load's entries would recompute the force's exponentials
+        f = runtime_identity(barrier, soil_lib.tip_force(ctrl_soil, contact, p[:2], pd[:2], rate_sum * period))
+        load = -(tip_jacobian(nominal, q_d).T @ f)
+        rate_sum = rate_sum + soil_lib.cut_length_rate(contact, p[1], pd[0])
+    ff = feedforward_torque(nominal, controller.gains, q_d, qd_d, qdd_d, load) if torque_space else load
+    outside = outside | reference_outside(machine, p, q_d, c3=c3)
+    r = lambda a: (a[0], a[1], a[2])
+    x = dict(q_d=r(q_d), qd_d=r(qd_d), qdd_d=r(qdd_d), tip_d=(p[0], p[1]), load_d=r(load), ff=r(ff))
+    # materialised once: every stage of the step reads them
+    x, rate_sum, outside = runtime_identity(barrier, (x, rate_sum, outside))
+    return x, (rate_sum, outside)
+
+
+def _simulate_planned_batch(machine, soil, contact, controller, ref: PathReference, nominal_soil, q0, qd0, cut0, key,
+                            divergence_tolerance, *, axes, batch: int, substeps: int, fusion_barrier: bool):
+    """:func:`_simulate_batch` for a :class:`PathReference`: the reference and the
+    desired load are evaluated inside the time loop from each sample's path, so
+    a batch of dig plans reads no per-step table (only the sensor noise, if
+    any, is precomputed)."""
+    m_ax, s_ax, c_ax, k_ax, r_ax = axes
+    path_ax = r_ax.path
+    dtype = jnp.result_type(ref.path.coeffs)
+    n = ref.t.shape[0]
+    noisy = key is not None
+    torque_space = controller.gains.space != "acceleration"
+    period = ref.t[1] - ref.t[0]
+    keys = jax.random.split(key, batch) if noisy else None
+    noise = None
+    if noisy:  # (N, 6, B): the sensor noise of q and qd, drawn as _load_columns draws it
+
+        def noise_columns(k_, c):
+            nz = jax.random.normal(k_, (2, n, 3), dtype)
+            return jnp.concatenate([nz[0] * c.noise_q, nz[1] * c.noise_qd], axis=1)
+
+        noise = jax.vmap(noise_columns, in_axes=(0, k_ax), out_axes=2)(keys, controller)
+
+    def start(m, r_path):
+        first = reference_at(m, r_path, ref.t[0])
+        q_r, qd_r = first.q, first.qd
+        q_init = q_r if q0 is None else jnp.asarray(q0, dtype)
+        qd_init = qd_r if qd0 is None else jnp.asarray(qd0, dtype)
+        state0 = _as_tuple_state(q_init, qd_init, cut0)
+        meas0 = (state0.q, state0.qd) if controller.delay else None
+        plan0 = (jnp.zeros((), dtype), jnp.zeros((), bool))
+        return state0, meas0, _initial_acc(dtype, n), plan0
+
+    carry0 = jax.vmap(start, in_axes=(m_ax, path_ax), axis_size=batch)(machine, ref.path)
+    varying = _varying_axes((machine, soil, contact, controller, ref, keys))
+    if varying:  # inside shard_map the carry varies over the same mesh axes as the inputs
+        carry0 = _as_varying(carry0, varying)
+
+    def one(m, s, c, k, path, t, noise_row, step_index, barrier, carry):
+        """One control period of one sample (vmapped over the batch)."""
+        state, meas_prev, acc, plan = carry
+        env = None if s is None else Environment(s, c)
+        h = period / substeps
+        x, plan = _planned_inputs(m, s, c, k, path, t, period, plan, nominal_soil, torque_space=torque_space,
+                                  barrier=barrier)
+        x["k"] = step_index
+        if noisy:
+            x["noise_q"], x["noise_qd"] = tuple(noise_row[i] for i in range(3)), tuple(noise_row[i] for i in range(3, 6))
+
+        def integrate(st, pt, soil_terms, forces):
+            for i in range(substeps):  # static, small
+                st = _rk4_unrolled(m, env, st, forces, h, first=(pt, soil_terms) if i == 0 else None, barrier=barrier)
+            return st
+
+        new, meas_now, acc, _ = _control_step(
+            m, nominal_machine(m, k.mass_offset), env, k, period, _loop_constants(m, dtype, divergence_tolerance),
+            x, state, meas_prev, acc, n=n, noisy=noisy, record=False, integrate=integrate, barrier=barrier,
+        )
+        return new, (meas_now if controller.delay else None), acc, plan
+
+    step_one = jax.vmap(one, in_axes=(m_ax, s_ax, c_ax, k_ax, path_ax, None, 1 if noisy else None, None, None, 0))
+
+    def body(carry, inputs):
+        step_index, t, noise_row = inputs
+        # unbatched and known only at run time (the step index is never negative),
+        # so the identity conds stay conds under vmap
+        barrier = (step_index >= 0) if fusion_barrier else None
+        return step_one(machine, soil, contact, controller, ref.path, t, noise_row, step_index, barrier, carry), None
+
+    xs = (jnp.arange(n, dtype=jnp.int32), ref.t, noise)
+    (final, _, acc, (_, outside)), _ = jax.lax.scan(body, carry0, xs)
+
+    def summarize(s, c, fin, a):
+        env = None if s is None else Environment(s, c)
+        return _summary(env, ref.t[0], period, n, fin, a)
+
+    summary = jax.vmap(summarize, in_axes=(s_ax, c_ax, 0, 0))(soil, contact, final, acc)
+    return summary._replace(reference_outside=outside)

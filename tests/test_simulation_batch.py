@@ -68,6 +68,9 @@ def assert_summaries_match(batch: SimSummary, vmapped: SimSummary):
         assert x.shape == y.shape, name
         if name in ("diverged", "divergence_time"):
             continue
+        if name == "reference_outside":  # a PathReference's only
+            assert getattr(b, name) is None and getattr(v, name) is None
+            continue
         assert np.all(np.isfinite(x)), name
         if name in ANGLE_FIELDS:
             np.testing.assert_allclose(np.sqrt(x), np.sqrt(y), rtol=1e-12, atol=1e-12, err_msg=name)
@@ -168,6 +171,52 @@ def test_batched_reference_controller_and_noise(scen, ref5):
     assert len(set(np.asarray(s.rms).tolist())) == 3
 
 
+def test_path_references_match_the_sampled_ones(scen):
+    """Per-sample dig plans given as paths (each instant of the reference and the
+    controller's desired load evaluated inside the time loop) against the same
+    plans sampled beforehand: cut depths from 0.35 to 0.6 m, one soil per sample,
+    torque-space gains (the feed-forward follows the reference), 1.3 s (the edge
+    enters the soil at 1.05 s). The reference's trigonometry differs in the last
+    bit (polynomials that vectorise), which the loop carries to about 1e-10; and
+    ``reference_outside`` is the planner's test, at every instant."""
+    from exdyn_jax._pytree import replace
+    from exdyn_jax.reference import PathReference, PiecewisePath, check_reference, dig_path, path_reference
+    from exdyn_jax.kinematics import ReachError
+
+    m, plan = scen.machine, scen.plan
+    depths = np.array([0.35, 0.5, 0.6, 4.0])  # the last leaves the reach
+    paths = [dig_path(replace(plan, cut_depth=np.float64(d))) for d in depths]
+    sampled = [sample_reference(m, p, scen.rate, 1.3, check=False) for p in paths]
+    ref = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sampled)
+    grid = path_reference(paths[0], scen.rate, 1.3)
+    pref = PathReference(t=grid.t, path=PiecewisePath(breaks=paths[0].breaks, coeffs=jnp.stack([p.coeffs for p in paths])))
+    gains = second_order_gains(0.10, 0.1, space="torque", machine=m, q_operating=sampled[1].q[1000])
+    ctrl = Controller(gains=gains, mass_offset=0.1)
+    soils = dataclasses.replace(scen.soil, h=jnp.asarray(depths), k_s=float(scen.soil.k_s) * jnp.asarray([0.8, 1.0, 1.2, 1.0]))
+    soil_axes = dataclasses.replace(none_like(scen.soil), h=0, k_s=0)
+    nominal = scen.soil
+    run = jax.jit(lambda r, axes: simulate_batch(m, soils, scen.contact, ctrl, r, in_axes=(None, soil_axes, None, None, axes),
+                                                 nominal_soil=nominal), static_argnums=1)
+    want = jax.device_get(run(ref, 0))
+    got = jax.device_get(run(pref, PathReference(t=None, path=PiecewisePath(breaks=None, coeffs=0))))
+    assert want.reference_outside is None
+    outside = []
+    for r in sampled:
+        try:
+            check_reference(m, r)
+            outside.append(False)
+        except ReachError:
+            outside.append(True)
+    np.testing.assert_array_equal(got.reference_outside, outside)
+    assert outside == [False, False, False, True]
+    ok = slice(0, 3)  # the unreachable plan's reference is NaN past its reach: compared by its flag only
+    np.testing.assert_array_equal(got.diverged[ok], want.diverged[ok])
+    assert not np.any(got.diverged[ok]) and np.all(got.dig_time[ok] > 0.2)
+    for name in ("mse", "energy", "fill", "dig_time", "peak_ram_force", "peak_force_ratio", "max_tip_error"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name))[ok], np.asarray(getattr(want, name))[ok],
+                                   rtol=1e-9, atol=1e-300, err_msg=name)
+
+
 def test_batched_machine_free_air_two_substeps(scen, ref5):
     """A batch of machines (link masses +-5 %) in free air, two RK4 substeps per period; the
     controller's nominal model is the true machine plus its mass offset, per sample."""
@@ -250,6 +299,9 @@ _SHARDED = textwrap.dedent(
     single = jax.jit(run)(k_s)
     worst = 0.0
     for name, a, b in zip(single._fields, sharded, single):
+        if b is None:  # reference_outside: a PathReference's only
+            assert a is None, name
+            continue
         a, b = np.asarray(a, float), np.asarray(b, float)
         if name in ("mse_joint", "mse", "rms"):
             a, b = np.sqrt(a), np.sqrt(b)

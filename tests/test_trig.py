@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._trig import primal_identity, runtime_identity, sincos
+from exdyn_jax._trig import atan2, primal_identity, runtime_identity, sincos
 
 
 def test_sincos_matches_numpy_to_an_ulp_over_joint_angles():
@@ -25,6 +25,29 @@ def test_sincos_float32():
     s, c = sincos(x)
     assert s.dtype == jnp.float32
     np.testing.assert_allclose(s, np.sin(np.asarray(x, np.float64)), atol=3e-7)
+
+
+def test_atan2_matches_numpy_to_an_ulp_in_every_quadrant():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=100000) * 10.0 ** rng.uniform(-6, 6, 100000)
+    x = rng.normal(size=100000) * 10.0 ** rng.uniform(-6, 6, 100000)
+    got, want = np.asarray(jax.jit(atan2)(y, x)), np.arctan2(y, x)
+    assert np.all(np.abs(got - want) <= np.spacing(np.abs(want)))
+    edges = (np.array([0.0, -0.0, 1.0, -1.0, 0.0, 2.0, 1.0, 0.0, -0.0, 3.0]),
+             np.array([0.0, 0.0, 0.0, 0.0, -1.0, np.inf, 1.0, -0.0, -2.0, -3.0]))
+    np.testing.assert_array_equal(np.asarray(atan2(*edges)), np.arctan2(*edges))
+    assert np.isnan(atan2(np.nan, 1.0)) and np.isnan(atan2(1.0, np.nan))
+
+
+def test_atan2_derivative_and_float32():
+    y, x = jnp.asarray([0.3, -2.0, 1e-3]), jnp.asarray([-0.7, 0.5, 4.0])
+    dy, dx = jax.vmap(jax.grad(atan2, argnums=(0, 1)))(y, x)
+    np.testing.assert_allclose(dy, x / (x * x + y * y), rtol=1e-15)
+    np.testing.assert_allclose(dx, -y / (x * x + y * y), rtol=1e-15)
+    t = jnp.linspace(-3.0, 3.0, 10001, dtype=jnp.float32)
+    a = atan2(jnp.sin(t), jnp.cos(t))
+    assert a.dtype == jnp.float32
+    np.testing.assert_allclose(a, np.arctan2(np.sin(np.asarray(t, np.float64)), np.cos(np.asarray(t, np.float64))), atol=4e-7)
 
 
 def _cond_outputs(fn, *args):
