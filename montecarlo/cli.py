@@ -60,6 +60,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--chunk", type=positive_int, default=None, metavar="N",
                    help="samples per chunk, so memory stays flat in --n (default: sized to memory, at most 1024 per "
                         "device; a resumed run keeps its own)")
+    g.add_argument("--block", type=positive_int, default=None, metavar="N",
+                   help="samples per device in each compiled call (default 1024, halved only if memory is short; "
+                        "results are bit-identical for one block, whatever --chunk, --devices or processes)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
     g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")
@@ -241,7 +244,7 @@ def run(args) -> int:
         devices = jax.local_devices()[: args.devices] if args.devices else None
         try:
             result = run_montecarlo(
-                base, spec, args.n, args.out, seed=args.seed, chunk=args.chunk, dtype=args.dtype, devices=devices,
+                base, spec, args.n, args.out, seed=args.seed, chunk=args.chunk, block=args.block, dtype=args.dtype, devices=devices,
                 resume=args.resume, fmt=args.format, progress=not args.no_progress, description=description,
                 figures=not args.no_figures,
             )

@@ -4,14 +4,19 @@ One dig of the batch is :func:`exdyn_jax.simulation.simulate` (summary only) on
 a scenario built from a base scenario (:class:`DigBase`) and one row of sampled
 parameters (:class:`montecarlo.spec.Samples`). The batch function maps that over
 the rows with ``vmap``, splits the rows over the local devices with
-``jax.shard_map`` and is compiled once per chunk size. :func:`run_chunks` runs a
-whole Monte-Carlo chunk by chunk, writing each finished chunk at once
-(:mod:`montecarlo.storage`), so an interrupted run resumes where it stopped; with
-``jax.distributed`` initialised, the processes share the chunks round-robin.
+``jax.shard_map`` and is compiled for one shape only: ``block`` rows per
+device. :func:`montecarlo.runner.run_montecarlo` runs a whole Monte-Carlo in
+calls of that shape and writes each finished chunk at once
+(:mod:`montecarlo.storage`), so an interrupted run resumes where it stopped.
 
 Determinism: every sample is drawn from ``(seed, index)`` only and simulated
-independently of the others, so a sample's results do not depend on the chunk
-size, the device count or the process count (tested).
+independently of the others. The rounding of a sample's arithmetic still
+depends on the shape XLA compiled it for (its vector loops and their remainders
+differ from one batch size to the next), so the batch shape per device is fixed
+by ``block``, whatever the chunk size, the device count or the process count;
+within that shape every row goes through the same code, so a sample's results
+do not depend on where in a call it lands (tested). Another ``block``, dtype or
+CPU instruction set compiles other code and rounds differently.
 
 Failure flags never stop the batch: ``unreachable`` (the sample's dig plan leaves
 the reach, the joint limits or the ram strokes somewhere), ``diverged`` (the
@@ -33,7 +38,16 @@ import numpy as np
 from exdyn_jax._pytree import replace
 from exdyn_jax.controller import Controller
 from exdyn_jax.machine import Machine
-from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
+from exdyn_jax.reference import (
+    DigPlan,
+    PathReference,
+    PiecewisePath,
+    Reference,
+    dig_path,
+    path_reference,
+    reference_outside,
+    sample_reference,
+)
 from exdyn_jax.simulation import simulate_batch
 from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
 from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
@@ -53,6 +67,10 @@ OUTPUTS = (
 FLAGS = ("diverged", "saturated", "unreachable", "failed")
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
+#: rows per device of every compiled call: a multiple of the widest vector loop
+#: (so no row falls in a remainder loop) and large enough that the batched
+#: step's fixed cost per control period is spread over many samples
+DEFAULT_BLOCK = 1024
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,24 +125,17 @@ def cast_tree(tree, dtype):
 def reference_flags(machine: Machine, ref: Reference):
     """``True`` where a reference leaves the reach, the joint limits or the
     strokes at any sample (traceable; the CLI raises for the base plan instead)."""
-    from exdyn_jax.reference import _reach_and_strokes
-
-    c3, lengths = _reach_and_strokes(machine, ref.cartesian, ref.q)
-    lo, hi = jnp.asarray(machine.joints.lower), jnp.asarray(machine.joints.upper)
-    lmin, lmax = jnp.asarray(machine.rams.length_min), jnp.asarray(machine.rams.length_max)
-    bad = ~(jnp.abs(c3) <= 1.0)
-    bad = bad | jnp.any((ref.q < lo - 1e-9) | (ref.q > hi + 1e-9) | ~jnp.isfinite(ref.q), axis=-1)
-    bad = bad | jnp.any((lengths < lmin - 1e-6) | (lengths > lmax + 1e-6), axis=-1)
-    return jnp.any(bad)
+    return jnp.any(reference_outside(machine, ref.cartesian, ref.q))
 
 
 class DigBatch:
-    """A compiled batch function for one base, sampled-name set, model set and dtype.
+    """A compiled batch function for one base, sampled-name set, model set, dtype and block.
 
-    ``DigBatch(base, names, models, dtype)(values, weights)`` takes ``values``
-    ``{name: (B,)}`` (the sampled names, ``B`` divisible by the device count) and
-    the model weights ``(B, 3)`` (one-hot over ``SOIL_MODELS``; only used when
-    more than one model form is sampled) and returns ``{output: (B,)}``.
+    ``DigBatch(base, names, models, dtype)(values, models)`` takes ``values``
+    ``{name: (B,)}`` (the sampled names, any ``B``) and each row's model form
+    and returns ``{output: (B,)}``, computed in calls of one compiled shape
+    (:attr:`rows` rows; the forms become one-hot weights over ``SOIL_MODELS``,
+    only used when more than one model form is sampled).
 
     Args:
         base: :class:`DigBase`.
@@ -135,9 +146,12 @@ class DigBatch:
             weights pick each sample's form.
         dtype: ``float64`` or ``float32``.
         devices: the local devices to shard the batch over (default: all).
+        block: rows per device of the one compiled shape; a call takes
+            ``block * len(devices)`` rows (:attr:`rows`), and :meth:`__call__`
+            splits and pads any number of rows into such calls.
     """
 
-    def __init__(self, base: DigBase, names, models, dtype=np.float64, devices=None):
+    def __init__(self, base: DigBase, names, models, dtype=np.float64, devices=None, block: int = DEFAULT_BLOCK):
         unknown = [n for n in names if n not in SOIL_QUANTITIES and n not in NON_SOIL_PARAMETERS]
         if unknown:
             raise ValueError(f"unknown sampled parameter(s): {', '.join(unknown)}")
@@ -152,6 +166,11 @@ class DigBatch:
         self.names = tuple(names)
         self.models = tuple(m for m in SOIL_MODELS if m in models)
         self.devices = list(jax.local_devices() if devices is None else devices)
+        if int(block) < 1:
+            raise ValueError(f"block must be at least 1, got {block}")
+        self.block = int(block)
+        self.rows = self.block * len(self.devices)
+        self._compiled = None
         self.per_plan = any(n in self.names for n in PLAN_PARAMETERS)
         b = self.base
         self.shared_reference = None
@@ -207,15 +226,16 @@ class DigBatch:
         n = weights.shape[0]
         plan = b.plan
         if self.per_plan:
+            # each sample's plan as its path's coefficients, evaluated inside the time
+            # loop: a few numbers per sample instead of an (N, 17) table read every step;
+            # the breaks follow the durations, which every sample shares
             depth = v.get("cut_depth", jnp.broadcast_to(jnp.asarray(plan.cut_depth, dt), (n,)))
             ground = v.get("ground_height", jnp.broadcast_to(jnp.asarray(plan.ground_height, dt), (n,)))
-
-            def plan_reference(d, g):
-                ref = self._reference(replace(plan, cut_depth=d, ground_height=g))
-                return ref, reference_flags(b.machine, ref)
-
-            ref, unreachable = jax.vmap(plan_reference)(depth, ground)
-            ref_axes = 0
+            coeffs = jax.vmap(lambda d, g: dig_path(replace(plan, cut_depth=d, ground_height=g)).coeffs)(depth, ground)
+            shared = path_reference(dig_path(plan), b.rate, b.duration)
+            ref = PathReference(t=jnp.asarray(shared.t, dt), path=PiecewisePath(breaks=shared.path.breaks, coeffs=coeffs))
+            ref_axes = PathReference(t=None, path=PiecewisePath(breaks=None, coeffs=0))
+            unreachable = None
         else:
             ref, ref_axes = self.shared_reference, None
             unreachable = jnp.zeros((n,), bool)
@@ -264,6 +284,8 @@ class DigBatch:
             out[f"saturation_time_{r}"] = s.saturation_time[:, i]
         out["diverged"] = s.diverged
         out["saturated"] = jnp.any(s.saturation_time > 0, axis=-1)
+        if unreachable is None:
+            unreachable = s.reference_outside
         out["unreachable"] = unreachable
         out["failed"] = s.diverged | unreachable
         return out
@@ -285,19 +307,38 @@ class DigBatch:
         onehot = np.stack([(np.asarray(models) == m) for m in SOIL_MODELS], axis=-1).astype(self.dtype)
         return v, onehot
 
-    def __call__(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
-        v, w = self.inputs(values, models)
-        n = len(w)
-        if n % len(self.devices):
-            raise ValueError(f"batch of {n} does not split over {len(self.devices)} devices")
-        out = jax.device_get(self._fn(v, w))
-        return {k: np.asarray(out[k]) for k in OUTPUTS}
-
-    def lower(self, batch: int):
-        """The lowered batch function for ``batch`` rows (for HLO inspection)."""
+    def lower(self, batch: int | None = None):
+        """The lowered batch function for ``batch`` rows (default :attr:`rows`, the
+        shape the engine runs; other sizes are for inspection and benchmarks)."""
+        batch = self.rows if batch is None else int(batch)
         v = {k: jax.ShapeDtypeStruct((batch,), self.dtype) for k in self.names}
         w = jax.ShapeDtypeStruct((batch, len(SOIL_MODELS)), self.dtype)
         return self._fn.lower(v, w)
+
+    def compile(self):
+        """The compiled call of :attr:`rows` rows (compiled once, then kept)."""
+        if self._compiled is None:
+            self._compiled = self.lower().compile()
+        return self._compiled
+
+    def run_call(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
+        """One call of exactly :attr:`rows` rows: ``{output: (rows,)}``."""
+        if len(models) != self.rows:
+            raise ValueError(f"a call takes {self.rows} rows ({self.block} per device), got {len(models)}")
+        out = jax.device_get(self.compile()(*self.inputs(values, models)))
+        return {k: np.asarray(out[k]) for k in OUTPUTS}
+
+    def __call__(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
+        """Any number of rows, in calls of :attr:`rows` (the last one padded)."""
+        models = np.asarray(models)
+        n = len(models)
+        parts = []
+        for start in range(0, n, self.rows):
+            stop = min(n, start + self.rows)
+            pv, pm = padded({k: np.asarray(values[k])[start:stop] for k in self.names}, models[start:stop], self.rows)
+            res = self.run_call(pv, pm)
+            parts.append({k: a[: stop - start] for k, a in res.items()})
+        return {k: np.concatenate([p[k] for p in parts]) for k in OUTPUTS}
 
 
 def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
@@ -310,4 +351,4 @@ def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
 
 
-__all__ = ["FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]
+__all__ = ["DEFAULT_BLOCK", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]

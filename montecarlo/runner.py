@@ -29,10 +29,10 @@ import numpy as np
 
 from exdyn_jax._io import atomic_write_text
 from montecarlo import storage
-from montecarlo.engine import OUTPUTS, DigBase, DigBatch, padded
+from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBase, DigBatch, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
 
-VERSION = 1
+VERSION = 2  # 2: the compiled block is part of a run's identity
 
 
 class RunError(ValueError):
@@ -81,10 +81,7 @@ def sample_table(samples: Samples, start: int, stop: int) -> dict[str, np.ndarra
     return table
 
 
-#: samples per device of an automatic chunk: the batched step's working set of a few
-#: thousand trajectories per core still fits the caches (docs/benchmarks.md)
-AUTO_CHUNK_PER_DEVICE = 1024
-#: share of the free memory a chunk may use
+#: share of the free memory one call of the compiled block may use
 MEMORY_SHARE = 0.5
 
 
@@ -131,6 +128,7 @@ def run_montecarlo(
     *,
     seed: int = 0,
     chunk: int | None = None,
+    block: int | None = None,
     dtype=np.float64,
     devices=None,
     resume: bool = False,
@@ -148,11 +146,18 @@ def run_montecarlo(
         n: number of samples.
         out: run folder (created).
         seed: sample ``i`` is drawn from ``(seed, i)`` only.
-        chunk: samples per chunk (rounded up to a multiple of the device count);
-            one compiled shape, the last chunk padded. ``None``: sized to
-            memory: ``AUTO_CHUNK_PER_DEVICE`` per device (at most ``n``), halved
-            until XLA's memory analysis of the compiled chunk fits in half the
-            free memory. A resumed run keeps its chunk size.
+        chunk: samples per chunk file (the unit of resuming and of the
+            processes' shares); it does not change what is computed.
+            ``None``: one call, ``block`` times the device count (at most
+            ``n``). A resumed run keeps its chunk size.
+        block: rows per device of the one compiled call shape. Every sample
+            is computed in a call of ``block`` rows per device, wherever its
+            chunk starts, so its results are the same to the bit for any
+            chunk size, device count, process count or resumption. ``None``:
+            ``DEFAULT_BLOCK``, halved while XLA's memory analysis of the
+            compiled call does not fit in ``MEMORY_SHARE`` of the free memory
+            (a smaller block rounds differently; ``summary.json`` records the
+            block). A resumed run keeps its block.
         dtype: ``float64`` or ``float32`` for the simulation.
         devices: local devices to shard each chunk over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
@@ -174,59 +179,66 @@ def run_montecarlo(
         raise ValueError(f"n must be at least 1, got {n}")
     if chunk is not None and chunk < 1:
         raise ValueError(f"chunk must be at least 1, got {chunk}")
+    if block is not None and block < 1:
+        raise ValueError(f"block must be at least 1, got {block}")
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = len(devices)
     fmt = storage.resolve_format(fmt)
     pid, pcount = jax.process_index(), jax.process_count()
 
-    def identity(size: int) -> dict[str, Any]:
+    def identity(size: int, block: int) -> dict[str, Any]:
         return {
             "version": VERSION,
             "spec": spec_to_dict(spec),
             "n": int(n),
             "seed": int(seed),
             "chunk": int(size),
+            "block": int(block),
             "dtype": dtype.name,
             "format": fmt,
             "base": dict(description or {}),
         }
 
-    auto = False
+    auto_chunk = auto_block = False
+    size = 0
     if pid == 0:  # process 0 owns the folder: it checks it, sizes the chunks and writes the manifest
         old = storage.read_manifest(out)
         if old is not None and not resume:
             raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
-        if chunk is None and old is not None:
-            chunk = int(old["identity"]["chunk"])  # a resumed run keeps its chunks
-        auto = chunk is None
-        if auto:
-            chunk = min(AUTO_CHUNK_PER_DEVICE * ndev, n)
-        size = int(math.ceil(chunk / ndev) * ndev)
+        if old is not None:  # a resumed run keeps its chunks and its block
+            chunk = int(old["identity"]["chunk"]) if chunk is None else chunk
+            block = int(old["identity"].get("block", DEFAULT_BLOCK)) if block is None else block
+        auto_chunk, auto_block = chunk is None, block is None
+        block = DEFAULT_BLOCK if auto_block else int(block)
+        size = min(block * ndev, n) if auto_chunk else int(chunk)
         if old is not None:
-            _check_manifest(old, {"identity": identity(size)}, out)  # before any work
+            _check_manifest(old, {"identity": identity(size, block)}, out)  # before any work
             for stale in (out / "chunks").glob(".chunk-*.tmp"):  # writes cut short by a killed run
                 stale.unlink(missing_ok=True)
+    else:  # the others take the chunk size and block process 0 chose
+        _barrier("exdyn-montecarlo-manifest")
+        ident = storage.read_manifest(out)["identity"]
+        size, block = int(ident["chunk"]), int(ident["block"])
 
     samples = draw_samples(spec, n, seed)
     names = tuple(samples.values)
     models = sorted(set(np.asarray(samples.model).tolist()))
-    batch = DigBatch(base, names, models, dtype, devices)
-    compile_s = 0.0
+    t0 = time.perf_counter()
+    batch = DigBatch(base, names, models, dtype, devices, block=block)
+    compiled = batch.compile()
     if pid == 0:
-        t0 = time.perf_counter()
-        compiled = batch.lower(size).compile()
         budget = available_memory(devices[0])
-        while auto and budget is not None and size > ndev and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
-            size = int(math.ceil(size / 2 / ndev) * ndev)
-            compiled = batch.lower(size).compile()
-        compile_s = time.perf_counter() - t0
-        storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
-    _barrier("exdyn-montecarlo-manifest")
-    if pid != 0:  # the others take the chunk size process 0 chose
-        size = int(storage.read_manifest(out)["identity"]["chunk"])
-        t0 = time.perf_counter()
-        compiled = batch.lower(size).compile()
-        compile_s = time.perf_counter() - t0
+        while auto_block and budget is not None and batch.block > 1 and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
+            # memory grows with the block: halve it as often as the estimate says, then compile to check
+            halvings = max(1, math.ceil(math.log2(program_bytes(compiled) * ndev / (MEMORY_SHARE * budget))))
+            batch = DigBatch(base, names, models, dtype, devices, block=max(1, batch.block >> halvings))
+            compiled = batch.compile()
+        block = batch.block
+        if auto_chunk:
+            size = min(block * ndev, n)
+        storage.write_manifest(out, {"identity": identity(size, block), "n_chunks": int(math.ceil(n / size))})
+        _barrier("exdyn-montecarlo-manifest")
+    compile_s = time.perf_counter() - t0
     n_chunks = int(math.ceil(n / size))
 
     mine = [c for c in range(n_chunks) if c % pcount == pid]
@@ -242,23 +254,41 @@ def run_montecarlo(
             total = sum(min(size, n - c * size) for c in todo)
             bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
                        dynamic_ncols=True)
-        for k, c in enumerate(todo):
-            start, stop = c * size, min(n, (c + 1) * size)
-            rows = sample_table(samples, start, stop)
-            values = {name: rows[name] for name in names}
-            pv, pm = padded(values, rows["model"], size)
-            v, w = batch.inputs(pv, pm)
+        # the rows of the chunks to run, in order, go through calls of the one
+        # compiled shape wherever the chunks begin and end
+        bounds = [(c, c * size, min(n, (c + 1) * size)) for c in todo]
+        order = np.concatenate([np.arange(a, b) for _, a, b in bounds])
+        offsets = np.cumsum([0] + [b - a for _, a, b in bounds])  # chunk k's rows are order[offsets[k]:offsets[k + 1]]
+        results: dict[int, dict[str, np.ndarray]] = {}
+        k = 0  # the first chunk not written yet
+        for at in range(0, len(order), batch.rows):
+            idx = order[at: at + batch.rows]
+            pv, pm = padded({name: np.asarray(samples.values[name])[idx] for name in names},
+                            np.asarray(samples.model)[idx], batch.rows)
             t1 = time.perf_counter()
-            res = jax.device_get(compiled(v, w))
+            res = batch.run_call(pv, pm)
             run_s += time.perf_counter() - t1
-            for key in OUTPUTS:
-                rows[key] = np.asarray(res[key])[: stop - start]
-            storage.write_table(storage.chunk_path(out, c, fmt), rows)
-            if on_chunk is not None:
-                on_chunk(c)
+            end = at + len(idx)
+            for j in range(k, len(bounds)):
+                lo, hi = max(at, offsets[j]), min(end, offsets[j + 1])
+                if lo >= hi:
+                    break
+                c = bounds[j][0]
+                dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in OUTPUTS})
+                for key in OUTPUTS:
+                    dest[key][lo - offsets[j]: hi - offsets[j]] = res[key][lo - at: hi - at]
+            while k < len(bounds) and offsets[k + 1] <= end:  # chunks complete after this call
+                c, a, b = bounds[k]
+                rows = sample_table(samples, a, b)
+                rows.update(results.pop(c))
+                storage.write_table(storage.chunk_path(out, c, fmt), rows)
+                k += 1
+                if on_chunk is not None:
+                    on_chunk(c)
+                if bar is not None:
+                    bar.set_postfix_str(f"chunk {k}/{len(todo)}")
             if bar is not None:
-                bar.update(stop - start)
-                bar.set_postfix_str(f"chunk {k + 1}/{len(todo)}")
+                bar.update(len(idx))
         if bar is not None:
             bar.close()
     _barrier("exdyn-montecarlo-chunks")
@@ -287,6 +317,7 @@ def run_montecarlo(
         "seed": int(seed),
         "dtype": dtype.name,
         "chunk": int(size),
+        "block": int(block),
         "chunks": n_chunks,
         "chunks_run": len(todo),
         "chunks_resumed": len(done),

@@ -230,7 +230,7 @@ def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     ))
     out = tmp_path / "flags"
     rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--duration", "1.6", "--out", str(out),
-               "--no-progress", "--no-figures", "--devices", "1", "--format", "csv"])
+               "--no-progress", "--no-figures", "--devices", "1", "--format", "csv", "--block", "8"])
     assert rc == 0
     assert (out / "chunks" / "chunk-000000.csv").exists()
     t = _table(out)
@@ -268,7 +268,7 @@ def test_diverging_digs_are_flagged_with_their_time(tmp_path):
     ))
     out = tmp_path / "div"
     rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--out", str(out),
-               "--no-progress", "--no-figures", "--devices", "1"])
+               "--no-progress", "--no-figures", "--devices", "1", "--block", "8"])
     assert rc == 0
     t = _table(out)
     diverged = t["diverged"].astype(bool)
@@ -324,23 +324,119 @@ def test_csv_is_chosen_without_pyarrow(monkeypatch):
         storage.resolve_format("parquet")
 
 
-def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_path, monkeypatch):
+def test_a_block_that_does_not_fit_memory_is_halved_and_recorded(spec_file, tmp_path, monkeypatch):
+    """The memory guard shrinks the compiled block, not the chunk (a chunk holds no
+    device memory); the run records its block, and a run asked for that block
+    gives the same bits."""
     from montecarlo import runner
     from montecarlo.spec import load_spec
 
     spec = load_spec(spec_file)
-    names = len(spec.sampled_names())
-    row = (names + 3) * 8  # bytes of one row's arguments: the sampled values and the model weights
+    row = (len(spec.sampled_names()) + 3) * 8  # bytes of one row's arguments: the sampled values and the model weights
 
     # count only the arguments, and leave room for 4 rows but not 8
     monkeypatch.setattr(runner, "program_bytes", lambda c: int(c.memory_analysis().argument_size_in_bytes))
     monkeypatch.setattr(runner, "available_memory", lambda device: int(4.5 * row / runner.MEMORY_SHARE))
-    out = tmp_path / "auto"
-    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--duration", DURATION,
-               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
-    assert rc == 0
-    assert json.loads((out / "manifest.json").read_text())["identity"]["chunk"] == 4
-    _assert_same(_table(reference_run), _table(out))
+    common = ["--spec", str(spec_file), "--n", "8", "--duration", DURATION, "--no-progress", "--no-figures", "--devices", "1"]
+    assert main(["montecarlo", *common, "--out", str(tmp_path / "auto")]) == 0
+    ident = json.loads((tmp_path / "auto" / "manifest.json").read_text())["identity"]
+    assert ident["block"] == 4 and ident["chunk"] == 4
+    assert json.loads((tmp_path / "auto" / "summary.json").read_text())["run"]["block"] == 4
+    monkeypatch.undo()
+    assert main(["montecarlo", *common, "--block", "4", "--chunk", "3", "--out", str(tmp_path / "asked")]) == 0
+    _assert_same(_table(tmp_path / "auto"), _table(tmp_path / "asked"))
+
+
+def test_every_row_of_a_call_computes_the_same_bits():
+    """Within the one compiled shape (the default block) a sample's results do not
+    depend on its row: the same call with its rows rolled gives the same
+    results, rolled, bit for bit, and one sample copied into every row gives
+    one answer. This is what lets any chunking, resumption or process split
+    put a sample anywhere in a call."""
+    from exdyn_jax import koivo1996
+    from exdyn_jax.controller import Controller
+    from exdyn_jax.reference import default_dig_plan
+    from exdyn_jax.scenario import named_gains
+    from exdyn_jax.soil import SoilContact, silty_clay_1996
+    from montecarlo.engine import DEFAULT_BLOCK, DigBase, DigBatch
+    from montecarlo.spec import default_spec_path, draw_samples, load_spec
+
+    import jax
+
+    machine, plan = koivo1996(), default_dig_plan()
+    base = DigBase(machine, plan, SoilContact(ground_height=plan.ground_height),
+                   Controller(gains=named_gains("paper-acceleration", machine), mass_offset=0.1),
+                   controller_soil=silty_clay_1996(), duration=0.2)
+    samples = draw_samples(load_spec(default_spec_path()), DEFAULT_BLOCK, seed=11)  # the shipped spec: plans per sample
+    batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64, devices=jax.local_devices()[:1])
+    assert batch.rows == DEFAULT_BLOCK
+    models = np.asarray(samples.model)
+    first = batch.run_call(samples.values, models)
+    roll = np.roll(np.arange(DEFAULT_BLOCK), 37)
+    rolled = batch.run_call({k: np.asarray(v)[roll] for k, v in samples.values.items()}, models[roll])
+    same = batch.run_call({k: np.full(DEFAULT_BLOCK, np.asarray(v)[5]) for k, v in samples.values.items()},
+                          np.full(DEFAULT_BLOCK, models[5]))
+    for k in OUTPUTS:
+        np.testing.assert_array_equal(rolled[k], first[k][roll], err_msg=k)
+        np.testing.assert_array_equal(same[k], np.full(DEFAULT_BLOCK, first[k][5]), err_msg=k)
+
+
+@pytest.mark.slow
+def test_same_bits_for_any_chunking_devices_processes_and_resume(spec_file, tmp_path, monkeypatch):
+    """40 samples in calls of 8 rows per device: the chunk sizes a user would pick,
+    1 and 2 devices, 2 processes and an interrupted, resumed run put the samples
+    in different rows of different calls; every column agrees bit for bit."""
+    import montecarlo.runner as runner_module
+
+    common = ["--spec", str(spec_file), "--n", "40", "--block", "8", "--duration", DURATION, "--no-progress",
+              "--no-figures", "--format", "csv"]
+    runs = {}
+    for chunk in (7, 16, 48, 100):
+        out = tmp_path / f"chunk{chunk}"
+        assert main(["montecarlo", *common, "--chunk", str(chunk), "--devices", "1", "--out", str(out)]) == 0
+        runs[f"1 device, chunks of {chunk}"] = out
+
+    out = tmp_path / "two-devices"
+    rc, _, err = _run_cli([*common, "--chunk", "16", "--devices", "2", "--out", str(out)])
+    assert rc == 0, err
+    assert json.loads((out / "summary.json").read_text())["run"]["devices"] == 2
+    runs["2 devices, chunks of 16"] = out
+
+    out = tmp_path / "two-processes"
+    port = _free_port()
+    dist = [*common, "--chunk", "7", "--devices", "1", "--out", str(out), "--coordinator", f"127.0.0.1:{port}",
+            "--num-processes", "2"]
+    procs = [_cli([*dist, "--process-id", str(i)]) for i in range(2)]
+    for p in procs:
+        _, e = p.communicate(timeout=300)
+        assert p.returncode == 0, e
+    assert json.loads((out / "summary.json").read_text())["run"]["processes"] == 2
+    runs["2 processes, chunks of 7"] = out
+
+    out = tmp_path / "resumed"
+    args = ["montecarlo", *common, "--chunk", "7", "--devices", "1", "--out", str(out)]
+    real = runner_module.run_montecarlo
+
+    def stop_after_chunk_1(c):
+        if c == 1:
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(runner_module, "run_montecarlo", lambda *a, **kw: real(*a, **kw, on_chunk=stop_after_chunk_1))
+        with pytest.raises(KeyboardInterrupt):
+            main(args)
+    assert main([*args, "--resume"]) == 0
+    assert json.loads((out / "summary.json").read_text())["run"]["chunks_resumed"] == 2
+    runs["resumed after 2 of 6 chunks"] = out
+
+    first, *rest = runs
+    want = _table(runs[first])
+    assert len(want["sample"]) == 40
+    for name in rest:
+        got = _table(runs[name])
+        assert list(got) == list(want), name
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name}: {k}")
 
 
 def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
@@ -365,7 +461,7 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
     base = DigBase(machine, plan, SoilContact(ground_height=plan.ground_height), Controller(gains=gains, mass_offset=0.1),
                    controller_soil=silty_clay_1996(), duration=1.6)
     samples = draw_samples(load_spec(spec_file), 4, seed=5)
-    batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64)
+    batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64, block=8)
     got = batch(samples.values, samples.model)
     for i in range(4):
         v = {k: float(a[i]) for k, a in samples.values.items()}
@@ -389,7 +485,7 @@ def test_float32_runs_match_float64(spec_file, tmp_path):
     for dtype in ("float64", "float32"):
         out = tmp_path / dtype
         rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "4", "--out", str(out),
-                   "--no-progress", "--no-figures", "--devices", "1", "--dtype", dtype])
+                   "--no-progress", "--no-figures", "--devices", "1", "--dtype", dtype, "--block", "8"])
         assert rc == 0
         tables[dtype] = _table(out)
     a, b = tables["float64"], tables["float32"]
