@@ -223,6 +223,24 @@ def _print_summary(result, spec_path) -> None:
     print(f"  written to {result.out}/ (samples.csv, summary.json, figures)")
 
 
+def _print_timing_and_classes(result) -> None:
+    """How long the user waited (the first chunk on disk, the whole run) and the
+    end-of-run table by soil class, also written to classes.csv."""
+    from montecarlo.summary import class_table
+
+    run = result.summary["run"]
+    first, total = run.get("first_chunk_s"), run.get("total_s")
+    rate = f"; {run['steps_per_s'] / 1e6:.2f} M controller steps/s" if run.get("steps_per_s") else ""
+    print(f"  first chunk written after {_fmt(first, '.1f')} s; all done in {_fmt(total, '.1f')} s{rate}")
+    t = class_table(result.table)
+    print(f"  {'soil class':14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'diverged':>9s} "
+          f"{'unreach.':>9s} {'saturated':>10s}")
+    for i, name in enumerate(t["soil_class"]):
+        p50, p90 = (None if t[k][i] != t[k][i] else float(t[k][i]) for k in ("mse_p50", "mse_p90"))
+        print(f"  {name:14s} {t['count'][i]:6d} {_fmt(p50):>10s} {_fmt(p90):>10s} {t['failed'][i]:7d} "
+              f"{t['diverged'][i]:9d} {t['unreachable'][i]:9d} {t['saturated'][i]:10d}")
+
+
 def run(args) -> int:
     """Run ``exdyn montecarlo``; returns the exit status."""
     from exdyn_jax.cli import UsageError
@@ -255,6 +273,7 @@ def run(args) -> int:
         return 2
     if result.summary is not None:
         _print_summary(result, spec_path)
+        _print_timing_and_classes(result)
     return 0
 
 

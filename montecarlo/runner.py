@@ -169,8 +169,11 @@ def run_montecarlo(
         figures: write the summary figures.
         on_chunk: called with each chunk index once its file is written.
     """
-    from montecarlo.summary import plot_summary, summarize
+    from montecarlo.host import cpu_info
+    from montecarlo.summary import class_table, plot_summary, summarize
 
+    t_start = time.perf_counter()  # the user's clock: compile, runs, files, figures
+    first_chunk_s = None
     out = Path(out)
     dtype = np.dtype(dtype)
     if dtype not in (np.float64, np.float32):
@@ -282,6 +285,8 @@ def run_montecarlo(
                 rows = sample_table(samples, a, b)
                 rows.update(results.pop(c))
                 storage.write_table(storage.chunk_path(out, c, fmt), rows)
+                if first_chunk_s is None:
+                    first_chunk_s = time.perf_counter() - t_start
                 k += 1
                 if on_chunk is not None:
                     on_chunk(c)
@@ -311,6 +316,7 @@ def run_montecarlo(
         for i, r in enumerate(("boom", "arm", "bucket"))
     }
     stats = summarize(table, sampled=list(names), limits=limits)
+    storage.write_table(out / "classes.csv", class_table(table))
     simulated = sum(min(size, n - c * size) for c in todo)
     run_info = {
         "n": int(n),
@@ -331,11 +337,14 @@ def run_montecarlo(
         "run_s": run_s,
         "digs_per_s": simulated / run_s if run_s > 0 else None,
         "steps_per_s": simulated * base.steps / run_s if run_s > 0 else None,
+        "first_chunk_s": first_chunk_s,
+        "cpu": cpu_info(),
         "base": dict(description or {}),
     }
     summary = {"run": run_info, **stats}
     if figures:
         summary["figures"] = [p.name for p in plot_summary(table, out, sampled=list(names))]
+    run_info["total_s"] = time.perf_counter() - t_start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s)
 

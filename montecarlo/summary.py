@@ -42,6 +42,7 @@ __all__ = [
     "OUTPUTS",
     "RAMS",
     "UNITS",
+    "class_table",
     "jsonable",
     "plot_summary",
     "rank_correlations",
@@ -260,6 +261,30 @@ def _check_limits(limits) -> dict[str, tuple[float, float]]:
             raise ValueError(f"limits[{r!r}]: the force limits must be positive finite numbers (N), got {(push, pull)}")
         out[r] = (push, pull)
     return out
+
+
+def class_table(table: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The end-of-run table, one row per soil class (in :data:`SOIL_CLASSES`
+    order, then ``all``): ``soil_class``, ``count``, ``mse_p50`` and ``mse_p90``
+    (rad^2, over the samples that did not fail; NaN if none) and the count of
+    each flag of :data:`FLAGS`. A table like any other (``montecarlo.storage``)."""
+    classes_col = np.asarray(table["soil_class"]).astype(str)
+    mse = np.asarray(table["mse"], dtype=float)
+    flags = {f: _as_bool(np.asarray(table[f]), f) for f in FLAGS}
+    rows = [(c, classes_col == c) for c in _groups(classes_col, tuple(SOIL_CLASSES))]
+    rows.append(("all", np.ones(classes_col.shape, bool)))
+    out: dict[str, list] = {"soil_class": [], "count": [], "mse_p50": [], "mse_p90": [], **{f: [] for f in FLAGS}}
+    for name, sel in rows:
+        good = mse[sel & ~flags["failed"] & np.isfinite(mse)]
+        p50, p90 = np.percentile(good, [50.0, 90.0]) if good.size else (np.nan, np.nan)
+        out["soil_class"].append(name)
+        out["count"].append(int(sel.sum()))
+        out["mse_p50"].append(float(p50))
+        out["mse_p90"].append(float(p90))
+        for f in FLAGS:
+            out[f].append(int(flags[f][sel].sum()))
+    return {k: np.asarray(v, dtype=str if k == "soil_class" else (float if k.startswith("mse") else np.int64))
+            for k, v in out.items()}
 
 
 def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mapping[str, tuple[float, float]] | None = None) -> dict:

@@ -498,3 +498,27 @@ def test_float32_runs_match_float64(spec_file, tmp_path):
                  "peak_force_boom": 0.1, "peak_force_arm": 0.1, "peak_force_bucket": 0.1}
     for k, rtol in tolerance.items():
         np.testing.assert_allclose(b[k][ok], a[k][ok], rtol=rtol, err_msg=k)
+
+
+def test_end_of_run_prints_the_wait_and_the_class_table(spec_file, tmp_path, capsys):
+    """The user sees when the first chunk was on disk, the whole run's time and
+    rate, and per soil class the count, MSE median and 90th percentile and the
+    flag counts; the same table is written to classes.csv."""
+    out = tmp_path / "printed"
+    assert main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "3", "--block", "8", "--duration", DURATION,
+                 "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"]) == 0
+    printed = capsys.readouterr().out
+    run = json.loads((out / "summary.json").read_text())["run"]
+    assert 0 < run["first_chunk_s"] <= run["total_s"]
+    assert f"first chunk written after {run['first_chunk_s']:.1f} s; all done in {run['total_s']:.1f} s" in printed
+    assert run["cpu"]["model"] and isinstance(run["cpu"]["vector_extensions"], list)
+    t, classes = _table(out), storage.read_table(out / "classes.csv", kinds={"soil_class": "str", "count": "int"})
+    assert list(classes["soil_class"]) == [*sorted(set(t["soil_class"]), key=["dry_sand", "soft_clay"].index), "all"]
+    for i, name in enumerate(classes["soil_class"]):
+        rows = (t["soil_class"] == name) if name != "all" else np.ones(8, bool)
+        assert classes["count"][i] == rows.sum()
+        assert classes["failed"][i] == t["failed"][rows].sum() and classes["saturated"][i] == t["saturated"][rows].sum()
+        good = t["mse"][rows & ~t["failed"]]
+        assert classes["mse_p90"][i] == pytest.approx(np.percentile(good, 90), rel=1e-15)
+        line = next(line for line in printed.splitlines() if line.split()[:1] == [name])
+        assert line.split()[1] == str(rows.sum()) and line.split()[3] == format(np.percentile(good, 90), ".3g")
