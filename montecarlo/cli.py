@@ -61,7 +61,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="samples per chunk, so memory stays flat in --n (default: sized to memory, at most 1024 per "
                         "device; a resumed run keeps its own)")
     g.add_argument("--block", type=positive_int, default=None, metavar="N",
-                   help="samples per device in each compiled call (default 1024, halved only if memory is short; "
+                   help="samples per device in each compiled call (default 512, halved only if memory is short; "
                         "results are bit-identical for one block, whatever --chunk, --devices or processes)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")

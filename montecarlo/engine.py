@@ -68,9 +68,10 @@ FLAGS = ("diverged", "saturated", "unreachable", "failed")
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
 #: rows per device of every compiled call: a multiple of the widest vector loop
-#: (so no row falls in a remainder loop) and large enough that the batched
-#: step's fixed cost per control period is spread over many samples
-DEFAULT_BLOCK = 1024
+#: (so no row falls in a remainder loop), large enough that the batched step's
+#: fixed cost per control period is spread over many samples, and small enough
+#: that the default run (1000 digs) on a two-core host fills one call
+DEFAULT_BLOCK = 512
 
 
 @dataclasses.dataclass(frozen=True)

@@ -83,6 +83,15 @@ def sample_table(samples: Samples, start: int, stop: int) -> dict[str, np.ndarra
 
 #: share of the free memory one call of the compiled block may use
 MEMORY_SHARE = 0.5
+#: what summary.json says about reproducing a run (docs/montecarlo.md; the
+#: tolerances are the tested bound and the measured spread, docs/benchmarks.md)
+REPRODUCIBILITY = {
+    "bit_identical_for_any": ["chunk", "devices", "processes", "resume"],
+    "given_the_same": ["seed", "spec", "n", "dtype", "block", "jax version", "cpu vector extensions"],
+    "otherwise_rtol_without_saturation": 1e-12,
+    "otherwise_with_saturation": "a ram at its force limit makes the dig chaotic under the clip: "
+                                 "its figures spread by up to a few per cent",
+}
 
 
 def available_memory(device) -> int | None:
@@ -339,6 +348,7 @@ def run_montecarlo(
         "steps_per_s": simulated * base.steps / run_s if run_s > 0 else None,
         "first_chunk_s": first_chunk_s,
         "cpu": cpu_info(),
+        "reproducibility": REPRODUCIBILITY,
         "base": dict(description or {}),
     }
     summary = {"run": run_info, **stats}

@@ -522,3 +522,22 @@ def test_end_of_run_prints_the_wait_and_the_class_table(spec_file, tmp_path, cap
         assert classes["mse_p90"][i] == pytest.approx(np.percentile(good, 90), rel=1e-15)
         line = next(line for line in printed.splitlines() if line.split()[:1] == [name])
         assert line.split()[1] == str(rows.sum()) and line.split()[3] == format(np.percentile(good, 90), ".3g")
+
+
+@pytest.mark.slow
+def test_another_block_agrees_to_the_stated_tolerance(reference_run, spec_file, tmp_path):
+    """Another block compiles other vector loops: the digs that never reach a ram's
+    force limit agree to the tolerance summary.json states, not to the bit (the
+    ones at a limit spread further, which these short digs do not reach)."""
+    out = tmp_path / "block16"
+    assert main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "4", "--block", "16", "--duration",
+                 DURATION, "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"]) == 0
+    stated = json.loads((out / "summary.json").read_text())["run"]["reproducibility"]
+    assert "block" in stated["given_the_same"] and "chunk" in stated["bit_identical_for_any"]
+    a, b = _table(reference_run), _table(out)
+    assert not a["saturated"].any() and not b["saturated"].any()
+    _assert_same(a, b, exact=False)  # rtol 1e-12
+    rtol = stated["otherwise_rtol_without_saturation"]
+    for k in OUTPUTS:
+        if a[k].dtype.kind == "f":
+            np.testing.assert_allclose(b[k], a[k], rtol=rtol, atol=0, err_msg=k)
