@@ -27,6 +27,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 PATHS = ("old", "new", "new-nobarrier")
 HLO_OPS = ("fusion", "conditional", "divide", "sqrt", "rsqrt", "exponential", "log-plus-one", "tanh", "multiply", "add")
@@ -90,6 +91,10 @@ def main(argv=None):
         raise SystemExit(f"--start {args.start} + --duration {args.duration} runs past the end of the dig")
     steps = n
     mesh = Mesh(np.array(devices), ("batch",))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from montecarlo.host import cpu_line
+
+    print(cpu_line())
     print(
         f"device={devices[0].platform} x{len(devices)} steps={steps} (1 ms, RK4, soil, rams, controller; "
         f"batch of soils, k_s 0.5-1.5x; record=False)"
