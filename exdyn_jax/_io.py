@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "current_umask", "write_folder"]
 
 
 def current_umask() -> int:
@@ -36,3 +40,30 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """Text version of :func:`atomic_write_bytes` (UTF-8)."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_folder(out: str | os.PathLike, writer: Callable[[Path], None]) -> list[str]:
+    """Run ``writer(tmp_dir)`` on a temporary sibling of ``out``, then move the
+    files into place: a rename of the whole folder when ``out`` does not exist,
+    else an atomic ``os.replace`` per file. Returns the names written; when
+    ``writer`` raises, nothing reaches ``out``."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        os.chmod(tmp, 0o777 & ~current_umask())
+        writer(tmp)
+        names = sorted(p.name for p in tmp.iterdir())
+        try:
+            if out.exists():
+                raise FileExistsError
+            os.rename(tmp, out)
+        except OSError:
+            out.mkdir(parents=True, exist_ok=True)
+            for name in names:
+                os.replace(tmp / name, out / name)
+            tmp.rmdir()
+        return names
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -20,16 +20,14 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 __all__ = ["build_parser", "main"]
 
-from exdyn_jax._io import current_umask
+from exdyn_jax._io import write_folder
 from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 
 SOIL_PRESET = "silty_clay_1996"
@@ -167,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     from identification.cli import add_parser as add_identify_parser
 
     add_identify_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
+
+    from identification.log_import.cli import add_parser as add_import_parser
+
+    add_import_parser(verbs, _Formatter, _positive, _non_negative, _positive_int)
     return parser
 
 
@@ -394,27 +396,8 @@ def _cast_scenario(scenario, dtype):
 
 def _write_outputs(out: Path, writer) -> list[str]:
     """Run ``writer(tmp_dir)`` on a temporary sibling of ``out``, then move the
-    files into place: a rename of the whole folder when ``out`` does not exist,
-    else an atomic ``os.replace`` per file."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        os.chmod(tmp, 0o777 & ~current_umask())
-        writer(tmp)
-        names = sorted(p.name for p in tmp.iterdir())
-        try:
-            if out.exists():
-                raise FileExistsError
-            os.rename(tmp, out)
-        except OSError:
-            out.mkdir(parents=True, exist_ok=True)
-            for name in names:
-                os.replace(tmp / name, out / name)
-            tmp.rmdir()
-        return names
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    files into place (:func:`exdyn_jax._io.write_folder`)."""
+    return write_folder(out, writer)
 
 
 def _cut_geometry(soil) -> dict[str, float]:
@@ -625,7 +608,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if args.verb is None:
         parser.print_help(sys.stderr)
-        print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite)", file=sys.stderr)
+        print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite, import)", file=sys.stderr)
         return 2
     # XLA:CPU's older kernel emitters compile our programs a third to a half
     # faster at the same speed (EXDYN_FAST_COMPILE=off); read when the backend starts
@@ -651,6 +634,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from identification.cli import run as identify
 
         return identify(args)
+    if args.verb == "import":
+        from identification.log_import.cli import run as import_logs
+
+        return import_logs(args)
     raise AssertionError(args.verb)  # pragma: no cover
 
 

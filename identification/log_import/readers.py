@@ -1,0 +1,405 @@
+"""Readers: the mapped signals of one log file as time series.
+
+Formats, recognised by the path:
+
+* ``*.mcap``: MCAP files (:mod:`mcap`), ROS 2 (CDR) or ROS 1 messages; the
+  message definitions come from the file's schemas and are decoded with
+  rosbags' type system (faster than ``mcap_ros2``'s decoder, see
+  ``docs/benchmarks.md``).
+* a folder with ``metadata.yaml`` or a ``*.db3`` file: ROS 2 bags; ``*.bag``:
+  ROS 1 bags (both through :class:`rosbags.highlevel.AnyReader`).
+* ``*.h5`` / ``*.hdf5`` / ``*.hdf``: HDF5 (:mod:`h5py`): a dataset per signal
+  (1-D, a column of a 2-D dataset, or a field of a compound dataset) with a
+  time dataset.
+* ``*.csv``: CSV with its own column names; an empty cell is "no sample" (so
+  one file may hold signals at several rates).
+
+Every reader returns a :class:`Series` per mapped signal: the stamps in s from
+the file's first stamp, the raw values (in the mapping's unit, not yet
+converted), and for ROS messages the log (receive) time too, which the clock
+checks compare with the header stamps. A missing topic, field, dataset or
+column, or a NaN, is a :class:`LogReadError` naming the file and the signal's
+address before anything is written.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from identification.log_import.mapping import UNITS, ClockSpec, SignalSpec
+
+__all__ = ["LOGS_EXTRA", "FORMATS", "LogReadError", "Series", "detect_format", "missing_extra", "read_log"]
+
+#: The optional dependency group that holds the readers.
+LOGS_EXTRA = "logs"
+#: format -> the modules it needs.
+FORMATS = {"mcap": ("mcap", "rosbags"), "ros2": ("rosbags",), "ros1": ("rosbags",), "hdf5": ("h5py",), "csv": ()}
+
+
+class LogReadError(ValueError):
+    """A log lacks a mapped signal or holds a bad value; names file and address."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Series:
+    """One signal as logged.
+
+    Attributes:
+        t: ``(n,)`` s from the file's time origin, in message order (not yet sorted).
+        values: ``(n,)`` raw values in the mapping's unit.
+        log_t: ``(n,)`` receive (log) time, s from the same origin, or ``None``.
+        origin: the file's time origin (s since the epoch for ROS logs and
+            MCAP, else the time column's own zero).
+    """
+
+    t: np.ndarray
+    values: np.ndarray
+    log_t: np.ndarray | None
+    origin: float
+
+
+def detect_format(path: str | os.PathLike) -> str | None:
+    """The format of ``path`` (a key of :data:`FORMATS`), or ``None``."""
+    p = Path(path)
+    if p.is_dir():
+        return "ros2" if (p / "metadata.yaml").is_file() or any(p.glob("*.db3")) else None
+    suffix = p.suffix.lower()
+    return {".mcap": "mcap", ".db3": "ros2", ".bag": "ros1", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5",
+            ".csv": "csv"}.get(suffix)
+
+
+def missing_extra(fmt: str) -> str | None:
+    """The first module ``fmt`` needs that is not installed, else ``None``."""
+    import importlib.util
+
+    for mod in FORMATS[fmt]:
+        if importlib.util.find_spec(mod) is None:
+            return mod
+    return None
+
+
+# ----------------------------------------------------------------------------- messages
+
+
+def _attr_path(msg, path: str):
+    obj = msg
+    for part in path.split("."):
+        if not hasattr(obj, part):
+            raise AttributeError(part)
+        obj = getattr(obj, part)
+    return obj
+
+
+class _FieldGetter:
+    """Extract one signal's raw value from a decoded message (rosbags object).
+
+    ``element`` by name looks the name up in the ``name`` list beside the
+    field (the JointState convention), remembering the index per name list.
+    """
+
+    def __init__(self, spec: SignalSpec, where: Callable[[str], str]):
+        self.spec, self.where = spec, where
+        self.field = spec.field or "data"
+        parent, _, _ = self.field.rpartition(".")
+        self.names_path = f"{parent}.name" if parent else "name"
+        self._index_of: dict[tuple, int] = {}
+
+    def __call__(self, msg) -> float:
+        spec = self.spec
+        try:
+            v = _attr_path(msg, self.field)
+        except AttributeError as exc:
+            raise LogReadError(self.where(f"no field {exc.args[0]!r} in {getattr(msg, '__msgtype__', 'the message')}"))
+        el = spec.element
+        if isinstance(el, str):
+            try:
+                names = tuple(_attr_path(msg, self.names_path))
+            except AttributeError:
+                raise LogReadError(self.where(f"name = {el!r} needs a {self.names_path!r} list beside the field")) from None
+            k = self._index_of.get(names)
+            if k is None:
+                if el not in names:
+                    raise LogReadError(self.where(f"no element named {el!r} (names: {', '.join(names) or 'none'})"))
+                k = self._index_of[names] = names.index(el)
+            el = k
+        if el is not None:
+            try:
+                v = v[el]
+            except (IndexError, TypeError):
+                n = len(v) if hasattr(v, "__len__") else 0
+                raise LogReadError(self.where(f"element {spec.element!r} out of range (the field has {n} values)")) from None
+        elif hasattr(v, "__len__"):
+            raise LogReadError(self.where(f"the field is an array of {len(v)} values: give index = K or name = NAME"))
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            raise LogReadError(self.where(f"not a number: {type(v).__name__}")) from None
+
+
+def _stamp_ns(msg) -> int | None:
+    header = getattr(msg, "header", None)
+    stamp = getattr(header, "stamp", None)
+    if stamp is None:
+        return None
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _collect_messages(path: Path, specs: Sequence[SignalSpec], clock: ClockSpec, messages, n_total: int | None,
+                      progress) -> dict[str, Series]:
+    """Decode ``messages`` (an iterable of ``(topic, log_ns, decode)`` where
+    ``decode()`` gives the message) into one :class:`Series` per spec."""
+    by_topic: dict[str, list[SignalSpec]] = defaultdict(list)
+    for s in specs:
+        by_topic[s.topic].append(s)
+    getters = {s.name: _FieldGetter(s, lambda m, s=s: f"{path}: signal {s.name} ({s.where}): {m}") for s in specs}
+    stamps: dict[str, list[int]] = {s.name: [] for s in specs}
+    logs: dict[str, list[int]] = {s.name: [] for s in specs}
+    vals: dict[str, list[float]] = {s.name: [] for s in specs}
+    bar = _progress(progress, n_total, f"reading {path.name}")
+    for topic, log_ns, decode in messages:
+        todo = by_topic.get(topic)
+        if bar is not None:
+            bar.update(1)
+        if not todo:
+            continue
+        msg = decode()
+        header_ns = _stamp_ns(msg)
+        for s in todo:
+            use_header = (s.stamp or clock.stamp) == "header" and header_ns is not None
+            stamps[s.name].append(header_ns if use_header else log_ns)
+            logs[s.name].append(log_ns)
+            vals[s.name].append(getters[s.name](msg))
+    if bar is not None:
+        bar.close()
+    for s in specs:
+        if not stamps[s.name]:
+            raise LogReadError(f"{path}: signal {s.name} ({s.where}): no messages on this topic")
+    origin_ns = min(min(v) for v in stamps.values())
+    out = {}
+    for s in specs:
+        t = (np.asarray(stamps[s.name], dtype=np.int64) - origin_ns) * 1e-9
+        lt = (np.asarray(logs[s.name], dtype=np.int64) - origin_ns) * 1e-9
+        out[s.name] = Series(t=t, values=np.asarray(vals[s.name], dtype=np.float64), log_t=lt, origin=origin_ns * 1e-9)
+    return out
+
+
+def _progress(progress, total, desc):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="msg", unit_scale=True, leave=False, mininterval=0.5, delay=1.0)
+
+
+def _check_topics(path: Path, specs: Sequence[SignalSpec], available: dict[str, str]) -> None:
+    for s in specs:
+        if s.topic is None:
+            raise LogReadError(f"{path}: signal {s.name}: no topic in the mapping (this log is a ROS/MCAP log; "
+                               f"the mapping gives {s.where})")
+        if s.topic not in available:
+            raise LogReadError(f"{path}: signal {s.name} ({s.where}): no such topic (topics: {', '.join(sorted(available))})")
+
+
+def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
+    from mcap.reader import make_reader
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    typestore = get_typestore(Stores.EMPTY)
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        if summary is None:
+            raise LogReadError(f"{path}: an MCAP file without a summary section (unfinished recording?)")
+        channels = {c.id: c for c in summary.channels.values()}
+        schemas = summary.schemas
+        available = {c.topic: schemas[c.schema_id].name if c.schema_id in schemas else "" for c in channels.values()}
+        _check_topics(path, specs, available)
+        wanted = {s.topic for s in specs}
+        deserializers = {}
+        for c in channels.values():
+            if c.topic not in wanted:
+                continue
+            schema = schemas.get(c.schema_id)
+            if schema is None or schema.encoding not in ("ros2msg", "ros1msg"):
+                raise LogReadError(f"{path}: topic {c.topic}: schema encoding "
+                                   f"{getattr(schema, 'encoding', 'none')!r} (this reader decodes ROS 1 and ROS 2 messages)")
+            msgtype = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
+            typestore.register(get_types_from_msg(schema.data.decode(), msgtype))
+            if c.message_encoding == "cdr":
+                deserializers[c.id] = (lambda data, mt=msgtype: typestore.deserialize_cdr(data, mt))
+            elif c.message_encoding == "ros1":
+                deserializers[c.id] = (lambda data, mt=msgtype: typestore.deserialize_ros1(data, mt))
+            else:
+                raise LogReadError(f"{path}: topic {c.topic}: message encoding {c.message_encoding!r} (expected cdr or ros1)")
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        total = sum(counts.get(cid, 0) for cid in deserializers) or None
+        topic_ids = {cid: channels[cid].topic for cid in deserializers}
+
+        def messages():
+            # file order, not log-time order: stamps are sorted later anyway, and
+            # the reader's time-ordered merge costs more than the decoding
+            for _, channel, message in reader.iter_messages(topics=sorted(wanted), log_time_order=False):
+                dec = deserializers[channel.id]
+                yield topic_ids[channel.id], message.log_time, (lambda d=message.data, dec=dec: dec(d))
+
+        return _collect_messages(path, specs, clock, messages(), total, progress)
+
+
+def _read_rosbag(path: Path, specs, clock, progress) -> dict[str, Series]:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as exc:  # rosbags raises its own errors for unreadable bags
+        raise LogReadError(f"{path}: cannot open the bag: {exc}") from None
+    try:
+        available = {c.topic: c.msgtype for c in reader.connections}
+        _check_topics(path, specs, available)
+        wanted = {s.topic for s in specs}
+        conns = [c for c in reader.connections if c.topic in wanted]
+        total = sum(c.msgcount for c in conns) or None
+
+        def messages():
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                yield conn.topic, log_ns, (lambda raw=raw, conn=conn: reader.deserialize(raw, conn.msgtype))
+
+        return _collect_messages(path, specs, clock, messages(), total, progress)
+    finally:
+        reader.close()
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _check_values(path: Path, s: SignalSpec, t: np.ndarray, v: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise LogReadError(f"{path}: signal {s.name} ({s.where}): not finite at t = {t[bad[0]]:.6g} s "
+                           f"({bad.size} of {v.size} samples)")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise LogReadError(f"{path}: signal {s.name}: time not finite at sample {bad[0]}")
+
+
+def _read_hdf5(path: Path, specs, clock, progress) -> dict[str, Series]:
+    import h5py
+
+    out = {}
+    with h5py.File(path, "r") as f:
+        for s in specs:
+            if s.dataset is None:
+                raise LogReadError(f"{path}: signal {s.name}: no dataset in the mapping (this log is HDF5; the mapping gives {s.where})")
+            time_name = s.time or clock.time
+            if time_name is None:
+                raise LogReadError(f"{path}: signal {s.name}: give the time dataset ([clock] time or time in the signal)")
+            for name in (s.dataset, time_name):
+                if name not in f or not isinstance(f[name], h5py.Dataset):
+                    raise LogReadError(f"{path}: signal {s.name} ({s.where}): no such dataset {name!r}")
+            ds = f[s.dataset]
+            data = ds[()]
+            if s.field is not None:
+                if data.dtype.names is None or s.field not in data.dtype.names:
+                    raise LogReadError(f"{path}: signal {s.name} ({s.where}): no field {s.field!r} in the dataset "
+                                       f"(fields: {', '.join(data.dtype.names or ()) or 'none'})")
+                data = data[s.field]
+            if isinstance(s.element, str):
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): HDF5 columns are selected by index, not name")
+            if data.ndim == 2:
+                if s.element is None:
+                    raise LogReadError(f"{path}: signal {s.name} ({s.where}): a 2-D dataset of {data.shape[1]} columns: give index = K")
+                if not s.element < data.shape[1]:
+                    raise LogReadError(f"{path}: signal {s.name} ({s.where}): index {s.element} out of range ({data.shape[1]} columns)")
+                data = data[:, s.element]
+            elif data.ndim != 1:
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): expected a 1-D or 2-D dataset, got shape {data.shape}")
+            t = np.asarray(f[time_name][()], dtype=np.float64).reshape(-1) * UNITS[clock.time_unit][1]
+            if t.shape[0] != data.shape[0]:
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): {data.shape[0]} values but {t.shape[0]} "
+                                   f"times in {time_name!r}")
+            try:
+                v = np.asarray(data, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): not numeric ({data.dtype})") from None
+            _check_values(path, s, t, v)
+            out[s.name] = Series(t=t, values=v, log_t=None, origin=0.0)
+    return _shift_origin(out)
+
+
+def _shift_origin(series: dict[str, Series]) -> dict[str, Series]:
+    origin = min(float(s.t.min()) for s in series.values() if s.t.size)
+    return {k: dataclasses.replace(s, t=s.t - origin, origin=s.origin + origin) for k, s in series.items()}
+
+
+def _read_csv(path: Path, specs, clock, progress) -> dict[str, Series]:
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise LogReadError(f"{path}: empty file") from None
+        rows = [r for r in reader if r and any(c.strip() for c in r)]
+    index = {h: j for j, h in enumerate(header)}
+    out = {}
+    for s in specs:
+        if s.column is None:
+            raise LogReadError(f"{path}: signal {s.name}: no column in the mapping (this log is CSV; the mapping gives {s.where})")
+        time_name = s.time or clock.time or "t"
+        for name in (s.column, time_name):
+            if name not in index:
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): no column {name!r} (header: {', '.join(header)})")
+        jt, jv = index[time_name], index[s.column]
+        t, v = [], []
+        for k, r in enumerate(rows):
+            cell = r[jv].strip() if jv < len(r) else ""
+            if not cell:
+                continue  # no sample of this signal in this row
+            tc = r[jt].strip() if jt < len(r) else ""
+            try:
+                t.append(float(tc))
+                v.append(float(cell))
+            except ValueError:
+                raise LogReadError(f"{path}: row {k + 2}, column {s.column!r} or {time_name!r}: not a number: "
+                                   f"{cell!r} / {tc!r}") from None
+        if not t:
+            raise LogReadError(f"{path}: signal {s.name} ({s.where}): the column has no values")
+        ta = np.asarray(t) * UNITS[clock.time_unit][1]
+        va = np.asarray(v)
+        _check_values(path, s, ta, va)
+        out[s.name] = Series(t=ta, values=va, log_t=None, origin=0.0)
+    return _shift_origin(out)
+
+
+_READERS = {"mcap": _read_mcap, "ros2": _read_rosbag, "ros1": _read_rosbag, "hdf5": _read_hdf5, "csv": _read_csv}
+
+
+def read_log(path: str | os.PathLike, specs: Sequence[SignalSpec], clock: ClockSpec, *,
+             progress: bool = False) -> dict[str, Series]:
+    """The raw :class:`Series` of every spec from one log file.
+
+    Args:
+        path: the log (see the module docstring for the formats).
+        specs: the mapped signals.
+        clock: the mapping's clock (stamp choice, time column/dataset and unit).
+        progress: show a progress bar while decoding messages.
+
+    Raises:
+        LogReadError: unknown format, missing topic/field/dataset/column, NaN.
+    """
+    path = Path(path)
+    fmt = detect_format(path)
+    if fmt is None:
+        raise LogReadError(f"{path}: unknown log format (expected .mcap, a ROS 2 bag folder or .db3, .bag, .h5/.hdf5, .csv)")
+    out = _READERS[fmt](path, list(specs), clock, progress)
+    for s in specs:
+        if fmt in ("mcap", "ros1", "ros2"):
+            _check_values(path, s, out[s.name].t, out[s.name].values)
+    return out
