@@ -110,6 +110,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
     g.add_argument("--rate", type=positive, default=None, metavar="HZ", help="resample every log to this rate (default: keep)")
+    g.add_argument("--map", default=None, metavar="FILE",
+                   help="LOGs are machine logs (MCAP, ROS bags, HDF5, CSV): import them with this mapping file into "
+                        "--out/imported first (see 'exdyn import --help')")
     g.add_argument("--smoothing", choices=("savgol", "spline"), default="savgol", help="how qd, qdd are obtained from the angles")
     g.add_argument("--smoothing-window", type=positive, default=0.1, metavar="S", help="Savitzky-Golay window, s")
     g.add_argument("--smoothing-order", type=positive_int, default=3, metavar="N", help="Savitzky-Golay polynomial order (>= 2)")
@@ -197,6 +200,12 @@ def _prepare(args):
     if args.smoothing == "savgol" and args.smoothing_order < 2:
         raise UsageError(f"--smoothing-order {args.smoothing_order}: must be >= 2 (qdd needs a quadratic)")
     paths = [Path(p) for p in args.logs] or example_logs()
+    if args.map is not None:  # machine logs: imported into --out/imported first, then fitted
+        from identification.log_import.cli import import_for_identify
+
+        if not args.logs:
+            raise UsageError("--map: give the machine logs (LOG...) to import")
+        paths = import_for_identify(paths, args.map, Path(args.out), rate=args.rate)
     for p in paths:
         if not p.is_file():
             raise UsageError(f"LOG {p}: no such file")

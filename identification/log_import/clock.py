@@ -42,6 +42,10 @@ __all__ = [
 ]
 
 
+#: Stamps closer than this are the same time (ROS and MCAP stamps are in ns).
+_STAMP_RESOLUTION_S = 1e-9
+
+
 class ClockError(ValueError):
     """The stamps of a signal cannot be put on one clock (a clock jump...)."""
 
@@ -146,9 +150,12 @@ def sample_clock(spans: list[tuple[float, float]], rate_hz: float) -> np.ndarray
 
 def resample(ticks: np.ndarray, t: np.ndarray, values: np.ndarray, *, hold: bool) -> np.ndarray:
     """``values`` ``(n,)`` at ``t`` ``(n,)`` on ``ticks`` ``(N,)``: linear
-    interpolation, or with ``hold`` the latest value at or before each tick."""
+    interpolation, or with ``hold`` the latest value at or before each tick
+    (a message stamped within a nanosecond after a tick counts as at it)."""
     if hold:
-        k = np.searchsorted(t, ticks, side="right") - 1
+        # the clock's ticks and nanosecond stamps differ by rounding; a command
+        # sent at a tick's time must act from that tick, not the next
+        k = np.searchsorted(t, ticks + _STAMP_RESOLUTION_S, side="right") - 1
         return values[np.clip(k, 0, t.shape[0] - 1)]
     return np.interp(ticks, t, values)
 
@@ -157,7 +164,8 @@ def gap_mask(ticks: np.ndarray, gaps: list[Finding]) -> np.ndarray:
     """``(N,)`` bool: ticks outside every gap (a tick strictly inside a gap has no data)."""
     ok = np.ones(ticks.shape[0], bool)
     for g in gaps:
-        ok &= ~((ticks > g.t) & (ticks < g.t + g.duration))
+        eps = _STAMP_RESOLUTION_S  # the samples at the gap's ends are data
+        ok &= ~((ticks > g.t + eps) & (ticks < g.t + g.duration - eps))
     return ok
 
 
@@ -181,7 +189,8 @@ def pad_mask(ticks: np.ndarray, mask: np.ndarray, pad_s: float, min_duration_s: 
     for i0, i1 in runs(mask, 1):
         if ticks[i1 - 1] - ticks[i0] < min_duration_s:
             continue
-        out |= (ticks >= ticks[i0] - pad_s) & (ticks <= ticks[i1 - 1] + pad_s)
+        slack = 1e-9 * max(1.0, abs(float(ticks[-1])))  # a tick exactly pad_s away stays in despite rounding
+        out |= (ticks >= ticks[i0] - pad_s - slack) & (ticks <= ticks[i1 - 1] + pad_s + slack)
     return out
 
 

@@ -3,9 +3,10 @@
 Formats, recognised by the path:
 
 * ``*.mcap``: MCAP files (:mod:`mcap`), ROS 2 (CDR) or ROS 1 messages; the
-  message definitions come from the file's schemas and are decoded with
-  rosbags' type system (faster than ``mcap_ros2``'s decoder, see
-  ``docs/benchmarks.md``).
+  message definitions come from the file's schemas and register with rosbags'
+  type system. ROS 2 messages of a repeating layout are decoded a chunk at a
+  time (:mod:`~identification.log_import.cdr_batch`), the others one by one by
+  rosbags' deserializer (see ``docs/benchmarks.md``).
 * a folder with ``metadata.yaml`` or a ``*.db3`` file: ROS 2 bags; ``*.bag``:
   ROS 1 bags (both through :class:`rosbags.highlevel.AnyReader`).
 * ``*.h5`` / ``*.hdf5`` / ``*.hdf``: HDF5 (:mod:`h5py`): a dataset per signal
@@ -27,7 +28,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
-from collections import defaultdict
+import struct
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -151,51 +152,129 @@ def _stamp_ns(msg) -> int | None:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _collect_messages(path: Path, specs: Sequence[SignalSpec], clock: ClockSpec, messages, n_total: int | None,
-                      progress) -> dict[str, Series]:
-    """Decode ``messages`` (an iterable of ``(topic, log_ns, decode)`` where
-    ``decode()`` gives the message) into one :class:`Series` per spec."""
-    by_topic: dict[str, list[SignalSpec]] = defaultdict(list)
+class _Samples:
+    """One signal's samples as they are decoded, batch by batch or one by one,
+    with the message's position in the file (the message order, which the
+    clock checks need, survives batches decoded out of file order)."""
+
+    def __init__(self):
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.one: tuple[list, list, list, list] = ([], [], [], [])
+
+    def add_batch(self, order, stamp_ns, log_ns, values) -> None:
+        self.parts.append((np.asarray(order, np.int64), np.asarray(stamp_ns, np.int64), np.asarray(log_ns, np.int64),
+                           np.asarray(values, np.float64)))
+
+    def add_one(self, order: int, stamp_ns: int, log_ns: int, value: float) -> None:
+        for lst, v in zip(self.one, (order, stamp_ns, log_ns, value)):
+            lst.append(v)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        parts = self.parts + ([tuple(np.asarray(x) for x in self.one)] if self.one[0] else [])
+        if not parts:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        order, stamp, log, val = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        k = np.argsort(order, kind="stable")
+        return stamp[k].astype(np.int64), log[k].astype(np.int64), val[k].astype(np.float64)
+
+
+def _series_from_samples(path: Path, specs: Sequence[SignalSpec], samples: dict[str, _Samples]) -> dict[str, Series]:
+    arrays = {s.name: samples[s.name].arrays() for s in specs}
     for s in specs:
-        by_topic[s.topic].append(s)
-    getters = {s.name: _FieldGetter(s, lambda m, s=s: f"{path}: signal {s.name} ({s.where}): {m}") for s in specs}
-    stamps: dict[str, list[int]] = {s.name: [] for s in specs}
-    logs: dict[str, list[int]] = {s.name: [] for s in specs}
-    vals: dict[str, list[float]] = {s.name: [] for s in specs}
-    bar = _progress(progress, n_total, f"reading {path.name}")
-    for topic, log_ns, decode in messages:
-        todo = by_topic.get(topic)
-        if bar is not None:
-            bar.update(1)
-        if not todo:
-            continue
-        msg = decode()
-        header_ns = _stamp_ns(msg)
-        for s in todo:
-            use_header = (s.stamp or clock.stamp) == "header" and header_ns is not None
-            stamps[s.name].append(header_ns if use_header else log_ns)
-            logs[s.name].append(log_ns)
-            vals[s.name].append(getters[s.name](msg))
-    if bar is not None:
-        bar.close()
-    for s in specs:
-        if not stamps[s.name]:
+        if arrays[s.name][0].size == 0:
             raise LogReadError(f"{path}: signal {s.name} ({s.where}): no messages on this topic")
-    origin_ns = min(min(v) for v in stamps.values())
+    origin_ns = min(int(a[0].min()) for a in arrays.values())
     out = {}
     for s in specs:
-        t = (np.asarray(stamps[s.name], dtype=np.int64) - origin_ns) * 1e-9
-        lt = (np.asarray(logs[s.name], dtype=np.int64) - origin_ns) * 1e-9
-        out[s.name] = Series(t=t, values=np.asarray(vals[s.name], dtype=np.float64), log_t=lt, origin=origin_ns * 1e-9)
+        stamp, log, val = arrays[s.name]
+        out[s.name] = Series(t=(stamp - origin_ns) * 1e-9, values=val, log_t=(log - origin_ns) * 1e-9,
+                             origin=origin_ns * 1e-9)
     return out
 
 
-def _progress(progress, total, desc):
+class _TopicDecoder:
+    """The signals of one topic from its messages, one message at a time
+    (the library's deserializer) or, for ROS 2 messages, a batch at a time
+    (:mod:`identification.log_import.cdr_batch`)."""
+
+    def __init__(self, path: Path, specs: list[SignalSpec], clock: ClockSpec, samples: dict[str, _Samples],
+                 deserialize, typestore=None, msgtype: str | None = None):
+        self.path, self.specs, self.clock, self.samples = path, specs, clock, samples
+        self.deserialize, self.typestore, self.msgtype = deserialize, typestore, msgtype
+        self.getters = [_FieldGetter(s, lambda m, s=s: f"{path}: signal {s.name} ({s.where}): {m}") for s in specs]
+        self.use_header = [(s.stamp or clock.stamp) == "header" for s in specs]
+        self.layouts: dict[int, object] = {}  # payload size -> layout and leaf paths, or None
+
+    def one(self, order: int, log_ns: int, data) -> None:
+        msg = self.deserialize(data)
+        header_ns = _stamp_ns(msg)
+        for s, get, use_header in zip(self.specs, self.getters, self.use_header):
+            self.samples[s.name].add_one(order, header_ns if use_header and header_ns is not None else log_ns, log_ns, get(msg))
+
+    def _plan(self, payload: bytes):
+        """A layout for messages of this payload's size with the leaf path of every
+        signal, checked against the library's decoding of ``payload``; else None."""
+        from identification.log_import.cdr_batch import message_layout, same_layout
+
+        layout = message_layout(self.typestore, self.msgtype, payload)
+        if layout is None or not same_layout(layout, self.deserialize(payload), payload):
+            return None
+        paths = []
+        for s in self.specs:
+            field = s.field or "data"
+            el = s.element
+            if isinstance(el, str):
+                parent, _, _ = field.rpartition(".")
+                prefix = f"{parent}.name" if parent else "name"
+                names = [layout.strings.get(f"{prefix}[{i}]") for i in range(layout.lengths.get(prefix, 0))]
+                if el not in names:
+                    return None  # the one-by-one path names the error
+                el = names.index(el)
+            leaf = field if el is None else f"{field}[{el}]"
+            if leaf not in layout.leaves:
+                return None
+            paths.append(leaf)
+        stamp = ("header.stamp.sec", "header.stamp.nanosec")
+        has_stamp = all(p in layout.leaves for p in stamp)
+        return layout, paths, has_stamp
+
+    def batch(self, buffer: np.ndarray, order: np.ndarray, log_ns: np.ndarray, offsets: np.ndarray,
+              sizes: np.ndarray, raw: bytes) -> None:
+        """Messages at ``offsets`` (with ``sizes`` bytes) of ``buffer`` (``raw`` as uint8)."""
+        from identification.log_import.cdr_batch import decode_batch, field_values
+
+        for size in np.unique(sizes):
+            sel = np.flatnonzero(sizes == size)
+            first = int(offsets[sel[0]])
+            if int(size) not in self.layouts:
+                self.layouts[int(size)] = self._plan(raw[first:first + int(size)])
+            plan = self.layouts[int(size)]
+            if plan is None:
+                for k in sel:
+                    self.one(int(order[k]), int(log_ns[k]), raw[int(offsets[k]):int(offsets[k] + size)])
+                continue
+            layout, paths, has_stamp = plan
+            rows, ok = decode_batch(buffer, offsets[sel], layout)
+            good = sel[ok]
+            if good.size:
+                rows_ok = rows[ok]
+                header_ns = None
+                if has_stamp:
+                    header_ns = (field_values(rows_ok, layout, "header.stamp.sec").astype(np.int64) * 1_000_000_000
+                                 + field_values(rows_ok, layout, "header.stamp.nanosec").astype(np.int64))
+                for s, leaf, use_header in zip(self.specs, paths, self.use_header):
+                    stamps = header_ns if use_header and header_ns is not None else log_ns[good]
+                    self.samples[s.name].add_batch(order[good], stamps, log_ns[good], field_values(rows_ok, layout, leaf))
+            for k in sel[~ok]:  # another layout of the same size (other names, other lengths)
+                self.one(int(order[k]), int(log_ns[k]), raw[int(offsets[k]):int(offsets[k] + size)])
+
+
+def _progress(progress, total, desc, unit="msg"):
     if not progress:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="msg", unit_scale=True, leave=False, mininterval=0.5, delay=1.0)
+    return tqdm(total=total, desc=desc, unit=unit, unit_scale=True, leave=False, mininterval=0.5, delay=1.0)
 
 
 def _check_topics(path: Path, specs: Sequence[SignalSpec], available: dict[str, str]) -> None:
@@ -207,24 +286,33 @@ def _check_topics(path: Path, specs: Sequence[SignalSpec], available: dict[str, 
             raise LogReadError(f"{path}: signal {s.name} ({s.where}): no such topic (topics: {', '.join(sorted(available))})")
 
 
+_RECORD = struct.Struct("<BQ")  # MCAP record: opcode, content length
+_MESSAGE = struct.Struct("<HIQQ")  # MCAP message: channel id, sequence, log time, publish time
+_MESSAGE_OPCODE = 0x05
+
+
 def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
     from mcap.reader import make_reader
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     typestore = get_typestore(Stores.EMPTY)
+    samples = {s.name: _Samples() for s in specs}
     with path.open("rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
+        try:
+            summary = make_reader(fh).get_summary()
+        except Exception as exc:  # the mcap package's own errors for a damaged file
+            raise LogReadError(f"{path}: cannot read the MCAP file: {exc}") from None
         if summary is None:
             raise LogReadError(f"{path}: an MCAP file without a summary section (unfinished recording?)")
-        channels = {c.id: c for c in summary.channels.values()}
-        schemas = summary.schemas
+        channels, schemas = summary.channels, summary.schemas
         available = {c.topic: schemas[c.schema_id].name if c.schema_id in schemas else "" for c in channels.values()}
         _check_topics(path, specs, available)
-        wanted = {s.topic for s in specs}
-        deserializers = {}
+        decoders: dict[int, _TopicDecoder] = {}
         for c in channels.values():
-            if c.topic not in wanted:
+            on_topic = [s for s in specs if s.topic == c.topic]
+            if not on_topic:
                 continue
             schema = schemas.get(c.schema_id)
             if schema is None or schema.encoding not in ("ros2msg", "ros1msg"):
@@ -233,23 +321,64 @@ def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
             msgtype = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
             typestore.register(get_types_from_msg(schema.data.decode(), msgtype))
             if c.message_encoding == "cdr":
-                deserializers[c.id] = (lambda data, mt=msgtype: typestore.deserialize_cdr(data, mt))
+                dec = (lambda data, mt=msgtype: typestore.deserialize_cdr(bytes(data), mt))
             elif c.message_encoding == "ros1":
-                deserializers[c.id] = (lambda data, mt=msgtype: typestore.deserialize_ros1(data, mt))
+                dec = (lambda data, mt=msgtype: typestore.deserialize_ros1(bytes(data), mt))
             else:
                 raise LogReadError(f"{path}: topic {c.topic}: message encoding {c.message_encoding!r} (expected cdr or ros1)")
-        counts = summary.statistics.channel_message_counts if summary.statistics else {}
-        total = sum(counts.get(cid, 0) for cid in deserializers) or None
-        topic_ids = {cid: channels[cid].topic for cid in deserializers}
+            decoders[c.id] = _TopicDecoder(path, on_topic, clock, samples, dec,
+                                           typestore if c.message_encoding == "cdr" else None, msgtype)
+        batchable = {cid for cid, d in decoders.items() if d.typestore is not None}
+        fh.seek(0)
+        bar = _progress(progress, fh.seek(0, 2) or None, f"reading {path.name}", unit="B")
+        fh.seek(0)
+        order_base = 0
+        for record in StreamReader(fh, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                stream, n = get_chunk_data_stream(record)
+                raw = stream.read(n)
+                _mcap_chunk(raw, decoders, batchable, order_base)
+                order_base += 1 << 40  # positions within a chunk stay below this
+                if bar is not None:
+                    bar.update(len(record.data))
+            elif isinstance(record, Message) and record.channel_id in decoders:
+                decoders[record.channel_id].one(order_base, record.log_time, record.data)
+                order_base += 1
+        if bar is not None:
+            bar.close()
+    return _series_from_samples(path, specs, samples)
 
-        def messages():
-            # file order, not log-time order: stamps are sorted later anyway, and
-            # the reader's time-ordered merge costs more than the decoding
-            for _, channel, message in reader.iter_messages(topics=sorted(wanted), log_time_order=False):
-                dec = deserializers[channel.id]
-                yield topic_ids[channel.id], message.log_time, (lambda d=message.data, dec=dec: dec(d))
 
-        return _collect_messages(path, specs, clock, messages(), total, progress)
+def _mcap_chunk(raw: bytes, decoders: dict, batchable: set, order_base: int) -> None:
+    """The message records of one decompressed MCAP chunk, by channel."""
+    cids, logs, offsets, sizes = [], [], [], []
+    pos, end = 0, len(raw)
+    record, message = _RECORD.unpack_from, _MESSAGE.unpack_from
+    while pos < end:
+        opcode, length = record(raw, pos)
+        pos += 9
+        if opcode == _MESSAGE_OPCODE:
+            cid, _seq, log_ns, _pub = message(raw, pos)
+            if cid in decoders:
+                cids.append(cid)
+                logs.append(log_ns)
+                offsets.append(pos + _MESSAGE.size)
+                sizes.append(length - _MESSAGE.size)
+        pos += length
+    if not cids:
+        return
+    cids_a, logs_a = np.asarray(cids), np.asarray(logs, np.int64)
+    offsets_a, sizes_a = np.asarray(offsets, np.int64), np.asarray(sizes, np.int64)
+    order = order_base + offsets_a
+    buffer = np.frombuffer(raw, np.uint8)
+    for cid in np.unique(cids_a):
+        sel = np.flatnonzero(cids_a == cid)
+        dec = decoders[int(cid)]
+        if int(cid) in batchable:
+            dec.batch(buffer, order[sel], logs_a[sel], offsets_a[sel], sizes_a[sel], raw)
+        else:
+            for k in sel:
+                dec.one(int(order[k]), int(logs_a[k]), raw[int(offsets_a[k]):int(offsets_a[k] + sizes_a[k])])
 
 
 def _read_rosbag(path: Path, specs, clock, progress) -> dict[str, Series]:
@@ -264,15 +393,22 @@ def _read_rosbag(path: Path, specs, clock, progress) -> dict[str, Series]:
     try:
         available = {c.topic: c.msgtype for c in reader.connections}
         _check_topics(path, specs, available)
-        wanted = {s.topic for s in specs}
-        conns = [c for c in reader.connections if c.topic in wanted]
-        total = sum(c.msgcount for c in conns) or None
-
-        def messages():
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                yield conn.topic, log_ns, (lambda raw=raw, conn=conn: reader.deserialize(raw, conn.msgtype))
-
-        return _collect_messages(path, specs, clock, messages(), total, progress)
+        samples = {s.name: _Samples() for s in specs}
+        decoders = {}
+        for c in reader.connections:
+            on_topic = [s for s in specs if s.topic == c.topic]
+            if on_topic:
+                decoders[c.id] = _TopicDecoder(path, on_topic, clock, samples,
+                                               lambda raw, mt=c.msgtype: reader.deserialize(raw, mt))
+        conns = [c for c in reader.connections if c.id in decoders]
+        bar = _progress(progress, sum(c.msgcount for c in conns) or None, f"reading {path.name}")
+        for k, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
+            decoders[conn.id].one(k, log_ns, raw)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        return _series_from_samples(path, specs, samples)
     finally:
         reader.close()
 
