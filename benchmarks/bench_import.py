@@ -11,7 +11,13 @@ import's). The topics, all at ``--rate`` (200 Hz by default), 10 signals:
 * ``/pressures`` (``std_msgs/Float64MultiArray``): six chamber pressures, bar;
 * ``/swing`` (``std_msgs/Float64``): the swing angle, rad (an extra column).
 
-Run: ``python benchmarks/bench_import.py [--hours 1] [--rate 200] [--log /tmp/bench_import.mcap]``.
+With ``--compare-minutes M`` it also times, on an M-minute log of the same
+topics, the message-by-message decoding: the same import with the batch
+decoder switched off (rosbags' deserializer for every message), and
+``mcap_ros2``'s own decoder iterating over the messages (decoding only).
+
+Run: ``python benchmarks/bench_import.py [--hours 1] [--rate 200] [--log /tmp/bench_import.mcap]
+[--compare-minutes 3]``.
 Prints the time, samples, signals, messages per second and the CPU model;
 results are recorded in ``docs/benchmarks.md``.
 """
@@ -102,6 +108,8 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=1.0, help="length of the log, h")
     ap.add_argument("--rate", type=float, default=200.0, help="message rate of every topic, Hz")
     ap.add_argument("--log", default=None, help="MCAP file to use (written when missing; default: a temporary file)")
+    ap.add_argument("--compare-minutes", type=float, default=0.0,
+                    help="also time message-by-message decoding on a log this long, min (0: skip)")
     args = ap.parse_args()
 
     import jax
@@ -131,6 +139,41 @@ def main() -> None:
     print(f"import: {wall:.2f} s, {samples} samples, {len(mapping.signals)} signals, {messages} messages, "
           f"{messages / wall:,.0f} messages/s")
     print(f"CPU: {cpu_model()}")
+    if args.compare_minutes > 0:
+        compare(tmp, args.compare_minutes * 60.0, args.rate, mapping)
+
+
+def compare(tmp: Path, seconds: float, rate: float, mapping) -> None:
+    """Message-by-message decoding on a shorter log: our pipeline without the
+    batch decoder, and mcap_ros2's decoder alone."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    import identification.log_import.cdr_batch as cdr_batch
+    from identification.log_import import import_logs
+
+    log = tmp / "compare.mcap"
+    n = write_log(log, seconds, rate)
+    t0 = time.perf_counter()
+    import_logs([log], mapping)
+    batch = time.perf_counter() - t0
+    walk = cdr_batch.message_layout
+    cdr_batch.message_layout = lambda *a: None  # no layout: every message through rosbags' deserializer
+    try:
+        t0 = time.perf_counter()
+        import_logs([log], mapping)
+        one_by_one = time.perf_counter() - t0
+    finally:
+        cdr_batch.message_layout = walk
+    t0 = time.perf_counter()
+    with open(log, "rb") as fh:
+        for _ in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(log_time_order=False):
+            pass
+    mcap_ros2 = time.perf_counter() - t0
+    print(f"compare on {seconds / 60:g} min ({n} messages):")
+    for label, wall in (("import, batch decoding", batch), ("import, rosbags per message", one_by_one),
+                        ("mcap_ros2 decoder alone (no import)", mcap_ros2)):
+        print(f"  {label:38s} {wall:7.2f} s  {n / wall:>10,.0f} messages/s")
 
 
 if __name__ == "__main__":
