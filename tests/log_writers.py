@@ -4,7 +4,8 @@ A log is described neutrally as topics (:class:`Topic`): a message kind
 (``joint_state``, ``multi`` for Float64MultiArray, ``float64``, ``named`` for
 a message with named float fields), the header stamps and the values, and
 optionally receive times that differ from the stamps. :func:`write_mcap`
-(mcap + mcap-ros2-support), :func:`write_ros2_bag` and :func:`write_ros1_bag`
+(mcap + mcap-ros2-support), :func:`write_mcap_ros1` (mcap with rosbags' ROS 1
+serializer), :func:`write_ros2_bag` and :func:`write_ros1_bag`
 (rosbags writers), :func:`write_hdf5` (h5py) and :func:`write_csv` turn it into
 a file.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Topic", "write_csv", "write_hdf5", "write_mcap", "write_ros1_bag", "write_ros2_bag", "EPOCH_NS"]
+__all__ = ["EPOCH_NS", "Topic", "write_csv", "write_hdf5", "write_mcap", "write_mcap_ros1", "write_ros1_bag", "write_ros2_bag"]
 
 #: Stamps start here (a realistic wall-clock epoch), ns.
 EPOCH_NS = 1_766_000_000_000_000_000
@@ -75,6 +76,33 @@ def _as_dict(topic: Topic, k: int, ns: int) -> dict:
     if topic.kind == "float64":
         return {"data": row[0]}
     return {"header": {"stamp": stamp, "frame_id": ""}, **dict(zip(topic.names, row))}
+
+
+def write_mcap_ros1(path: Path, topics: list[Topic]) -> Path:
+    """An MCAP file with ROS 1 messages: mcap's writer, rosbags' ROS 1 serializer
+    and message definitions, messages in receive-time order."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    events = []
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros1", library="exdyn tests")
+        for topic in topics:
+            mt = _KIND_TYPE[topic.kind]
+            text, _md5 = ts.generate_msgdef(mt)
+            schema = w.register_schema(name=mt.replace("/msg/", "/"), encoding="ros1msg", data=text.encode())
+            channel = w.register_channel(topic=topic.name, message_encoding="ros1", schema_id=schema)
+            stamps, recv = topic.ns(topic.stamps), topic.ns(topic.receive if topic.receive is not None else topic.stamps)
+            for k in range(len(stamps)):
+                data = ts.serialize_ros1(_rosbags_message(ts, topic, k, stamps[k], ros1=True), mt)
+                events.append((recv[k], channel, data))
+        events.sort(key=lambda e: e[0])
+        for recv, channel, data in events:
+            w.add_message(channel_id=channel, log_time=recv, publish_time=recv, data=bytes(data))
+        w.finish()
+    return path
 
 
 def write_mcap(path: Path, topics: list[Topic]) -> Path:

@@ -19,7 +19,7 @@ import pytest
 from exdyn_jax import cli
 from exdyn_jax.records import read_record
 from identification.examples import EXAMPLE_DIR
-from log_writers import Topic, write_csv, write_hdf5, write_mcap, write_ros1_bag, write_ros2_bag
+from log_writers import Topic, write_csv, write_hdf5, write_mcap, write_mcap_ros1, write_ros1_bag, write_ros2_bag
 
 pytest.importorskip("mcap_ros2")
 pytest.importorskip("rosbags")
@@ -28,7 +28,7 @@ pytest.importorskip("h5py")
 DIG = EXAMPLE_DIR / "dig_h30" / "record.csv"
 PRESSURES = ("p_head_boom", "p_rod_boom", "p_head_arm", "p_rod_arm", "p_head_bucket", "p_rod_bucket")
 JOINT_NAMES = ("boom_joint", "arm_joint", "bucket_joint")
-WRITERS = {"mcap": (write_mcap, "log.mcap"), "ros2": (write_ros2_bag, "log_bag"), "ros1": (write_ros1_bag, "log.bag"),
+WRITERS = {"mcap": (write_mcap, "log.mcap"), "mcap_ros1": (write_mcap_ros1, "log.mcap"), "ros2": (write_ros2_bag, "log_bag"), "ros1": (write_ros1_bag, "log.bag"),
            "hdf5": (write_hdf5, "log.h5"), "csv": (write_csv, "log.csv")}
 
 
@@ -63,7 +63,7 @@ def example_topics(rec) -> list[Topic]:
 
 def address(fmt: str, topic: str, k: int, *, name: str | None = None, field: str = "data") -> str:
     """The mapping keys of value ``k`` of ``topic`` in a log of format ``fmt``."""
-    if fmt in ("mcap", "ros2", "ros1"):
+    if fmt in ("mcap", "mcap_ros1", "ros2", "ros1"):
         el = f'name = "{name}"' if name else f"index = {k}"
         return f'topic = "{topic}"\nfield = "{field}"\n{el}\n'
     if fmt == "hdf5":
@@ -81,7 +81,7 @@ def mapping_text(fmt: str, *, extra: str = "", clock: str = "rate_hz = 200\n", t
     sig = {j: address(fmt, "/joint_states", k, name=JOINT_NAMES[k], field="position") + f'unit = "{theta_unit}"\n'
            for k, j in enumerate(("theta2", "theta3", "theta4"))}
     sig.update({p: address(fmt, "/pressures", k) + 'unit = "bar"\n' for k, p in enumerate(PRESSURES)})
-    sig["swing"] = (address(fmt, "/swing", 0).replace("index = 0\n", "") if fmt in ("mcap", "ros2", "ros1")
+    sig["swing"] = (address(fmt, "/swing", 0).replace("index = 0\n", "") if fmt in ("mcap", "mcap_ros1", "ros2", "ros1")
                     else address(fmt, "/swing", 0)) + 'unit = "rad"\ndescription = "swing angle"\n'
     sig["spool_boom"] = address(fmt, "/spool", 0) + "hold = true\n"
     sig.update(signals or {})
@@ -120,7 +120,7 @@ def test_round_trip_through_each_format(tmp_path, dig, fmt):
     side = json.loads((out / f"{rec.path.stem}.json").read_text())
     assert side["cut_depth_m"] == 0.3 and side["source"] == "import"
     assert side["units"]["swing"] == "rad" and side["extra_columns"]["swing"] == "swing angle"
-    assert side["imported_from"]["format"] == fmt
+    assert side["imported_from"]["format"] == fmt.replace("mcap_ros1", "mcap")
     report = json.loads((out / "import_report.json").read_text())["logs"][0]
     assert report["signals"]["p_head_boom"]["rate_hz"] == 100.0 and report["signals"]["swing"]["rate_hz"] == 50.0
     assert report["findings"] == []
@@ -299,6 +299,50 @@ def test_joint_angles_from_ram_lengths_and_inclinations(tmp_path, dig):
     assert code == 0, stderr
     rec = read_record(tmp_path / "out" / "log.csv")
     np.testing.assert_allclose(rec.q, dig.q, atol=1e-9)
+
+
+def test_named_fields_offset_and_sign(tmp_path, dig):
+    """Pressures in a message with one named field per chamber; a boom encoder
+    that counts the other way from 10 degrees; a compound HDF5 dataset."""
+    names = tuple(p.replace("p_", "") for p in PRESSURES)
+    topics = example_topics(dig)
+    topics[0] = Topic("/joint_states", "joint_state", dig.t,
+                      np.degrees(dig.q) * [-1, 1, 1] + [10, 0, 0], JOINT_NAMES)  # raw = 10 - theta2 (deg)
+    topics[1] = Topic("/pressures", "named", dig.t[::2], pressure_table(dig)[::2] / 1e6, names)  # MPa
+    signals = {p: f'topic = "/pressures"\nfield = "{n}"\nunit = "MPa"\n' for p, n in zip(PRESSURES, names)}
+    signals["theta2"] = 'topic = "/joint_states"\nfield = "position"\nname = "boom_joint"\nunit = "deg"\nsign = -1\noffset = 10\n'
+    log, map_path = write_log(tmp_path, "mcap", topics, signals=signals)
+    code, _, stderr = run_main(["import", log, "--map", map_path, "--out", tmp_path / "out"])
+    assert code == 0, stderr
+    rec = read_record(tmp_path / "out" / "log.csv")
+    np.testing.assert_allclose(rec.q, dig.q, atol=1e-12)
+    np.testing.assert_allclose(pressure_table(rec)[::2], pressure_table(dig)[::2], rtol=1e-10)
+
+    import h5py
+
+    table = np.zeros(dig.t.size, dtype=[("time", "f8"), *((n, "f8") for n in names)])
+    table["time"] = dig.t
+    for k, n in enumerate(names):
+        table[n] = pressure_table(dig)[:, k] / 1e5
+    with h5py.File(tmp_path / "rig.h5", "w") as f:
+        f["angles"] = np.degrees(dig.q)
+        f["t"] = dig.t
+        f["hydraulics"] = table
+    text = mapping_text("hdf5", signals={"swing": "", "spool_boom": "",
+                                         **{j: f'dataset = "angles"\nindex = {k}\nunit = "deg"\n'
+                                            for k, j in enumerate(("theta2", "theta3", "theta4"))},
+                                         **{p: f'dataset = "hydraulics"\nfield = "{n}"\ntime = "hydraulics"\nunit = "bar"\n'
+                                            for p, n in zip(PRESSURES, names)}})
+    (tmp_path / "rig.toml").write_text(text.replace("rate_hz = 200\n", 'rate_hz = 200\ntime = "t"\n'))
+    code, _, stderr = run_main(["import", tmp_path / "rig.h5", "--map", tmp_path / "rig.toml", "--out", tmp_path / "rig"])
+    assert code == 2 and "time dataset 'hydraulics' must be a 1-D array of numbers (got a compound dataset)" in stderr
+    (tmp_path / "rig.toml").write_text(text.replace("rate_hz = 200\n", 'rate_hz = 200\ntime = "t"\n')
+                                       .replace('time = "hydraulics"\n', ""))
+    code, _, stderr = run_main(["import", tmp_path / "rig.h5", "--map", tmp_path / "rig.toml", "--out", tmp_path / "rig"])
+    assert code == 0, stderr
+    rec = read_record(tmp_path / "rig" / "rig.csv")
+    np.testing.assert_allclose(rec.q, dig.q, atol=1e-12)
+    np.testing.assert_allclose(pressure_table(rec), pressure_table(dig), rtol=1e-12)
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -41,14 +41,25 @@ def relative_from_inclination(inclination, previous_absolute) -> np.ndarray:
     return wrap_angle(np.asarray(inclination, dtype=np.float64) - np.asarray(previous_absolute, dtype=np.float64))
 
 
+def _lengths_and_levers_one(machine, q):
+    from exdyn_jax.rams import ram_lengths, ram_lever_arms
+
+    return ram_lengths(machine, q), ram_lever_arms(machine, q)
+
+
+_lengths_and_levers_jit = None
+
+
 def _lengths_and_levers(machine, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ram lengths and lever arms ``(N, 3)`` at ``q`` ``(N, 3)``: one program per
+    number of rows, the machine an argument (not a constant of the program)."""
+    global _lengths_and_levers_jit
     import jax
     import jax.numpy as jnp
 
-    from exdyn_jax.rams import ram_lengths, ram_lever_arms
-
-    both = jax.jit(jax.vmap(lambda qq: (ram_lengths(machine, qq), ram_lever_arms(machine, qq))))
-    L, dL = both(jnp.asarray(q, dtype=jnp.float64))
+    if _lengths_and_levers_jit is None:
+        _lengths_and_levers_jit = jax.jit(jax.vmap(_lengths_and_levers_one, in_axes=(None, 0)))
+    L, dL = _lengths_and_levers_jit(machine, jnp.asarray(q, dtype=jnp.float64))
     return np.asarray(L, dtype=np.float64), np.asarray(dL, dtype=np.float64)
 
 

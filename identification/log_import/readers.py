@@ -457,7 +457,11 @@ def _read_hdf5(path: Path, specs, clock, progress) -> dict[str, Series]:
                 data = data[:, s.element]
             elif data.ndim != 1:
                 raise LogReadError(f"{path}: signal {s.name} ({s.where}): expected a 1-D or 2-D dataset, got shape {data.shape}")
-            t = np.asarray(f[time_name][()], dtype=np.float64).reshape(-1) * UNITS[clock.time_unit][1]
+            t_raw = f[time_name][()]
+            if t_raw.dtype.names is not None or t_raw.ndim != 1:
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): time dataset {time_name!r} must be a 1-D array "
+                                   f"of numbers (got {'a compound dataset' if t_raw.dtype.names else f'shape {t_raw.shape}'})")
+            t = np.asarray(t_raw, dtype=np.float64) * UNITS[clock.time_unit][1]
             if t.shape[0] != data.shape[0]:
                 raise LogReadError(f"{path}: signal {s.name} ({s.where}): {data.shape[0]} values but {t.shape[0]} "
                                    f"times in {time_name!r}")
