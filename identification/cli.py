@@ -60,7 +60,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
     p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
                          formatter_class=formatter)
-    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
+    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar), or machine logs with --map; none: the shipped example")
     g = p.add_argument_group("model")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="prior machine: preset name or a TOML/JSON machine file")
     g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE|none",

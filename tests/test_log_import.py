@@ -368,6 +368,10 @@ BAD_MAPS = {
                                  "signal theta2 (topic /joint_states, field position[boom_joint]): the angle spans"),
     "too few samples": (lambda m: edit(m, "rate_hz = 200\n", "rate_hz = 200\nmin_samples = 5000\n"),
                         "too few samples: the signals overlap for 1001 ticks at 200 Hz (at least 5000 needed"),
+    "reserved sidecar key": (lambda m: edit(m, "cut_depth_m = 0.3\n", 'cut_depth_m = 0.3\nmachine = "other.toml"\n'),
+                             "record.sidecar.machine: the import writes this key itself (give it in [record])"),
+    "unknown key": (lambda m: edit(m, 'index = 0\nunit = "bar"', 'index = 0\nunits = "bar"'),
+                    "signals.p_head_boom: unknown key 'units'"),
     "missing joint": (lambda m: m.replace("[signals.theta4]", "[signals.theta4_unused]"),
                       "missing [signals.theta4] (the three joint angles are required)"),
     "incomplete pressures": (lambda m: m.replace("[signals.p_rod_bucket]", "[signals.p_rod_bucket_x]"),
@@ -412,6 +416,23 @@ def test_nan_or_constant_signal_is_an_error(tmp_path, dig, case):
     assert f"{log}: signal p_rod_arm (column pressures_3): " in stderr
     assert ("not finite at t = 0.4 s" if case == "nan" else "constant signal") in stderr
     assert not out.exists()
+
+
+def test_stroke_outside_the_ram_range_is_an_error(tmp_path, dig):
+    """A stroke in mm mapped as m (and no offset) is far outside the ram's range."""
+    import jax
+
+    from exdyn_jax.rams import ram_lengths
+
+    L = np.asarray(jax.vmap(lambda q: ram_lengths(dig.load_machine(), q))(dig.q))
+    topics = [Topic("/strokes", "multi", dig.t, L[:, :1] * 1e3), example_topics(dig)[0], example_topics(dig)[1]]
+    signals = {"theta2": 'from = "stroke"\ntopic = "/strokes"\nindex = 0\nunit = "m"\n', "swing": "", "spool_boom": ""}
+    log, map_path = write_log(tmp_path, "mcap", topics, signals=signals)
+    code, _, stderr = run_main(["import", log, "--map", map_path, "--out", tmp_path / "out"])
+    assert code == 2 and stderr.count("\n") == 1
+    assert f"{log}: signal theta2 (topic /strokes, field data[0]): ram length " in stderr
+    assert "covers over its joint range (wrong unit or offset?)" in stderr
+    assert not (tmp_path / "out").exists()
 
 
 def test_an_existing_output_folder_keeps_its_files_on_error(tmp_path, mcap_log):

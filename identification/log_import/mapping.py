@@ -94,6 +94,9 @@ _DIMENSION = {
 #: absolute inclination of its link.
 ANGLE_SOURCES = ("angle", "stroke", "inclination")
 CUT_MODES = ("none", "time", "below_ground", "signal")
+#: Sidecar keys the import writes itself ([record.sidecar] may not set them).
+_RESERVED_SIDECAR_KEYS = {"format", "version", "machine", "ground_height", "sample_rate_hz", "notes", "units", "source",
+                          "extra_columns", "imported_from"}
 _SIGNAL_KEYS = {"topic", "dataset", "column", "field", "name", "index", "unit", "offset", "sign", "hold", "from",
                 "time", "stamp", "max_gap_s", "description"}
 
@@ -155,9 +158,10 @@ class SignalSpec:
         for label, v in (("topic", self.topic), ("dataset", self.dataset), ("column", self.column)):
             if v is not None:
                 parts.append(f"{label} {v}")
-        if self.field is not None:
+        field = self.field if self.field is not None or self.topic is None else "data"  # a message's default field
+        if field is not None:
             el = "" if self.element is None else f"[{self.element}]"
-            parts.append(f"field {self.field}{el}")
+            parts.append(f"field {field}{el}")
         elif self.element is not None:
             parts.append(f"[{self.element}]")
         return ", ".join(parts)
@@ -390,6 +394,10 @@ def load_mapping(path: str | os.PathLike, *, rate_hz: float | None = None) -> Ma
         raise MappingError(f"{where}: record.ground_height: missing (z0 of the ground line, m)")
     ground = float(_number(rec, "ground_height", f"{where}: record"))
     sidecar = _table(rec, "sidecar", f"{where}: [record]")
+    reserved = sorted(set(sidecar) & _RESERVED_SIDECAR_KEYS)
+    if reserved:
+        raise MappingError(f"{where}: record.sidecar.{reserved[0]}: the import writes this key itself"
+                           + (" (give it in [record])" if reserved[0] in ("machine", "ground_height", "notes") else ""))
     clk = _table(doc, "clock", where)
     w = f"{where}: clock"
     _unknown(clk, {f.name for f in dataclasses.fields(ClockSpec)}, w)
