@@ -471,3 +471,68 @@ def test_help_and_usage_errors(tmp_path):
     (tmp_path / "x.mcap").write_bytes(b"")
     code, _, stderr = run_main(["import", tmp_path / "x.mcap", "--map", tmp_path / "m.toml"])
     assert code == 2 and "record.ground_height: missing" in stderr
+
+
+def test_the_documented_mapping_imports_a_log_of_its_machine(tmp_path, dig):
+    """The complete example of docs/importing-logs.md, on a log with its topics:
+    a boom encoder 1.25 deg off, an arm encoder counting the other way, an IMU
+    on the bucket, pressures in bar, the swing in degrees, valve commands in %."""
+    import re
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "importing-logs.md").read_text()
+    (block,) = [b for b in re.findall(r"```toml\n(.*?)```", doc, flags=re.S) if b.startswith("# machine.toml")]
+    map_path = tmp_path / "machine.toml"
+    map_path.write_text(block)
+    deg = np.degrees(dig.q)
+    t = dig.t
+    topics = [
+        Topic("/joint_states", "joint_state", t, np.stack([deg[:, 0] + 1.25, -deg[:, 1]], 1), JOINT_NAMES[:2]),
+        Topic("/imu/bucket/angle", "float64", t, deg.sum(axis=1)[:, None]),
+        Topic("/hydraulics/pressures", "multi", t[::2], pressure_table(dig)[::2] / 1e5),
+        Topic("/swing/angle", "float64", t[::4], 30 * np.sin(t[::4])[:, None]),
+        Topic("/valves/command", "named", t[::20], np.full((t[::20].size, 1), 40.0), ("boom",)),
+    ]
+    log = write_mcap(tmp_path / "run_0412.mcap", topics)
+    code, stdout, stderr = run_main(["import", log, "--map", map_path, "--out", tmp_path / "out"])
+    assert code == 0, stderr
+    rec = read_record(tmp_path / "out" / "run_0412.csv")
+    k0 = int(round(rec.t[0] * 200))
+    assert 0 < k0 and k0 + len(rec) < len(t)  # cut to the stretch in the soil, with a second around it
+    np.testing.assert_allclose(rec.q, dig.q[k0:k0 + len(rec)], atol=1e-9)
+    np.testing.assert_allclose(rec.extra["swing"], np.radians(np.interp(rec.t, t[::4], 30 * np.sin(t[::4]))), atol=1e-12)
+    np.testing.assert_allclose(rec.extra["spool_boom"], 0.4)
+    side = json.loads((tmp_path / "out" / "run_0412.json").read_text())
+    assert side["cut_width_m"] == 0.61 and side["units"]["spool_boom"] == "1"
+    assert side["extra_columns"]["swing"] == "swing angle, from the slew encoder"
+
+
+def test_message_layout_reads_what_rosbags_decodes():
+    """The batch decoder's layout of a JointState: every number where rosbags'
+    deserializer finds it; a message with other names has another layout."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from identification.log_import.cdr_batch import decode_batch, field_values, message_layout, same_layout
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    mt = "sensor_msgs/msg/JointState"
+    T, H, JS = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"], ts.types[mt]
+
+    def message(names, position, sec):
+        return bytes(ts.serialize_cdr(JS(header=H(stamp=T(sec=sec, nanosec=5), frame_id="base"), name=list(names),
+                                         position=np.asarray(position, float), velocity=np.zeros(0),
+                                         effort=np.asarray([7.5])), mt))
+
+    first = message(("boom", "arm", "bucket"), [0.1, 0.2, 0.3], 10)
+    layout = message_layout(ts, mt, first)
+    assert layout is not None and same_layout(layout, ts.deserialize_cdr(first, mt), first)
+    assert layout.strings == {"header.frame_id": "base", "name[0]": "boom", "name[1]": "arm", "name[2]": "bucket"}
+    assert set(layout.leaves) == {"header.stamp.sec", "header.stamp.nanosec", "position[0]", "position[1]",
+                                  "position[2]", "effort[0]"}
+    others = [message(("boom", "arm", "bucket"), [1.1, 1.2, 1.3], 11), message(("arm", "boom", "bucket"), [2.1, 2.2, 2.3], 12)]
+    assert all(len(m) == len(first) for m in others)  # same size, so only the names tell them apart
+    raw = first + b"".join(others)
+    rows, ok = decode_batch(np.frombuffer(raw, np.uint8), np.arange(3) * len(first), layout)
+    assert ok.tolist() == [True, True, False]
+    np.testing.assert_array_equal(field_values(rows[ok], layout, "position[1]"), [0.2, 1.2])
+    np.testing.assert_array_equal(field_values(rows[ok], layout, "header.stamp.sec"), [10, 11])
+    np.testing.assert_array_equal(field_values(rows[ok], layout, "effort[0]"), [7.5, 7.5])
