@@ -129,7 +129,9 @@ def test_round_trip_through_each_format(tmp_path, dig, fmt):
 def test_batch_decoding_follows_each_message_layout(tmp_path, dig):
     """MCAP's ROS 2 messages are decoded a chunk at a time by layout; a message
     whose joint names come in another order, or with another number of joints,
-    has another layout and must still give each joint its own angle."""
+    has another layout and must still give each joint its own angle. A second
+    publisher on the topic, with only the swing joint, gives no sample of the
+    three joints."""
     t, q = dig.t, np.degrees(dig.q)
     order = np.array([1, 0, 2])
     names = [JOINT_NAMES] * t.size
@@ -155,6 +157,10 @@ def test_batch_decoding_follows_each_message_layout(tmp_path, dig):
             ns = tp.ns(tp.stamps)[0]
             w.write_message("/joint_states", js, log_writers._as_dict(tp, 0, ns), log_time=ns, publish_time=ns)
             w.write_message("/pressures", ma, log_writers._as_dict(topics[0], k, ns), log_time=ns, publish_time=ns)
+            if k % 10 == 0:
+                swing = Topic("/joint_states", "joint_state", tp.stamps + 0.001, np.array([[12.0]]), ("swing_joint",))
+                ns2 = swing.ns(swing.stamps)[0]
+                w.write_message("/joint_states", js, log_writers._as_dict(swing, 0, ns2), log_time=ns2, publish_time=ns2)
         w.finish()
     map_path = tmp_path / "map.toml"
     map_path.write_text(mapping_text("mcap", signals={"swing": "", "spool_boom": ""}))
@@ -359,7 +365,8 @@ BAD_MAPS = {
     "missing field": (lambda m: edit(m, 'field = "position"\nname = "arm_joint"', 'field = "angle"\nname = "arm_joint"'),
                       "signal theta3 (topic /joint_states, field angle[arm_joint]): no field 'angle'"),
     "missing joint name": (lambda m: edit(m, 'name = "bucket_joint"', 'name = "tilt_joint"'),
-                           "signal theta4 (topic /joint_states, field position[tilt_joint]): no element named 'tilt_joint'"),
+                           "signal theta4 (topic /joint_states, field position[tilt_joint]): no message has an element named 'tilt_joint' "
+                           "(names: arm_joint, boom_joint, bucket_joint)"),
     "unknown unit": (lambda m: edit(m, 'unit = "rad"\ndescription', 'unit = "grad"\ndescription'),
                      "signals.swing.unit: cannot convert 'grad'"),
     "unit of the wrong kind": (lambda m: edit(m, 'index = 0\nunit = "bar"', 'index = 0\nunit = "kN"'),

@@ -103,6 +103,10 @@ class _FieldGetter:
 
     ``element`` by name looks the name up in the ``name`` list beside the
     field (the JointState convention), remembering the index per name list.
+    A message without that name holds no sample of the signal (``None``):
+    several publishers may share a ``/joint_states`` topic, each with its own
+    joints. :attr:`names_seen` keeps the name lists, for the error when no
+    message has the name.
     """
 
     def __init__(self, spec: SignalSpec, where: Callable[[str], str]):
@@ -110,26 +114,27 @@ class _FieldGetter:
         self.field = spec.field or "data"
         parent, _, _ = self.field.rpartition(".")
         self.names_path = f"{parent}.name" if parent else "name"
-        self._index_of: dict[tuple, int] = {}
+        self._index_of: dict[tuple, int | None] = {}
+        self.names_seen: set[tuple] = set()
 
-    def __call__(self, msg) -> float:
+    def __call__(self, msg) -> float | None:
         spec = self.spec
         try:
             v = _attr_path(msg, self.field)
         except AttributeError as exc:
-            raise LogReadError(self.where(f"no field {exc.args[0]!r} in {getattr(msg, '__msgtype__', 'the message')}"))
+            raise LogReadError(self.where(f"no field {exc.args[0]!r} in {getattr(msg, '__msgtype__', 'the message')}")) from None
         el = spec.element
         if isinstance(el, str):
             try:
                 names = tuple(_attr_path(msg, self.names_path))
             except AttributeError:
                 raise LogReadError(self.where(f"name = {el!r} needs a {self.names_path!r} list beside the field")) from None
-            k = self._index_of.get(names)
-            if k is None:
-                if el not in names:
-                    raise LogReadError(self.where(f"no element named {el!r} (names: {', '.join(names) or 'none'})"))
-                k = self._index_of[names] = names.index(el)
-            el = k
+            if names not in self._index_of:
+                self.names_seen.add(names)
+                self._index_of[names] = names.index(el) if el in names else None
+            el = self._index_of[names]
+            if el is None:
+                return None
         if el is not None:
             try:
                 v = v[el]
@@ -178,10 +183,19 @@ class _Samples:
         return stamp[k].astype(np.int64), log[k].astype(np.int64), val[k].astype(np.float64)
 
 
-def _series_from_samples(path: Path, specs: Sequence[SignalSpec], samples: dict[str, _Samples]) -> dict[str, Series]:
+def _series_from_samples(path: Path, specs: Sequence[SignalSpec], samples: dict[str, _Samples],
+                         decoders) -> dict[str, Series]:
     arrays = {s.name: samples[s.name].arrays() for s in specs}
+    names_seen: dict[str, set] = {}
+    for dec in decoders:
+        for s, get in zip(dec.specs, dec.getters):
+            names_seen.setdefault(s.name, set()).update(get.names_seen)
     for s in specs:
         if arrays[s.name][0].size == 0:
+            if names_seen.get(s.name):
+                seen = sorted({n for names in names_seen[s.name] for n in names})
+                raise LogReadError(f"{path}: signal {s.name} ({s.where}): no message has an element named "
+                                   f"{s.element!r} (names: {', '.join(seen) or 'none'})")
             raise LogReadError(f"{path}: signal {s.name} ({s.where}): no messages on this topic")
     origin_ns = min(int(a[0].min()) for a in arrays.values())
     out = {}
@@ -209,7 +223,10 @@ class _TopicDecoder:
         msg = self.deserialize(data)
         header_ns = _stamp_ns(msg)
         for s, get, use_header in zip(self.specs, self.getters, self.use_header):
-            self.samples[s.name].add_one(order, header_ns if use_header and header_ns is not None else log_ns, log_ns, get(msg))
+            value = get(msg)
+            if value is not None:
+                self.samples[s.name].add_one(order, header_ns if use_header and header_ns is not None else log_ns,
+                                             log_ns, value)
 
     def _plan(self, payload: bytes):
         """A layout for messages of this payload's size with the leaf path of every
@@ -219,16 +236,20 @@ class _TopicDecoder:
         layout = message_layout(self.typestore, self.msgtype, payload)
         if layout is None or not same_layout(layout, self.deserialize(payload), payload):
             return None
-        paths = []
-        for s in self.specs:
+        paths: list[str | None] = []
+        for s, get in zip(self.specs, self.getters):
             field = s.field or "data"
             el = s.element
             if isinstance(el, str):
                 parent, _, _ = field.rpartition(".")
                 prefix = f"{parent}.name" if parent else "name"
-                names = [layout.strings.get(f"{prefix}[{i}]") for i in range(layout.lengths.get(prefix, 0))]
-                if el not in names:
+                if prefix not in layout.lengths:
                     return None  # the one-by-one path names the error
+                names = tuple(layout.strings.get(f"{prefix}[{i}]") for i in range(layout.lengths[prefix]))
+                get.names_seen.add(names)
+                if el not in names:
+                    paths.append(None)  # these messages hold no sample of this signal
+                    continue
                 el = names.index(el)
             leaf = field if el is None else f"{field}[{el}]"
             if leaf not in layout.leaves:
@@ -263,6 +284,8 @@ class _TopicDecoder:
                     header_ns = (field_values(rows_ok, layout, "header.stamp.sec").astype(np.int64) * 1_000_000_000
                                  + field_values(rows_ok, layout, "header.stamp.nanosec").astype(np.int64))
                 for s, leaf, use_header in zip(self.specs, paths, self.use_header):
+                    if leaf is None:
+                        continue
                     stamps = header_ns if use_header and header_ns is not None else log_ns[good]
                     self.samples[s.name].add_batch(order[good], stamps, log_ns[good], field_values(rows_ok, layout, leaf))
             for k in sel[~ok]:  # another layout of the same size (other names, other lengths)
@@ -346,7 +369,7 @@ def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
                 order_base += 1
         if bar is not None:
             bar.close()
-    return _series_from_samples(path, specs, samples)
+    return _series_from_samples(path, specs, samples, decoders.values())
 
 
 def _mcap_chunk(raw: bytes, decoders: dict, batchable: set, order_base: int) -> None:
@@ -408,7 +431,7 @@ def _read_rosbag(path: Path, specs, clock, progress) -> dict[str, Series]:
                 bar.update(1)
         if bar is not None:
             bar.close()
-        return _series_from_samples(path, specs, samples)
+        return _series_from_samples(path, specs, samples, decoders.values())
     finally:
         reader.close()
 
