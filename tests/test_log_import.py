@@ -543,3 +543,15 @@ def test_message_layout_reads_what_rosbags_decodes():
     np.testing.assert_array_equal(field_values(rows[ok], layout, "position[1]"), [0.2, 1.2])
     np.testing.assert_array_equal(field_values(rows[ok], layout, "header.stamp.sec"), [10, 11])
     np.testing.assert_array_equal(field_values(rows[ok], layout, "effort[0]"), [7.5, 7.5])
+
+
+def test_identify_with_a_bad_mapping_is_identifys_one_line_error(tmp_path, mcap_log):
+    log, good = mcap_log
+    code, _, stderr = run_main(["identify", "--map", good, "--out", tmp_path / "id"])
+    assert code == 2 and "exdyn identify: error: --map: give the machine logs (LOG...) to import" in stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text(good.read_text().replace('unit = "bar"', 'unit = "bars"', 1))
+    code, _, stderr = run_main(["identify", log, "--map", bad, "--method", "ls", "--out", tmp_path / "id"])
+    assert code == 2 and stderr.startswith("exdyn identify: error: --map: ") and stderr.count("\n") == 1
+    assert "signals.p_head_boom.unit: cannot convert 'bars'" in stderr
+    assert not (tmp_path / "id").exists()

@@ -13,8 +13,9 @@ The readers of MCAP, bags and HDF5 need the optional extra ``logs``
 (``pip install 'exdyn-jax[logs]'``). See ``docs/importing-logs.md``.
 """
 
-from identification.log_import.importer import IMPORT_ERRORS, ImportedDig, ImportedLog, LogImportError, import_log, import_logs, write_imports
-from identification.log_import.mapping import Mapping, MappingError, load_mapping
+from identification.log_import.importer import (IMPORT_ERRORS, ImportedDig, ImportedLog, LogImportError, import_log,
+                                                import_logs, write_imports)
+from identification.log_import.mapping import LogMapping, MappingError, load_mapping
 
-__all__ = ["IMPORT_ERRORS", "ImportedDig", "ImportedLog", "LogImportError", "Mapping", "MappingError", "import_log",
+__all__ = ["IMPORT_ERRORS", "ImportedDig", "ImportedLog", "LogImportError", "LogMapping", "MappingError", "import_log",
            "import_logs", "load_mapping", "write_imports"]

@@ -32,7 +32,7 @@ from exdyn_jax.records import RecordError, DigRecord, write_record
 from identification.log_import.angles import AngleError, joint_angle_from_ram_length, relative_from_inclination
 from identification.log_import.clock import (ClockError, Finding, check_stamps, gap_mask, median_rate, pad_mask, resample,
                                              runs, sample_clock, threshold_mask, time_mask)
-from identification.log_import.mapping import Mapping, MappingError, si_unit, to_si
+from identification.log_import.mapping import LogMapping, MappingError, si_unit, to_si
 from identification.log_import.readers import LogReadError, detect_format, read_log
 
 __all__ = ["IMPORT_ERRORS", "ImportedDig", "ImportedLog", "LogImportError", "import_log", "import_logs",
@@ -103,7 +103,7 @@ def _edge_height(machine, q: np.ndarray) -> np.ndarray:
     return np.asarray(jax.jit(jax.vmap(lambda qq: tip_position(machine, qq)))(q))[:, 1]
 
 
-def import_log(path: str | os.PathLike, mapping: Mapping, *, machine=None, progress: bool = False) -> ImportedLog:
+def import_log(path: str | os.PathLike, mapping: LogMapping, *, machine=None, progress: bool = False) -> ImportedLog:
     """Import one log into recorded digs (nothing is written).
 
     Args:
@@ -245,7 +245,7 @@ def _groups(data: dict[str, np.ndarray]) -> dict[str, np.ndarray | None]:
     return out
 
 
-def import_logs(paths: Sequence[str | os.PathLike], mapping: Mapping, *, machine=None,
+def import_logs(paths: Sequence[str | os.PathLike], mapping: LogMapping, *, machine=None,
                 progress: bool = False) -> list[ImportedLog]:
     """:func:`import_log` for each path; the output names must not collide."""
     logs = [import_log(p, mapping, machine=machine, progress=progress) for p in paths]

@@ -52,7 +52,7 @@ __all__ = [
     "UNITS",
     "ClockSpec",
     "CutSpec",
-    "Mapping",
+    "LogMapping",
     "MappingError",
     "SignalSpec",
     "load_mapping",
@@ -221,7 +221,7 @@ class CutSpec:
 
 
 @dataclasses.dataclass(frozen=True)
-class Mapping:
+class LogMapping:
     """A parsed mapping file.
 
     Attributes:
@@ -362,7 +362,7 @@ def _check_groups(signals: dict[str, SignalSpec], where: str) -> None:
             raise MappingError(f"{where}: {j} comes from a stroke and {_RAM_OF_JOINT[j]} is mapped too: map the ram length once")
 
 
-def load_mapping(path: str | os.PathLike, *, rate_hz: float | None = None) -> Mapping:
+def load_mapping(path: str | os.PathLike, *, rate_hz: float | None = None) -> LogMapping:
     """Read and check a mapping file; ``rate_hz`` overrides ``[clock] rate_hz``.
 
     Raises :class:`MappingError` (file and key named) for a file that is not
@@ -436,5 +436,5 @@ def load_mapping(path: str | os.PathLike, *, rate_hz: float | None = None) -> Ma
     _check_groups(signals, where)
     if mode == "signal" and signal not in signals:
         raise MappingError(f"{where}: cut.signal {signal!r}: no such signal in [signals]")
-    return Mapping(path=path, machine=machine, ground_height=ground, notes=str(rec.get("notes", "")),
+    return LogMapping(path=path, machine=machine, ground_height=ground, notes=str(rec.get("notes", "")),
                    sidecar=dict(sidecar), clock=clock, cut=cut, signals=signals)
