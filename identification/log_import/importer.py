@@ -95,12 +95,23 @@ def _log_stem(path: Path) -> str:
     return path.name if path.is_dir() else path.stem
 
 
-def _edge_height(machine, q: np.ndarray) -> np.ndarray:
-    import jax
-
+def _edge_height_one(machine, q):
     from exdyn_jax.kinematics import tip_position
 
-    return np.asarray(jax.jit(jax.vmap(lambda qq: tip_position(machine, qq)))(q))[:, 1]
+    return tip_position(machine, q)[1]
+
+
+_edge_height_jit = None
+
+
+def _edge_height(machine, q: np.ndarray) -> np.ndarray:
+    """z0 of the bucket edge ``(N,)`` m at ``q`` ``(N, 3)`` (one program per length)."""
+    global _edge_height_jit
+    import jax
+
+    if _edge_height_jit is None:
+        _edge_height_jit = jax.jit(jax.vmap(_edge_height_one, in_axes=(None, 0)))
+    return np.asarray(_edge_height_jit(machine, q))
 
 
 def import_log(path: str | os.PathLike, mapping: LogMapping, *, machine=None, progress: bool = False) -> ImportedLog:
@@ -151,9 +162,12 @@ def import_log(path: str | os.PathLike, mapping: LogMapping, *, machine=None, pr
     on_clock = {name: resample(ticks, t, v, hold=mapping.signals[name].hold) for name, (t, v) in sorted_.items()}
 
     if mapping.machine_needed() and machine is None:
-        from exdyn_jax.machine import load_machine
+        from exdyn_jax.machine import MachineError, load_machine
 
-        machine = load_machine(mapping.machine)
+        try:
+            machine = load_machine(mapping.machine)
+        except (MachineError, OSError) as exc:
+            raise LogImportError(f"{mapping.path}: record.machine: {exc}") from None
     q = np.zeros((ticks.shape[0], 3))
     absolute = np.zeros(ticks.shape[0])  # the previous link's absolute angle phi_(k-1)
     for k, j in enumerate(JOINTS):
