@@ -315,6 +315,7 @@ _MESSAGE_OPCODE = 0x05
 
 
 def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
+    from mcap.data_stream import ReadDataStream
     from mcap.reader import make_reader
     from mcap.records import Chunk, Message
     from mcap.stream_reader import StreamReader, get_chunk_data_stream
@@ -356,17 +357,29 @@ def _read_mcap(path: Path, specs, clock, progress) -> dict[str, Series]:
         bar = _progress(progress, fh.seek(0, 2) or None, f"reading {path.name}", unit="B")
         fh.seek(0)
         order_base = 0
-        for record in StreamReader(fh, emit_chunks=True).records:
-            if isinstance(record, Chunk):
-                stream, n = get_chunk_data_stream(record)
-                raw = stream.read(n)
-                _mcap_chunk(raw, decoders, batchable, order_base)
-                order_base += 1 << 40  # positions within a chunk stay below this
+        chunk_indexes = sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
+        if chunk_indexes:
+            # straight to the chunks that hold a wanted channel: reading the file
+            # as a stream parses every message index entry too, in Python, which
+            # cost more than decoding the messages
+            for ci in chunk_indexes:
                 if bar is not None:
-                    bar.update(len(record.data))
-            elif isinstance(record, Message) and record.channel_id in decoders:
-                decoders[record.channel_id].one(order_base, record.log_time, record.data)
-                order_base += 1
+                    bar.update(ci.chunk_length)
+                if not any(cid in decoders for cid in ci.message_index_offsets):
+                    continue
+                fh.seek(ci.chunk_start_offset + _RECORD.size)
+                stream, n = get_chunk_data_stream(Chunk.read(ReadDataStream(fh)))
+                _mcap_chunk(stream.read(n), decoders, batchable, order_base)
+                order_base += 1 << 40  # positions within a chunk stay below this
+        else:  # an unchunked file: its records in file order
+            for record in StreamReader(fh, emit_chunks=True).records:
+                if isinstance(record, Chunk):
+                    stream, n = get_chunk_data_stream(record)
+                    _mcap_chunk(stream.read(n), decoders, batchable, order_base)
+                    order_base += 1 << 40
+                elif isinstance(record, Message) and record.channel_id in decoders:
+                    decoders[record.channel_id].one(order_base, record.log_time, record.data)
+                    order_base += 1
         if bar is not None:
             bar.close()
     return _series_from_samples(path, specs, samples, decoders.values())
