@@ -200,14 +200,16 @@ def _prepare(args):
     if args.smoothing == "savgol" and args.smoothing_order < 2:
         raise UsageError(f"--smoothing-order {args.smoothing_order}: must be >= 2 (qdd needs a quadratic)")
     paths = [Path(p) for p in args.logs] or example_logs()
-    if args.map is not None:  # machine logs: imported into --out/imported first, then fitted
+    pending = None
+    if args.map is not None:  # machine logs: imported in memory now, written into --out/imported before loading
         from identification.log_import.cli import import_for_identify
 
         if not args.logs:
             raise UsageError("--map: give the machine logs (LOG...) to import")
-        paths = import_for_identify(paths, args.map, Path(args.out), rate=args.rate)
+        pending = import_for_identify(paths, args.map, Path(args.out), rate=args.rate)
+        paths = pending.paths
     for p in paths:
-        if not p.is_file():
+        if pending is None and not p.is_file():
             raise UsageError(f"LOG {p}: no such file")
     cut_depths = None
     if args.cut_depth is not None:
@@ -230,6 +232,8 @@ def _prepare(args):
         contact = soil_cfg.make_contact(0.0)  # mode, sharpness, velocity scale; each log's ground line replaces the height
     elif soil is not None:
         contact = SoilContact(ground_height=0.0)
+    if pending is not None:
+        pending.write()
     try:
         logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
     except LogError as exc:

@@ -555,3 +555,7 @@ def test_identify_with_a_bad_mapping_is_identifys_one_line_error(tmp_path, mcap_
     assert code == 2 and stderr.startswith("exdyn identify: error: --map: ") and stderr.count("\n") == 1
     assert "signals.p_head_boom.unit: cannot convert 'bars'" in stderr
     assert not (tmp_path / "id").exists()
+    # an identify option that is wrong for the imported digs: nothing imported either
+    code, _, stderr = run_main(["identify", log, "--map", good, "--holdout", "1", "--out", tmp_path / "id"])
+    assert code == 2 and "--holdout 1: must leave at least one of the 1 logs to fit" in stderr
+    assert not (tmp_path / "id").exists()

@@ -1,17 +1,20 @@
 """``exdyn import``: logs from real machines (MCAP, ROS bags, HDF5, CSV) into recorded digs.
 
 Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`);
-:func:`import_for_identify` is what ``exdyn identify --map`` runs first.
+:func:`import_for_identify` is what ``exdyn identify --map`` runs first: the
+import in memory, written into ``--out/imported`` once identify has checked
+its other options.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
-__all__ = ["DESCRIPTION", "add_parser", "import_for_identify", "run"]
+__all__ = ["DESCRIPTION", "IDENTIFY_FOLDER", "PendingImport", "add_parser", "import_for_identify", "run"]
 
 DESCRIPTION = (
     "Turn logs from real machines into recorded digs (CSV + JSON sidecar, docs/recorded-dig-format.md)\n"
@@ -75,13 +78,14 @@ def _check_inputs(paths: list[Path], map_path: str, rate: float | None):
         raise _usage_error(f"--map: {exc}") from None
 
 
-def _import(paths: list[Path], map_path: str, rate: float | None, out: Path, progress: bool, say=None):
-    """Check, import in memory, then write every dig into ``out``; UsageError on bad input."""
-    from identification.log_import.importer import IMPORT_ERRORS, import_logs, write_imports
+def _import_in_memory(paths: list[Path], map_path: str, rate: float | None, out: Path, progress: bool = False):
+    """Check the inputs and import every log in memory; UsageError on bad input."""
+    from identification.log_import.importer import IMPORT_ERRORS, import_logs
 
     mapping = _check_inputs(paths, map_path, rate)
-    if out.exists() and not out.is_dir():
-        raise _usage_error(f"--out {out}: exists and is not a folder")
+    for folder in (out.parent, out):
+        if folder.exists() and not folder.is_dir():
+            raise _usage_error(f"--out {folder}: exists and is not a folder")
     try:
         logs = import_logs(paths, mapping, progress=progress)
     except IMPORT_ERRORS as exc:
@@ -92,15 +96,46 @@ def _import(paths: list[Path], map_path: str, rate: float | None, out: Path, pro
         for d in log.report["dropped"]:
             print(f"exdyn import: {log.path}: dropped {d['samples']} samples at {d['start_s']:.3f} .. {d['end_s']:.3f} s "
                   f"({d['reason']})", file=sys.stderr)
-    return logs, write_imports(logs, out)
+    return logs
 
 
-def import_for_identify(paths: list[Path], map_path: str, out: Path, rate: float | None = None) -> list[Path]:
-    """``exdyn identify LOG... --map FILE``: import the logs into ``out/imported``
-    and return the recorded digs' CSV paths; UsageError on bad input."""
-    _, written = _import(paths, map_path, rate, out / "imported", progress=False)
-    print(f"exdyn identify: imported {len(written)} digs into {out / 'imported'}/", file=sys.stderr)
-    return written
+#: The folder of ``exdyn identify --out`` that ``--map`` imports into.
+IDENTIFY_FOLDER = "imported"
+
+
+@dataclasses.dataclass(frozen=True)
+class PendingImport:
+    """Digs imported in memory, to be written into ``out`` (``exdyn identify --map``).
+
+    Attributes:
+        logs: the :class:`~identification.log_import.importer.ImportedLog` of each log.
+        out: the folder they go to.
+        paths: the CSV path each dig will have there.
+    """
+
+    logs: list
+    out: Path
+    paths: list[Path]
+
+    def write(self) -> list[Path]:
+        """Write the digs and the import report (all or nothing)."""
+        from identification.log_import.importer import IMPORT_ERRORS, write_imports
+
+        try:
+            written = write_imports(self.logs, self.out)
+        except IMPORT_ERRORS as exc:  # the record writer's own checks; nothing reaches the folder
+            raise _usage_error(str(exc)) from None
+        print(f"exdyn identify: imported {len(written)} digs into {self.out}/", file=sys.stderr)
+        return written
+
+
+def import_for_identify(paths: list[Path], map_path: str, out: Path, rate: float | None = None) -> PendingImport:
+    """``exdyn identify LOG... --map FILE``: import the logs in memory for
+    ``out/imported`` (written by :meth:`PendingImport.write` once every other
+    option has been checked); UsageError on bad input."""
+    folder = out / IDENTIFY_FOLDER
+    logs = _import_in_memory(paths, map_path, rate, folder)
+    return PendingImport(logs=logs, out=folder, paths=[folder / f"{d.name}.csv" for log in logs for d in log.digs])
 
 
 def run(args) -> int:
@@ -108,19 +143,25 @@ def run(args) -> int:
     import jax
 
     from exdyn_jax.cli import UsageError
+    from identification.log_import.importer import IMPORT_ERRORS, write_imports
 
     prog = "exdyn import"
     t0 = time.perf_counter()
     prev = bool(jax.config.read("jax_enable_x64"))
     jax.config.update("jax_enable_x64", True)  # stroke inversion and edge heights in float64
     try:
-        logs, written = _import([Path(p) for p in args.logs], args.map, args.rate, Path(args.out),
-                                progress=not args.no_progress)
+        logs = _import_in_memory([Path(p) for p in args.logs], args.map, args.rate, Path(args.out),
+                                 progress=not args.no_progress)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     finally:
         jax.config.update("jax_enable_x64", prev)
+    try:
+        written = write_imports(logs, Path(args.out))
+    except IMPORT_ERRORS as exc:  # the record writer's own checks; nothing reaches --out
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
     for log in logs:
         r = log.report
         print(f"{log.path}: {r['format']}, {len(r['signals'])} signals, {r['ticks']} samples at {r['sample_rate_hz']:g} Hz, "
