@@ -21,4 +21,7 @@
   and report (behind ``exdyn identify``; :mod:`identification.cli`).
 * :mod:`identification.examples`: synthetic logs with a known truth, and the
   example shipped with the package.
+* :mod:`identification.log_import`: logs from real machines (MCAP, ROS bags,
+  HDF5, CSV) into recorded digs (behind ``exdyn import`` and
+  ``exdyn identify --map``).
 """
