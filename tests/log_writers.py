@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["EPOCH_NS", "Topic", "write_csv", "write_hdf5", "write_mcap", "write_mcap_ros1", "write_ros1_bag", "write_ros2_bag"]
+__all__ = ["EPOCH_NS", "MSGDEFS", "Topic", "message_dict", "write_csv", "write_hdf5", "write_mcap", "write_mcap_ros1", "write_ros1_bag", "write_ros2_bag"]
 
 #: Stamps start here (a realistic wall-clock epoch), ns.
 EPOCH_NS = 1_766_000_000_000_000_000
@@ -65,7 +65,8 @@ def _named_type(topic: Topic) -> tuple[str, str]:
         _SEP + "MSG: std_msgs/Header\n" + _HEADER + _SEP + "MSG: builtin_interfaces/Time\n" + _TIME
 
 
-def _as_dict(topic: Topic, k: int, ns: int) -> dict:
+def message_dict(topic: Topic, k: int, ns: int) -> dict:
+    """Message ``k`` of ``topic`` as mcap_ros2's writer takes it, stamped ``ns``."""
     stamp = {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
     row = [float(x) for x in topic.values[k]]
     if topic.kind == "joint_state":
@@ -116,7 +117,7 @@ def write_mcap(path: Path, topics: list[Topic]) -> Path:
             mt, mdef = _named_type(topic) if topic.kind == "named" else (_KIND_TYPE[topic.kind], MSGDEFS[_KIND_TYPE[topic.kind]])
             schema = w.register_msgdef(mt, mdef)
             stamps, recv = topic.ns(topic.stamps), topic.ns(topic.receive if topic.receive is not None else topic.stamps)
-            events += [(recv[k], topic.name, schema, _as_dict(topic, k, stamps[k])) for k in range(len(stamps))]
+            events += [(recv[k], topic.name, schema, message_dict(topic, k, stamps[k])) for k in range(len(stamps))]
         events.sort(key=lambda e: e[0])
         for recv, name, schema, msg in events:
             w.write_message(name, schema, msg, log_time=recv, publish_time=recv)

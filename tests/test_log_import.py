@@ -155,12 +155,12 @@ def test_batch_decoding_follows_each_message_layout(tmp_path, dig):
         ma = w.register_msgdef("std_msgs/msg/Float64MultiArray", log_writers.MSGDEFS["std_msgs/msg/Float64MultiArray"])
         for k, tp in enumerate(log_topics):
             ns = tp.ns(tp.stamps)[0]
-            w.write_message("/joint_states", js, log_writers._as_dict(tp, 0, ns), log_time=ns, publish_time=ns)
-            w.write_message("/pressures", ma, log_writers._as_dict(topics[0], k, ns), log_time=ns, publish_time=ns)
+            w.write_message("/joint_states", js, log_writers.message_dict(tp, 0, ns), log_time=ns, publish_time=ns)
+            w.write_message("/pressures", ma, log_writers.message_dict(topics[0], k, ns), log_time=ns, publish_time=ns)
             if k % 10 == 0:
                 swing = Topic("/joint_states", "joint_state", tp.stamps + 0.001, np.array([[12.0]]), ("swing_joint",))
                 ns2 = swing.ns(swing.stamps)[0]
-                w.write_message("/joint_states", js, log_writers._as_dict(swing, 0, ns2), log_time=ns2, publish_time=ns2)
+                w.write_message("/joint_states", js, log_writers.message_dict(swing, 0, ns2), log_time=ns2, publish_time=ns2)
         w.finish()
     map_path = tmp_path / "map.toml"
     map_path.write_text(mapping_text("mcap", signals={"swing": "", "spool_boom": ""}))
