@@ -559,3 +559,15 @@ def test_identify_with_a_bad_mapping_is_identifys_one_line_error(tmp_path, mcap_
     code, _, stderr = run_main(["identify", log, "--map", good, "--holdout", "1", "--out", tmp_path / "id"])
     assert code == 2 and "--holdout 1: must leave at least one of the 1 logs to fit" in stderr
     assert not (tmp_path / "id").exists()
+
+
+def test_a_csv_cell_that_is_not_a_number_names_its_row(tmp_path, dig):
+    log, map_path = write_log(tmp_path, "csv", example_topics(dig))
+    lines = log.read_text().splitlines()
+    cells = lines[11].split(",")
+    cells[4] = "12.5bar"  # the pressures_0 column of row 12 (t = 50 ms)
+    lines[11] = ",".join(cells)
+    log.write_text("\n".join(lines) + "\n")
+    code, _, stderr = run_main(["import", log, "--map", map_path, "--out", tmp_path / "out"])
+    assert code == 2 and stderr.count("\n") == 1
+    assert f"{log}: row 12, column 'pressures_0': not a number: '12.5bar'" in stderr

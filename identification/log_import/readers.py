@@ -516,42 +516,57 @@ def _shift_origin(series: dict[str, Series]) -> dict[str, Series]:
 
 
 def _read_csv(path: Path, specs, clock, progress) -> dict[str, Series]:
+    for s in specs:
+        if s.column is None:
+            raise LogReadError(f"{path}: signal {s.name}: no column in the mapping (this log is CSV; the mapping gives {s.where})")
     with path.open(newline="", encoding="utf-8") as fh:
         reader = csv.reader(fh)
         try:
             header = [h.strip() for h in next(reader)]
         except StopIteration:
             raise LogReadError(f"{path}: empty file") from None
-        rows = [r for r in reader if r and any(c.strip() for c in r)]
-    index = {h: j for j, h in enumerate(header)}
+        index = {h: j for j, h in enumerate(header)}
+        for s in specs:
+            for name in (s.column, s.time or clock.time or "t"):
+                if name not in index:
+                    raise LogReadError(f"{path}: signal {s.name} ({s.where}): no column {name!r} (header: {', '.join(header)})")
+        # one pass, keeping only the mapped columns' cells (a rig's CSV may be large)
+        wanted = {name: index[name] for s in specs for name in (s.column, s.time or clock.time or "t")}
+        cells: dict[str, list[str]] = {name: [] for name in wanted}
+        lines: list[int] = []
+        for line_no, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            lines.append(line_no)
+            for name, j in wanted.items():
+                cells[name].append(row[j].strip() if j < len(row) else "")
+    columns = {name: np.asarray(v, dtype=object) for name, v in cells.items()}
+    line_of = np.asarray(lines)
     out = {}
     for s in specs:
-        if s.column is None:
-            raise LogReadError(f"{path}: signal {s.name}: no column in the mapping (this log is CSV; the mapping gives {s.where})")
         time_name = s.time or clock.time or "t"
-        for name in (s.column, time_name):
-            if name not in index:
-                raise LogReadError(f"{path}: signal {s.name} ({s.where}): no column {name!r} (header: {', '.join(header)})")
-        jt, jv = index[time_name], index[s.column]
-        t, v = [], []
-        for k, r in enumerate(rows):
-            cell = r[jv].strip() if jv < len(r) else ""
-            if not cell:
-                continue  # no sample of this signal in this row
-            tc = r[jt].strip() if jt < len(r) else ""
-            try:
-                t.append(float(tc))
-                v.append(float(cell))
-            except ValueError:
-                raise LogReadError(f"{path}: row {k + 2}, column {s.column!r} or {time_name!r}: not a number: "
-                                   f"{cell!r} / {tc!r}") from None
-        if not t:
+        tc, vc = columns[time_name], columns[s.column]
+        present = np.flatnonzero(vc != "")  # an empty cell: no sample of this signal in this row
+        if not present.size:
             raise LogReadError(f"{path}: signal {s.name} ({s.where}): the column has no values")
-        ta = np.asarray(t) * UNITS[clock.time_unit][1]
-        va = np.asarray(v)
-        _check_values(path, s, ta, va)
-        out[s.name] = Series(t=ta, values=va, log_t=None, origin=0.0)
+        t, v = _numbers(path, tc[present], line_of[present], time_name), _numbers(path, vc[present], line_of[present], s.column)
+        ta = t * UNITS[clock.time_unit][1]
+        _check_values(path, s, ta, v)
+        out[s.name] = Series(t=ta, values=v, log_t=None, origin=0.0)
     return _shift_origin(out)
+
+
+def _numbers(path: Path, text: np.ndarray, lines: np.ndarray, column: str) -> np.ndarray:
+    """CSV cells ``(n,)`` as float64; a cell that is not a number names its row."""
+    try:
+        return text.astype(np.float64)
+    except ValueError:
+        for cell, line in zip(text, lines):
+            try:
+                float(cell)
+            except ValueError:
+                raise LogReadError(f"{path}: row {line}, column {column!r}: not a number: {cell!r}") from None
+        raise
 
 
 _READERS = {"mcap": _read_mcap, "ros2": _read_rosbag, "ros1": _read_rosbag, "hdf5": _read_hdf5, "csv": _read_csv}
