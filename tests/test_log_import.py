@@ -372,7 +372,7 @@ BAD_MAPS = {
     "unit of the wrong kind": (lambda m: edit(m, 'index = 0\nunit = "bar"', 'index = 0\nunit = "kN"'),
                                "signals.p_head_boom.unit: p_head_boom needs a unit of pressure, got 'kN' (force)"),
     "degrees given as radians": (lambda m: edit(m, 'name = "boom_joint"\nunit = "deg"', 'name = "boom_joint"\nunit = "rad"'),
-                                 "signal theta2 (topic /joint_states, field position[boom_joint]): the angle spans"),
+                                 "signal theta2 (topic /joint_states, field position[boom_joint]): the angle reaches "),
     "too few samples": (lambda m: edit(m, "rate_hz = 200\n", "rate_hz = 200\nmin_samples = 5000\n"),
                         "too few samples: the signals overlap for 1001 ticks at 200 Hz (at least 5000 needed"),
     "reserved sidecar key": (lambda m: edit(m, "cut_depth_m = 0.3\n", 'cut_depth_m = 0.3\nmachine = "other.toml"\n'),
@@ -403,6 +403,8 @@ def test_bad_mapping_or_log_is_a_one_line_error(tmp_path, mcap_log, case):
     assert code == 2
     assert stderr.startswith("exdyn import: error: ") and stderr.count("\n") == 1, stderr
     assert message in stderr
+    if case == "degrees given as radians":
+        assert "beyond a full turn: degrees given as radians? (set unit = \"deg\")" in stderr
     assert str(map_path) in stderr or str(log) in stderr  # the file is named
     assert not out.exists()
 

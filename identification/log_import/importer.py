@@ -149,8 +149,8 @@ def import_log(path: str | os.PathLike, mapping: LogMapping, *, machine=None, pr
             raise LogImportError(f"{where}: constant signal (every one of {v.size} samples is {v[0]:.6g} "
                                  f"{si_unit(s.unit)}): a dead sensor or the wrong field?")
         if s.name in JOINTS and s.source != "stroke" and s.unit in ("rad", "mrad") and _angle_looks_like_degrees(v):
-            raise LogImportError(f"{where}: the angle spans {v.min():.4g} .. {v.max():.4g} rad, more than a turn: "
-                                 f"degrees given as radians? (set unit = \"deg\")")
+            raise LogImportError(f"{where}: the angle reaches {np.abs(v).max():.4g} rad ({v.min():.4g} .. {v.max():.4g}), "
+                                 f"beyond a full turn: degrees given as radians? (set unit = \"deg\")")
         sorted_[s.name] = (t, v)
         signal_report[s.name] = {"messages": int(ser.t.shape[0]), "rate_hz": median_rate(t), "first_s": float(t[0]),
                                  "last_s": float(t[-1]), "unit": s.unit, "address": s.where, "hold": s.hold}
