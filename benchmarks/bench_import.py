@@ -115,9 +115,14 @@ def main() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    with tempfile.TemporaryDirectory(prefix="bench_import.") as folder:  # the generated files go with it
+        run(args, Path(folder))
+
+
+def run(args, tmp: Path) -> None:
+    """Write the log (unless ``--log`` names one that exists) and time its import."""
     from identification.log_import import import_logs, load_mapping
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench_import."))
     log = Path(args.log) if args.log else tmp / "log.mcap"
     seconds = args.hours * 3600.0
     if not log.exists():
