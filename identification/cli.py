@@ -60,7 +60,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
     p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
                          formatter_class=formatter)
-    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
+    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar), or machine logs with --map; none: the shipped example")
     g = p.add_argument_group("model")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="prior machine: preset name or a TOML/JSON machine file")
     g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE|none",
@@ -110,6 +110,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
     g.add_argument("--rate", type=positive, default=None, metavar="HZ", help="resample every log to this rate (default: keep)")
+    g.add_argument("--map", default=None, metavar="FILE",
+                   help="LOGs are machine logs (MCAP, ROS bags, HDF5, CSV): import them with this mapping file into "
+                        "--out/imported first (see 'exdyn import --help')")
     g.add_argument("--smoothing", choices=("savgol", "spline"), default="savgol", help="how qd, qdd are obtained from the angles")
     g.add_argument("--smoothing-window", type=positive, default=0.1, metavar="S", help="Savitzky-Golay window, s")
     g.add_argument("--smoothing-order", type=positive_int, default=3, metavar="N", help="Savitzky-Golay polynomial order (>= 2)")
@@ -197,8 +200,16 @@ def _prepare(args):
     if args.smoothing == "savgol" and args.smoothing_order < 2:
         raise UsageError(f"--smoothing-order {args.smoothing_order}: must be >= 2 (qdd needs a quadratic)")
     paths = [Path(p) for p in args.logs] or example_logs()
+    pending = None
+    if args.map is not None:  # machine logs: imported in memory now, written into --out/imported before loading
+        from identification.log_import.cli import import_for_identify
+
+        if not args.logs:
+            raise UsageError("--map: give the machine logs (LOG...) to import")
+        pending = import_for_identify(paths, args.map, Path(args.out), rate=args.rate)
+        paths = pending.paths
     for p in paths:
-        if not p.is_file():
+        if pending is None and not p.is_file():
             raise UsageError(f"LOG {p}: no such file")
     cut_depths = None
     if args.cut_depth is not None:
@@ -221,6 +232,8 @@ def _prepare(args):
         contact = soil_cfg.make_contact(0.0)  # mode, sharpness, velocity scale; each log's ground line replaces the height
     elif soil is not None:
         contact = SoilContact(ground_height=0.0)
+    if pending is not None:
+        pending.write()
     try:
         logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
     except LogError as exc:
