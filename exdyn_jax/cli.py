@@ -184,6 +184,7 @@ class _Run:
     substeps: int
     dt: float
     options: dict[str, Any]
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
 
 def _existing_file(text: str, option: str, hint: str = "") -> Path:
@@ -344,6 +345,8 @@ def _prepare(args) -> _Run:
         reference = plan_reference(scenario)
     except (ReachError, TrajectoryError) as exc:
         raise UsageError(f"{where}: {exc}") from None
+    notices = _soil_reach(scenario, reference, f"--soil {args.soil}", where if where != "dig plan" else "the built-in dig plan",
+                          file_ground=soil_cfg is not None and "ground_height" in soil_cfg.contact)
     options = {
         "machine": args.machine,
         "soil": args.soil,
@@ -365,7 +368,43 @@ def _prepare(args) -> _Run:
         "pressure_noise_rel": float(args.pressure_noise),
         "seed": int(args.seed),
     }
-    return _Run(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options)
+    return _Run(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options, notices)
+
+
+def _soil_reach(scenario, reference, soil_text: str, path_text: str, *, file_ground: bool) -> list[str]:
+    """Check that the planned edge path goes below the ground line of the soil.
+
+    A path that never does would run a dig that touches no soil (zero fill,
+    zero dig time) and look like a normal run: that is a :class:`UsageError`.
+    A path that does, but only after ``--duration``, is allowed (a short run
+    of the approach) and returns a warning to print and record."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from exdyn_jax.reference import evaluate_path
+
+    if scenario.soil is None:
+        return []
+    ground = float(np.asarray(scenario.contact.ground_height))
+    path = jax.tree_util.tree_map(jnp.asarray, scenario.reference_path())  # a waypoint spline's leaves are NumPy
+    t0, t1 = float(np.asarray(path.breaks[0])), float(np.asarray(path.breaks[-1]))
+    # the path's own samples at the controller rate, whatever --duration cuts
+    t = np.linspace(t0, t1, max(2, int(round((t1 - t0) * scenario.rate)) + 1))
+    z = np.asarray(jax.vmap(lambda s: evaluate_path(path, s))(jnp.asarray(t, path.breaks.dtype)))[:, 1]
+    below = np.flatnonzero(z < ground)
+    if below.size == 0:
+        whose = (f"{soil_text}: its ground line z0 = {ground:g} m (the file's [contact] ground_height)" if file_ground
+                 else f"the ground line z0 = {ground:g} m")
+        raise UsageError(f"{whose} lies below the lowest point of the planned edge path "
+                         f"({path_text}: z = {z.min():.3f} m): "
+                         f"the dig would never touch the soil (give --soil none to run in free air)")
+    t_in = float(t[below[0]])
+    t_end = float(np.asarray(reference.t[-1]))
+    if t_in > t_end:
+        return [f"the edge path enters the soil at t = {t_in:.3f} s, after the {t_end - t0:g} s simulated (--duration): "
+                f"this run ends before the edge touches the soil"]
+    return []
 
 
 def _cast_scenario(scenario, dtype):
@@ -552,6 +591,8 @@ def _dig_impl(args) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
 
+    for w in run.warnings:
+        print(f"{prog}: warning: {w}", file=sys.stderr)
     s = run.scenario
     ref, result, timing = run_scenario(s, reference=run.reference)
     summary = summarize(s, result)
@@ -564,6 +605,7 @@ def _dig_impl(args) -> int:
         **summary,
         "timing": timing,
         "options": run.options,
+        "warnings": list(run.warnings),
     }
 
     def writer(d: Path):

@@ -236,6 +236,30 @@ def _prepare(args):
 # ----------------------------------------------------------------------------- outputs
 
 
+def fitted_contact(logs) -> dict[str, Any]:
+    """The ``[contact]`` table of a fitted soil file: the contact settings of
+    the dig logs it was fitted on, with their ground line when they share one.
+
+    Free-air logs do not count: their ground line is moved out of reach for
+    the fit, and a soil file carrying it would make every dig run in air.
+    When the digs' ground lines differ, the file has none and a dig uses its
+    plan's."""
+    import numpy as np
+
+    from identification.identify import is_free_air
+
+    digs = [log for log in logs if not is_free_air(log)]
+    if not digs:
+        return {}
+    c = digs[0].contact
+    out: dict[str, Any] = {"sharpness": float(np.asarray(c.sharpness)), "velocity_scale": float(np.asarray(c.velocity_scale)),
+                           "mode": c.mode, "payload": bool(c.payload)}
+    grounds = {float(log.ground_height) for log in digs}
+    if len(grounds) == 1:
+        out = {"ground_height": grounds.pop(), **out}
+    return out
+
+
 def _soil_products(soil) -> dict[str, float]:
     return {"k_p k_s": float(soil.k_p * soil.k_s), "k_p mu N": float(soil.k_p * soil.mu * soil.N), "k_p eps": float(soil.k_p * soil.eps)}
 
@@ -521,9 +545,9 @@ def _run(args) -> int:
                     if s is None:
                         continue
                     save_soil(d / f"soil_{log.source.parent.name if log.source else 'log'}_{log.source.stem if log.source else ''}.toml",
-                              s, ident.train[0].contact)
+                              s, fitted_contact([log]))
             else:
-                save_soil(d / "fitted_soil.toml", fitted[0], ident.train[0].contact)
+                save_soil(d / "fitted_soil.toml", fitted[0], fitted_contact(ident.train))
         atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
         if not args.no_figures:
             _plot(ident, preds, d)

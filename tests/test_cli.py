@@ -81,6 +81,9 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
     assert summary["timing"]["first_call_s"] > 0 and summary["timing"]["run_s"] > 0
     assert set(summary["files"]) == FILES | RECORD_FILES
     assert 0 < summary["tracking"]["mse_rad2"] < 1e-3
+    # the 1 s run ends before the default plan's edge reaches the ground line: said, not silent
+    assert len(summary["warnings"]) == 1 and "enters the soil at t = " in summary["warnings"][0]
+    assert f"exdyn dig: warning: {summary['warnings'][0]}" in stderr
     for name in ("fig5.png", "joints.png", "rams.png", "soil.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the printed table
@@ -210,6 +213,14 @@ def _unreachable_waypoint(d: Path):
     return ["--waypoints", p], ["--waypoints", str(p), "t = ", "s (x = ", "m, z = ", "out of reach"]
 
 
+def _soil_out_of_reach(d: Path):
+    # what identify wrote for free-air logs before it kept the digs' ground line
+    p = d / "fitted_soil.toml"
+    p.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = -1000000.0\n')
+    return ["--soil", p], ["--soil", str(p), "ground line z0 = -1e+06 m", "[contact] ground_height", "z = -2.000 m",
+                           "never touch the soil", "--soil none"]
+
+
 def _out_is_a_file(d: Path):
     p = d / "taken"
     p.write_text("x")
@@ -239,6 +250,10 @@ ERRORS = {
     "bad waypoint row": _bad_waypoint_row,
     "unreachable waypoint": _unreachable_waypoint,
     "out is a file": _out_is_a_file,
+    "soil out of reach": _soil_out_of_reach,
+    "waypoints above the ground": lambda d: (
+        ["--waypoints", waypoint_csv(d / "air.csv", [[0.0, 6.7, -0.6, -1.65], [0.5, 6.5, -0.8, -1.65], [1.0, 6.3, -1.0, -1.9]])],
+        ["--waypoints", "air.csv", "ground line z0 = -1.5 m", "z = -1.000 m", "never touch the soil"]),
     "unknown option": lambda d: (["--speed", "2"], ["unrecognized arguments: --speed"]),
 }
 

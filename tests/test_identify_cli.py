@@ -101,9 +101,29 @@ def test_fitted_files_are_usable(ls_run, tmp_path):
     assert np.all(np.asarray(machine.links.mass) > 0)
     soil = load_soil(out / "fitted_soil.toml")
     assert float(soil.soil.k_s) > 0
+    # the ground line of the digs it was fitted on (the sidecars'), not the free-air log's
+    assert soil.contact["ground_height"] == json.loads(example_logs()[1].with_suffix(".json").read_text())["ground_height"]
     code, _, stderr = run_main(["dig", "--machine", out / "fitted_machine.toml", "--soil", out / "fitted_soil.toml",
-                                "--duration", "0.5", "--out", tmp_path / "dig"])
+                                "--duration", "2.0", "--out", tmp_path / "dig"])
     assert code == 0, stderr
+    summary = json.loads((tmp_path / "dig" / "summary.json").read_text())
+    assert summary["dig_time_s"] > 0 and summary["bucket_fill"] > 0 and summary["warnings"] == []
+
+
+def test_fitted_contact_leaves_out_free_air_and_differing_ground_lines():
+    import dataclasses
+
+    from identification.cli import fitted_contact
+    from identification.data import load_logs
+    from exdyn_jax.machine import koivo1996
+
+    logs = load_logs(example_logs(), machine=koivo1996())
+    assert logs[0].meta["free_air"] is True
+    assert fitted_contact(logs)["ground_height"] == logs[1].ground_height
+    assert fitted_contact(logs[:1]) == {}
+    lower = dataclasses.replace(logs[2], ground_height=logs[1].ground_height - 0.5)
+    c = fitted_contact([logs[0], logs[1], lower])
+    assert "ground_height" not in c and c["mode"] == logs[1].contact.mode
 
 
 def test_predictions_csv_has_every_sample(ls_run):
