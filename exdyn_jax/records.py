@@ -273,7 +273,7 @@ def _check_time(t: np.ndarray, where: str, line_nos=None) -> None:
         k = bad[0] + 1
         row = k + 2 if line_nos is None else line_nos[k]
         raise RecordError(f"{where}: row {row}, column 't': time must increase strictly: "
-                          f"t = {t[k]!r} s follows t = {t[k - 1]!r} s")
+                          f"t = {float(t[k])!r} s follows t = {float(t[k - 1])!r} s")
 
 
 def _check_rate(t: np.ndarray, rate: float, where: str) -> None:

@@ -478,8 +478,8 @@ def _check_gaps(record: DigRecord, rows, gap_factor: float) -> None:
     if bad.size:
         k = int(bad[0]) + 1
         raise LogError(
-            f"{_where(record)}: row {rows[k]}, column 't': gap in the samples: t = {record.t[k]!r} s follows "
-            f"t = {record.t[k - 1]!r} s, a step of {dt[k - 1]:.6g} s, more than {gap_factor:g} x the median step "
+            f"{_where(record)}: row {rows[k]}, column 't': gap in the samples: t = {float(record.t[k])!r} s follows "
+            f"t = {float(record.t[k - 1])!r} s, a step of {dt[k - 1]:.6g} s, more than {gap_factor:g} x the median step "
             f"{median:.6g} s (split the log at the gap)"
         )
 
@@ -490,8 +490,9 @@ def _check_angle_units(where: str, rows, q: np.ndarray, columns, lo, hi, tol: fl
     deg = math.pi / 180.0
     for j, name in enumerate(columns):
         col = q[:, j]
-        k = int(np.argmax(np.abs(col)))
-        if abs(col[k]) > 2.0 * math.pi:
+        beyond = np.flatnonzero(np.abs(col) > 2.0 * math.pi)
+        if beyond.size:
+            k = int(beyond[0])  # the first bad row, where the user looks first
             raise LogError(
                 f"{where}: row {rows[k]}, column {name!r}: angle {col[k]:.6g} exceeds 2 pi: looks like degrees "
                 f"(multiply by pi/180 = {deg:.6g} to get rad)"

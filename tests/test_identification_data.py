@@ -398,7 +398,9 @@ def test_error_degrees(tmp_path, machine):
     deg = 180.0 / math.pi
     big = scaled(cols, ["theta3"], deg)  # -61 deg: beyond 2 pi
     k = int(np.argmax(np.abs([float(c) for c in big["theta3"]])))
-    check(write_csv(tmp_path, big), f"row {k + 2}", "column 'theta3'", "looks like degrees", "pi/180")
+    assert k > 0  # every row is beyond 2 pi: the message names the first, not the largest
+    msg = check(write_csv(tmp_path, big), "row 2,", "column 'theta3'", "looks like degrees", "pi/180")
+    assert f"angle {float(big['theta3'][0]):.6g} exceeds" in msg
     # small angles in degrees: within 2 pi, but all outside the bucket's range in
     # rad and all inside it read as degrees
     small = {**cols, "theta4": [repr(3.0 + math.sin(i / 10)) for i in range(N)]}
@@ -423,7 +425,8 @@ def test_error_pressure_units(tmp_path, machine, factor, unit, hint):
 def test_error_gap(tmp_path, machine):
     cols, _ = base_columns(machine)
     gap = {k: v[:50] + v[53:] for k, v in cols.items()}  # samples 50-52 lost
-    check(write_csv(tmp_path, gap), "row 52", "column 't'", "gap", "0.04 s", "1.5 x the median step")
+    msg = check(write_csv(tmp_path, gap), "row 52", "column 't'", "gap", "0.04 s", "1.5 x the median step")
+    assert f"t = {float(gap['t'][50])!r} s follows t = {float(gap['t'][49])!r} s" in msg, msg
     # a looser gap factor accepts it
     load_logs(write_csv(tmp_path, gap), gap_factor=5.0)
 
@@ -471,7 +474,9 @@ def test_error_values(tmp_path, machine, cell, words):
 def test_error_time_not_increasing(tmp_path, machine):
     cols, _ = base_columns(machine)
     bad = set_cell(cols, "t", 20, cols["t"][19])
-    check(write_csv(tmp_path, bad), "row 22", "column 't'", "increase strictly")
+    msg = check(write_csv(tmp_path, bad), "row 22", "column 't'", "increase strictly")
+    t = float(cols["t"][19])
+    assert f"t = {t!r} s follows t = {t!r} s" in msg and "np." not in msg, msg
 
 
 def test_error_machine_and_options(tmp_path, machine):

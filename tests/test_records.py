@@ -219,7 +219,9 @@ def test_error_row_length_and_empty(tmp_path):
 def test_error_time_not_increasing(tmp_path, bad_t):
     rs = rows()
     rs[2][0] = bad_t  # equal to / before the previous sample
-    check_error(make(tmp_path, HEADER, rs), "row 4", "column 't'", "increase strictly")
+    # plain numbers, not NumPy's repr (np.float64(...)) of the parsed column
+    check_error(make(tmp_path, HEADER, rs), "row 4", "column 't'", "increase strictly",
+                f"t = {float(bad_t)!r} s follows t = {float(rs[1][0])!r} s")
 
 
 def test_error_sidecar(tmp_path):
