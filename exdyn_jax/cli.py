@@ -47,10 +47,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults, except where there is none to show (None, flags): the help says it."""
+    """Shows defaults, except where there is none to show (None, an empty list, flags): the help says it."""
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False or isinstance(action, argparse._HelpAction):
+        if action.default in (None, False, "") or isinstance(action, argparse._HelpAction):
             return action.help
         return super()._get_help_string(action)
 
@@ -71,6 +71,8 @@ def _number(kind: str, test, cast=float):
     parse.__name__ = kind
     return parse
 
+
+number_type = _number  # for the verbs' own argument types (identification.cli)
 
 _positive = _number("positive", lambda v: v > 0)
 _non_negative = _number("non-negative", lambda v: v >= 0)
@@ -196,7 +198,8 @@ def _existing_file(text: str, option: str, hint: str = "") -> Path:
     return p
 
 
-def _check_out(out: Path) -> None:
+def check_out(out: Path) -> None:
+    """UsageError unless ``--out`` can be created or written as a folder."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     parent = out.resolve().parent
@@ -258,7 +261,7 @@ def _prepare(args) -> _Run:
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
 
     out = Path(args.out)
-    _check_out(out)
+    check_out(out)
 
     # machine
     is_preset = args.machine in PRESETS
@@ -340,6 +343,20 @@ def _prepare(args) -> _Run:
     )
     if args.float32:
         scenario = _cast_scenario(scenario, np.float32)
+    # a run (and a sensor log) needs two samples at least
+    try:
+        planned = args.duration if args.duration is not None else float(np.asarray(scenario.reference_path().duration))
+    except (ReachError, TrajectoryError):
+        planned = None  # the plan's own error is raised below, with its option
+    if planned is not None:
+        what = f"--duration {args.duration:g}: " if args.duration is not None else f"the path's {planned:g} s: "
+        if round(planned * args.rate) < 1:
+            raise UsageError(f"{what if args.duration is not None else f'--rate {args.rate:g}: ' + what}shorter than "
+                             f"one control period ({period:g} s, 1 / --rate): a run needs at least two samples")
+        if args.record and round(planned * args.record_rate) < 1:
+            raise UsageError(f"{what if args.duration is not None else f'--record-rate {args.record_rate:g}: ' + what}"
+                             f"shorter than one sample period of the sensor log ({1 / args.record_rate:g} s, "
+                             f"1 / --record-rate): a log needs at least two samples")
     where = f"--waypoints {args.waypoints}" if path is not None else (f"--plan {args.plan}" if args.plan else "dig plan")
     try:
         reference = plan_reference(scenario)
@@ -389,8 +406,8 @@ def _soil_reach(scenario, reference, soil_text: str, path_text: str, *, file_gro
     ground = float(np.asarray(scenario.contact.ground_height))
     path = jax.tree_util.tree_map(jnp.asarray, scenario.reference_path())  # a waypoint spline's leaves are NumPy
     t0, t1 = float(np.asarray(path.breaks[0])), float(np.asarray(path.breaks[-1]))
-    # the path's own samples at the controller rate, whatever --duration cuts
-    t = np.linspace(t0, t1, max(2, int(round((t1 - t0) * scenario.rate)) + 1))
+    # the whole path, whatever --duration cuts, at 1 ms or finer
+    t = np.linspace(t0, t1, max(2, int(round((t1 - t0) * max(scenario.rate, 1000.0))) + 1))
     z = np.asarray(jax.vmap(lambda s: evaluate_path(path, s))(jnp.asarray(t, path.breaks.dtype)))[:, 1]
     below = np.flatnonzero(z < ground)
     if below.size == 0:

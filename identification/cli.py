@@ -10,6 +10,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -56,8 +57,19 @@ EXCITE_DESCRIPTION = (
 )
 
 
+EXCITE_MIN_SAMPLES = 8  # identification.design: 3 N regressor rows must exceed its 15 columns
+
+
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
     """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.cli import number_type
+
+    # the design's own limits (identification.design), checked while parsing so
+    # that a bad value is a usage error before anything compiles
+    margin = number_type("a fraction in [0, 0.5)", lambda v: 0 <= v < 0.5)
+    harmonics = number_type("an integer >= 2 (the trajectory starts at rest, which ties the first harmonic)",
+                            lambda v: v >= 2, int)
+    seed = number_type("a non-negative integer", lambda v: v >= 0, int)
     p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
                          formatter_class=formatter)
     p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
@@ -82,16 +94,17 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "are then weighted by what that noise does to the rollouts (default: forces taken as exact)")
     g.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
                    help="optimiser of --method equation: lm (optimistix Levenberg-Marquardt), lbfgs or adam (optax; adam "
-                        "with --form acceleration only) (default: lm)")
+                        "with --form acceleration only)")
     g.add_argument("--window", type=positive, default=0.1, metavar="S",
-                   help="window of the simulation-error fit, s (default 0.1: longer open-loop windows drift far from the "
-                        "data and can diverge in the soil)")
+                   help="window of the simulation-error fit, s (longer open-loop windows drift far from the data and can "
+                        "diverge in the soil)")
     g.add_argument("--start", choices=("auto", "ls", "prior"), default="auto",
                    help="start of the simulation-error fit: 'ls', the physical machine nearest the prior with the "
-                        "least-squares base parameters; 'prior', the prior machine and soil; 'auto' (default), the one of "
+                        "least-squares base parameters; 'prior', the prior machine and soil; 'auto', the one of "
                         "the two with the lower cost at the start")
     g.add_argument("--sensors", default="", metavar="LIST",
-                   help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
+                   help="sensor terms of the simulation-error fit, comma-separated: encoder_offset, force_gain, force_bias, "
+                        "delay (default: none)")
     g.add_argument("--form", choices=("integral", "acceleration"), default="integral",
                    help="equation of motion of ls and equation: 'integral' (momentum over intervals, rates only) or "
                         "'acceleration' (per sample, smoothed accelerations)")
@@ -126,11 +139,11 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     e.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
     e.add_argument("--duration", type=positive, default=10.0, metavar="S", help="length of the trajectory, s (one period)")
     e.add_argument("--sample-rate", type=positive, default=100.0, metavar="HZ", help="sample rate of the design and of excitation.csv")
-    e.add_argument("--harmonics", type=positive_int, default=5, metavar="N", help="Fourier harmonics per joint")
+    e.add_argument("--harmonics", type=harmonics, default=5, metavar="N", help="Fourier harmonics per joint")
     e.add_argument("--steps", type=positive_int, default=1000, metavar="N", help="optimiser steps (Adam)")
     e.add_argument("--starts", type=positive_int, default=1, metavar="N", help="random starts (the best is kept)")
-    e.add_argument("--margin", type=non_negative, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
-    e.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    e.add_argument("--margin", type=margin, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
+    e.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
     e.add_argument("--out", default="runs/excite", metavar="DIR", help="output folder")
     return p
 
@@ -170,13 +183,15 @@ def _prior_soil(text: str):
 
 def _prepare(args):
     """Check every option and load every log; UsageError before any work."""
-    from exdyn_jax.cli import UsageError, machine_option
+    from exdyn_jax.cli import UsageError, check_out, machine_option
     from exdyn_jax.soil import SoilContact
     from identification.data import LogError, Smoothing, load_logs
     from identification.examples import example_logs
     from identification.identify import FIT_GROUPS
     from identification.simulation_error import SENSOR_TERMS
 
+    out = Path(args.out)
+    check_out(out)
     machine = machine_option(args.machine)
     soil, soil_cfg = _prior_soil(args.soil)
     fit = _list(args.fit, "--fit", FIT_GROUPS)
@@ -208,8 +223,8 @@ def _prepare(args):
             raise UsageError(f"--cut-depth {args.cut_depth!r}: expected numbers in m separated by commas") from None
         if len(cut_depths) not in (1, len(paths)):
             raise UsageError(f"--cut-depth: give one depth or one per log ({len(paths)}), got {len(cut_depths)}")
-        if any(not h > 0 for h in cut_depths):
-            raise UsageError(f"--cut-depth {args.cut_depth}: depths must be positive (m)")
+        if any(not (math.isfinite(h) and h > 0) for h in cut_depths):
+            raise UsageError(f"--cut-depth {args.cut_depth}: depths must be positive finite numbers (m)")
     if args.holdout is not None and not 0 <= args.holdout < len(paths):
         raise UsageError(f"--holdout {args.holdout}: must leave at least one of the {len(paths)} logs to fit (0..{len(paths) - 1})")
     if args.smoothing == "savgol":
@@ -225,11 +240,15 @@ def _prepare(args):
         logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
     except LogError as exc:
         raise UsageError(str(exc)) from None
+    # the windows of the simulation-error fit, of the held-out rollouts and of angles.png
+    for log, p in zip(logs, paths):
+        if round(args.window * log.sample_rate) < 1:
+            raise UsageError(f"--window {args.window:g}: shorter than one sample period of {p} ({1 / log.sample_rate:g} s)")
+    longest = max(float(log.t[-1] - log.t[0]) for log in logs)
+    if args.window > longest:
+        raise UsageError(f"--window {args.window:g}: longer than every log (the longest lasts {longest:g} s)")
     if args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
     return machine, soil, fit, sensors, cut_depths, logs, paths, out
 
 
@@ -511,6 +530,7 @@ def _run(args) -> int:
     from exdyn_jax.config_io import save_soil
     from exdyn_jax.machine import save_machine
     from identification.identify import IdentifyError, identify
+    from identification.regressor import TooFewEquations
 
     prog = "exdyn identify"
     t_start = time.perf_counter()
@@ -531,6 +551,10 @@ def _run(args) -> int:
                          force_noise=args.force_noise)
     except IdentifyError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except TooFewEquations as exc:  # the logs, as resampled and selected, cannot determine the parameters
+        hint = " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)"
+        print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
         return 2
     say("writing outputs")
     preds = _predictions(ident)
@@ -583,7 +607,7 @@ def _summary_table(ident) -> str:
 
 
 def _excite(args) -> int:
-    from exdyn_jax.cli import UsageError, _write_outputs, machine_option
+    from exdyn_jax.cli import UsageError, _write_outputs, check_out, machine_option
     from identification.design import (
         ExcitationError,
         design_excitation,
@@ -594,8 +618,11 @@ def _excite(args) -> int:
     try:
         machine = machine_option(args.machine)
         out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out {out}: exists and is not a folder")
+        check_out(out)
+        samples = round(args.duration * args.sample_rate) + 1
+        if samples < EXCITE_MIN_SAMPLES:
+            raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples} samples are too few "
+                             f"(at least {EXCITE_MIN_SAMPLES}: the regressor's 3 rows per sample must outnumber its 15 columns)")
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -502,10 +502,15 @@ class ExcitationDesign:
         }
 
 
+def _shown(value) -> str:
+    """``value`` for a message: a NumPy scalar as its Python number, not its repr."""
+    return repr(value.item() if isinstance(value, np.generic) else value)
+
+
 def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_rate, margin, speed_limit, n_starts, penalty_weight, rest):
     def positive(name, value):
         if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
-            raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+            raise ValueError(f"{name}: must be a positive finite number, got {_shown(value)}")
 
     positive("duration", duration)
     positive("sample_rate", sample_rate)
@@ -513,11 +518,11 @@ def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_r
     positive("penalty_weight", penalty_weight)
     for name, value in (("n_harmonics", n_harmonics), ("steps", steps), ("n_starts", n_starts)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+            raise ValueError(f"{name}: must be a positive integer, got {_shown(value)}")
     if rest and n_harmonics < 2:
         raise ValueError(f"n_harmonics: start_at_rest needs at least 2 harmonics, got {n_harmonics}")
     if not (isinstance(margin, (int, float, np.floating)) and 0.0 <= margin < 0.5):
-        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {margin!r}")
+        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {_shown(margin)}")
     if period is not None:
         positive("period", period)
         ratio = duration / period

@@ -99,6 +99,7 @@ from identification.progress import FitProgress, ProgressFn, run_in_blocks, stro
 from identification.regressor import (
     FRICTION_NAMES,
     LINK_LABELS,
+    TooFewEquations,
     _as_samples,
     _check_soil_inputs,
     _per_sample_axes,
@@ -736,7 +737,7 @@ def _uncertainty(J, r_data, n_rows: int, rtol: float):
     rank = int(ok.sum())
     dof = n_rows - rank
     if dof <= 0:
-        raise ValueError(f"fit_equation_error: {n_rows} torque equations for {rank} determined parameters: need more samples")
+        raise TooFewEquations(f"fit_equation_error: {n_rows} torque equations for {rank} determined parameters: need more samples")
     sigma2 = float(r_data @ r_data) / dof
     V = Vt[ok].T
     cov = sigma2 * (V / s[ok] ** 2) @ V.T / np.outer(norms, norms)

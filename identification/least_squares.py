@@ -67,6 +67,7 @@ from identification.regressor import (
     SOIL,
     SOIL_NAMES,
     BaseParameters,
+    TooFewEquations,
     _as_samples,
     find_base_parameters,
     parameter_vector,
@@ -691,7 +692,7 @@ def _fit_rows(machine, Y, tau, w, groups, n_digs, *, q, t, soil, contact, rtol, 
     for _ in range(_MAX_REJECT_ROUNDS):
         rows_kept = np.repeat(keep, 3)
         if int(rows_kept.sum()) <= Y.shape[1]:
-            raise ValueError(f"fit_least_squares: {what} {int(rows_kept.sum())} torque equations for {Y.shape[1]} parameters: need more samples")
+            raise TooFewEquations(f"fit_least_squares: {what} {int(rows_kept.sum())} torque equations for {Y.shape[1]} parameters: need more samples")
         # One QR of the weighted system [Y, tau]: the analysis and the solve need
         # only its (P + 1, P + 1) R factor (same norms, spans and residual norm).
         packed = np.linalg.qr(np.concatenate([w[rows_kept, None] * Y[rows_kept], (w * tau)[rows_kept, None]], axis=1), mode="r")

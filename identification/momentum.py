@@ -65,6 +65,7 @@ from identification.regressor import (
     N_FRICTION,
     N_INERTIAL,
     N_PARAMETERS,
+    TooFewEquations,
     _as_samples,
     _with_rigid_body_parameters,
     regressor_batch,
@@ -238,7 +239,7 @@ def integral_rows(
         raise ValueError(f"hold_period: must be a positive time in s for hold 'linear-held', got {hold_period!r}")
     start, stop = interval_bounds(seg, int(interval))
     if start.size == 0:
-        raise ValueError("integral_rows: no interval of two or more samples in the data")
+        raise TooFewEquations("integral_rows: no interval of two or more samples in the data")
     P, W = momentum_regressors(machine, q, qd, soil=soil, contact=contact, cut_length=cut_length)
     gamma, tau = ram_torques_and_jacobians(machine, q, f)
     dt = np.diff(t)

@@ -94,6 +94,12 @@ PARAMETER_UNITS = (
 )
 N_INERTIAL, N_FRICTION, N_SOIL = len(INERTIAL_NAMES), len(FRICTION_NAMES), len(SOIL_NAMES)
 N_PARAMETERS = len(PARAMETER_NAMES)  # 21
+
+
+class TooFewEquations(ValueError):
+    """The data give no more equations than parameters (logs too short, or
+    resampled to too low a rate, or most samples left out): a property of the
+    input, so the command line reports it as a bad input."""
 INERTIAL = slice(0, N_INERTIAL)
 FRICTION = slice(N_INERTIAL, N_INERTIAL + N_FRICTION)
 SOIL = slice(N_INERTIAL + N_FRICTION, N_PARAMETERS)
@@ -613,6 +619,7 @@ __all__ = [
     "PREFERRED_ORDER",
     "SOIL_NAMES",
     "BaseParameters",
+    "TooFewEquations",
     "cut_length_from_motion",
     "find_base_parameters",
     "inertial_vector",

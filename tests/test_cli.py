@@ -250,6 +250,10 @@ ERRORS = {
     "bad waypoint row": _bad_waypoint_row,
     "unreachable waypoint": _unreachable_waypoint,
     "out is a file": _out_is_a_file,
+    "duration under a period": lambda d: (["--duration", "1e-6"], ["--duration 1e-06", "shorter than one control period",
+                                                                   "at least two samples"]),
+    "rate too low for the path": lambda d: (["--duration", "5", "--rate", "0.01"], ["--duration 5", "one control period (100 s"]),
+    "record rate too low": lambda d: (["--record", "--record-rate", "0.5"], ["--duration 1", "sample period of the sensor log (2 s"]),
     "soil out of reach": _soil_out_of_reach,
     "waypoints above the ground": lambda d: (
         ["--waypoints", waypoint_csv(d / "air.csv", [[0.0, 6.7, -0.6, -1.65], [0.5, 6.5, -0.8, -1.65], [1.0, 6.3, -1.0, -1.9]])],

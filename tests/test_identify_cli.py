@@ -173,14 +173,29 @@ def _copy_example(tmp_path: Path) -> list[Path]:
         (["--method", "equation", "--optimizer", "adam"], "optimizer: 'adam' works on the acceleration form only"),
         (["--optimizer", "newton"], "--optimizer: invalid choice: 'newton'"),
         (["--force-noise", "0.005"], "--force-noise: only --method simulation models the forces' noise"),
+        (["--cut-depth", "inf"], "--cut-depth inf: depths must be positive finite numbers"),
+        (["--window", "0.001"], "--window 0.001: shorter than one sample period of "),
+        (["--window", "100"], "--window 100: longer than every log (the longest lasts 10 s)"),
+        (["--prior", "nan"], "argument --prior: must be positive, got nan"),
+        # too few samples left to fit: found by the fit, reported as a bad input
+        (["--rate", "1", "--window", "2"], "need more samples (longer logs, or a higher --rate)"),
     ],
 )
 def test_bad_options_write_nothing(tmp_path, extra, message):
     out = tmp_path / "out"
-    code, _, stderr = run_main(["identify", *extra, "--out", out])
+    code, stdout, stderr = run_main(["identify", *extra, "--out", out])
     assert code == 2
     assert message in stderr, stderr
+    assert stderr.strip().splitlines()[-1].startswith("exdyn identify: error: "), stderr
+    assert stdout == ""
     assert not out.exists()
+
+
+def test_out_is_a_file(tmp_path):
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    code, _, stderr = run_main(["identify", "--out", taken])
+    assert code == 2 and stderr.strip() == f"exdyn identify: error: --out {taken}: exists and is not a folder"
 
 
 def test_bad_logs_are_named(tmp_path):
@@ -207,6 +222,27 @@ def test_non_alekseeva_prior_soil_is_refused(tmp_path):
     save_soil(path, soil_preset("dry_sand", "fee"))
     code, _, stderr = run_main(["identify", "--soil", path, "--out", tmp_path / "out"])
     assert code == 2 and "alekseeva" in stderr
+
+
+def _option_helps(text: str) -> dict[str, str]:
+    """Each option's help text of an argparse --help, whitespace collapsed."""
+    import re
+
+    blocks = re.split(r"\n  (?=-)", text.split("options:", 1)[1])
+    return {b.split()[0].rstrip(","): " ".join(b.split()) for b in blocks if b.strip().startswith("-")}
+
+
+@pytest.mark.parametrize("verb", ["identify", "excite", "dig"])
+def test_help_shows_each_default_once(verb):
+    code, stdout, _ = run_main([verb, "--help"])
+    assert code == 0
+    helps = _option_helps(stdout)
+    assert len(helps) > 5
+    for option, text in helps.items():
+        assert text.count("(default") <= 1, text
+        assert "(default: )" not in text, text
+    if verb == "identify":
+        assert "(default: lm)" in helps["--optimizer"] and "(default: none)" in helps["--sensors"]
 
 
 def test_help_names_the_methods():
@@ -427,6 +463,37 @@ def test_simulation_windows_leave_out_stalls_and_switches():
     kept = np.flatnonzero(keep)
     gap = np.diff(kept) > 1
     assert np.all(link[:-1][gap] == 0)
+
+
+@pytest.mark.parametrize(
+    ("extra", "words"),
+    [
+        (["--margin", "0.5"], ["argument --margin", "a fraction in [0, 0.5)", "0.5"]),
+        (["--margin", "0.7"], ["argument --margin", "a fraction in [0, 0.5)"]),
+        (["--margin=-0.1"], ["argument --margin", "a fraction in [0, 0.5)"]),
+        (["--harmonics", "1"], ["argument --harmonics", "an integer >= 2"]),
+        (["--seed=-1"], ["argument --seed", "non-negative integer"]),
+        (["--duration", "0.01"], ["--duration 0.01 at --sample-rate 100", "2 samples are too few", "at least 8"]),
+        (["--duration", "nan"], ["argument --duration", "must be positive, got nan"]),
+        (["--steps", "0"], ["argument --steps", "positive integer"]),
+    ],
+)
+def test_excite_bad_options_are_one_line_errors(tmp_path, extra, words):
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["excite", *extra, "--out", out])
+    assert code == 2 and stdout == ""
+    msg = stderr.strip()
+    assert len(msg.splitlines()) == 1 and msg.startswith("exdyn excite: error: "), msg
+    for w in words:
+        assert w in msg, (w, msg)
+    assert not out.exists()
+
+
+def test_excite_out_is_a_file(tmp_path):
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    code, _, stderr = run_main(["excite", "--out", taken])
+    assert code == 2 and stderr.strip() == f"exdyn excite: error: --out {taken}: exists and is not a folder"
 
 
 def test_excite_writes_a_recordable_design(tmp_path):
