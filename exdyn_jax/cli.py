@@ -157,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pressure-noise", type=_non_negative, default=0.005, metavar="REL",
                    help="relative standard deviation of the logged chamber pressures")
     g.add_argument("--seed", type=_seed, default=0, help="seed of the sensor-log noise")
+    g.add_argument("--no-progress", action="store_true", help="no progress messages (on stderr)")
 
     from tuning.cli import add_parser as add_tune_parser
 
@@ -610,8 +611,14 @@ def _dig_impl(args) -> int:
 
     for w in run.warnings:
         print(f"{prog}: warning: {w}", file=sys.stderr)
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"{prog}: {msg}", file=sys.stderr, flush=True))
     s = run.scenario
+    n = int(np.asarray(run.reference.t).shape[0])
+    say(f"compiling the simulation program for {n} control steps (first run of these shapes and settings; cached "
+        f"afterwards), then running it twice (the second run is timed)")
     ref, result, timing = run_scenario(s, reference=run.reference)
+    say(f"simulated in {timing['first_call_s']:.1f} s (compile and run), {timing['run_s']:.2f} s (run); "
+        f"writing figures and logs")
     summary = summarize(s, result)
     ground = float(np.asarray(s.contact.ground_height))
     machine_ref = args.machine if run.machine_is_preset else "true_machine.toml"

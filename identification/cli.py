@@ -145,6 +145,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     e.add_argument("--margin", type=margin, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
     e.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
     e.add_argument("--out", default="runs/excite", metavar="DIR", help="output folder")
+    e.add_argument("--no-progress", action="store_true", help="no progress messages")
     return p
 
 
@@ -386,7 +387,7 @@ def _report(ident, paths, logs, wall_s: float) -> dict[str, Any]:
     return report
 
 
-def _plot(ident, preds, d: Path) -> None:
+def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     import numpy as np
 
     from exdyn_jax.names import JOINT_NAMES
@@ -437,6 +438,8 @@ def _plot(ident, preds, d: Path) -> None:
     save_figure(fig, d / "residuals.png")
 
     # joint angles: measured against the open-loop simulation of the fitted machine, in windows
+    say(f"figures: simulating the joint angles open loop in {sim_window(ident):g} s windows (compiling the rollout on the "
+        f"first run; cached afterwards)")
     sim = _simulated_angles(ident)
     fig = _new_figure((10, 7))
     axes = fig.subplots(3, 1, sharex=True)
@@ -524,6 +527,11 @@ def run(args) -> int:
         jax.config.update("jax_enable_x64", prev)
 
 
+def _stamped(t_start: float):
+    """A progress printer: each line to stderr after the seconds since ``t_start``."""
+    return lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
 def _run(args) -> int:
     from exdyn_jax._io import atomic_write_text
     from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
@@ -541,7 +549,7 @@ def _run(args) -> int:
         return 2
     if not args.logs:
         print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
-    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True))
+    say = (lambda msg: None) if args.no_progress else _stamped(t_start)
     try:
         ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
                          cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
@@ -556,7 +564,8 @@ def _run(args) -> int:
         hint = " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)"
         print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
         return 2
-    say("writing outputs")
+    say("predicting every log's ram forces with the fitted machine (compiling the prediction program on the first run; "
+        "cached afterwards)")
     preds = _predictions(ident)
     report = _report(ident, paths, logs, time.perf_counter() - t_start)
 
@@ -574,11 +583,12 @@ def _run(args) -> int:
                 save_soil(d / "fitted_soil.toml", fitted[0], fitted_contact(ident.train))
         atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
         if not args.no_figures:
-            _plot(ident, preds, d)
+            _plot(ident, preds, d, say)
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
         atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
+    say(f"writing {out}")
     names = _write_outputs(out, writer)
     print(_summary_table(ident))
     print(f"\nwrote {out}/: {' '.join(names)}")
@@ -626,9 +636,10 @@ def _excite(args) -> int:
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    say = None if args.no_progress else _stamped(time.perf_counter())
     try:
         design = design_excitation(machine, duration=args.duration, sample_rate=args.sample_rate, n_harmonics=args.harmonics,
-                                   steps=args.steps, seed=args.seed, margin=args.margin, n_starts=args.starts)
+                                   steps=args.steps, seed=args.seed, margin=args.margin, n_starts=args.starts, progress=say)
     except ExcitationError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

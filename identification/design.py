@@ -63,6 +63,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -554,6 +555,7 @@ def design_excitation(
     penalty_weight: float = 100.0,
     base: BaseParameters | None = None,
     initial: FourierTrajectory | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> ExcitationDesign:
     """Design an exciting periodic trajectory for free-air identification.
 
@@ -590,13 +592,18 @@ def design_excitation(
         :class:`ExcitationDesign`, checked by :func:`check_design` (inside
         every physical limit at every sample).
 
+        progress: called with a line of text at each stage (the optimiser's
+            first run compiles it, which takes most of a first design's time).
+
     Errors for bad options are ``ValueError`` naming the option.
     """
+    say = progress if progress is not None else (lambda msg: None)
     _check_options(duration, sample_rate, n_harmonics, period, steps, learning_rate, margin, speed_limit, n_starts, penalty_weight, start_at_rest)
     started = time.perf_counter()
     period = float(duration if period is None else period)
     t = sample_times(float(duration), float(sample_rate))
     if base is None:
+        say("finding the base parameters of the machine")
         base = structural_base_parameters(machine)
     problem = excitation_problem(machine, t, base, margin=float(margin), speed_limit=speed_limit, penalty_weight=float(penalty_weight), rest=start_at_rest)
     rng = np.random.default_rng(seed)
@@ -606,15 +613,20 @@ def design_excitation(
             traj0 = _initial_start(problem, initial, int(n_harmonics), period)
         else:
             traj0 = _random_start(problem, machine, int(n_harmonics), period, rng, float(margin))
+        say(f"start {i + 1} of {n_starts}: {steps} Adam steps" + (" (compiling the design program first; cached for later runs "
+                                                                 "of the same shapes)" if i == 0 else ""))
         best, best_loss, best_step, losses, log_conds = _optimise(problem, traj0, float(learning_rate), steps=int(steps))
         log_conds = np.asarray(log_conds)
         cond0 = float(np.exp(log_conds[0]))  # step 0 evaluates the start itself
+        say(f"start {i + 1} of {n_starts}: condition number {cond0:.4g} at the start, "
+            f"{float(np.exp(log_conds[best_step])) if best_step >= 0 else float('nan'):.4g} at the best step")
         runs.append((float(best_loss), i, best, int(best_step), cond0, np.asarray(losses), log_conds))
     feasible = [r for r in runs if r[3] >= 0]
     if not feasible:
         # cannot happen with a feasible start (step 0 is its own iterate), kept as a guard
         raise ExcitationError("design_excitation: no iterate stayed inside the limits")
     _, index, best, best_step, cond0, losses, log_conds = min(feasible, key=lambda r: r[0])
+    say("checking the design against every limit")
     if problem.rest:
         best = rest_constrained(best)
     best = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), best)

@@ -84,6 +84,10 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
     # the 1 s run ends before the default plan's edge reaches the ground line: said, not silent
     assert len(summary["warnings"]) == 1 and "enters the soil at t = " in summary["warnings"][0]
     assert f"exdyn dig: warning: {summary['warnings'][0]}" in stderr
+    # what it does while it compiles, on stderr, before the table
+    progress = [line for line in stderr.splitlines() if "warning" not in line]
+    assert progress[0].startswith("exdyn dig: compiling the simulation program for 1001 control steps"), stderr
+    assert "cached afterwards" in progress[0] and "writing figures and logs" in progress[1], stderr
     for name in ("fig5.png", "joints.png", "rams.png", "soil.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the printed table
@@ -151,10 +155,13 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     cfg = load_gains(out / "gains.toml")
     save_gains(gains, dataclasses.replace(cfg.gains, kd=np.full(3, 700.0)), mass_offset=0.05)
     plan_path = dig_path(default_dig_plan())
-    pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.0, 11)]
+    # on into the soil (a path that never reaches it is refused), cut by --duration before it
+    pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.5, 16)]
     csv = waypoint_csv(tmp_path / "wp.csv", pts)
-    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5"])
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5",
+                                     "--no-progress"])
     assert code == 0, stderr
+    assert "compiling" not in stderr and "writing figures" not in stderr, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert (out / "summary.json").stat().st_mtime_ns != before
     assert summary["options"]["waypoints"] == str(csv) and summary["options"]["mass_offset"] == 0.05

@@ -66,6 +66,10 @@ def test_example_fit_writes_every_output(ls_run):
     out, stdout, stderr = ls_run
     assert FILES <= {p.name for p in out.iterdir()}
     assert "shipped example" in stderr and "least squares" in stderr  # progress lines
+    # the slow compiles of the outputs are announced too
+    for words in ("compiling the prediction program on the first run", "simulating the joint angles open loop",
+                  f"writing {out}"):
+        assert words in stderr, (words, stderr)
     report = json.loads((out / "report.json").read_text())
     finite_or_none(report)
     assert report["method"] == "ls"
@@ -500,6 +504,9 @@ def test_excite_writes_a_recordable_design(tmp_path):
     out = tmp_path / "excite"
     code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out])
     assert code == 0, stderr
+    lines = stderr.splitlines()
+    assert "start 1 of 1: 20 Adam steps (compiling the design program first" in lines[1], stderr
+    assert "condition number" in lines[2] and "checking the design" in lines[3], stderr
     assert {"excitation.csv", "excitation.json", "excitation.png", "excitation_path.csv"} <= {p.name for p in out.iterdir()}
     info = json.loads((out / "excitation.json").read_text())
     assert info["condition_number"] <= info["condition_number_start"]
