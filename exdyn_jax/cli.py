@@ -517,6 +517,32 @@ def _run_log_columns(result):
     return {k: v[:stop] for k, v in cols.items()}
 
 
+PAPER_EXPERIMENT_DOC = "docs/paper-experiment.md"
+
+
+def gains_reading(gains: str, space: str) -> dict[str, str]:
+    """Which reading of the paper's printed gains a run used, and what the other
+    gives: the paper does not say in which space Kp = 638 863, Kv = 800 act, and
+    the two readings differ by orders of magnitude in tracking error, so a
+    summary that compares with the paper must say which one ran."""
+    doc = PAPER_EXPERIMENT_DOC
+    if gains == "paper-acceleration":
+        return {"gains": gains, "reading": "the paper's printed gains read as computed-torque (acceleration-space) gains",
+                "other": f"read as torque gains (eq. 21 as printed, --gains paper-torque) they track far worse, near the "
+                         f"paper's figure: that reading reproduces the paper ({doc})"}
+    if gains == "paper-torque":
+        return {"gains": gains, "reading": "the paper's printed gains read as torque gains (eq. 21 as printed), the reading "
+                                           "that reproduces the paper's figure",
+                "other": f"read as computed-torque gains (--gains paper-acceleration) they track orders of magnitude "
+                         f"better ({doc})"}
+    if gains in ("second-order", "second-order-torque"):
+        return {"gains": gains, "reading": f"not the paper's gains: a 10 % overshoot / 0.1 s settling design ({space} space)",
+                "other": f"the paper's printed gains: --gains paper-torque reproduces its figure, --gains paper-acceleration "
+                         f"reads them as computed-torque gains ({doc})"}
+    return {"gains": gains, "reading": f"gains from the file {gains} ({space} space), not the paper's",
+            "other": f"the paper's printed gains: --gains paper-torque reproduces its figure ({doc})"}
+
+
 def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> str:
     tr = summary["tracking"]
     s = run.scenario
@@ -560,6 +586,8 @@ def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> 
     lines.append(f"  {'-' * w0}  {'-' * w1}  {'-' * 13}")
     for a, b, c in rows:
         lines.append(f"  {a.ljust(w0)}  {b.rjust(w1)}  {c}".rstrip())
+    reading = summary["gains_reading"]
+    lines += ["", f"  gains: {reading['reading']};", f"  {reading['other']}."]
     return "\n".join(lines)
 
 
@@ -620,6 +648,7 @@ def _dig_impl(args) -> int:
     say(f"simulated in {timing['first_call_s']:.1f} s (compile and run), {timing['run_s']:.2f} s (run); "
         f"writing figures and logs")
     summary = summarize(s, result)
+    summary["gains_reading"] = gains_reading(run.gains_label, summary["controller"]["space"])
     ground = float(np.asarray(s.contact.ground_height))
     machine_ref = args.machine if run.machine_is_preset else "true_machine.toml"
     out = Path(args.out)

@@ -81,6 +81,11 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
     assert summary["timing"]["first_call_s"] > 0 and summary["timing"]["run_s"] > 0
     assert set(summary["files"]) == FILES | RECORD_FILES
     assert 0 < summary["tracking"]["mse_rad2"] < 1e-3
+    # which reading of the printed gains ran, and where the other is
+    reading = summary["gains_reading"]
+    assert reading["gains"] == "paper-acceleration" and "computed-torque" in reading["reading"]
+    assert "--gains paper-torque" in reading["other"] and "docs/paper-experiment.md" in reading["other"]
+    assert f"gains: {reading['reading']};" in stdout and reading["other"] in stdout
     # the 1 s run ends before the default plan's edge reaches the ground line: said, not silent
     assert len(summary["warnings"]) == 1 and "enters the soil at t = " in summary["warnings"][0]
     assert f"exdyn dig: warning: {summary['warnings'][0]}" in stderr
@@ -290,6 +295,19 @@ def test_input_errors_exit_2_and_write_nothing(tmp_path, case):
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
     assert sorted(p.name for p in inputs.iterdir()) == before
+
+
+def test_gains_reading_names_the_other_reading_and_its_doc():
+    root = Path(__file__).resolve().parents[1]
+    readings = {name: cli.gains_reading(name, "torque") for name in GAIN_CHOICES}
+    for name, r in readings.items():
+        assert (root / cli.PAPER_EXPERIMENT_DOC).is_file()
+        assert cli.PAPER_EXPERIMENT_DOC in r["other"]
+        # the option that gives the other reading of the printed gains
+        other = "paper-acceleration" if name == "paper-torque" else "paper-torque"
+        assert f"--gains {other}" in r["other"], (name, r)
+    assert "reproduces the paper" in readings["paper-torque"]["reading"].replace("paper's figure", "paper")
+    assert "not the paper's" in cli.gains_reading("mine.toml", "acceleration")["reading"]
 
 
 def test_no_verb_exits_2():
