@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 
 from exdyn_jax._io import atomic_write_bytes
 
-__all__ = ["DPI", "figure_png", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
+__all__ = ["DPI", "figure_png", "new_figure", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
 
 DPI = 120
 RAMS = ("boom", "arm", "bucket")
@@ -31,6 +31,12 @@ def _new_figure(figsize) -> Figure:
     fig = Figure(figsize=figsize, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
+
+
+def new_figure(figsize) -> Figure:
+    """A constrained-layout Figure on its own Agg canvas (no pyplot state), for
+    the other packages' figures."""
+    return _new_figure(figsize)
 
 
 def figure_png(fig: Figure, dpi: int = DPI) -> bytes:
@@ -154,7 +160,14 @@ def plot_joint_tracking(result, path=None, *, dpi: int = DPI) -> Figure:
 
 def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
     """Applied (and commanded) ram forces with the push/pull limits dashed;
-    intervals at a limit are shaded."""
+    intervals at a limit are shaded.
+
+    Each axis spans both limits and the applied force. The command runs past
+    the limits exactly when the ram is held at one, sometimes by orders of
+    magnitude; the axis follows it up to half the larger limit beyond them, and
+    a command beyond that is drawn clipped at the axis with its extreme written
+    on the figure, so that it neither leaves the axis unseen nor flattens the
+    applied force."""
     _check_recorded(result)
     t = _np(result.t)
     F = _np(result.ram_force) / 1e3
@@ -165,15 +178,34 @@ def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
     fig = _new_figure((9.0, 7.0))
     axes = fig.subplots(3, 1, sharex=True)
     for j, ax in enumerate(axes):
+        span = max(push[j], pull[j])
+        applied = F[:, j][np.isfinite(F[:, j])]
+        lo = min(-pull[j], float(applied.min()) if applied.size else 0.0)
+        hi = max(push[j], float(applied.max()) if applied.size else 0.0)
         if cmd is not None:
-            ax.plot(t, cmd[:, j], color="0.6", lw=0.8, label="commanded")
+            c = cmd[:, j][np.isfinite(cmd[:, j])]
+            if c.size:
+                lo = min(lo, max(float(c.min()), lo - 0.5 * span))
+                hi = max(hi, min(float(c.max()), hi + 0.5 * span))
+        pad = 0.1 * (hi - lo)
+        y_lo, y_hi = lo - pad, hi + pad
+        if cmd is not None:
+            c = cmd[:, j]
+            over, under = np.nanmax(c, initial=-np.inf) > y_hi, np.nanmin(c, initial=np.inf) < y_lo
+            label = "commanded" + (" (clipped at the axis)" if over or under else "")
+            ax.plot(t, np.clip(c, y_lo, y_hi), color="0.6", lw=0.8, label=label)
+            for beyond, k, va in ((over, int(np.nanargmax(c)), "top"), (under, int(np.nanargmin(c)), "bottom")):
+                if beyond:
+                    ax.annotate(f"commanded {c[k]:.4g} kN at t = {t[k]:.3f} s", (t[k], y_hi if va == "top" else y_lo),
+                                xytext=(6, -4 if va == "top" else 4), textcoords="offset points", va=va, fontsize=7,
+                                color="0.35")
         ax.plot(t, F[:, j], color="tab:blue", lw=1.1, label="applied")
         ax.axhline(push[j], color="tab:red", ls="--", lw=1.0, label=f"push limit {push[j]:.0f} kN")
         ax.axhline(-pull[j], color="tab:purple", ls="--", lw=1.0, label=f"pull limit {-pull[j]:.0f} kN")
         if sat is not None and sat[:, j].any():
-            ax.fill_between(t, 0, 1, where=sat[:, j], transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.12, lw=0)
-        span = max(push[j], pull[j])
-        ax.set_ylim(-1.25 * span, 1.25 * span)
+            ax.fill_between(t, 0, 1, where=sat[:, j], transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.12, lw=0,
+                            label="at a limit")
+        ax.set_ylim(y_lo, y_hi)
         ax.set_ylabel(f"{RAMS[j]} ram (kN)")
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=7, ncol=2)

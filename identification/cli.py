@@ -440,47 +440,112 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     # joint angles: measured against the open-loop simulation of the fitted machine, in windows
     say(f"figures: simulating the joint angles open loop in {sim_window(ident):g} s windows (compiling the rollout on the "
         f"first run; cached afterwards)")
-    sim = _simulated_angles(ident)
-    fig = _new_figure((10, 7))
+    save_figure(plot_angles(_simulated_angles(ident), sim_window(ident), ident.method), d / "angles.png")
+    if any(s is not None for s in ident.soils):
+        save_figure(plot_soil(soil_entries(ident), per_dig=bool(ident.options["soil_per_dig"]), method=ident.method), d / "soil.png")
+
+
+def plot_angles(sim, window_s: float, method: str):
+    """Measured joint angles against the fitted machine's open-loop rollouts
+    from each window's start, logs one after another; ``sim`` as
+    :func:`_simulated_angles` returns it. Returns the Figure.
+
+    The measured line is drawn above the simulated one (dashed, thin), so
+    that it stays visible where the two agree."""
+    from exdyn_jax.names import JOINT_NAMES
+    from exdyn_jax.plotting import new_figure
+
+    fig = new_figure((10, 7))
     axes = fig.subplots(3, 1, sharex=True)
     offset = 0.0
-    for i, (log, q_sim, kind) in enumerate(sim):
+    labelled: set[str] = set()
+    for log, q_sim, kind in sim:
         t = log.t - log.t[0] + offset
+        sim_label = "simulated, held-out log" if kind == "held-out" else "simulated, fitted log"
         for j, ax in enumerate(axes):
-            ax.plot(t, log.q_measured[:, j], color="0.6", lw=0.8, label="measured" if i == 0 else None)
-            ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.0,
-                    label="simulated from each window's start" if i == 0 else None)
+            ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.6, zorder=2,
+                    label=sim_label if sim_label not in labelled else None)
+            ax.plot(t, log.q_measured[:, j], color="k", lw=0.7, ls=(0, (4, 2)), zorder=3,
+                    label="measured" if "measured" not in labelled else None)
+            if j == 0:
+                labelled |= {sim_label, "measured"}
         offset = t[-1] + 0.2
+        for ax in axes:
+            ax.axvline(offset - 0.1, color="0.85", lw=0.8)
     for j, ax in enumerate(axes):
         ax.set_ylabel(f"{JOINT_NAMES[j]} (rad)")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(f"joint angles: measured and simulated open loop by the fitted machine ({sim_window(ident):g} s windows)")
+    axes[0].set_title(f"joint angles: measured, and simulated open loop by the fitted machine ({method}) from the measured "
+                      f"state every {window_s:g} s", fontsize=10)
     axes[-1].set_xlabel("time, logs one after another (s)")
-    save_figure(fig, d / "angles.png")
+    return fig
 
-    # soil products per dig
-    if any(s is not None for s in ident.soils):
-        fig = _new_figure((8, 4.5))
-        axes = fig.subplots(1, 3)
-        per_dig = ident.ls.soil_by_dig()
-        digs = [(log, s) for log, s in zip(ident.train, ident.soils) if s is not None]
-        labels = [(log.source.parent.name if log.source is not None else f"log {i}") for i, (log, _) in enumerate(digs)]
-        for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
-            vals = [_soil_products(s)[name] for _, s in digs]
-            axes[k].bar(range(len(vals)), vals, color="C0", alpha=0.7, label=f"fitted ({ident.method})")
-            ls_vals = [per_dig.get(g if ident.options["soil_per_dig"] else 0, {}) for g in range(len(vals))]
-            for g, entry in enumerate(ls_vals):
-                hit = next(((e, s) for n, (e, s) in entry.items() if n.startswith(name)), None)
-                if hit is not None and np.isfinite(hit[0]):
-                    axes[k].errorbar([g], [hit[0]], yerr=[2 * hit[1] if np.isfinite(hit[1]) else 0], fmt="o", color="C3",
-                                     label="least squares, 2 sigma" if g == 0 else None)
-            axes[k].set_xticks(range(len(vals)), labels, rotation=30, fontsize=8)
-            axes[k].set_title(name, fontsize=10)
-            axes[k].grid(alpha=0.3)
-        axes[0].legend(fontsize=7)
-        fig.suptitle("soil constants of eq. (86) per dig")
-        save_figure(fig, d / "soil.png")
+
+def soil_entries(ident) -> list[dict[str, Any]]:
+    """One entry per dig, fitted then held out, for :func:`plot_soil`: its
+    label, role, the soil products the fit gives it (or uses to predict it,
+    held out) and least squares' estimate with its standard error."""
+    import numpy as np
+
+    per_dig = ident.ls.soil_by_dig()
+    shared = not ident.options["soil_per_dig"]
+    out = []
+    g = 0
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
+        for i, (log, s) in enumerate(zip(logs, soils)):
+            if s is None:
+                continue
+            ls = {}
+            if kind == "fit":
+                entry = per_dig.get(0 if shared else g, {})
+                for name in _soil_products(s):
+                    hit = next(((e, se) for n, (e, se) in entry.items() if n.startswith(name)), None)
+                    if hit is not None and np.isfinite(hit[0]):
+                        ls[name] = (float(hit[0]), float(hit[1]))
+                g += 1
+            label = log.source.parent.name if log.source is not None else f"log {i}"
+            out.append({"label": label, "kind": kind, "products": _soil_products(s), "least_squares": ls})
+    return out
+
+
+def plot_soil(entries, *, per_dig: bool, method: str):
+    """The soil products of eq. (86) of every dig (bars: the fit's values, for
+    a held-out dig the values used to predict it; points: least squares with
+    two standard errors). Returns the Figure."""
+    import numpy as np
+
+    from exdyn_jax.plotting import new_figure
+    from identification.regressor import PARAMETER_NAMES, PARAMETER_UNITS
+
+    units = dict(zip(PARAMETER_NAMES, PARAMETER_UNITS))
+    fig = new_figure((9, 4.8))
+    axes = fig.subplots(1, 3)
+    labels = [e["label"] for e in entries]
+    held_label = "held out: the values used to predict it" + ("" if not per_dig else " (mean of the fitted digs)")
+    for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
+        ax = axes[k]
+        seen: set[str] = set()
+        for x, e in enumerate(entries):
+            held = e["kind"] == "held-out"
+            lab = held_label if held else f"fitted ({method})"
+            ax.bar([x], [e["products"][name]], color="C1" if held else "C0", alpha=0.7, hatch="//" if held else None,
+                   label=lab if lab not in seen else None)
+            seen.add(lab)
+            if name in e["least_squares"]:
+                est, se = e["least_squares"][name]
+                lab = "least squares, 2 standard errors"
+                ax.errorbar([x], [est], yerr=[2 * se if np.isfinite(se) else 0], fmt="o", color="C3",
+                            label=lab if lab not in seen else None)
+                seen.add(lab)
+        ax.set_xticks(range(len(labels)), labels, rotation=30, fontsize=8)
+        ax.set_title(name, fontsize=10)
+        ax.set_ylabel(f"{name} ({units[name]})")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    n_fit = sum(e["kind"] == "fit" for e in entries)
+    fig.suptitle("soil constants of eq. (86), " + ("fitted per dig" if per_dig else f"one set shared by the {n_fit} fitted digs"))
+    return fig
 
 
 def sim_window(ident) -> float:

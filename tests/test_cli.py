@@ -359,3 +359,41 @@ def test_figures_return_figures_and_leave_no_pyplot_state(tmp_path):
         assert sys.modules["matplotlib.pyplot"].get_fignums() == []
     with pytest.raises(ValueError, match="no recorded signals"):
         plotting.plot_soil_force(res._replace(t=None))
+
+
+@pytest.mark.parametrize("command_over", [1.2, 50.0])
+def test_ram_figure_keeps_the_command_on_the_axis_and_names_the_limit_band(command_over):
+    from exdyn_jax import plotting
+    from exdyn_jax.simulation import SimResult
+
+    n = 40
+    t = np.linspace(0.0, 0.39, n)
+    q = np.zeros((n, 3)) + np.array([0.45, -1.07, -1.03])
+    m = koivo1996()
+    push = np.asarray(m.rams.force_push)
+    F = np.tile(0.5 * push, (n, 1))
+    cmd = F.copy()
+    sat = np.zeros((n, 3), bool)
+    cmd[10:15, 0] = command_over * push[0]  # the command runs past the boom's push limit while it is held at it
+    F[10:15, 0] = push[0]
+    sat[10:15, 0] = True
+    res = SimResult(t, q, 0 * q, q, 0 * q, q[:, :2], q[:, :2], 0 * q + 2.5, F, cmd, 0 * q[:, :2], t, sat, summary=None)
+    fig = plotting.plot_ram_forces(m, res)
+    for j, ax in enumerate(fig.axes):
+        lo, hi = ax.get_ylim()
+        assert lo <= F[:, j].min() / 1e3 and hi >= F[:, j].max() / 1e3
+        assert lo <= -float(m.rams.force_pull[j]) / 1e3 and hi >= float(push[j]) / 1e3
+        texts = [tx.get_text() for tx in ax.get_legend().get_texts()]
+        assert ("at a limit" in texts) == (j == 0), texts
+        commanded = next(line for line in ax.get_lines() if line.get_label().startswith("commanded"))
+        drawn = np.asarray(commanded.get_ydata())
+        assert lo <= drawn.min() and drawn.max() <= hi  # on the axis
+        clipped = j == 0 and command_over > 2
+        if clipped:
+            # far beyond: clipped at the axis, said in the legend, its peak written on the axis
+            assert "commanded (clipped at the axis)" in texts
+            assert any(f"commanded {command_over * push[0] / 1e3:.4g} kN" in a.get_text() for a in ax.texts)
+            assert hi < 2 * push[0] / 1e3  # the applied force is not flattened by the command's scale
+        else:
+            np.testing.assert_allclose(drawn, cmd[:, j] / 1e3)  # the whole command, unclipped
+            assert "commanded" in texts and not ax.texts

@@ -513,3 +513,47 @@ def test_excite_writes_a_recordable_design(tmp_path):
     assert "condition number" in stdout
     code, _, stderr = run_main(["excite", "--machine", "nosuch", "--out", tmp_path / "bad"])
     assert code == 2 and "--machine" in stderr and not (tmp_path / "bad").exists()
+
+
+def _legend_texts(ax):
+    legend = ax.get_legend()
+    assert legend is not None
+    return [t.get_text() for t in legend.get_texts()]
+
+
+def test_angles_figure_shows_measured_on_top_and_names_the_held_out_log():
+    from types import SimpleNamespace
+
+    from identification.cli import plot_angles
+
+    t = np.linspace(0.0, 1.0, 21)
+    q = np.stack([np.sin(t), np.cos(t), t], axis=1)
+    sim = [(SimpleNamespace(t=t, q_measured=q), q + 1e-3, "fit"), (SimpleNamespace(t=t, q_measured=q), q - 1e-3, "held-out")]
+    fig = plot_angles(sim, 0.1, "ls")
+    ax = fig.axes[0]
+    assert _legend_texts(ax) == ["simulated, fitted log", "measured", "simulated, held-out log"]
+    measured = [line for line in ax.get_lines() if line.get_color() == "k"]
+    simulated = [line for line in ax.get_lines() if line.get_color() in ("C0", "C1")]
+    assert len(measured) == 2 and len(simulated) == 2
+    assert min(m.get_zorder() for m in measured) > max(s.get_zorder() for s in simulated)
+
+
+@pytest.mark.parametrize("per_dig", [False, True])
+def test_soil_figure_has_units_the_held_out_dig_and_an_honest_title(per_dig):
+    from identification.cli import plot_soil
+
+    products = {"k_p k_s": 6.8e4, "k_p mu N": 6.8e2, "k_p eps": 4.5e4}
+    entries = [{"label": f"dig_h{h}", "kind": "fit", "products": products,
+                "least_squares": {n: (v * 1.01, v * 0.01) for n, v in products.items()}} for h in (30, 40)]
+    entries.append({"label": "dig_h50", "kind": "held-out", "products": products, "least_squares": {}})
+    fig = plot_soil(entries, per_dig=per_dig, method="ls")
+    title = fig._suptitle.get_text()
+    assert ("per dig" in title) == per_dig and ("shared by the 2 fitted digs" in title) == (not per_dig), title
+    axes = fig.axes
+    assert [ax.get_ylabel() for ax in axes] == ["k_p k_s (N/m^2)", "k_p mu N (N)", "k_p eps (N/m^3)"]
+    for ax in axes:
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["dig_h30", "dig_h40", "dig_h50"]
+        assert len(ax.patches) == 3  # a bar for the held-out dig too
+    texts = _legend_texts(axes[0])
+    assert "fitted (ls)" in texts and "least squares, 2 standard errors" in texts
+    assert any(t.startswith("held out") for t in texts)
