@@ -105,7 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
             "rams.png, soil.png, the run log dig.csv + dig.json (recorded-dig format, controller rate,\n"
             "noise-free), gains.toml (the gains used) and summary.json. With --record also a noisy\n"
             "sensor log record.csv + record.json and the true machine and soil (true_machine.toml,\n"
-            "true_soil.toml).\n\n"
+            "true_soil.toml). An --out that exists and is not empty is refused unless --overwrite.\n\n"
+            "The summary names the reading of the printed gains that ran and the option for the other;\n"
+            "a soil whose ground line the planned edge path never goes below is refused (--soil none runs\n"
+            "in free air).\n\n"
             "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written)."
         ),
         formatter_class=_Formatter,
@@ -144,7 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="RK4 steps per control period (default: 1)")
     g.add_argument("--float32", action="store_true", help="simulate in float32 (default: float64)")
     g = dig.add_argument_group("output")
-    g.add_argument("--out", default="runs/dig", metavar="DIR", help="output folder")
+    g.add_argument("--out", default="runs/dig", metavar="DIR",
+                   help="output folder; one that exists and is not empty is refused unless --overwrite")
+    g.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out, replacing the files of an earlier run there")
     g.add_argument("--record", action="store_true",
                    help="also write a noisy sensor log record.csv + record.json (pressures, angles) and the true "
                         "machine/soil beside it")
@@ -199,8 +205,7 @@ def _existing_file(text: str, option: str, hint: str = "") -> Path:
     return p
 
 
-def check_out(out: Path) -> None:
-    """UsageError unless ``--out`` can be created or written as a folder."""
+def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     parent = out.resolve().parent
@@ -210,6 +215,36 @@ def check_out(out: Path) -> None:
         raise UsageError(f"--out {out}: cannot write into {parent}")
     if out.exists() and not os.access(out, os.W_OK | os.X_OK):
         raise UsageError(f"--out {out}: folder is not writable")
+
+
+def check_out(out: Path, overwrite: bool | None = None) -> None:
+    """UsageError unless ``--out`` can be created or written as a folder, and,
+    unless ``overwrite`` (``None``: no such rule), unless it is new or empty.
+
+    A run's outputs replace those of an earlier run in the same folder; doing
+    that without being asked loses results, so a verb with ``--overwrite``
+    refuses a folder that holds anything."""
+    _check_out(out)
+    if overwrite is False and out.is_dir():
+        held = sorted(p.name for p in out.iterdir())
+        if held:
+            shown = " ".join(held[:4]) + (f" and {len(held) - 4} more" if len(held) > 4 else "")
+            raise UsageError(f"--out {out}: holds an earlier run or other files ({shown}); give --overwrite to replace "
+                             f"them, or another --out")
+
+
+def write_run(prog: str, out: Path, writer) -> list[str]:
+    """Write a run's outputs into ``out`` (as ``_write_outputs``) and say on
+    stderr what became of an earlier run's files there: which were replaced
+    and which this run does not write and so were left as they were."""
+    before = {p.name for p in out.iterdir()} if out.is_dir() else set()
+    names = _write_outputs(out, writer)
+    replaced, left = sorted(before & set(names)), sorted(before - set(names))
+    if replaced:
+        print(f"{prog}: replaced {len(replaced)} files of an earlier run in {out}", file=sys.stderr)
+    if left:
+        print(f"{prog}: left as they were in {out} (not written by this run): {' '.join(left)}", file=sys.stderr)
+    return names
 
 
 def machine_option(text: str, option: str = "--machine"):
@@ -262,7 +297,7 @@ def _prepare(args) -> _Run:
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
 
     out = Path(args.out)
-    check_out(out)
+    check_out(out, overwrite=args.overwrite)
 
     # machine
     is_preset = args.machine in PRESETS
@@ -698,7 +733,7 @@ def _dig_impl(args) -> int:
         summary_doc["files"] = sorted([*names, "summary.json"])
         atomic_write_text(d / "summary.json", json.dumps(_json_safe(summary_doc), indent=2, allow_nan=False) + "\n")
 
-    names = _write_outputs(out, writer)
+    names = write_run(prog, out, writer)
     print(_fmt_table(run, summary, timing))
     print(f"\nwrote {out}/: {' '.join(names)}")
     if summary["diverged"]:

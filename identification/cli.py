@@ -40,7 +40,9 @@ DESCRIPTION = (
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
     "predictions.csv (measured and predicted ram forces per sample) and figures: forces.png,\n"
-    "residuals.png, angles.png (measured against simulated joint angles) and soil.png.\n\n"
+    "residuals.png, angles.png (measured against simulated joint angles) and soil.png. The fitted\n"
+    "soil carries the ground line of the dig logs it was fitted on. An --out that exists and is not\n"
+    "empty is refused unless --overwrite.\n\n"
     "Exit status: 0 done, 2 bad input (nothing written)."
 )
 
@@ -52,7 +54,8 @@ EXCITE_DESCRIPTION = (
     "Writes into --out: excitation.csv (t, angles, rates, accelerations, ram lengths and forces),\n"
     "excitation.json (condition numbers before and after, options, limit margins), excitation.png,\n"
     "and excitation_path.csv, the bucket-edge path as waypoints: 'exdyn dig --soil none --waypoints\n"
-    "excitation_path.csv --record' records it in simulation.\n\n"
+    "excitation_path.csv --record --out runs/excitation' records it in simulation. An --out that\n"
+    "exists and is not empty is refused unless --overwrite.\n\n"
     "Exit status: 0 done, 2 bad input (nothing written)."
 )
 
@@ -130,7 +133,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--angle-source", choices=("angles", "strokes"), default="angles",
                    help="joint angles from the angle columns or from the ram-length columns")
     g = p.add_argument_group("output")
-    g.add_argument("--out", default="runs/id", metavar="DIR", help="output folder")
+    g.add_argument("--out", default="runs/id", metavar="DIR",
+                   help="output folder; one that exists and is not empty is refused unless --overwrite")
+    g.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing an earlier run's files")
     g.add_argument("--no-figures", action="store_true", help="skip the figures")
     g.add_argument("--no-progress", action="store_true", help="no progress messages")
 
@@ -144,7 +149,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     e.add_argument("--starts", type=positive_int, default=1, metavar="N", help="random starts (the best is kept)")
     e.add_argument("--margin", type=margin, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
     e.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
-    e.add_argument("--out", default="runs/excite", metavar="DIR", help="output folder")
+    e.add_argument("--out", default="runs/excite", metavar="DIR",
+                   help="output folder; one that exists and is not empty is refused unless --overwrite")
+    e.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing an earlier run's files")
     e.add_argument("--no-progress", action="store_true", help="no progress messages")
     return p
 
@@ -192,7 +199,7 @@ def _prepare(args):
     from identification.simulation_error import SENSOR_TERMS
 
     out = Path(args.out)
-    check_out(out)
+    check_out(out, overwrite=args.overwrite)
     machine = machine_option(args.machine)
     soil, soil_cfg = _prior_soil(args.soil)
     fit = _list(args.fit, "--fit", FIT_GROUPS)
@@ -599,7 +606,7 @@ def _stamped(t_start: float):
 
 def _run(args) -> int:
     from exdyn_jax._io import atomic_write_text
-    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    from exdyn_jax.cli import UsageError, _json_safe, write_run
     from exdyn_jax.config_io import save_soil
     from exdyn_jax.machine import save_machine
     from identification.identify import IdentifyError, identify
@@ -654,7 +661,7 @@ def _run(args) -> int:
         atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
     say(f"writing {out}")
-    names = _write_outputs(out, writer)
+    names = write_run(prog, out, writer)
     print(_summary_table(ident))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
@@ -682,7 +689,7 @@ def _summary_table(ident) -> str:
 
 
 def _excite(args) -> int:
-    from exdyn_jax.cli import UsageError, _write_outputs, check_out, machine_option
+    from exdyn_jax.cli import UsageError, check_out, machine_option, write_run
     from identification.design import (
         ExcitationError,
         design_excitation,
@@ -693,7 +700,7 @@ def _excite(args) -> int:
     try:
         machine = machine_option(args.machine)
         out = Path(args.out)
-        check_out(out)
+        check_out(out, overwrite=args.overwrite)
         samples = round(args.duration * args.sample_rate) + 1
         if samples < EXCITE_MIN_SAMPLES:
             raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples} samples are too few "
@@ -708,7 +715,7 @@ def _excite(args) -> int:
     except ExcitationError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    names = _write_outputs(out, lambda d: write_excitation(design, d))
+    names = write_run(prog, out, lambda d: write_excitation(design, d))
     print(f"condition number of the scaled base regressor: {design.condition_number_start:.4g} at the start, {design.condition_number:.4g} designed ({design.elapsed_s:.1f} s)")
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0

@@ -137,8 +137,9 @@ def record_digs(
         soil_file = out / f".{name}_soil.toml"
         if soil is not None:
             save_soil(soil_file, soil)
+        # each dig's own folder, replaced when this is run again (regenerating the example)
         argv = ["dig", "--machine", str(machine_file), "--soil", str(soil_file) if soil is not None else "none", "--record",
-                "--out", str(out / name),
+                "--out", str(out / name), "--overwrite", "--no-progress",
                 "--record-rate", f"{record_rate:g}", "--encoder-noise", f"{encoder_noise:g}",
                 "--pressure-noise", f"{pressure_noise:g}", "--rate", f"{rate:g}", "--substeps", str(substeps), "--seed", str(seed + i)]
         if duration is not None:

@@ -164,9 +164,12 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.5, 16)]
     csv = waypoint_csv(tmp_path / "wp.csv", pts)
     code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5",
-                                     "--no-progress"])
+                                     "--no-progress", "--overwrite"])
     assert code == 0, stderr
     assert "compiling" not in stderr and "writing figures" not in stderr, stderr
+    # said: what was replaced, and the earlier run's files this one does not write
+    assert f"exdyn dig: replaced {len(FILES)} files of an earlier run in {out}" in stderr, stderr
+    assert f"left as they were in {out} (not written by this run): {' '.join(sorted(RECORD_FILES))}" in stderr, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert (out / "summary.json").stat().st_mtime_ns != before
     assert summary["options"]["waypoints"] == str(csv) and summary["options"]["mass_offset"] == 0.05
@@ -175,6 +178,21 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     # files of the first run that this one does not write are left as they were
     assert {p.name for p in out.iterdir()} == FILES | RECORD_FILES
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_rerun_without_overwrite_is_refused(dig):
+    out = dig[0]
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out])
+    assert code == 2 and stdout == ""
+    msg = stderr.strip()
+    assert len(msg.splitlines()) == 1 and msg.startswith(f"exdyn dig: error: --out {out}: holds an earlier run"), msg
+    assert "give --overwrite to replace them, or another --out" in msg and "and 8 more" in msg, msg
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    # an empty folder is not an earlier run
+    empty = out.parent / "empty"
+    empty.mkdir()
+    assert cli.check_out(empty, overwrite=False) is None
 
 
 def test_divergence_exits_1_and_still_writes(tmp_path):

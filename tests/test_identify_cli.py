@@ -195,6 +195,18 @@ def test_bad_options_write_nothing(tmp_path, extra, message):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("verb", ["identify", "excite"])
+def test_non_empty_out_is_refused_without_overwrite(tmp_path, verb):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("{}")
+    code, stdout, stderr = run_main([verb, "--out", out])
+    assert code == 2 and stdout == ""
+    assert stderr.strip() == (f"exdyn {verb}: error: --out {out}: holds an earlier run or other files (report.json); "
+                              f"give --overwrite to replace them, or another --out")
+    assert (out / "report.json").read_text() == "{}"
+
+
 def test_out_is_a_file(tmp_path):
     taken = tmp_path / "taken"
     taken.write_text("x")
@@ -502,8 +514,12 @@ def test_excite_out_is_a_file(tmp_path):
 
 def test_excite_writes_a_recordable_design(tmp_path):
     out = tmp_path / "excite"
-    code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out])
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out,
+                                     "--overwrite"])
     assert code == 0, stderr
+    assert f"left as they were in {out} (not written by this run): notes.txt" in stderr
     lines = stderr.splitlines()
     assert "start 1 of 1: 20 Adam steps (compiling the design program first" in lines[1], stderr
     assert "condition number" in lines[2] and "checking the design" in lines[3], stderr
