@@ -680,7 +680,7 @@ def _dig_impl(args) -> int:
     say(f"compiling the simulation program for {n} control steps (first run of these shapes and settings; cached "
         f"afterwards), then running it twice (the second run is timed)")
     ref, result, timing = run_scenario(s, reference=run.reference)
-    say(f"simulated in {timing['first_call_s']:.1f} s (compile and run), {timing['run_s']:.2f} s (run); "
+    say(f"simulated in {timing['first_call_s']:.1f} s (compile and run), {timing['run_s']:.3f} s (run); "
         f"writing figures and logs")
     summary = summarize(s, result)
     summary["gains_reading"] = gains_reading(run.gains_label, summary["controller"]["space"])

@@ -190,14 +190,16 @@ def _prior_soil(text: str):
 
 
 def _prepare(args):
-    """Check every option and load every log; UsageError before any work."""
+    """Check every option and load every log; UsageError before any work.
+    Also returns notes to print: what the data change of the options."""
     from exdyn_jax.cli import UsageError, check_out, machine_option
     from exdyn_jax.soil import SoilContact
     from identification.data import LogError, Smoothing, load_logs
     from identification.examples import example_logs
-    from identification.identify import FIT_GROUPS
+    from identification.identify import FIT_GROUPS, is_free_air
     from identification.simulation_error import SENSOR_TERMS
 
+    notes: list[str] = []
     out = Path(args.out)
     check_out(out, overwrite=args.overwrite)
     machine = machine_option(args.machine)
@@ -223,6 +225,12 @@ def _prepare(args):
     for p in paths:
         if not p.is_file():
             raise UsageError(f"LOG {p}: no such file")
+    seen: dict[Path, Path] = {}
+    for p in paths:
+        # the same samples twice would be counted as independent data (standard errors too small)
+        if p.resolve() in seen:
+            raise UsageError(f"LOG {p}: given twice (also as {seen[p.resolve()]})")
+        seen[p.resolve()] = p
     cut_depths = None
     if args.cut_depth is not None:
         try:
@@ -255,9 +263,14 @@ def _prepare(args):
     longest = max(float(log.t[-1] - log.t[0]) for log in logs)
     if args.window > longest:
         raise UsageError(f"--window {args.window:g}: longer than every log (the longest lasts {longest:g} s)")
+    if "soil" in fit and all(is_free_air(log) for log in logs):
+        notes.append("every log is in free air (sidecar free_air): the soil is not fitted and no soil file is written")
+        fit = tuple(g for g in fit if g != "soil")
+        if not fit:
+            raise UsageError("--fit soil: every log is in free air (sidecar free_air), so there is no soil to fit")
     if args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
-    return machine, soil, fit, sensors, cut_depths, logs, paths, out
+    return machine, soil, fit, sensors, cut_depths, logs, paths, out, notes
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -615,10 +628,12 @@ def _run(args) -> int:
     prog = "exdyn identify"
     t_start = time.perf_counter()
     try:
-        machine, soil, fit, sensors, cut_depths, logs, paths, out = _prepare(args)
+        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes = _prepare(args)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    for note in notes:
+        print(f"{prog}: note: {note}", file=sys.stderr)
     if not args.logs:
         print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
     say = (lambda msg: None) if args.no_progress else _stamped(t_start)
@@ -670,7 +685,8 @@ def _run(args) -> int:
 def _summary_table(ident) -> str:
     import numpy as np
 
-    lines = [f"exdyn identify: {ident.method}, {len(ident.train)} logs fitted, {len(ident.holdout)} held out", "",
+    n = len(ident.train)
+    lines = [f"exdyn identify: {ident.method}, {n} log{'s' if n != 1 else ''} fitted, {len(ident.holdout)} held out", "",
              f"  {'base parameter':44s} {'estimate':>12s} {'std error':>10s}"]
     for n, e, s in zip(ident.base_names, ident.base_estimate, ident.base_std_error):
         rel = f"{100 * s / abs(e):9.2f}%" if np.isfinite(s) and np.isfinite(e) and e else "  undetermined"

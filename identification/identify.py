@@ -661,7 +661,7 @@ def identify(
     keep = np.concatenate(masks)
     used = _select(data, keep)
     groups = used.soil_groups
-    say(f"data: {len(train)} training logs, {data.t.shape[0]} samples ({keep.mean():.0%} used by the equation error), "
+    say(f"data: {len(train)} training log{'s' if len(train) != 1 else ''}, {data.t.shape[0]} samples ({keep.mean():.0%} used by the equation error), "
         f"{len(held)} held out")
 
     if method == "simulation":
@@ -825,7 +825,7 @@ def identify(
     if held:
         from identification.holdout import prediction_error
 
-        say(f"held-out prediction: {len(held)} logs")
+        say(f"held-out prediction: {len(held)} log{'s' if len(held) != 1 else ''}")
         t0 = time.perf_counter()
         integral_kw, held_logs = {}, held
         if form == "integral":

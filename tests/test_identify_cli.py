@@ -573,3 +573,22 @@ def test_soil_figure_has_units_the_held_out_dig_and_an_honest_title(per_dig):
     texts = _legend_texts(axes[0])
     assert "fitted (ls)" in texts and "least squares, 2 standard errors" in texts
     assert any(t.startswith("held out") for t in texts)
+
+
+def test_a_log_given_twice_is_refused(tmp_path):
+    log = example_logs()[0]
+    code, _, stderr = run_main(["identify", log, str(log.parent / ".." / log.parent.name / log.name), "--out", tmp_path / "out"])
+    assert code == 2 and f"LOG {log.parent / '..' / log.parent.name / log.name}: given twice (also as {log})" in stderr, stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_free_air_logs_only_say_the_soil_is_not_fitted(tmp_path):
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["identify", example_logs()[0], "--no-figures", "--out", out])
+    assert code == 0, stderr
+    assert "exdyn identify: note: every log is in free air (sidecar free_air): the soil is not fitted" in stderr, stderr
+    assert "1 log fitted" in stdout
+    assert json.loads((out / "report.json").read_text())["options"]["fit"] == ["inertial", "friction"]
+    assert not (out / "fitted_soil.toml").exists()
+    code, _, stderr = run_main(["identify", example_logs()[0], "--fit", "soil", "--out", tmp_path / "soil"])
+    assert code == 2 and "--fit soil: every log is in free air" in stderr, stderr
