@@ -34,6 +34,11 @@ from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 
 SOIL_PRESET = "silty_clay_1996"
 
+# A run records every control period in memory (some 30 float64 signals each):
+# a bound that a typo in --rate or --duration meets long before the machine's
+# memory does, and a real study (hours at 1 kHz) does not.
+MAX_CONTROL_PERIODS = 1e7
+
 
 class UsageError(Exception):
     """A bad input: printed as one line, exit status 2."""
@@ -386,6 +391,12 @@ def _prepare(args) -> _Run:
         planned = None  # the plan's own error is raised below, with its option
     if planned is not None:
         what = f"--duration {args.duration:g}: " if args.duration is not None else f"the path's {planned:g} s: "
+        periods = planned * args.rate
+        if periods > MAX_CONTROL_PERIODS:
+            where = (f"--duration {args.duration:g} at --rate {args.rate:g}" if args.duration is not None
+                     else f"--rate {args.rate:g}: the path's {planned:g} s")
+            raise UsageError(f"{where}: {periods:.3g} control periods, more than {MAX_CONTROL_PERIODS:.0e} (every period "
+                             f"is recorded in memory)")
         if round(planned * args.rate) < 1:
             raise UsageError(f"{what if args.duration is not None else f'--rate {args.rate:g}: ' + what}shorter than "
                              f"one control period ({period:g} s, 1 / --rate): a run needs at least two samples")
@@ -452,12 +463,16 @@ def _soil_reach(scenario, reference, soil_text: str, path_text: str, *, file_gro
         raise UsageError(f"{whose} lies below the lowest point of the planned edge path "
                          f"({path_text}: z = {z.min():.3f} m): "
                          f"the dig would never touch the soil (give --soil none to run in free air)")
+    notes = []
+    if below[0] == 0:
+        notes.append(f"the edge path starts below the ground line z0 = {ground:g} m (edge at z = {z[0]:.3f} m): the bucket "
+                     f"starts in the soil" + (" and never leaves it" if below.size == z.size else ""))
     t_in = float(t[below[0]])
     t_end = float(np.asarray(reference.t[-1]))
     if t_in > t_end:
-        return [f"the edge path enters the soil at t = {t_in:.3f} s, after the {t_end - t0:g} s simulated (--duration): "
-                f"this run ends before the edge touches the soil"]
-    return []
+        notes.append(f"the edge path enters the soil at t = {t_in:.3f} s, after the {t_end - t0:g} s simulated (--duration): "
+                     f"this run ends before the edge touches the soil")
+    return notes
 
 
 def _cast_scenario(scenario, dtype):

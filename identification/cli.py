@@ -61,6 +61,9 @@ EXCITE_DESCRIPTION = (
 
 
 EXCITE_MIN_SAMPLES = 8  # identification.design: 3 N regressor rows must exceed its 15 columns
+# the design holds the regressor of every sample and its gradient in memory: a
+# bound that a typo meets before the machine's memory does
+EXCITE_MAX_SAMPLES = 1e6
 
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
@@ -718,6 +721,9 @@ def _excite(args) -> int:
         out = Path(args.out)
         check_out(out, overwrite=args.overwrite)
         samples = round(args.duration * args.sample_rate) + 1
+        if samples > EXCITE_MAX_SAMPLES:
+            raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples:.3g} samples, "
+                             f"more than {EXCITE_MAX_SAMPLES:.0e} (the design differentiates through every one)")
         if samples < EXCITE_MIN_SAMPLES:
             raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples} samples are too few "
                              f"(at least {EXCITE_MIN_SAMPLES}: the regressor's 3 rows per sample must outnumber its 15 columns)")

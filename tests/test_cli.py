@@ -180,6 +180,17 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
 
 
+def test_a_soil_above_the_whole_path_is_said(tmp_path):
+    soil = tmp_path / "high.toml"
+    soil.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = 5.0\n')
+    code, _, stderr = run_main(["dig", *SHORT, "--soil", soil, "--out", tmp_path / "out", "--no-progress"])
+    assert code == 0, stderr
+    assert "exdyn dig: warning: the edge path starts below the ground line z0 = 5 m (edge at z = -0.600 m): the bucket " \
+           "starts in the soil and never leaves it" in stderr, stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert len(summary["warnings"]) == 1 and "never leaves it" in summary["warnings"][0]
+
+
 def test_rerun_without_overwrite_is_refused(dig):
     out = dig[0]
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
@@ -283,6 +294,7 @@ ERRORS = {
     "duration under a period": lambda d: (["--duration", "1e-6"], ["--duration 1e-06", "shorter than one control period",
                                                                    "at least two samples"]),
     "rate too low for the path": lambda d: (["--duration", "5", "--rate", "0.01"], ["--duration 5", "one control period (100 s"]),
+    "rate far too high": lambda d: (["--rate", "1e9"], ["--duration 1 at --rate 1e+09: 1e+09 control periods", "more than 1e+07"]),
     "record rate too low": lambda d: (["--record", "--record-rate", "0.5"], ["--duration 1", "sample period of the sensor log (2 s"]),
     "soil out of reach": _soil_out_of_reach,
     "waypoints above the ground": lambda d: (

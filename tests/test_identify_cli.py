@@ -492,6 +492,7 @@ def test_simulation_windows_leave_out_stalls_and_switches():
         (["--duration", "0.01"], ["--duration 0.01 at --sample-rate 100", "2 samples are too few", "at least 8"]),
         (["--duration", "nan"], ["argument --duration", "must be positive, got nan"]),
         (["--steps", "0"], ["argument --steps", "positive integer"]),
+        (["--sample-rate", "1e9"], ["--duration 10 at --sample-rate 1e+09", "1e+10 samples, more than 1e+06"]),
     ],
 )
 def test_excite_bad_options_are_one_line_errors(tmp_path, extra, words):
