@@ -545,6 +545,7 @@ def plot_soil(entries, *, per_dig: bool, method: str):
     fig = new_figure((9, 4.8))
     axes = fig.subplots(1, 3)
     labels = [e["label"] for e in entries]
+    legend: dict[str, Any] = {}
     held_label = "held out: the values used to predict it" + ("" if not per_dig else " (mean of the fitted digs)")
     for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
         ax = axes[k]
@@ -565,7 +566,10 @@ def plot_soil(entries, *, per_dig: bool, method: str):
         ax.set_title(name, fontsize=10)
         ax.set_ylabel(f"{name} ({units[name]})")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(lab, h)
+    # below the axes, not over one of them: the held-out entry's text is long
+    fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncol=3, fontsize=7)
     n_fit = sum(e["kind"] == "fit" for e in entries)
     fig.suptitle("soil constants of eq. (86), " + ("fitted per dig" if per_dig else f"one set shared by the {n_fit} fitted digs"))
     return fig

@@ -571,7 +571,8 @@ def test_soil_figure_has_units_the_held_out_dig_and_an_honest_title(per_dig):
     for ax in axes:
         assert [t.get_text() for t in ax.get_xticklabels()] == ["dig_h30", "dig_h40", "dig_h50"]
         assert len(ax.patches) == 3  # a bar for the held-out dig too
-    texts = _legend_texts(axes[0])
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
     assert "fitted (ls)" in texts and "least squares, 2 standard errors" in texts
     assert any(t.startswith("held out") for t in texts)
 
