@@ -38,6 +38,8 @@ SOIL_PRESET = "silty_clay_1996"
 # a bound that a typo in --rate or --duration meets long before the machine's
 # memory does, and a real study (hours at 1 kHz) does not.
 MAX_CONTROL_PERIODS = 1e7
+# likewise for the integration steps, which cost time rather than memory
+MAX_RK4_STEPS = 1e9
 
 
 class UsageError(Exception):
@@ -397,6 +399,10 @@ def _prepare(args) -> _Run:
                      else f"--rate {args.rate:g}: the path's {planned:g} s")
             raise UsageError(f"{where}: {periods:.3g} control periods, more than {MAX_CONTROL_PERIODS:.0e} (every period "
                              f"is recorded in memory)")
+        if periods * substeps > MAX_RK4_STEPS:
+            raise UsageError(f"{'--dt' if args.dt is not None else '--substeps'} {args.dt if args.dt is not None else substeps:g}: "
+                             f"{periods * substeps:.3g} RK4 steps over {planned:g} s, more than {MAX_RK4_STEPS:.0e} "
+                             f"(the bound on one run's integration steps)")
         if round(planned * args.rate) < 1:
             raise UsageError(f"{what if args.duration is not None else f'--rate {args.rate:g}: ' + what}shorter than "
                              f"one control period ({period:g} s, 1 / --rate): a run needs at least two samples")

@@ -43,7 +43,7 @@ DESCRIPTION = (
     "residuals.png, angles.png (measured against simulated joint angles) and soil.png. The fitted\n"
     "soil carries the ground line of the dig logs it was fitted on. An --out that exists and is not\n"
     "empty is refused unless --overwrite.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
+    "Exit status: 0 done, 1 the fit failed numerically (nothing written), 2 bad input (nothing written)."
 )
 
 EXCITE_DESCRIPTION = (
@@ -60,6 +60,8 @@ EXCITE_DESCRIPTION = (
 )
 
 
+MIN_PRIOR_WIDTH = 1e-6
+MIN_CUTOFF_HZ = 0.01
 EXCITE_MIN_SAMPLES = 8  # identification.design: 3 N regressor rows must exceed its 15 columns
 # the design holds the regressor of every sample and its gradient in memory: a
 # bound that a typo meets before the machine's memory does
@@ -76,6 +78,12 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     harmonics = number_type("an integer >= 2 (the trajectory starts at rest, which ties the first harmonic)",
                             lambda v: v >= 2, int)
     seed = number_type("a non-negative integer", lambda v: v >= 0, int)
+    # narrower priors than this overflow the prior term's weight (1 / width^2)
+    # in the fit's float64 arithmetic, and pin the constants anyway
+    prior_width = number_type(f"a relative width of at least {MIN_PRIOR_WIDTH:g}", lambda v: v >= MIN_PRIOR_WIDTH)
+    # the spline pads each log by 1 / cutoff s: lower cutoffs smooth a log into
+    # a straight line and pad it by more samples than memory holds
+    cutoff = number_type(f"a frequency of at least {MIN_CUTOFF_HZ:g} Hz", lambda v: v >= MIN_CUTOFF_HZ)
     p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
                          formatter_class=formatter)
     p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
@@ -90,7 +98,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--method", choices=("ls", "equation", "simulation"), default="ls", help="estimator")
     g.add_argument("--holdout", type=int, default=None, metavar="K",
                    help="hold out the last K logs to measure the prediction error (default: 1 when there are at least 2 logs)")
-    g.add_argument("--prior", type=positive, default=None, metavar="WIDTH",
+    g.add_argument("--prior", type=prior_width, default=None, metavar="WIDTH",
                    help="Gaussian prior around the prior machine, relative width of every fitted constant (equation, simulation)")
     g.add_argument("--prior-weight", type=non_negative, default=1.0, metavar="W", help="weight of the prior term")
     g.add_argument("--steps", type=positive_int, default=None, metavar="N", help="iteration limit of the nonlinear fit")
@@ -132,7 +140,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--smoothing", choices=("savgol", "spline"), default="savgol", help="how qd, qdd are obtained from the angles")
     g.add_argument("--smoothing-window", type=positive, default=0.1, metavar="S", help="Savitzky-Golay window, s")
     g.add_argument("--smoothing-order", type=positive_int, default=3, metavar="N", help="Savitzky-Golay polynomial order (>= 2)")
-    g.add_argument("--cutoff", type=positive, default=None, metavar="HZ", help="smoothing-spline cutoff, Hz (default 5)")
+    g.add_argument("--cutoff", type=cutoff, default=None, metavar="HZ", help="smoothing-spline cutoff, Hz (default 5)")
     g.add_argument("--angle-source", choices=("angles", "strokes"), default="angles",
                    help="joint angles from the angle columns or from the ram-length columns")
     g = p.add_argument_group("output")
@@ -655,9 +663,13 @@ def _run(args) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except TooFewEquations as exc:  # the logs, as resampled and selected, cannot determine the parameters
-        hint = " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)"
+        hint = (" (a larger --reject)" if args.reject is not None else
+                " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)")
         print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
         return 2
+    except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
+        print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
+        return 1
     say("predicting every log's ram forces with the fitted machine (compiling the prediction program on the first run; "
         "cached afterwards)")
     preds = _predictions(ident)

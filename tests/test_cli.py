@@ -295,6 +295,8 @@ ERRORS = {
                                                                    "at least two samples"]),
     "rate too low for the path": lambda d: (["--duration", "5", "--rate", "0.01"], ["--duration 5", "one control period (100 s"]),
     "rate far too high": lambda d: (["--rate", "1e9"], ["--duration 1 at --rate 1e+09: 1e+09 control periods", "more than 1e+07"]),
+    "substeps far too many": lambda d: (["--substeps", "10000000"], ["--substeps 1e+07", "1e+10 RK4 steps over 1 s",
+                                                                      "more than 1e+09"]),
     "record rate too low": lambda d: (["--record", "--record-rate", "0.5"], ["--duration 1", "sample period of the sensor log (2 s"]),
     "soil out of reach": _soil_out_of_reach,
     "waypoints above the ground": lambda d: (

@@ -180,7 +180,10 @@ def _copy_example(tmp_path: Path) -> list[Path]:
         (["--cut-depth", "inf"], "--cut-depth inf: depths must be positive finite numbers"),
         (["--window", "0.001"], "--window 0.001: shorter than one sample period of "),
         (["--window", "100"], "--window 100: longer than every log (the longest lasts 10 s)"),
-        (["--prior", "nan"], "argument --prior: must be positive, got nan"),
+        (["--prior", "nan"], "argument --prior: must be a relative width of at least 1e-06, got nan"),
+        (["--prior", "1e-300"], "argument --prior: must be a relative width of at least 1e-06, got 1e-300"),
+        (["--smoothing", "spline", "--cutoff", "1e-9"], "argument --cutoff: must be a frequency of at least 0.01 Hz"),
+        (["--reject", "1e-9"], "0 torque equations for 21 parameters: need more samples (a larger --reject)"),
         # too few samples left to fit: found by the fit, reported as a bad input
         (["--rate", "1", "--window", "2"], "need more samples (longer logs, or a higher --rate)"),
     ],
@@ -594,3 +597,18 @@ def test_free_air_logs_only_say_the_soil_is_not_fitted(tmp_path):
     assert not (out / "fitted_soil.toml").exists()
     code, _, stderr = run_main(["identify", example_logs()[0], "--fit", "soil", "--out", tmp_path / "soil"])
     assert code == 2 and "--fit soil: every log is in free air" in stderr, stderr
+
+
+def test_a_fit_that_fails_numerically_is_one_line_and_exit_1(tmp_path, monkeypatch):
+    # a non-finite cost inside a fit (the fits raise FloatingPointError) is not a traceback
+    import identification.identify as identify_module
+
+    def failing(*args, **kwargs):
+        raise FloatingPointError("fit_equation_error_rows: the loss is nan after 1 iterations")
+
+    monkeypatch.setattr(identify_module, "identify", failing)
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["identify", "--method", "equation", "--out", out])
+    assert code == 1 and stdout == "" and not out.exists()
+    assert stderr.strip().splitlines()[-1] == ("exdyn identify: the fit failed: fit_equation_error_rows: the loss is nan after 1 "
+                                               "iterations (nothing written; try --method ls, or a wider --prior)")
