@@ -415,8 +415,14 @@ def _prepare(args) -> _Run:
         reference = plan_reference(scenario)
     except (ReachError, TrajectoryError) as exc:
         raise UsageError(f"{where}: {exc}") from None
+    file_ground = soil_cfg is not None and "ground_height" in soil_cfg.contact
     notices = _soil_reach(scenario, reference, f"--soil {args.soil}", where if where != "dig plan" else "the built-in dig plan",
-                          file_ground=soil_cfg is not None and "ground_height" in soil_cfg.contact)
+                          file_ground=file_ground)
+    if file_ground and path is None and abs(float(contact.ground_height) - float(plan.ground_height)) > 1e-9:
+        # the plan's depths are measured from its own ground line, the soil from the file's
+        notices.insert(0, f"--soil {args.soil}: its ground line z0 = {float(contact.ground_height):g} m differs from the "
+                          f"plan's ({float(plan.ground_height):g} m): the soil starts at the file's, the plan's path "
+                          f"is laid out from the plan's")
     options = {
         "machine": args.machine,
         "soil": args.soil,

@@ -188,7 +188,16 @@ def test_a_soil_above_the_whole_path_is_said(tmp_path):
     assert "exdyn dig: warning: the edge path starts below the ground line z0 = 5 m (edge at z = -0.600 m): the bucket " \
            "starts in the soil and never leaves it" in stderr, stderr
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert len(summary["warnings"]) == 1 and "never leaves it" in summary["warnings"][0]
+    assert len(summary["warnings"]) == 2 and "differs from the plan's" in summary["warnings"][0]
+    assert "never leaves it" in summary["warnings"][1]
+
+
+def test_a_soil_ground_line_other_than_the_plans_is_said(tmp_path):
+    soil = tmp_path / "lower.toml"
+    soil.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = -1.7\n')
+    code, _, stderr = run_main(["dig", *SHORT, "--soil", soil, "--out", tmp_path / "out", "--no-progress"])
+    assert code == 0, stderr
+    assert f"exdyn dig: warning: --soil {soil}: its ground line z0 = -1.7 m differs from the plan's (-1.5 m)" in stderr, stderr
 
 
 def test_rerun_without_overwrite_is_refused(dig):
