@@ -49,6 +49,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from exdyn_jax._io import atomic_write_text
+from exdyn_jax.messages import shown
 
 __all__ = [
     "FORMAT_NAME",
@@ -273,7 +274,7 @@ def _check_time(t: np.ndarray, where: str, line_nos=None) -> None:
         k = bad[0] + 1
         row = k + 2 if line_nos is None else line_nos[k]
         raise RecordError(f"{where}: row {row}, column 't': time must increase strictly: "
-                          f"t = {float(t[k])!r} s follows t = {float(t[k - 1])!r} s")
+                          f"t = {shown(t[k])} s follows t = {shown(t[k - 1])} s")
 
 
 def _check_rate(t: np.ndarray, rate: float, where: str) -> None:

@@ -57,6 +57,7 @@ from scipy.signal import savgol_filter
 from exdyn_jax._pytree import pytree_dataclass
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine, MachineError, load_machine
+from exdyn_jax.messages import shown
 from exdyn_jax.rams import ram_lengths
 from exdyn_jax.records import (
     COLS_L,
@@ -478,8 +479,8 @@ def _check_gaps(record: DigRecord, rows, gap_factor: float) -> None:
     if bad.size:
         k = int(bad[0]) + 1
         raise LogError(
-            f"{_where(record)}: row {rows[k]}, column 't': gap in the samples: t = {float(record.t[k])!r} s follows "
-            f"t = {float(record.t[k - 1])!r} s, a step of {dt[k - 1]:.6g} s, more than {gap_factor:g} x the median step "
+            f"{_where(record)}: row {rows[k]}, column 't': gap in the samples: t = {shown(record.t[k])} s follows "
+            f"t = {shown(record.t[k - 1])} s, a step of {dt[k - 1]:.6g} s, more than {gap_factor:g} x the median step "
             f"{median:.6g} s (split the log at the gap)"
         )
 

@@ -75,6 +75,7 @@ import optax
 from exdyn_jax._io import atomic_write_bytes, atomic_write_text
 from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
+from exdyn_jax.messages import shown
 from exdyn_jax.rams import ram_force_limits, ram_forces_for_torques, ram_lengths
 from identification.regressor import (
     BaseParameters,
@@ -503,15 +504,10 @@ class ExcitationDesign:
         }
 
 
-def _shown(value) -> str:
-    """``value`` for a message: a NumPy scalar as its Python number, not its repr."""
-    return repr(value.item() if isinstance(value, np.generic) else value)
-
-
 def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_rate, margin, speed_limit, n_starts, penalty_weight, rest):
     def positive(name, value):
         if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
-            raise ValueError(f"{name}: must be a positive finite number, got {_shown(value)}")
+            raise ValueError(f"{name}: must be a positive finite number, got {shown(value)}")
 
     positive("duration", duration)
     positive("sample_rate", sample_rate)
@@ -519,11 +515,11 @@ def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_r
     positive("penalty_weight", penalty_weight)
     for name, value in (("n_harmonics", n_harmonics), ("steps", steps), ("n_starts", n_starts)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be a positive integer, got {_shown(value)}")
+            raise ValueError(f"{name}: must be a positive integer, got {shown(value)}")
     if rest and n_harmonics < 2:
         raise ValueError(f"n_harmonics: start_at_rest needs at least 2 harmonics, got {n_harmonics}")
     if not (isinstance(margin, (int, float, np.floating)) and 0.0 <= margin < 0.5):
-        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {_shown(margin)}")
+        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {shown(margin)}")
     if period is not None:
         positive("period", period)
         ratio = duration / period
@@ -532,7 +528,7 @@ def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_r
     if speed_limit is not None:
         s = np.asarray(speed_limit, dtype=np.float64)
         if s.shape not in ((), (3,)) or not np.all(np.isfinite(s) & (s > 0)):
-            raise ValueError(f"speed_limit: must be a positive number or (3,) per joint (rad/s), got {speed_limit!r}")
+            raise ValueError(f"speed_limit: must be a positive number or (3,) per joint (rad/s), got {shown(speed_limit)}")
     n = duration * sample_rate
     if round(n) + 1 < 8:
         raise ValueError(f"duration, sample_rate: {round(n) + 1} samples are too few (at least 8: 3 N rows must exceed 15 columns)")

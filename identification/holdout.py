@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax.machine import Machine
+from exdyn_jax.messages import shown
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
@@ -208,7 +209,7 @@ def stack_logs(logs: DigLog | Sequence[DigLog], *, soil=None, soil_groups="per_l
     soils = _soils_per_log(soil, len(logs), "stack_logs")
     if isinstance(soil_groups, str):
         if soil_groups not in ("per_log", "shared"):
-            raise ValueError(f"soil_groups: expected 'per_log', 'shared' or one integer per log, got {soil_groups!r}")
+            raise ValueError(f"soil_groups: expected 'per_log', 'shared' or one integer per log, got {shown(soil_groups)}")
         per_log = None if soil_groups == "shared" else np.arange(len(logs))
     else:
         per_log = np.asarray(soil_groups)
@@ -267,7 +268,7 @@ def holdout_split(logs: Sequence[DigLog], held_out=0.25, *, seed: int | None = N
     if isinstance(held_out, (float, int, np.floating, np.integer)) and not isinstance(held_out, bool) and np.ndim(held_out) == 0:
         frac = float(held_out)
         if not 0.0 < frac < 1.0:
-            raise ValueError(f"held_out: a fraction must lie in (0, 1), got {held_out!r} (give indices as a list)")
+            raise ValueError(f"held_out: a fraction must lie in (0, 1), got {shown(held_out)} (give indices as a list)")
         k = min(max(1, round(frac * n)), n - 1)
         if seed is None:
             test = list(range(n - k, n))
@@ -360,7 +361,7 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
         held_out_soil = "shared" if result.n_digs is None else "refit"
     if isinstance(held_out_soil, str):
         if held_out_soil not in ("shared", "refit"):
-            raise ValueError(f"held_out_soil: expected 'shared', 'refit', a dig index or one per log, got {held_out_soil!r}")
+            raise ValueError(f"held_out_soil: expected 'shared', 'refit', a dig index or one per log, got {shown(held_out_soil)}")
         if held_out_soil == "shared" and result.n_digs is not None and n_digs > 1:
             raise ValueError(
                 f"held_out_soil: 'shared' needs a fit with one soil; this one has {n_digs} digs: "
@@ -369,7 +370,7 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
         return held_out_soil, None
     digs = np.broadcast_to(np.asarray(held_out_soil), (n_logs,)) if np.ndim(held_out_soil) == 0 else np.asarray(held_out_soil)
     if digs.shape != (n_logs,) or not np.issubdtype(digs.dtype, np.integer):
-        raise ValueError(f"held_out_soil: expected a dig index or one per log ({n_logs}), got {held_out_soil!r}")
+        raise ValueError(f"held_out_soil: expected a dig index or one per log ({n_logs}), got {shown(held_out_soil)}")
     bad = np.flatnonzero((digs < 0) | (digs >= n_digs))
     if bad.size:
         raise ValueError(f"held_out_soil[{bad[0]}]: the fit has {n_digs} digs (0..{n_digs - 1}), got {digs[bad[0]]}")
@@ -526,7 +527,7 @@ def prediction_error(
         return out
 
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps: must be an integer >= 1, got {substeps!r}")
+        raise ValueError(f"substeps: must be an integer >= 1, got {shown(substeps)}")
     windows = split_windows(logs, float(window_s))
     fitted_machine = machine_with_parameters(machine, theta_m)
     w_log = np.asarray(windows.log_index)

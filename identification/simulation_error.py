@@ -87,6 +87,7 @@ import optimistix as optx
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
+from exdyn_jax.messages import shown
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
@@ -903,7 +904,7 @@ def _as_windows(logs_or_windows, window_s: float) -> Windows:
         logs_or_windows = [logs_or_windows]
     if isinstance(logs_or_windows, (list, tuple)) and logs_or_windows and all(isinstance(g, DigLog) for g in logs_or_windows):
         if not (isinstance(window_s, (int, float)) and math.isfinite(window_s) and window_s > 0):
-            raise ValueError(f"window_s: must be a positive time in s, got {window_s!r}")
+            raise ValueError(f"window_s: must be a positive time in s, got {shown(window_s)}")
         return split_windows(list(logs_or_windows), float(window_s))
     raise TypeError(
         "logs_or_windows: expected a DigLog, a non-empty sequence of DigLog or a Windows "
@@ -977,9 +978,9 @@ def _check_positive(name: str, value) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: must be a positive number, got {value!r}") from None
+        raise ValueError(f"{name}: must be a positive number, got {shown(value)}") from None
     if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name}: must be a positive number, got {value!r}")
+        raise ValueError(f"{name}: must be a positive number, got {shown(value)}")
     return v
 
 
@@ -1054,15 +1055,15 @@ def _unweighted_problem(
     else:
         raise ValueError("fit: empty, and no sensors to fit: nothing to estimate")
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps: must be an integer >= 1, got {substeps!r}")
+        raise ValueError(f"substeps: must be an integer >= 1, got {shown(substeps)}")
     continuity_weight = _check_positive("continuity_weight", continuity_weight)
     if force_noise is not None:
         force_noise = _check_positive("force_noise", force_noise)
     if not (isinstance(prior_weight, (int, float)) and math.isfinite(prior_weight) and prior_weight >= 0):
-        raise ValueError(f"prior_weight: must be finite and >= 0, got {prior_weight!r}")
+        raise ValueError(f"prior_weight: must be finite and >= 0, got {shown(prior_weight)}")
     noise = np.asarray(angle_noise, dtype=np.float64)
     if noise.shape not in ((), (3,)) or not np.all(np.isfinite(noise) & (noise > 0)):
-        raise ValueError(f"angle_noise: must be a positive angle in rad, scalar or (3,), got {angle_noise!r}")
+        raise ValueError(f"angle_noise: must be a positive angle in rad, scalar or (3,), got {shown(angle_noise)}")
     noise = np.broadcast_to(noise, (3,))
 
     q_meas = np.asarray(win.q_measured, np.float64)
@@ -1667,9 +1668,9 @@ def fit_simulation_error(
     if solver not in SOLVERS:
         raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps: must be an integer >= 1, got {max_steps!r}")
+        raise ValueError(f"max_steps: must be an integer >= 1, got {shown(max_steps)}")
     if isinstance(state_steps, bool) or not isinstance(state_steps, (int, np.integer)) or state_steps < 1:
-        raise ValueError(f"state_steps: must be an integer >= 1, got {state_steps!r}")
+        raise ValueError(f"state_steps: must be an integer >= 1, got {shown(state_steps)}")
     max_step = _check_positive("max_step", max_step)
     rtol = _check_positive("rtol", rtol)
     atol = _check_positive("atol", atol)
