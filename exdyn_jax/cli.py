@@ -32,6 +32,13 @@ from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 
 SOIL_PRESET = "silty_clay_1996"
 
+# A run records every control period in memory (some 30 float64 signals each):
+# a bound that a typo in --rate or --duration meets long before the machine's
+# memory does, and a real study (hours at 1 kHz) does not.
+MAX_CONTROL_PERIODS = 1e7
+# likewise for the integration steps, which cost time rather than memory
+MAX_RK4_STEPS = 1e9
+
 
 class UsageError(Exception):
     """A bad input: printed as one line, exit status 2."""
@@ -45,10 +52,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults, except where there is none to show (None, flags): the help says it."""
+    """Shows defaults, except where there is none to show (None, an empty list, flags): the help says it."""
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False or isinstance(action, argparse._HelpAction):
+        if action.default in (None, False, "") or isinstance(action, argparse._HelpAction):
             return action.help
         return super()._get_help_string(action)
 
@@ -69,6 +76,8 @@ def _number(kind: str, test, cast=float):
     parse.__name__ = kind
     return parse
 
+
+number_type = _number  # for the verbs' own argument types (identification.cli)
 
 _positive = _number("positive", lambda v: v > 0)
 _non_negative = _number("non-negative", lambda v: v >= 0)
@@ -101,7 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
             "rams.png, soil.png, the run log dig.csv + dig.json (recorded-dig format, controller rate,\n"
             "noise-free), gains.toml (the gains used) and summary.json. With --record also a noisy\n"
             "sensor log record.csv + record.json and the true machine and soil (true_machine.toml,\n"
-            "true_soil.toml).\n\n"
+            "true_soil.toml). An --out that exists and is not empty is refused unless --overwrite.\n\n"
+            "The summary names the reading of the printed gains that ran and the option for the other;\n"
+            "a soil whose ground line the planned edge path never goes below is refused (--soil none runs\n"
+            "in free air).\n\n"
             "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written)."
         ),
         formatter_class=_Formatter,
@@ -140,7 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="RK4 steps per control period (default: 1)")
     g.add_argument("--float32", action="store_true", help="simulate in float32 (default: float64)")
     g = dig.add_argument_group("output")
-    g.add_argument("--out", default="runs/dig", metavar="DIR", help="output folder")
+    g.add_argument("--out", default="runs/dig", metavar="DIR",
+                   help="output folder; one that exists and is not empty is refused unless --overwrite")
+    g.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out, replacing the files of an earlier run there")
     g.add_argument("--record", action="store_true",
                    help="also write a noisy sensor log record.csv + record.json (pressures, angles) and the true "
                         "machine/soil beside it")
@@ -153,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pressure-noise", type=_non_negative, default=0.005, metavar="REL",
                    help="relative standard deviation of the logged chamber pressures")
     g.add_argument("--seed", type=_seed, default=0, help="seed of the sensor-log noise")
+    g.add_argument("--no-progress", action="store_true", help="no progress messages (on stderr)")
 
     from tuning.cli import add_parser as add_tune_parser
 
@@ -186,6 +202,7 @@ class _Run:
     substeps: int
     dt: float
     options: dict[str, Any]
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
 
 def _existing_file(text: str, option: str, hint: str = "") -> Path:
@@ -207,6 +224,36 @@ def _check_out(out: Path) -> None:
         raise UsageError(f"--out {out}: cannot write into {parent}")
     if out.exists() and not os.access(out, os.W_OK | os.X_OK):
         raise UsageError(f"--out {out}: folder is not writable")
+
+
+def check_out(out: Path, overwrite: bool | None = None) -> None:
+    """UsageError unless ``--out`` can be created or written as a folder, and,
+    unless ``overwrite`` (``None``: no such rule), unless it is new or empty.
+
+    A run's outputs replace those of an earlier run in the same folder; doing
+    that without being asked loses results, so a verb with ``--overwrite``
+    refuses a folder that holds anything."""
+    _check_out(out)
+    if overwrite is False and out.is_dir():
+        held = sorted(p.name for p in out.iterdir())
+        if held:
+            shown = " ".join(held[:4]) + (f" and {len(held) - 4} more" if len(held) > 4 else "")
+            raise UsageError(f"--out {out}: holds an earlier run or other files ({shown}); give --overwrite to replace "
+                             f"them, or another --out")
+
+
+def write_run(prog: str, out: Path, writer) -> list[str]:
+    """Write a run's outputs into ``out`` (as ``_write_outputs``) and say on
+    stderr what became of an earlier run's files there: which were replaced
+    and which this run does not write and so were left as they were."""
+    before = {p.name for p in out.iterdir()} if out.is_dir() else set()
+    names = _write_outputs(out, writer)
+    replaced, left = sorted(before & set(names)), sorted(before - set(names))
+    if replaced:
+        print(f"{prog}: replaced {len(replaced)} files of an earlier run in {out}", file=sys.stderr)
+    if left:
+        print(f"{prog}: left as they were in {out} (not written by this run): {' '.join(left)}", file=sys.stderr)
+    return names
 
 
 def machine_option(text: str, option: str = "--machine"):
@@ -259,7 +306,7 @@ def _prepare(args) -> _Run:
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
 
     out = Path(args.out)
-    _check_out(out)
+    check_out(out, overwrite=args.overwrite)
 
     # machine
     is_preset = args.machine in PRESETS
@@ -341,11 +388,43 @@ def _prepare(args) -> _Run:
     )
     if args.float32:
         scenario = _cast_scenario(scenario, np.float32)
+    # a run (and a sensor log) needs two samples at least
+    try:
+        planned = args.duration if args.duration is not None else float(np.asarray(scenario.reference_path().duration))
+    except (ReachError, TrajectoryError):
+        planned = None  # the plan's own error is raised below, with its option
+    if planned is not None:
+        what = f"--duration {args.duration:g}: " if args.duration is not None else f"the path's {planned:g} s: "
+        periods = planned * args.rate
+        if periods > MAX_CONTROL_PERIODS:
+            where = (f"--duration {args.duration:g} at --rate {args.rate:g}" if args.duration is not None
+                     else f"--rate {args.rate:g}: the path's {planned:g} s")
+            raise UsageError(f"{where}: {periods:.3g} control periods, more than {MAX_CONTROL_PERIODS:.0e} (every period "
+                             f"is recorded in memory)")
+        if periods * substeps > MAX_RK4_STEPS:
+            raise UsageError(f"{'--dt' if args.dt is not None else '--substeps'} {args.dt if args.dt is not None else substeps:g}: "
+                             f"{periods * substeps:.3g} RK4 steps over {planned:g} s, more than {MAX_RK4_STEPS:.0e} "
+                             f"(the bound on one run's integration steps)")
+        if round(planned * args.rate) < 1:
+            raise UsageError(f"{what if args.duration is not None else f'--rate {args.rate:g}: ' + what}shorter than "
+                             f"one control period ({period:g} s, 1 / --rate): a run needs at least two samples")
+        if args.record and round(planned * args.record_rate) < 1:
+            raise UsageError(f"{what if args.duration is not None else f'--record-rate {args.record_rate:g}: ' + what}"
+                             f"shorter than one sample period of the sensor log ({1 / args.record_rate:g} s, "
+                             f"1 / --record-rate): a log needs at least two samples")
     where = f"--waypoints {args.waypoints}" if path is not None else (f"--plan {args.plan}" if args.plan else "dig plan")
     try:
         reference = plan_reference(scenario)
     except (ReachError, TrajectoryError) as exc:
         raise UsageError(f"{where}: {exc}") from None
+    file_ground = soil_cfg is not None and "ground_height" in soil_cfg.contact
+    notices = _soil_reach(scenario, reference, f"--soil {args.soil}", where if where != "dig plan" else "the built-in dig plan",
+                          file_ground=file_ground)
+    if file_ground and path is None and abs(float(contact.ground_height) - float(plan.ground_height)) > 1e-9:
+        # the plan's depths are measured from its own ground line, the soil from the file's
+        notices.insert(0, f"--soil {args.soil}: its ground line z0 = {float(contact.ground_height):g} m differs from the "
+                          f"plan's ({float(plan.ground_height):g} m): the soil starts at the file's, the plan's path "
+                          f"is laid out from the plan's")
     options = {
         "machine": args.machine,
         "soil": args.soil,
@@ -367,7 +446,47 @@ def _prepare(args) -> _Run:
         "pressure_noise_rel": float(args.pressure_noise),
         "seed": int(args.seed),
     }
-    return _Run(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options)
+    return _Run(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options, notices)
+
+
+def _soil_reach(scenario, reference, soil_text: str, path_text: str, *, file_ground: bool) -> list[str]:
+    """Check that the planned edge path goes below the ground line of the soil.
+
+    A path that never does would run a dig that touches no soil (zero fill,
+    zero dig time) and look like a normal run: that is a :class:`UsageError`.
+    A path that does, but only after ``--duration``, is allowed (a short run
+    of the approach) and returns a warning to print and record."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from exdyn_jax.reference import evaluate_path
+
+    if scenario.soil is None:
+        return []
+    ground = float(np.asarray(scenario.contact.ground_height))
+    path = jax.tree_util.tree_map(jnp.asarray, scenario.reference_path())  # a waypoint spline's leaves are NumPy
+    t0, t1 = float(np.asarray(path.breaks[0])), float(np.asarray(path.breaks[-1]))
+    # the whole path, whatever --duration cuts, at 1 ms or finer
+    t = np.linspace(t0, t1, max(2, int(round((t1 - t0) * max(scenario.rate, 1000.0))) + 1))
+    z = np.asarray(jax.vmap(lambda s: evaluate_path(path, s))(jnp.asarray(t, path.breaks.dtype)))[:, 1]
+    below = np.flatnonzero(z < ground)
+    if below.size == 0:
+        whose = (f"{soil_text}: its ground line z0 = {ground:g} m (the file's [contact] ground_height)" if file_ground
+                 else f"the ground line z0 = {ground:g} m")
+        raise UsageError(f"{whose} lies below the lowest point of the planned edge path "
+                         f"({path_text}: z = {z.min():.3f} m): "
+                         f"the dig would never touch the soil (give --soil none to run in free air)")
+    notes = []
+    if below[0] == 0:
+        notes.append(f"the edge path starts below the ground line z0 = {ground:g} m (edge at z = {z[0]:.3f} m): the bucket "
+                     f"starts in the soil" + (" and never leaves it" if below.size == z.size else ""))
+    t_in = float(t[below[0]])
+    t_end = float(np.asarray(reference.t[-1]))
+    if t_in > t_end:
+        notes.append(f"the edge path enters the soil at t = {t_in:.3f} s, after the {t_end - t0:g} s simulated (--duration): "
+                     f"this run ends before the edge touches the soil")
+    return notes
 
 
 def _cast_scenario(scenario, dtype):
@@ -443,6 +562,32 @@ def _run_log_columns(result):
     return {k: v[:stop] for k, v in cols.items()}
 
 
+PAPER_EXPERIMENT_DOC = "docs/paper-experiment.md"
+
+
+def gains_reading(gains: str, space: str) -> dict[str, str]:
+    """Which reading of the paper's printed gains a run used, and what the other
+    gives: the paper does not say in which space Kp = 638 863, Kv = 800 act, and
+    the two readings differ by orders of magnitude in tracking error, so a
+    summary that compares with the paper must say which one ran."""
+    doc = PAPER_EXPERIMENT_DOC
+    if gains == "paper-acceleration":
+        return {"gains": gains, "reading": "the paper's printed gains read as computed-torque (acceleration-space) gains",
+                "other": f"read as torque gains (eq. 21 as printed, --gains paper-torque) they track far worse, near the "
+                         f"paper's figure: that reading reproduces the paper ({doc})"}
+    if gains == "paper-torque":
+        return {"gains": gains, "reading": "the paper's printed gains read as torque gains (eq. 21 as printed), the reading "
+                                           "that reproduces the paper's figure",
+                "other": f"read as computed-torque gains (--gains paper-acceleration) they track orders of magnitude "
+                         f"better ({doc})"}
+    if gains in ("second-order", "second-order-torque"):
+        return {"gains": gains, "reading": f"not the paper's gains: a 10 % overshoot / 0.1 s settling design ({space} space)",
+                "other": f"the paper's printed gains: --gains paper-torque reproduces its figure, --gains paper-acceleration "
+                         f"reads them as computed-torque gains ({doc})"}
+    return {"gains": gains, "reading": f"gains from the file {gains} ({space} space), not the paper's",
+            "other": f"the paper's printed gains: --gains paper-torque reproduces its figure ({doc})"}
+
+
 def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> str:
     tr = summary["tracking"]
     s = run.scenario
@@ -486,6 +631,8 @@ def _fmt_table(run: _Run, summary: dict[str, Any], timing: dict[str, float]) -> 
     lines.append(f"  {'-' * w0}  {'-' * w1}  {'-' * 13}")
     for a, b, c in rows:
         lines.append(f"  {a.ljust(w0)}  {b.rjust(w1)}  {c}".rstrip())
+    reading = summary["gains_reading"]
+    lines += ["", f"  gains: {reading['reading']};", f"  {reading['other']}."]
     return "\n".join(lines)
 
 
@@ -535,9 +682,18 @@ def _dig_impl(args) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
 
+    for w in run.warnings:
+        print(f"{prog}: warning: {w}", file=sys.stderr)
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"{prog}: {msg}", file=sys.stderr, flush=True))
     s = run.scenario
+    n = int(np.asarray(run.reference.t).shape[0])
+    say(f"compiling the simulation program for {n} control steps (first run of these shapes and settings; cached "
+        f"afterwards), then running it twice (the second run is timed)")
     ref, result, timing = run_scenario(s, reference=run.reference)
+    say(f"simulated in {timing['first_call_s']:.1f} s (compile and run), {timing['run_s']:.3f} s (run); "
+        f"writing figures and logs")
     summary = summarize(s, result)
+    summary["gains_reading"] = gains_reading(run.gains_label, summary["controller"]["space"])
     ground = float(np.asarray(s.contact.ground_height))
     machine_ref = args.machine if run.machine_is_preset else "true_machine.toml"
     out = Path(args.out)
@@ -547,6 +703,7 @@ def _dig_impl(args) -> int:
         **summary,
         "timing": timing,
         "options": run.options,
+        "warnings": list(run.warnings),
     }
 
     def writer(d: Path):
@@ -586,7 +743,7 @@ def _dig_impl(args) -> int:
         summary_doc["files"] = sorted([*names, "summary.json"])
         atomic_write_text(d / "summary.json", json.dumps(_json_safe(summary_doc), indent=2, allow_nan=False) + "\n")
 
-    names = _write_outputs(out, writer)
+    names = write_run(prog, out, writer)
     print(_fmt_table(run, summary, timing))
     print(f"\nwrote {out}/: {' '.join(names)}")
     if summary["diverged"]:

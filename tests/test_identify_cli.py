@@ -66,6 +66,10 @@ def test_example_fit_writes_every_output(ls_run):
     out, stdout, stderr = ls_run
     assert FILES <= {p.name for p in out.iterdir()}
     assert "shipped example" in stderr and "least squares" in stderr  # progress lines
+    # the slow compiles of the outputs are announced too
+    for words in ("compiling the prediction program on the first run", "simulating the joint angles open loop",
+                  f"writing {out}"):
+        assert words in stderr, (words, stderr)
     report = json.loads((out / "report.json").read_text())
     finite_or_none(report)
     assert report["method"] == "ls"
@@ -101,9 +105,29 @@ def test_fitted_files_are_usable(ls_run, tmp_path):
     assert np.all(np.asarray(machine.links.mass) > 0)
     soil = load_soil(out / "fitted_soil.toml")
     assert float(soil.soil.k_s) > 0
+    # the ground line of the digs it was fitted on (the sidecars'), not the free-air log's
+    assert soil.contact["ground_height"] == json.loads(example_logs()[1].with_suffix(".json").read_text())["ground_height"]
     code, _, stderr = run_main(["dig", "--machine", out / "fitted_machine.toml", "--soil", out / "fitted_soil.toml",
-                                "--duration", "0.5", "--out", tmp_path / "dig"])
+                                "--duration", "2.0", "--out", tmp_path / "dig"])
     assert code == 0, stderr
+    summary = json.loads((tmp_path / "dig" / "summary.json").read_text())
+    assert summary["dig_time_s"] > 0 and summary["bucket_fill"] > 0 and summary["warnings"] == []
+
+
+def test_fitted_contact_leaves_out_free_air_and_differing_ground_lines():
+    import dataclasses
+
+    from identification.cli import fitted_contact
+    from identification.data import load_logs
+    from exdyn_jax.machine import koivo1996
+
+    logs = load_logs(example_logs(), machine=koivo1996())
+    assert logs[0].meta["free_air"] is True
+    assert fitted_contact(logs)["ground_height"] == logs[1].ground_height
+    assert fitted_contact(logs[:1]) == {}
+    lower = dataclasses.replace(logs[2], ground_height=logs[1].ground_height - 0.5)
+    c = fitted_contact([logs[0], logs[1], lower])
+    assert "ground_height" not in c and c["mode"] == logs[1].contact.mode
 
 
 def test_predictions_csv_has_every_sample(ls_run):
@@ -153,14 +177,44 @@ def _copy_example(tmp_path: Path) -> list[Path]:
         (["--method", "equation", "--optimizer", "adam"], "optimizer: 'adam' works on the acceleration form only"),
         (["--optimizer", "newton"], "--optimizer: invalid choice: 'newton'"),
         (["--force-noise", "0.005"], "--force-noise: only --method simulation models the forces' noise"),
+        (["--cut-depth", "inf"], "--cut-depth inf: depths must be positive finite numbers"),
+        (["--window", "0.001"], "--window 0.001: shorter than one sample period of "),
+        (["--window", "100"], "--window 100: longer than every log (the longest lasts 10 s)"),
+        (["--prior", "nan"], "argument --prior: must be a relative width of at least 1e-06, got nan"),
+        (["--prior", "1e-300"], "argument --prior: must be a relative width of at least 1e-06, got 1e-300"),
+        (["--smoothing", "spline", "--cutoff", "1e-9"], "argument --cutoff: must be a frequency of at least 0.01 Hz"),
+        (["--reject", "1e-9"], "0 torque equations for 21 parameters: need more samples (a larger --reject)"),
+        # too few samples left to fit: found by the fit, reported as a bad input
+        (["--rate", "1", "--window", "2"], "need more samples (longer logs, or a higher --rate)"),
     ],
 )
 def test_bad_options_write_nothing(tmp_path, extra, message):
     out = tmp_path / "out"
-    code, _, stderr = run_main(["identify", *extra, "--out", out])
+    code, stdout, stderr = run_main(["identify", *extra, "--out", out])
     assert code == 2
     assert message in stderr, stderr
+    assert stderr.strip().splitlines()[-1].startswith("exdyn identify: error: "), stderr
+    assert stdout == ""
     assert not out.exists()
+
+
+@pytest.mark.parametrize("verb", ["identify", "excite"])
+def test_non_empty_out_is_refused_without_overwrite(tmp_path, verb):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("{}")
+    code, stdout, stderr = run_main([verb, "--out", out])
+    assert code == 2 and stdout == ""
+    assert stderr.strip() == (f"exdyn {verb}: error: --out {out}: holds an earlier run or other files (report.json); "
+                              f"give --overwrite to replace them, or another --out")
+    assert (out / "report.json").read_text() == "{}"
+
+
+def test_out_is_a_file(tmp_path):
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    code, _, stderr = run_main(["identify", "--out", taken])
+    assert code == 2 and stderr.strip() == f"exdyn identify: error: --out {taken}: exists and is not a folder"
 
 
 def test_bad_logs_are_named(tmp_path):
@@ -187,6 +241,27 @@ def test_non_alekseeva_prior_soil_is_refused(tmp_path):
     save_soil(path, soil_preset("dry_sand", "fee"))
     code, _, stderr = run_main(["identify", "--soil", path, "--out", tmp_path / "out"])
     assert code == 2 and "alekseeva" in stderr
+
+
+def _option_helps(text: str) -> dict[str, str]:
+    """Each option's help text of an argparse --help, whitespace collapsed."""
+    import re
+
+    blocks = re.split(r"\n  (?=-)", text.split("options:", 1)[1])
+    return {b.split()[0].rstrip(","): " ".join(b.split()) for b in blocks if b.strip().startswith("-")}
+
+
+@pytest.mark.parametrize("verb", ["identify", "excite", "dig"])
+def test_help_shows_each_default_once(verb):
+    code, stdout, _ = run_main([verb, "--help"])
+    assert code == 0
+    helps = _option_helps(stdout)
+    assert len(helps) > 5
+    for option, text in helps.items():
+        assert text.count("(default") <= 1, text
+        assert "(default: )" not in text, text
+    if verb == "identify":
+        assert "(default: lm)" in helps["--optimizer"] and "(default: none)" in helps["--sensors"]
 
 
 def test_help_names_the_methods():
@@ -409,13 +484,131 @@ def test_simulation_windows_leave_out_stalls_and_switches():
     assert np.all(link[:-1][gap] == 0)
 
 
+@pytest.mark.parametrize(
+    ("extra", "words"),
+    [
+        (["--margin", "0.5"], ["argument --margin", "a fraction in [0, 0.5)", "0.5"]),
+        (["--margin", "0.7"], ["argument --margin", "a fraction in [0, 0.5)"]),
+        (["--margin=-0.1"], ["argument --margin", "a fraction in [0, 0.5)"]),
+        (["--harmonics", "1"], ["argument --harmonics", "an integer >= 2"]),
+        (["--seed=-1"], ["argument --seed", "non-negative integer"]),
+        (["--duration", "0.01"], ["--duration 0.01 at --sample-rate 100", "2 samples are too few", "at least 8"]),
+        (["--duration", "nan"], ["argument --duration", "must be positive, got nan"]),
+        (["--steps", "0"], ["argument --steps", "positive integer"]),
+        (["--sample-rate", "1e9"], ["--duration 10 at --sample-rate 1e+09", "1e+10 samples, more than 1e+06"]),
+    ],
+)
+def test_excite_bad_options_are_one_line_errors(tmp_path, extra, words):
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["excite", *extra, "--out", out])
+    assert code == 2 and stdout == ""
+    msg = stderr.strip()
+    assert len(msg.splitlines()) == 1 and msg.startswith("exdyn excite: error: "), msg
+    for w in words:
+        assert w in msg, (w, msg)
+    assert not out.exists()
+
+
+def test_excite_out_is_a_file(tmp_path):
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    code, _, stderr = run_main(["excite", "--out", taken])
+    assert code == 2 and stderr.strip() == f"exdyn excite: error: --out {taken}: exists and is not a folder"
+
+
 def test_excite_writes_a_recordable_design(tmp_path):
     out = tmp_path / "excite"
-    code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out])
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    code, stdout, stderr = run_main(["excite", "--duration", "2", "--sample-rate", "50", "--harmonics", "2", "--steps", "20", "--out", out,
+                                     "--overwrite"])
     assert code == 0, stderr
+    assert f"left as they were in {out} (not written by this run): notes.txt" in stderr
+    lines = stderr.splitlines()
+    assert "start 1 of 1: 20 Adam steps (compiling the design program first" in lines[1], stderr
+    assert "condition number" in lines[2] and "checking the design" in lines[3], stderr
     assert {"excitation.csv", "excitation.json", "excitation.png", "excitation_path.csv"} <= {p.name for p in out.iterdir()}
     info = json.loads((out / "excitation.json").read_text())
     assert info["condition_number"] <= info["condition_number_start"]
     assert "condition number" in stdout
     code, _, stderr = run_main(["excite", "--machine", "nosuch", "--out", tmp_path / "bad"])
     assert code == 2 and "--machine" in stderr and not (tmp_path / "bad").exists()
+
+
+def _legend_texts(ax):
+    legend = ax.get_legend()
+    assert legend is not None
+    return [t.get_text() for t in legend.get_texts()]
+
+
+def test_angles_figure_shows_measured_on_top_and_names_the_held_out_log():
+    from types import SimpleNamespace
+
+    from identification.cli import plot_angles
+
+    t = np.linspace(0.0, 1.0, 21)
+    q = np.stack([np.sin(t), np.cos(t), t], axis=1)
+    sim = [(SimpleNamespace(t=t, q_measured=q), q + 1e-3, "fit"), (SimpleNamespace(t=t, q_measured=q), q - 1e-3, "held-out")]
+    fig = plot_angles(sim, 0.1, "ls")
+    ax = fig.axes[0]
+    assert _legend_texts(ax) == ["simulated, fitted log", "measured", "simulated, held-out log"]
+    measured = [line for line in ax.get_lines() if line.get_color() == "k"]
+    simulated = [line for line in ax.get_lines() if line.get_color() in ("C0", "C1")]
+    assert len(measured) == 2 and len(simulated) == 2
+    assert min(m.get_zorder() for m in measured) > max(s.get_zorder() for s in simulated)
+
+
+@pytest.mark.parametrize("per_dig", [False, True])
+def test_soil_figure_has_units_the_held_out_dig_and_an_honest_title(per_dig):
+    from identification.cli import plot_soil
+
+    products = {"k_p k_s": 6.8e4, "k_p mu N": 6.8e2, "k_p eps": 4.5e4}
+    entries = [{"label": f"dig_h{h}", "kind": "fit", "products": products,
+                "least_squares": {n: (v * 1.01, v * 0.01) for n, v in products.items()}} for h in (30, 40)]
+    entries.append({"label": "dig_h50", "kind": "held-out", "products": products, "least_squares": {}})
+    fig = plot_soil(entries, per_dig=per_dig, method="ls")
+    title = fig._suptitle.get_text()
+    assert ("per dig" in title) == per_dig and ("shared by the 2 fitted digs" in title) == (not per_dig), title
+    axes = fig.axes
+    assert [ax.get_ylabel() for ax in axes] == ["k_p k_s (N/m^2)", "k_p mu N (N)", "k_p eps (N/m^3)"]
+    for ax in axes:
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["dig_h30", "dig_h40", "dig_h50"]
+        assert len(ax.patches) == 3  # a bar for the held-out dig too
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert "fitted (ls)" in texts and "least squares, 2 standard errors" in texts
+    assert any(t.startswith("held out") for t in texts)
+
+
+def test_a_log_given_twice_is_refused(tmp_path):
+    log = example_logs()[0]
+    code, _, stderr = run_main(["identify", log, str(log.parent / ".." / log.parent.name / log.name), "--out", tmp_path / "out"])
+    assert code == 2 and f"LOG {log.parent / '..' / log.parent.name / log.name}: given twice (also as {log})" in stderr, stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_free_air_logs_only_say_the_soil_is_not_fitted(tmp_path):
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["identify", example_logs()[0], "--no-figures", "--out", out])
+    assert code == 0, stderr
+    assert "exdyn identify: note: every log is in free air (sidecar free_air): the soil is not fitted" in stderr, stderr
+    assert "1 log fitted" in stdout
+    assert json.loads((out / "report.json").read_text())["options"]["fit"] == ["inertial", "friction"]
+    assert not (out / "fitted_soil.toml").exists()
+    code, _, stderr = run_main(["identify", example_logs()[0], "--fit", "soil", "--out", tmp_path / "soil"])
+    assert code == 2 and "--fit soil: every log is in free air" in stderr, stderr
+
+
+def test_a_fit_that_fails_numerically_is_one_line_and_exit_1(tmp_path, monkeypatch):
+    # a non-finite cost inside a fit (the fits raise FloatingPointError) is not a traceback
+    import identification.identify as identify_module
+
+    def failing(*args, **kwargs):
+        raise FloatingPointError("fit_equation_error_rows: the loss is nan after 1 iterations")
+
+    monkeypatch.setattr(identify_module, "identify", failing)
+    out = tmp_path / "out"
+    code, stdout, stderr = run_main(["identify", "--method", "equation", "--out", out])
+    assert code == 1 and stdout == "" and not out.exists()
+    assert stderr.strip().splitlines()[-1] == ("exdyn identify: the fit failed: fit_equation_error_rows: the loss is nan after 1 "
+                                               "iterations (nothing written; try --method ls, or a wider --prior)")
