@@ -63,13 +63,20 @@ def _number(kind: str, test, cast=float):
         try:
             v = cast(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not (math.isfinite(v) and test(v)):
+            # an integer option given "2.5" or "1e3" is a number, just not a whole one
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}" if cast is int else f"not a number: {text!r}") from None
+        if not ((cast is int or math.isfinite(v)) and test(v)):
             raise argparse.ArgumentTypeError(f"must be {kind}, got {text}")
         return v
 
     parse.__name__ = kind
     return parse
+
+
+def integer_type(kind: str, test):
+    """An argparse type for a verb's own integer option: ``kind`` names what
+    ``test`` admits ("a non-negative integer"), in the shared messages."""
+    return _number(kind, test, int)
 
 
 _positive = _number("positive", lambda v: v > 0)

@@ -18,7 +18,7 @@ DESCRIPTION = (
     "--resume continues an interrupted run. Results are the same for a seed whatever the chunk size,\n"
     "device count or process count.\n\n"
     "Default spec: the shipped example (a mixture of sands, loams and clays; Alekseeva, FEE and\n"
-    "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %%), on the default dig of 'exdyn dig'.\n"
+    "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %), on the default dig of 'exdyn dig'.\n"
     "The controller plans its desired load with --controller-soil (default: the paper's silty clay),\n"
     "not with the sampled soil.\n\n"
     "Writes into --out: manifest.json, chunks/chunk-*.parquet|csv, samples.csv (and samples.parquet\n"
@@ -35,14 +35,17 @@ DESCRIPTION = (
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
     """Add the ``montecarlo`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.cli import integer_type
     from exdyn_jax.names import GAIN_CHOICES
 
+    # draw_samples takes seeds of 64 bits
+    seed = integer_type("an integer in [0, 2^64)", lambda v: 0 <= v < 2**64)
     p = verbs.add_parser("montecarlo", help="run many digs over sampled soil conditions and summarise the spread",
                          description=DESCRIPTION, formatter_class=formatter)
     g = p.add_argument_group("sampling")
     g.add_argument("--spec", default=None, metavar="FILE", help="sampling spec TOML (default: the shipped example, montecarlo/data/soils.toml)")
     g.add_argument("--n", type=positive_int, default=1000, metavar="N", help="number of sampled digs")
-    g.add_argument("--seed", type=int, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
+    g.add_argument("--seed", type=seed, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
     g = p.add_argument_group("base scenario")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
     g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
@@ -65,7 +68,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (with --num-processes, --process-id)")
     g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes (jax.distributed)")
-    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
+    g.add_argument("--process-id", type=integer_type("a non-negative integer", lambda v: v >= 0), default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--no-figures", action="store_true", help="skip the figures")
     g = p.add_argument_group("output")
