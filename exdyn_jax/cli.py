@@ -634,6 +634,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite)", file=sys.stderr)
         return 2
+    try:
+        return _run_verb(args)
+    except KeyboardInterrupt:  # Ctrl-C: one line on what was kept and how to go on, not JAX's traceback
+        if args.verb == "montecarlo":
+            from montecarlo.cli import interrupted
+
+            message = interrupted(args, sys.argv[1:] if argv is None else list(argv))
+        else:  # these verbs write their outputs all at once at the end (_write_outputs)
+            message = f"interrupted; nothing was written to {args.out}"
+        print(f"exdyn {args.verb}: {message}", file=sys.stderr)
+        return 130  # the shell's status for a command ended by SIGINT
+
+
+def _run_verb(args) -> int:
     # XLA:CPU's older kernel emitters compile our programs a third to a half
     # faster at the same speed (EXDYN_FAST_COMPILE=off); read when the backend starts
     from exdyn_jax.xla_options import use_fast_compile

@@ -223,6 +223,30 @@ def _print_summary(result, spec_path) -> None:
     print(f"  written to {result.out}/ (samples.csv, summary.json, figures)")
 
 
+def interrupted(args, argv: list[str]) -> str:
+    """What an interrupted run (Ctrl-C) kept in ``--out`` and the command that goes on.
+
+    Every file of a run is written through a temporary file and a rename, so what
+    is there is whole: the manifest, then each finished chunk."""
+    import shlex
+
+    from montecarlo import storage
+
+    command = "exdyn " + shlex.join(argv)
+    try:
+        manifest = storage.read_manifest(args.out)
+    except ValueError:
+        manifest = None
+    if manifest is None:  # stopped before the manifest: this run wrote nothing
+        return f"interrupted before the first chunk; nothing was written to {args.out}; run again with: {command}"
+    fmt = manifest["identity"]["format"]
+    kept = sum(storage.chunk_path(args.out, c, fmt).exists() for c in range(manifest["n_chunks"]))
+    if not args.resume:
+        command += " --resume"
+    return (f"interrupted; {kept} of {manifest['n_chunks']} chunk(s) are done and kept in {args.out}; "
+            f"go on with: {command}")
+
+
 def run(args) -> int:
     """Run ``exdyn montecarlo``; returns the exit status."""
     from exdyn_jax.cli import UsageError
@@ -246,7 +270,7 @@ def run(args) -> int:
             result = run_montecarlo(
                 base, spec, args.n, args.out, seed=args.seed, chunk=args.chunk, dtype=args.dtype, devices=devices,
                 resume=args.resume, fmt=args.format, progress=not args.no_progress, description=description,
-                figures=not args.no_figures,
+                figures=not args.no_figures, status=lambda line: print(f"{prog}: {line}", file=sys.stderr, flush=True),
             )
         except RunError as exc:
             raise UsageError(str(exc)) from None
@@ -258,4 +282,4 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "interrupted", "run"]

@@ -139,6 +139,7 @@ def run_montecarlo(
     description: Mapping[str, Any] | None = None,
     figures: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    status: Callable[[str], None] | None = None,
 ) -> RunResult:
     """Run ``n`` sampled digs in chunks of ``chunk`` and write them to ``out``.
 
@@ -163,6 +164,8 @@ def run_montecarlo(
             ...), stored in the manifest and compared on resume.
         figures: write the summary figures.
         on_chunk: called with each chunk index once its file is written.
+        status: called with a line saying what the run is doing where it waits
+            without a progress bar (compiling).
     """
     from montecarlo.summary import plot_summary, summarize
 
@@ -193,9 +196,15 @@ def run_montecarlo(
 
     auto = False
     if pid == 0:  # process 0 owns the folder: it checks it, sizes the chunks and writes the manifest
-        old = storage.read_manifest(out)
+        try:
+            old = storage.read_manifest(out)
+        except ValueError as exc:
+            raise RunError(f"--out {out}: {exc}; choose another folder") from None
         if old is not None and not resume:
             raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
+        if old is None and resume and out.is_dir() and any(out.iterdir()):
+            # a run interrupted before its manifest wrote nothing, so a folder with files is another thing
+            raise RunError(f"--resume {out}: not a Monte-Carlo run (no {storage.MANIFEST}); check --out")
         if chunk is None and old is not None:
             chunk = int(old["identity"]["chunk"])  # a resumed run keeps its chunks
         auto = chunk is None
@@ -212,12 +221,19 @@ def run_montecarlo(
     models = sorted(set(np.asarray(samples.model).tolist()))
     batch = DigBatch(base, names, models, dtype, devices)
     compile_s = 0.0
+
+    def compiling(size: int) -> None:
+        if status is not None:
+            status(f"compiling the batch program for chunks of {size} (slow on a first run, cached afterwards)")
+
     if pid == 0:
         t0 = time.perf_counter()
+        compiling(size)
         compiled = batch.lower(size).compile()
         budget = available_memory(devices[0])
         while auto and budget is not None and size > ndev and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
             size = int(math.ceil(size / 2 / ndev) * ndev)
+            compiling(size)
             compiled = batch.lower(size).compile()
         compile_s = time.perf_counter() - t0
         storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
@@ -225,6 +241,7 @@ def run_montecarlo(
     if pid != 0:  # the others take the chunk size process 0 chose
         size = int(storage.read_manifest(out)["identity"]["chunk"])
         t0 = time.perf_counter()
+        compiling(size)
         compiled = batch.lower(size).compile()
         compile_s = time.perf_counter() - t0
     n_chunks = int(math.ceil(n / size))
@@ -234,14 +251,14 @@ def run_montecarlo(
     todo = [c for c in mine if c not in done]
 
     run_s = 0.0
-    if todo:
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
+    bar = None
+    if todo and progress:
+        from tqdm.auto import tqdm
 
-            total = sum(min(size, n - c * size) for c in todo)
-            bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
-                       dynamic_ncols=True)
+        total = sum(min(size, n - c * size) for c in todo)
+        bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
+                   dynamic_ncols=True)
+    try:
         for k, c in enumerate(todo):
             start, stop = c * size, min(n, (c + 1) * size)
             rows = sample_table(samples, start, stop)
@@ -259,6 +276,7 @@ def run_montecarlo(
             if bar is not None:
                 bar.update(stop - start)
                 bar.set_postfix_str(f"chunk {k + 1}/{len(todo)}")
+    finally:  # also on Ctrl-C: the bar's line ends before the message that follows
         if bar is not None:
             bar.close()
     _barrier("exdyn-montecarlo-chunks")

@@ -155,11 +155,24 @@ def write_manifest(out: str | os.PathLike, manifest: Mapping[str, Any]) -> Path:
 
 
 def read_manifest(out: str | os.PathLike) -> dict[str, Any] | None:
-    """The run folder's manifest, or ``None`` if it has none."""
+    """The run folder's manifest, or ``None`` if it has none.
+
+    Raises:
+        ValueError: naming the file, when it is not a manifest this module wrote.
+    """
     p = Path(out) / MANIFEST
     if not p.exists():
         return None
-    return json.loads(p.read_text(encoding="utf-8"))
+    try:
+        manifest = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: not a Monte-Carlo run manifest ({exc})") from None
+    identity = manifest.get("identity") if isinstance(manifest, dict) else None
+    fields = ("n", "seed", "chunk", "dtype", "format", "spec")
+    if (not isinstance(identity, dict) or any(k not in identity for k in fields)
+            or identity["format"] not in FORMATS[1:] or not isinstance(manifest.get("n_chunks"), int)):
+        raise ValueError(f"{p}: not a Monte-Carlo run manifest (it needs identity.{', identity.'.join(fields)} and n_chunks)")
+    return manifest
 
 
 __all__ = [

@@ -40,3 +40,51 @@ def test_option_types_say_what_they_want(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "files, message",
+    [
+        ({"manifest.json": "{"}, "manifest.json: not a Monte-Carlo run manifest (Expecting property name"),
+        ({"manifest.json": '{"n_chunks": 2}'}, "manifest.json: not a Monte-Carlo run manifest (it needs identity.n"),
+        ({"notes.txt": "mine"}, "not a Monte-Carlo run (no manifest.json)"),
+    ],
+)
+def test_resume_of_a_folder_that_is_not_a_run(tmp_path, capsys, files, message):
+    out = tmp_path / "run"
+    out.mkdir()
+    for name, text in files.items():
+        (out / name).write_text(text)
+    assert main(["montecarlo", "--n", "2", "--duration", "0.1", "--no-progress", "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("exdyn montecarlo: error: ") and err.count("\n") == 1 and message in err, err
+    assert sorted(p.name for p in out.iterdir()) == sorted(files)
+
+
+# a small tuning run: the nominal steps of one pose in free air, one iteration
+SMALL_TUNE = ["tune", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
+              "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "1", "--compare", "none",
+              "--no-dig-check"]
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_ctrl_c_while_tune_writes_leaves_the_folder_as_it_was(tmp_path, capsys, monkeypatch, existing):
+    import tuning.plotting
+
+    out = tmp_path / "tune"
+    if existing:
+        out.mkdir()
+        (out / "gains.toml").write_text("old")
+
+    def interrupted_plot(*args, **kwargs):
+        path = args[-1]
+        path.write_bytes(b"half a PNG")  # the figure half written when Ctrl-C comes
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tuning.plotting, "plot_step_responses", interrupted_plot)
+    assert main([*SMALL_TUNE, "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == f"exdyn tune: interrupted; nothing was written to {out}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["tune"] if existing else [])  # no temporary folder left
+    if existing:
+        assert [p.name for p in out.iterdir()] == ["gains.toml"] and (out / "gains.toml").read_text() == "old"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -54,9 +55,10 @@ def _env():
     return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(TEST_XLA_FLAGS)}
 
 
-def _cli(args, **kw):
+def _cli(args, env=None, **kw):
     cmd = [sys.executable, "-m", "exdyn_jax.cli", "montecarlo", *args]
-    return subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(cmd, cwd=REPO, env=_env() if env is None else env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
 
 
 def _run_cli(args, timeout=300):
@@ -144,8 +146,11 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
 
     with monkeypatch.context() as m:
         m.setattr(runner_module, "run_montecarlo", lambda *a, **kw: real(*a, **kw, on_chunk=stop_after_chunk_1))
-        with pytest.raises(KeyboardInterrupt):
-            main(["montecarlo", *args])
+        capsys.readouterr()
+        assert main(["montecarlo", *args]) == 130
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == (f"exdyn montecarlo: interrupted; 2 of 4 chunk(s) are done and kept in {out}; "
+                                    f"go on with: exdyn montecarlo {shlex.join(args)} --resume")
     done = sorted((out / "chunks").iterdir())
     assert [f.name.split(".")[0] for f in done] == ["chunk-000000", "chunk-000001"]
     stamps = {f.name: f.stat().st_mtime_ns for f in done}
@@ -164,6 +169,95 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
     capsys.readouterr()
     assert main(["montecarlo", *args, "--seed", "3", "--resume"]) == 2
     assert "seed" in capsys.readouterr().err
+
+
+def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spec_file, tmp_path, capsys, monkeypatch):
+    """A KeyboardInterrupt inside the write of the first chunk (after its bytes,
+    before the rename): no chunk file, no temporary file; --resume runs it."""
+    import exdyn_jax._io as io_module
+
+    out = tmp_path / "cut"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    real_fsync, calls = os.fsync, []
+
+    def fsync(fd):
+        calls.append(fd)
+        real_fsync(fd)
+        if len(calls) == 2:  # the manifest's write, then the first chunk's
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(io_module.os, "fsync", fsync)
+        capsys.readouterr()
+        assert main(["montecarlo", *args]) == 130
+    assert "0 of 2 chunk(s) are done" in capsys.readouterr().err
+    assert (out / "manifest.json").exists() and list((out / "chunks").iterdir()) == []
+    assert main(["montecarlo", *args, "--resume"]) == 0
+    _assert_same(_table(reference_run), _table(out))
+
+
+def _interrupt(p, ready, timeout=300):
+    """SIGINT to ``p`` once ``ready()``; ``(returncode, stdout, stderr)``."""
+    deadline = time.time() + timeout
+    while not ready():
+        assert p.poll() is None, p.communicate()
+        assert time.time() < deadline
+        time.sleep(0.002)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spec_file, tmp_path):
+    def options(out):
+        return ["--spec", str(spec_file), "--n", "200", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+                "--no-progress", "--no-figures", "--devices", "1"]
+
+    out = tmp_path / "ctrl-c"
+    args = options(out)
+    rc, _, err = _interrupt(_cli(args), lambda: any((out / "chunks").glob("chunk-000000.*")))
+    assert rc == 130, err
+    assert "Traceback" not in err
+    kept = sorted(p for p in (out / "chunks").iterdir())
+    assert all(not p.name.startswith(".") for p in kept), "a temporary file is left"
+    assert 1 <= len(kept) < 100
+    for p in kept:
+        assert len(storage.read_table(p)["sample"]) == 2
+    assert not (out / "samples.csv").exists() and not (out / "summary.json").exists()
+    last = err.splitlines()[-1]
+    assert last == (f"exdyn montecarlo: interrupted; {len(kept)} of 100 chunk(s) are done and kept in {out}; "
+                    f"go on with: exdyn montecarlo {shlex.join(args)} --resume")
+    stamps = {p.name: p.stat().st_mtime_ns for p in kept}
+
+    command = shlex.split(last.split("go on with: ", 1)[1])
+    assert command[:2] == ["exdyn", "montecarlo"]
+    rc, _, err = _run_cli(command[2:])
+    assert rc == 0, err
+    assert all(p.stat().st_mtime_ns == stamps[p.name] for p in kept), "a finished chunk was recomputed"
+    whole = tmp_path / "whole"
+    rc, _, err = _run_cli(options(whole))
+    assert rc == 0, err
+    _assert_same(_table(whole), _table(out))
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_compiling_writes_nothing(spec_file, tmp_path):
+    out = tmp_path / "compiling"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    # no compilation cache, so that the compile takes long enough to be interrupted
+    env = {k: v for k, v in _env().items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"})
+    seen = []
+    rc, _, err = _interrupt(p, lambda: seen.append(p.stderr.readline()) or "compiling the batch program" in seen[-1])
+    err = "".join(seen) + err
+    assert rc == 130, err
+    assert "Traceback" not in err
+    assert err.splitlines()[-1] == (f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
+                                    f"run again with: exdyn montecarlo {shlex.join(args)}")
+    assert not out.exists()
 
 
 def _free_port() -> int:
