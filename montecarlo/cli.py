@@ -65,7 +65,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "device; a resumed run keeps its own)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
-    g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")
+    g.add_argument("--format", choices=("auto", "parquet", "csv"), default=None,
+                   help="chunk files: auto = Parquet when pyarrow is installed, else CSV (default: auto; a resumed run keeps its own)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (with --num-processes, --process-id)")
     g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes (jax.distributed)")
     g.add_argument("--process-id", type=integer_type("a non-negative integer", lambda v: v >= 0), default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
@@ -262,7 +263,7 @@ def run(args) -> int:
         from montecarlo.storage import resolve_format
 
         try:
-            resolve_format(args.format)
+            resolve_format(args.format or "auto")
         except ValueError as exc:
             raise UsageError(f"--format: {exc}") from None
         devices = jax.local_devices()[: args.devices] if args.devices else None

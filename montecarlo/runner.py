@@ -123,6 +123,18 @@ def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -
             )
 
 
+def _resumed_format(there: str, requested: str | None, resolved: str, out: Path) -> str:
+    """The chunk format of a resumed run: its own unless another is asked for."""
+    if requested is None:
+        if there == "parquet" and not storage.have_parquet():
+            raise RunError(f"--resume {out}: the run there writes Parquet chunks, which need pyarrow (pip install pyarrow)")
+        return there
+    if resolved != there:
+        raise RunError(f"--format {requested}: the run in {out} was made with --format {there} ({resolved} now); "
+                       f"resume it with --format {there}, or without --format")
+    return resolved
+
+
 def run_montecarlo(
     base: DigBase,
     spec: MonteCarloSpec,
@@ -134,7 +146,7 @@ def run_montecarlo(
     dtype=np.float64,
     devices=None,
     resume: bool = False,
-    fmt: str = "auto",
+    fmt: str | None = None,
     progress: bool = True,
     description: Mapping[str, Any] | None = None,
     figures: bool = True,
@@ -158,7 +170,10 @@ def run_montecarlo(
         devices: local devices to shard each chunk over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
             it an existing run there is an error.
-        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``.
+        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``;
+            ``None``: ``"auto"`` for a new run, the run's own format on resume
+            (a run started without pyarrow stays CSV once it is installed). A
+            given format that differs from the resumed run's is an error.
         progress: show a progress bar (chunks, samples/s, time left).
         description: JSON-able description of the base (machine, gains, plan
             ...), stored in the manifest and compared on resume.
@@ -179,7 +194,8 @@ def run_montecarlo(
         raise ValueError(f"chunk must be at least 1, got {chunk}")
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = len(devices)
-    fmt = storage.resolve_format(fmt)
+    requested = fmt
+    fmt = storage.resolve_format("auto" if fmt is None else fmt)
     pid, pcount = jax.process_index(), jax.process_count()
 
     def identity(size: int) -> dict[str, Any]:
@@ -212,6 +228,7 @@ def run_montecarlo(
             chunk = min(AUTO_CHUNK_PER_DEVICE * ndev, n)
         size = int(math.ceil(chunk / ndev) * ndev)
         if old is not None:
+            fmt = _resumed_format(old["identity"]["format"], requested, fmt, out)
             _check_manifest(old, {"identity": identity(size)}, out)  # before any work
             for stale in (out / "chunks").glob(".chunk-*.tmp"):  # writes cut short by a killed run
                 stale.unlink(missing_ok=True)
@@ -239,7 +256,8 @@ def run_montecarlo(
         storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
     _barrier("exdyn-montecarlo-manifest")
     if pid != 0:  # the others take the chunk size process 0 chose
-        size = int(storage.read_manifest(out)["identity"]["chunk"])
+        taken = storage.read_manifest(out)["identity"]
+        size, fmt = int(taken["chunk"]), taken["format"]
         t0 = time.perf_counter()
         compiling(size)
         compiled = batch.lower(size).compile()

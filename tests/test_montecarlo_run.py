@@ -197,6 +197,40 @@ def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spe
     _assert_same(_table(reference_run), _table(out))
 
 
+def test_resume_keeps_the_runs_format_once_pyarrow_is_there(reference_run, spec_file, tmp_path, capsys, monkeypatch):
+    """A run started without pyarrow and resumed after it was installed goes on in
+    CSV; an explicit other --format is an error naming both."""
+    if not storage.have_parquet():
+        pytest.skip("pyarrow not installed")
+    out = tmp_path / "csv-run"
+    args = ["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    with monkeypatch.context() as m:
+        m.setattr(storage, "have_parquet", lambda: False)
+        assert main(args) == 0
+    (out / "chunks" / "chunk-000001.csv").unlink()  # as if the run had stopped after its first chunk
+    (out / "summary.json").unlink()
+
+    capsys.readouterr()
+    assert main([*args, "--resume", "--format", "parquet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--format parquet" in err and "--format csv" in err, err
+    assert main([*args, "--resume", "--format", "auto"]) == 2  # auto means parquet now
+    assert "--format csv" in capsys.readouterr().err
+    assert not (out / "summary.json").exists()
+
+    assert main([*args, "--resume"]) == 0
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk-000000.csv", "chunk-000001.csv"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["format"] == "csv" and s["run"]["chunks_resumed"] == 1
+    _assert_same(_table(reference_run), _table(out))
+
+
+def _default_sigint():
+    # a child of a background job inherits SIGINT ignored, and Python then leaves it so
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(p, ready, timeout=300):
     """SIGINT to ``p`` once ``ready()``; ``(returncode, stdout, stderr)``."""
     deadline = time.time() + timeout
@@ -217,7 +251,7 @@ def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spe
 
     out = tmp_path / "ctrl-c"
     args = options(out)
-    rc, _, err = _interrupt(_cli(args), lambda: any((out / "chunks").glob("chunk-000000.*")))
+    rc, _, err = _interrupt(_cli(args, preexec_fn=_default_sigint), lambda: any((out / "chunks").glob("chunk-000000.*")))
     assert rc == 130, err
     assert "Traceback" not in err
     kept = sorted(p for p in (out / "chunks").iterdir())
@@ -249,7 +283,7 @@ def test_ctrl_c_while_compiling_writes_nothing(spec_file, tmp_path):
             "--no-progress", "--no-figures", "--devices", "1"]
     # no compilation cache, so that the compile takes long enough to be interrupted
     env = {k: v for k, v in _env().items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"})
+    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"}, preexec_fn=_default_sigint)
     seen = []
     rc, _, err = _interrupt(p, lambda: seen.append(p.stderr.readline()) or "compiling the batch program" in seen[-1])
     err = "".join(seen) + err
