@@ -624,7 +624,10 @@ def _dig_impl(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``exdyn`` console script; returns the exit status."""
+    """Entry point of the ``exdyn`` console script; returns the exit status.
+
+    Called without ``argv`` (the console script, ``python -m exdyn_jax.cli``),
+    it owns the process: after Ctrl-C it ends it at once with status 130."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -644,6 +647,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:  # these verbs write their outputs all at once at the end (_write_outputs)
             message = f"interrupted; nothing was written to {args.out}"
         print(f"exdyn {args.verb}: {message}", file=sys.stderr)
+        if argv is None:
+            # a compilation that Ctrl-C cut short goes on in XLA's threads and
+            # crashes the interpreter's shutdown; every output is already whole
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130  # the shell's status for a command ended by SIGINT
 
 

@@ -4,7 +4,15 @@ one line and exit status 130, progress while programs compile, and the help text
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 from exdyn_jax.cli import main
 
@@ -88,3 +96,26 @@ def test_ctrl_c_while_tune_writes_leaves_the_folder_as_it_was(tmp_path, capsys, 
     assert sorted(p.name for p in tmp_path.iterdir()) == (["tune"] if existing else [])  # no temporary folder left
     if existing:
         assert [p.name for p in out.iterdir()] == ["gains.toml"] and (out / "gains.toml").read_text() == "old"
+
+
+def _default_sigint():
+    # a child of a background job inherits SIGINT ignored, and Python then leaves it so
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def test_ctrl_c_while_tune_compiles_ends_with_one_line(tmp_path):
+    """SIGINT to `exdyn tune` while XLA compiles: the one line and status 130, not a
+    crash of the interpreter's shutdown under the compilation that goes on."""
+    out = tmp_path / "tune"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(TEST_XLA_FLAGS), EXDYN_COMPILE_CACHE="off")
+    p = subprocess.Popen([sys.executable, "-m", "exdyn_jax.cli", *SMALL_TUNE, "--out", str(out)], cwd=Path(__file__).parents[1],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+    first = p.stderr.readline()
+    assert first.startswith("exdyn tune: compiling the simulation of the 9 step experiments"), first + p.communicate()[1]
+    time.sleep(1.0)  # into the compilation
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 130, first + err
+    assert err.splitlines() == [f"exdyn tune: interrupted; nothing was written to {out}"]
+    assert list(tmp_path.iterdir()) == []

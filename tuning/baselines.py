@@ -27,7 +27,7 @@ from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import StepExperiments, simulate_steps, step_contact
 from tuning.metrics import ExactMetrics, exact_metrics
 from tuning.spec import SpecCheck, TuningSpec, check_spec
-from tuning.tuner import TunerOptions, _residuals, design_theta, gains_from_log, project, search_space, verify
+from tuning.tuner import TunerOptions, _residuals, design_theta, evaluation_bar, gains_from_log, project, search_space, verify
 
 
 def second_order_design(spec: TuningSpec = TuningSpec(), *, kf: float = 0.9, space: str = "acceleration", machine=None, q_operating=None) -> Gains:
@@ -113,9 +113,7 @@ def nelder_mead(
     state = {"n": 0, "best": (math.inf, theta0, False), "time_to_spec": math.nan}
     bar = None
     if progress is True:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=max_evaluations, desc="nelder-mead", unit="sim")
+        bar = evaluation_bar("nelder-mead", max_evaluations)
 
     def evaluate(x):
         th = np.asarray(project((tie @ np.asarray(x, float)).reshape(3, 3), kf_max))
@@ -150,8 +148,9 @@ def nelder_mead(
         minimize(evaluate, x0, method="Nelder-Mead", options={"maxfev": max_evaluations, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
     except _Reached:
         pass
-    if bar is not None:
-        bar.close()
+    finally:  # also on Ctrl-C: the bar's line ends before what follows
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - t_start
     g = gains_from_log(state["best"][1], space)
     gains = Gains(kp=np.asarray(g.kp), kd=np.asarray(g.kd), kf=np.asarray(g.kf), space=space)

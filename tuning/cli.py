@@ -292,16 +292,27 @@ def _run(args) -> int:
     options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
                            shared_kf=not args.per_joint_kf, design_start=not args.no_design_start)
     progress = not args.no_progress
+
+    def say(line: str) -> None:  # what the run is doing where it waits without a bar
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+
+    say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
+        f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
     result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
     compared = {}
+    if compare:
+        say(f"verifying {', '.join(compare)} on the same experiments")
     for name, gains in compare.items():
         check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate)
         compared[name] = (gains, check, metrics, res)
     baseline = None
     if args.baseline:
+        say(f"running the Nelder-Mead baseline: at most {args.baseline_evaluations} evaluations")
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
                                max_evaluations=args.baseline_evaluations, kf_max=args.kf_max,
                                shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, progress=progress)
+    if not args.no_dig_check:
+        say("checking the gains on the default dig")
     dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)

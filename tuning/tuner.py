@@ -68,6 +68,17 @@ from tuning.spec import SpecCheck, TuningSpec, check_spec
 
 
 
+def evaluation_bar(desc: str, most: int, done: int = 0):
+    """A tqdm bar that counts simulations of the set without a percentage or a
+    time left: a search stops as soon as the spec holds, mostly long before
+    ``most``, so a bar to ``most`` would promise a wait that does not come."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=most, initial=done, desc=desc, dynamic_ncols=True,
+                bar_format="{desc}: evaluation {n} (at most {total}) [{elapsed}, {rate_inv_fmt}{postfix}]",
+                unit="evaluation")
+
+
 def gains_from_log(theta, space: str = "acceleration") -> Gains:
     """Gains from ``theta = log [Kp; Kd; Kf]`` ``(3, 3)`` (rows: gain, columns: joint)."""
     g = jnp.exp(jnp.asarray(theta))
@@ -447,12 +458,9 @@ def tune(
 
     history = TuneHistory()
     bar = None
-    if progress is True:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=options.iterations, desc=f"tune ({options.method})", unit="it")
 
     def record(ev: _Evaluation, it: int):
+        nonlocal bar
         nom_os = [float(np.mean(ev.exact.overshoot[is_nominal & (joint == j)])) if np.any(is_nominal & (joint == j)) else math.nan for j in range(3)]
         history.objective.append(ev.value)
         history.worst_overshoot.append([ev.check.worst[k]["overshoot"] for k in ev.check.worst])
@@ -460,6 +468,8 @@ def tune(
         history.nominal_overshoot.append(nom_os)
         history.gains.append(np.exp(np.asarray(ev.theta)).tolist())
         history.met.append(bool(ev.check.met))
+        if progress is True and bar is None:  # after the first evaluation, which is mostly compilation
+            bar = evaluation_bar(f"tune ({options.method})", options.iterations, it - 1)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=f"{ev.value:.3g}", worst_os=f"{max(history.worst_overshoot[-1]):.2f}", met=ev.check.met)
@@ -473,67 +483,69 @@ def tune(
     def better(a: _Evaluation, b: _Evaluation) -> bool:
         return (0 if ok(a) else 1, a.value) < (0 if ok(b) else 1, b.value)
 
-    current = evaluate(theta)
-    first = current
-    best = current
-    done = record(current, 1) and options.stop_when_met
-    it = 1
-    if options.design_start and not done and it < options.iterations:
-        # far-off starts (the paper's printed gains put the poles near the 1 kHz
-        # sampling limit) leave the local steps nowhere to go: the textbook design
-        # for the spec is one more simulation, and the search continues from the better
-        theta_design = design_theta(machine, experiments, spec, initial, theta, options.kf_max, options.shared_kf)
-        if theta_design is not None:
-            candidate = evaluate(jnp.asarray(theta_design))
-            it += 1
-            done = record(candidate, it) and options.stop_when_met
-            if better(candidate, current):
-                current = best = candidate
-    if options.method == "adam":
-        optimizer = optax.adam(options.learning_rate)
-        z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(current.theta).reshape(-1), rcond=None)[0])  # the start or the design
-        opt_state = optimizer.init(z)
-        while not done and it < options.iterations:
-            grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian).reshape(-1) @ jnp.asarray(tie)
-            updates, opt_state = optimizer.update(grad, opt_state, z)
-            z = optax.apply_updates(z, updates)
-            theta_new = project((jnp.asarray(tie) @ z).reshape(3, 3), options.kf_max)
-            z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta_new).reshape(-1), rcond=None)[0])
-            current = evaluate(theta_new)
-            it += 1
-            best = current if better(current, best) else best
-            done = record(current, it) and options.stop_when_met
-    else:
-        lam = options.damping
-        while not done and it < options.iterations:
-            jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9) @ tie
-            r = np.asarray(current.residuals)
-            # force gains at their bound that the step would raise are held there
-            # (an active set), so the other gains' step does not count on them
-            at_kf_max = kf_var & (np.max(np.asarray(current.theta)[2]) >= math.log(options.kf_max) - 1e-9)
-            held = np.zeros(tie.shape[1], bool)
-            for _ in range(4):
-                j_free = np.where(held[None, :], 0.0, jr)
-                jtj = j_free.T @ j_free
-                step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(len(held)), j_free.T @ r)
-                step[held] = 0.0
-                newly = at_kf_max & ~held & (step > 0)
-                if not newly.any():
-                    break
-                held |= newly
-            step = tie @ step
-            # a trust region in log-gain units: the metrics are strongly nonlinear far out
-            step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
-            trial = evaluate(project(current.theta + jnp.asarray(step.reshape(3, 3)), options.kf_max))
-            it += 1
-            best = trial if better(trial, best) else best
-            done = record(trial, it) and options.stop_when_met
-            if trial.value < current.value or ok(trial):
-                current, lam = trial, max(lam / 3.0, 1e-7)
-            else:
-                lam *= 4.0
-    if bar is not None:
-        bar.close()
+    try:
+        current = evaluate(theta)
+        first = current
+        best = current
+        done = record(current, 1) and options.stop_when_met
+        it = 1
+        if options.design_start and not done and it < options.iterations:
+            # far-off starts (the paper's printed gains put the poles near the 1 kHz
+            # sampling limit) leave the local steps nowhere to go: the textbook design
+            # for the spec is one more simulation, and the search continues from the better
+            theta_design = design_theta(machine, experiments, spec, initial, theta, options.kf_max, options.shared_kf)
+            if theta_design is not None:
+                candidate = evaluate(jnp.asarray(theta_design))
+                it += 1
+                done = record(candidate, it) and options.stop_when_met
+                if better(candidate, current):
+                    current = best = candidate
+        if options.method == "adam":
+            optimizer = optax.adam(options.learning_rate)
+            z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(current.theta).reshape(-1), rcond=None)[0])  # the start or the design
+            opt_state = optimizer.init(z)
+            while not done and it < options.iterations:
+                grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian).reshape(-1) @ jnp.asarray(tie)
+                updates, opt_state = optimizer.update(grad, opt_state, z)
+                z = optax.apply_updates(z, updates)
+                theta_new = project((jnp.asarray(tie) @ z).reshape(3, 3), options.kf_max)
+                z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta_new).reshape(-1), rcond=None)[0])
+                current = evaluate(theta_new)
+                it += 1
+                best = current if better(current, best) else best
+                done = record(current, it) and options.stop_when_met
+        else:
+            lam = options.damping
+            while not done and it < options.iterations:
+                jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9) @ tie
+                r = np.asarray(current.residuals)
+                # force gains at their bound that the step would raise are held there
+                # (an active set), so the other gains' step does not count on them
+                at_kf_max = kf_var & (np.max(np.asarray(current.theta)[2]) >= math.log(options.kf_max) - 1e-9)
+                held = np.zeros(tie.shape[1], bool)
+                for _ in range(4):
+                    j_free = np.where(held[None, :], 0.0, jr)
+                    jtj = j_free.T @ j_free
+                    step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(len(held)), j_free.T @ r)
+                    step[held] = 0.0
+                    newly = at_kf_max & ~held & (step > 0)
+                    if not newly.any():
+                        break
+                    held |= newly
+                step = tie @ step
+                # a trust region in log-gain units: the metrics are strongly nonlinear far out
+                step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
+                trial = evaluate(project(current.theta + jnp.asarray(step.reshape(3, 3)), options.kf_max))
+                it += 1
+                best = trial if better(trial, best) else best
+                done = record(trial, it) and options.stop_when_met
+                if trial.value < current.value or ok(trial):
+                    current, lam = trial, max(lam / 3.0, 1e-7)
+                else:
+                    lam *= 4.0
+    finally:  # also on Ctrl-C: the bar's line ends before what follows
+        if bar is not None:
+            bar.close()
     g = gains_from_log(best.theta, space)
     gains = Gains(kp=np.asarray(g.kp), kd=np.asarray(g.kd), kf=np.asarray(g.kf), space=space)
     responses = StepResponses(
@@ -557,4 +569,4 @@ def tune(
     )
 
 
-__all__ = ["design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
