@@ -209,9 +209,6 @@ def _print_summary(result, spec_path) -> None:
     if run["steps_per_s"]:
         print(f"  compile {run['compile_s']:.1f} s; run {run['run_s']:.1f} s = {run['digs_per_s']:.0f} digs/s, "
               f"{run['steps_per_s'] / 1e6:.2f} M controller steps/s")
-    fails = s.get("failures", {})
-    if fails:
-        print("  flags: " + ", ".join(f"{k} {v}" for k, v in fails.items() if not isinstance(v, dict)))
     outs = s.get("outputs", {})
     rows = [("mse", "tracking MSE rad^2"), ("max_edge_error_x", "max edge error x m"), ("max_edge_error_z", "max edge error z m"),
             ("peak_ratio_boom", "peak boom force / limit"), ("peak_ratio_arm", "peak arm force / limit"),
@@ -221,7 +218,15 @@ def _print_summary(result, spec_path) -> None:
         st = outs.get(key, {}).get("all") if isinstance(outs.get(key), dict) else None
         if st:
             print(f"  {label:28s} {_fmt(st.get('p5')):>10s} {_fmt(st.get('p50')):>10s} {_fmt(st.get('p95')):>10s}")
-    print(f"  written to {result.out}/ (samples.csv, summary.json, figures)")
+    # the flags last, where they are read: a run with failed digs still exits 0
+    fails, n = s["failures"], run["n"]
+    if fails["failed"]:
+        print(f"  failed: {fails['failed']} of {n} digs ({fails['diverged']} diverged, {fails['unreachable']} unreachable), "
+              f"flagged in samples.csv and left out of the statistics above")
+    else:
+        print(f"  failed: none of the {n} digs")
+    print(f"  saturated: {fails['saturated']} of {n} digs held a ram at its force limit for a while")
+    print(f"  written to {result.out}/ (samples.csv, summary.json{', figures' if 'figures' in s else ''})")
 
 
 def interrupted(args, argv: list[str]) -> str:

@@ -381,7 +381,7 @@ def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     assert s["failures"]["unreachable"] == unreachable.sum()
 
 
-def test_diverging_digs_are_flagged_with_their_time(tmp_path):
+def test_diverging_digs_are_flagged_with_their_time(tmp_path, capsys):
     # stiff clay under eq. (86) holds the full bucket so hard that the rams cannot lift
     # it out: the joints leave their limits (about 4.2 s); dry sand digs normally
     spec = tmp_path / "mixed.toml"
@@ -395,12 +395,18 @@ def test_diverging_digs_are_flagged_with_their_time(tmp_path):
         """
     ))
     out = tmp_path / "div"
+    capsys.readouterr()
     rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--out", str(out),
                "--no-progress", "--no-figures", "--devices", "1"])
     assert rc == 0
     t = _table(out)
     diverged = t["diverged"].astype(bool)
     assert diverged.any() and not diverged.all(), t["soil_class"]
+    # the counts are said at the end, not only in the files
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-3] == (f"  failed: {diverged.sum()} of 6 digs ({diverged.sum()} diverged, 0 unreachable), "
+                         "flagged in samples.csv and left out of the statistics above")
+    assert lines[-2] == f"  saturated: {t['saturated'].sum()} of 6 digs held a ram at its force limit for a while"
     assert set(t["soil_class"][diverged]) == {"stiff_clay"}
     assert np.all((t["divergence_time"][diverged] > 0) & (t["divergence_time"][diverged] <= 5.0))
     assert np.all(np.isinf(t["divergence_time"][~diverged]))
