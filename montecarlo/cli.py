@@ -6,6 +6,7 @@ Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -61,7 +62,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--devices", type=positive_int, default=None, metavar="N",
                    help="local devices to shard over (default: all; on a CPU, one host device per core)")
     g.add_argument("--chunk", type=positive_int, default=None, metavar="N",
-                   help="samples per chunk, so memory stays flat in --n (default: sized to memory, at most 1024 per "
+                   help="samples per chunk (at most --n), so memory stays flat in --n (default: sized to memory, at most 1024 per "
                         "device; a resumed run keeps its own)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
@@ -152,6 +153,9 @@ def _prepare(args):
     duration = args.duration
     if duration is None:
         duration = float(np.sum(np.asarray(plan.durations)))
+    if round(duration * args.rate) < 1:  # a dig of no controller step
+        what = f"--duration {duration:g}" if args.duration is not None else f"--rate {args.rate:g}"
+        raise UsageError(f"{what}: the dig of {duration:g} s is shorter than one control period ({1 / args.rate:g} s at {args.rate:g} Hz)")
     try:
         sample_reference(machine, dig_path(plan), args.rate, duration)  # the base plan must be feasible
     except (ReachError, TrajectoryError) as exc:
@@ -159,8 +163,8 @@ def _prepare(args):
 
     gains, file_offset = gains_option(args.gains, machine, plan)
     mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)
-    if not mass_offset > -1:
-        raise UsageError(f"--mass-offset {mass_offset}: must be greater than -1")
+    if not (math.isfinite(mass_offset) and mass_offset > -1):
+        raise UsageError(f"--mass-offset {mass_offset}: must be a finite number greater than -1")
 
     cs = args.controller_soil
     if cs == "true":

@@ -161,11 +161,13 @@ def run_montecarlo(
         n: number of samples.
         out: run folder (created).
         seed: sample ``i`` is drawn from ``(seed, i)`` only.
-        chunk: samples per chunk (rounded up to a multiple of the device count);
+        chunk: samples per chunk (at most ``n``, rounded up to a multiple of the device count);
             one compiled shape, the last chunk padded. ``None``: sized to
             memory: ``AUTO_CHUNK_PER_DEVICE`` per device (at most ``n``), halved
             until XLA's memory analysis of the compiled chunk fits in half the
-            free memory. A resumed run keeps its chunk size.
+            free memory. A resumed run keeps its chunk size. A chunk whose
+            program needs more than the free memory is a :class:`RunError`
+            before anything is written.
         dtype: ``float64`` or ``float32`` for the simulation.
         devices: local devices to shard each chunk over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
@@ -224,8 +226,8 @@ def run_montecarlo(
         if chunk is None and old is not None:
             chunk = int(old["identity"]["chunk"])  # a resumed run keeps its chunks
         auto = chunk is None
-        if auto:
-            chunk = min(AUTO_CHUNK_PER_DEVICE * ndev, n)
+        # a chunk larger than the run would only pad it
+        chunk = min(AUTO_CHUNK_PER_DEVICE * ndev if auto else chunk, n)
         size = int(math.ceil(chunk / ndev) * ndev)
         if old is not None:
             fmt = _resumed_format(old["identity"]["format"], requested, fmt, out)
@@ -252,6 +254,11 @@ def run_montecarlo(
             size = int(math.ceil(size / 2 / ndev) * ndev)
             compiling(size)
             compiled = batch.lower(size).compile()
+        if budget is not None and program_bytes(compiled) * ndev > budget:  # before anything is written
+            need = program_bytes(compiled) * ndev
+            raise RunError(f"{'--chunk' if not auto else 'a chunk of'} {size}: needs {need / 2**30:.3g} GiB on the "
+                           f"{ndev} device(s), {budget / 2**30:.3g} GiB are free; "
+                           f"{'use a smaller --chunk, ' if not auto else ''}a shorter --duration or a lower --rate")
         compile_s = time.perf_counter() - t0
         storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
     _barrier("exdyn-montecarlo-manifest")

@@ -119,3 +119,38 @@ def test_ctrl_c_while_tune_compiles_ends_with_one_line(tmp_path):
     assert p.returncode == 130, first + err
     assert err.splitlines() == [f"exdyn tune: interrupted; nothing was written to {out}"]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["montecarlo", "--mass-offset", "inf"], "--mass-offset inf: must be a finite number greater than -1"),
+        (["montecarlo", "--mass-offset", "nan"], "--mass-offset nan: must be a finite number greater than -1"),
+        (["montecarlo", "--duration", "1e-6"], "--duration 1e-06: the dig of 1e-06 s is shorter than one control period (0.001 s"),
+        (["montecarlo", "--rate", "1e-3"], "--rate 0.001: the dig of 5 s is shorter than one control period (1000 s at 0.001 Hz)"),
+        (["tune", "--rate", "50"], "--rate 50: the settling time --settling 0.1 s spans 5 control periods; the metrics need at least 10"),
+    ],
+)
+def test_boundary_values_are_one_line_errors_before_any_work(argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main([*argv, "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"exdyn {argv[0]}: error: ") and err.count("\n") == 1 and message in err, err
+    assert not out.exists()
+
+
+def test_tune_out_of_memory_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import jax
+
+    import tuning.tuner
+
+    def out_of_memory(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 108876120864 bytes.")
+
+    monkeypatch.setattr(tuning.tuner, "tune", out_of_memory)
+    out = tmp_path / "tune"
+    assert main([*SMALL_TUNE, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1] == ("exdyn tune: error: out of memory simulating 9 experiments of 51 steps (--horizon x --rate) with "
+                       "their derivatives; lower --rate or --horizon, or use fewer experiments")
+    assert not out.exists()

@@ -477,6 +477,29 @@ def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_pat
     _assert_same(_table(reference_run), _table(out))
 
 
+def test_a_chunk_larger_than_the_run_is_the_run(reference_run, spec_file, tmp_path):
+    out = tmp_path / "big-chunk"
+    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "100000000", "--duration", DURATION,
+               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 0
+    assert json.loads((out / "manifest.json").read_text())["identity"]["chunk"] == 4
+    _assert_same({k: v[:4] for k, v in _table(reference_run).items()}, _table(out))
+
+
+def test_a_chunk_that_does_not_fit_memory_is_an_error_before_anything_is_written(spec_file, tmp_path, capsys, monkeypatch):
+    from montecarlo import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda device: 1000)
+    out = tmp_path / "too-big"
+    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION,
+               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("exdyn montecarlo: error: --chunk 4: needs ")
+    assert "use a smaller --chunk, a shorter --duration or a lower --rate" in err
+    assert not out.exists()
+
+
 def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
     """The engine's batch (simulate_batch, sharded) against plain simulate, sample by
     sample, built independently from the sampled values."""

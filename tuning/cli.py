@@ -118,6 +118,10 @@ def _prepare(args):
                   "robust_overshoot": "--robust-overshoot", "robust_settling_time": "--robust-settling"}
         name = str(exc).split(":", 1)[0]
         raise UsageError(f"{option.get(name, name)}: {str(exc).split(':', 1)[1].strip()}") from None
+    if args.rate * args.settling < 10:  # the metrics are read from the responses at the control rate
+        raise UsageError(f"--rate {args.rate:g}: the settling time --settling {args.settling:g} s spans "
+                         f"{args.rate * args.settling:.3g} control periods; the metrics need at least 10 "
+                         f"(--rate {10 / args.settling:g} Hz or more)")
     if args.horizon < 1.5 * args.robust_settling:
         raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
     out = Path(args.out)
@@ -298,7 +302,18 @@ def _run(args) -> int:
 
     say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
         f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
-    result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    import jax
+
+    try:
+        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    except jax.errors.JaxRuntimeError as exc:
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        steps = int(round(args.horizon * args.rate)) + 1
+        print(f"{prog}: error: out of memory simulating {len(experiments)} experiments of {steps} steps "
+              f"(--horizon x --rate) with their derivatives; lower --rate or --horizon, or use fewer experiments",
+              file=sys.stderr)
+        return 2
     compared = {}
     if compare:
         say(f"verifying {', '.join(compare)} on the same experiments")
