@@ -10,7 +10,8 @@ into the output folder. See ``exdyn dig --help``.
 Every input is checked before anything is simulated or written; a bad input
 prints one ``exdyn dig: error: ...`` line naming the option or file and exits
 with status 2. A run that diverges still writes its outputs (marked in
-``summary.json``) and exits with status 1.
+``summary.json``) and exits with status 1. Ctrl-C ends every verb with one line
+saying what was kept and how to go on, and exit status 130.
 """
 
 from __future__ import annotations

@@ -30,7 +30,9 @@ DESCRIPTION = (
     "soil class, peak ram force against its limit, sensitivity chart).\n\n"
     "Several processes (a cluster): start one per node with --coordinator HOST:PORT --num-processes P\n"
     "--process-id I (jax.distributed); they share the chunks and process 0 writes the summary.\n\n"
-    "Exit status: 0 done (failed samples are flagged, not fatal), 2 bad input (nothing written)."
+    "Exit status: 0 done (failed samples are flagged, not fatal, and counted at the end), 2 bad input\n"
+    "(nothing written), 130 interrupted by Ctrl-C (finished chunks kept; the line printed says the\n"
+    "command with --resume that goes on)."
 )
 
 

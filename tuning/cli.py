@@ -33,7 +33,7 @@ DESCRIPTION = (
     "Also verifies the paper's printed gains (--compare) on the same set and reports what they give;\n"
     "with --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
     "Exit status: 0 spec met, 1 spec not met (best gains and the binding constraints written),\n"
-    "2 bad input (nothing written)."
+    "2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
 )
 
 
