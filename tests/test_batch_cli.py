@@ -139,6 +139,16 @@ def test_boundary_values_are_one_line_errors_before_any_work(argv, message, tmp_
     assert not out.exists()
 
 
+def test_tune_start_with_a_zero_gain_is_one_line(tmp_path, capsys):
+    start = tmp_path / "start.toml"
+    start.write_text('[gains]\nspace = "acceleration"\nkp = [0, 2, 3]\nkd = [1, 2, 3]\nkf = [0, 0, 0]\n')
+    out = tmp_path / "tune"
+    assert main([*SMALL_TUNE, "--start", str(start), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"exdyn tune: error: --start {start}: kp[0] = 0; the tuner starts from positive Kp and Kd\n"
+    assert not out.exists()
+
+
 def test_tune_out_of_memory_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
     import jax
 

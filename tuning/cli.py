@@ -173,6 +173,13 @@ def _prepare(args):
         except ValueError as exc:
             raise UsageError(f"--start: {exc}") from None
         start_label = args.start
+    import numpy as np
+
+    for name in ("kp", "kd"):  # the tuner searches the gains' logarithms (a Kf below 0.1 starts at 0.1)
+        values = np.broadcast_to(np.asarray(getattr(initial, name), float), (3,))
+        if not np.all(values > 0):
+            k = int(np.flatnonzero(~(values > 0))[0])
+            raise UsageError(f"--start {args.start}: {name}[{k}] = {values[k]:g}; the tuner starts from positive Kp and Kd")
     return spec, machine, soil, contact, experiments, initial, start_label, out, compare
 
 
