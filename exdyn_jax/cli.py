@@ -638,6 +638,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite)", file=sys.stderr)
         return 2
+    unraisable_hook = sys.unraisablehook
+    sys.unraisablehook = _keep_ctrl_c
     try:
         return _run_verb(args)
     except KeyboardInterrupt:  # Ctrl-C: one line on what was kept and how to go on, not JAX's traceback
@@ -655,6 +657,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             sys.stderr.flush()
             os._exit(130)
         return 130  # the shell's status for a command ended by SIGINT
+    finally:
+        sys.unraisablehook = unraisable_hook
+
+
+def _keep_ctrl_c(unraisable) -> None:
+    """A Ctrl-C that lands in a callback whose exceptions Python ignores (JAX's
+    garbage-collection callback) would be printed and lost, and the run go on:
+    deliver it again, to be raised where the run is."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt):
+        import signal
+        import threading
+
+        # from another thread and a moment later: a signal raised here would be
+        # handled inside this hook, whose exceptions are ignored too
+        threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT)).start()
+    else:
+        sys.__unraisablehook__(unraisable)
 
 
 def _run_verb(args) -> int:

@@ -164,3 +164,31 @@ def test_tune_out_of_memory_is_one_line_and_writes_nothing(tmp_path, capsys, mon
     assert err[-1] == ("exdyn tune: error: out of memory simulating 9 experiments of 51 steps (--horizon x --rate) with "
                        "their derivatives; lower --rate or --horizon, or use fewer experiments")
     assert not out.exists()
+
+
+def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsys, monkeypatch):
+    """Python ignores (prints) an exception raised in a gc callback, where JAX has one:
+    a Ctrl-C landing there must still end the run."""
+    import gc
+
+    import montecarlo.cli
+
+    def callback(phase, info):
+        if phase == "start":
+            gc.callbacks.remove(callback)
+            raise KeyboardInterrupt
+
+    def run(args):
+        gc.callbacks.append(callback)
+        gc.collect()
+        time.sleep(5)  # the run going on
+        return 0
+
+    monkeypatch.setattr(montecarlo.cli, "run", run)
+    out = tmp_path / "mc"
+    t0 = time.perf_counter()
+    assert main(["montecarlo", "--out", str(out)]) == 130
+    assert time.perf_counter() - t0 < 4
+    err = capsys.readouterr().err
+    assert err.splitlines() == [f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
+                                f"run again with: exdyn montecarlo --out {out}"]
