@@ -98,9 +98,10 @@ def test_ctrl_c_while_tune_writes_leaves_the_folder_as_it_was(tmp_path, capsys, 
         assert [p.name for p in out.iterdir()] == ["gains.toml"] and (out / "gains.toml").read_text() == "old"
 
 
-def _default_sigint():
-    # a child of a background job inherits SIGINT ignored, and Python then leaves it so
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+#: `python -m exdyn_jax.cli` with Python's Ctrl-C handler in place even where SIGINT is
+#: inherited ignored (a child of a background job), in which case Python leaves it so
+CLI_WITH_CTRL_C = ["-c", "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                         "runpy.run_module('exdyn_jax.cli', run_name='__main__', alter_sys=True)"]
 
 
 def test_ctrl_c_while_tune_compiles_ends_with_one_line(tmp_path):
@@ -109,8 +110,8 @@ def test_ctrl_c_while_tune_compiles_ends_with_one_line(tmp_path):
     out = tmp_path / "tune"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(TEST_XLA_FLAGS), EXDYN_COMPILE_CACHE="off")
-    p = subprocess.Popen([sys.executable, "-m", "exdyn_jax.cli", *SMALL_TUNE, "--out", str(out)], cwd=Path(__file__).parents[1],
-                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+    p = subprocess.Popen([sys.executable, *CLI_WITH_CTRL_C, *SMALL_TUNE, "--out", str(out)], cwd=Path(__file__).parents[1],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = p.stderr.readline()
     assert first.startswith("exdyn tune: compiling the simulation of the 9 step experiments"), first + p.communicate()[1]
     time.sleep(1.0)  # into the compilation

@@ -55,8 +55,8 @@ def _env():
     return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(TEST_XLA_FLAGS)}
 
 
-def _cli(args, env=None, **kw):
-    cmd = [sys.executable, "-m", "exdyn_jax.cli", "montecarlo", *args]
+def _cli(args, env=None, ctrl_c=False, **kw):
+    cmd = [sys.executable, *(CLI_WITH_CTRL_C if ctrl_c else ["-m", "exdyn_jax.cli"]), "montecarlo", *args]
     return subprocess.Popen(cmd, cwd=REPO, env=_env() if env is None else env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, **kw)
 
@@ -226,9 +226,10 @@ def test_resume_keeps_the_runs_format_once_pyarrow_is_there(reference_run, spec_
     _assert_same(_table(reference_run), _table(out))
 
 
-def _default_sigint():
-    # a child of a background job inherits SIGINT ignored, and Python then leaves it so
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+#: `python -m exdyn_jax.cli` with Python's Ctrl-C handler in place even where SIGINT is
+#: inherited ignored (a child of a background job), in which case Python leaves it so
+CLI_WITH_CTRL_C = ["-c", "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                         "runpy.run_module('exdyn_jax.cli', run_name='__main__', alter_sys=True)"]
 
 
 def _interrupt(p, ready, timeout=300):
@@ -251,7 +252,7 @@ def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spe
 
     out = tmp_path / "ctrl-c"
     args = options(out)
-    rc, _, err = _interrupt(_cli(args, preexec_fn=_default_sigint), lambda: any((out / "chunks").glob("chunk-000000.*")))
+    rc, _, err = _interrupt(_cli(args, ctrl_c=True), lambda: any((out / "chunks").glob("chunk-000000.*")))
     assert rc == 130, err
     assert "Traceback" not in err
     kept = sorted(p for p in (out / "chunks").iterdir())
@@ -276,14 +277,13 @@ def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spe
     _assert_same(_table(whole), _table(out))
 
 
-@pytest.mark.slow
 def test_ctrl_c_while_compiling_writes_nothing(spec_file, tmp_path):
     out = tmp_path / "compiling"
     args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
             "--no-progress", "--no-figures", "--devices", "1"]
     # no compilation cache, so that the compile takes long enough to be interrupted
     env = {k: v for k, v in _env().items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"}, preexec_fn=_default_sigint)
+    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"}, ctrl_c=True)
     seen = []
     rc, _, err = _interrupt(p, lambda: seen.append(p.stderr.readline()) or "compiling the batch program" in seen[-1])
     err = "".join(seen) + err
