@@ -263,10 +263,11 @@ def run(args) -> int:
     """Run ``exdyn montecarlo``; returns the exit status."""
     from exdyn_jax.cli import UsageError
 
+    import jax  # no backend yet: _setup_devices configures it
+
     prog = "exdyn montecarlo"
     try:
         _setup_devices(args)
-        import jax
 
         jax.config.update("jax_enable_x64", True)
         base, spec, spec_path, description = _prepare(args)
@@ -288,6 +289,13 @@ def run(args) -> int:
             raise UsageError(str(exc)) from None
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except jax.errors.JaxRuntimeError as exc:  # XLA's out-of-memory error, e.g. planning a dig of 10^8 steps
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        duration = f"--duration {args.duration:g} s" if args.duration is not None else "the plan's duration"
+        print(f"{prog}: error: out of memory with digs of {duration} at --rate {args.rate:g} Hz; "
+              f"lower --rate or --duration{', or --chunk' if args.chunk else ''}", file=sys.stderr)
         return 2
     if result.summary is not None:
         _print_summary(result, spec_path)

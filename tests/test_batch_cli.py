@@ -193,3 +193,19 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
     err = capsys.readouterr().err
     assert err.splitlines() == [f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
                                 f"run again with: exdyn montecarlo --out {out}"]
+
+
+def test_montecarlo_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
+    import jax
+
+    import exdyn_jax.reference
+
+    def out_of_memory(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 124000000904 bytes.")
+
+    monkeypatch.setattr(exdyn_jax.reference, "sample_reference", out_of_memory)  # the base plan's check
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--n", "2", "--rate", "1e8", "--no-progress", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == ("exdyn montecarlo: error: out of memory with digs of the plan's duration at --rate "
+                                       "1e+08 Hz; lower --rate or --duration\n")
+    assert not out.exists()
