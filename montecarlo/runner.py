@@ -182,7 +182,7 @@ def run_montecarlo(
         figures: write the summary figures.
         on_chunk: called with each chunk index once its file is written.
         status: called with a line saying what the run is doing where it waits
-            without a progress bar (compiling).
+            without a progress bar (compiling, writing the summary).
     """
     from montecarlo.summary import plot_summary, summarize
 
@@ -308,6 +308,8 @@ def run_montecarlo(
     if pid != 0:
         return RunResult(out, None, None, len(todo), len(done), compile_s, run_s)
 
+    if status is not None:
+        status("writing the samples, the summary" + (" and the figures" if figures else ""))
     tables = []
     for c in range(n_chunks):
         p = storage.chunk_path(out, c, fmt)
