@@ -10,7 +10,8 @@ into the output folder. See ``exdyn dig --help``.
 Every input is checked before anything is simulated or written; a bad input
 prints one ``exdyn dig: error: ...`` line naming the option or file and exits
 with status 2. A run that diverges still writes its outputs (marked in
-``summary.json``) and exits with status 1.
+``summary.json``) and exits with status 1. Ctrl-C ends every verb with one line
+saying what was kept and how to go on, and exit status 130.
 """
 
 from __future__ import annotations
@@ -68,8 +69,9 @@ def _number(kind: str, test, cast=float):
         try:
             v = cast(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not (math.isfinite(v) and test(v)):
+            # an integer option given "2.5" or "1e3" is a number, just not a whole one
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}" if cast is int else f"not a number: {text!r}") from None
+        if not ((cast is int or math.isfinite(v)) and test(v)):
             raise argparse.ArgumentTypeError(f"must be {kind}, got {text}")
         return v
 
@@ -78,6 +80,13 @@ def _number(kind: str, test, cast=float):
 
 
 number_type = _number  # for the verbs' own argument types (identification.cli)
+
+
+def integer_type(kind: str, test):
+    """An argparse type for a verb's own integer option: ``kind`` names what
+    ``test`` admits ("a non-negative integer"), in the shared messages."""
+    return _number(kind, test, int)
+
 
 _positive = _number("positive", lambda v: v > 0)
 _non_negative = _number("non-negative", lambda v: v >= 0)
@@ -757,7 +766,10 @@ def _dig_impl(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``exdyn`` console script; returns the exit status."""
+    """Entry point of the ``exdyn`` console script; returns the exit status.
+
+    Called without ``argv`` (the console script, ``python -m exdyn_jax.cli``),
+    it owns the process: after Ctrl-C it ends it at once with status 130."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -767,6 +779,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         print("\nexdyn: error: choose a verb (dig, tune, montecarlo, identify, excite, import)", file=sys.stderr)
         return 2
+    unraisable_hook = sys.unraisablehook
+    sys.unraisablehook = _keep_ctrl_c
+    try:
+        return _run_verb(args)
+    except KeyboardInterrupt:  # Ctrl-C: one line on what was kept and how to go on, not JAX's traceback
+        if args.verb == "montecarlo":
+            from montecarlo.cli import interrupted
+
+            message = interrupted(args, sys.argv[1:] if argv is None else list(argv))
+        else:  # these verbs write their outputs all at once at the end (_write_outputs)
+            message = f"interrupted; nothing was written to {args.out}"
+        print(f"exdyn {args.verb}: {message}", file=sys.stderr)
+        if argv is None:
+            # a compilation that Ctrl-C cut short goes on in XLA's threads and
+            # crashes the interpreter's shutdown; every output is already whole
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        return 130  # the shell's status for a command ended by SIGINT
+    finally:
+        sys.unraisablehook = unraisable_hook
+
+
+def _keep_ctrl_c(unraisable) -> None:
+    """A Ctrl-C that lands in a callback whose exceptions Python ignores (JAX's
+    garbage-collection callback) would be printed and lost, and the run go on:
+    deliver it again, to be raised where the run is."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt):
+        import signal
+        import threading
+
+        # from another thread and a moment later: a signal raised here would be
+        # handled inside this hook, whose exceptions are ignored too
+        threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT)).start()
+    else:
+        sys.__unraisablehook__(unraisable)
+
+
+def _run_verb(args) -> int:
     # XLA:CPU's older kernel emitters compile our programs a third to a half
     # faster at the same speed (EXDYN_FAST_COMPILE=off); read when the backend starts
     from exdyn_jax.xla_options import use_fast_compile

@@ -123,6 +123,18 @@ def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -
             )
 
 
+def _resumed_format(there: str, requested: str | None, resolved: str, out: Path) -> str:
+    """The chunk format of a resumed run: its own unless another is asked for."""
+    if requested is None:
+        if there == "parquet" and not storage.have_parquet():
+            raise RunError(f"--resume {out}: the run there writes Parquet chunks, which need pyarrow (pip install pyarrow)")
+        return there
+    if resolved != there:
+        raise RunError(f"--format {requested}: the run in {out} was made with --format {there} ({resolved} now); "
+                       f"resume it with --format {there}, or without --format")
+    return resolved
+
+
 def run_montecarlo(
     base: DigBase,
     spec: MonteCarloSpec,
@@ -134,11 +146,12 @@ def run_montecarlo(
     dtype=np.float64,
     devices=None,
     resume: bool = False,
-    fmt: str = "auto",
+    fmt: str | None = None,
     progress: bool = True,
     description: Mapping[str, Any] | None = None,
     figures: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    status: Callable[[str], None] | None = None,
 ) -> RunResult:
     """Run ``n`` sampled digs in chunks of ``chunk`` and write them to ``out``.
 
@@ -148,21 +161,28 @@ def run_montecarlo(
         n: number of samples.
         out: run folder (created).
         seed: sample ``i`` is drawn from ``(seed, i)`` only.
-        chunk: samples per chunk (rounded up to a multiple of the device count);
+        chunk: samples per chunk (at most ``n``, rounded up to a multiple of the device count);
             one compiled shape, the last chunk padded. ``None``: sized to
             memory: ``AUTO_CHUNK_PER_DEVICE`` per device (at most ``n``), halved
             until XLA's memory analysis of the compiled chunk fits in half the
-            free memory. A resumed run keeps its chunk size.
+            free memory. A resumed run keeps its chunk size. A chunk whose
+            program needs more than the free memory is a :class:`RunError`
+            before anything is written.
         dtype: ``float64`` or ``float32`` for the simulation.
         devices: local devices to shard each chunk over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
             it an existing run there is an error.
-        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``.
+        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``;
+            ``None``: ``"auto"`` for a new run, the run's own format on resume
+            (a run started without pyarrow stays CSV once it is installed). A
+            given format that differs from the resumed run's is an error.
         progress: show a progress bar (chunks, samples/s, time left).
         description: JSON-able description of the base (machine, gains, plan
             ...), stored in the manifest and compared on resume.
         figures: write the summary figures.
         on_chunk: called with each chunk index once its file is written.
+        status: called with a line saying what the run is doing where it waits
+            without a progress bar (compiling, writing the summary).
     """
     from montecarlo.summary import plot_summary, summarize
 
@@ -176,7 +196,8 @@ def run_montecarlo(
         raise ValueError(f"chunk must be at least 1, got {chunk}")
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = len(devices)
-    fmt = storage.resolve_format(fmt)
+    requested = fmt
+    fmt = storage.resolve_format("auto" if fmt is None else fmt)
     pid, pcount = jax.process_index(), jax.process_count()
 
     def identity(size: int) -> dict[str, Any]:
@@ -193,16 +214,23 @@ def run_montecarlo(
 
     auto = False
     if pid == 0:  # process 0 owns the folder: it checks it, sizes the chunks and writes the manifest
-        old = storage.read_manifest(out)
+        try:
+            old = storage.read_manifest(out)
+        except ValueError as exc:
+            raise RunError(f"--out {out}: {exc}; choose another folder") from None
         if old is not None and not resume:
             raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
+        if old is None and resume and out.is_dir() and any(out.iterdir()):
+            # a run interrupted before its manifest wrote nothing, so a folder with files is another thing
+            raise RunError(f"--resume {out}: not a Monte-Carlo run (no {storage.MANIFEST}); check --out")
         if chunk is None and old is not None:
             chunk = int(old["identity"]["chunk"])  # a resumed run keeps its chunks
         auto = chunk is None
-        if auto:
-            chunk = min(AUTO_CHUNK_PER_DEVICE * ndev, n)
+        # a chunk larger than the run would only pad it
+        chunk = min(AUTO_CHUNK_PER_DEVICE * ndev if auto else chunk, n)
         size = int(math.ceil(chunk / ndev) * ndev)
         if old is not None:
+            fmt = _resumed_format(old["identity"]["format"], requested, fmt, out)
             _check_manifest(old, {"identity": identity(size)}, out)  # before any work
             for stale in (out / "chunks").glob(".chunk-*.tmp"):  # writes cut short by a killed run
                 stale.unlink(missing_ok=True)
@@ -212,19 +240,33 @@ def run_montecarlo(
     models = sorted(set(np.asarray(samples.model).tolist()))
     batch = DigBatch(base, names, models, dtype, devices)
     compile_s = 0.0
+
+    def compiling(size: int) -> None:
+        if status is not None:
+            status(f"compiling the batch program for chunks of {size} (slow on a first run, cached afterwards)")
+
     if pid == 0:
         t0 = time.perf_counter()
+        compiling(size)
         compiled = batch.lower(size).compile()
         budget = available_memory(devices[0])
         while auto and budget is not None and size > ndev and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
             size = int(math.ceil(size / 2 / ndev) * ndev)
+            compiling(size)
             compiled = batch.lower(size).compile()
+        if budget is not None and program_bytes(compiled) * ndev > budget:  # before anything is written
+            need = program_bytes(compiled) * ndev
+            raise RunError(f"{'--chunk' if not auto else 'a chunk of'} {size}: needs {need / 2**30:.3g} GiB on the "
+                           f"{ndev} device(s), {budget / 2**30:.3g} GiB are free; "
+                           f"{'use a smaller --chunk, ' if not auto else ''}a shorter --duration or a lower --rate")
         compile_s = time.perf_counter() - t0
         storage.write_manifest(out, {"identity": identity(size), "n_chunks": int(math.ceil(n / size))})
     _barrier("exdyn-montecarlo-manifest")
     if pid != 0:  # the others take the chunk size process 0 chose
-        size = int(storage.read_manifest(out)["identity"]["chunk"])
+        taken = storage.read_manifest(out)["identity"]
+        size, fmt = int(taken["chunk"]), taken["format"]
         t0 = time.perf_counter()
+        compiling(size)
         compiled = batch.lower(size).compile()
         compile_s = time.perf_counter() - t0
     n_chunks = int(math.ceil(n / size))
@@ -234,14 +276,14 @@ def run_montecarlo(
     todo = [c for c in mine if c not in done]
 
     run_s = 0.0
-    if todo:
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
+    bar = None
+    if todo and progress:
+        from tqdm.auto import tqdm
 
-            total = sum(min(size, n - c * size) for c in todo)
-            bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
-                       dynamic_ncols=True)
+        total = sum(min(size, n - c * size) for c in todo)
+        bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
+                   dynamic_ncols=True)
+    try:
         for k, c in enumerate(todo):
             start, stop = c * size, min(n, (c + 1) * size)
             rows = sample_table(samples, start, stop)
@@ -259,12 +301,15 @@ def run_montecarlo(
             if bar is not None:
                 bar.update(stop - start)
                 bar.set_postfix_str(f"chunk {k + 1}/{len(todo)}")
+    finally:  # also on Ctrl-C: the bar's line ends before the message that follows
         if bar is not None:
             bar.close()
     _barrier("exdyn-montecarlo-chunks")
     if pid != 0:
         return RunResult(out, None, None, len(todo), len(done), compile_s, run_s)
 
+    if status is not None:
+        status("writing the samples, the summary" + (" and the figures" if figures else ""))
     tables = []
     for c in range(n_chunks):
         p = storage.chunk_path(out, c, fmt)

@@ -33,7 +33,7 @@ DESCRIPTION = (
     "Also verifies the paper's printed gains (--compare) on the same set and reports what they give;\n"
     "with --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
     "Exit status: 0 spec met, 1 spec not met (best gains and the binding constraints written),\n"
-    "2 bad input (nothing written)."
+    "2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
 )
 
 
@@ -118,6 +118,10 @@ def _prepare(args):
                   "robust_overshoot": "--robust-overshoot", "robust_settling_time": "--robust-settling"}
         name = str(exc).split(":", 1)[0]
         raise UsageError(f"{option.get(name, name)}: {str(exc).split(':', 1)[1].strip()}") from None
+    if args.rate * args.settling < 10:  # the metrics are read from the responses at the control rate
+        raise UsageError(f"--rate {args.rate:g}: the settling time --settling {args.settling:g} s spans "
+                         f"{args.rate * args.settling:.3g} control periods; the metrics need at least 10 "
+                         f"(--rate {10 / args.settling:g} Hz or more)")
     if args.horizon < 1.5 * args.robust_settling:
         raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
     out = Path(args.out)
@@ -169,6 +173,13 @@ def _prepare(args):
         except ValueError as exc:
             raise UsageError(f"--start: {exc}") from None
         start_label = args.start
+    import numpy as np
+
+    for name in ("kp", "kd"):  # the tuner searches the gains' logarithms (a Kf below 0.1 starts at 0.1)
+        values = np.broadcast_to(np.asarray(getattr(initial, name), float), (3,))
+        if not np.all(values > 0):
+            k = int(np.flatnonzero(~(values > 0))[0])
+            raise UsageError(f"--start {args.start}: {name}[{k}] = {values[k]:g}; the tuner starts from positive Kp and Kd")
     return spec, machine, soil, contact, experiments, initial, start_label, out, compare
 
 
@@ -292,16 +303,38 @@ def _run(args) -> int:
     options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
                            shared_kf=not args.per_joint_kf, design_start=not args.no_design_start)
     progress = not args.no_progress
-    result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+
+    def say(line: str) -> None:  # what the run is doing where it waits without a bar
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+
+    say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
+        f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
+    import jax
+
+    try:
+        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    except jax.errors.JaxRuntimeError as exc:
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        steps = int(round(args.horizon * args.rate)) + 1
+        print(f"{prog}: error: out of memory simulating {len(experiments)} experiments of {steps} steps "
+              f"(--horizon x --rate) with their derivatives; lower --rate or --horizon, or use fewer experiments",
+              file=sys.stderr)
+        return 2
     compared = {}
+    if compare:
+        say(f"verifying {', '.join(compare)} on the same experiments")
     for name, gains in compare.items():
         check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate)
         compared[name] = (gains, check, metrics, res)
     baseline = None
     if args.baseline:
+        say(f"running the Nelder-Mead baseline: at most {args.baseline_evaluations} evaluations")
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
                                max_evaluations=args.baseline_evaluations, kf_max=args.kf_max,
                                shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, progress=progress)
+    if not args.no_dig_check:
+        say("checking the gains on the default dig")
     dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)
