@@ -251,11 +251,12 @@ def check_out(out: Path, overwrite: bool | None = None) -> None:
                              f"them, or another --out")
 
 
-def write_run(prog: str, out: Path, writer) -> list[str]:
+def write_run(prog: str, out: Path, writer, *, ours: tuple[str, ...] = ()) -> list[str]:
     """Write a run's outputs into ``out`` (as ``_write_outputs``) and say on
     stderr what became of an earlier run's files there: which were replaced
-    and which this run does not write and so were left as they were."""
-    before = {p.name for p in out.iterdir()} if out.is_dir() else set()
+    and which this run does not write and so were left as they were.
+    ``ours``: names in ``out`` that this run has already written itself."""
+    before = ({p.name for p in out.iterdir()} if out.is_dir() else set()) - set(ours)
     names = _write_outputs(out, writer)
     replaced, left = sorted(before & set(names)), sorted(before - set(names))
     if replaced:

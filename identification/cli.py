@@ -203,7 +203,7 @@ def _prior_soil(text: str):
     return cfg.soil, cfg
 
 
-def _prepare(args):
+def _prepare(args, staged: list):
     """Check every option and load every log; UsageError before any work.
     Also returns notes to print: what the data change of the options."""
     from exdyn_jax.cli import UsageError, check_out, machine_option
@@ -275,6 +275,7 @@ def _prepare(args):
     elif soil is not None:
         contact = SoilContact(ground_height=0.0)
     if pending is not None:
+        staged.append(pending)  # removed again by _run if the fit does not end with its outputs written
         pending.write()
     try:
         logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
@@ -646,6 +647,20 @@ def _stamped(t_start: float):
 
 
 def _run(args) -> int:
+    """``exdyn identify``; with ``--map``, the logs imported into ``--out``
+    stay only when the fit's own outputs are written too."""
+    staged: list = []
+    status = 1
+    try:
+        status = _identify(args, staged)
+        return status
+    finally:
+        if status != 0:  # an error, a failed fit or Ctrl-C: nothing of this run stays
+            for pending in staged:
+                pending.discard()
+
+
+def _identify(args, staged: list) -> int:
     from exdyn_jax._io import atomic_write_text
     from exdyn_jax.cli import UsageError, _json_safe, write_run
     from exdyn_jax.config_io import save_soil
@@ -656,7 +671,7 @@ def _run(args) -> int:
     prog = "exdyn identify"
     t_start = time.perf_counter()
     try:
-        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes = _prepare(args)
+        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes = _prepare(args, staged)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -708,7 +723,7 @@ def _run(args) -> int:
         atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
     say(f"writing {out}")
-    names = write_run(prog, out, writer)
+    names = write_run(prog, out, writer, ours=tuple(p.out.name for p in staged))
     print(_summary_table(ident))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0

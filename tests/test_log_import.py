@@ -573,3 +573,20 @@ def test_a_csv_cell_that_is_not_a_number_names_its_row(tmp_path, dig):
     code, _, stderr = run_main(["import", log, "--map", map_path, "--out", tmp_path / "out"])
     assert code == 2 and stderr.count("\n") == 1
     assert f"{log}: row 12, column 'pressures_0': not a number: '12.5bar'" in stderr
+
+
+def test_identify_map_keeps_the_import_only_with_the_fit(tmp_path, mcap_log):
+    """``identify --map`` writes the imported digs before it loads them; a
+    check that fails after that leaves ``--out`` as it was, and a fit that
+    succeeds keeps them beside its outputs without calling them an earlier run's."""
+    log, good = mcap_log
+    out = tmp_path / "runs" / "id"
+    code, _, stderr = run_main(["identify", log, "--map", good, "--method", "ls", "--window", "1000", "--out", out])
+    assert code == 2 and "--window 1000: longer than every log" in stderr
+    assert "imported 1 digs" in stderr  # the import had been written when the check failed ...
+    assert not (tmp_path / "runs").exists()  # ... and was removed with the folders it made
+    code, _, stderr = run_main(["identify", log, "--map", good, "--method", "ls", "--no-figures", "--no-progress",
+                                "--out", out])
+    assert code == 0, stderr
+    assert (out / "imported" / "import_report.json").is_file() and (out / "fitted_machine.toml").is_file()
+    assert "left as they were" not in stderr and "replaced" not in stderr

@@ -116,17 +116,41 @@ class PendingImport:
     logs: list
     out: Path
     paths: list[Path]
+    _written: list[Path] = dataclasses.field(default_factory=list, repr=False)
+    _created: list[Path] = dataclasses.field(default_factory=list, repr=False)
 
     def write(self) -> list[Path]:
         """Write the digs and the import report (all or nothing)."""
         from identification.log_import.importer import IMPORT_ERRORS, write_imports
 
+        # what was there before, so that discard() removes this import's files only
+        self._created.extend(p for p in (self.out, *self.out.parents) if not p.exists())  # innermost first
         try:
             written = write_imports(self.logs, self.out)
         except IMPORT_ERRORS as exc:  # the record writer's own checks; nothing reaches the folder
             raise _usage_error(str(exc)) from None
+        self._written.extend(written)
         print(f"exdyn identify: imported {len(written)} digs into {self.out}/", file=sys.stderr)
         return written
+
+    def discard(self) -> None:
+        """Remove what :meth:`write` wrote (the digs, their sidecars, the
+        report) and the folders it created: a fit that fails or is
+        interrupted after the import leaves ``--out`` as it found it."""
+        from identification.log_import.importer import REPORT_NAME
+
+        if not self._written:
+            return
+        for csv in self._written:
+            csv.unlink(missing_ok=True)
+            csv.with_suffix(".json").unlink(missing_ok=True)
+        (self.out / REPORT_NAME).unlink(missing_ok=True)
+        for folder in self._created:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty: someone else's files are there
+                break
+        self._written.clear()
 
 
 def import_for_identify(paths: list[Path], map_path: str, out: Path, rate: float | None = None) -> PendingImport:
