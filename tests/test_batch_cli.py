@@ -179,17 +179,19 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
             gc.callbacks.remove(callback)
             raise KeyboardInterrupt
 
+    finished = []
+
     def run(args):
         gc.callbacks.append(callback)
         gc.collect()
-        time.sleep(5)  # the run going on
+        time.sleep(60)  # the run going on, long enough that only a delivered Ctrl-C ends it early
+        finished.append(True)
         return 0
 
     monkeypatch.setattr(montecarlo.cli, "run", run)
     out = tmp_path / "mc"
-    t0 = time.perf_counter()
     assert main(["montecarlo", "--out", str(out)]) == 130
-    assert time.perf_counter() - t0 < 4
+    assert not finished
     err = capsys.readouterr().err
     assert err.splitlines() == [f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
                                 f"run again with: exdyn montecarlo --out {out}"]
