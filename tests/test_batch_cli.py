@@ -75,6 +75,7 @@ SMALL_TUNE = ["tune", "--no-progress", "--settling", "0.01", "--robust-settling"
               "--no-dig-check"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("existing", [False, True])
 def test_ctrl_c_while_tune_writes_leaves_the_folder_as_it_was(tmp_path, capsys, monkeypatch, existing):
     import tuning.plotting
@@ -104,6 +105,7 @@ CLI_WITH_CTRL_C = ["-c", "import runpy, signal; signal.signal(signal.SIGINT, sig
                          "runpy.run_module('exdyn_jax.cli', run_name='__main__', alter_sys=True)"]
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_tune_compiles_ends_with_one_line(tmp_path):
     """SIGINT to `exdyn tune` while XLA compiles: the one line and status 130, not a
     crash of the interpreter's shutdown under the compilation that goes on."""
@@ -167,6 +169,7 @@ def test_tune_out_of_memory_is_one_line_and_writes_nothing(tmp_path, capsys, mon
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsys, monkeypatch):
     """Python ignores (prints) an exception raised in a gc callback, where JAX has one:
     a Ctrl-C landing there must still end the run."""

@@ -117,6 +117,7 @@ def _compare(scen, ref, controller, k_s, *, nominal_k_s=None, q0=None, cut0=0.0)
 # ============================================================================= (a) the NumPy closed loop
 
 
+@pytest.mark.slow
 def test_numpy_loop_matches_simulate_on_default_dig(scen, full_ref):
     ref = _slice(full_ref, 0, N_SAMPLES)
     k_s = 5500.0 * np.array([0.5, 1.0, 2.0, 4.0])
@@ -130,6 +131,7 @@ def test_numpy_loop_matches_simulate_on_default_dig(scen, full_ref):
     assert np.ptp(peak[:, 0]) > 1e-3
 
 
+@pytest.mark.slow
 def test_numpy_loop_matches_simulate_through_the_drag(scen, full_ref):
     """Deep in the soil (category II k_s), with force feedback, a perturbed start,
     soil already in the bucket and the controller's own fixed soil; rams saturate
@@ -183,6 +185,7 @@ def test_numpy_plant_derivative_matches_jax(scen, full_ref, mode):
     assert np.all(got[:, 6] > 0), "the edge should be cutting in every sample"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("space", ["acceleration", "torque"])
 def test_numpy_controller_matches_jax(scen, full_ref, space):
     """Ram forces of one control period against ``control_torque``, ``Gamma^-1`` and
@@ -225,6 +228,7 @@ def test_numpy_controller_matches_jax(scen, full_ref, space):
         np.testing.assert_allclose(load_d, load_d_jax[:, k], rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_numpy_loop_float32(scen, full_ref):
     ref = _slice(full_ref, 0, 400)
     k_s = 5500.0 * np.array([0.5, 1.0, 2.0, 4.0])
@@ -352,6 +356,7 @@ def _rk4_rollout(machine, q0, qd0, torques, h):
     return jax.vmap(one)(q0, qd0, torques)
 
 
+@pytest.mark.slow
 def test_mujoco_rollout_follows_our_rk4(ma, machine, full_ref):
     import mujoco
 

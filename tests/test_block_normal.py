@@ -39,6 +39,7 @@ def random_normal(rng, w=9, n_p=5, n_s=4):
     return normal, H, g
 
 
+@pytest.mark.slow
 def test_dense_matvec_and_solve_match_dense_algebra():
     rng = np.random.default_rng(3)
     normal, H, g = random_normal(rng)
@@ -81,6 +82,7 @@ def two_log_problem(nominal):
     return S.simulation_problem(nominal, [log, log], soil=soil, contact=contact, window_s=0.1, prior=0.5)
 
 
+@pytest.mark.slow
 def test_assembled_blocks_equal_the_dense_normal_equations(two_log_problem):
     """Random window blocks (rows, end states, Jacobians): the block assembly
     gives exactly the dense J^T J, J^T r and cost of the solver's previous
@@ -115,6 +117,7 @@ def _dense_jacobian(problem, blocks):
     return J[:, :n_p], J[:, n_p:]
 
 
+@pytest.mark.slow
 def test_projection_off_the_states_equals_dense_least_squares(two_log_problem):
     """The uncertainty's projected parameter columns ``J_p - J_s X`` (block
     tridiagonal solve) equal the dense least-squares projection."""

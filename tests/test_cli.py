@@ -67,6 +67,7 @@ def test_gain_choices_match_scenario():
     assert cli.GAIN_CHOICES == GAIN_CHOICES and cli.PAPER_MSE == PAPER_MSE
 
 
+@pytest.mark.slow
 def test_dig_writes_every_file_and_a_finite_summary(dig):
     out, code, stdout, stderr = dig
     assert code == 0, stderr
@@ -102,6 +103,7 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
         assert words in stdout, words
 
 
+@pytest.mark.slow
 def test_run_log_and_sensor_log(dig):
     out = dig[0]
     log = read_record(out / "dig.csv")
@@ -133,6 +135,7 @@ def waypoint_csv(path: Path, rows):
     return path
 
 
+@pytest.mark.slow
 def test_soil_class_presets_and_model_forms(tmp_path):
     from exdyn_jax.config_io import load_soil
     from exdyn_jax.soil import ZeleninSoil
@@ -153,6 +156,7 @@ def test_soil_class_presets_and_model_forms(tmp_path):
     assert code == 2 and "--soil dry_sand:clay" in stderr and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path):
     out = dig[0]
     before = (out / "summary.json").stat().st_mtime_ns
@@ -215,6 +219,7 @@ def test_rerun_without_overwrite_is_refused(dig):
     assert cli.check_out(empty, overwrite=False) is None
 
 
+@pytest.mark.slow
 def test_divergence_exits_1_and_still_writes(tmp_path):
     weak = koivo1996()
     weak = dataclasses.replace(weak, rams=dataclasses.replace(weak.rams, relief_pressure=np.asarray(1e6)))

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import jax
+import pytest
 
 from exdyn_jax.compile_cache import cache_dir, enable_compile_cache
 
@@ -46,6 +47,7 @@ def _compile_in_fresh_process(env):
     return proc.stdout.splitlines()[0]
 
 
+@pytest.mark.slow
 def test_compilations_land_in_the_chosen_folder_and_off_writes_nothing(tmp_path):
     folder = tmp_path / "cache"
     assert _compile_in_fresh_process({**os.environ, "EXDYN_COMPILE_CACHE": str(folder)}) == str(folder)

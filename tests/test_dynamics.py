@@ -128,6 +128,7 @@ def _energies_pair(machine, q, qd, payload):
 _rnea_full = jax.jit(lambda m, q, qd, qdd, f, p: dyn.rnea(m, q, qd, qdd, f_tip=f, payload_mass=p))
 
 
+@pytest.mark.slow
 def test_rnea_equals_lagrangian(machine):
     qs, qds, qdds = _samples(machine, 8, seed=1)
     rng = np.random.default_rng(11)
@@ -144,6 +145,7 @@ def test_rnea_equals_lagrangian(machine):
     assert worst < 1e-10
 
 
+@pytest.mark.slow
 def test_rnea_parts_add_up(machine):
     q, qd, qdd = (s[0] for s in _samples(machine, 1, seed=5))
     D, h, G = _D(machine, q), _h(machine, q, qd), _G(machine, q)
@@ -384,6 +386,7 @@ def _drift(E):
     return float(np.max(np.abs(H - H[0])) / np.max(T)), float(np.max(T))
 
 
+@pytest.mark.slow
 def test_energy_conserved_in_free_frictionless_motion(machine):
     m = _frictionless(machine)
     q0 = np.array([0.3, -1.2, -0.8])
@@ -418,6 +421,7 @@ def test_energy_with_constant_ram_forces(machine):
 # ----------------------------------------------------------------------------- forward / inverse, friction
 
 
+@pytest.mark.slow
 def test_forward_dynamics_inverts_inverse_dynamics(machine):
     qs, qds, qdds = _samples(machine, 6, seed=8)
     fid = jax.jit(lambda m, q, qd, qdd, f, p: dyn.inverse_dynamics(m, q, qd, qdd, f_tip=f, payload_mass=p))
@@ -462,6 +466,7 @@ def test_friction_torques_formula(machine):
 # ----------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 def test_check_grads_forward_dynamics(machine):
     """Gradients of forward_dynamics w.r.t. the state, the torques and the machine
     parameters (masses, inertias, COM distances, friction) against finite differences."""
@@ -495,6 +500,7 @@ def test_check_grads_forward_dynamics(machine):
     check_grads(fv, (qd,), order=2, modes=("fwd", "rev"), eps=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solve", [dyn.cholesky_solve_scalar, dyn.adjugate_solve_scalar], ids=["cholesky", "adjugate"])
 def test_inertia_solves_and_their_derivative_rules(machine, solve):
     """Both 3x3 solves of the forward dynamics (Cholesky for batches, adjugate
@@ -543,6 +549,7 @@ def test_payload_adds_point_mass_gravity(machine):
     np.testing.assert_allclose(Dp(machine, q, mp), _D(heavy, q), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_forward_dynamics_joint_major_equals_vmapped_rows(machine):
     import numpy as np
 

@@ -65,6 +65,7 @@ def random_states(machine, n, seed, *, swing=True):
 # ----------------------------------------------------------------------------- 1. digging model
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("theta1", [0.0, 0.83, -2.4])
 def test_swing_locked_equals_digging_model(machine, theta1):
     q, qd, qdd = random_states(machine, N_STATES, seed=1, swing=False)
@@ -150,6 +151,7 @@ def _lagrangian_parts(machine):
     return kinetic, potential
 
 
+@pytest.mark.slow
 def test_rnea_equals_lagrangian(machine):
     """``d/dt dL/dqd - dL/dq - J^T f_tip`` by autodiff equals full_rnea."""
     kinetic, potential = _lagrangian_parts(machine)
@@ -221,6 +223,7 @@ def _pinocchio_chain(pin, machine):
     return model
 
 
+@pytest.mark.slow
 def test_matches_pinocchio(machine):
     pin = pytest.importorskip("pinocchio")
     model = _pinocchio_chain(pin, machine)
@@ -253,6 +256,7 @@ def test_matches_pinocchio(machine):
 # ----------------------------------------------------------------------------- 4. forward dynamics
 
 
+@pytest.mark.slow
 def test_forward_inverts_inverse(machine):
     q, qd, qdd = random_states(machine, N_STATES, seed=8)
     f = np.random.default_rng(9).normal(0.0, 5e4, (N_STATES, 3))
@@ -281,6 +285,7 @@ def test_mass_matrix_spd(machine):
     assert np.linalg.eigvalsh(M[:, 1:, 1:]).min() > 100.0
 
 
+@pytest.mark.slow
 def test_jit_vmap_grad(machine):
     q, qd, qdd = random_states(machine, 8, seed=11)
     fd = batched(lambda a, b, c: full_forward_dynamics(machine, a, b, c))

@@ -89,6 +89,7 @@ def rel_rms(err, ref):
     return np.sqrt(np.mean(err**2, axis=0) / np.mean(ref**2, axis=0))
 
 
+@pytest.mark.slow
 def test_pressures_to_forces_match_the_simulator(dig, files):
     _, result, _ = dig
     (log,) = load_logs(files["pressures"], smoothing=SAVGOL)
@@ -186,6 +187,7 @@ def test_smoothing_options_are_checked():
 # ----------------------------------------------------------------------------- strokes
 
 
+@pytest.mark.slow
 def test_stroke_inverse_round_trip(machine):
     lo, hi = np.asarray(machine.joints.lower), np.asarray(machine.joints.upper)
     rng = np.random.default_rng(4)
@@ -197,6 +199,7 @@ def test_stroke_inverse_round_trip(machine):
     np.testing.assert_allclose(np.asarray(ram_lengths(machine, jnp.asarray(back))), np.asarray(L), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_angles_from_logged_strokes(dig, files):
     _, result, _ = dig
     log = load_log(files["forces"], angle_source="strokes", smoothing=SAVGOL)
@@ -383,6 +386,7 @@ def check(path, *words, **options):
     return msg
 
 
+@pytest.mark.slow
 def test_base_log_is_valid(tmp_path, machine):
     cols, force = base_columns(machine)
     (log,) = load_logs(write_csv(tmp_path, cols))

@@ -80,6 +80,7 @@ def test_trajectory_derivatives_and_rest():
     np.testing.assert_array_equal(np.asarray(rest.a)[:, 1:], traj.a[:, 1:])  # only the first harmonic moves
 
 
+@pytest.mark.slow
 def test_design_beats_start_and_sinusoid(machine, from_sinusoid):
     d = from_sinusoid
     base = structural_base_parameters(machine)
@@ -127,6 +128,7 @@ def test_least_squares_recovers_free_air_base_parameters(machine, from_sinusoid)
     assert ls.condition_number == pytest.approx(d.condition_number, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_cost_gradient(machine):
     t = D.sample_times(2.0, 6.0)  # 13 samples
     base = structural_base_parameters(machine)

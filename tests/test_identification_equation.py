@@ -83,6 +83,7 @@ def test_parameter_maps_round_trip(nominal, true_machine, true_soil):
     np.testing.assert_allclose(R.parameter_vector(m, soil), R.parameter_vector(true_machine, true_soil), rtol=1e-13)
 
 
+@pytest.mark.slow
 def test_exact_dig_reaches_true_torques_and_least_squares_base(fitted, nominal, data, scen, true_machine, true_soil):
     out = fitted
     assert out.method == "lbfgs" and 0 < out.iterations <= 1000
@@ -103,6 +104,7 @@ def test_exact_dig_reaches_true_torques_and_least_squares_base(fitted, nominal, 
     assert len(summary["parameters"]) == 21 and summary["iterations"] == out.iterations
 
 
+@pytest.mark.slow
 def test_undetermined_directions_are_the_base_parameter_null_space(fitted, nominal, data, scen):
     """21 physical constants, 17 base parameters while digging: 4 directions the
     torques cannot see, and they are exactly the directions that leave the base
@@ -127,6 +129,7 @@ def test_undetermined_directions_are_the_base_parameter_null_space(fitted, nomin
     assert np.all(np.isfinite(out.std_error[friction]))  # friction does not mix with the null space
 
 
+@pytest.mark.slow
 def test_loss_gradient_matches_finite_differences(nominal, data, scen):
     problem = E.equation_problem(
         *arguments(nominal, data), soil=scen.soil, contact=scen.contact, cut_length=data["cut"], prior=0.5,
@@ -136,6 +139,7 @@ def test_loss_gradient_matches_finite_differences(nominal, data, scen):
     check_grads(lambda zz: loss(problem, zz), (z,), order=1, modes=("rev",))
 
 
+@pytest.mark.slow
 def test_prior_determines_every_constant(nominal, data, scen):
     """With a prior the Gauss-Newton matrix is full rank: no undetermined
     direction, finite errors; a heavy prior keeps the constants at the start."""
@@ -151,6 +155,7 @@ def test_prior_determines_every_constant(nominal, data, scen):
     assert drift.max() < 1e-2 < free_drift.max()
 
 
+@pytest.mark.slow
 def test_fit_groups_hold_the_others(true_machine, true_soil, data, scen, nominal):
     """Friction alone, with the true inertial constants and soil given: the true
     friction is recovered and nothing else moves."""
@@ -167,6 +172,7 @@ def test_fit_groups_hold_the_others(true_machine, true_soil, data, scen, nominal
     assert out.undetermined == () and np.all(out.relative_residual_rms < 1e-6)
 
 
+@pytest.mark.slow
 def test_progress_is_reported_and_changes_nothing(fitted_and_progress, nominal, data, scen):
     """L-BFGS runs in blocks of iterations between the reports; the iterates
     are those of one uninterrupted run."""
@@ -182,6 +188,7 @@ def test_progress_is_reported_and_changes_nothing(fitted_and_progress, nominal, 
     np.testing.assert_array_equal(quiet.z, out.z)
 
 
+@pytest.mark.slow
 def test_levenberg_marquardt_is_the_default_and_agrees_with_lbfgs(fitted, nominal, data, scen, true_machine, true_soil):
     """optimistix's Levenberg-Marquardt (the default) reaches the L-BFGS fit's
     torques and base parameters in far fewer steps, says it converged, and
@@ -201,6 +208,7 @@ def test_levenberg_marquardt_is_the_default_and_agrees_with_lbfgs(fitted, nomina
     assert len(out.undetermined) == len(fitted.undetermined) == 4
 
 
+@pytest.mark.slow
 def test_rows_fit_levenberg_marquardt_and_lbfgs_agree(nominal, data, scen):
     """The fit on linear equation rows (here the acceleration form's stacked
     regressor of the exact dig): both optimisers reach a zero residual and
@@ -220,6 +228,7 @@ def test_rows_fit_levenberg_marquardt_and_lbfgs_agree(nominal, data, scen):
         E.fit_equation_error_rows(nominal, Y, y, soil=scen.soil, tol=0.0)
 
 
+@pytest.mark.slow
 def test_adam_descends(nominal, data, scen):
     out = E.fit_equation_error(
         *arguments(nominal, data), soil=scen.soil, contact=scen.contact, cut_length=data["cut"], method="adam", steps=300,

@@ -146,6 +146,7 @@ def test_inertial_vector_round_trip(nominal, true_machine):
     assert len(R.parameter_names()) == len(R.PARAMETER_UNITS) == theta.shape[0] == R.N_PARAMETERS == 21
 
 
+@pytest.mark.slow
 def test_regressor_equals_inverse_dynamics(nominal, true_machine, true_soil, scen):
     """Y(nominal kinematics) theta(true) = inverse dynamics of the true machine with
     the true soil force, at random states with the edge in and out of the soil."""
@@ -189,6 +190,7 @@ def test_regressor_per_sample_soil_matches_separate_batches(nominal, scen):
         R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h[:5]), contact=scen.contact, cut_length=cut)
 
 
+@pytest.mark.slow
 def test_regressor_batch_compiles_once_for_every_length_and_soil_form(nominal, scen):
     """One compiled program serves every number of samples and a soil whose
     leaves are shared or per sample (a held-out log of another length than
@@ -241,6 +243,7 @@ def test_regressor_input_errors(nominal, scen):
         R.regressor(nominal, q[0], qd[0], qdd[0], soil=fee, contact=contact, cut_length=cut[0])
 
 
+@pytest.mark.slow
 def test_cut_length_from_motion_is_second_order(nominal, scen):
     """On a smooth motion through the ground line the trapezoidal cut length
     converges as dt^2 to the integral of the simulator's cut rate."""
@@ -263,6 +266,7 @@ def test_cut_length_from_motion_is_second_order(nominal, scen):
     assert 3.0 < err[0] / err[1] < 5.0 and 3.0 < err[1] / err[2] < 5.0
 
 
+@pytest.mark.slow
 def test_cut_length_from_motion_follows_the_simulator(dig, nominal, scen):
     """Through the drag the recorded motion integrates to the simulator's cut
     length. (Where the edge nearly stops in the soil, at the end of the drag,
@@ -418,6 +422,7 @@ def noisy(data, machine, sigma, key):
     return data["F"] + noise / levers
 
 
+@pytest.mark.slow
 def test_noisy_torques_estimates_inside_three_sigma(dig, true_machine, true_soil, scen, nominal):
     theta = R.parameter_vector(true_machine, true_soil)
     data = sub(dig, 2)
@@ -432,6 +437,7 @@ def test_noisy_torques_estimates_inside_three_sigma(dig, true_machine, true_soil
     np.testing.assert_allclose(np.diag(out.correlation), 1.0, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_standard_errors_calibrated_and_shrink_like_one_over_root_n(dig, true_machine, true_soil, scen, nominal):
     theta = R.parameter_vector(true_machine, true_soil)
     coarse, fine = sub(dig, 8), sub(dig, 2)  # 4x the samples over the same dig

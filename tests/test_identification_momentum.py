@@ -55,6 +55,7 @@ def test_momentum_regressor_is_d_times_qd(true_machine, nominal, states):
         np.testing.assert_allclose(P[k] @ theta, np.asarray(mass_matrix(true_machine, q[k])) @ qd[k], rtol=1e-10, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_momentum_and_drift_rebuild_the_acceleration_form(true_machine, nominal, states, scen):
     """Y theta = d/dt (P theta) + W theta, with d/dt along (qd, qdd), in free air and digging."""
     q, qd, qdd = states
@@ -86,6 +87,7 @@ def open_loop(true_machine, scen):
     return t, np.asarray(traj.q), np.asarray(traj.qd), forces
 
 
+@pytest.mark.slow
 def test_rows_of_an_exact_rollout(true_machine, nominal, open_loop):
     t, q, qd, forces = open_loop
     theta = R.parameter_vector(true_machine)
@@ -183,6 +185,7 @@ def run_logs(tmp_path_factory):
     return truth, [out / f"dig{i}" / "dig.csv" for i in range(4)], soils[-1]
 
 
+@pytest.mark.slow
 def test_noise_free_run_logs_recover_base_parameters_and_soil(run_logs):
     from exdyn_jax.machine import koivo1996
     from identification.data import Smoothing, load_logs, resample

@@ -122,6 +122,7 @@ def combined(soil):
 # ----------------------------------------------------------------------------- stacking
 
 
+@pytest.mark.slow
 def test_stack_logs_keeps_each_logs_ground_and_slice(logs, soils, per_dig):
     a, b, c = (logs[k] for k in "ABC")
     n = len(a) + len(b) + len(c)
@@ -152,6 +153,7 @@ def test_stack_logs_keeps_each_logs_ground_and_slice(logs, soils, per_dig):
 # ----------------------------------------------------------------------------- per-dig soil
 
 
+@pytest.mark.slow
 def test_least_squares_per_dig_soil_with_a_shared_machine(ls_per_dig, true_machine, soils, nominal, scen):
     out = ls_per_dig
     assert out.n_digs == 3
@@ -179,6 +181,7 @@ def test_least_squares_per_dig_soil_with_a_shared_machine(ls_per_dig, true_machi
     json.dumps(out.as_dict())
 
 
+@pytest.mark.slow
 def test_equation_error_per_dig_agrees_with_least_squares(ee_per_dig, ls_per_dig, soils):
     out = ee_per_dig
     assert out.n_digs == 3 and len(out.names) == len(out.z) == 18 + 9
@@ -217,6 +220,7 @@ def test_two_cut_depths_separate_the_shared_soil(logs, soils, nominal, true_mach
 # ----------------------------------------------------------------------------- held-out prediction
 
 
+@pytest.mark.slow
 def test_held_out_prediction_error(logs, soils, nominal, scen, ls_per_dig, ee_per_dig):
     train = stack_logs([logs["A"], logs["C"]], soil=[soils["A"], soils["C"]], soil_groups="shared")
     shared = fit_least_squares(nominal, *train.fit_arguments(), **train.fit_options())

@@ -98,6 +98,7 @@ def exact_fit(exact_fit_and_progress):
     return exact_fit_and_progress[0]
 
 
+@pytest.mark.slow
 def test_rollout_reproduces_the_closed_loop(scen, sim):
     """The premise: the logged (applied) forces replayed open loop give the
     closed loop's states (same RK4, same step) to rounding: the closed loop
@@ -108,6 +109,7 @@ def test_rollout_reproduces_the_closed_loop(scen, sim):
     np.testing.assert_allclose(np.asarray(traj.qd), np.asarray(sim.qd), rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_noise_free_dig_recovers_base_parameters_and_soil(exact_fit, base, true_machine, true_soil, exact_log):
     out = exact_fit
     assert out.converged and out.solver == "block"
@@ -129,6 +131,7 @@ def test_noise_free_dig_recovers_base_parameters_and_soil(exact_fit, base, true_
     assert summary["iterations"] == out.iterations > 0
 
 
+@pytest.mark.slow
 def test_progress_is_reported_per_stage_and_changes_nothing(exact_fit_and_progress):
     """Each stage reports its steps as it goes; running in blocks of steps gives
     the iterates of one uninterrupted loop."""
@@ -156,6 +159,7 @@ def test_progress_is_reported_per_stage_and_changes_nothing(exact_fit_and_progre
     assert int(a[1]) == int(b[1]) == 6 and float(a[4]) == float(b[4])
 
 
+@pytest.mark.slow
 def test_rejected_trials_keep_the_jacobian_of_the_accepted_point(exact_fit):
     """The loop evaluates a trial's cost alone and pushes the Jacobian forward
     only at an accepted point: with trials rejected on the way (a start far
@@ -173,6 +177,7 @@ def test_rejected_trials_keep_the_jacobian_of_the_accepted_point(exact_fit):
     np.testing.assert_allclose(float(cost), float(S._cost_jit(problem, x)), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_jacobian_sparsity_covers_the_jacobian(exact_fit):
     """``jacobian_sparsity``: every nonzero of the residual's Jacobian lies in
     the pattern, and every block of the pattern holds nonzeros (the pattern is
@@ -212,6 +217,7 @@ def test_statistics_undefined_at_an_ill_conditioned_end_point_are_nan_with_a_war
     assert bad.as_dict()["parameters"][bad.fitted[0]]["std_error"] is None
 
 
+@pytest.mark.slow
 def test_nonfinite_start_stops_at_once_and_names_the_window(exact_fit):
     """Rollouts that are not finite from the start values end the fit's first
     stage after one evaluation, and the error says which window and from when."""
@@ -226,6 +232,7 @@ def test_nonfinite_start_stops_at_once_and_names_the_window(exact_fit):
     assert "shorter windows" in msg
 
 
+@pytest.mark.slow
 def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_machine, true_soil, nominal):
     """The controller runs at 1 kHz, the log has every fifth sample (200 Hz):
     holding each logged force over its 5 ms period is a model error of the
@@ -276,6 +283,7 @@ def test_undetermined_directions_are_reported(exact_fit):
     assert np.all(np.isfinite(out.std_error[friction]))
 
 
+@pytest.mark.slow
 def test_noisy_angles_within_two_percent_and_three_sigma(scen, sim, nominal, start_soil, base, true_machine, true_soil):
     """0.1 mrad encoder noise at 200 Hz: the well-determined base parameters
     (relative standard error below 0.5 %) within 2 %, every one inside its
@@ -297,6 +305,7 @@ def test_noisy_angles_within_two_percent_and_three_sigma(scen, sim, nominal, sta
     assert np.all(rel[good] < 0.02), rel
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("with_soil", [True, False])
 def test_force_sensitivity_is_forward_mode_through_the_window(scen, sim, true_machine, true_soil, with_soil):
     """The force-noise weights' Jacobian of a window's angles and end state
@@ -334,6 +343,7 @@ def test_force_sensitivity_is_forward_mode_through_the_window(scen, sim, true_ma
         assert np.all(rel < 1e-12), rel  # measured 1.3e-15 to 2.8e-15
 
 
+@pytest.mark.slow
 def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine, true_soil, nominal, start_soil):
     """``force_noise``: at the true machine, soil and window states of a log
     with 0.5 % force noise (and 0.1 mrad encoder noise), the whitened angle
@@ -399,6 +409,7 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     np.testing.assert_allclose(out.residual, pred["q_predicted"] - pred["q_measured"], rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_sensor_terms_are_recovered(scen, sim, true_machine, true_soil):
     """An encoder zero offset and a force-gain error put into the log are
     recovered, with the machine and soil known."""
@@ -462,7 +473,7 @@ def test_window_jacobians_in_chunks_are_the_vmapped_ones():
     np.testing.assert_allclose(np.asarray(chunked[0][6]), np.asarray(jax.jit(one)(*(a[6] for a in xs))[0]), rtol=1e-13)
 
 
-@pytest.mark.slow  # three compiles of the residual (jvp, vjp, dense jacfwd): about 60 s on two loaded cores
+@pytest.mark.slow  # three compiles of the residual (jvp, vjp, dense jacfwd)
 def test_residual_gradients(tiny):
     problem = tiny
     assert problem.n_windows == 2 and problem.n_samples == 6 and problem.link[0] == 1.0
@@ -512,7 +523,7 @@ def test_delay_shifts_the_forces(tiny):
     np.testing.assert_allclose(f, problem.forces[0][problem.pad + 1:problem.pad + 1 + problem.n_samples])
 
 
-@pytest.mark.slow  # compiling optimistix's solver: about 70 s on two loaded cores
+@pytest.mark.slow  # compiles optimistix's solver
 def test_optimistix_solver_reaches_the_true_friction(scen, sim, true_machine, true_soil, nominal):
     """On a small problem (friction only, 0.5 s of free-air motion) the
     optimistix solver reaches the true friction, as the block solver does on

@@ -62,6 +62,7 @@ def test_shipped_example_is_installed():
     assert EXAMPLE_DIR.is_dir()
 
 
+@pytest.mark.slow
 def test_example_fit_writes_every_output(ls_run):
     out, stdout, stderr = ls_run
     assert FILES <= {p.name for p in out.iterdir()}
@@ -99,6 +100,7 @@ def test_example_fit_writes_every_output(ls_run):
     assert "held-out torque error" in stdout and "held-out integral-form error" in stdout
 
 
+@pytest.mark.slow
 def test_fitted_files_are_usable(ls_run, tmp_path):
     out, _, _ = ls_run
     machine = load_machine(out / "fitted_machine.toml")
@@ -130,6 +132,7 @@ def test_fitted_contact_leaves_out_free_air_and_differing_ground_lines():
     assert "ground_height" not in c and c["mode"] == logs[1].contact.mode
 
 
+@pytest.mark.slow
 def test_predictions_csv_has_every_sample(ls_run):
     out, _, _ = ls_run
     with open(out / "predictions.csv", newline="") as fh:
@@ -282,7 +285,7 @@ def _crop(log, n):
     return dataclasses.replace(log, **out)
 
 
-@pytest.mark.slow  # a whole simulation-error fit of 25 s of logs: about 35 s on two cores
+@pytest.mark.slow  # a whole simulation-error fit of 25 s of logs
 def test_simulation_fit_of_the_noisy_example_within_its_error_bars():
     """The shipped example (25 s at 200 Hz from a 1 kHz controller, 0.1 mrad
     encoder and 0.5 % pressure noise) by the simulation-error fit with the
@@ -322,6 +325,7 @@ def test_simulation_fit_of_the_noisy_example_within_its_error_bars():
     assert np.all(rel[good] < 0.02) and np.all(rel[soil] < 0.05), dict(zip(ident.base_names, np.round(rel, 4)))
 
 
+@pytest.mark.slow
 def test_simulation_method_through_the_pipeline():
     """identify(method="simulation") on 2 s of the free-air excitation: the
     base parameters come with finite errors and gravity's moment of the
@@ -384,6 +388,7 @@ def test_simulation_method_through_the_pipeline():
         identify([short], koivo1996(), None, method="equation", optimizer="newton")
 
 
+@pytest.mark.slow
 def test_equation_fit_shows_its_steps(tmp_path):
     """The equation-error fit's optimiser reports its steps and cost: Levenberg-
     Marquardt (the default) before and after its one compiled call, L-BFGS
@@ -410,6 +415,7 @@ def test_equation_fit_shows_its_steps(tmp_path):
                                rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_acceleration_form_equation_fit_on_the_compressed_regressor():
     """identify(method="equation", form="acceleration") fits the stacked
     regressor compressed by QR. The fit of the per-sample residual
@@ -516,6 +522,7 @@ def test_excite_out_is_a_file(tmp_path):
     assert code == 2 and stderr.strip() == f"exdyn excite: error: --out {taken}: exists and is not a folder"
 
 
+@pytest.mark.slow
 def test_excite_writes_a_recordable_design(tmp_path):
     out = tmp_path / "excite"
     out.mkdir()

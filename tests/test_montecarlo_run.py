@@ -98,6 +98,7 @@ def reference_run(spec_file, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_run_folder_has_every_output(reference_run):
     out = reference_run
     man = json.loads((out / "manifest.json").read_text())
@@ -119,6 +120,7 @@ def test_run_folder_has_every_output(reference_run):
     assert s["run"]["n"] == 8 and s["run"]["steps_per_dig"] == 401
 
 
+@pytest.mark.slow
 def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, spec_file, tmp_path):
     out = tmp_path / "two-devices"
     rc, _, err = _run_cli(["--spec", str(spec_file), "--n", "8", "--chunk", "6", "--duration", DURATION,
@@ -130,6 +132,7 @@ def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, sp
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     import montecarlo.runner as runner_module
 
@@ -171,6 +174,7 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
     assert "seed" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     """A KeyboardInterrupt inside the write of the first chunk (after its bytes,
     before the rename): no chunk file, no temporary file; --resume runs it."""
@@ -197,6 +201,7 @@ def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spe
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_resume_keeps_the_runs_format_once_pyarrow_is_there(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     """A run started without pyarrow and resumed after it was installed goes on in
     CSV; an explicit other --format is an error naming both."""
@@ -277,6 +282,7 @@ def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spe
     _assert_same(_table(whole), _table(out))
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_compiling_writes_nothing(spec_file, tmp_path):
     out = tmp_path / "compiling"
     args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
@@ -300,6 +306,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path):
     out = tmp_path / "two-processes"
     port = _free_port()
@@ -315,6 +322,7 @@ def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path)
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):
     """SIGKILL at any moment: every chunk file there is complete (atomic writes), and
     --resume finishes the run."""
@@ -339,6 +347,7 @@ def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):
     assert not [f for f in chunks.iterdir() if f.name.startswith(".")], "stale temporary files are left"
 
 
+@pytest.mark.slow
 def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     from exdyn_jax import koivo1996, replace
     from exdyn_jax.kinematics import ReachError
@@ -381,6 +390,7 @@ def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     assert s["failures"]["unreachable"] == unreachable.sum()
 
 
+@pytest.mark.slow
 def test_diverging_digs_are_flagged_with_their_time(tmp_path, capsys):
     # stiff clay under eq. (86) holds the full bucket so hard that the rams cannot lift
     # it out: the joints leave their limits (about 4.2 s); dry sand digs normally
@@ -458,6 +468,7 @@ def test_csv_is_chosen_without_pyarrow(monkeypatch):
         storage.resolve_format("parquet")
 
 
+@pytest.mark.slow
 def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_path, monkeypatch):
     from montecarlo import runner
     from montecarlo.spec import load_spec
@@ -477,6 +488,7 @@ def test_automatic_chunks_shrink_to_fit_memory(reference_run, spec_file, tmp_pat
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_a_chunk_larger_than_the_run_is_the_run(reference_run, spec_file, tmp_path):
     out = tmp_path / "big-chunk"
     rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "100000000", "--duration", DURATION,
@@ -500,6 +512,7 @@ def test_a_chunk_that_does_not_fit_memory_is_an_error_before_anything_is_written
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
     """The engine's batch (simulate_batch, sharded) against plain simulate, sample by
     sample, built independently from the sampled values."""
@@ -539,6 +552,7 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
         assert bool(got["diverged"][i]) == bool(want.diverged)
 
 
+@pytest.mark.slow
 def test_float32_runs_match_float64(spec_file, tmp_path):
     """float32 is for throughput: on whole digs its figures of merit stay close to
     float64's (the printed gains amplify rounding: Kp = 638 863 s^-2)."""

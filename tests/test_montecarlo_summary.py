@@ -172,6 +172,7 @@ def test_rank_correlations_alone_match_the_summary():
     assert rank_correlations(t, sampled=SAMPLED) == json.loads(json.dumps(summarize(t, sampled=SAMPLED)["sensitivity"]))
 
 
+@pytest.mark.slow
 def test_figures_are_written(tmp_path):
     t = synthetic(n=600, fail_every=11)
     paths = plot_summary(t, tmp_path / "figs", sampled=SAMPLED)
@@ -183,6 +184,7 @@ def test_figures_are_written(tmp_path):
     assert sorted(x.name for x in (tmp_path / "figs").iterdir()) == sorted(names)  # no temporary files left
 
 
+@pytest.mark.slow
 def test_figures_when_every_dig_failed(tmp_path):
     t = synthetic(n=60)
     t["failed"][:] = t["diverged"][:] = True
@@ -193,6 +195,7 @@ def test_figures_when_every_dig_failed(tmp_path):
     assert all(p.read_bytes().startswith(PNG) for p in paths)
 
 
+@pytest.mark.slow
 def test_summary_of_a_table_built_from_drawn_samples(tmp_path):
     spec = load_spec(default_spec_path())
     smp = draw_samples(spec, 800, 3)

@@ -65,6 +65,7 @@ def test_stroke_margin_over_the_joint_range(machine):
     assert np.all(out < -1e-3)
 
 
+@pytest.mark.slow
 def test_ram_jacobian_is_diagonal_with_documented_signs(machine):
     q = _grid(machine)
     J = np.asarray(_jac_b(machine, q))
@@ -97,6 +98,7 @@ def test_ram_jacobian_equals_finite_differences(machine):
     np.testing.assert_allclose(J, fd, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_gamma_44_equals_statics_at_bucket_pin(machine):
     """Gamma_44 = moment about O3 (= D) of the link force P-K on the bucket at P,
     per unit bucket-ram force (force balance at the massless pin K, eqs. 71-74)."""

@@ -89,6 +89,7 @@ BOUNDS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(BOUNDS))
 def test_default_scenario_tracks_and_fills(default_runs, ref, name):
     r = default_runs[name]
@@ -111,6 +112,7 @@ def test_default_scenario_tracks_and_fills(default_runs, ref, name):
     assert np.all(np.isfinite(r.q)) and r.q.shape == (N_FULL, 3)
 
 
+@pytest.mark.slow
 def test_record_false_keeps_the_summary(scen, ref, default_runs):
     """record=False returns the same summary and no signals (an earlier SimResult(*[None] * 12)
     raised TypeError here: the record has 13 fields)."""
@@ -123,6 +125,7 @@ def test_record_false_keeps_the_summary(scen, ref, default_runs):
 # ----------------------------------------------------------------------------- exact model
 
 
+@pytest.mark.slow
 def test_exact_model_free_air(scen, ref):
     """No mass offset, no noise, no soil, printed gains as computed torque.
 
@@ -277,6 +280,7 @@ def test_noise_changes_result_and_is_reproducible(scen, ref, default_runs):
     np.testing.assert_array_equal(r0.q, base.q)
 
 
+@pytest.mark.slow
 def test_delay_changes_result(scen, ref):
     """One sample of measurement delay with the second-order gains: stable, worse (measured rms
     4.9e-4 rad against 2.6e-4)."""
@@ -312,6 +316,7 @@ def _ivp_rollout(machine, env, q0, qd0, forces, dt, cut0=0.0):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "with_soil, a", [(False, 1000), (True, 1000), (True, 2000)], ids=["free-air", "soil-entry", "soil-drag"]
 )
@@ -345,6 +350,7 @@ def test_rollout_matches_solve_ivp(scen, default_runs, with_soil, a):
         assert np.all(traj.cut == 0)
 
 
+@pytest.mark.slow
 def test_chunked_scan_is_the_plain_scan(scen, ref):
     """The chunks of steps the simulator scans by default (for XLA:CPU's
     sequential executor) give the plain scan's results bit for bit, with a
@@ -368,6 +374,7 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
             assert b.q is None
 
 
+@pytest.mark.slow
 def test_packed_constants_change_nothing(scen, ref):
     """The single-trajectory program (``pack``, the default: the loops'
     constants packed into short vectors, the inertia matrix solved by its
@@ -443,6 +450,7 @@ def test_rollout_takes_one_force_per_substep(scen, default_runs):
         rollout(*args, forces[:, :4], *env, substeps=5)
 
 
+@pytest.mark.slow
 def test_rollout_fusion_barrier_changes_values_by_rounding_only(scen, default_runs):
     """``rollout(..., fusion_barrier=True)`` vmapped over windows (as the
     identification runs it): the angles and their forward-mode tangents along
@@ -513,7 +521,7 @@ def grad_setup(scen, ref):
     return vg, value, p0, short
 
 
-@pytest.mark.slow  # two reverse-mode compiles of simulate: 40-60 s of this file on two CPU cores
+@pytest.mark.slow  # two reverse-mode compiles of simulate
 def test_gradients_match_finite_differences(grad_setup, scen):
     """d mse / d (link masses, k_s, eps, Kp, Kd) over 0.4 s of the drag (second-order gains,
     +10 % nominal masses, the controller's soil model fixed), against central differences

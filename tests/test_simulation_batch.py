@@ -111,6 +111,7 @@ def soil_batch(scen, ref5):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("barrier", [True, False], ids=["barrier", "no-barrier"])
 def test_soil_batch_matches_vmap_of_simulate(soil_batch, barrier):
     """Measured: the figures of merit agree to 2e-13 relative, the tracking errors to 3e-14 rad
@@ -127,6 +128,7 @@ def test_soil_batch_matches_vmap_of_simulate(soil_batch, barrier):
     assert s.diverged[7] and 1.0 < s.divergence_time[7] < 1.1  # measured 1.045 s
 
 
+@pytest.mark.slow
 def test_fusion_barrier_survives_compilation(soil_batch):
     """The barrier is an identity lax.cond on a run-time predicate; if JAX or XLA ever saw
     through it the batch would silently lose its speed. Nine per step: the geometry and the soil
@@ -139,6 +141,7 @@ def test_fusion_barrier_survives_compilation(soil_batch):
 # ----------------------------------------------------------------------------- other batched arguments
 
 
+@pytest.mark.slow
 def test_batched_reference_controller_and_noise(scen, ref5):
     """Per-sample dig plans (three 0.2 s windows of the dig: in free air, entering the soil,
     in the drag), per-sample gains in torque space with a one-sample delay, sensor noise from one key,
@@ -168,6 +171,7 @@ def test_batched_reference_controller_and_noise(scen, ref5):
     assert len(set(np.asarray(s.rms).tolist())) == 3
 
 
+@pytest.mark.slow
 def test_batched_machine_free_air_two_substeps(scen, ref5):
     """A batch of machines (link masses +-5 %) in free air, two RK4 substeps per period; the
     controller's nominal model is the true machine plus its mass offset, per sample."""
@@ -261,6 +265,7 @@ _SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_shard_map_over_two_host_devices(tmp_path):
     """The batch engine splits batches over host devices with shard_map: simulate_batch must
     trace inside it (its carry is made to vary over the mesh axis) and give, per sample, what

@@ -316,6 +316,7 @@ def test_printed_eq20_rows(soil, machine, dig_state):
 # ----------------------------------------------------------------------------- differentiability, jit, vmap
 
 
+@pytest.mark.slow
 def test_check_grads_state(soil, machine, dig_state):
     q, qd, L = dig_state
     scale = 1e-4  # N -> order-one numbers for the finite-difference comparison
@@ -337,6 +338,7 @@ def test_check_grads_state(soil, machine, dig_state):
     check_grads(rate, (jnp.asarray(-1.01), jnp.asarray(-0.4)), order=2, modes=("fwd", "rev"), eps=EPS)
 
 
+@pytest.mark.slow
 def test_check_grads_soil_parameters(soil, machine, dig_state):
     q, qd, L = dig_state
     pos, vel = tip_position(machine, q), tip_velocity(machine, q, qd)

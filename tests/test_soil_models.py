@@ -380,6 +380,7 @@ def drag_reference():
     return scen, Reference(*[jnp.asarray(f[1800:2301]) for f in ref])
 
 
+@pytest.mark.slow
 def test_simulator_runs_with_every_model(drag_reference):
     scen, ref = drag_reference
     soils = {

@@ -131,6 +131,7 @@ def q_op(machine):
     return drag_pose(machine, default_dig_plan(silty_clay_1996()))
 
 
+@pytest.mark.slow
 def test_second_order_step_exact_model(machine, q_op):
     """Second-order acceleration-space gains, exact nominal model, unsaturated step.
 
@@ -172,6 +173,7 @@ def report():
     return sr.printed_gain_step_report()
 
 
+@pytest.mark.slow
 def test_printed_gain_report(report):
     """The report at 0.01 rad from the drag pose, +10 % nominal masses (measured values).
 

@@ -138,6 +138,7 @@ def test_experiment_validation():
         make_experiments(m, {"far": np.array([3.0, 0.0, 0.0])})
 
 
+@pytest.mark.slow
 def test_experiments_start_at_rest_and_end_at_the_final_value():
     """Held reference (step 0): the loop stays at its rest pose; stepped: the
     response ends at the equilibrium of the stepped reference."""
@@ -159,6 +160,7 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     assert np.max(np.abs(q - q[:, :1])) < 1e-9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("space", ["acceleration", "torque"])
 @pytest.mark.parametrize("settling, payload", [(0.1, 20.0), (0.5, 300.0)])
 def test_closed_loop_equilibrium_balances_gravity_and_differentiates(space, settling, payload):
@@ -201,6 +203,7 @@ def tuned(tmp_path_factory):
     return rc, out
 
 
+@pytest.mark.slow
 def test_tune_meets_the_spec_nominal_and_robust(tuned):
     rc, out = tuned
     report = json.loads((out / "report.json").read_text())
@@ -218,6 +221,7 @@ def test_tune_meets_the_spec_nominal_and_robust(tuned):
     assert max(report["gains"]["after"]["kf"]) <= 0.9 + 1e-12
 
 
+@pytest.mark.slow
 def test_tune_reports_the_printed_gains_and_the_dig(tuned):
     rc, out = tuned
     report = json.loads((out / "report.json").read_text())
@@ -232,6 +236,7 @@ def test_tune_reports_the_printed_gains_and_the_dig(tuned):
     assert dig["tuned"]["mse_rad2"] < 1e-6 and dig["tuned"]["max_tip_error_z_m"] < 0.01
 
 
+@pytest.mark.slow
 def test_tune_outputs_recompute_and_feed_dig(tuned, tmp_path):
     rc, out = tuned
     report = json.loads((out / "report.json").read_text())
@@ -259,6 +264,7 @@ def test_tune_outputs_recompute_and_feed_dig(tuned, tmp_path):
     np.testing.assert_allclose(summary["controller"]["kp"], report["gains"]["after"]["kp"], rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
     """A settling time the ram force limits cannot deliver ends with the best gains and the binding constraint."""
     out = tmp_path / "tune"
@@ -275,6 +281,7 @@ def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
     assert load_gains(out / "gains.toml").gains.space == "acceleration"
 
 
+@pytest.mark.slow
 def test_adam_lowers_the_objective_on_the_nominal_steps():
     """The optax path: Adam steps on the same residuals, from a detuned start."""
     from tuning.experiments import nominal_experiments
@@ -291,6 +298,7 @@ def test_adam_lowers_the_objective_on_the_nominal_steps():
     assert max(res.metrics.overshoot) < max(res.initial_metrics.overshoot)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("start", ["paper-acceleration", "second-order-torque"])
 def test_tune_meets_the_spec_from_the_paper_gains_and_in_torque_space(start):
     """From the printed gains (poles near the 1 kHz sampling limit: tens of per

@@ -10,6 +10,7 @@ import sys
 
 import jax
 import numpy as np
+import pytest
 from conftest import TEST_XLA_FLAGS
 
 from exdyn_jax.xla_options import FAST_COMPILE_FLAGS, fast_compile_xla_flags, use_fast_compile
@@ -54,6 +55,7 @@ def _probe(**env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_applies_before_the_backend_starts_and_keeps_results_to_rounding():
     fast = _probe()
     assert fast["applied"] and fast["flags"] == " ".join(FAST_COMPILE_FLAGS)
