@@ -126,32 +126,30 @@ SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
 SOLVERS = ("block", "optimistix")
 # The first two stages (window states; soft continuity) also stop when an
 # accepted step lowers their cost by less than this fraction: with noisy forces
-# they otherwise creep along a flat valley to their step limits (measured: 20 s
-# of the benchmark's logs, cost 573 238 at step 22 and 573 182 at step 100; on
-# all 60 s with force_noise=0.005 the states' stage lowered its cost by 2 in
-# its last 14 of 20 steps), and the last stage finishes the job.
+# they otherwise creep along a flat valley to their step limits, spending most
+# of their steps on a negligible fraction of the cost, and the last stage
+# finishes the job anyway (docs/identification-simulation.md, "Fewer
+# evaluations").
 SOFT_FTOL = 1e-5
 # The last stage also stops when an accepted step lowered the cost by less than
 # this fraction of it and the next step promises no more: with noisy logs it
-# otherwise creeps on to its step limit while the estimates stay put. Measured
-# on all 60 s of the benchmark's logs with force_noise=0.005: the last stage's
-# cost fell by 0.1-0.6 a step from step 26 to its end at step 58 (at 1e-6);
-# at this tolerance it stops at step 29, every determined constant within 0.10
-# of its standard error of where it would have crept to
+# otherwise creeps on to its step limit while the estimates stay put. The
+# tolerance is the loosest at which the stop leaves every determined constant
+# well inside a fraction of its standard error of where the creep would have
+# taken it, with about half the steps of a tighter one
 # (docs/identification-simulation.md, "Fewer evaluations"). The predicted
 # reduction is that of the damped step, and the damping shrinks after every
 # good step, so a heavily damped early step does not end the fit.
 FINAL_GTOL = 5e-6
 # The same test when the forces' noise is modelled (``force_noise``): there
-# the last stage creeps by moving the window states, not the shared unknowns.
-# Measured on the 60 s benchmark with force_noise 0.005, 0.00501, 0.00499 and
-# 0.00502 against the same fits crept on to their step limits (107-120
-# evaluations): at 5e-5 the base parameters end within 0.003 of their
-# standard errors of those, as at 5e-6, in 18-34 evaluations instead of
-# 20-35; at 1e-4 within 0.08, at 2e-4 up to 0.44. Without the noise model the
-# creep is real progress (at 5e-5 that fit stopped at 56 evaluations, 2.3 %
-# above the cost it reaches), so FINAL_GTOL stays for it
-# (docs/identification-simulation.md, "The last stage's stop").
+# the last stage creeps by moving the window states, not the shared unknowns,
+# so its stop can be ten times looser: at this tolerance the base parameters end
+# as close to the crept-on fit as at FINAL_GTOL, in fewer evaluations, while a
+# looser one starts to move them by a visible part of their standard errors.
+# Without the noise model the creep is real progress (this tolerance would
+# stop that fit short of the cost it reaches), so FINAL_GTOL stays for it
+# (docs/identification-simulation.md, "The last stage's stop", has the
+# figures).
 FINAL_GTOL_NOISE = 5e-5
 _SENSOR_SIZES = {"encoder_offset": 3, "force_gain": 3, "force_bias": 3, "delay": 1}
 _SENSOR_NAMES = {
@@ -384,9 +382,12 @@ def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_p
     cut0 = state[6] if soil is not None else 0.0
     soil, contact = _window_env(problem, soil, geometry, ground)
     s = problem.substeps
-    # vmapped over the windows (and the Jacobians' directions): the plant's
-    # values materialised once per window (60 s benchmark, 481 windows: the
-    # rollouts 52 -> 26 ms, the window Jacobians 567 -> 509 ms)
+    # behind fusion barriers: vmapped over the windows (and the Jacobians'
+    # directions), XLA:CPU would otherwise recompute the plant's shared values
+    # in every fused kernel that reads them; the barriers materialise them once
+    # per window, which costs less than the recomputation
+    # (docs/identification-simulation.md, "The windows' rollouts behind fusion
+    # barriers")
     traj = rollout(machine, state[:3], state[3:6], substep_forces(f, slope, s), problem.dt, soil, contact, cut0, substeps=s,
                    fusion_barrier=True)
     return traj.q + sens["encoder_offset"], _end_state(traj, soil is not None)
@@ -489,10 +490,11 @@ def _cost(problem: SimulationProblem, x):
 # The fit's programs below compute over all windows at once (vmapped), like the
 # Monte-Carlo batch engine, and XLA:CPU's fusion emitters vectorise those wide
 # kernels better than the older emitters that the exdyn commands pick for the
-# single-trajectory programs: on the 60 s benchmark's 600 windows the window
-# Jacobians ran 2.5 s instead of 3.6 s (compiled in 11.8 s against 9.2 s;
-# benchmarks/bench_block_normal.py --emitters, docs/benchmarks.md). The
-# force-noise weights, run once per fit, are the exception (see there).
+# single-trajectory programs: these programs run many times per fit, so their
+# shorter run matters more than their somewhat longer compile
+# (benchmarks/bench_block_normal.py --emitters; docs/benchmarks.md, "XLA:CPU
+# options"). The force-noise weights, run once per fit, are the exception
+# (see there).
 _batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
 
 
@@ -500,9 +502,9 @@ _batch_jit = functools.partial(jax.jit, compiler_options=BATCH_COMPILER_OPTIONS)
 
 # Lanes (windows x tangent directions) that one batched kernel of the window
 # Jacobians works on. The batch's temporaries must stay in the cores' L2
-# caches: all 527 windows of the 60 s benchmark at once (28 directions, 14 756
-# lanes) ran the Jacobians in 1.8-2.5 s, chunks of about 100 windows in
-# 1.4-2.1 s, to the bit the same (docs/identification-simulation.md).
+# caches: all windows in one kernel run slower than chunks of this size, with
+# the same results to the bit, and chunk sizes within a factor of a few of it
+# run alike (docs/identification-simulation.md, "The window programs").
 CHUNK_LANES = 3072
 
 
@@ -741,7 +743,9 @@ def _lm_start(problem: SimulationProblem, x0):
     w, n_s = problem.n_windows, problem.n_state
     r = 3 * problem.n_samples
     zeros = lambda *shape: jnp.zeros(shape, dtype)
-    # the shapes of _window_blocks' outputs (tracing it for them took 2-4 s)
+    # the shapes of _window_blocks' outputs, written out: tracing the window
+    # Jacobians just to learn them costs seconds (docs/identification-
+    # simulation.md, "The window programs")
     blocks = (zeros(w, r), zeros(w, n_s), zeros(w, r + n_s, n_p + n_s))
     normal = BlockNormal(jnp.eye(n_p, dtype=dtype), zeros(w, n_p, n_s), jnp.broadcast_to(jnp.eye(n_s, dtype=dtype), (w, n_s, n_s)),
                          zeros(w, n_s, n_s), zeros(n_p), zeros(w, n_s))
@@ -853,8 +857,9 @@ def precompile_simulation_fit(machine: Machine, logs_or_windows, **options):
     """Start compiling :func:`fit_simulation_error`'s loop (block solver) in a
     background thread, and return at once.
 
-    The loop's compilation is the largest single cost of a fit (10 s of the
-    60 s benchmark's 35 s on a 2-core CPU). Started early, it runs beside the
+    The loop's compilation is the largest single cost of a fit (figures in
+    ``docs/identification-simulation.md``, "Compiling in the background").
+    XLA compiles without holding the GIL, so started early, it runs beside the
     caller's own work: ``exdyn identify`` starts it before the least-squares
     fit that gives the simulation fit its start. A later
     :func:`fit_simulation_error` whose problem has the same shapes waits for
@@ -1186,9 +1191,9 @@ def _with_force_noise(problem: SimulationProblem, force_noise: float, noise_scal
 
 
 # Run once per fit, so compiled with the process's settings: its compile time
-# counts more than its run (60 s benchmark, the force Jacobian composed period
-# by period: compile 3.1-3.5 s + run 0.94 s, against 4.9-5.3 s + 0.59-0.66 s
-# with the batch engine's options).
+# counts more than its run, and the batch engine's options would save less run
+# time than they add compile time (docs/identification-simulation.md, "The
+# window programs").
 @jax.jit
 def _force_noise_weights(problem: SimulationProblem, force_noise, noise_scale):
     """Weights for logged forces with white noise of relative size ``force_noise``
@@ -1691,8 +1696,9 @@ def fit_simulation_error(
     # with the forces' noise modelled, the continuity rows are weighted by the
     # defects that noise causes, and the window-states stage keeps those
     # weights: softened, it let the states part at the windows' joins, and the
-    # last stage began by pulling them together again (60 s benchmark: 26
-    # evaluations with 15 Jacobians, against 22 with 9; the same accuracy)
+    # last stage began by pulling them together again, spending more
+    # evaluations and Jacobians for the same accuracy
+    # (docs/identification-simulation.md, "Fewer evaluations")
     soft = problem if problem.whitened else dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
     start_costs: tuple[float, ...] = ()
     if start is not None and not isinstance(start, tuple):
@@ -1713,7 +1719,9 @@ def fit_simulation_error(
         problem = dataclasses.replace(problem, z_start=starts[best])
         soft = dataclasses.replace(soft, z_start=starts[best])
         # the first stage starts from the best one's first evaluation, the only
-        # Jacobian of the candidates (60 s benchmark: 1.50 -> 0.87 s for the two)
+        # Jacobian of the candidates: ranking by cost alone spares a Jacobian
+        # per other candidate (docs/identification-simulation.md, "Starting
+        # from least squares")
         first = _first_evaluation(soft, initial_unknowns(soft), rtol, atol, max_step)
     else:
         first = None
