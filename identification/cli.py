@@ -367,8 +367,9 @@ def _predictions(ident) -> list[dict[str, Any]]:
     global _predicted_torques_jit
     if _predicted_torques_jit is None:
         # one program for every log of a length (the machine, soil and contact
-        # are its arguments), not one per log: 11 logs took 8-11 s, as long as
-        # a whole least-squares fit, when each log compiled its own
+        # are its arguments), not one per log: a compilation per log costs as
+        # much as a whole least-squares fit once there are a few logs
+        # (docs/benchmarks.md, "Compile times and the compilation cache")
         _predicted_torques_jit = jax.jit(_predicted_torques)
     out = []
     for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):

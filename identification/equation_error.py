@@ -1011,7 +1011,8 @@ def rows_loss(problem: RowsProblem, z_free):
 @jax.jit
 def _rows_at_optimum(problem: RowsProblem, z_free):
     """What the statistics need at the optimum, in one compiled call (called
-    op by op, the two Jacobians alone took 2.2 s on the 60 s benchmark):
+    op by op, every small operation of the two Jacobians would be dispatched
+    on its own, which costs far more than the compiled call):
     ``z``, ``theta``, the residual, its Jacobian and ``d theta / d z_free``."""
     z = jnp.asarray(problem.z0).at[jnp.asarray(problem.free)].set(z_free)
     theta = functools.partial(_rows_theta, problem)

@@ -739,8 +739,9 @@ def identify(
         # Both forms' equations are linear in the base parameters (least
         # squares fits them so), so the fit runs on them compressed to the R
         # factor of one QR factorisation: for the acceleration form the same
-        # optimum as the per-sample residual (tested), and on the 60 s
-        # benchmark logs 0.46 s -> about 1 ms a Levenberg-Marquardt run.
+        # optimum as the per-sample residual (tested), and each
+        # Levenberg-Marquardt step works on a few rows instead of three per
+        # sample (docs/benchmarks.md, "(b) equation error").
         from identification.equation_error import fit_equation_error_rows
         from identification.least_squares import joint_torques, serial_blocks, split_soil_columns
         from identification.regressor import stacked_regressor

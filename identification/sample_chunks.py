@@ -3,9 +3,10 @@
 A jitted function of ``N`` samples compiles once per ``N``, and the
 identification meets many: the stacked training samples, each held-out log,
 each log of the outputs. Its per-sample programs (the regressor, the ram
-torques) take 0.3-2 s each to trace and compile, so on the shipped example a
-held-out log of another length than the training data cost 2.5 s of
-compilation for a few milliseconds of work. :func:`in_chunks` calls such a
+torques) are slow to trace and compile and quick to run, so compiling them
+again for a log of another length costs far more than the work itself
+(figures in ``docs/benchmarks.md``, "Compile times and the compilation
+cache"). :func:`in_chunks` calls such a
 program on consecutive chunks of :data:`SAMPLE_CHUNK` samples, the last one
 padded with copies of the last sample (valid inputs, whose outputs are
 dropped), so one compiled program serves every length.
