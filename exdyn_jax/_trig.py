@@ -5,8 +5,9 @@ range reduction, and in a batched scan body it copies them into every fusion
 that consumes them (measured: 3 sine/cosine pairs in the jaxpr became 24 + 24 in
 the optimised HLO of the digging model's forward dynamics). :func:`sincos`
 shares the quadrant and the reduced argument between the two and evaluates the
-fdlibm kernels on [-pi/4, pi/4] (measured: a 5 s dig 177 -> 132 ms, a batch of
-1024 digs 0.33 -> 0.55 M steps/s).
+fdlibm kernels on [-pi/4, pi/4], so each copy XLA makes is short; both the
+single dig and the batch run faster for it (figures in ``docs/benchmarks.md``,
+"The single dig and its gradient").
 """
 
 from __future__ import annotations
@@ -33,10 +34,12 @@ def sincos(x):
     Accurate to about 1 ulp for ``|x| < 1e5`` rad in float64 (joint angles are a
     few rad). Not a general-purpose replacement. Its derivative is the exact
     one, ``(cos x, -sin x) dx``, by a custom rule, instead of the derivative
-    of the polynomials and of the quadrant selection (measured on the
-    checkpointed gradient of a 1 s dig, interleaved: 42.4 ms with neither
-    this rule nor that of ``dynamics.cholesky_solve_scalar``, 39.7 ms with
-    the solve's, 38.2 ms with both).
+    of the polynomials and of the quadrant selection: the exact rule is a
+    couple of multiplies where differentiating the arithmetic would carry
+    every step of the kernels into the tangent and reverse passes, and it
+    shortens the gradient of the dig, alone and more so together with the
+    rule of ``dynamics.cholesky_solve_scalar`` (``docs/benchmarks.md``, "The
+    single dig and its gradient").
     """
     return _sincos(x)
 

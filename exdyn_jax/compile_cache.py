@@ -1,8 +1,8 @@
 """A persistent cache of XLA compilations for the command-line tools.
 
-Compiling the closed-loop simulator and its derivatives takes seconds (the
-tuner's forward-mode simulation about 20 s on a 2-core CPU), while running it
-often takes less. JAX can keep compiled executables on disk, keyed by the
+Compiling the closed-loop simulator and its derivatives takes seconds, while
+running it often takes less (figures in ``docs/benchmarks.md``, "Compile times
+and the compilation cache"). JAX can keep compiled executables on disk, keyed by the
 program, the options and the device, so that the second ``exdyn`` run with the
 same shapes loads them instead of compiling again. The CLI turns this on; the
 library leaves the choice to the caller.

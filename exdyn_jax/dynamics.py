@@ -202,8 +202,9 @@ def adjugate_solve_scalar(D, b):
     recomputes the kernel's inputs in each, so :func:`cholesky_solve_scalar`
     (three roots, nine divisions) split each RK4 stage of the dig into 18
     kernels and about 2 970 scalar operations, the adjugate into 5 kernels
-    and about 930. Batched it is the slower one (the batch engine ran 5.7 ->
-    1.8 M steps/s with it): without those kernel boundaries XLA recomputes the
+    and about 930. Batched it is much the slower one (figures in
+    ``docs/benchmarks.md``, "Batched digs and Monte-Carlo throughput"):
+    without those kernel boundaries XLA recomputes the
     inertia matrix and the bias torques for every entry of the solution, and
     for a batch each recomputation costs a whole vector of work. The default
     machine's inertia matrix is well conditioned (condition number about

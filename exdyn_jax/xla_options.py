@@ -3,16 +3,16 @@
 XLA:CPU generates the code of each fused kernel with one of two emitters: the
 newer MLIR-based "fusion emitters" (the default in this jaxlib) or the older
 LLVM IR emitters. For this project's programs, a few hundred small fused
-kernels per simulator step, the older emitters compile a third to a half faster
-and give bit-identical results at the same run time (measured on this
-project's 2-core CPU, ``docs/benchmarks.md``: the 1 s dig's reverse-mode
-gradient compiles in 18 s instead of 34 s, the tuner's forward-mode simulation
-of 108 experiments in 8 s instead of 11 s).
+kernels per simulator step, the older emitters compile markedly faster and
+give bit-identical results at about the same run time: with so many small
+kernels, compilation is what a user waits for (figures in
+``docs/benchmarks.md``, "XLA:CPU options").
 
 The exception is the Monte-Carlo batch engine (:class:`montecarlo.engine.DigBatch`,
 built on :func:`exdyn_jax.simulation.simulate_batch`), whose long, wide kernels
-the newer emitters vectorise better: thousands of digs at once run 1.4
-(float64) to 2.3 (float32) times faster with them. Its chunks are compiled with
+the newer emitters vectorise better: with thousands of digs at once the run
+time, not the compile, is what counts, and it is clearly shorter with them
+(same section of the docs). Its chunks are compiled with
 :data:`BATCH_COMPILER_OPTIONS`, which overrides the process-wide flag for that
 program only (JAX accepts compiler options on top-level jits only, so a direct
 caller of ``simulate_batch`` gets the process's settings).
