@@ -10,11 +10,11 @@ from exdyn_jax.xla_options import fast_compile_xla_flags, use_fast_compile
 jax.config.update("jax_enable_x64", True)
 #: XLA:CPU flags of the tests alone, on top of the CLI's: skip LLVM's costly
 #: optimisation passes. Compilation is most of the suite's time on a clean
-#: clone; the dig's programs compile a quarter faster (forward 4.1 -> 3.2 s,
-#: checkpointed gradient 23-25 -> 16 s) and run 2-20 % slower, with the same
+#: clone, and the tests run each program only a few times, so compiling
+#: faster and running a little slower is the better trade here, with the same
 #: results to the bit (test_xla_options checks the dig; the gradient's check is
-#: benchmarks/bench_test_flags.py, figures in docs/benchmarks.md). Not for the
-#: product: there the run time counts.
+#: benchmarks/bench_test_flags.py; figures in docs/benchmarks.md, "XLA:CPU
+#: options"). Not for the product: there the run time counts.
 TEST_XLA_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
 
 
@@ -64,12 +64,13 @@ def true_machine(nominal):
 # --- the order of the modules
 
 #: The modules that take longest on a clean clone (cold compilation cache, two
-#: workers: 100-270 s each, measured 2026-12-19), longest first. With
+#: workers; docs/benchmarks.md, "The test suite"), longest first. With
 #: ``-n 2 --dist loadscope`` a module runs whole on one worker, in the order
 #: collected; in file-name order ``test_simulation.py``, its batch sibling and
-#: ``test_tuning.py`` came last. Measured on CI's clean clone, the order gained
-#: little (pytest 1082 -> 1072 s, inside the machine's run-to-run spread): it
-#: guards against a long module starting when the other worker is nearly done.
+#: ``test_tuning.py`` came last. On CI's clean clone the order gains little,
+#: less than the machine's run-to-run spread: it guards against a long module
+#: starting when the other worker is nearly done, which would leave one core
+#: idle for the whole of that module.
 LONGEST_FIRST = (
     "test_simulation.py", "test_montecarlo_run.py", "test_tuning.py", "test_identify_cli.py",
     "test_identification_simulation.py", "test_notebooks.py", "test_identification_momentum.py",

@@ -193,8 +193,9 @@ def test_regressor_per_sample_soil_matches_separate_batches(nominal, scen):
 @pytest.mark.slow
 def test_regressor_batch_compiles_once_for_every_length_and_soil_form(nominal, scen):
     """One compiled program serves every number of samples and a soil whose
-    leaves are shared or per sample (a held-out log of another length than
-    the training data cost 2.5 s of compilation before), with the same rows
+    leaves are shared or per sample (without that, a held-out log of another
+    length than the training data pays a compilation of its own for a few
+    milliseconds of work), with the same rows
     as one sample at a time; so do the joint torques."""
     q, qd, qdd, cut = R.random_states(nominal, 1500, seed=6, soil=scen.soil)
     forces = np.random.default_rng(6).normal(scale=1e5, size=(1500, 3))

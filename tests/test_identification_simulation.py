@@ -451,7 +451,8 @@ def test_window_jacobians_in_chunks_are_the_vmapped_ones():
     same values to the bit as all windows vmapped at once, in the windows'
     order, for a vmapped jvp through a scan like the windows' rollouts. (On
     the 60 s benchmark's 527 windows the two window-Jacobian programs agree
-    to the bit too; compiling them here would take half a minute.)"""
+    to the bit too; compiling those full programs here would cost more than
+    this small case, which checks the same rule.)"""
     def one(state, force, gain):
         def run(v):
             def step(x, f):
@@ -529,7 +530,8 @@ def test_optimistix_solver_reaches_the_true_friction(scen, sim, true_machine, tr
     optimistix solver reaches the true friction, as the block solver does on
     the full problem (``test_noise_free_dig_recovers_base_parameters_and_soil``;
     on this one they agree to 1e-10, measured; the block fit is not repeated
-    here: its own compilation costs 12-25 s)."""
+    here: its compiled loop is the costliest compilation of a fit,
+    docs/benchmarks.md, "(c) simulation error")."""
     log = make_log(scen, sim, nominal)
     win = split_windows(log, WINDOW)
     keep = np.arange(5)

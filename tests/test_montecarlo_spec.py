@@ -135,7 +135,8 @@ def test_draws_are_vectorised():
     smp = draw_samples(s, 100_000, 0)
     elapsed = time.perf_counter() - t0
     assert len(smp) == 100_000
-    # a Python loop per sample takes tens of seconds; the vectorised draw ~0.1 s
+    # the bound is loose for a loaded machine, yet a Python loop per sample, orders of
+    # magnitude slower than the vectorised draw, would exceed it
     assert elapsed < 3.0, elapsed
 
 

@@ -356,8 +356,8 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
     sequential executor) give the plain scan's results bit for bit, with a
     padded last chunk (1001 steps in chunks of 4), recorded or not, with
     sensor noise and delay (more input columns, smaller chunks). Two pairs of
-    programs (recorded without noise, summary only with it): each pair compiles
-    in 10-25 s on two cores."""
+    programs (recorded without noise, summary only with it), not more: each
+    pair is two full compilations of the dig."""
     from exdyn_jax.simulation import _chunk_rows, _reference_columns
 
     short = Reference(*[jnp.asarray(f[1000:2001]) for f in ref])
@@ -510,8 +510,9 @@ def grad_setup(scen, ref):
         jnp.asarray([scen.soil.k_s, scen.soil.eps]),
         jnp.asarray(np.stack([gains.kp, gains.kd])),
     )
-    # Reverse mode through the scan compiles slowly on CPU (~20 s a variant); skipping LLVM's
-    # expensive passes saves a quarter of it and changes no digit of the result.
+    # Reverse mode through the scan compiles slowly on CPU; skipping LLVM's expensive
+    # passes shortens that and changes no digit of the result (docs/benchmarks.md,
+    # "XLA:CPU options").
     grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True), static_argnums=4)
     vg = {
         ck: grad.lower(*p0, short, ck).compile(compiler_options={"xla_llvm_disable_expensive_passes": True})

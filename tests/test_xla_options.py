@@ -64,8 +64,9 @@ def test_applies_before_the_backend_starts_and_keeps_results_to_rounding():
     tests = _probe(XLA_FLAGS=" ".join(TEST_XLA_FLAGS))  # the test suite's setting (conftest)
     assert tests["applied"] and tests["flags"] == " ".join(TEST_XLA_FLAGS + FAST_COMPILE_FLAGS)
     # the same dig with either emitter, and without LLVM's costly passes: bit for bit on
-    # the machines before 2026-12-22; on that day's AMD EPYC the boom ram's force came
-    # out one unit in the last place apart, so rounding is what the test allows
+    # most machines, but on one AMD EPYC the boom ram's force came out one unit in the
+    # last place apart, so rounding is what the test allows (docs/benchmarks.md,
+    # "XLA:CPU options")
     values = [np.array([float.fromhex(v) for v in probe["q"]]) for probe in (fast, off, tests)]
     np.testing.assert_allclose(values[1], values[0], rtol=1e-14, atol=0)
     np.testing.assert_allclose(values[2], values[0], rtol=1e-14, atol=0)
