@@ -79,11 +79,11 @@ def make_data(cache: Path) -> list[Path]:
 def ident_segments(ident) -> np.ndarray:
     """The segment ids the pipeline gave the integral form (its samples between
     left-out ones, per log)."""
-    from identification.identify import _segments
+    from identification.identify import interval_segments
 
     keep = np.concatenate(ident.masks)
     log_index = np.concatenate([np.full(len(m), i) for i, m in enumerate(ident.masks)])
-    return _segments(keep, log_index)
+    return interval_segments(keep, log_index)
 
 
 def main() -> None:

@@ -2,8 +2,8 @@
 
 For the default robust set (108 joint-step experiments, 0.3 s at 1 kHz,
 float64), times each stage of the two programs of a tuning run: the primal
-simulation of the set (``tuning.experiments._simulate_steps``, what Nelder-Mead
-runs) and the forward-mode metrics and Jacobians (``tuning.tuner._metrics_and_jacobians``,
+simulation of the set (``tuning.experiments.simulate_steps``, what Nelder-Mead
+runs) and the forward-mode metrics and Jacobians (``tuning.tuner.metrics_and_jacobians``,
 what the tuner runs), then two calls of each compiled program.
 
     python benchmarks/bench_tune_compile.py [--xla-defaults]
@@ -34,9 +34,9 @@ def main() -> None:
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.soil import silty_clay_1996
     from tuning.baselines import second_order_design
-    from tuning.experiments import _simulate_steps, robust_experiments, step_contact
+    from tuning.experiments import simulate_steps, robust_experiments, step_contact
     from tuning.spec import TuningSpec
-    from tuning.tuner import _metrics_and_jacobians, search_space
+    from tuning.tuner import metrics_and_jacobians, search_space
 
     machine, soil = koivo1996(), silty_clay_1996()
     experiments = robust_experiments(machine, default_dig_plan(soil))
@@ -47,8 +47,8 @@ def main() -> None:
     print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device={jax.devices()[0].platform} float64 experiments={len(experiments)} steps/experiment=301")
     programs = [
-        ("primal (Nelder-Mead)", _simulate_steps, (machine, soil, contact, gains, experiments), dict(duration=0.3, rate=1000.0, substeps=1), {}),
-        ("forward-mode (tuner)", _metrics_and_jacobians, (machine, soil, contact, theta, experiments),
+        ("primal (Nelder-Mead)", simulate_steps, (machine, soil, contact, gains, experiments), dict(duration=0.3, rate=1000.0, substeps=1), {}),
+        ("forward-mode (tuner)", metrics_and_jacobians, (machine, soil, contact, theta, experiments),
          dict(space=gains.space, band=spec.band, late_after=spec.settling_time, duration=0.3, rate=1000.0),
          dict(band=spec.band, late_after=spec.settling_time)),
     ]

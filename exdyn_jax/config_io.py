@@ -1,7 +1,7 @@
 """TOML files for controller gains, soils and dig plans.
 
 Three small formats, each one table (plus optional ones), read with
-:mod:`tomllib` and written atomically (:mod:`exdyn_jax._io`). Every load is
+:mod:`tomllib` and written atomically (:mod:`exdyn_jax.io`). Every load is
 validated; a :class:`ConfigError` names the file and the field
 (``gains.toml: gains.kp[1]: must be non-negative, got -3.0``).
 
@@ -89,11 +89,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from exdyn_jax._io import atomic_write_text
+from exdyn_jax.io import atomic_write_text
 from exdyn_jax.controller import SPACES, Gains
 from exdyn_jax.reference import DigPlan, TrajectoryError, validate_plan
 from exdyn_jax.soil import AlekseevaSoil, FEESoil, SoilContact, ZeleninSoil
-from exdyn_jax.soil_classes import _MIN_WEDGE, PRESET_NAMES, soil_preset
+from exdyn_jax.soil_classes import MIN_WEDGE, PRESET_NAMES, soil_preset
 
 __all__ = [
     "ConfigError",
@@ -348,11 +348,11 @@ def _check_soil_whole(c: _Checker, soil) -> None:
     """Checks across fields: the FEE's failure wedge must exist."""
     if isinstance(soil, FEESoil):
         total = float(soil.rake) + float(soil.delta) + float(soil.phi)
-        if not total <= math.pi - _MIN_WEDGE:
+        if not total <= math.pi - MIN_WEDGE:
             c.fail(
                 "soil.rake",
                 f"rake + delta + phi = {math.degrees(total):.2f} deg leaves no failure wedge "
-                f"(at most {180.0 - math.degrees(_MIN_WEDGE):.0f} deg)",
+                f"(at most {180.0 - math.degrees(MIN_WEDGE):.0f} deg)",
             )
 
 

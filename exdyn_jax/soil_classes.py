@@ -56,6 +56,7 @@ from exdyn_jax.soil import (
 
 __all__ = [
     "DEFAULT_CUTTING_ANGLE",
+    "MIN_WEDGE",
     "DEFAULT_RAKE",
     "KS_PER_BLOW",
     "MODEL_PROPERTIES",
@@ -204,7 +205,7 @@ PRESET_NAMES: tuple[str, ...] = (*SOIL_CLASSES, "silty_clay_1996")
 
 # smallest admissible FEE wedge: as rake + delta + phi approaches pi the wedge
 # degenerates (McKyes' Den vanishes for every failure angle) and the force diverges
-_MIN_WEDGE = math.radians(5.0)
+MIN_WEDGE = math.radians(5.0)
 
 
 # ----------------------------------------------------------------------------- building soils
@@ -249,13 +250,13 @@ def _check_wedge(v: Mapping[str, Any]):
         total = np.asarray(v["rake"], float) + np.asarray(v["delta"], float) + np.asarray(v["phi"], float)
     except jax.errors.TracerArrayConversionError:
         return
-    bad = np.flatnonzero(~(np.atleast_1d(total) <= math.pi - _MIN_WEDGE))
+    bad = np.flatnonzero(~(np.atleast_1d(total) <= math.pi - MIN_WEDGE))
     if bad.size:
         i = bad[0]
         where = f"[{i}]" if np.ndim(total) else ""
         raise ValueError(
             f"FEE soil: rake + delta + phi{where} = {math.degrees(float(np.atleast_1d(total)[i])):.2f} deg leaves no "
-            f"failure wedge; it must be at most {180.0 - math.degrees(_MIN_WEDGE):.0f} deg"
+            f"failure wedge; it must be at most {180.0 - math.degrees(MIN_WEDGE):.0f} deg"
         )
 
 

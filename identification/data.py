@@ -54,7 +54,7 @@ import numpy as np
 from scipy.interpolate import make_interp_spline, make_smoothing_spline
 from scipy.signal import savgol_filter
 
-from exdyn_jax._pytree import pytree_dataclass
+from exdyn_jax.pytree import pytree_dataclass
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine, MachineError, load_machine
 from exdyn_jax.messages import shown

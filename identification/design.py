@@ -72,8 +72,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from exdyn_jax._io import atomic_write_bytes, atomic_write_text
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.io import atomic_write_bytes, atomic_write_text
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.messages import shown
 from exdyn_jax.rams import ram_force_limits, ram_forces_for_torques, ram_lengths

@@ -84,7 +84,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine

@@ -3,8 +3,9 @@ notebook and the example logs shipped with the package.
 
 A *truth* is a machine perturbed from a nominal one (every inertial and friction
 constant scaled by its own factor) and an Alekseeva soil; :func:`record_digs`
-digs with it through ``exdyn dig --record`` (the same code a user runs), once
-per cut depth, so that each log is a plain recorded-dig folder:
+digs with it as ``exdyn dig --record`` does (the same code,
+:mod:`exdyn_jax.dig_run`), once per cut depth, so that each log is a plain
+recorded-dig folder:
 ``record.csv`` + ``record.json`` (the noisy sensor log), ``true_machine.toml``
 and ``true_soil.toml`` (the truth the fit should find).
 """
@@ -110,7 +111,8 @@ def record_digs(
     names: Sequence[str] | None = None,
     keep_figures: bool = False,
 ) -> list[Path]:
-    """Dig once per soil with ``machine`` through ``exdyn dig --record``.
+    """Dig once per soil with ``machine`` as ``exdyn dig --record`` does
+    (:mod:`exdyn_jax.dig_run`: the same run and the same files).
 
     Args:
         out_dir: folder; dig ``i`` goes to ``out_dir/names[i]`` (default
@@ -118,8 +120,8 @@ def record_digs(
         machine: the true machine (written as ``true_machine.toml``).
         soils: one Alekseeva soil per dig (its ``h`` sets the cut depth of the
             built-in plan), or None for a run in free air.
-        waypoints: per dig, an edge-path CSV (``exdyn dig --waypoints``) to
-            follow instead of the plan, or None.
+        waypoints: per dig, an edge-path CSV (as ``exdyn dig --waypoints``
+            reads) to follow instead of the plan, or None.
         record_rate: sensor-log rate, Hz (must divide ``rate``).
         encoder_noise: joint-angle noise, rad. pressure_noise: relative.
         rate: controller rate, Hz; the ram forces are held over each control
@@ -133,45 +135,40 @@ def record_digs(
         The paths of the ``record.csv`` files, in order.
 
     Raises:
-        RuntimeError: a dig failed (its command line and exit status).
+        RuntimeError: a dig diverged.
+        ReachError, TrajectoryError: a planned path the machine cannot follow.
     """
-    from exdyn_jax.cli import main
-    from exdyn_jax.config_io import save_soil
-    from exdyn_jax.machine import save_machine
+    from exdyn_jax.dig_run import SensorLog, default_dig, dig_summary, float64, summary_document, write_dig
+    from exdyn_jax.io import write_folder
+    from exdyn_jax.reference import load_path_csv
+    from exdyn_jax.scenario import run_scenario
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = [f"dig{i}" for i in range(len(soils))] if names is None else list(names)
     if len(names) != len(soils):
         raise ValueError(f"record_digs: {len(names)} names for {len(soils)} soils")
-    machine_file = out / ".true_machine.toml"
-    save_machine(machine, machine_file)
     paths = []
     waypoints = [None] * len(soils) if waypoints is None else list(waypoints)
     for i, (name, soil) in enumerate(zip(names, soils)):
-        soil_file = out / f".{name}_soil.toml"
-        if soil is not None:
-            save_soil(soil_file, soil)
-        # each dig's own folder, replaced when this is run again (regenerating the example)
-        argv = ["dig", "--machine", str(machine_file), "--soil", str(soil_file) if soil is not None else "none", "--record",
-                "--out", str(out / name), "--overwrite", "--no-progress",
-                "--record-rate", f"{record_rate:g}", "--encoder-noise", f"{encoder_noise:g}",
-                "--pressure-noise", f"{pressure_noise:g}", "--rate", f"{rate:g}", "--substeps", str(substeps), "--seed", str(seed + i)]
-        if duration is not None:
-            argv += ["--duration", f"{duration:g}"]
-        if waypoints[i] is not None:
-            argv += ["--waypoints", str(waypoints[i])]
-        status = main(argv)
-        soil_file.unlink(missing_ok=True)
-        if status != 0:
-            raise RuntimeError(f"record_digs: 'exdyn {' '.join(argv)}' exited with {status}")
+        record = SensorLog(rate=record_rate, encoder_noise=encoder_noise, pressure_noise=pressure_noise, seed=seed + i)
+        with float64():
+            path = load_path_csv(waypoints[i]) if waypoints[i] is not None else None
+            run = default_dig(machine, soil, path=path, rate=rate, substeps=substeps, duration=duration,
+                              machine_label=machine.name, soil_label=f"{name} soil", record=record)
+            ref, result, timing = run_scenario(run.scenario, reference=run.reference)
+            summary = dig_summary(run, result)
+        if summary["diverged"]:
+            raise RuntimeError(f"record_digs: dig {name} diverged at t = {summary['divergence_time_s']:.4f} s")
+        doc = summary_document(run, summary, timing)
         d = out / name
+        # each dig's own folder, replaced when this is run again (regenerating the example)
+        write_folder(d, lambda tmp: write_dig(tmp, run, ref, result, doc, record=record))
         if not keep_figures:
             for p in d.iterdir():
                 if p.suffix == ".png" or p.name in ("dig.csv", "dig.json", "gains.toml", "summary.json"):
                     p.unlink()
         paths.append(d / "record.csv")
-    machine_file.unlink()
     return paths
 
 
@@ -179,7 +176,7 @@ def excitation_waypoints(path: str | os.PathLike, machine: Machine, *, duration:
     """Design an exciting trajectory for ``machine``
     (:func:`identification.design.design_excitation`) and write its edge path
     (``t, x, z, phi``) to ``path`` for ``exdyn dig --waypoints``."""
-    from exdyn_jax._io import atomic_write_text
+    from exdyn_jax.io import atomic_write_text
     from identification.design import design_excitation, edge_path
 
     design = design_excitation(machine, duration=duration, seed=seed, **options)

@@ -155,7 +155,7 @@ def _select(stacked, mask):
     )
 
 
-def _edge_speed(machine: Machine, q, qd) -> np.ndarray:
+def edge_speed(machine: Machine, q, qd) -> np.ndarray:
     """``(N,)`` speed of the bucket edge, m/s, at ``q``, ``qd`` ``(N, 3)``."""
     vel = edge_kinematics(machine, q, qd)[1]
     return np.hypot(vel[:, 0], vel[:, 1])
@@ -169,7 +169,7 @@ def _dilate(mask: np.ndarray, half: int) -> np.ndarray:
 
 def _stalled(machine: Machine, log: DigLog, stall_speed: float) -> np.ndarray:
     """``(N,)`` bool: the edge is in the soil and slower than ``stall_speed`` (m/s)."""
-    speed = _edge_speed(machine, log.q, log.qd)
+    speed = edge_speed(machine, log.q, log.qd)
     return log.engaged & (speed < stall_speed)
 
 
@@ -319,7 +319,7 @@ def _hold_period(log: DigLog) -> float:
     return 1.0 / float(rate)
 
 
-def _segments(keep: np.ndarray, log_index: np.ndarray) -> np.ndarray:
+def interval_segments(keep: np.ndarray, log_index: np.ndarray) -> np.ndarray:
     """Segment ids of the kept samples: a new segment at each left-out sample
     and at each new log, so that no integral-form interval spans either."""
     idx = np.flatnonzero(keep)
@@ -688,7 +688,7 @@ def identify(
         holds = [_log_hold(log, hold) for log in train]
         periods = np.asarray([_hold_period(log) for log in train])
         rows = integral_rows(machine, used.t, used.q, used.qd, used.ram_force, soil=ls_kwargs["soil"], contact=ls_kwargs["contact"],
-                             cut_length=ls_kwargs["cut_length"], interval=interval, segments=_segments(keep, data.log_index),
+                             cut_length=ls_kwargs["cut_length"], interval=interval, segments=interval_segments(keep, data.log_index),
                              hold=np.asarray(holds, object)[used.log_index], hold_period=periods[used.log_index])
         ls_kwargs.update(rows=rows)
         timing_notes.update(interval_samples=interval, hold=sorted(set(holds)))
@@ -911,6 +911,8 @@ def _base_from_physical(machine: Machine, result, B: np.ndarray, soil, n_digs):
 
 
 __all__ = [
+    "edge_speed",
+    "interval_segments",
     "DEFAULT_STALL_SPEED",
     "FIT_GROUPS",
     "METHODS",

@@ -73,6 +73,7 @@ from identification.regressor import (
 from identification.sample_chunks import in_chunks
 
 __all__ = [
+    "ram_torque_batch",
     "HOLDS",
     "momentum_regressors",
     "IntegralRows",
@@ -177,7 +178,9 @@ def interval_bounds(segments, interval: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @jax.jit
-def _ram_torque_batch(machine: Machine, part):
+def ram_torque_batch(machine: Machine, part):
+    """``(Gamma^T, Gamma^T f)`` of each sample of ``part = (q, f)``: the ram
+    Jacobians and the joint torques of the ram forces ``f``."""
     q, f = part
     gamma = jax.vmap(lambda qq: ram_jacobian(machine, qq).T)(q)  # (N, 3, 3)
     return gamma, jnp.einsum("nij,nj->ni", gamma, f)
@@ -190,7 +193,7 @@ def ram_torques_and_jacobians(machine: Machine, q, ram_forces) -> tuple[np.ndarr
     ``N`` (:mod:`identification.sample_chunks`)."""
     dtype = jnp.result_type(float)
     q, f = np.asarray(q, dtype), np.asarray(ram_forces, dtype)
-    return in_chunks(_ram_torque_batch, machine, (q, f), q.shape[0])
+    return in_chunks(ram_torque_batch, machine, (q, f), q.shape[0])
 
 
 def integral_rows(

@@ -85,7 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.messages import shown
 from exdyn_jax.names import JOINT_NAMES

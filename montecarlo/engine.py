@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._pytree import replace
+from exdyn_jax.pytree import replace
 from exdyn_jax.controller import Controller
 from exdyn_jax.machine import Machine
 from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference
@@ -107,7 +107,7 @@ def cast_tree(tree, dtype):
 def reference_flags(machine: Machine, ref: Reference):
     """``True`` where a reference leaves the reach, the joint limits or the
     strokes at any sample (traceable; the CLI raises for the base plan instead)."""
-    from exdyn_jax.reference import _reach_and_strokes
+    from exdyn_jax.reference import reach_and_strokes as _reach_and_strokes
 
     c3, lengths = _reach_and_strokes(machine, ref.cartesian, ref.q)
     lo, hi = jnp.asarray(machine.joints.lower), jnp.asarray(machine.joints.upper)

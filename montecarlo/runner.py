@@ -27,7 +27,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from exdyn_jax._io import atomic_write_text
+from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
 from montecarlo.engine import OUTPUTS, DigBase, DigBatch, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict

@@ -64,9 +64,9 @@ from scipy.stats import truncnorm
 
 from exdyn_jax.soil import SOIL_MODELS
 
-# _MIN_WEDGE: the FEE's smallest failure wedge, the same bound make_soil applies
+# MIN_WEDGE: the FEE's smallest failure wedge, the same bound make_soil applies
 from exdyn_jax.soil_classes import (
-    _MIN_WEDGE,
+    MIN_WEDGE,
     DEFAULT_RAKE,
     MODEL_PROPERTIES,
     SOIL_CLASSES,
@@ -125,7 +125,7 @@ MODEL_USES: Mapping[str, frozenset[str]] = {
 }
 # the FEE needs a failure wedge: rake + delta + phi <= pi - its smallest wedge
 # (checked with the default rake; a run that changes the rake is the engine's business)
-_FEE_MAX_PHI_DELTA = math.pi - DEFAULT_RAKE - _MIN_WEDGE
+_FEE_MAX_PHI_DELTA = math.pi - DEFAULT_RAKE - MIN_WEDGE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -506,7 +506,7 @@ def _check_fee_wedge(spec: MonteCarloSpec, pre: str) -> None:
         raise SpecError(
             f"{pre}{entry}: with the fee model, phi + delta can reach {math.degrees(phi_hi + delta_hi):.1f} deg in {c}; "
             f"the FEE needs rake ({math.degrees(DEFAULT_RAKE):.0f} deg) + phi + delta <= "
-            f"{math.degrees(math.pi - _MIN_WEDGE):.0f} deg, i.e. phi + delta <= {math.degrees(_FEE_MAX_PHI_DELTA):.1f} deg"
+            f"{math.degrees(math.pi - MIN_WEDGE):.0f} deg, i.e. phi + delta <= {math.degrees(_FEE_MAX_PHI_DELTA):.1f} deg"
         )
 
 

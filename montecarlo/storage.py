@@ -8,7 +8,7 @@ float exactly (CSV writes 17 significant digits). A run folder holds::
     chunks/chunk-000000.*    one file per chunk, written as soon as it is done
 
 Every file goes through a temporary file and ``os.replace``
-(:mod:`exdyn_jax._io`), so a chunk file that exists is complete: resuming only
+(:mod:`exdyn_jax.io`), so a chunk file that exists is complete: resuming only
 needs to look for them.
 """
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from exdyn_jax._io import atomic_write_bytes, atomic_write_text
+from exdyn_jax.io import atomic_write_bytes, atomic_write_text
 from montecarlo.engine import FLAGS
 
 FORMATS = ("auto", "parquet", "csv")

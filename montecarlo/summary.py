@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 from scipy import stats as _stats
 
-from exdyn_jax.plotting import DPI, _new_figure, save_figure
+from exdyn_jax.plotting import DPI, save_figure
+from exdyn_jax.plotting import new_figure as _new_figure
 from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES
 

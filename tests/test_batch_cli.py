@@ -172,7 +172,7 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
     a Ctrl-C landing there must still end the run."""
     import gc
 
-    import montecarlo.cli
+    from exdyn_jax.cli import montecarlo as montecarlo_verb
 
     def callback(phase, info):
         if phase == "start":
@@ -185,7 +185,7 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
         time.sleep(5)  # the run going on
         return 0
 
-    monkeypatch.setattr(montecarlo.cli, "run", run)
+    monkeypatch.setattr(montecarlo_verb, "run", run)
     out = tmp_path / "mc"
     t0 = time.perf_counter()
     assert main(["montecarlo", "--out", str(out)]) == 130

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exdyn_jax import cli
+from exdyn_jax import cli, dig_run
+from exdyn_jax.cli import common
+from exdyn_jax.cli import dig as dig_verb
 from exdyn_jax.config_io import load_gains, load_soil, save_gains
 from exdyn_jax.machine import koivo1996, load_machine, save_machine
 from exdyn_jax.records import read_record
@@ -64,7 +66,7 @@ def dig(tmp_path_factory):
 
 
 def test_gain_choices_match_scenario():
-    assert cli.GAIN_CHOICES == GAIN_CHOICES and cli.PAPER_MSE == PAPER_MSE
+    assert dig_verb.GAIN_CHOICES == GAIN_CHOICES and dig_verb.PAPER_MSE == PAPER_MSE
 
 
 def test_dig_writes_every_file_and_a_finite_summary(dig):
@@ -212,7 +214,7 @@ def test_rerun_without_overwrite_is_refused(dig):
     # an empty folder is not an earlier run
     empty = out.parent / "empty"
     empty.mkdir()
-    assert cli.check_out(empty, overwrite=False) is None
+    assert common.check_out(empty, overwrite=False) is None
 
 
 def test_divergence_exits_1_and_still_writes(tmp_path):
@@ -340,15 +342,15 @@ def test_input_errors_exit_2_and_write_nothing(tmp_path, case):
 
 def test_gains_reading_names_the_other_reading_and_its_doc():
     root = Path(__file__).resolve().parents[1]
-    readings = {name: cli.gains_reading(name, "torque") for name in GAIN_CHOICES}
+    readings = {name: dig_run.gains_reading(name, "torque") for name in GAIN_CHOICES}
     for name, r in readings.items():
-        assert (root / cli.PAPER_EXPERIMENT_DOC).is_file()
-        assert cli.PAPER_EXPERIMENT_DOC in r["other"]
+        assert (root / dig_run.PAPER_EXPERIMENT_DOC).is_file()
+        assert dig_run.PAPER_EXPERIMENT_DOC in r["other"]
         # the option that gives the other reading of the printed gains
         other = "paper-acceleration" if name == "paper-torque" else "paper-torque"
         assert f"--gains {other}" in r["other"], (name, r)
     assert "reproduces the paper" in readings["paper-torque"]["reading"].replace("paper's figure", "paper")
-    assert "not the paper's" in cli.gains_reading("mine.toml", "acceleration")["reading"]
+    assert "not the paper's" in dig_run.gains_reading("mine.toml", "acceleration")["reading"]
 
 
 def test_no_verb_exits_2():

@@ -199,14 +199,14 @@ def test_regressor_batch_compiles_once_for_every_length_and_soil_form(nominal, s
     R.regressor_batch(nominal, q[:7], qd[:7], qdd[:7], soil=scen.soil, contact=scen.contact, cut_length=cut[:7])
     joint_torques(nominal, q[:7], forces[:7])
     before = R._regressor_batch._cache_size()
-    from identification.momentum import _ram_torque_batch
-    torques_before = _ram_torque_batch._cache_size()
+    from identification.momentum import ram_torque_batch
+    torques_before = ram_torque_batch._cache_size()
     h = np.where(np.arange(1500) % 2 == 0, scen.soil.h, 0.3)
     Y = np.asarray(R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h), contact=scen.contact,
                                      cut_length=cut))  # two chunks, the second padded
     Y_one = np.asarray(R.regressor_batch(nominal, q[:1], qd[:1], qdd[:1], soil=scen.soil, contact=scen.contact, cut_length=cut[:1]))
     tau = joint_torques(nominal, q, forces)
-    assert R._regressor_batch._cache_size() == before and _ram_torque_batch._cache_size() == torques_before
+    assert R._regressor_batch._cache_size() == before and ram_torque_batch._cache_size() == torques_before
     assert Y.shape == (1500, 3, 21) and tau.shape == (1500, 3)
     for k in (0, 1, 1023, 1024, 1499):
         soil_k = dataclasses.replace(scen.soil, h=h[k])

@@ -117,7 +117,7 @@ def test_fitted_files_are_usable(ls_run, tmp_path):
 def test_fitted_contact_leaves_out_free_air_and_differing_ground_lines():
     import dataclasses
 
-    from identification.cli import fitted_contact
+    from exdyn_jax.cli.identify import fitted_contact
     from identification.data import load_logs
     from exdyn_jax.machine import koivo1996
 
@@ -454,7 +454,7 @@ def test_simulation_windows_leave_out_stalls_and_switches():
     from identification import simulation_error as S
     from identification.data import load_logs, select_windows, split_windows
     from exdyn_jax.rams import ram_force_limits
-    from identification.identify import DEFAULT_STALL_SPEED, DEFAULT_SWITCH_FRACTION, _edge_speed, simulation_window_mask
+    from identification.identify import DEFAULT_STALL_SPEED, DEFAULT_SWITCH_FRACTION, edge_speed, simulation_window_mask
 
     machine = koivo1996()
     logs = load_logs(example_logs(), machine=machine)
@@ -470,7 +470,7 @@ def test_simulation_windows_leave_out_stalls_and_switches():
         log = logs[int(win.log_index[w])]
         half = max((log.smoothing.window_samples or 1) // 2, 1)
         a, b = int(win.start[w]) - half, int(win.start[w]) + m + half
-        speed = np.asarray(_edge_speed(machine, log.q, log.qd))[max(a, 0):b]
+        speed = np.asarray(edge_speed(machine, log.q, log.qd))[max(a, 0):b]
         stalled = bool(np.any(np.asarray(log.engaged)[max(a, 0):b] & (speed < DEFAULT_STALL_SPEED)))
         assert stall_only[w] == (not stalled), w
         force = np.asarray(log.ram_force)[int(win.start[w]):int(win.start[w]) + m]
@@ -544,7 +544,7 @@ def _legend_texts(ax):
 def test_angles_figure_shows_measured_on_top_and_names_the_held_out_log():
     from types import SimpleNamespace
 
-    from identification.cli import plot_angles
+    from exdyn_jax.cli.identify import plot_angles
 
     t = np.linspace(0.0, 1.0, 21)
     q = np.stack([np.sin(t), np.cos(t), t], axis=1)
@@ -560,7 +560,7 @@ def test_angles_figure_shows_measured_on_top_and_names_the_held_out_log():
 
 @pytest.mark.parametrize("per_dig", [False, True])
 def test_soil_figure_has_units_the_held_out_dig_and_an_honest_title(per_dig):
-    from identification.cli import plot_soil
+    from exdyn_jax.cli.identify import plot_soil
 
     products = {"k_p k_s": 6.8e4, "k_p mu N": 6.8e2, "k_p eps": 4.5e4}
     entries = [{"label": f"dig_h{h}", "kind": "fit", "products": products,

@@ -405,16 +405,16 @@ def test_packed_constants_change_nothing(scen, ref):
 
 
 def test_pack_round_trip():
-    """``_packed.pack``/``unpack``: leaves across chunk boundaries, two float
+    """``packed.pack``/``unpack``: leaves across chunk boundaries, two float
     dtypes kept apart, integer and boolean leaves passed through."""
-    from exdyn_jax import _packed
+    from exdyn_jax import packed
 
     tree = {"a": jnp.arange(5.0), "b": (jnp.float32(2.5), jnp.arange(6, dtype=jnp.int32)), "c": jnp.ones((3, 2)), "d": jnp.bool_(True),
             "e": jnp.float64(-1.0)}
-    vectors, others, layout = _packed.pack(tree, chunk=4)
+    vectors, others, layout = packed.pack(tree, chunk=4)
     assert set(vectors) == {"float64", "float32"} and all(v.shape[0] <= 4 for vs in vectors.values() for v in vs)
     assert sum(v.shape[0] for v in vectors["float64"]) == 5 + 6 + 1
-    back = _packed.unpack(vectors, others, layout)
+    back = packed.unpack(vectors, others, layout)
     for x, y in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
         assert np.asarray(x).dtype == np.asarray(y).dtype and np.shape(x) == np.shape(y)
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.controller import Controller, Gains, nominal_machine
 from exdyn_jax.closed_form import closed_form_gravity, closed_form_mass_matrix
 from exdyn_jax.kinematics import inverse_kinematics, tip_position
@@ -375,7 +375,10 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
 
 
 @functools.partial(jax.jit, static_argnames=("duration", "rate", "substeps"))
-def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int):
+def simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int):
+    """The step responses of every experiment of ``experiments`` with ``gains``,
+    ``duration`` s at ``rate`` Hz (``substeps`` RK4 steps per period): the
+    primal simulation that the derivative-free tuner runs."""
     n = int(round(duration * rate)) + 1
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=jnp.result_type(experiments.q_operating))
     run = functools.partial(_one_step, machine, soil, contact, gains, rate=rate, n=n, substeps=substeps)
@@ -414,10 +417,11 @@ def simulate_steps(
         raise ExperimentError(f"duration and rate must be positive, got {duration} s and {rate} Hz")
     if len(experiments) == 0:
         raise ExperimentError("experiments: the set is empty")
-    return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
+    return simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
 
 
 __all__ = [
+    "simulate_steps",
     "DEFAULT_STEP_SIZES",
     "JOINT_NAMES",
     "ExperimentError",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from exdyn_jax.plotting import DPI, _finish, _new_figure
+from exdyn_jax.plotting import DPI, new_figure, save_figure
 from tuning.experiments import JOINT_NAMES, StepExperiments
 from tuning.spec import TuningSpec
 
@@ -27,7 +27,7 @@ def plot_step_responses(t, experiments: StepExperiments, y_before, y_after, targ
     yb = np.asarray(y_before, float) / np.asarray(target, float)[:, None]
     ya = np.asarray(y_after, float) / np.asarray(target, float)[:, None]
     joints = sorted(set(experiments.joint))
-    fig = _new_figure((4.2 * len(joints), 3.6))
+    fig = new_figure((4.2 * len(joints), 3.6))
     axes = fig.subplots(1, len(joints), squeeze=False)[0]
     nominal = np.asarray(experiments.nominal, bool)
     for ax, j in zip(axes, joints):
@@ -49,4 +49,6 @@ def plot_step_responses(t, experiments: StepExperiments, y_before, y_after, targ
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("response / final value")
     axes[-1].legend(fontsize=7, loc="lower right")
-    return _finish(fig, path, dpi)
+    if path is not None:
+        save_figure(fig, path, dpi)
+    return fig

@@ -194,7 +194,10 @@ def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, 
 
 
 @functools.partial(jax.jit, static_argnames=("space", "duration", "rate"))
-def _metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float, rate: float):
+def metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float, rate: float):
+    """The step-response metrics of every experiment at the design ``theta``,
+    with their Jacobians in ``theta`` (forward mode): what the tuner's
+    Gauss-Newton steps are built from."""
     n = int(round(duration * rate)) + 1
     onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
     f = functools.partial(_experiment_metrics, machine, soil, contact, theta, space, band, late_after, rate, n)
@@ -439,7 +442,7 @@ def tune(
 
     def evaluate(th) -> _Evaluation:
         nonlocal compile_time
-        jac, aux = _metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration, options.rate)
+        jac, aux = metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration, options.rate)
         metrics, y, target, ratio, diverged = aux
         y, target = np.asarray(y), np.asarray(target)
         exact = exact_metrics(t, y, target, band=spec.band)
@@ -569,4 +572,4 @@ def tune(
     )
 
 
-__all__ = ["evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]

@@ -13,7 +13,7 @@ sidecar's ``extra_columns`` and ``units``.
 :func:`import_logs` does this for several logs, entirely in memory, so that
 every error is raised before anything is written; :func:`write_imports` then
 writes the digs and ``import_report.json`` into a folder atomically (through a
-temporary sibling folder, :func:`exdyn_jax._io.write_folder`).
+temporary sibling folder, :func:`exdyn_jax.io.write_folder`).
 """
 
 from __future__ import annotations
@@ -276,7 +276,7 @@ def import_logs(paths: Sequence[str | os.PathLike], mapping: LogMapping, *, mach
 def write_imports(logs: Sequence[ImportedLog], out: str | os.PathLike) -> list[Path]:
     """Write every dig (``<name>.csv`` + ``.json``) and ``import_report.json``
     into ``out``, all or nothing; returns the CSV paths in ``out``."""
-    from exdyn_jax._io import atomic_write_text, write_folder
+    from exdyn_jax.io import atomic_write_text, write_folder
 
     out = Path(out)
     report = {"logs": [log.report for log in logs]}

@@ -1,14 +1,15 @@
-"""Atomic file writes: a reader never sees a half-written output."""
+"""Atomic file writes (a reader never sees a half-written output) and strict-JSON values."""
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "current_umask", "write_folder"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "current_umask", "json_safe", "write_folder"]
 
 
 def current_umask() -> int:
@@ -67,3 +68,14 @@ def write_folder(out: str | os.PathLike, writer: Callable[[Path], None]) -> list
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def json_safe(x):
+    """Non-finite floats as None (strict JSON); tuples as lists."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

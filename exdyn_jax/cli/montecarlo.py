@@ -1,6 +1,6 @@
 """``exdyn montecarlo``: many digs over sampled soil conditions, chunked, sharded, resumable.
 
-Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ DESCRIPTION = (
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
     """Add the ``montecarlo`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
-    from exdyn_jax.cli import integer_type
+    from exdyn_jax.cli.common import integer_type
     from exdyn_jax.names import GAIN_CHOICES
 
     # draw_samples takes seeds of 64 bits
@@ -85,7 +85,7 @@ def _setup_devices(args) -> None:
     import jax
     from jax._src import xla_bridge
 
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     dist = [args.coordinator, args.num_processes, args.process_id]
     if any(v is not None for v in dist) and not all(v is not None for v in dist):
@@ -110,12 +110,14 @@ def _prepare(args):
     """Check every input; build the base scenario and the spec. Raises UsageError naming the option."""
     import numpy as np
 
-    from exdyn_jax.cli import (
+    from exdyn_jax.cli.common import (
         UsageError,
-        _check_out,
-        _existing_file,
         gains_option,
         machine_option,
+    )
+    from exdyn_jax.cli.common import (
+        check_out as _check_out,
+        existing_file as _existing_file,
     )
     from exdyn_jax.config_io import ConfigError, load_plan, load_soil
     from exdyn_jax.controller import Controller
@@ -261,7 +263,7 @@ def interrupted(args, argv: list[str]) -> str:
 
 def run(args) -> int:
     """Run ``exdyn montecarlo``; returns the exit status."""
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     import jax  # no backend yet: _setup_devices configures it
 

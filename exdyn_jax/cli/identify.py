@@ -1,7 +1,6 @@
-"""``exdyn identify``: fit a machine and soil to recorded digs, and ``exdyn excite``:
-design an exciting trajectory to record.
+"""``exdyn identify``: fit a machine and soil to recorded digs.
 
-Registered as verbs of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`).
 """
 
 from __future__ import annotations
@@ -15,6 +14,9 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+__all__ = ["DESCRIPTION", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "fitted_contact", "plot_angles", "plot_soil",
+           "run", "sim_window", "soil_entries"]
 
 DESCRIPTION = (
     "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
@@ -46,38 +48,14 @@ DESCRIPTION = (
     "Exit status: 0 done, 1 the fit failed numerically (nothing written), 2 bad input (nothing written)."
 )
 
-EXCITE_DESCRIPTION = (
-    "Design a periodic exciting joint trajectory (a Fourier series per joint, in free air) that\n"
-    "minimises the condition number of the column-scaled base regressor, within the joint, stroke and\n"
-    "ram-force limits, by gradient descent through the same regressor code. Record this motion on\n"
-    "the machine to identify its inertial and friction parameters well.\n\n"
-    "Writes into --out: excitation.csv (t, angles, rates, accelerations, ram lengths and forces),\n"
-    "excitation.json (condition numbers before and after, options, limit margins), excitation.png,\n"
-    "and excitation_path.csv, the bucket-edge path as waypoints: 'exdyn dig --soil none --waypoints\n"
-    "excitation_path.csv --record --out runs/excitation' records it in simulation. An --out that\n"
-    "exists and is not empty is refused unless --overwrite.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
-)
-
-
 MIN_PRIOR_WIDTH = 1e-6
 MIN_CUTOFF_HZ = 0.01
-EXCITE_MIN_SAMPLES = 8  # identification.design: 3 N regressor rows must exceed its 15 columns
-# the design holds the regressor of every sample and its gradient in memory: a
-# bound that a typo meets before the machine's memory does
-EXCITE_MAX_SAMPLES = 1e6
 
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
-    """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
-    from exdyn_jax.cli import number_type
+    """Add the ``identify`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.cli.common import number_type
 
-    # the design's own limits (identification.design), checked while parsing so
-    # that a bad value is a usage error before anything compiles
-    margin = number_type("a fraction in [0, 0.5)", lambda v: 0 <= v < 0.5)
-    harmonics = number_type("an integer >= 2 (the trajectory starts at rest, which ties the first harmonic)",
-                            lambda v: v >= 2, int)
-    seed = number_type("a non-negative integer", lambda v: v >= 0, int)
     # narrower priors than this overflow the prior term's weight (1 / width^2)
     # in the fit's float64 arithmetic, and pin the constants anyway
     prior_width = number_type(f"a relative width of at least {MIN_PRIOR_WIDTH:g}", lambda v: v >= MIN_PRIOR_WIDTH)
@@ -153,20 +131,6 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--no-figures", action="store_true", help="skip the figures")
     g.add_argument("--no-progress", action="store_true", help="no progress messages")
 
-    e = verbs.add_parser("excite", help="design an exciting trajectory for identification", description=EXCITE_DESCRIPTION,
-                         formatter_class=formatter)
-    e.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
-    e.add_argument("--duration", type=positive, default=10.0, metavar="S", help="length of the trajectory, s (one period)")
-    e.add_argument("--sample-rate", type=positive, default=100.0, metavar="HZ", help="sample rate of the design and of excitation.csv")
-    e.add_argument("--harmonics", type=harmonics, default=5, metavar="N", help="Fourier harmonics per joint")
-    e.add_argument("--steps", type=positive_int, default=1000, metavar="N", help="optimiser steps (Adam)")
-    e.add_argument("--starts", type=positive_int, default=1, metavar="N", help="random starts (the best is kept)")
-    e.add_argument("--margin", type=margin, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
-    e.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
-    e.add_argument("--out", default="runs/excite", metavar="DIR",
-                   help="output folder; one that exists and is not empty is refused unless --overwrite")
-    e.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing an earlier run's files")
-    e.add_argument("--no-progress", action="store_true", help="no progress messages")
     return p
 
 
@@ -174,7 +138,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
 
 
 def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     items = tuple(x.strip() for x in text.split(",") if x.strip())
     bad = [x for x in items if x not in allowed]
@@ -184,7 +148,7 @@ def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def _prior_soil(text: str):
-    from exdyn_jax.cli import UsageError, _existing_file
+    from exdyn_jax.cli.common import UsageError, existing_file
     from exdyn_jax.config_io import ConfigError, load_soil
     from exdyn_jax.soil import AlekseevaSoil
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
@@ -193,7 +157,7 @@ def _prior_soil(text: str):
         return None, None
     if text in PRESET_NAMES and not Path(text).exists():
         return soil_preset(text, "alekseeva"), None
-    _existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
+    existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
     try:
         cfg = load_soil(text)
     except ConfigError as exc:
@@ -206,7 +170,7 @@ def _prior_soil(text: str):
 def _prepare(args, staged: list):
     """Check every option and load every log; UsageError before any work.
     Also returns notes to print: what the data change of the options."""
-    from exdyn_jax.cli import UsageError, check_out, machine_option
+    from exdyn_jax.cli.common import UsageError, check_out, machine_option
     from exdyn_jax.soil import SoilContact
     from identification.data import LogError, Smoothing, load_logs
     from identification.examples import example_logs
@@ -238,7 +202,7 @@ def _prepare(args, staged: list):
     paths = [Path(p) for p in args.logs] or example_logs()
     pending = None
     if args.map is not None:  # machine logs: imported in memory now, written into --out/imported before loading
-        from identification.log_import.cli import import_for_identify
+        from exdyn_jax.cli.common import import_for_identify
 
         if not args.logs:
             raise UsageError("--map: give the machine logs (LOG...) to import")
@@ -436,11 +400,11 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     import numpy as np
 
     from exdyn_jax.names import JOINT_NAMES
-    from exdyn_jax.plotting import _new_figure, save_figure
+    from exdyn_jax.plotting import new_figure, save_figure
 
     ram_names = ("boom", "arm", "bucket")
     # forces: measured against predicted, per ram, logs one after another
-    fig = _new_figure((10, 7.5))
+    fig = new_figure((10, 7.5))
     axes = fig.subplots(3, 1, sharex=True)
     offset = 0.0
     for i, p in enumerate(preds):
@@ -462,7 +426,7 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     save_figure(fig, d / "forces.png")
 
     # residuals of the joint torques
-    fig = _new_figure((10, 6))
+    fig = new_figure((10, 6))
     axes = fig.subplots(3, 2, gridspec_kw={"width_ratios": [3, 1]})
     offset = 0.0
     for p in preds:
@@ -629,21 +593,11 @@ def _simulated_angles(ident):
 
 
 def run(args) -> int:
-    import jax
+    """Run ``exdyn identify``; returns the exit status."""
+    from exdyn_jax.cli.common import float64
 
-    prev = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", True)
-    try:
-        if args.verb == "excite":
-            return _excite(args)
+    with float64():
         return _run(args)
-    finally:
-        jax.config.update("jax_enable_x64", prev)
-
-
-def _stamped(t_start: float):
-    """A progress printer: each line to stderr after the seconds since ``t_start``."""
-    return lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
 def _run(args) -> int:
@@ -661,8 +615,8 @@ def _run(args) -> int:
 
 
 def _identify(args, staged: list) -> int:
-    from exdyn_jax._io import atomic_write_text
-    from exdyn_jax.cli import UsageError, _json_safe, write_run
+    from exdyn_jax.cli.common import UsageError, json_safe, stamped_progress, write_run
+    from exdyn_jax.io import atomic_write_text
     from exdyn_jax.config_io import save_soil
     from exdyn_jax.machine import save_machine
     from identification.identify import IdentifyError, identify
@@ -679,7 +633,7 @@ def _identify(args, staged: list) -> int:
         print(f"{prog}: note: {note}", file=sys.stderr)
     if not args.logs:
         print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
-    say = (lambda msg: None) if args.no_progress else _stamped(t_start)
+    say = (lambda msg: None) if args.no_progress else stamped_progress(t_start)
     try:
         ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
                          cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
@@ -720,7 +674,7 @@ def _identify(args, staged: list) -> int:
             _plot(ident, preds, d, say)
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
-        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+        atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
 
     say(f"writing {out}")
     names = write_run(prog, out, writer, ours=tuple(p.out.name for p in staged))
@@ -749,39 +703,3 @@ def _summary_table(ident) -> str:
             lines.append("  held-out integral-form error (RMS / RMS measured): "
                          + ", ".join(f"{x:.3f}" if x is not None else "-" for x in integ))
     return "\n".join(lines)
-
-
-def _excite(args) -> int:
-    from exdyn_jax.cli import UsageError, check_out, machine_option, write_run
-    from identification.design import (
-        ExcitationError,
-        design_excitation,
-        write_excitation,
-    )
-
-    prog = "exdyn excite"
-    try:
-        machine = machine_option(args.machine)
-        out = Path(args.out)
-        check_out(out, overwrite=args.overwrite)
-        samples = round(args.duration * args.sample_rate) + 1
-        if samples > EXCITE_MAX_SAMPLES:
-            raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples:.3g} samples, "
-                             f"more than {EXCITE_MAX_SAMPLES:.0e} (the design differentiates through every one)")
-        if samples < EXCITE_MIN_SAMPLES:
-            raise UsageError(f"--duration {args.duration:g} at --sample-rate {args.sample_rate:g}: {samples} samples are too few "
-                             f"(at least {EXCITE_MIN_SAMPLES}: the regressor's 3 rows per sample must outnumber its 15 columns)")
-    except UsageError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    say = None if args.no_progress else _stamped(time.perf_counter())
-    try:
-        design = design_excitation(machine, duration=args.duration, sample_rate=args.sample_rate, n_harmonics=args.harmonics,
-                                   steps=args.steps, seed=args.seed, margin=args.margin, n_starts=args.starts, progress=say)
-    except ExcitationError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    names = write_run(prog, out, lambda d: write_excitation(design, d))
-    print(f"condition number of the scaled base regressor: {design.condition_number_start:.4g} at the start, {design.condition_number:.4g} designed ({design.elapsed_s:.1f} s)")
-    print(f"\nwrote {out}/: {' '.join(names)}")
-    return 0

@@ -1,6 +1,6 @@
 """``exdyn tune``: tune the controller gains to a step-response spec and write the evidence.
 
-Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`). Writes
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`). Writes
 into ``--out``: ``gains.toml`` (usable by ``exdyn dig --gains``),
 ``report.json`` (spec, per joint and experiment the metrics before and after,
 the baselines, timings), ``steps.csv`` (the sampled step responses before and
@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from exdyn_jax.names import JOINT_NAMES
+
+__all__ = ["DESCRIPTION", "add_parser", "run"]
 
 DESCRIPTION = (
     "Tune per-joint Kp, Kd, Kf so that joint steps of the closed loop (with the primary controller's\n"
@@ -80,7 +82,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
 
 
 def _floats(text: str, option: str, n: int | None = None) -> list[float]:
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -94,7 +96,7 @@ def _floats(text: str, option: str, n: int | None = None) -> list[float]:
 
 def _prepare(args):
     """Check every input and build what the run needs; raise UsageError naming the option."""
-    from exdyn_jax.cli import UsageError, _check_out, _existing_file, machine_option
+    from exdyn_jax.cli.common import UsageError, check_out, existing_file, machine_option
     from exdyn_jax.config_io import ConfigError, load_gains, load_soil
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.scenario import drag_pose, named_gains
@@ -125,12 +127,12 @@ def _prepare(args):
     if args.horizon < 1.5 * args.robust_settling:
         raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
     out = Path(args.out)
-    _check_out(out)
+    check_out(out)
     machine = machine_option(args.machine)
     if args.soil == "silty_clay_1996":
         soil, contact = silty_clay_1996(), None
     else:
-        _existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
+        existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
         try:
             cfg = load_soil(args.soil)
         except ConfigError as exc:
@@ -162,7 +164,7 @@ def _prepare(args):
     if args.start == "second-order":
         initial, start_label = second_order_design(spec, kf=min(0.9, args.kf_max)), "second-order design for the spec, Kf = 0.9"
     elif Path(args.start).suffix == ".toml" or Path(args.start).exists():
-        _existing_file(args.start, "--start")
+        existing_file(args.start, "--start")
         try:
             initial, start_label = load_gains(args.start).gains, args.start
         except ConfigError as exc:
@@ -287,8 +289,8 @@ def _run(args) -> int:
     import numpy as np
 
     from exdyn_jax import __version__
-    from exdyn_jax._io import atomic_write_text
-    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    from exdyn_jax.cli.common import UsageError, json_safe, write_outputs
+    from exdyn_jax.io import atomic_write_text
     from exdyn_jax.config_io import save_gains
     from tuning.baselines import nelder_mead
     from tuning.plotting import plot_step_responses
@@ -386,9 +388,9 @@ def _run(args) -> int:
         plot_step_responses(t, experiments, result.initial_y, result.responses.y, result.responses.target, spec, d / "steps.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
-        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+        atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
 
-    names = _write_outputs(out, writer)
+    names = write_outputs(out, writer)
     print(_table(rows, horizon))
     print(f"\ntuner: {result.iterations} iterations, {result.wall_time:.1f} s (first evaluation incl. compilation {result.compile_time:.1f} s)")
     if baseline is not None:
