@@ -18,7 +18,7 @@
 * :mod:`identification.holdout`: many logs as one data set, held-out split,
   prediction error.
 * :mod:`identification.identify`: the pipeline from logs to a fitted machine
-  and report (behind ``exdyn identify``; :mod:`identification.cli`).
+  and report (behind ``exdyn identify``; :mod:`exdyn_jax.cli.identify`).
 * :mod:`identification.examples`: synthetic logs with a known truth, and the
   example shipped with the package.
 * :mod:`identification.log_import`: logs from real machines (MCAP, ROS bags,

@@ -7,7 +7,7 @@ One idea per module:
 * :mod:`~identification.log_import.clock`: stamp checks, the sample clock, cutting;
 * :mod:`~identification.log_import.angles`: joint angles from ram lengths and inclinations;
 * :mod:`~identification.log_import.importer`: the pipeline from a log to digs, and writing them;
-* :mod:`~identification.log_import.cli`: the ``exdyn import`` verb.
+* the ``exdyn import`` verb is :mod:`exdyn_jax.cli.import_logs`.
 
 The readers of MCAP, bags and HDF5 need the optional extra ``logs``
 (``pip install 'exdyn-jax[logs]'``). See ``docs/importing-logs.md``.
