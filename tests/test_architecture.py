@@ -182,35 +182,58 @@ def test_verb_modules_import_only_the_common_helpers_of_the_command_line():
     assert not {t for t in GRAPH[f"{CLI}.common"] if t.startswith(CLI + ".")}
 
 
-def _private_imports() -> list[str]:
-    """Each import of a private name or module from outside the package that defines it."""
-    bad = []
-    for module in MODULES:
+#: private names still imported across packages, each with the reason; the
+#: test below fails when one is no longer imported, so the list cannot go stale
+PENDING = {
+    "tests.test_simulation: exdyn_jax.simulation._chunk_rows": "exdyn_jax/simulation.py is being changed on another "
+    "branch; make the helper public there once that branch is merged",
+    "tests.test_simulation: exdyn_jax.simulation._reference_columns": "as _chunk_rows",
+}
+
+
+def _private_imports(modules=None, imports=None) -> dict[str, int]:
+    """``{"importer: what": line}`` of each import of a private name or module
+    from outside the package that defines it."""
+    modules = MODULES if modules is None else modules
+    imports = _imports if imports is None else imports
+    bad = {}
+    for module in modules:
         where = _package(module)
-        for line, base, name in _imports(module):
+        for line, base, name in imports(module):
             parts = base.split(".")
             private = [i for i, part in enumerate(parts) if _is_private(part)]
             if private:  # a private module: its package is the one above it
                 owner = ".".join(parts[: private[0]])
                 if where != owner:
-                    bad.append(f"{module}:{line}: {base}")
+                    bad[f"{module}: {base}"] = line
                     continue
             if name is not None and _is_private(name):
                 defined = _target(base, name)
                 owner = _package(defined) if defined == f"{base}.{name}" else (_package(base) if base in MODULES else base)
                 if where != owner:
-                    bad.append(f"{module}:{line}: {base}.{name}")
+                    bad[f"{module}: {base}.{name}"] = line
     return bad
 
 
 def test_no_private_name_is_imported_from_another_package():
-    assert _private_imports() == []
+    bad = _private_imports()
+    assert sorted(set(bad) - set(PENDING)) == []
+    assert sorted(set(PENDING) - set(bad)) == []  # done: take it off the list
 
 
-def test_the_private_name_rule_sees_what_it_forbids(tmp_path):
-    # the rule applied to the project as it is written: the modules of a
-    # package may share private names (exdyn_jax.kinematics uses exdyn_jax's
-    # private modules), and ``__version__`` is not private
-    assert _package("exdyn_jax.kinematics") == "exdyn_jax" == _package("exdyn_jax")
-    assert _package("exdyn_jax.cli.dig") == "exdyn_jax.cli" != "exdyn_jax"
-    assert not _is_private("__version__") and _is_private("_segments") and _is_private("_io")
+def test_the_private_name_rule_sees_what_it_forbids():
+    # the rule on imports that the project does not (or no longer) make: only
+    # the modules of the package that defines a private name may import it
+    fake = {
+        "exdyn_jax.kinematics": [(1, "exdyn_jax.trig", "sincos"), (2, "exdyn_jax.simulation", "_chunk_rows")],
+        "exdyn_jax.cli.dig": [(3, "exdyn_jax.simulation", "_chunk_rows"), (4, "exdyn_jax", "__version__")],
+        "identification.examples": [(5, "exdyn_jax._private_module", "anything")],
+        "tests.test_cli": [(6, "identification.identify", "_private_helper"), (7, "identification.identify", "edge_speed")],
+    }
+    found = _private_imports(fake, fake.__getitem__)
+    assert found == {
+        "exdyn_jax.cli.dig: exdyn_jax.simulation._chunk_rows": 3,
+        "identification.examples: exdyn_jax._private_module": 5,
+        "tests.test_cli: identification.identify._private_helper": 6,
+    }
+    assert _package("exdyn_jax.cli.dig") == "exdyn_jax.cli" != _package("exdyn_jax.kinematics") == "exdyn_jax"

@@ -223,11 +223,11 @@ def _check_log_inputs(paths: list[Path], map_path: str, rate: float | None):
         fmt = detect_format(p)
         if fmt is None:
             raise UsageError(f"LOG {p}: unknown log format (expected .mcap, a ROS 2 bag folder or .db3, .bag, "
-                               ".h5/.hdf5, .csv)")
+                             ".h5/.hdf5, .csv)")
         mod = missing_extra(fmt)
         if mod is not None:
             raise UsageError(f"LOG {p}: reading {fmt} logs needs the module {mod!r}: install the optional extra "
-                               f"'{LOGS_EXTRA}' (pip install 'exdyn-jax[{LOGS_EXTRA}]')")
+                             f"'{LOGS_EXTRA}' (pip install 'exdyn-jax[{LOGS_EXTRA}]')")
     if not Path(map_path).is_file():
         raise UsageError(f"--map {map_path}: no such file")
     try:
