@@ -131,6 +131,12 @@ def record_digs(
         seed: noise seed of dig 0; dig ``i`` uses ``seed + i``.
         keep_figures: keep the dig's PNG figures and run log.
 
+    The logs are the bytes that ``exdyn dig --record`` with the same settings
+    writes in a process with the same XLA settings (the command calls
+    :func:`exdyn_jax.xla_options.use_fast_compile` on start; so does
+    ``python -m identification.examples``). Unlike the command, it passes the
+    numbers on unrounded and prints nothing.
+
     Returns:
         The paths of the ``record.csv`` files, in order.
 
@@ -211,5 +217,12 @@ def example_logs() -> list[Path]:
 
 
 if __name__ == "__main__":
+    # the XLA settings the exdyn command starts with, so that the example logs
+    # are the bytes `exdyn dig --record` writes (XLA reads them once per process)
+    from exdyn_jax.compile_cache import enable_compile_cache
+    from exdyn_jax.xla_options import use_fast_compile
+
+    use_fast_compile()
+    enable_compile_cache()
     for p in make_example():
         print(p)
