@@ -25,7 +25,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from exdyn_jax.cli.common import UsageError, check_out, existing_file, float64, gains_option, machine_option, number_type, write_run
+from exdyn_jax.cli.common import (
+    UsageError,
+    check_out,
+    existing_file,
+    float64,
+    gains_option,
+    machine_option,
+    number_type,
+    write_run,
+)
 from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 
 __all__ = ["MAX_CONTROL_PERIODS", "MAX_RK4_STEPS", "SOIL_PRESET", "add_parser", "run"]
@@ -128,9 +137,9 @@ def _prepare(args):
     raise :class:`UsageError` on any bad input."""
     import numpy as np
 
-    from exdyn_jax.dig_run import DigRun, cast_scenario
     from exdyn_jax.config_io import ConfigError, load_plan, load_soil
     from exdyn_jax.controller import Controller
+    from exdyn_jax.dig_run import DigRun, cast_scenario
     from exdyn_jax.kinematics import ReachError
     from exdyn_jax.machine import PRESETS
     from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
