@@ -132,9 +132,11 @@ def record_digs(
         keep_figures: keep the dig's PNG figures and run log.
 
     The logs are the bytes that ``exdyn dig --record`` with the same settings
-    writes in a process with the same XLA settings (the command calls
-    :func:`exdyn_jax.xla_options.use_fast_compile` on start; so does
-    ``python -m identification.examples``). Unlike the command, it passes the
+    writes in a process with the same XLA settings (XLA reads them once, when
+    JAX starts its backend: the command calls
+    :func:`exdyn_jax.xla_options.use_fast_compile` first, and
+    :func:`make_example` designs the excitation before any dig, so the shipped
+    example was made with XLA's defaults). Unlike the command, it passes the
     numbers on unrounded and prints nothing.
 
     Returns:
@@ -217,12 +219,5 @@ def example_logs() -> list[Path]:
 
 
 if __name__ == "__main__":
-    # the XLA settings the exdyn command starts with, so that the example logs
-    # are the bytes `exdyn dig --record` writes (XLA reads them once per process)
-    from exdyn_jax.compile_cache import enable_compile_cache
-    from exdyn_jax.xla_options import use_fast_compile
-
-    use_fast_compile()
-    enable_compile_cache()
     for p in make_example():
         print(p)
