@@ -440,3 +440,24 @@ def test_ram_figure_keeps_the_command_on_the_axis_and_names_the_limit_band(comma
         else:
             np.testing.assert_allclose(drawn, cmd[:, j] / 1e3)  # the whole command, unclipped
             assert "commanded" in texts and not ax.texts
+
+
+def test_record_digs_writes_the_files_of_dig_record(tmp_path):
+    """``identification.examples.record_digs`` runs its digs through the library
+    (exdyn_jax.dig_run), not the command: its sensor log, sidecar and truth files
+    are byte for byte those of ``exdyn dig --record`` with the same machine,
+    soil and settings, run in the same process."""
+    from exdyn_jax.config_io import save_soil
+    from identification.examples import example_soil, perturbed_machine, record_digs
+
+    machine, soil = perturbed_machine(koivo1996(), seed=2), example_soil(depth=0.4)
+    save_machine(machine, tmp_path / "machine.toml")
+    save_soil(tmp_path / "soil.toml", soil)
+    code, _, err = run_main(["dig", *SHORT, "--machine", tmp_path / "machine.toml", "--soil", tmp_path / "soil.toml",
+                             "--record", "--seed", "5", "--no-progress", "--out", tmp_path / "cli"])
+    assert code == 0, err
+    (record_csv,) = record_digs(tmp_path / "lib", machine, [soil], duration=1.0, seed=5)
+    names = ["record.csv", "record.json", "true_machine.toml", "true_soil.toml"]
+    assert sorted(p.name for p in record_csv.parent.iterdir()) == names
+    for name in names:
+        assert (record_csv.parent / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name
