@@ -160,18 +160,19 @@ def record_digs(
     waypoints = [None] * len(soils) if waypoints is None else list(waypoints)
     for i, (name, soil) in enumerate(zip(names, soils)):
         record = SensorLog(rate=record_rate, encoder_noise=encoder_noise, pressure_noise=pressure_noise, seed=seed + i)
-        with float64():
+        d = out / name
+        with float64():  # as exdyn dig: planning, the run and the sensor log's arithmetic in float64
             path = load_path_csv(waypoints[i]) if waypoints[i] is not None else None
             run = default_dig(machine, soil, path=path, rate=rate, substeps=substeps, duration=duration,
                               machine_label=machine.name, soil_label=f"{name} soil", record=record)
+            run.options["out"] = str(d)
             ref, result, timing = run_scenario(run.scenario, reference=run.reference)
             summary = dig_summary(run, result)
-        if summary["diverged"]:
-            raise RuntimeError(f"record_digs: dig {name} diverged at t = {summary['divergence_time_s']:.4f} s")
-        doc = summary_document(run, summary, timing)
-        d = out / name
-        # each dig's own folder, replaced when this is run again (regenerating the example)
-        write_folder(d, lambda tmp: write_dig(tmp, run, ref, result, doc, record=record))
+            if summary["diverged"]:
+                raise RuntimeError(f"record_digs: dig {name} diverged at t = {summary['divergence_time_s']:.4f} s")
+            doc = summary_document(run, summary, timing)
+            # each dig's own folder, replaced when this is run again (regenerating the example)
+            write_folder(d, lambda tmp: write_dig(tmp, run, ref, result, doc, record=record))
         if not keep_figures:
             for p in d.iterdir():
                 if p.suffix == ".png" or p.name in ("dig.csv", "dig.json", "gains.toml", "summary.json"):
