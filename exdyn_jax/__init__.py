@@ -41,7 +41,7 @@ _SOURCES = {
     "dig_path": "exdyn_jax.reference",
     "paper_gains": "exdyn_jax.controller",
     "ram_forces_for_torques": "exdyn_jax.rams",
-    "replace": "exdyn_jax.pytree",
+    "replace": "exdyn_jax._pytree",
     "rollout": "exdyn_jax.simulation",
     "sample_reference": "exdyn_jax.reference",
     "second_order_gains": "exdyn_jax.controller",
@@ -101,7 +101,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from exdyn_jax.soil_classes import PRESET_NAMES, SOIL_CLASSES, SoilClass, make_soil, soil_preset  # noqa: F401
     from exdyn_jax.reference import DigPlan, default_dig_plan, dig_path, sample_reference  # noqa: F401
     from exdyn_jax.rams import gamma_matrix, ram_forces_for_torques, ram_jacobian, ram_lengths  # noqa: F401
-    from exdyn_jax.pytree import replace  # noqa: F401
+    from exdyn_jax._pytree import replace  # noqa: F401
     from exdyn_jax.simulation import SimResult, SimSummary, rollout, simulate, simulate_batch  # noqa: F401
     from exdyn_jax.scenario import Scenario, paper_scenario, run_scenario  # noqa: F401
     from exdyn_jax.machine import Machine, MachineError, koivo1996, koivo1996_centroidal, load_machine, save_machine, validate_machine  # noqa: F401

@@ -1,7 +1,7 @@
 """TOML files for controller gains, soils and dig plans.
 
 Three small formats, each one table (plus optional ones), read with
-:mod:`tomllib` and written atomically (:mod:`exdyn_jax.io`). Every load is
+:mod:`tomllib` and written atomically (:mod:`exdyn_jax._io`). Every load is
 validated; a :class:`ConfigError` names the file and the field
 (``gains.toml: gains.kp[1]: must be non-negative, got -3.0``).
 
@@ -89,7 +89,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from exdyn_jax.io import atomic_write_text
+from exdyn_jax._io import atomic_write_text
 from exdyn_jax.controller import SPACES, Gains
 from exdyn_jax.reference import DigPlan, TrajectoryError, validate_plan
 from exdyn_jax.soil import AlekseevaSoil, FEESoil, SoilContact, ZeleninSoil

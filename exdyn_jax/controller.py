@@ -32,7 +32,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.pytree import pytree_dataclass, static_field
+from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.dynamics import friction_scalar, friction_torques, mass_matrix, rnea, rnea_scalar
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine

@@ -29,8 +29,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from exdyn_jax.io import atomic_write_text
-from exdyn_jax.pytree import pytree_dataclass, static_field
+from exdyn_jax._io import atomic_write_text
+from exdyn_jax._pytree import pytree_dataclass, static_field
 
 
 __all__ = [

@@ -18,7 +18,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from exdyn_jax.io import atomic_write_bytes
+from exdyn_jax._io import atomic_write_bytes
 
 __all__ = ["DPI", "figure_png", "new_figure", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
 

@@ -1,35 +1,11 @@
-"""A small decorator that turns a frozen dataclass into a JAX pytree.
+"""Frozen dataclasses as JAX pytrees (``pytree_dataclass``, ``static_field``)
+and ``replace``, for the packages around ``exdyn_jax`` that define parameter
+pytrees of their own.
 
-Fields marked ``static_field()`` become static (hashable) metadata; every other
-field is a leaf, so numbers can be batched with ``vmap`` and differentiated.
+The public face of :mod:`exdyn_jax._pytree`, where ``exdyn_jax``'s own
+modules take them from.
 """
 
-from __future__ import annotations
+from exdyn_jax._pytree import pytree_dataclass, replace, static_field
 
-import dataclasses
-from typing import Any, TypeVar
-
-import jax
-
-T = TypeVar("T")
-
-
-def static_field(**kwargs: Any) -> Any:
-    """A dataclass field that is static pytree metadata (not a leaf)."""
-    metadata = dict(kwargs.pop("metadata", {}) or {})
-    metadata["static"] = True
-    return dataclasses.field(metadata=metadata, **kwargs)
-
-
-def pytree_dataclass(cls: type[T]) -> type[T]:
-    """Decorate ``cls`` as a frozen dataclass registered as a JAX pytree."""
-    cls = dataclasses.dataclass(frozen=True)(cls)
-    data, meta = [], []
-    for f in dataclasses.fields(cls):
-        (meta if f.metadata.get("static", False) else data).append(f.name)
-    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
-
-
-def replace(obj: T, **changes: Any) -> T:
-    """``dataclasses.replace`` re-exported for pytree dataclasses."""
-    return dataclasses.replace(obj, **changes)
+__all__ = ["pytree_dataclass", "replace", "static_field"]

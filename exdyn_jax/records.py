@@ -48,7 +48,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from exdyn_jax.io import atomic_write_text
+from exdyn_jax._io import atomic_write_text
 from exdyn_jax.messages import shown
 
 __all__ = [

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.pytree import pytree_dataclass
+from exdyn_jax._pytree import pytree_dataclass
 from exdyn_jax.kinematics import ReachError, _ik_raw, _is_traced, check_joint_targets
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths
@@ -367,10 +367,7 @@ def sample_reference(
 
 
 @jax.jit
-def reach_and_strokes(machine: Machine, cartesian, q):
-    """``cos(theta3)`` of the inverse kinematics of each edge pose ``cartesian``
-    and the ram lengths at each ``q``: what tells a reference out of reach
-    from one out of the joint or stroke limits."""
+def _reach_and_strokes(machine: Machine, cartesian, q):
     # cos(theta3) of the IK tells "out of reach" from "out of limits"
     _, c3 = _ik_raw(machine, cartesian[:, 0], cartesian[:, 1], cartesian[:, 2])
     return c3, jax.vmap(lambda qq: ram_lengths(machine, qq))(q)
@@ -381,7 +378,7 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
     reach, outside the joint limits, or outside the ram stroke limits."""
     p = np.asarray(ref.cartesian)
     q = np.asarray(ref.q)
-    c3, L = (np.asarray(v) for v in reach_and_strokes(machine, ref.cartesian, ref.q))
+    c3, L = (np.asarray(v) for v in _reach_and_strokes(machine, ref.cartesian, ref.q))
     check_joint_targets(
         machine, q, c3, p[:, 0], p[:, 1], p[:, 2], tolerance=tolerance, times=np.asarray(ref.t), ram_lengths=L
     )
@@ -389,7 +386,6 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
 
 __all__ = [
     "DigPlan",
-    "reach_and_strokes",
     "PiecewisePath",
     "ReachError",
     "Reference",

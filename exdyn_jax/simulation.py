@@ -32,9 +32,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from exdyn_jax import packed as _packed
+from exdyn_jax import _packed
 from exdyn_jax import soil as soil_lib
-from exdyn_jax.trig import primal_identity, runtime_identity
+from exdyn_jax._trig import primal_identity, runtime_identity
 from exdyn_jax.controller import (
     Controller,
     control_torque_scalar,

@@ -73,8 +73,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.pytree import pytree_dataclass, static_field
-from exdyn_jax.trig import sincos
+from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax._trig import sincos
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 

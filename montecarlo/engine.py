@@ -107,7 +107,7 @@ def cast_tree(tree, dtype):
 def reference_flags(machine: Machine, ref: Reference):
     """``True`` where a reference leaves the reach, the joint limits or the
     strokes at any sample (traceable; the CLI raises for the base plan instead)."""
-    from exdyn_jax.reference import reach_and_strokes as _reach_and_strokes
+    from exdyn_jax.reference import _reach_and_strokes
 
     c3, lengths = _reach_and_strokes(machine, ref.cartesian, ref.q)
     lo, hi = jnp.asarray(machine.joints.lower), jnp.asarray(machine.joints.upper)
