@@ -188,6 +188,8 @@ PENDING = {
     "tests.test_simulation: exdyn_jax.simulation._chunk_rows": "exdyn_jax/simulation.py is being changed on another "
     "branch; make the helper public there once that branch is merged",
     "tests.test_simulation: exdyn_jax.simulation._reference_columns": "as _chunk_rows",
+    "tests.test_trig: exdyn_jax._trig": "the Monte-Carlo branch being changed alongside extends _trig and this "
+    "test; take them from exdyn_jax.trig (and re-export the new names there) once it is merged",
     "montecarlo.engine: exdyn_jax.reference._reach_and_strokes": "the Monte-Carlo branch being changed alongside "
     "replaces this use (montecarlo/engine.py, exdyn_jax/reference.py)",
 }

@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.trig import primal_identity, runtime_identity, sincos
+from exdyn_jax._trig import primal_identity, runtime_identity, sincos
 
 
 def test_sincos_matches_numpy_to_an_ulp_over_joint_angles():
