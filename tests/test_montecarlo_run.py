@@ -174,8 +174,6 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
 def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     """A KeyboardInterrupt inside the write of the first chunk (after its bytes,
     before the rename): no chunk file, no temporary file; --resume runs it."""
-    import exdyn_jax.io as io_module
-
     out = tmp_path / "cut"
     args = ["--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--out", str(out),
             "--no-progress", "--no-figures", "--devices", "1"]
@@ -188,7 +186,7 @@ def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spe
             raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(io_module.os, "fsync", fsync)
+        m.setattr(os, "fsync", fsync)  # the one that exdyn_jax.io's atomic writes call
         capsys.readouterr()
         assert main(["montecarlo", *args]) == 130
     assert "0 of 2 chunk(s) are done" in capsys.readouterr().err
