@@ -91,8 +91,10 @@ def _keep_ctrl_c(unraisable) -> None:
 
 
 def _run_verb(args) -> int:
-    # XLA:CPU's older kernel emitters compile our programs a third to a half
-    # faster at the same speed (EXDYN_FAST_COMPILE=off); read when the backend starts
+    # XLA:CPU's older kernel emitters compile our many small kernels faster at
+    # the same run time, and a command's user waits on the compile
+    # (EXDYN_FAST_COMPILE=off; docs/benchmarks.md, "XLA:CPU options"); read
+    # when the backend starts
     from exdyn_jax.xla_options import use_fast_compile
 
     use_fast_compile()
