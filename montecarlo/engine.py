@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._pytree import replace
+from exdyn_jax.pytree import replace
 from exdyn_jax.controller import Controller
 from exdyn_jax.machine import Machine
 from exdyn_jax.reference import DigPlan, Reference, dig_path, sample_reference

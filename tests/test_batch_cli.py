@@ -175,7 +175,7 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
     a Ctrl-C landing there must still end the run."""
     import gc
 
-    import montecarlo.cli
+    from exdyn_jax.cli import montecarlo as montecarlo_verb
 
     def callback(phase, info):
         if phase == "start":
@@ -191,7 +191,7 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
         finished.append(True)
         return 0
 
-    monkeypatch.setattr(montecarlo.cli, "run", run)
+    monkeypatch.setattr(montecarlo_verb, "run", run)
     out = tmp_path / "mc"
     assert main(["montecarlo", "--out", str(out)]) == 130
     assert not finished

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exdyn_jax import cli
+from exdyn_jax import cli, dig_run
+from exdyn_jax.cli import common
+from exdyn_jax.cli import dig as dig_verb
 from exdyn_jax.config_io import load_gains, load_soil, save_gains
 from exdyn_jax.machine import koivo1996, load_machine, save_machine
 from exdyn_jax.records import read_record
@@ -64,7 +66,7 @@ def dig(tmp_path_factory):
 
 
 def test_gain_choices_match_scenario():
-    assert cli.GAIN_CHOICES == GAIN_CHOICES and cli.PAPER_MSE == PAPER_MSE
+    assert dig_verb.GAIN_CHOICES == GAIN_CHOICES and dig_verb.PAPER_MSE == PAPER_MSE
 
 
 @pytest.mark.slow
@@ -216,7 +218,7 @@ def test_rerun_without_overwrite_is_refused(dig):
     # an empty folder is not an earlier run
     empty = out.parent / "empty"
     empty.mkdir()
-    assert cli.check_out(empty, overwrite=False) is None
+    assert common.check_out(empty, overwrite=False) is None
 
 
 @pytest.mark.slow
@@ -345,15 +347,15 @@ def test_input_errors_exit_2_and_write_nothing(tmp_path, case):
 
 def test_gains_reading_names_the_other_reading_and_its_doc():
     root = Path(__file__).resolve().parents[1]
-    readings = {name: cli.gains_reading(name, "torque") for name in GAIN_CHOICES}
+    readings = {name: dig_run.gains_reading(name, "torque") for name in GAIN_CHOICES}
     for name, r in readings.items():
-        assert (root / cli.PAPER_EXPERIMENT_DOC).is_file()
-        assert cli.PAPER_EXPERIMENT_DOC in r["other"]
+        assert (root / dig_run.PAPER_EXPERIMENT_DOC).is_file()
+        assert dig_run.PAPER_EXPERIMENT_DOC in r["other"]
         # the option that gives the other reading of the printed gains
         other = "paper-acceleration" if name == "paper-torque" else "paper-torque"
         assert f"--gains {other}" in r["other"], (name, r)
     assert "reproduces the paper" in readings["paper-torque"]["reading"].replace("paper's figure", "paper")
-    assert "not the paper's" in cli.gains_reading("mine.toml", "acceleration")["reading"]
+    assert "not the paper's" in dig_run.gains_reading("mine.toml", "acceleration")["reading"]
 
 
 def test_no_verb_exits_2():
@@ -443,3 +445,24 @@ def test_ram_figure_keeps_the_command_on_the_axis_and_names_the_limit_band(comma
         else:
             np.testing.assert_allclose(drawn, cmd[:, j] / 1e3)  # the whole command, unclipped
             assert "commanded" in texts and not ax.texts
+
+
+def test_record_digs_writes_the_files_of_dig_record(tmp_path):
+    """``identification.examples.record_digs`` runs its digs through the library
+    (exdyn_jax.dig_run), not the command: its sensor log, sidecar and truth files
+    are byte for byte those of ``exdyn dig --record`` with the same machine,
+    soil and settings, run in the same process."""
+    from exdyn_jax.config_io import save_soil
+    from identification.examples import example_soil, perturbed_machine, record_digs
+
+    machine, soil = perturbed_machine(koivo1996(), seed=2), example_soil(depth=0.4)
+    save_machine(machine, tmp_path / "machine.toml")
+    save_soil(tmp_path / "soil.toml", soil)
+    code, _, err = run_main(["dig", *SHORT, "--machine", tmp_path / "machine.toml", "--soil", tmp_path / "soil.toml",
+                             "--record", "--seed", "5", "--no-progress", "--out", tmp_path / "cli"])
+    assert code == 0, err
+    (record_csv,) = record_digs(tmp_path / "lib", machine, [soil], duration=1.0, seed=5)
+    names = ["record.csv", "record.json", "true_machine.toml", "true_soil.toml"]
+    assert sorted(p.name for p in record_csv.parent.iterdir()) == names
+    for name in names:
+        assert (record_csv.parent / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name
