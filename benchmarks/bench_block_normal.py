@@ -59,13 +59,14 @@ def main() -> None:
     from identification import block_normal as BN
     from identification import simulation_error as S
     from identification.data import load_logs
+    from identification.options import Shooting
 
     paths = make_data(Path(args.cache))
     soil_cfg = load_soil(paths[1].parent / "true_soil.toml")
     contact = SoilContact(**{**soil_cfg.contact, "ground_height": 0.0})
     machine, soil = koivo1996(), soil_preset("dry_sand", "alekseeva")
     logs = load_logs(paths, machine=machine, contact=contact)
-    problem = S.simulation_problem(machine, logs, soil=soil, contact=contact, window_s=args.window, substeps=5)
+    problem = S.simulation_problem(machine, logs, soil=soil, contact=contact, shooting=Shooting(window_s=args.window, substeps=5))
     w, n_s, n_p, r = problem.n_windows, problem.n_state, problem.n_parameters, problem.n_samples * 3
     print(f"device {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), float64; "
           f"{w} windows of {args.window:g} s, {problem.n_unknowns} unknowns ({n_p} shared, {n_s} per window)")

@@ -63,6 +63,7 @@ from identification.data import DigLog, LogError, Windows, edge_kinematics, sele
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
+from identification.options import Prior, Shooting, Solver
 
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
@@ -669,11 +670,12 @@ def identify(
 
         sim_windows, sim_counts, sim_why = _simulation_windows(machine, train, window_s, exclude_stall=exclude_stall,
                                                                stall_speed=stall_speed, switch_fraction=switch_fraction)
+        shooting = Shooting(window_s=window_s, substeps=_rollout_substeps(train, hold),
+                            force_hold=tuple(_log_hold(log, hold) for log in train))
         sim_problem = dict(soil=soil, contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
-                           prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, substeps=_rollout_substeps(train, hold),
-                           log_soils=None if soil is None else train_soils,
+                           angle_noise=angle_noise, force_noise=force_noise, log_soils=None if soil is None else train_soils,
                            log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
-                           force_hold=[_log_hold(log, hold) for log in train], force_noise=force_noise)
+                           shooting=shooting, prior=Prior(prior, prior_weight))
         # the fit's loop compiles in the background while least squares finds its start
         precompile_simulation_fit(machine, sim_windows, **sim_problem)
 
@@ -778,7 +780,7 @@ def identify(
 
         t0 = time.perf_counter()
         say("simulation error: multiple shooting, Levenberg-Marquardt")
-        kwargs = {} if steps is None else {"max_steps": steps}
+        solver = Solver() if steps is None else Solver(max_steps=steps)
         timing_notes["simulation_windows"] = sim_counts
         say(f"simulation error: {sim_counts['used']} of {sim_counts['of']} windows of {window_s:g} s"
             + (f" ({' and '.join(sim_why)} left out)" if sim_why else ""))
@@ -793,11 +795,11 @@ def identify(
             timing["start_s"] = time.perf_counter() - t1
             timing_notes["start_base_mismatch"] = mismatch
         try:
-            result = fit_simulation_error(machine, sim_windows, **sim_problem, progress=steps_progress, start=start_values, **kwargs)
+            result = fit_simulation_error(machine, sim_windows, **sim_problem, solver=solver, progress=steps_progress, start=start_values)
         except FloatingPointError as exc:  # the rollouts diverge from the start: say which logs
             names = "; ".join(f"log {i} = {log.source or '(in memory)'}" for i, log in enumerate(train))
             raise IdentifyError(f"{exc} ({names})") from exc
-        timing_notes["substeps"] = sim_problem["substeps"]
+        timing_notes["substeps"] = shooting.substeps
         if start == "auto":
             costs = result.start_costs
             chosen = "ls" if costs[1] < costs[0] else "prior"

@@ -96,6 +96,7 @@ from identification import background_compile
 from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
 from identification.block_normal import solve as block_solve
 from identification.data import DigLog, Windows, split_windows
+from identification.options import FORCE_HOLDS, SOLVERS, Prior, Shooting, Solver
 from identification.equation_error import (
     IS_LOG,
     N_PHYSICAL,
@@ -123,7 +124,6 @@ from identification.regressor import LINK_LABELS, parameter_vector
 STAGES = ("window states", "all unknowns, soft continuity", "all unknowns, full continuity")
 
 SENSOR_TERMS = ("encoder_offset", "force_gain", "force_bias", "delay")
-SOLVERS = ("block", "optimistix")
 # The first two stages (window states; soft continuity) also stop when an
 # accepted step lowers their cost by less than this fraction: with noisy forces
 # they otherwise creep along a flat valley to their step limits, spending most
@@ -867,8 +867,8 @@ def precompile_simulation_fit(machine: Machine, logs_or_windows, **options):
 
     Args:
         machine, logs_or_windows: as :func:`fit_simulation_error`'s.
-        **options: its problem arguments (``soil``, ``contact``, ``window_s``,
-            ``fit``, ``sensors``, ``substeps``, ``force_noise``... as
+        **options: its problem arguments (``soil``, ``contact``, ``fit``,
+            ``sensors``, ``shooting``, ``prior``, ``force_noise``... as
             :func:`simulation_problem`); ``start`` is ignored.
 
     Returns:
@@ -903,13 +903,12 @@ def _predict(problem: SimulationProblem, x):
 
 
 def _as_windows(logs_or_windows, window_s: float) -> Windows:
+    """``logs_or_windows`` cut into windows of ``window_s`` (s, checked by :class:`Shooting`)."""
     if isinstance(logs_or_windows, Windows):
         return logs_or_windows
     if isinstance(logs_or_windows, DigLog):
         logs_or_windows = [logs_or_windows]
     if isinstance(logs_or_windows, (list, tuple)) and logs_or_windows and all(isinstance(g, DigLog) for g in logs_or_windows):
-        if not (isinstance(window_s, (int, float)) and math.isfinite(window_s) and window_s > 0):
-            raise ValueError(f"window_s: must be a positive time in s, got {shown(window_s)}")
         return split_windows(list(logs_or_windows), float(window_s))
     raise TypeError(
         "logs_or_windows: expected a DigLog, a non-empty sequence of DigLog or a Windows "
@@ -945,7 +944,6 @@ def _padded_forces(forces: np.ndarray, link: np.ndarray, first: np.ndarray, pad:
     return np.concatenate([left, forces, right], axis=1)
 
 
-FORCE_HOLDS = ("zero-order", "linear", "linear-held")
 # (slope, phase) of each hold: see SimulationProblem.force_slope
 _HOLD_SLOPES = {"zero-order": (0.0, 0.0), "linear": (1.0, 0.5), "linear-held": (1.0, 0.0)}
 
@@ -1002,10 +1000,8 @@ def _sensor_terms(sensors) -> tuple[str, ...]:
 def simulation_problem(machine: Machine, logs_or_windows, **options) -> SimulationProblem:
     """Check the inputs and build the :class:`SimulationProblem` (keyword
     arguments as :func:`fit_simulation_error`: ``soil``, ``contact``,
-    ``window_s``, ``fit``, ``sensors``, ``prior``, ``prior_weight``,
-    ``angle_noise``, ``continuity_weight``, ``max_delay``, ``substeps``,
-    ``log_soils``, ``log_grounds``, ``force_hold``, ``start`` (one pair),
-    ``force_noise``)."""
+    ``fit``, ``sensors``, ``angle_noise``, ``force_noise``, ``log_soils``,
+    ``log_grounds``, ``start`` (one pair), ``shooting``, ``prior``)."""
     problem, noise_scale, force_noise = _unweighted_problem(machine, logs_or_windows, **options)
     return problem if force_noise is None else _with_force_noise(problem, force_noise, noise_scale)
 
@@ -1016,27 +1012,28 @@ def _unweighted_problem(
     *,
     soil: AlekseevaSoil | None = None,
     contact: SoilContact | None = None,
-    window_s: float = 0.1,
     fit: Sequence[str] = ("inertial", "friction", "soil"),
     sensors: Sequence[str] = (),
-    prior: float | Mapping[str, float] | None = None,
-    prior_weight: float = 1.0,
     angle_noise=1e-4,
-    continuity_weight: float = 1e3,
-    max_delay: float = 0.05,
-    substeps: int = 1,
+    force_noise: float | None = None,
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
-    force_hold: str | Sequence[str] = "zero-order",
     start: tuple[Machine, AlekseevaSoil | None] | None = None,
-    force_noise: float | None = None,
+    shooting: Shooting = Shooting(),
+    prior: Prior = Prior(),
 ):
     """:func:`simulation_problem` before the force-noise weights: ``(problem,
     noise_scale, force_noise)``, the problem with per-sample angle weights, the
     ``(W, M + 2 pad, 3)`` force-noise scale, and the checked ``force_noise``."""
     if not isinstance(machine, Machine):
         raise TypeError(f"machine: expected an exdyn_jax Machine, got {type(machine).__name__}")
-    win = _as_windows(logs_or_windows, window_s)
+    if not isinstance(shooting, Shooting):
+        raise TypeError(f"shooting: expected an identification.options.Shooting, got {type(shooting).__name__}")
+    if not isinstance(prior, Prior):
+        raise TypeError(f"prior: expected an identification.options.Prior, got {type(prior).__name__}")
+    substeps = 1 if shooting.substeps is None else shooting.substeps
+    force_hold = "zero-order" if shooting.force_hold is None else shooting.force_hold
+    win = _as_windows(logs_or_windows, shooting.window_s)
     logs_given = None if isinstance(logs_or_windows, Windows) else (
         [logs_or_windows] if isinstance(logs_or_windows, DigLog) else list(logs_or_windows))
     if soil is not None:
@@ -1059,13 +1056,9 @@ def _unweighted_problem(
         free = ()
     else:
         raise ValueError("fit: empty, and no sensors to fit: nothing to estimate")
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps: must be an integer >= 1, got {shown(substeps)}")
-    continuity_weight = _check_positive("continuity_weight", continuity_weight)
+    continuity_weight = float(shooting.continuity_weight)
     if force_noise is not None:
         force_noise = _check_positive("force_noise", force_noise)
-    if not (isinstance(prior_weight, (int, float)) and math.isfinite(prior_weight) and prior_weight >= 0):
-        raise ValueError(f"prior_weight: must be finite and >= 0, got {shown(prior_weight)}")
     noise = np.asarray(angle_noise, dtype=np.float64)
     if noise.shape not in ((), (3,)) or not np.all(np.isfinite(noise) & (noise > 0)):
         raise ValueError(f"angle_noise: must be a positive angle in rad, scalar or (3,), got {shown(angle_noise)}")
@@ -1078,7 +1071,7 @@ def _unweighted_problem(
         raise ValueError(f"window_s: windows of {m} samples are too short (need at least 3)")
     pad = 0
     if "delay" in sensors:
-        max_delay = _check_positive("max_delay", max_delay)
+        max_delay = float(shooting.max_delay)
         pad = math.ceil(max_delay / dt) + 1
         if pad > m - 2:
             raise ValueError(f"max_delay: {max_delay:g} s needs {pad} samples of padding, more than a window holds ({m} samples)")
@@ -1101,7 +1094,7 @@ def _unweighted_problem(
     for i in free:
         if IS_LOG[i] and not p0[i] > 0:
             raise ValueError(f"machine/soil: start value of {PHYSICAL_NAMES[i]} must be positive for the log parametrisation, got {p0[i]}")
-    widths = _prior_widths(prior, free)
+    widths = _prior_widths(prior.width, free)
     z0 = np.where(IS_LOG, np.log(np.where(IS_LOG & (p0 > 0), p0, 1.0)), p0)
     z_start = z0
     if start is not None:
@@ -1133,7 +1126,7 @@ def _unweighted_problem(
         t=a(win.t), q_measured=a(q_meas), weights=a(np.broadcast_to(1.0 / noise, q_meas.shape)), forces=a(forces),
         states0=a(states0), cut_start=a(cut), link=a(link), first=a(first * (np.asarray(win.start) == 0)),
         defect_scale=a(continuity_weight * scale), force_scale=a(force_scale),
-        z0=a(z0), z_start=a(z_start), prior_precision=a(prior_weight / widths**2), dt=a(dt),
+        z0=a(z0), z_start=a(z_start), prior_precision=a(prior.weight / widths**2), dt=a(dt),
         log_index=np.asarray(win.log_index), start=np.asarray(win.start),
         window_geometry=window_geometry, window_ground=window_ground,
         force_slope=a(_force_slopes(force_hold, win)),
@@ -1559,28 +1552,17 @@ def fit_simulation_error(
     *,
     soil: AlekseevaSoil | None = None,
     contact: SoilContact | None = None,
-    window_s: float = 0.1,
     fit: Sequence[str] = ("inertial", "friction", "soil"),
     sensors: Sequence[str] = (),
-    prior: float | Mapping[str, float] | None = None,
-    prior_weight: float = 1.0,
     angle_noise=1e-4,
-    continuity_weight: float = 1e3,
-    max_delay: float = 0.05,
-    substeps: int = 1,
+    force_noise: float | None = None,
     log_soils: Sequence[AlekseevaSoil | None] | None = None,
     log_grounds: Sequence[float] | None = None,
-    force_hold: str | Sequence[str] = "zero-order",
     start: tuple[Machine, AlekseevaSoil | None] | Sequence[tuple[Machine, AlekseevaSoil | None]] | None = None,
-    solver: str = "block",
-    max_steps: int = 100,
-    state_steps: int = 20,
-    max_step: float = 1.0,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
-    svd_rtol: float = 1e-7,
+    shooting: Shooting = Shooting(),
+    prior: Prior = Prior(),
+    solver: Solver = Solver(),
     progress: ProgressFn | None = None,
-    force_noise: float | None = None,
 ) -> SimulationFitResult:
     """Fit the physical constants (and sensor terms) to recorded angles by
     multiple shooting through the open-loop rollout.
@@ -1590,7 +1572,7 @@ def fit_simulation_error(
             ``start`` is given); its kinematics, rams, gravity and friction
             velocity scale are known.
         logs_or_windows: a :class:`~identification.data.DigLog`, a sequence of
-            them (cut into windows of ``window_s``), or
+            them (cut into windows of ``shooting.window_s``), or
             :class:`~identification.data.Windows` already cut. Uses
             ``q_measured``, ``ram_force``, the smoothed ``q``, ``qd`` and
             ``cut_length`` at the window starts (start values; the cut length
@@ -1599,17 +1581,15 @@ def fit_simulation_error(
             ``eps``; ``k_p``, ``N``, geometry held) and its contact (use
             ``mode="smooth"``: the hard switch has no derivative), or None (free
             air; ``"soil"`` is then dropped from ``fit``).
-        window_s: window length, s, when logs are given (default 0.1: long open-loop
-            windows drift far from the data from a poor start and can diverge in the soil).
         fit: groups of physical constants to fit (``"inertial"``,
             ``"friction"``, ``"soil"``); may be empty when ``sensors`` are fitted.
         sensors: sensor terms to fit, a subset of :data:`SENSOR_TERMS`.
-        prior, prior_weight: Gaussian priors on the physical constants as in
-            :func:`~identification.equation_error.fit_equation_error`.
+        prior: a :class:`~identification.options.Prior`: Gaussian priors on the
+            physical constants as in
+            :func:`~identification.equation_error.fit_equation_error`
+            (default: none).
         angle_noise: encoder noise, rad, scalar or ``(3,)``: the angle rows are
             divided by it (so ``residual_variance`` is about 1 when it is right).
-        continuity_weight: factor on the continuity and pin rows (relative to
-            an angle row).
         force_noise: relative standard deviation of the logged forces' white
             noise per sample (0.005 for 0.5 % pressure noise), or None (the
             forces are taken as exact). For forces from chamber pressures it
@@ -1619,29 +1599,15 @@ def fit_simulation_error(
             force sensor's. Given, each window's angle rows are
             whitened by the covariance that noise adds to them, and the
             continuity rows are weighted by the defects it causes (where
-            that is below ``continuity_weight``): see ``_force_noise_weights``
+            that is below ``shooting.continuity_weight``): see ``_force_noise_weights``
             and ``docs/identification-simulation.md``. The fit then softens
             no stage's continuity (and skips the soft-continuity stage): the
             continuity rows are weighted by their noise from the start.
-        max_delay: largest delay that can be fitted, s (force padding).
-        substeps: RK4 steps per sample period (the simulator's step: use the
-            same as the data were simulated with).
         log_soils: per log, the soil whose cut geometry (``b``, ``h``, ``V_b``,
             ``direction_offset``) that log's windows use (None: ``soil``'s);
             the fitted constants are ``soil``'s, shared.
         log_grounds: per log, its ground line z0, m (default: each log's
             ``contact.ground_height`` when logs are given, else ``contact``'s).
-        force_hold: how the logged force acts between samples: ``"zero-order"``
-            (held over each sample period, as a controller running at the log's
-            rate holds it: exact for ``exdyn dig --record`` logs at the
-            controller's rate), ``"linear"`` (a force that varies continuously,
-            interpolated between samples; each RK4 sub-step gets the line's
-            value at its middle) or ``"linear-held"`` (a controller faster than
-            the log that holds its output over each sub-step, such as
-            ``exdyn dig --record`` logs below the controller's rate with one
-            sub-step per control period: each sub-step gets the line's value
-            at its start, so the first gets the logged sample itself); one
-            value, or one per log.
         start: ``(machine, soil)`` whose fitted constants start the fit (for
             example the least-squares fit's nearest physical machine); a list
             of such pairs, of which the fit starts from the one with the lowest
@@ -1651,16 +1617,28 @@ def fit_simulation_error(
             squares' machine); ``None`` starts from ``machine`` and ``soil``.
             The prior stays centred on ``machine`` and ``soil``, and the
             constants not fitted are theirs.
-        solver: ``"block"`` (block Levenberg-Marquardt, default) or
-            ``"optimistix"`` (``optimistix.LevenbergMarquardt`` on the dense Jacobian).
-        max_steps: step limit of each of the two parameter stages.
-        state_steps: step limit of the first stage (window states alone).
-        max_step: largest change of a shared unknown per step (block solver;
-            ``z`` units: 1 is a factor e on a positive constant).
-        rtol, atol: stop when a step changes every unknown by at most
-            ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``
-            (``optimistix``'s Cauchy test for ``"optimistix"``).
-        svd_rtol: relative singular-value threshold of the undetermined directions.
+        shooting: a :class:`~identification.options.Shooting`: the window
+            length (when logs are given), the RK4 sub-steps per sample period
+            (default one: use the same as the data were simulated with), the
+            force hold (default ``"zero-order"``), the largest delay
+            that can be fitted (the forces' padding) and the continuity rows'
+            weight relative to an angle row. The force hold says how the
+            logged force acts between samples: ``"zero-order"`` (held over
+            each sample period, as a controller running at the log's rate
+            holds it: exact for ``exdyn dig --record`` logs at the
+            controller's rate), ``"linear"`` (a force that varies
+            continuously, interpolated between samples; each RK4 sub-step
+            gets the line's value at its middle) or ``"linear-held"`` (a
+            controller faster than the log that holds its output over each
+            sub-step, such as ``exdyn dig --record`` logs below the
+            controller's rate with one sub-step per control period: each
+            sub-step gets the line's value at its start, so the first gets
+            the logged sample itself); one value, or one per log.
+        solver: a :class:`~identification.options.Solver`: ``"block"`` (block
+            Levenberg-Marquardt, default) or ``"optimistix"``
+            (``optimistix.LevenbergMarquardt`` on the dense Jacobian), the step
+            limits of the stages, the block solver's largest step, the stopping
+            tolerances and the threshold of the undetermined directions.
         progress: called with an :class:`~identification.progress.FitProgress`
             (stage, step, cost) about twice a second while each stage runs, and
             at its end (the stages are :data:`STAGES`); with several ``start``
@@ -1670,27 +1648,19 @@ def fit_simulation_error(
     Returns:
         :class:`SimulationFitResult`.
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps: must be an integer >= 1, got {shown(max_steps)}")
-    if isinstance(state_steps, bool) or not isinstance(state_steps, (int, np.integer)) or state_steps < 1:
-        raise ValueError(f"state_steps: must be an integer >= 1, got {shown(state_steps)}")
-    max_step = _check_positive("max_step", max_step)
-    rtol = _check_positive("rtol", rtol)
-    atol = _check_positive("atol", atol)
-    svd_rtol = _check_positive("svd_rtol", svd_rtol)
+    if not isinstance(solver, Solver):
+        raise TypeError(f"solver: expected an identification.options.Solver, got {type(solver).__name__}")
     problem, noise_scale, force_noise = _unweighted_problem(
-        machine, logs_or_windows, soil=soil, contact=contact, window_s=window_s, fit=fit, sensors=sensors,
-        prior=prior, prior_weight=prior_weight, angle_noise=angle_noise, continuity_weight=continuity_weight,
-        max_delay=max_delay, substeps=substeps, log_soils=log_soils, log_grounds=log_grounds, force_hold=force_hold,
-        start=start if isinstance(start, tuple) else None, force_noise=force_noise,
+        machine, logs_or_windows, soil=soil, contact=contact, fit=fit, sensors=sensors, angle_noise=angle_noise,
+        force_noise=force_noise, log_soils=log_soils, log_grounds=log_grounds, start=start if isinstance(start, tuple) else None,
+        shooting=shooting, prior=prior,
     )
-    if solver == "block":  # the loop compiles beside the force-noise weights (or was started by the caller)
+    rtol, atol, max_step = solver.rtol, solver.atol, solver.max_step
+    if solver.name == "block":  # the loop compiles beside the force-noise weights (or was started by the caller)
         _start_loop_compilation(problem, force_noise is not None)
     if force_noise is not None:
         problem = _with_force_noise(problem, force_noise, noise_scale)
-    if solver == "block":
+    if solver.name == "block":
         background_compile.wait(_loop_key(problem))
     # soft continuity (as much as one angle sample) for the first two stages;
     # with the forces' noise modelled, the continuity rows are weighted by the
@@ -1699,7 +1669,7 @@ def fit_simulation_error(
     # last stage began by pulling them together again, spending more
     # evaluations and Jacobians for the same accuracy
     # (docs/identification-simulation.md, "Fewer evaluations")
-    soft = problem if problem.whitened else dataclasses.replace(problem, defect_scale=problem.defect_scale / float(continuity_weight))
+    soft = problem if problem.whitened else dataclasses.replace(problem, defect_scale=problem.defect_scale / float(shooting.continuity_weight))
     start_costs: tuple[float, ...] = ()
     if start is not None and not isinstance(start, tuple):
         candidates = list(start)
@@ -1725,9 +1695,7 @@ def fit_simulation_error(
         first = _first_evaluation(soft, initial_unknowns(soft), rtol, atol, max_step)
     else:
         first = None
-    x, steps, n_jac, converged, blocks = solve_stages(problem, soft, solver=solver, first=first, rtol=rtol, atol=atol,
-                                                      max_step=max_step, state_steps=state_steps, max_steps=max_steps,
-                                                      progress=progress)
+    x, steps, n_jac, converged, blocks = solve_stages(problem, soft, solver=solver, first=first, progress=progress)
     x = np.asarray(x)
     steps, converged = int(steps), bool(converged)
     blocks = tuple(np.asarray(b) for b in blocks)
@@ -1738,13 +1706,13 @@ def fit_simulation_error(
     if not np.isfinite(cost):
         raise FloatingPointError(f"fit_simulation_error: the cost is {cost} after {steps} steps (the rollout diverged)")
     if not converged:
-        warnings.warn(f"fit_simulation_error: {solver} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
-    out = _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver, svd_rtol=svd_rtol)
+        warnings.warn(f"fit_simulation_error: {solver.name} solver stopped after {steps} steps without meeting rtol/atol", stacklevel=2)
+    out = _result(problem, x, blocks, cost=cost, steps=steps, n_jac=n_jac, converged=converged, solver=solver.name,
+                  svd_rtol=solver.svd_rtol)
     return dataclasses.replace(out, start_costs=start_costs)
 
 
-def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = None, *, solver: str = "block", first=None,
-                 rtol: float = 1e-10, atol: float = 1e-12, max_step: float = 1.0, state_steps: int = 20, max_steps: int = 100,
+def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = None, *, solver: Solver = Solver(), first=None,
                  progress: ProgressFn | None = None):
     """The fit's stages from ``problem``'s start values (:func:`initial_unknowns`):
     the window states alone, then (forces taken as exact) all unknowns with
@@ -1754,6 +1722,8 @@ def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = No
     Args:
         problem: the weighted problem (with its force-noise weights, if any).
         soft: the problem of the first two stages (default ``problem``).
+        solver: the :class:`~identification.options.Solver` (its ``svd_rtol``
+            is unused here).
         first: a loop state to go on from in the first stage, such as
             :func:`_first_evaluation`'s on ``soft``.
 
@@ -1767,13 +1737,14 @@ def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = No
         FloatingPointError: the rollouts are not finite at the start values
         (naming the windows)."""
     soft = problem if soft is None else soft
+    rtol, atol, max_step, state_steps, max_steps = solver.rtol, solver.atol, solver.max_step, solver.state_steps, solver.max_steps
     lm = functools.partial(_run_block_lm, rtol=rtol, atol=atol, max_step=max_step, progress=progress)
     x0 = initial_unknowns(problem)
     x, s0, j0, _, cost0, _ = lm(soft, x0, states_only=True, max_steps=int(state_steps), stage=STAGES[0], ftol=SOFT_FTOL,
                                 carry=first)
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
-    if solver == "block":
+    if solver.name == "block":
         # the statistics' programs compile while the last stage runs
         background_compile.start(_statistics_key(problem), _compile_statistics, problem)
         # the soft stage need not be converged tightly: the last stage finishes the job

@@ -15,6 +15,7 @@ from exdyn_jax.soil_classes import soil_preset
 from identification import block_normal as BN
 from identification import simulation_error as S
 from identification.data import log_from_record
+from identification.options import Prior, Shooting
 
 
 def random_normal(rng, w=9, n_p=5, n_s=4):
@@ -79,7 +80,7 @@ def two_log_problem(nominal):
     rec = record_from_simulation(scen.machine, res, sample_rate=200.0, noise_q_std=0.0, pressure_noise_rel=0.0, use_pressures=False,
                                  ground_height=float(contact.ground_height))
     log = log_from_record(rec, machine=nominal, contact=contact)
-    return S.simulation_problem(nominal, [log, log], soil=soil, contact=contact, window_s=0.1, prior=0.5)
+    return S.simulation_problem(nominal, [log, log], soil=soil, contact=contact, shooting=Shooting(window_s=0.1), prior=Prior(0.5))
 
 
 @pytest.mark.slow

@@ -32,6 +32,7 @@ from identification import background_compile
 from identification import regressor as R
 from identification import simulation_error as S
 from identification.data import log_from_record, split_windows
+from identification.options import Prior, Shooting, Solver
 
 RATE = 200.0
 WINDOW = 0.1
@@ -89,7 +90,8 @@ def base(nominal, true_soil, scen):
 @pytest.fixture(scope="module")
 def exact_fit_and_progress(nominal, exact_log, start_soil, scen):
     events = []
-    out = S.fit_simulation_error(nominal, exact_log, soil=start_soil, contact=scen.contact, window_s=WINDOW, progress=events.append)
+    out = S.fit_simulation_error(nominal, exact_log, soil=start_soil, contact=scen.contact, shooting=Shooting(window_s=WINDOW),
+                                 progress=events.append)
     return out, events
 
 
@@ -249,7 +251,8 @@ def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_
     log = log_from_record(rec, machine=nominal, contact=contact)
     err = {}
     for hold in S.FORCE_HOLDS:
-        problem = S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, substeps=5, force_hold=hold)
+        problem = S.simulation_problem(true_machine, log, soil=true_soil, contact=contact,
+                                       shooting=Shooting(window_s=WINDOW, substeps=5, force_hold=hold))
         n_p = problem.n_parameters
         k = 5 * np.asarray(problem.start)  # 1 kHz sample of each window's start
         states = np.concatenate([np.asarray(res.q)[k], np.asarray(res.qd)[k], np.asarray(res.cut)[k, None]], axis=1)
@@ -260,10 +263,10 @@ def test_linear_force_hold_follows_a_log_sampled_below_the_controller_rate(true_
     # measured: RMS 0.123 -> 0.035 -> 0.0035 mrad, largest 1.97 -> 0.55 -> 0.039 mrad
     assert err["linear"][0] < 0.4 * err["zero-order"][0] and err["linear"][1] < 0.4 * err["zero-order"][1], err
     assert err["linear-held"][0] < 0.2 * err["linear"][0] and err["linear-held"][1] < 0.2 * err["linear"][1], err
-    with pytest.raises(ValueError, match="force_hold: expected one of"):
-        S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, force_hold="cubic")
+    with pytest.raises(ValueError, match="Shooting.force_hold: expected one of"):
+        Shooting(window_s=WINDOW, force_hold="cubic")
     with pytest.raises(ValueError, match=r"force_hold: expected .* one per log \(1\), got 2"):
-        S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, window_s=WINDOW, force_hold=["linear"] * 2)
+        S.simulation_problem(true_machine, log, soil=true_soil, contact=contact, shooting=Shooting(window_s=WINDOW, force_hold=["linear"] * 2))
 
 
 def test_undetermined_directions_are_reported(exact_fit):
@@ -290,7 +293,7 @@ def test_noisy_angles_within_two_percent_and_three_sigma(scen, sim, nominal, sta
     3-sigma interval, and the residual variance near 1 (the weights are
     1 / noise)."""
     log = make_log(scen, sim, nominal, noise_q=1e-4, seed=3)
-    out = S.fit_simulation_error(nominal, log, soil=start_soil, contact=scen.contact, window_s=WINDOW)
+    out = S.fit_simulation_error(nominal, log, soil=start_soil, contact=scen.contact, shooting=Shooting(window_s=WINDOW))
     assert out.converged
     assert 0.8 < out.residual_variance < 1.25
     np.testing.assert_allclose(out.residual_rms, 1e-4, rtol=0.1)
@@ -316,8 +319,8 @@ def test_force_sensitivity_is_forward_mode_through_the_window(scen, sim, true_ma
     log = make_log(scen, sim, true_machine, noise_q=1e-4, noise_force=0.005, seed=5)
     win = split_windows(log, WINDOW)
     kw = dict(soil=true_soil, contact=scen.contact) if with_soil else {}
-    problem = S.simulation_problem(true_machine, win, **kw, sensors=S.SENSOR_TERMS, max_delay=0.01, substeps=2,
-                                   force_hold="linear-held")
+    problem = S.simulation_problem(true_machine, win, **kw, sensors=S.SENSOR_TERMS,
+                                   shooting=Shooting(max_delay=0.01, substeps=2, force_hold="linear-held"))
     assert problem.pad > 0 and problem.substeps == 2 and (problem.soil is not None) == with_soil
     machine, soil = S._model(problem, problem.z_start[jnp.asarray(problem.free)])
     sens = S.sensor_values(problem, jnp.zeros(problem.n_sensor))
@@ -388,7 +391,8 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
     # candidates' costs, the window-states stage's, are the weighted problem's
     events = []
     candidates = [(nominal, start_soil), (true_machine, true_soil)]
-    out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3, progress=events.append,
+    out = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, solver=Solver(state_steps=2, max_steps=3),
+                                 progress=events.append,
                                  start=candidates)
     assert S._lm_advance._cache_size() == compiled  # the fit ran the program compiled ahead
     assert background_compile.pending() == pending  # and collected what was started (the loop, the statistics)
@@ -398,7 +402,7 @@ def test_force_noise_model_whitens_the_rows_at_the_truth(scen, sim, true_machine
         np.testing.assert_allclose(got, float(S._cost_jit(at, S.initial_unknowns(at))), rtol=1e-12)
     assert out.start_costs[1] < out.start_costs[0]
     # and the fit goes on from the better one exactly as if it had been given alone
-    alone = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, state_steps=2, max_steps=3,
+    alone = S.fit_simulation_error(true_machine, win, **kw, force_noise=0.005, solver=Solver(state_steps=2, max_steps=3),
                                    start=(true_machine, true_soil))
     assert alone.iterations == out.iterations
     np.testing.assert_array_equal(alone.estimate, out.estimate)
@@ -416,7 +420,7 @@ def test_sensor_terms_are_recovered(scen, sim, true_machine, true_soil):
     offset, gain = np.array([2e-3, -1.5e-3, 3e-3]), np.array([1.0, 1.04, 0.97])
     log = make_log(scen, sim, true_machine, offset=offset, gain=gain)
     out = S.fit_simulation_error(
-        true_machine, log, soil=true_soil, contact=scen.contact, window_s=WINDOW, fit=(),
+        true_machine, log, soil=true_soil, contact=scen.contact, shooting=Shooting(window_s=WINDOW), fit=(),
         sensors=("encoder_offset", "force_gain"),
     )
     assert out.converged and out.fitted == ()
@@ -441,8 +445,8 @@ def tiny(scen, sim, nominal, start_soil):
     pick = np.arange(k0 // 5, k0 // 5 + 2)
     win = dataclasses.replace(win, **{f.name: (getattr(win, f.name)[pick] if np.ndim(getattr(win, f.name)) else getattr(win, f.name))
                                      for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
-    return S.simulation_problem(nominal, win, soil=start_soil, contact=scen.contact, sensors=S.SENSOR_TERMS, max_delay=0.01,
-                                prior=0.5)
+    return S.simulation_problem(nominal, win, soil=start_soil, contact=scen.contact, sensors=S.SENSOR_TERMS,
+                                shooting=Shooting(max_delay=0.01), prior=Prior(0.5))
 
 
 def test_window_jacobians_in_chunks_are_the_vmapped_ones():
@@ -499,7 +503,7 @@ def test_start_moves_the_start_not_the_prior(scen, sim, nominal, true_machine, t
     """``start`` sets the fitted constants' start values; the prior centre and the
     constants not fitted stay those of the machine and soil given."""
     log = make_log(scen, sim, nominal)
-    kw = dict(soil=start_soil, contact=scen.contact, window_s=0.1, fit=("inertial", "friction"), prior=0.5)
+    kw = dict(soil=start_soil, contact=scen.contact, shooting=Shooting(window_s=0.1), fit=("inertial", "friction"), prior=Prior(0.5))
     plain = S.simulation_problem(nominal, log, **kw)
     moved = S.simulation_problem(nominal, log, **kw, start=(true_machine, true_soil))
     np.testing.assert_array_equal(moved.z0, plain.z0)
@@ -539,7 +543,7 @@ def test_optimistix_solver_reaches_the_true_friction(scen, sim, true_machine, tr
                                      for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
     start = dataclasses.replace(true_machine, friction=nominal.friction)
     kw = dict(soil=true_soil, contact=scen.contact, fit=("friction",))
-    b = S.fit_simulation_error(start, win, **kw, solver="optimistix", rtol=1e-10, atol=1e-14)
+    b = S.fit_simulation_error(start, win, **kw, solver=Solver("optimistix", rtol=1e-10, atol=1e-14))
     assert b.solver == "optimistix" and b.converged
     np.testing.assert_allclose(b.theta(), R.parameter_vector(true_machine, true_soil), rtol=1e-6, atol=0)
     assert np.all(b.residual_rms < 1e-9)
@@ -552,8 +556,14 @@ def test_input_errors(nominal, exact_log, start_soil, scen):
         fit("koivo1996", exact_log, **kw)
     with pytest.raises(TypeError, match="logs_or_windows: expected"):
         fit(nominal, np.zeros((10, 3)), **kw)
-    with pytest.raises(ValueError, match="window_s: must be a positive time"):
-        fit(nominal, exact_log, **kw, window_s=-1.0)
+    with pytest.raises(ValueError, match="Shooting.window_s: must be a positive"):
+        Shooting(window_s=-1.0)
+    with pytest.raises(TypeError, match="shooting: expected an identification.options.Shooting"):
+        fit(nominal, exact_log, **kw, shooting=0.1)
+    with pytest.raises(TypeError, match="prior: expected an identification.options.Prior"):
+        fit(nominal, exact_log, **kw, prior=0.5)
+    with pytest.raises(TypeError, match="solver: expected an identification.options.Solver"):
+        fit(nominal, exact_log, **kw, solver="block")
     fee = FEESoil(*(np.float64(v) for v in (0.5, 1e3, 0.3, 0.0, 0.0, 0.8, 0.61, 0.5, 0.58, 1800.0, 0.1)))
     with pytest.raises(TypeError, match="soil: the simulation-error fit needs an AlekseevaSoil"):
         fit(nominal, exact_log, soil=fee, contact=scen.contact)
@@ -569,19 +579,23 @@ def test_input_errors(nominal, exact_log, start_soil, scen):
         fit(nominal, exact_log, **kw, sensors=("gyro",))
     with pytest.raises(ValueError, match="angle_noise: must be a positive angle"):
         fit(nominal, exact_log, **kw, angle_noise=-1e-4)
-    with pytest.raises(ValueError, match="solver: expected one of"):
-        fit(nominal, exact_log, **kw, solver="newton")
-    with pytest.raises(ValueError, match="max_steps: must be an integer >= 1"):
-        fit(nominal, exact_log, **kw, max_steps=0)
-    with pytest.raises(ValueError, match="substeps: must be an integer >= 1"):
-        fit(nominal, exact_log, **kw, substeps=0)
+    with pytest.raises(ValueError, match="Solver.name: expected one of"):
+        Solver("newton")
+    with pytest.raises(ValueError, match="Solver.max_steps: must be an integer >= 1"):
+        Solver(max_steps=0)
+    with pytest.raises(ValueError, match="Shooting.substeps: must be an integer >= 1"):
+        Shooting(substeps=0)
     with pytest.raises(ValueError, match="prior: unknown parameter 'm2'"):
-        fit(nominal, exact_log, **kw, prior={"m2": 0.1})
-    with pytest.raises(ValueError, match="continuity_weight: must be a positive number"):
-        fit(nominal, exact_log, **kw, continuity_weight=0.0)
+        fit(nominal, exact_log, **kw, prior=Prior({"m2": 0.1}))
+    with pytest.raises(ValueError, match="Prior.width\\['mass2'\\]: must be a positive"):
+        Prior({"mass2": 0.0})
+    with pytest.raises(ValueError, match="Prior.weight: must be finite and >= 0"):
+        Prior(0.5, weight=-1.0)
+    with pytest.raises(ValueError, match="Shooting.continuity_weight: must be a positive"):
+        Shooting(continuity_weight=0.0)
     with pytest.raises(ValueError, match="max_delay: .* more than a window holds"):
-        fit(nominal, exact_log, **kw, sensors=("delay",), max_delay=1.0)
-    with pytest.raises(ValueError, match="rtol: must be a positive number"):
-        fit(nominal, exact_log, **kw, rtol=0.0)
+        fit(nominal, exact_log, **kw, sensors=("delay",), shooting=Shooting(max_delay=1.0))
+    with pytest.raises(ValueError, match="Solver.rtol: must be a positive"):
+        Solver(rtol=0.0)
     with pytest.raises(TypeError, match="result_or_problem: expected"):
         S.simulate_windows(exact_log)
