@@ -113,6 +113,7 @@ def main() -> None:
     from identification import equation_error as ee
     from identification.data import load_logs
     from identification.identify import identify
+    from identification.options import Equations
     from identification.regressor import parameter_vector
 
     cache = Path(args.cache)
@@ -165,8 +166,8 @@ def main() -> None:
         jax.clear_caches()  # cold: every program this method needs is compiled in its first call
         for _ in range(1 if method == "simulation" and not args.warm_simulation else 2):  # the first call compiles; the second runs compiled
             t0 = time.perf_counter()
-            ident = identify(logs, prior_machine, prior_soil, method=method, holdout=0, form=form, optimizer=optimizer,
-                             force_noise=force_noise)
+            ident = identify(logs, prior_machine, prior_soil, method=method, holdout=0, equations=Equations(form=form),
+                             optimizer=optimizer, force_noise=force_noise)
             walls.append(time.perf_counter() - t0)
             fits.append(ident.timing.get("fit_s", ident.timing.get("ls_s")))
         idents[label] = ident

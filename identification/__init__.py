@@ -17,6 +17,9 @@
   condition number of the regressor within the machine's limits.
 * :mod:`identification.holdout`: many logs as one data set, held-out split,
   prediction error.
+* :mod:`identification.options`: the fits' options as small frozen objects
+  (:class:`Prior`, :class:`Shooting`, :class:`Solver`, :class:`Selection`,
+  :class:`Equations`), exported here.
 * :mod:`identification.identify`: the pipeline from logs to a fitted machine
   and report (behind ``exdyn identify``; :mod:`exdyn_jax.cli.identify`).
 * :mod:`identification.examples`: synthetic logs with a known truth, and the
@@ -25,3 +28,7 @@
   HDF5, CSV) into recorded digs (behind ``exdyn import`` and
   ``exdyn identify --map``).
 """
+
+from identification.options import Equations, Prior, Selection, Shooting, Solver
+
+__all__ = ["Equations", "Prior", "Selection", "Shooting", "Solver"]

@@ -28,8 +28,9 @@ bucket volume ``V_b`` (eq. 86). Each comes from, in order: the caller's
 ``bucket_volume_m3``); for ``h`` only, the depth the edge reached below the
 ground line in the log; else the prior soil.
 
-Samples the equation-error estimators leave out (``exclude_stall``): where the
-edge is in the soil but nearly at rest (edge speed below ``stall_speed``). There
+Samples the equation-error estimators leave out (:class:`~identification.options.Selection`,
+``exclude_stall``): where the edge is in the soil but nearly at rest (edge
+speed below ``stall_speed``). There
 the soil force's direction is set by the regularised velocity of eq. (86) and
 changes faster than the samples resolve (the plant is stiff), so the smoothed
 accelerations do not describe it. Where a ram switches (its force jumps by more
@@ -63,18 +64,24 @@ from identification.data import DigLog, LogError, Windows, edge_kinematics, sele
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
-from identification.options import Prior, Shooting, Solver
+from identification.options import (
+    DEFAULT_INTERVAL_S,
+    DEFAULT_STALL_SPEED,
+    DEFAULT_SWITCH_FRACTION,
+    FORMS,
+    Equations,
+    Prior,
+    Selection,
+    Shooting,
+    Solver,
+)
 
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
 EQUATION_OPTIMIZERS = ("lm", "lbfgs", "adam")  # the equation-error fit's optimiser
 _OPTIMIZER_NAMES = {"lm": "Levenberg-Marquardt (optimistix)", "lbfgs": "optax L-BFGS", "adam": "optax Adam"}
 MISFIT_VARIANCE = 10.0  # above this residual variance (in angle-noise units) the simulation-error fit warns
-FORMS = ("integral", "acceleration")
-DEFAULT_INTERVAL_S = 0.1  # s: integral-form interval (20 samples at 200 Hz)
 FIT_GROUPS = ("inertial", "friction", "soil")
-DEFAULT_STALL_SPEED = 0.05  # m/s: five times the soil's default velocity scale
-DEFAULT_SWITCH_FRACTION = 0.2  # a ram force jumping by this fraction of its push limit in one sample is switching
 SIMULATION_STEP = 1e-3  # s: the RK4 step of the simulation-error fit is at most this (exdyn dig's default)
 
 
@@ -174,10 +181,10 @@ def _stalled(machine: Machine, log: DigLog, stall_speed: float) -> np.ndarray:
     return log.engaged & (speed < stall_speed)
 
 
-def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, stall_speed: float = DEFAULT_STALL_SPEED,
-                  switch_fraction: float | None = DEFAULT_SWITCH_FRACTION) -> np.ndarray:
+def equation_mask(machine: Machine, log: DigLog, selection: Selection = Selection()) -> np.ndarray:
     """``(N,)`` bool: the samples of ``log`` the equation-error estimators use
-    (see the module docstring)."""
+    with ``selection``'s ``exclude_stall``, ``stall_speed`` and
+    ``switch_fraction`` (see the module docstring)."""
     from exdyn_jax.rams import ram_force_limits
 
     n = len(log)
@@ -187,11 +194,11 @@ def equation_mask(machine: Machine, log: DigLog, *, exclude_stall: bool = True, 
     if half:
         keep[:half] = False
         keep[n - half:] = False
-    if exclude_stall:
-        keep &= ~_dilate(_stalled(machine, log, stall_speed), half)  # the smoothing spreads a stall over its window
-    if switch_fraction:
+    if selection.exclude_stall:
+        keep &= ~_dilate(_stalled(machine, log, selection.stall_speed), half)  # the smoothing spreads a stall over its window
+    if selection.switch_fraction:
         push = np.asarray(ram_force_limits(machine)[1], np.float64)
-        jump = np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push
+        jump = np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > selection.switch_fraction * push
         switching = np.zeros(n, bool)
         switching[:-1] |= jump.any(axis=1)
         switching[1:] |= jump.any(axis=1)
@@ -213,10 +220,9 @@ def _with_logged_rates(machine: Machine, log: DigLog) -> DigLog:
     return dataclasses.replace(log, q=q, qd=qd, tip=tip, engaged=engaged, cut_length=cut)
 
 
-def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *, exclude_stall: bool = True,
-                           stall_speed: float = DEFAULT_STALL_SPEED,
-                           switch_fraction: float | None = DEFAULT_SWITCH_FRACTION) -> np.ndarray:
-    """``(W,)`` bool: the windows the simulation-error fit uses.
+def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, selection: Selection = Selection()) -> np.ndarray:
+    """``(W,)`` bool: the windows the simulation-error fit uses, by
+    ``selection`` (:class:`~identification.options.Selection`).
 
     With ``exclude_stall``, a window is left out if the edge is in the soil and
     slower than ``stall_speed`` anywhere in it or within half a smoothing window
@@ -233,13 +239,11 @@ def simulation_window_mask(machine: Machine, logs: Sequence[DigLog], windows, *,
     the machine with the wrong force for part of a sample period. On the 60 s
     benchmark's noise-free logs, the 5 % of windows with the largest misfit
     held about 80 % of the fit's cost, and every one of them had such a jump."""
-    stalled, switching = _window_exclusions(machine, logs, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                            switch_fraction=switch_fraction)
+    stalled, switching = _window_exclusions(machine, logs, windows, selection)
     return ~(stalled | switching)
 
 
-def _window_exclusions(machine: Machine, logs: Sequence[DigLog], windows, *, exclude_stall: bool, stall_speed: float,
-                       switch_fraction: float | None) -> tuple[np.ndarray, np.ndarray]:
+def _window_exclusions(machine: Machine, logs: Sequence[DigLog], windows, selection: Selection) -> tuple[np.ndarray, np.ndarray]:
     """``(W,)`` bool each: the windows with the edge stalled in the soil (all
     False without ``exclude_stall``) and those with a ram switching (all
     False without ``switch_fraction``); see :func:`simulation_window_mask`."""
@@ -251,15 +255,15 @@ def _window_exclusions(machine: Machine, logs: Sequence[DigLog], windows, *, exc
     push = np.asarray(ram_force_limits(machine)[1], np.float64)
     for i, log in enumerate(logs):
         mine = np.flatnonzero(np.asarray(windows.log_index) == i)
-        if exclude_stall:
+        if selection.exclude_stall:
             half = (log.smoothing.window_samples or 1) // 2
-            stall = _dilate(_stalled(machine, log, stall_speed), max(half, 1))
+            stall = _dilate(_stalled(machine, log, selection.stall_speed), max(half, 1))
             for w in mine:
                 a = int(windows.start[w])
                 stalled[w] = stall[a:a + m].any()
-        if switch_fraction:
+        if selection.switch_fraction:
             # jump[j]: the force changes too much from sample j to j + 1
-            jump = (np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > switch_fraction * push).any(axis=1)
+            jump = (np.abs(np.diff(np.asarray(log.ram_force, np.float64), axis=0)) > selection.switch_fraction * push).any(axis=1)
             for w in mine:
                 a = int(windows.start[w])
                 switching[w] = jump[a:a + m - 1].any()
@@ -287,8 +291,8 @@ def _rollout_substeps(logs: Sequence[DigLog], hold: str | None) -> int:
     return max(1, math.ceil(dt / SIMULATION_STEP - 1e-9))
 
 
-def _simulation_windows(machine: Machine, train: Sequence[DigLog], window_s: float, *, exclude_stall: bool, stall_speed: float,
-                        switch_fraction: float | None) -> tuple[Windows, dict[str, int], list[str]]:
+def _simulation_windows(machine: Machine, train: Sequence[DigLog], window_s: float,
+                        selection: Selection) -> tuple[Windows, dict[str, int], list[str]]:
     """The simulation-error fit's windows of ``train`` (those with the edge
     stalled in the soil or a ram switching left out), their counts for the
     report, and what was left out, in words."""
@@ -296,8 +300,7 @@ def _simulation_windows(machine: Machine, train: Sequence[DigLog], window_s: flo
         windows = split_windows(train, window_s)
     except LogError as exc:
         raise IdentifyError(f"window_s: {exc}") from exc
-    stalls, switching = _window_exclusions(machine, train, windows, exclude_stall=exclude_stall, stall_speed=stall_speed,
-                                           switch_fraction=switch_fraction)
+    stalls, switching = _window_exclusions(machine, train, windows, selection)
     keep = ~(stalls | switching)
     if not keep.any():
         raise IdentifyError(f"logs: every one of the {keep.size} simulation windows has the edge stalled in the soil "
@@ -487,24 +490,19 @@ def identify(
     soil_per_dig: bool = False,
     holdout: int | Sequence[int] | None = None,
     cut_depths: Sequence[float] | None = None,
-    exclude_stall: bool = True,
-    stall_speed: float = DEFAULT_STALL_SPEED,
-    switch_fraction: float | None = DEFAULT_SWITCH_FRACTION,
-    reweight: bool = True,
-    prior: float | None = None,
-    prior_weight: float = 1.0,
-    window_s: float = 0.1,
+    hold: str | None = None,
     sensors: Sequence[str] = (),
     angle_noise: float = 1e-4,
-    steps: int | None = None,
-    progress: Callable[[str], None] | None = None,
-    form: str = "integral",
-    interval_s: float = DEFAULT_INTERVAL_S,
-    hold: str | None = None,
-    reject: float | None = None,
+    force_noise: float | None = None,
     start: str = "auto",
     optimizer: str = "lm",
-    force_noise: float | None = None,
+    steps: int | None = None,
+    selection: Selection = Selection(),
+    equations: Equations = Equations(),
+    prior: Prior = Prior(),
+    shooting: Shooting = Shooting(),
+    solver: Solver = Solver(),
+    progress: Callable[[str], None] | None = None,
 ) -> Identification:
     """Fit a machine (and soil) to recorded digs.
 
@@ -520,28 +518,6 @@ def identify(
         holdout: ``None`` holds out the last log when there are at least two;
             an int holds out that many last logs; a sequence gives their indices.
         cut_depths: per log, the slice depth ``h``, m (overrides the sidecar).
-        exclude_stall, stall_speed: see the module docstring (m/s).
-        switch_fraction: see the module docstring (a fraction of each ram's
-            push limit; ``None`` or 0 keeps switching samples); the
-            simulation-error fit leaves out the windows with such a jump
-            (:func:`simulation_window_mask`).
-        reweight: weight each training log's joint equations by 1 / the RMS
-            of its least-squares residual and fit again (two-step weighted
-            least squares; the equation-error fit uses the same weights).
-        prior, prior_weight: Gaussian prior widths around the prior machine
-            (see :func:`identification.equation_error.fit_equation_error`).
-        window_s: window length of the simulation-error fit, s.
-        sensors: sensor terms of the simulation-error fit.
-        angle_noise: encoder noise, rad: the simulation-error fit's weights.
-        steps: iteration limit of the nonlinear fit (default: the estimator's).
-        progress: called with a line of text at each stage, and while the
-            iterative fits run (L-BFGS, Levenberg-Marquardt) with their step and
-            cost, at most once a second per stage.
-        form: the equation of motion least squares and the equation-error fit
-            use: ``"integral"`` (the momentum form over intervals of
-            ``interval_s``, :mod:`identification.momentum`: no accelerations)
-            or ``"acceleration"`` (one equation per sample, smoothed ``qdd``).
-        interval_s: integral-form interval, s (rounded to whole sample periods).
         hold: how the logged force acts between samples in the integral form
             and in the simulation-error fit's rollouts:
             ``"linear"``, ``"zero-order"`` or ``"linear-held"``
@@ -553,23 +529,53 @@ def identify(
             else ``"linear"``. A ``"linear-held"`` log's controller holds each
             output for one over its sidecar's ``controller_rate_hz`` (default
             1 ms); the rollouts then take one RK4 sub-step per such period.
-        reject: outlier threshold of least squares in robust standard
-            deviations (:func:`identification.least_squares.fit_least_squares`),
-            or ``None``.
+        sensors: sensor terms of the simulation-error fit.
+        angle_noise: encoder noise, rad: the simulation-error fit's weights.
+        force_noise: the simulation-error fit's model of the logged forces'
+            noise: relative standard deviation per sample, or None (exact
+            forces; see :func:`identification.simulation_error.fit_simulation_error`).
+            Method ``"simulation"`` only.
         start: where the simulation-error fit starts (one of :data:`STARTS`):
             ``"ls"``, the physical machine and soil nearest the prior with the
             least-squares fit's base parameters (which every method computes
             first); ``"prior"``, the prior machine and soil; ``"auto"``
             (default), whichever of the two has the lower cost at the start.
             The prior stays centred on ``machine`` and ``soil`` either way.
-        force_noise: the simulation-error fit's model of the logged forces'
-            noise: relative standard deviation per sample, or None (exact
-            forces; see :func:`identification.simulation_error.fit_simulation_error`).
-            Method ``"simulation"`` only.
         optimizer: the equation-error fit's optimiser (one of
             :data:`EQUATION_OPTIMIZERS`): ``"lm"`` (default), optimistix's
             Levenberg-Marquardt; ``"lbfgs"``, optax's L-BFGS; ``"adam"``
             (acceleration form only). Unused by the other methods.
+        steps: iteration limit of the equation-error fit (default: the
+            optimiser's). The simulation-error fit's are ``solver``'s.
+        selection: the samples and windows left out
+            (:class:`~identification.options.Selection`: ``exclude_stall``,
+            ``stall_speed``, m/s, and ``switch_fraction``, see the module
+            docstring; the simulation-error fit leaves out the windows with
+            such samples, :func:`simulation_window_mask`) and least squares'
+            outlier threshold ``reject``.
+        equations: how least squares and the equation-error fit write the
+            equations of motion (:class:`~identification.options.Equations`):
+            the ``form``, ``"integral"`` (the momentum form over intervals of
+            ``interval_s``, :mod:`identification.momentum`: no accelerations)
+            or ``"acceleration"`` (one equation per sample, smoothed ``qdd``);
+            and ``reweight``: weight each training log's joint equations by 1
+            / the RMS of its least-squares residual and fit again (two-step
+            weighted least squares; the equation-error fit uses the same
+            weights).
+        prior: Gaussian prior widths around the prior machine
+            (:class:`~identification.options.Prior`; see
+            :func:`identification.equation_error.fit_equation_error`).
+        shooting: the simulation-error fit's windows
+            (:class:`~identification.options.Shooting`): their length, the
+            delay padding, the continuity weight, and the RK4 sub-steps per
+            sample period (default ``None``: steps of at most 1 ms, or one per
+            control period of ``"linear-held"`` logs). Its ``force_hold``
+            must be left ``None``: the hold is ``hold``'s.
+        solver: the simulation-error fit's solver
+            (:class:`~identification.options.Solver`).
+        progress: called with a line of text at each stage, and while the
+            iterative fits run (L-BFGS, Levenberg-Marquardt) with their step and
+            cost, at most once a second per stage.
 
     Raises:
         IdentifyError: bad options, naming the option.
@@ -586,6 +592,15 @@ def identify(
         raise IdentifyError("logs: no logs given")
     if method not in METHODS:
         raise IdentifyError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    for name, value, kind in (("selection", selection, Selection), ("equations", equations, Equations), ("prior", prior, Prior),
+                              ("shooting", shooting, Shooting), ("solver", solver, Solver)):
+        if not isinstance(value, kind):
+            raise IdentifyError(f"{name}: expected an identification.options.{kind.__name__}, got {type(value).__name__}")
+    if shooting.force_hold is not None:
+        raise IdentifyError("shooting.force_hold: identify takes the force hold from hold= (or each log's sidecar); leave it None")
+    if steps is not None and method == "simulation":
+        raise IdentifyError("steps: the simulation-error fit's step limits are solver's (solver=Solver(max_steps=...))")
+    form = equations.form
     if start not in STARTS:
         raise IdentifyError(f"start: expected one of {', '.join(STARTS)}, got {start!r}")
     if optimizer not in EQUATION_OPTIMIZERS:
@@ -613,18 +628,8 @@ def identify(
             raise IdentifyError(f"cut_depths: must be positive depths in m, got {cut_depths}")
         if len(cut_depths) == 1:
             cut_depths = cut_depths * len(logs)
-    if not (math.isfinite(stall_speed) and stall_speed >= 0):
-        raise IdentifyError(f"stall_speed: must be >= 0 m/s, got {stall_speed}")
-    if switch_fraction is not None and not (math.isfinite(switch_fraction) and switch_fraction >= 0):
-        raise IdentifyError(f"switch_fraction: must be >= 0 (a fraction of the push limit) or None, got {switch_fraction}")
-    if form not in FORMS:
-        raise IdentifyError(f"form: expected one of {', '.join(FORMS)}, got {form!r}")
-    if not (math.isfinite(interval_s) and interval_s > 0):
-        raise IdentifyError(f"interval_s: must be a positive time in s, got {interval_s}")
     if hold is not None and hold not in HOLDS:
         raise IdentifyError(f"hold: expected one of {', '.join(HOLDS)} or None, got {hold!r}")
-    if reject is not None and not (math.isfinite(reject) and reject > 0):
-        raise IdentifyError(f"reject: must be a positive number of standard deviations or None, got {reject}")
     timing: dict[str, float] = {}
     timing_notes: dict[str, float] = {}
 
@@ -656,8 +661,7 @@ def identify(
 
     if form == "integral":  # one derivative only: where a log has rate columns, they replace the smoothed rates
         train = [_with_logged_rates(machine, log) for log in train]
-    masks = [equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
-             for log in train]
+    masks = [equation_mask(machine, log, selection) for log in train]
     data = stack_logs(train, soil=None if soil is None else train_soils, soil_groups=list(dig_of_log) if n_digs is not None else "shared")
     keep = np.concatenate(masks)
     used = _select(data, keep)
@@ -668,14 +672,14 @@ def identify(
     if method == "simulation":
         from identification.simulation_error import precompile_simulation_fit
 
-        sim_windows, sim_counts, sim_why = _simulation_windows(machine, train, window_s, exclude_stall=exclude_stall,
-                                                               stall_speed=stall_speed, switch_fraction=switch_fraction)
-        shooting = Shooting(window_s=window_s, substeps=_rollout_substeps(train, hold),
-                            force_hold=tuple(_log_hold(log, hold) for log in train))
+        sim_windows, sim_counts, sim_why = _simulation_windows(machine, train, shooting.window_s, selection)
+        # the rollouts' sub-steps and each log's force hold, from the logs
+        substeps = _rollout_substeps(train, hold) if shooting.substeps is None else shooting.substeps
+        shooting = dataclasses.replace(shooting, substeps=substeps, force_hold=tuple(_log_hold(log, hold) for log in train))
         sim_problem = dict(soil=soil, contact=None if soil is None else train[0].contact, fit=fit, sensors=tuple(sensors),
                            angle_noise=angle_noise, force_noise=force_noise, log_soils=None if soil is None else train_soils,
                            log_grounds=None if soil is None else [float(log.contact.ground_height) for log in train],
-                           shooting=shooting, prior=Prior(prior, prior_weight))
+                           shooting=shooting, prior=prior)
         # the fit's loop compiles in the background while least squares finds its start
         precompile_simulation_fit(machine, sim_windows, **sim_problem)
 
@@ -683,10 +687,10 @@ def identify(
     t0 = time.perf_counter()
     say("least squares: base parameters")
     ls_kwargs = dict(soil=used.soil, contact=used.contact if soil is not None else None,
-                     cut_length=used.cut_length if soil is not None else None, soil_groups=groups, reject=reject)
+                     cut_length=used.cut_length if soil is not None else None, soil_groups=groups, reject=selection.reject)
     if form == "integral":
         rate = max(log.sample_rate for log in train)
-        interval = max(1, round(interval_s * rate))
+        interval = max(1, round(equations.interval_s * rate))
         holds = [_log_hold(log, hold) for log in train]
         periods = np.asarray([_hold_period(log) for log in train])
         rows = integral_rows(machine, used.t, used.q, used.qd, used.ram_force, soil=ls_kwargs["soil"], contact=ls_kwargs["contact"],
@@ -703,7 +707,7 @@ def identify(
 
     ls = fit_ls()
     weights = None
-    if reweight:
+    if equations.reweight:
         # logs differ in how well the model fits them (a free-air excitation
         # against a dig with saturating rams): weight each log's joint
         # equations by 1 / its residual RMS and fit again (two-step weighted
@@ -726,8 +730,8 @@ def identify(
         return dataclasses.replace(s, k_s=np.full(n_digs, float(s.k_s)), mu=np.full(n_digs, float(s.mu)), eps=np.full(n_digs, float(s.eps)))
 
     eq_kwargs = dict(soil=soil_start(used.soil), contact=used.contact if soil is not None else None,
-                     cut_length=used.cut_length if soil is not None else None, fit=fit, prior=prior, prior_weight=prior_weight,
-                     soil_groups=groups, steps=steps, weights=weights)
+                     cut_length=used.cut_length if soil is not None else None, fit=fit, prior=prior.width,
+                     prior_weight=prior.weight, soil_groups=groups, steps=steps, weights=weights)
     result: Any
     if method == "ls":
         result = ls
@@ -761,8 +765,8 @@ def identify(
             Yr = split_soil_columns(Yr, groups[row_sample], n_digs)
         kept = np.ones(yr.shape[0], bool) if ls.kept is None else np.repeat(ls.kept, 3)
         w_rows = None if weights is None else np.broadcast_to(weights, used.q.shape)[row_sample].reshape(-1)[kept]
-        result = fit_equation_error_rows(machine, Yr[kept], yr[kept], soil=soil_start(soil), weights=w_rows, fit=fit, prior=prior,
-                                         prior_weight=prior_weight, n_digs=n_digs, steps=steps, method=optimizer, blocks=blocks,
+        result = fit_equation_error_rows(machine, Yr[kept], yr[kept], soil=soil_start(soil), weights=w_rows, fit=fit, prior=prior.width,
+                                         prior_weight=prior.weight, n_digs=n_digs, steps=steps, method=optimizer, blocks=blocks,
                                          progress=steps_progress)
         timing["fit_s"] = time.perf_counter() - t0
         fitted_machine, fitted_soil = result.machine, (result.soil if result.soils is None else result.soils)
@@ -780,9 +784,8 @@ def identify(
 
         t0 = time.perf_counter()
         say("simulation error: multiple shooting, Levenberg-Marquardt")
-        solver = Solver() if steps is None else Solver(max_steps=steps)
         timing_notes["simulation_windows"] = sim_counts
-        say(f"simulation error: {sim_counts['used']} of {sim_counts['of']} windows of {window_s:g} s"
+        say(f"simulation error: {sim_counts['used']} of {sim_counts['of']} windows of {shooting.window_s:g} s"
             + (f" ({' and '.join(sim_why)} left out)" if sim_why else ""))
         start_values: Any = None
         if start != "prior":
@@ -835,17 +838,19 @@ def identify(
             held_logs = [_with_logged_rates(machine, log) for log in held]
             integral_kw = dict(
                 interval=interval, hold_period=[_hold_period(log) for log in held],
-                masks=[equation_mask(machine, log, exclude_stall=exclude_stall, stall_speed=stall_speed, switch_fraction=switch_fraction)
-                       for log in held_logs])
+                masks=[equation_mask(machine, log, selection) for log in held_logs])
         # each log's hold (integral form and simulated windows); the windows' sub-steps as the fit's rollouts'
-        sim_kw = dict(hold=[_log_hold(log, hold) for log in held], substeps=_rollout_substeps(held, hold))
+        substeps = _rollout_substeps(held, hold) if shooting.substeps is None else shooting.substeps
+        sim_kw = dict(hold=[_log_hold(log, hold) for log in held], substeps=substeps)
         holdout_error = prediction_error(ls if method == "ls" else result, held_logs, machine=machine if method == "ls" else None,
-                                         soil=None if soil is None else held_soils, window_s=window_s, **integral_kw, **sim_kw)
+                                         soil=None if soil is None else held_soils, window_s=shooting.window_s, **integral_kw, **sim_kw)
         timing["holdout_s"] = time.perf_counter() - t0
-    options = dict(method=method, form=form, interval_s=float(interval_s), reject=reject, fit=list(fit), soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
-                   exclude_stall=bool(exclude_stall), stall_speed_m_s=float(stall_speed),
-                   switch_fraction=switch_fraction, reweight=bool(reweight), prior=prior, prior_weight=float(prior_weight),
-                   window_s=float(window_s), sensors=list(sensors), start=start if method == "simulation" else None,
+    options = dict(method=method, form=form, interval_s=float(equations.interval_s), reject=selection.reject, fit=list(fit),
+                   soil_per_dig=bool(soil_per_dig), holdout=[int(i) for i in held_idx],
+                   exclude_stall=bool(selection.exclude_stall), stall_speed_m_s=float(selection.stall_speed),
+                   switch_fraction=selection.switch_fraction, reweight=bool(equations.reweight),
+                   prior=prior.as_dict()["width"], prior_weight=prior.weight,
+                   window_s=float(shooting.window_s), sensors=list(sensors), start=start if method == "simulation" else None,
                    optimizer=optimizer if method == "equation" else None,
                    force_noise=force_noise if method == "simulation" else None,
                    converged=None if method == "ls" or getattr(result, "converged", None) is None else bool(result.converged),

@@ -190,6 +190,7 @@ def test_noise_free_run_logs_recover_base_parameters_and_soil(run_logs):
     from exdyn_jax.machine import koivo1996
     from identification.data import Smoothing, load_logs, resample
     from identification.identify import identify, log_soil
+    from identification.options import Equations
 
     truth, paths, soil = run_logs
     logs = load_logs(paths, machine=koivo1996(), contact=SoilContact(ground_height=0.0), smoothing=Smoothing(window=0.01))
@@ -197,7 +198,7 @@ def test_noise_free_run_logs_recover_base_parameters_and_soil(run_logs):
     assert logs[0].meta["free_air"] is True and logs[0].qd_measured is not None
     assert "force_hold" not in resample(logs[1], 500.0).meta  # no longer held from sample to sample
     theta = R.parameter_vector(truth, log_soil(logs[-1], soil)[0])
-    fits = {m: identify(logs, koivo1996(), soil, method=m, holdout=0, interval_s=0.005) for m in ("ls", "equation")}
+    fits = {m: identify(logs, koivo1996(), soil, method=m, holdout=0, equations=Equations(interval_s=0.005)) for m in ("ls", "equation")}
     for m, ident in fits.items():
         assert ident.options["form"] == "integral" and ident.options["hold"] == ["zero-order"]
         rel = ident.base_relative_error(theta)

@@ -337,6 +337,7 @@ def test_simulation_method_through_the_pipeline():
     from exdyn_jax.machine import koivo1996
     from identification.data import load_logs
     from identification.identify import identify
+    from identification.options import Shooting, Solver
     from identification.regressor import parameter_vector
 
     log = load_logs([example_logs()[0]], machine=koivo1996())[0]
@@ -345,8 +346,8 @@ def test_simulation_method_through_the_pipeline():
     from identification import background_compile
 
     pending = background_compile.pending()
-    ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=30,
-                     start="prior")
+    ident = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0,
+                     shooting=Shooting(window_s=0.5), solver=Solver(max_steps=30), start="prior")
     # what identify and the fit compiled ahead (the loop, the statistics) was what the fit ran
     assert background_compile.pending() == pending
     assert ident.method == "simulation" and ident.options["substeps"] == 5  # 200 Hz log, RK4 at 1 ms
@@ -364,8 +365,8 @@ def test_simulation_method_through_the_pipeline():
     # (here least squares', cost 3.5e6 against 2.9e7 at the start values)
     lines: list[str] = []
     # (3 steps: only the choice of start is checked here)
-    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0, window_s=0.5, steps=3,
-                    progress=lines.append)
+    auto = identify([short], koivo1996(), None, method="simulation", fit=("inertial", "friction"), holdout=0,
+                    shooting=Shooting(window_s=0.5), solver=Solver(max_steps=3), progress=lines.append)
     first_stage = next(i for i, line in enumerate(lines) if line.startswith("  window states:"))
     assert [line.split(":")[0] for line in lines[:first_stage] if "start candidate" in line] == ["  start candidate 1 of 2", "  start candidate 2 of 2"]
     costs = auto.options["start_costs"]
@@ -386,6 +387,12 @@ def test_simulation_method_through_the_pipeline():
         identify([short], koivo1996(), None, method="simulation", force_noise=-1.0)
     with pytest.raises(IdentifyError, match="optimizer: expected one of"):
         identify([short], koivo1996(), None, method="equation", optimizer="newton")
+    with pytest.raises(IdentifyError, match="steps: the simulation-error fit's step limits are solver's"):
+        identify([short], koivo1996(), None, method="simulation", steps=30)
+    with pytest.raises(IdentifyError, match="shooting.force_hold: identify takes the force hold from hold="):
+        identify([short], koivo1996(), None, method="simulation", shooting=Shooting(force_hold="linear"))
+    with pytest.raises(IdentifyError, match="solver: expected an identification.options.Solver"):
+        identify([short], koivo1996(), None, method="simulation", solver="block")
 
 
 @pytest.mark.slow
@@ -429,11 +436,13 @@ def test_acceleration_form_equation_fit_on_the_compressed_regressor():
     from identification.data import load_logs
     from identification.equation_error import fit_equation_error
     from identification.identify import identify
+    from identification.options import Equations
 
     machine, soil = koivo1996(), soil_preset("dry_sand", "alekseeva")
     logs = load_logs(example_logs(), machine=machine)
-    ls = identify(logs, machine, soil, method="ls", holdout=0, form="acceleration")
-    eq = identify(logs, machine, soil, method="equation", holdout=0, form="acceleration")
+    acceleration = Equations(form="acceleration")
+    ls = identify(logs, machine, soil, method="ls", holdout=0, equations=acceleration)
+    eq = identify(logs, machine, soil, method="equation", holdout=0, equations=acceleration)
     assert eq.options["optimizer"] == "lm" and eq.options["converged"] is True
     d = eq.data
     assert eq.result.residual.shape == (d.t.shape[0], 3) and np.all(np.isfinite(eq.base_std_error))
@@ -443,7 +452,7 @@ def test_acceleration_form_equation_fit_on_the_compressed_regressor():
     np.testing.assert_allclose(eq.ls.base.project(direct.theta()), eq.base_estimate, rtol=1e-6)
     np.testing.assert_allclose(eq.base_estimate, ls.base_estimate, rtol=1e-5)
     np.testing.assert_allclose(eq.result.residual_variance, direct.residual_variance, rtol=1e-6)
-    adam = identify(logs, machine, soil, method="equation", holdout=0, form="acceleration", optimizer="adam", steps=20)
+    adam = identify(logs, machine, soil, method="equation", holdout=0, equations=acceleration, optimizer="adam", steps=20)
     assert adam.result.method == "adam" and adam.result.iterations == 20
 
 
@@ -461,14 +470,15 @@ def test_simulation_windows_leave_out_stalls_and_switches():
     from identification.data import load_logs, select_windows, split_windows
     from exdyn_jax.rams import ram_force_limits
     from identification.identify import DEFAULT_STALL_SPEED, DEFAULT_SWITCH_FRACTION, edge_speed, simulation_window_mask
+    from identification.options import Selection
 
     machine = koivo1996()
     logs = load_logs(example_logs(), machine=machine)
     win = split_windows(logs, 0.1)
     keep = simulation_window_mask(machine, logs, win)
-    stall_only = simulation_window_mask(machine, logs, win, switch_fraction=None)
-    switch_only = simulation_window_mask(machine, logs, win, exclude_stall=False)
-    assert np.all(simulation_window_mask(machine, logs, win, exclude_stall=False, switch_fraction=None))
+    stall_only = simulation_window_mask(machine, logs, win, Selection(switch_fraction=None))
+    switch_only = simulation_window_mask(machine, logs, win, Selection(exclude_stall=False))
+    assert np.all(simulation_window_mask(machine, logs, win, Selection(exclude_stall=False, switch_fraction=None)))
     np.testing.assert_array_equal(keep, stall_only & switch_only)
     push = np.asarray(ram_force_limits(machine)[1])
     m = win.t.shape[1]

@@ -636,12 +636,15 @@ def _identify(args, staged: list) -> int:
         print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
     say = (lambda msg: None) if args.no_progress else stamped_progress(t_start)
     try:
+        options = _fit_options(args)
+    except ValueError as exc:  # the option objects name the field
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
-                         cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
-                         window_s=args.window, sensors=sensors, steps=args.steps, progress=say, form=args.form,
-                         interval_s=args.interval, hold=None if args.force_hold == "auto" else args.force_hold, reject=args.reject,
-                         switch_fraction=args.switch_fraction or None, start=args.start, optimizer=args.optimizer,
-                         force_noise=args.force_noise)
+                         cut_depths=cut_depths, hold=None if args.force_hold == "auto" else args.force_hold, sensors=sensors,
+                         force_noise=args.force_noise, start=args.start, optimizer=args.optimizer,
+                         steps=None if args.method == "simulation" else args.steps, progress=say, **options)
     except IdentifyError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -682,6 +685,21 @@ def _identify(args, staged: list) -> int:
     print(_summary_table(ident))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
+
+
+def _fit_options(args) -> dict:
+    """The option objects of :func:`identification.identify.identify` from
+    ``exdyn identify``'s options (``--steps`` is the simulation-error fit's
+    step limit with ``--method simulation``, else the equation-error fit's)."""
+    from identification.options import Equations, Prior, Selection, Shooting, Solver
+
+    return dict(
+        selection=Selection(exclude_stall=not args.keep_stall, switch_fraction=args.switch_fraction or None, reject=args.reject),
+        equations=Equations(form=args.form, interval_s=args.interval),
+        prior=Prior(args.prior, args.prior_weight),
+        shooting=Shooting(window_s=args.window),
+        solver=Solver(max_steps=args.steps) if args.method == "simulation" and args.steps is not None else Solver(),
+    )
 
 
 def _summary_table(ident) -> str:
