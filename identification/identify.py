@@ -64,11 +64,9 @@ from identification.data import DigLog, LogError, Windows, edge_kinematics, sele
 from identification.equation_error import theta_of_unconstrained
 from identification.holdout import stack_logs
 from identification.momentum import HOLDS, integral_rows
-from identification.options import (
-    DEFAULT_INTERVAL_S,
+from identification.options import (  # the defaults stay importable from here
     DEFAULT_STALL_SPEED,
     DEFAULT_SWITCH_FRACTION,
-    FORMS,
     Equations,
     Prior,
     Selection,

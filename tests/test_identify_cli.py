@@ -201,6 +201,51 @@ def test_bad_options_write_nothing(tmp_path, extra, message):
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda o: o.Selection(stall_speed=-0.1), "Selection.stall_speed: must be >= 0 m/s"),
+        (lambda o: o.Selection(switch_fraction=float("nan")), "Selection.switch_fraction: must be >= 0"),
+        (lambda o: o.Selection(exclude_stall="yes"), "Selection.exclude_stall: must be True or False"),
+        (lambda o: o.Selection(reject=0.0), "Selection.reject: must be a positive finite number"),
+        (lambda o: o.Equations(form="momentum"), "Equations.form: expected one of integral, acceleration"),
+        (lambda o: o.Equations(interval_s=0), "Equations.interval_s: must be a positive finite number"),
+        (lambda o: o.Prior(width=True), "Prior.width: must be a positive finite number"),
+        (lambda o: o.Prior({1: 0.5}), "Prior.width: parameter names must be strings"),
+        (lambda o: o.Shooting(force_hold=()), "Shooting.force_hold: expected one of"),
+        (lambda o: o.Shooting(substeps=2.0), "Shooting.substeps: must be an integer >= 1"),
+        (lambda o: o.Solver(state_steps=True), "Solver.state_steps: must be an integer >= 1"),
+        (lambda o: o.Solver(svd_rtol=float("inf")), "Solver.svd_rtol: must be a positive finite number"),
+    ],
+)
+def test_fit_options_name_the_bad_field(make, message):
+    from identification import options
+
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        make(options)
+
+
+def test_fit_options_are_frozen_and_exported():
+    import dataclasses
+
+    import identification
+    from identification import options
+
+    assert set(identification.__all__) == {"Equations", "Prior", "Selection", "Shooting", "Solver"}
+    assert identification.Solver is options.Solver
+    solver = options.Solver(max_steps=np.int64(30), rtol=1)
+    assert type(solver.max_steps) is int and type(solver.rtol) is float  # jit-stable types
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        solver.max_steps = 3
+    widths = {"mass2": 0.5}
+    prior = options.Prior(widths)
+    widths["mass2"] = 5.0  # the object keeps its own copy, read-only
+    assert prior.width["mass2"] == 0.5 and prior.as_dict() == {"width": {"mass2": 0.5}, "weight": 1.0}
+    with pytest.raises(TypeError):
+        prior.width["mass2"] = 1.0
+    assert options.Shooting(force_hold=["linear", "zero-order"]).force_hold == ("linear", "zero-order")
+
+
 @pytest.mark.parametrize("verb", ["identify", "excite"])
 def test_non_empty_out_is_refused_without_overwrite(tmp_path, verb):
     out = tmp_path / "out"
