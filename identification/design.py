@@ -63,6 +63,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -71,9 +72,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from exdyn_jax._io import atomic_write_bytes, atomic_write_text
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.io import atomic_write_bytes, atomic_write_text
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
+from exdyn_jax.messages import shown
 from exdyn_jax.rams import ram_force_limits, ram_forces_for_torques, ram_lengths
 from identification.regressor import (
     BaseParameters,
@@ -505,7 +507,7 @@ class ExcitationDesign:
 def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_rate, margin, speed_limit, n_starts, penalty_weight, rest):
     def positive(name, value):
         if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
-            raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+            raise ValueError(f"{name}: must be a positive finite number, got {shown(value)}")
 
     positive("duration", duration)
     positive("sample_rate", sample_rate)
@@ -513,11 +515,11 @@ def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_r
     positive("penalty_weight", penalty_weight)
     for name, value in (("n_harmonics", n_harmonics), ("steps", steps), ("n_starts", n_starts)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+            raise ValueError(f"{name}: must be a positive integer, got {shown(value)}")
     if rest and n_harmonics < 2:
         raise ValueError(f"n_harmonics: start_at_rest needs at least 2 harmonics, got {n_harmonics}")
     if not (isinstance(margin, (int, float, np.floating)) and 0.0 <= margin < 0.5):
-        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {margin!r}")
+        raise ValueError(f"margin: must be a fraction in [0, 0.5), got {shown(margin)}")
     if period is not None:
         positive("period", period)
         ratio = duration / period
@@ -526,7 +528,7 @@ def _check_options(duration, sample_rate, n_harmonics, period, steps, learning_r
     if speed_limit is not None:
         s = np.asarray(speed_limit, dtype=np.float64)
         if s.shape not in ((), (3,)) or not np.all(np.isfinite(s) & (s > 0)):
-            raise ValueError(f"speed_limit: must be a positive number or (3,) per joint (rad/s), got {speed_limit!r}")
+            raise ValueError(f"speed_limit: must be a positive number or (3,) per joint (rad/s), got {shown(speed_limit)}")
     n = duration * sample_rate
     if round(n) + 1 < 8:
         raise ValueError(f"duration, sample_rate: {round(n) + 1} samples are too few (at least 8: 3 N rows must exceed 15 columns)")
@@ -549,6 +551,7 @@ def design_excitation(
     penalty_weight: float = 100.0,
     base: BaseParameters | None = None,
     initial: FourierTrajectory | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> ExcitationDesign:
     """Design an exciting periodic trajectory for free-air identification.
 
@@ -585,13 +588,18 @@ def design_excitation(
         :class:`ExcitationDesign`, checked by :func:`check_design` (inside
         every physical limit at every sample).
 
+        progress: called with a line of text at each stage (the optimiser's
+            first run compiles it, which takes most of a first design's time).
+
     Errors for bad options are ``ValueError`` naming the option.
     """
+    say = progress if progress is not None else (lambda msg: None)
     _check_options(duration, sample_rate, n_harmonics, period, steps, learning_rate, margin, speed_limit, n_starts, penalty_weight, start_at_rest)
     started = time.perf_counter()
     period = float(duration if period is None else period)
     t = sample_times(float(duration), float(sample_rate))
     if base is None:
+        say("finding the base parameters of the machine")
         base = structural_base_parameters(machine)
     problem = excitation_problem(machine, t, base, margin=float(margin), speed_limit=speed_limit, penalty_weight=float(penalty_weight), rest=start_at_rest)
     rng = np.random.default_rng(seed)
@@ -601,15 +609,20 @@ def design_excitation(
             traj0 = _initial_start(problem, initial, int(n_harmonics), period)
         else:
             traj0 = _random_start(problem, machine, int(n_harmonics), period, rng, float(margin))
+        say(f"start {i + 1} of {n_starts}: {steps} Adam steps" + (" (compiling the design program first; cached for later runs "
+                                                                 "of the same shapes)" if i == 0 else ""))
         best, best_loss, best_step, losses, log_conds = _optimise(problem, traj0, float(learning_rate), steps=int(steps))
         log_conds = np.asarray(log_conds)
         cond0 = float(np.exp(log_conds[0]))  # step 0 evaluates the start itself
+        say(f"start {i + 1} of {n_starts}: condition number {cond0:.4g} at the start, "
+            f"{float(np.exp(log_conds[best_step])) if best_step >= 0 else float('nan'):.4g} at the best step")
         runs.append((float(best_loss), i, best, int(best_step), cond0, np.asarray(losses), log_conds))
     feasible = [r for r in runs if r[3] >= 0]
     if not feasible:
         # cannot happen with a feasible start (step 0 is its own iterate), kept as a guard
         raise ExcitationError("design_excitation: no iterate stayed inside the limits")
     _, index, best, best_step, cond0, losses, log_conds = min(feasible, key=lambda r: r[0])
+    say("checking the design against every limit")
     if problem.rest:
         best = rest_constrained(best)
     best = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), best)

@@ -84,7 +84,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from exdyn_jax._pytree import pytree_dataclass, static_field
+from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
@@ -99,6 +99,7 @@ from identification.progress import FitProgress, ProgressFn, run_in_blocks, stro
 from identification.regressor import (
     FRICTION_NAMES,
     LINK_LABELS,
+    TooFewEquations,
     _as_samples,
     _check_soil_inputs,
     _per_sample_axes,
@@ -736,7 +737,7 @@ def _uncertainty(J, r_data, n_rows: int, rtol: float):
     rank = int(ok.sum())
     dof = n_rows - rank
     if dof <= 0:
-        raise ValueError(f"fit_equation_error: {n_rows} torque equations for {rank} determined parameters: need more samples")
+        raise TooFewEquations(f"fit_equation_error: {n_rows} torque equations for {rank} determined parameters: need more samples")
     sigma2 = float(r_data @ r_data) / dof
     V = Vt[ok].T
     cov = sigma2 * (V / s[ok] ** 2) @ V.T / np.outer(norms, norms)
@@ -1010,7 +1011,8 @@ def rows_loss(problem: RowsProblem, z_free):
 @jax.jit
 def _rows_at_optimum(problem: RowsProblem, z_free):
     """What the statistics need at the optimum, in one compiled call (called
-    op by op, the two Jacobians alone took 2.2 s on the 60 s benchmark):
+    op by op, every small operation of the two Jacobians would be dispatched
+    on its own, which costs far more than the compiled call):
     ``z``, ``theta``, the residual, its Jacobian and ``d theta / d z_free``."""
     z = jnp.asarray(problem.z0).at[jnp.asarray(problem.free)].set(z_free)
     theta = functools.partial(_rows_theta, problem)

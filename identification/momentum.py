@@ -65,6 +65,7 @@ from identification.regressor import (
     N_FRICTION,
     N_INERTIAL,
     N_PARAMETERS,
+    TooFewEquations,
     _as_samples,
     _with_rigid_body_parameters,
     regressor_batch,
@@ -72,6 +73,7 @@ from identification.regressor import (
 from identification.sample_chunks import in_chunks
 
 __all__ = [
+    "ram_torque_batch",
     "HOLDS",
     "momentum_regressors",
     "IntegralRows",
@@ -176,7 +178,9 @@ def interval_bounds(segments, interval: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @jax.jit
-def _ram_torque_batch(machine: Machine, part):
+def ram_torque_batch(machine: Machine, part):
+    """``(Gamma^T, Gamma^T f)`` of each sample of ``part = (q, f)``: the ram
+    Jacobians and the joint torques of the ram forces ``f``."""
     q, f = part
     gamma = jax.vmap(lambda qq: ram_jacobian(machine, qq).T)(q)  # (N, 3, 3)
     return gamma, jnp.einsum("nij,nj->ni", gamma, f)
@@ -189,7 +193,7 @@ def ram_torques_and_jacobians(machine: Machine, q, ram_forces) -> tuple[np.ndarr
     ``N`` (:mod:`identification.sample_chunks`)."""
     dtype = jnp.result_type(float)
     q, f = np.asarray(q, dtype), np.asarray(ram_forces, dtype)
-    return in_chunks(_ram_torque_batch, machine, (q, f), q.shape[0])
+    return in_chunks(ram_torque_batch, machine, (q, f), q.shape[0])
 
 
 def integral_rows(
@@ -248,7 +252,7 @@ def integral_rows(
         raise ValueError(f"hold_period: must be a positive time in s for hold 'linear-held', got {hold_period!r}")
     start, stop = interval_bounds(seg, int(interval))
     if start.size == 0:
-        raise ValueError("integral_rows: no interval of two or more samples in the data")
+        raise TooFewEquations("integral_rows: no interval of two or more samples in the data")
     P, W = momentum_regressors(machine, q, qd, soil=soil, contact=contact, cut_length=cut_length)
     gamma, tau = ram_torques_and_jacobians(machine, q, f)
     dt = np.diff(t)

@@ -27,7 +27,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from exdyn_jax._io import atomic_write_text
+from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
 from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBase, DigBatch, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
@@ -129,6 +129,18 @@ def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -
             )
 
 
+def _resumed_format(there: str, requested: str | None, resolved: str, out: Path) -> str:
+    """The chunk format of a resumed run: its own unless another is asked for."""
+    if requested is None:
+        if there == "parquet" and not storage.have_parquet():
+            raise RunError(f"--resume {out}: the run there writes Parquet chunks, which need pyarrow (pip install pyarrow)")
+        return there
+    if resolved != there:
+        raise RunError(f"--format {requested}: the run in {out} was made with --format {there} ({resolved} now); "
+                       f"resume it with --format {there}, or without --format")
+    return resolved
+
+
 def run_montecarlo(
     base: DigBase,
     spec: MonteCarloSpec,
@@ -141,13 +153,14 @@ def run_montecarlo(
     dtype=np.float64,
     devices=None,
     resume: bool = False,
-    fmt: str = "auto",
+    fmt: str | None = None,
     progress: bool = True,
     description: Mapping[str, Any] | None = None,
     figures: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    status: Callable[[str], None] | None = None,
 ) -> RunResult:
-    """Run ``n`` sampled digs in chunks of ``chunk`` and write them to ``out``.
+    """Run ``n`` sampled digs, write them to ``out`` chunk by chunk, and summarise them.
 
     Args:
         base: the base scenario (:class:`montecarlo.engine.DigBase`).
@@ -156,9 +169,9 @@ def run_montecarlo(
         out: run folder (created).
         seed: sample ``i`` is drawn from ``(seed, i)`` only.
         chunk: samples per chunk file (the unit of resuming and of the
-            processes' shares); it does not change what is computed.
-            ``None``: one call, ``block`` times the device count (at most
-            ``n``). A resumed run keeps its chunk size.
+            processes' shares, at most ``n``); it does not change what is
+            computed. ``None``: one call, ``block`` times the device count (at
+            most ``n``). A resumed run keeps its chunk size.
         block: rows per device of the one compiled call shape. Every sample
             is computed in a call of ``block`` rows per device, wherever its
             chunk starts, so its results are the same to the bit for any
@@ -166,17 +179,24 @@ def run_montecarlo(
             ``DEFAULT_BLOCK``, halved while XLA's memory analysis of the
             compiled call does not fit in ``MEMORY_SHARE`` of the free memory
             (a smaller block rounds differently; ``summary.json`` records the
-            block). A resumed run keeps its block.
+            block). A resumed run keeps its block. A block whose program needs
+            more than the free memory is a :class:`RunError` before anything
+            is written.
         dtype: ``float64`` or ``float32`` for the simulation.
-        devices: local devices to shard each chunk over (default: all).
+        devices: local devices to shard each call over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
             it an existing run there is an error.
-        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``.
+        fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``;
+            ``None``: ``"auto"`` for a new run, the run's own format on resume
+            (a run started without pyarrow stays CSV once it is installed). A
+            given format that differs from the resumed run's is an error.
         progress: show a progress bar (chunks, samples/s, time left).
         description: JSON-able description of the base (machine, gains, plan
             ...), stored in the manifest and compared on resume.
         figures: write the summary figures.
         on_chunk: called with each chunk index once its file is written.
+        status: called with a line saying what the run is doing where it waits
+            without a progress bar (compiling, writing the summary).
     """
     from montecarlo.host import cpu_info
     from montecarlo.summary import class_table, plot_summary, summarize
@@ -195,7 +215,8 @@ def run_montecarlo(
         raise ValueError(f"block must be at least 1, got {block}")
     devices = list(jax.local_devices() if devices is None else devices)
     ndev = len(devices)
-    fmt = storage.resolve_format(fmt)
+    requested = fmt
+    fmt = storage.resolve_format("auto" if fmt is None else fmt)
     pid, pcount = jax.process_index(), jax.process_count()
 
     def identity(size: int, block: int) -> dict[str, Any]:
@@ -214,43 +235,64 @@ def run_montecarlo(
     auto_chunk = auto_block = False
     size = 0
     if pid == 0:  # process 0 owns the folder: it checks it, sizes the chunks and writes the manifest
-        old = storage.read_manifest(out)
+        try:
+            old = storage.read_manifest(out)
+        except ValueError as exc:
+            raise RunError(f"--out {out}: {exc}; choose another folder") from None
         if old is not None and not resume:
             raise RunError(f"--out {out}: holds a Monte-Carlo run already; pass --resume to continue it or choose another folder")
+        if old is None and resume and out.is_dir() and any(out.iterdir()):
+            # a run interrupted before its manifest wrote nothing, so a folder with files is another thing
+            raise RunError(f"--resume {out}: not a Monte-Carlo run (no {storage.MANIFEST}); check --out")
         if old is not None:  # a resumed run keeps its chunks and its block
             chunk = int(old["identity"]["chunk"]) if chunk is None else chunk
             block = int(old["identity"].get("block", DEFAULT_BLOCK)) if block is None else block
         auto_chunk, auto_block = chunk is None, block is None
         block = DEFAULT_BLOCK if auto_block else int(block)
-        size = min(block * ndev, n) if auto_chunk else int(chunk)
+        size = min(block * ndev if auto_chunk else int(chunk), n)  # a chunk larger than the run is the run
         if old is not None:
+            fmt = _resumed_format(old["identity"]["format"], requested, fmt, out)
             _check_manifest(old, {"identity": identity(size, block)}, out)  # before any work
             for stale in (out / "chunks").glob(".chunk-*.tmp"):  # writes cut short by a killed run
                 stale.unlink(missing_ok=True)
-    else:  # the others take the chunk size and block process 0 chose
-        _barrier("exdyn-montecarlo-manifest")
-        ident = storage.read_manifest(out)["identity"]
-        size, block = int(ident["chunk"]), int(ident["block"])
 
     samples = draw_samples(spec, n, seed)
     names = tuple(samples.values)
     models = sorted(set(np.asarray(samples.model).tolist()))
-    t0 = time.perf_counter()
-    batch = DigBatch(base, names, models, dtype, devices, block=block)
-    compiled = batch.compile()
+
+    def compiled_batch(block: int):
+        if status is not None:
+            status(f"compiling the batch program for calls of {block} rows per device "
+                   "(slow on a first run, cached afterwards)")
+        batch = DigBatch(base, names, models, dtype, devices, block=block)
+        return batch, batch.compile()
+
+    compile_s = 0.0
     if pid == 0:
+        t0 = time.perf_counter()
+        batch, compiled = compiled_batch(block)
         budget = available_memory(devices[0])
         while auto_block and budget is not None and batch.block > 1 and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
             # memory grows with the block: halve it as often as the estimate says, then compile to check
             halvings = max(1, math.ceil(math.log2(program_bytes(compiled) * ndev / (MEMORY_SHARE * budget))))
-            batch = DigBatch(base, names, models, dtype, devices, block=max(1, batch.block >> halvings))
-            compiled = batch.compile()
+            batch, compiled = compiled_batch(max(1, batch.block >> halvings))
+        if budget is not None and program_bytes(compiled) * ndev > budget:  # before anything is written
+            need = program_bytes(compiled) * ndev
+            raise RunError(f"{'--block' if not auto_block else 'a block of'} {batch.block}: needs {need / 2**30:.3g} GiB on the "
+                           f"{ndev} device(s), {budget / 2**30:.3g} GiB are free; "
+                           f"{'use a smaller --block, ' if not auto_block else ''}a shorter --duration or a lower --rate")
         block = batch.block
         if auto_chunk:
             size = min(block * ndev, n)
+        compile_s = time.perf_counter() - t0
         storage.write_manifest(out, {"identity": identity(size, block), "n_chunks": int(math.ceil(n / size))})
-        _barrier("exdyn-montecarlo-manifest")
-    compile_s = time.perf_counter() - t0
+    _barrier("exdyn-montecarlo-manifest")
+    if pid != 0:  # the others take the chunk size, block and format process 0 chose
+        taken = storage.read_manifest(out)["identity"]
+        size, block, fmt = int(taken["chunk"]), int(taken["block"]), taken["format"]
+        t0 = time.perf_counter()
+        batch, compiled = compiled_batch(block)
+        compile_s = time.perf_counter() - t0
     n_chunks = int(math.ceil(n / size))
 
     mine = [c for c in range(n_chunks) if c % pcount == pid]
@@ -258,57 +300,61 @@ def run_montecarlo(
     todo = [c for c in mine if c not in done]
 
     run_s = 0.0
-    if todo:
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
+    bar = None
+    if todo and progress:
+        from tqdm.auto import tqdm
 
-            total = sum(min(size, n - c * size) for c in todo)
-            bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
-                       dynamic_ncols=True)
-        # the rows of the chunks to run, in order, go through calls of the one
-        # compiled shape wherever the chunks begin and end
-        bounds = [(c, c * size, min(n, (c + 1) * size)) for c in todo]
-        order = np.concatenate([np.arange(a, b) for _, a, b in bounds])
-        offsets = np.cumsum([0] + [b - a for _, a, b in bounds])  # chunk k's rows are order[offsets[k]:offsets[k + 1]]
-        results: dict[int, dict[str, np.ndarray]] = {}
-        k = 0  # the first chunk not written yet
-        for at in range(0, len(order), batch.rows):
-            idx = order[at: at + batch.rows]
-            pv, pm = padded({name: np.asarray(samples.values[name])[idx] for name in names},
-                            np.asarray(samples.model)[idx], batch.rows)
-            t1 = time.perf_counter()
-            res = batch.run_call(pv, pm)
-            run_s += time.perf_counter() - t1
-            end = at + len(idx)
-            for j in range(k, len(bounds)):
-                lo, hi = max(at, offsets[j]), min(end, offsets[j + 1])
-                if lo >= hi:
-                    break
-                c = bounds[j][0]
-                dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in OUTPUTS})
-                for key in OUTPUTS:
-                    dest[key][lo - offsets[j]: hi - offsets[j]] = res[key][lo - at: hi - at]
-            while k < len(bounds) and offsets[k + 1] <= end:  # chunks complete after this call
-                c, a, b = bounds[k]
-                rows = sample_table(samples, a, b)
-                rows.update(results.pop(c))
-                storage.write_table(storage.chunk_path(out, c, fmt), rows)
-                if first_chunk_s is None:
-                    first_chunk_s = time.perf_counter() - t_start
-                k += 1
-                if on_chunk is not None:
-                    on_chunk(c)
+        total = sum(min(size, n - c * size) for c in todo)
+        bar = tqdm(total=total, unit="dig", desc=f"montecarlo ({len(done)} of {len(mine)} chunks done before)" if done else "montecarlo",
+                   dynamic_ncols=True)
+    try:
+        if todo:
+            # the rows of the chunks to run, in order, go through calls of the one
+            # compiled shape wherever the chunks begin and end
+            bounds = [(c, c * size, min(n, (c + 1) * size)) for c in todo]
+            order = np.concatenate([np.arange(a, b) for _, a, b in bounds])
+            offsets = np.cumsum([0] + [b - a for _, a, b in bounds])  # chunk k's rows are order[offsets[k]:offsets[k + 1]]
+            results: dict[int, dict[str, np.ndarray]] = {}
+            k = 0  # the first chunk not written yet
+            for at in range(0, len(order), batch.rows):
+                idx = order[at: at + batch.rows]
+                pv, pm = padded({name: np.asarray(samples.values[name])[idx] for name in names},
+                                np.asarray(samples.model)[idx], batch.rows)
+                t1 = time.perf_counter()
+                res = batch.run_call(pv, pm)
+                run_s += time.perf_counter() - t1
+                end = at + len(idx)
+                for j in range(k, len(bounds)):
+                    lo, hi = max(at, offsets[j]), min(end, offsets[j + 1])
+                    if lo >= hi:
+                        break
+                    c = bounds[j][0]
+                    dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in OUTPUTS})
+                    for key in OUTPUTS:
+                        dest[key][lo - offsets[j]: hi - offsets[j]] = res[key][lo - at: hi - at]
+                while k < len(bounds) and offsets[k + 1] <= end:  # chunks complete after this call
+                    c, a, b = bounds[k]
+                    rows = sample_table(samples, a, b)
+                    rows.update(results.pop(c))
+                    storage.write_table(storage.chunk_path(out, c, fmt), rows)
+                    if first_chunk_s is None:
+                        first_chunk_s = time.perf_counter() - t_start
+                    k += 1
+                    if on_chunk is not None:
+                        on_chunk(c)
+                    if bar is not None:
+                        bar.set_postfix_str(f"chunk {k}/{len(todo)}")
                 if bar is not None:
-                    bar.set_postfix_str(f"chunk {k}/{len(todo)}")
-            if bar is not None:
-                bar.update(len(idx))
+                    bar.update(len(idx))
+    finally:  # also on Ctrl-C: the bar's line ends before the message that follows
         if bar is not None:
             bar.close()
     _barrier("exdyn-montecarlo-chunks")
     if pid != 0:
         return RunResult(out, None, None, len(todo), len(done), compile_s, run_s)
 
+    if status is not None:
+        status("writing the samples, the summary" + (" and the figures" if figures else ""))
     tables = []
     for c in range(n_chunks):
         p = storage.chunk_path(out, c, fmt)

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exdyn_jax import cli
+from exdyn_jax import cli, dig_run
+from exdyn_jax.cli import common
+from exdyn_jax.cli import dig as dig_verb
 from exdyn_jax.config_io import load_gains, load_soil, save_gains
 from exdyn_jax.machine import koivo1996, load_machine, save_machine
 from exdyn_jax.records import read_record
@@ -64,9 +66,10 @@ def dig(tmp_path_factory):
 
 
 def test_gain_choices_match_scenario():
-    assert cli.GAIN_CHOICES == GAIN_CHOICES and cli.PAPER_MSE == PAPER_MSE
+    assert dig_verb.GAIN_CHOICES == GAIN_CHOICES and dig_verb.PAPER_MSE == PAPER_MSE
 
 
+@pytest.mark.slow
 def test_dig_writes_every_file_and_a_finite_summary(dig):
     out, code, stdout, stderr = dig
     assert code == 0, stderr
@@ -81,6 +84,18 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
     assert summary["timing"]["first_call_s"] > 0 and summary["timing"]["run_s"] > 0
     assert set(summary["files"]) == FILES | RECORD_FILES
     assert 0 < summary["tracking"]["mse_rad2"] < 1e-3
+    # which reading of the printed gains ran, and where the other is
+    reading = summary["gains_reading"]
+    assert reading["gains"] == "paper-acceleration" and "computed-torque" in reading["reading"]
+    assert "--gains paper-torque" in reading["other"] and "docs/paper-experiment.md" in reading["other"]
+    assert f"gains: {reading['reading']};" in stdout and reading["other"] in stdout
+    # the 1 s run ends before the default plan's edge reaches the ground line: said, not silent
+    assert len(summary["warnings"]) == 1 and "enters the soil at t = " in summary["warnings"][0]
+    assert f"exdyn dig: warning: {summary['warnings'][0]}" in stderr
+    # what it does while it compiles, on stderr, before the table
+    progress = [line for line in stderr.splitlines() if "warning" not in line]
+    assert progress[0].startswith("exdyn dig: compiling the simulation program for 1001 control steps"), stderr
+    assert "cached afterwards" in progress[0] and "writing figures and logs" in progress[1], stderr
     for name in ("fig5.png", "joints.png", "rams.png", "soil.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the printed table
@@ -90,6 +105,7 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
         assert words in stdout, words
 
 
+@pytest.mark.slow
 def test_run_log_and_sensor_log(dig):
     out = dig[0]
     log = read_record(out / "dig.csv")
@@ -121,6 +137,7 @@ def waypoint_csv(path: Path, rows):
     return path
 
 
+@pytest.mark.slow
 def test_soil_class_presets_and_model_forms(tmp_path):
     from exdyn_jax.config_io import load_soil
     from exdyn_jax.soil import ZeleninSoil
@@ -141,6 +158,7 @@ def test_soil_class_presets_and_model_forms(tmp_path):
     assert code == 2 and "--soil dry_sand:clay" in stderr and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path):
     out = dig[0]
     before = (out / "summary.json").stat().st_mtime_ns
@@ -148,10 +166,16 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     cfg = load_gains(out / "gains.toml")
     save_gains(gains, dataclasses.replace(cfg.gains, kd=np.full(3, 700.0)), mass_offset=0.05)
     plan_path = dig_path(default_dig_plan())
-    pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.0, 11)]
+    # on into the soil (a path that never reaches it is refused), cut by --duration before it
+    pts = [[t, *np.asarray(evaluate_path(plan_path, t)).tolist()] for t in np.linspace(0.0, 1.5, 16)]
     csv = waypoint_csv(tmp_path / "wp.csv", pts)
-    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5"])
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out, "--gains", gains, "--waypoints", csv, "--kf", "0.5",
+                                     "--no-progress", "--overwrite"])
     assert code == 0, stderr
+    assert "compiling" not in stderr and "writing figures" not in stderr, stderr
+    # said: what was replaced, and the earlier run's files this one does not write
+    assert f"exdyn dig: replaced {len(FILES)} files of an earlier run in {out}" in stderr, stderr
+    assert f"left as they were in {out} (not written by this run): {' '.join(sorted(RECORD_FILES))}" in stderr, stderr
     summary = json.loads((out / "summary.json").read_text())
     assert (out / "summary.json").stat().st_mtime_ns != before
     assert summary["options"]["waypoints"] == str(csv) and summary["options"]["mass_offset"] == 0.05
@@ -162,6 +186,42 @@ def test_rerun_into_existing_folder_with_gains_file_and_waypoints(dig, tmp_path)
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
 
 
+def test_a_soil_above_the_whole_path_is_said(tmp_path):
+    soil = tmp_path / "high.toml"
+    soil.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = 5.0\n')
+    code, _, stderr = run_main(["dig", *SHORT, "--soil", soil, "--out", tmp_path / "out", "--no-progress"])
+    assert code == 0, stderr
+    assert "exdyn dig: warning: the edge path starts below the ground line z0 = 5 m (edge at z = -0.600 m): the bucket " \
+           "starts in the soil and never leaves it" in stderr, stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert len(summary["warnings"]) == 2 and "differs from the plan's" in summary["warnings"][0]
+    assert "never leaves it" in summary["warnings"][1]
+
+
+def test_a_soil_ground_line_other_than_the_plans_is_said(tmp_path):
+    soil = tmp_path / "lower.toml"
+    soil.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = -1.7\n')
+    code, _, stderr = run_main(["dig", *SHORT, "--soil", soil, "--out", tmp_path / "out", "--no-progress"])
+    assert code == 0, stderr
+    assert f"exdyn dig: warning: --soil {soil}: its ground line z0 = -1.7 m differs from the plan's (-1.5 m)" in stderr, stderr
+
+
+def test_rerun_without_overwrite_is_refused(dig):
+    out = dig[0]
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    code, stdout, stderr = run_main(["dig", *SHORT, "--out", out])
+    assert code == 2 and stdout == ""
+    msg = stderr.strip()
+    assert len(msg.splitlines()) == 1 and msg.startswith(f"exdyn dig: error: --out {out}: holds an earlier run"), msg
+    assert "give --overwrite to replace them, or another --out" in msg and "and 8 more" in msg, msg
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    # an empty folder is not an earlier run
+    empty = out.parent / "empty"
+    empty.mkdir()
+    assert common.check_out(empty, overwrite=False) is None
+
+
+@pytest.mark.slow
 def test_divergence_exits_1_and_still_writes(tmp_path):
     weak = koivo1996()
     weak = dataclasses.replace(weak, rams=dataclasses.replace(weak.rams, relief_pressure=np.asarray(1e6)))
@@ -210,6 +270,14 @@ def _unreachable_waypoint(d: Path):
     return ["--waypoints", p], ["--waypoints", str(p), "t = ", "s (x = ", "m, z = ", "out of reach"]
 
 
+def _soil_out_of_reach(d: Path):
+    # what identify wrote for free-air logs before it kept the digs' ground line
+    p = d / "fitted_soil.toml"
+    p.write_text('[soil]\npreset = "silty_clay_1996"\n\n[contact]\nground_height = -1000000.0\n')
+    return ["--soil", p], ["--soil", str(p), "ground line z0 = -1e+06 m", "[contact] ground_height", "z = -2.000 m",
+                           "never touch the soil", "--soil none"]
+
+
 def _out_is_a_file(d: Path):
     p = d / "taken"
     p.write_text("x")
@@ -239,6 +307,17 @@ ERRORS = {
     "bad waypoint row": _bad_waypoint_row,
     "unreachable waypoint": _unreachable_waypoint,
     "out is a file": _out_is_a_file,
+    "duration under a period": lambda d: (["--duration", "1e-6"], ["--duration 1e-06", "shorter than one control period",
+                                                                   "at least two samples"]),
+    "rate too low for the path": lambda d: (["--duration", "5", "--rate", "0.01"], ["--duration 5", "one control period (100 s"]),
+    "rate far too high": lambda d: (["--rate", "1e9"], ["--duration 1 at --rate 1e+09: 1e+09 control periods", "more than 1e+07"]),
+    "substeps far too many": lambda d: (["--substeps", "10000000"], ["--substeps 1e+07", "1e+10 RK4 steps over 1 s",
+                                                                      "more than 1e+09"]),
+    "record rate too low": lambda d: (["--record", "--record-rate", "0.5"], ["--duration 1", "sample period of the sensor log (2 s"]),
+    "soil out of reach": _soil_out_of_reach,
+    "waypoints above the ground": lambda d: (
+        ["--waypoints", waypoint_csv(d / "air.csv", [[0.0, 6.7, -0.6, -1.65], [0.5, 6.5, -0.8, -1.65], [1.0, 6.3, -1.0, -1.9]])],
+        ["--waypoints", "air.csv", "ground line z0 = -1.5 m", "z = -1.000 m", "never touch the soil"]),
     "unknown option": lambda d: (["--speed", "2"], ["unrecognized arguments: --speed"]),
 }
 
@@ -264,6 +343,19 @@ def test_input_errors_exit_2_and_write_nothing(tmp_path, case):
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
     assert sorted(p.name for p in inputs.iterdir()) == before
+
+
+def test_gains_reading_names_the_other_reading_and_its_doc():
+    root = Path(__file__).resolve().parents[1]
+    readings = {name: dig_run.gains_reading(name, "torque") for name in GAIN_CHOICES}
+    for name, r in readings.items():
+        assert (root / dig_run.PAPER_EXPERIMENT_DOC).is_file()
+        assert dig_run.PAPER_EXPERIMENT_DOC in r["other"]
+        # the option that gives the other reading of the printed gains
+        other = "paper-acceleration" if name == "paper-torque" else "paper-torque"
+        assert f"--gains {other}" in r["other"], (name, r)
+    assert "reproduces the paper" in readings["paper-torque"]["reading"].replace("paper's figure", "paper")
+    assert "not the paper's" in dig_run.gains_reading("mine.toml", "acceleration")["reading"]
 
 
 def test_no_verb_exits_2():
@@ -315,3 +407,62 @@ def test_figures_return_figures_and_leave_no_pyplot_state(tmp_path):
         assert sys.modules["matplotlib.pyplot"].get_fignums() == []
     with pytest.raises(ValueError, match="no recorded signals"):
         plotting.plot_soil_force(res._replace(t=None))
+
+
+@pytest.mark.parametrize("command_over", [1.2, 50.0])
+def test_ram_figure_keeps_the_command_on_the_axis_and_names_the_limit_band(command_over):
+    from exdyn_jax import plotting
+    from exdyn_jax.simulation import SimResult
+
+    n = 40
+    t = np.linspace(0.0, 0.39, n)
+    q = np.zeros((n, 3)) + np.array([0.45, -1.07, -1.03])
+    m = koivo1996()
+    push = np.asarray(m.rams.force_push)
+    F = np.tile(0.5 * push, (n, 1))
+    cmd = F.copy()
+    sat = np.zeros((n, 3), bool)
+    cmd[10:15, 0] = command_over * push[0]  # the command runs past the boom's push limit while it is held at it
+    F[10:15, 0] = push[0]
+    sat[10:15, 0] = True
+    res = SimResult(t, q, 0 * q, q, 0 * q, q[:, :2], q[:, :2], 0 * q + 2.5, F, cmd, 0 * q[:, :2], t, sat, summary=None)
+    fig = plotting.plot_ram_forces(m, res)
+    for j, ax in enumerate(fig.axes):
+        lo, hi = ax.get_ylim()
+        assert lo <= F[:, j].min() / 1e3 and hi >= F[:, j].max() / 1e3
+        assert lo <= -float(m.rams.force_pull[j]) / 1e3 and hi >= float(push[j]) / 1e3
+        texts = [tx.get_text() for tx in ax.get_legend().get_texts()]
+        assert ("at a limit" in texts) == (j == 0), texts
+        commanded = next(line for line in ax.get_lines() if line.get_label().startswith("commanded"))
+        drawn = np.asarray(commanded.get_ydata())
+        assert lo <= drawn.min() and drawn.max() <= hi  # on the axis
+        clipped = j == 0 and command_over > 2
+        if clipped:
+            # far beyond: clipped at the axis, said in the legend, its peak written on the axis
+            assert "commanded (clipped at the axis)" in texts
+            assert any(f"commanded {command_over * push[0] / 1e3:.4g} kN" in a.get_text() for a in ax.texts)
+            assert hi < 2 * push[0] / 1e3  # the applied force is not flattened by the command's scale
+        else:
+            np.testing.assert_allclose(drawn, cmd[:, j] / 1e3)  # the whole command, unclipped
+            assert "commanded" in texts and not ax.texts
+
+
+def test_record_digs_writes_the_files_of_dig_record(tmp_path):
+    """``identification.examples.record_digs`` runs its digs through the library
+    (exdyn_jax.dig_run), not the command: its sensor log, sidecar and truth files
+    are byte for byte those of ``exdyn dig --record`` with the same machine,
+    soil and settings, run in the same process."""
+    from exdyn_jax.config_io import save_soil
+    from identification.examples import example_soil, perturbed_machine, record_digs
+
+    machine, soil = perturbed_machine(koivo1996(), seed=2), example_soil(depth=0.4)
+    save_machine(machine, tmp_path / "machine.toml")
+    save_soil(tmp_path / "soil.toml", soil)
+    code, _, err = run_main(["dig", *SHORT, "--machine", tmp_path / "machine.toml", "--soil", tmp_path / "soil.toml",
+                             "--record", "--seed", "5", "--no-progress", "--out", tmp_path / "cli"])
+    assert code == 0, err
+    (record_csv,) = record_digs(tmp_path / "lib", machine, [soil], duration=1.0, seed=5)
+    names = ["record.csv", "record.json", "true_machine.toml", "true_soil.toml"]
+    assert sorted(p.name for p in record_csv.parent.iterdir()) == names
+    for name in names:
+        assert (record_csv.parent / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name

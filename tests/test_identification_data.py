@@ -89,6 +89,7 @@ def rel_rms(err, ref):
     return np.sqrt(np.mean(err**2, axis=0) / np.mean(ref**2, axis=0))
 
 
+@pytest.mark.slow
 def test_pressures_to_forces_match_the_simulator(dig, files):
     _, result, _ = dig
     (log,) = load_logs(files["pressures"], smoothing=SAVGOL)
@@ -186,6 +187,7 @@ def test_smoothing_options_are_checked():
 # ----------------------------------------------------------------------------- strokes
 
 
+@pytest.mark.slow
 def test_stroke_inverse_round_trip(machine):
     lo, hi = np.asarray(machine.joints.lower), np.asarray(machine.joints.upper)
     rng = np.random.default_rng(4)
@@ -197,6 +199,7 @@ def test_stroke_inverse_round_trip(machine):
     np.testing.assert_allclose(np.asarray(ram_lengths(machine, jnp.asarray(back))), np.asarray(L), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_angles_from_logged_strokes(dig, files):
     _, result, _ = dig
     log = load_log(files["forces"], angle_source="strokes", smoothing=SAVGOL)
@@ -383,6 +386,7 @@ def check(path, *words, **options):
     return msg
 
 
+@pytest.mark.slow
 def test_base_log_is_valid(tmp_path, machine):
     cols, force = base_columns(machine)
     (log,) = load_logs(write_csv(tmp_path, cols))
@@ -398,7 +402,9 @@ def test_error_degrees(tmp_path, machine):
     deg = 180.0 / math.pi
     big = scaled(cols, ["theta3"], deg)  # -61 deg: beyond 2 pi
     k = int(np.argmax(np.abs([float(c) for c in big["theta3"]])))
-    check(write_csv(tmp_path, big), f"row {k + 2}", "column 'theta3'", "looks like degrees", "pi/180")
+    assert k > 0  # every row is beyond 2 pi: the message names the first, not the largest
+    msg = check(write_csv(tmp_path, big), "row 2,", "column 'theta3'", "looks like degrees", "pi/180")
+    assert f"angle {float(big['theta3'][0]):.6g} exceeds" in msg
     # small angles in degrees: within 2 pi, but all outside the bucket's range in
     # rad and all inside it read as degrees
     small = {**cols, "theta4": [repr(3.0 + math.sin(i / 10)) for i in range(N)]}
@@ -423,7 +429,8 @@ def test_error_pressure_units(tmp_path, machine, factor, unit, hint):
 def test_error_gap(tmp_path, machine):
     cols, _ = base_columns(machine)
     gap = {k: v[:50] + v[53:] for k, v in cols.items()}  # samples 50-52 lost
-    check(write_csv(tmp_path, gap), "row 52", "column 't'", "gap", "0.04 s", "1.5 x the median step")
+    msg = check(write_csv(tmp_path, gap), "row 52", "column 't'", "gap", "0.04 s", "1.5 x the median step")
+    assert f"t = {float(gap['t'][50])!r} s follows t = {float(gap['t'][49])!r} s" in msg, msg
     # a looser gap factor accepts it
     load_logs(write_csv(tmp_path, gap), gap_factor=5.0)
 
@@ -471,7 +478,9 @@ def test_error_values(tmp_path, machine, cell, words):
 def test_error_time_not_increasing(tmp_path, machine):
     cols, _ = base_columns(machine)
     bad = set_cell(cols, "t", 20, cols["t"][19])
-    check(write_csv(tmp_path, bad), "row 22", "column 't'", "increase strictly")
+    msg = check(write_csv(tmp_path, bad), "row 22", "column 't'", "increase strictly")
+    t = float(cols["t"][19])
+    assert f"t = {t!r} s follows t = {t!r} s" in msg and "np." not in msg, msg
 
 
 def test_error_machine_and_options(tmp_path, machine):

@@ -146,6 +146,7 @@ def test_inertial_vector_round_trip(nominal, true_machine):
     assert len(R.parameter_names()) == len(R.PARAMETER_UNITS) == theta.shape[0] == R.N_PARAMETERS == 21
 
 
+@pytest.mark.slow
 def test_regressor_equals_inverse_dynamics(nominal, true_machine, true_soil, scen):
     """Y(nominal kinematics) theta(true) = inverse dynamics of the true machine with
     the true soil force, at random states with the edge in and out of the soil."""
@@ -189,24 +190,26 @@ def test_regressor_per_sample_soil_matches_separate_batches(nominal, scen):
         R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h[:5]), contact=scen.contact, cut_length=cut)
 
 
+@pytest.mark.slow
 def test_regressor_batch_compiles_once_for_every_length_and_soil_form(nominal, scen):
     """One compiled program serves every number of samples and a soil whose
-    leaves are shared or per sample (a held-out log of another length than
-    the training data cost 2.5 s of compilation before), with the same rows
+    leaves are shared or per sample (without that, a held-out log of another
+    length than the training data pays a compilation of its own for a few
+    milliseconds of work), with the same rows
     as one sample at a time; so do the joint torques."""
     q, qd, qdd, cut = R.random_states(nominal, 1500, seed=6, soil=scen.soil)
     forces = np.random.default_rng(6).normal(scale=1e5, size=(1500, 3))
     R.regressor_batch(nominal, q[:7], qd[:7], qdd[:7], soil=scen.soil, contact=scen.contact, cut_length=cut[:7])
     joint_torques(nominal, q[:7], forces[:7])
     before = R._regressor_batch._cache_size()
-    from identification.momentum import _ram_torque_batch
-    torques_before = _ram_torque_batch._cache_size()
+    from identification.momentum import ram_torque_batch
+    torques_before = ram_torque_batch._cache_size()
     h = np.where(np.arange(1500) % 2 == 0, scen.soil.h, 0.3)
     Y = np.asarray(R.regressor_batch(nominal, q, qd, qdd, soil=dataclasses.replace(scen.soil, h=h), contact=scen.contact,
                                      cut_length=cut))  # two chunks, the second padded
     Y_one = np.asarray(R.regressor_batch(nominal, q[:1], qd[:1], qdd[:1], soil=scen.soil, contact=scen.contact, cut_length=cut[:1]))
     tau = joint_torques(nominal, q, forces)
-    assert R._regressor_batch._cache_size() == before and _ram_torque_batch._cache_size() == torques_before
+    assert R._regressor_batch._cache_size() == before and ram_torque_batch._cache_size() == torques_before
     assert Y.shape == (1500, 3, 21) and tau.shape == (1500, 3)
     for k in (0, 1, 1023, 1024, 1499):
         soil_k = dataclasses.replace(scen.soil, h=h[k])
@@ -241,6 +244,7 @@ def test_regressor_input_errors(nominal, scen):
         R.regressor(nominal, q[0], qd[0], qdd[0], soil=fee, contact=contact, cut_length=cut[0])
 
 
+@pytest.mark.slow
 def test_cut_length_from_motion_is_second_order(nominal, scen):
     """On a smooth motion through the ground line the trapezoidal cut length
     converges as dt^2 to the integral of the simulator's cut rate."""
@@ -263,6 +267,7 @@ def test_cut_length_from_motion_is_second_order(nominal, scen):
     assert 3.0 < err[0] / err[1] < 5.0 and 3.0 < err[1] / err[2] < 5.0
 
 
+@pytest.mark.slow
 def test_cut_length_from_motion_follows_the_simulator(dig, nominal, scen):
     """Through the drag the recorded motion integrates to the simulator's cut
     length. (Where the edge nearly stops in the soil, at the end of the drag,
@@ -418,6 +423,7 @@ def noisy(data, machine, sigma, key):
     return data["F"] + noise / levers
 
 
+@pytest.mark.slow
 def test_noisy_torques_estimates_inside_three_sigma(dig, true_machine, true_soil, scen, nominal):
     theta = R.parameter_vector(true_machine, true_soil)
     data = sub(dig, 2)
@@ -432,6 +438,7 @@ def test_noisy_torques_estimates_inside_three_sigma(dig, true_machine, true_soil
     np.testing.assert_allclose(np.diag(out.correlation), 1.0, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_standard_errors_calibrated_and_shrink_like_one_over_root_n(dig, true_machine, true_soil, scen, nominal):
     theta = R.parameter_vector(true_machine, true_soil)
     coarse, fine = sub(dig, 8), sub(dig, 2)  # 4x the samples over the same dig

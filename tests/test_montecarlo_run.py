@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -54,9 +55,10 @@ def _env():
     return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(TEST_XLA_FLAGS)}
 
 
-def _cli(args, **kw):
-    cmd = [sys.executable, "-m", "exdyn_jax.cli", "montecarlo", *args]
-    return subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+def _cli(args, env=None, ctrl_c=False, **kw):
+    cmd = [sys.executable, *(CLI_WITH_CTRL_C if ctrl_c else ["-m", "exdyn_jax.cli"]), "montecarlo", *args]
+    return subprocess.Popen(cmd, cwd=REPO, env=_env() if env is None else env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
 
 
 def _run_cli(args, timeout=300):
@@ -96,6 +98,7 @@ def reference_run(spec_file, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_run_folder_has_every_output(reference_run):
     out = reference_run
     man = json.loads((out / "manifest.json").read_text())
@@ -117,6 +120,7 @@ def test_run_folder_has_every_output(reference_run):
     assert s["run"]["n"] == 8 and s["run"]["steps_per_dig"] == 401
 
 
+@pytest.mark.slow
 def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, spec_file, tmp_path):
     out = tmp_path / "two-devices"
     rc, _, err = _run_cli(["--spec", str(spec_file), "--n", "8", "--chunk", "6", "--duration", DURATION,
@@ -128,6 +132,7 @@ def test_same_results_whatever_the_chunk_size_and_device_count(reference_run, sp
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, capsys, monkeypatch):
     import montecarlo.runner as runner_module
 
@@ -144,8 +149,11 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
 
     with monkeypatch.context() as m:
         m.setattr(runner_module, "run_montecarlo", lambda *a, **kw: real(*a, **kw, on_chunk=stop_after_chunk_1))
-        with pytest.raises(KeyboardInterrupt):
-            main(["montecarlo", *args])
+        capsys.readouterr()
+        assert main(["montecarlo", *args]) == 130
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == (f"exdyn montecarlo: interrupted; 2 of 4 chunk(s) are done and kept in {out}; "
+                                    f"go on with: exdyn montecarlo {shlex.join(args)} --resume")
     done = sorted((out / "chunks").iterdir())
     assert [f.name.split(".")[0] for f in done] == ["chunk-000000", "chunk-000001"]
     stamps = {f.name: f.stat().st_mtime_ns for f in done}
@@ -166,12 +174,137 @@ def test_resume_after_an_interrupted_run(reference_run, spec_file, tmp_path, cap
     assert "seed" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_ctrl_c_while_a_chunk_is_written_leaves_no_part_of_it(reference_run, spec_file, tmp_path, capsys, monkeypatch):
+    """A KeyboardInterrupt inside the write of the first chunk (after its bytes,
+    before the rename): no chunk file, no temporary file; --resume runs it."""
+    out = tmp_path / "cut"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    real_fsync, calls = os.fsync, []
+
+    def fsync(fd):
+        calls.append(fd)
+        real_fsync(fd)
+        if len(calls) == 2:  # the manifest's write, then the first chunk's
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(os, "fsync", fsync)  # the one that exdyn_jax.io's atomic writes call
+        capsys.readouterr()
+        assert main(["montecarlo", *args]) == 130
+    assert "0 of 2 chunk(s) are done" in capsys.readouterr().err
+    assert (out / "manifest.json").exists() and list((out / "chunks").iterdir()) == []
+    assert main(["montecarlo", *args, "--resume"]) == 0
+    _assert_same(_table(reference_run), _table(out))
+
+
+@pytest.mark.slow
+def test_resume_keeps_the_runs_format_once_pyarrow_is_there(reference_run, spec_file, tmp_path, capsys, monkeypatch):
+    """A run started without pyarrow and resumed after it was installed goes on in
+    CSV; an explicit other --format is an error naming both."""
+    if not storage.have_parquet():
+        pytest.skip("pyarrow not installed")
+    out = tmp_path / "csv-run"
+    args = ["montecarlo", "--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    with monkeypatch.context() as m:
+        m.setattr(storage, "have_parquet", lambda: False)
+        assert main(args) == 0
+    (out / "chunks" / "chunk-000001.csv").unlink()  # as if the run had stopped after its first chunk
+    (out / "summary.json").unlink()
+
+    capsys.readouterr()
+    assert main([*args, "--resume", "--format", "parquet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--format parquet" in err and "--format csv" in err, err
+    assert main([*args, "--resume", "--format", "auto"]) == 2  # auto means parquet now
+    assert "--format csv" in capsys.readouterr().err
+    assert not (out / "summary.json").exists()
+
+    assert main([*args, "--resume"]) == 0
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk-000000.csv", "chunk-000001.csv"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run"]["format"] == "csv" and s["run"]["chunks_resumed"] == 1
+    _assert_same(_table(reference_run), _table(out))
+
+
+#: `python -m exdyn_jax.cli` with Python's Ctrl-C handler in place even where SIGINT is
+#: inherited ignored (a child of a background job), in which case Python leaves it so
+CLI_WITH_CTRL_C = ["-c", "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                         "runpy.run_module('exdyn_jax.cli', run_name='__main__', alter_sys=True)"]
+
+
+def _interrupt(p, ready, timeout=300):
+    """SIGINT to ``p`` once ``ready()``; ``(returncode, stdout, stderr)``."""
+    deadline = time.time() + timeout
+    while not ready():
+        assert p.poll() is None, p.communicate()
+        assert time.time() < deadline
+        time.sleep(0.002)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_keeps_the_finished_chunks_and_names_the_command_that_goes_on(spec_file, tmp_path):
+    def options(out):
+        return ["--spec", str(spec_file), "--n", "200", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+                "--no-progress", "--no-figures", "--devices", "1"]
+
+    out = tmp_path / "ctrl-c"
+    args = options(out)
+    rc, _, err = _interrupt(_cli(args, ctrl_c=True), lambda: any((out / "chunks").glob("chunk-000000.*")))
+    assert rc == 130, err
+    assert "Traceback" not in err
+    kept = sorted(p for p in (out / "chunks").iterdir())
+    assert all(not p.name.startswith(".") for p in kept), "a temporary file is left"
+    assert 1 <= len(kept) < 100
+    for p in kept:
+        assert len(storage.read_table(p)["sample"]) == 2
+    assert not (out / "samples.csv").exists() and not (out / "summary.json").exists()
+    last = err.splitlines()[-1]
+    assert last == (f"exdyn montecarlo: interrupted; {len(kept)} of 100 chunk(s) are done and kept in {out}; "
+                    f"go on with: exdyn montecarlo {shlex.join(args)} --resume")
+    stamps = {p.name: p.stat().st_mtime_ns for p in kept}
+
+    command = shlex.split(last.split("go on with: ", 1)[1])
+    assert command[:2] == ["exdyn", "montecarlo"]
+    rc, _, err = _run_cli(command[2:])
+    assert rc == 0, err
+    assert all(p.stat().st_mtime_ns == stamps[p.name] for p in kept), "a finished chunk was recomputed"
+    whole = tmp_path / "whole"
+    rc, _, err = _run_cli(options(whole))
+    assert rc == 0, err
+    _assert_same(_table(whole), _table(out))
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_compiling_writes_nothing(spec_file, tmp_path):
+    out = tmp_path / "compiling"
+    args = ["--spec", str(spec_file), "--n", "8", "--chunk", "2", "--duration", DURATION, "--out", str(out),
+            "--no-progress", "--no-figures", "--devices", "1"]
+    # no compilation cache, so that the compile takes long enough to be interrupted
+    env = {k: v for k, v in _env().items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    p = _cli(args, env={**env, "EXDYN_COMPILE_CACHE": "off"}, ctrl_c=True)
+    seen = []
+    rc, _, err = _interrupt(p, lambda: seen.append(p.stderr.readline()) or "compiling the batch program" in seen[-1])
+    err = "".join(seen) + err
+    assert rc == 130, err
+    assert "Traceback" not in err
+    assert err.splitlines()[-1] == (f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
+                                    f"run again with: exdyn montecarlo {shlex.join(args)}")
+    assert not out.exists()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path):
     out = tmp_path / "two-processes"
     port = _free_port()
@@ -187,6 +320,7 @@ def test_two_processes_give_the_same_results(reference_run, spec_file, tmp_path)
     _assert_same(_table(reference_run), _table(out))
 
 
+@pytest.mark.slow
 def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):
     """SIGKILL at any moment: every chunk file there is complete (atomic writes), and
     --resume finishes the run."""
@@ -211,6 +345,7 @@ def test_a_killed_process_leaves_only_whole_chunks(spec_file, tmp_path):
     assert not [f for f in chunks.iterdir() if f.name.startswith(".")], "stale temporary files are left"
 
 
+@pytest.mark.slow
 def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     from exdyn_jax import koivo1996, replace
     from exdyn_jax.kinematics import ReachError
@@ -253,7 +388,8 @@ def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     assert s["failures"]["unreachable"] == unreachable.sum()
 
 
-def test_diverging_digs_are_flagged_with_their_time(tmp_path):
+@pytest.mark.slow
+def test_diverging_digs_are_flagged_with_their_time(tmp_path, capsys):
     # stiff clay under eq. (86) holds the full bucket so hard that the rams cannot lift
     # it out: the joints leave their limits (about 4.2 s); dry sand digs normally
     spec = tmp_path / "mixed.toml"
@@ -267,12 +403,18 @@ def test_diverging_digs_are_flagged_with_their_time(tmp_path):
         """
     ))
     out = tmp_path / "div"
+    capsys.readouterr()
     rc = main(["montecarlo", "--spec", str(spec), "--n", "6", "--chunk", "6", "--out", str(out),
                "--no-progress", "--no-figures", "--devices", "1", "--block", "8"])
     assert rc == 0
     t = _table(out)
     diverged = t["diverged"].astype(bool)
     assert diverged.any() and not diverged.all(), t["soil_class"]
+    # the counts are said at the end, not only in the files
+    lines = capsys.readouterr().out.splitlines()
+    at = lines.index(f"  failed: {diverged.sum()} of 6 digs ({diverged.sum()} diverged, 0 unreachable), "
+                     "flagged in samples.csv and left out of the statistics above")
+    assert lines[at + 1] == f"  saturated: {t['saturated'].sum()} of 6 digs held a ram at its force limit for a while"
     assert set(t["soil_class"][diverged]) == {"stiff_clay"}
     assert np.all((t["divergence_time"][diverged] > 0) & (t["divergence_time"][diverged] <= 5.0))
     assert np.all(np.isinf(t["divergence_time"][~diverged]))
@@ -324,6 +466,7 @@ def test_csv_is_chosen_without_pyarrow(monkeypatch):
         storage.resolve_format("parquet")
 
 
+@pytest.mark.slow
 def test_a_block_that_does_not_fit_memory_is_halved_and_recorded(spec_file, tmp_path, monkeypatch):
     """The memory guard shrinks the compiled block, not the chunk (a chunk holds no
     device memory); the run records its block, and a run asked for that block
@@ -423,8 +566,7 @@ def test_same_bits_for_any_chunking_devices_processes_and_resume(spec_file, tmp_
 
     with monkeypatch.context() as m:
         m.setattr(runner_module, "run_montecarlo", lambda *a, **kw: real(*a, **kw, on_chunk=stop_after_chunk_1))
-        with pytest.raises(KeyboardInterrupt):
-            main(args)
+        assert main(args) == 130  # Ctrl-C: one line, the finished chunks kept
     assert main([*args, "--resume"]) == 0
     assert json.loads((out / "summary.json").read_text())["run"]["chunks_resumed"] == 2
     runs["resumed after 2 of 6 chunks"] = out
@@ -439,6 +581,36 @@ def test_same_bits_for_any_chunking_devices_processes_and_resume(spec_file, tmp_
             np.testing.assert_array_equal(got[k], want[k], err_msg=f"{name}: {k}")
 
 
+@pytest.mark.slow
+def test_a_chunk_larger_than_the_run_is_the_run(reference_run, spec_file, tmp_path):
+    out = tmp_path / "big-chunk"
+    rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "100000000", "--duration", DURATION,
+               "--out", str(out), "--no-progress", "--no-figures", "--devices", "1"])
+    assert rc == 0
+    assert json.loads((out / "manifest.json").read_text())["identity"]["chunk"] == 4
+    _assert_same({k: v[:4] for k, v in _table(reference_run).items()}, _table(out))
+
+
+def test_a_block_that_does_not_fit_memory_is_an_error_before_anything_is_written(spec_file, tmp_path, capsys, monkeypatch):
+    from montecarlo import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda device: 1000)
+    common = ["--spec", str(spec_file), "--n", "8", "--chunk", "4", "--duration", DURATION, "--no-progress",
+              "--no-figures", "--devices", "1"]
+    out = tmp_path / "too-big"
+    assert main(["montecarlo", *common, "--block", "4", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("exdyn montecarlo: error: --block 4: needs ")
+    assert "use a smaller --block, a shorter --duration or a lower --rate" in err
+    assert not out.exists()
+    # an automatic block halves down to one row and still does not fit: the same error, without the advice
+    assert main(["montecarlo", *common, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("exdyn montecarlo: error: a block of 1: needs ")
+    assert not out.exists()
+
+
+@pytest.mark.slow
 def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
     """The engine's batch (simulate_batch, sharded) against plain simulate, sample by
     sample, built independently from the sampled values."""
@@ -478,6 +650,7 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
         assert bool(got["diverged"][i]) == bool(want.diverged)
 
 
+@pytest.mark.slow
 def test_float32_runs_match_float64(spec_file, tmp_path):
     """float32 is for throughput: on whole digs its figures of merit stay close to
     float64's (the printed gains amplify rounding: Kp = 638 863 s^-2)."""

@@ -89,6 +89,7 @@ BOUNDS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(BOUNDS))
 def test_default_scenario_tracks_and_fills(default_runs, ref, name):
     r = default_runs[name]
@@ -111,6 +112,7 @@ def test_default_scenario_tracks_and_fills(default_runs, ref, name):
     assert np.all(np.isfinite(r.q)) and r.q.shape == (N_FULL, 3)
 
 
+@pytest.mark.slow
 def test_record_false_keeps_the_summary(scen, ref, default_runs):
     """record=False returns the same summary and no signals (an earlier SimResult(*[None] * 12)
     raised TypeError here: the record has 13 fields)."""
@@ -123,6 +125,7 @@ def test_record_false_keeps_the_summary(scen, ref, default_runs):
 # ----------------------------------------------------------------------------- exact model
 
 
+@pytest.mark.slow
 def test_exact_model_free_air(scen, ref):
     """No mass offset, no noise, no soil, printed gains as computed torque.
 
@@ -277,6 +280,7 @@ def test_noise_changes_result_and_is_reproducible(scen, ref, default_runs):
     np.testing.assert_array_equal(r0.q, base.q)
 
 
+@pytest.mark.slow
 def test_delay_changes_result(scen, ref):
     """One sample of measurement delay with the second-order gains: stable, worse (measured rms
     4.9e-4 rad against 2.6e-4)."""
@@ -312,6 +316,7 @@ def _ivp_rollout(machine, env, q0, qd0, forces, dt, cut0=0.0):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "with_soil, a", [(False, 1000), (True, 1000), (True, 2000)], ids=["free-air", "soil-entry", "soil-drag"]
 )
@@ -345,13 +350,14 @@ def test_rollout_matches_solve_ivp(scen, default_runs, with_soil, a):
         assert np.all(traj.cut == 0)
 
 
+@pytest.mark.slow
 def test_chunked_scan_is_the_plain_scan(scen, ref):
     """The chunks of steps the simulator scans by default (for XLA:CPU's
     sequential executor) give the plain scan's results bit for bit, with a
     padded last chunk (1001 steps in chunks of 4), recorded or not, with
     sensor noise and delay (more input columns, smaller chunks). Two pairs of
-    programs (recorded without noise, summary only with it): each pair compiles
-    in 10-25 s on two cores."""
+    programs (recorded without noise, summary only with it), not more: each
+    pair is two full compilations of the dig."""
     from exdyn_jax.simulation import _chunk_rows, _reference_columns
 
     short = Reference(*[jnp.asarray(f[1000:2001]) for f in ref])
@@ -368,6 +374,7 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
             assert b.q is None
 
 
+@pytest.mark.slow
 def test_packed_constants_change_nothing(scen, ref):
     """The single-trajectory program (``pack``, the default: the loops'
     constants packed into short vectors, the inertia matrix solved by its
@@ -405,16 +412,16 @@ def test_packed_constants_change_nothing(scen, ref):
 
 
 def test_pack_round_trip():
-    """``_packed.pack``/``unpack``: leaves across chunk boundaries, two float
+    """``packed.pack``/``unpack``: leaves across chunk boundaries, two float
     dtypes kept apart, integer and boolean leaves passed through."""
-    from exdyn_jax import _packed
+    from exdyn_jax import packed
 
     tree = {"a": jnp.arange(5.0), "b": (jnp.float32(2.5), jnp.arange(6, dtype=jnp.int32)), "c": jnp.ones((3, 2)), "d": jnp.bool_(True),
             "e": jnp.float64(-1.0)}
-    vectors, others, layout = _packed.pack(tree, chunk=4)
+    vectors, others, layout = packed.pack(tree, chunk=4)
     assert set(vectors) == {"float64", "float32"} and all(v.shape[0] <= 4 for vs in vectors.values() for v in vs)
     assert sum(v.shape[0] for v in vectors["float64"]) == 5 + 6 + 1
-    back = _packed.unpack(vectors, others, layout)
+    back = packed.unpack(vectors, others, layout)
     for x, y in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back)):
         assert np.asarray(x).dtype == np.asarray(y).dtype and np.shape(x) == np.shape(y)
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -443,6 +450,7 @@ def test_rollout_takes_one_force_per_substep(scen, default_runs):
         rollout(*args, forces[:, :4], *env, substeps=5)
 
 
+@pytest.mark.slow
 def test_rollout_fusion_barrier_changes_values_by_rounding_only(scen, default_runs):
     """``rollout(..., fusion_barrier=True)`` vmapped over windows (as the
     identification runs it): the angles and their forward-mode tangents along
@@ -502,8 +510,9 @@ def grad_setup(scen, ref):
         jnp.asarray([scen.soil.k_s, scen.soil.eps]),
         jnp.asarray(np.stack([gains.kp, gains.kd])),
     )
-    # Reverse mode through the scan compiles slowly on CPU (~20 s a variant); skipping LLVM's
-    # expensive passes saves a quarter of it and changes no digit of the result.
+    # Reverse mode through the scan compiles slowly on CPU; skipping LLVM's expensive
+    # passes shortens that and changes no digit of the result (docs/benchmarks.md,
+    # "XLA:CPU options").
     grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True), static_argnums=4)
     vg = {
         ck: grad.lower(*p0, short, ck).compile(compiler_options={"xla_llvm_disable_expensive_passes": True})
@@ -513,7 +522,7 @@ def grad_setup(scen, ref):
     return vg, value, p0, short
 
 
-@pytest.mark.slow  # two reverse-mode compiles of simulate: 40-60 s of this file on two CPU cores
+@pytest.mark.slow  # two reverse-mode compiles of simulate
 def test_gradients_match_finite_differences(grad_setup, scen):
     """d mse / d (link masses, k_s, eps, Kp, Kd) over 0.4 s of the drag (second-order gains,
     +10 % nominal masses, the controller's soil model fixed), against central differences

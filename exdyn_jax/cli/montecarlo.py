@@ -1,11 +1,12 @@
 """``exdyn montecarlo``: many digs over sampled soil conditions, chunked, sharded, resumable.
 
-Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -18,31 +19,38 @@ DESCRIPTION = (
     "--resume continues an interrupted run. Results are bit-identical for a seed whatever the chunk\n"
     "size, device count or process count (for one --block, on CPUs with the same vector extensions).\n\n"
     "Default spec: the shipped example (a mixture of sands, loams and clays; Alekseeva, FEE and\n"
-    "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %%), on the default dig of 'exdyn dig'.\n"
+    "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %), on the default dig of 'exdyn dig'.\n"
     "The controller plans its desired load with --controller-soil (default: the paper's silty clay),\n"
     "not with the sampled soil.\n\n"
     "Writes into --out: manifest.json, chunks/chunk-*.parquet|csv, samples.csv (and samples.parquet\n"
     "with pyarrow): one row per sample with the sampled values, tracking MSE, largest edge error,\n"
     "peak ram forces and their ratio to the limits, saturation time, bucket fill, dig time, energy and\n"
-    "the failure flags; summary.json (statistics by soil class and model, failure counts, rank\n"
-    "correlations of each sampled parameter with each output, throughput) and figures (histograms by\n"
-    "soil class, peak ram force against its limit, sensitivity chart).\n\n"
+    "the failure flags; classes.csv (per soil class: digs, MSE median and 90th percentile, failure\n"
+    "counts; also printed at the end); summary.json (statistics by soil class and model, failure\n"
+    "counts, rank correlations of each sampled parameter with each output, throughput, what\n"
+    "reproduces the run) and figures (histograms by soil class, peak ram force against its limit,\n"
+    "sensitivity chart).\n\n"
     "Several processes (a cluster): start one per node with --coordinator HOST:PORT --num-processes P\n"
     "--process-id I (jax.distributed); they share the chunks and process 0 writes the summary.\n\n"
-    "Exit status: 0 done (failed samples are flagged, not fatal), 2 bad input (nothing written)."
+    "Exit status: 0 done (failed samples are flagged, not fatal, and counted at the end), 2 bad input\n"
+    "(nothing written), 130 interrupted by Ctrl-C (finished chunks kept; the line printed says the\n"
+    "command with --resume that goes on)."
 )
 
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
     """Add the ``montecarlo`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.cli.common import integer_type
     from exdyn_jax.names import GAIN_CHOICES
 
+    # draw_samples takes seeds of 64 bits
+    seed = integer_type("an integer in [0, 2^64)", lambda v: 0 <= v < 2**64)
     p = verbs.add_parser("montecarlo", help="run many digs over sampled soil conditions and summarise the spread",
                          description=DESCRIPTION, formatter_class=formatter)
     g = p.add_argument_group("sampling")
     g.add_argument("--spec", default=None, metavar="FILE", help="sampling spec TOML (default: the shipped example, montecarlo/data/soils.toml)")
     g.add_argument("--n", type=positive_int, default=1000, metavar="N", help="number of sampled digs")
-    g.add_argument("--seed", type=int, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
+    g.add_argument("--seed", type=seed, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
     g = p.add_argument_group("base scenario")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
     g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
@@ -58,17 +66,19 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--devices", type=positive_int, default=None, metavar="N",
                    help="local devices to shard over (default: all; on a CPU, one host device per core)")
     g.add_argument("--chunk", type=positive_int, default=None, metavar="N",
-                   help="samples per chunk, so memory stays flat in --n (default: sized to memory, at most 1024 per "
-                        "device; a resumed run keeps its own)")
+                   help="samples per chunk file, the unit of resuming (at most --n); it does not change the results or the "
+                        "memory (default: one compiled call, --block times the devices; a resumed run keeps its own)")
     g.add_argument("--block", type=positive_int, default=None, metavar="N",
-                   help="samples per device in each compiled call (default 512, halved only if memory is short; "
-                        "results are bit-identical for one block, whatever --chunk, --devices or processes)")
+                   help="samples per device in each compiled call: sets the memory (default 512, halved while it does not fit "
+                        "in half the free memory; results are bit-identical for one block, whatever --chunk, --devices "
+                        "or processes; a resumed run keeps its own)")
     g.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="simulation precision")
     g.add_argument("--resume", action="store_true", help="continue the run in --out, skipping finished chunks")
-    g.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto", help="chunk files: Parquet when pyarrow is installed, else CSV")
+    g.add_argument("--format", choices=("auto", "parquet", "csv"), default=None,
+                   help="chunk files: auto = Parquet when pyarrow is installed, else CSV (default: auto; a resumed run keeps its own)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (with --num-processes, --process-id)")
     g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes (jax.distributed)")
-    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
+    g.add_argument("--process-id", type=integer_type("a non-negative integer", lambda v: v >= 0), default=None, metavar="I", help="this process's id in 0..P-1 (jax.distributed)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--no-figures", action="store_true", help="skip the figures")
     g = p.add_argument_group("output")
@@ -81,7 +91,7 @@ def _setup_devices(args) -> None:
     import jax
     from jax._src import xla_bridge
 
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     dist = [args.coordinator, args.num_processes, args.process_id]
     if any(v is not None for v in dist) and not all(v is not None for v in dist):
@@ -106,12 +116,14 @@ def _prepare(args):
     """Check every input; build the base scenario and the spec. Raises UsageError naming the option."""
     import numpy as np
 
-    from exdyn_jax.cli import (
+    from exdyn_jax.cli.common import (
         UsageError,
-        _check_out,
-        _existing_file,
         gains_option,
         machine_option,
+    )
+    from exdyn_jax.cli.common import (
+        check_out as _check_out,
+        existing_file as _existing_file,
     )
     from exdyn_jax.config_io import ConfigError, load_plan, load_soil
     from exdyn_jax.controller import Controller
@@ -151,6 +163,9 @@ def _prepare(args):
     duration = args.duration
     if duration is None:
         duration = float(np.sum(np.asarray(plan.durations)))
+    if round(duration * args.rate) < 1:  # a dig of no controller step
+        what = f"--duration {duration:g}" if args.duration is not None else f"--rate {args.rate:g}"
+        raise UsageError(f"{what}: the dig of {duration:g} s is shorter than one control period ({1 / args.rate:g} s at {args.rate:g} Hz)")
     try:
         sample_reference(machine, dig_path(plan), args.rate, duration)  # the base plan must be feasible
     except (ReachError, TrajectoryError) as exc:
@@ -158,8 +173,8 @@ def _prepare(args):
 
     gains, file_offset = gains_option(args.gains, machine, plan)
     mass_offset = args.mass_offset if args.mass_offset is not None else (file_offset if file_offset is not None else 0.1)
-    if not mass_offset > -1:
-        raise UsageError(f"--mass-offset {mass_offset}: must be greater than -1")
+    if not (math.isfinite(mass_offset) and mass_offset > -1):
+        raise UsageError(f"--mass-offset {mass_offset}: must be a finite number greater than -1")
 
     cs = args.controller_soil
     if cs == "true":
@@ -208,9 +223,6 @@ def _print_summary(result, spec_path) -> None:
     if run["steps_per_s"]:
         print(f"  compile {run['compile_s']:.1f} s; run {run['run_s']:.1f} s = {run['digs_per_s']:.0f} digs/s, "
               f"{run['steps_per_s'] / 1e6:.2f} M controller steps/s")
-    fails = s.get("failures", {})
-    if fails:
-        print("  flags: " + ", ".join(f"{k} {v}" for k, v in fails.items() if not isinstance(v, dict)))
     outs = s.get("outputs", {})
     rows = [("mse", "tracking MSE rad^2"), ("max_edge_error_x", "max edge error x m"), ("max_edge_error_z", "max edge error z m"),
             ("peak_ratio_boom", "peak boom force / limit"), ("peak_ratio_arm", "peak arm force / limit"),
@@ -220,7 +232,40 @@ def _print_summary(result, spec_path) -> None:
         st = outs.get(key, {}).get("all") if isinstance(outs.get(key), dict) else None
         if st:
             print(f"  {label:28s} {_fmt(st.get('p5')):>10s} {_fmt(st.get('p50')):>10s} {_fmt(st.get('p95')):>10s}")
-    print(f"  written to {result.out}/ (samples.csv, summary.json, figures)")
+    _print_timing_and_classes(result)
+    # the flags last, where they are read: a run with failed digs still exits 0
+    fails, n = s["failures"], run["n"]
+    if fails["failed"]:
+        print(f"  failed: {fails['failed']} of {n} digs ({fails['diverged']} diverged, {fails['unreachable']} unreachable), "
+              f"flagged in samples.csv and left out of the statistics above")
+    else:
+        print(f"  failed: none of the {n} digs")
+    print(f"  saturated: {fails['saturated']} of {n} digs held a ram at its force limit for a while")
+    print(f"  written to {result.out}/ (samples.csv, classes.csv, summary.json{', figures' if 'figures' in s else ''})")
+
+
+def interrupted(args, argv: list[str]) -> str:
+    """What an interrupted run (Ctrl-C) kept in ``--out`` and the command that goes on.
+
+    Every file of a run is written through a temporary file and a rename, so what
+    is there is whole: the manifest, then each finished chunk."""
+    import shlex
+
+    from montecarlo import storage
+
+    command = "exdyn " + shlex.join(argv)
+    try:
+        manifest = storage.read_manifest(args.out)
+    except ValueError:
+        manifest = None
+    if manifest is None:  # stopped before the manifest: this run wrote nothing
+        return f"interrupted before the first chunk; nothing was written to {args.out}; run again with: {command}"
+    fmt = manifest["identity"]["format"]
+    kept = sum(storage.chunk_path(args.out, c, fmt).exists() for c in range(manifest["n_chunks"]))
+    if not args.resume:
+        command += " --resume"
+    return (f"interrupted; {kept} of {manifest['n_chunks']} chunk(s) are done and kept in {args.out}; "
+            f"go on with: {command}")
 
 
 def _print_timing_and_classes(result) -> None:
@@ -243,12 +288,13 @@ def _print_timing_and_classes(result) -> None:
 
 def run(args) -> int:
     """Run ``exdyn montecarlo``; returns the exit status."""
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
+
+    import jax  # no backend yet: _setup_devices configures it
 
     prog = "exdyn montecarlo"
     try:
         _setup_devices(args)
-        import jax
 
         jax.config.update("jax_enable_x64", True)
         base, spec, spec_path, description = _prepare(args)
@@ -256,7 +302,7 @@ def run(args) -> int:
         from montecarlo.storage import resolve_format
 
         try:
-            resolve_format(args.format)
+            resolve_format(args.format or "auto")
         except ValueError as exc:
             raise UsageError(f"--format: {exc}") from None
         devices = jax.local_devices()[: args.devices] if args.devices else None
@@ -264,17 +310,23 @@ def run(args) -> int:
             result = run_montecarlo(
                 base, spec, args.n, args.out, seed=args.seed, chunk=args.chunk, block=args.block, dtype=args.dtype, devices=devices,
                 resume=args.resume, fmt=args.format, progress=not args.no_progress, description=description,
-                figures=not args.no_figures,
+                figures=not args.no_figures, status=lambda line: print(f"{prog}: {line}", file=sys.stderr, flush=True),
             )
         except RunError as exc:
             raise UsageError(str(exc)) from None
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except jax.errors.JaxRuntimeError as exc:  # XLA's out-of-memory error, e.g. planning a dig of 10^8 steps
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        duration = f"--duration {args.duration:g} s" if args.duration is not None else "the plan's duration"
+        print(f"{prog}: error: out of memory with digs of {duration} at --rate {args.rate:g} Hz; "
+              "lower --rate, --duration or --block", file=sys.stderr)
+        return 2
     if result.summary is not None:
         _print_summary(result, spec_path)
-        _print_timing_and_classes(result)
     return 0
 
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "interrupted", "run"]

@@ -1,7 +1,6 @@
-"""``exdyn identify``: fit a machine and soil to recorded digs, and ``exdyn excite``:
-design an exciting trajectory to record.
+"""``exdyn identify``: fit a machine and soil to recorded digs.
 
-Registered as verbs of the ``exdyn`` command (:mod:`exdyn_jax.cli`).
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`).
 """
 
 from __future__ import annotations
@@ -10,10 +9,14 @@ import argparse
 import csv
 import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+__all__ = ["DESCRIPTION", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "fitted_contact", "plot_angles", "plot_soil",
+           "run", "sim_window", "soil_entries"]
 
 DESCRIPTION = (
     "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
@@ -39,28 +42,29 @@ DESCRIPTION = (
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
     "predictions.csv (measured and predicted ram forces per sample) and figures: forces.png,\n"
-    "residuals.png, angles.png (measured against simulated joint angles) and soil.png.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
+    "residuals.png, angles.png (measured against simulated joint angles) and soil.png. The fitted\n"
+    "soil carries the ground line of the dig logs it was fitted on. An --out that exists and is not\n"
+    "empty is refused unless --overwrite.\n\n"
+    "Exit status: 0 done, 1 the fit failed numerically (nothing written), 2 bad input (nothing written)."
 )
 
-EXCITE_DESCRIPTION = (
-    "Design a periodic exciting joint trajectory (a Fourier series per joint, in free air) that\n"
-    "minimises the condition number of the column-scaled base regressor, within the joint, stroke and\n"
-    "ram-force limits, by gradient descent through the same regressor code. Record this motion on\n"
-    "the machine to identify its inertial and friction parameters well.\n\n"
-    "Writes into --out: excitation.csv (t, angles, rates, accelerations, ram lengths and forces),\n"
-    "excitation.json (condition numbers before and after, options, limit margins), excitation.png,\n"
-    "and excitation_path.csv, the bucket-edge path as waypoints: 'exdyn dig --soil none --waypoints\n"
-    "excitation_path.csv --record' records it in simulation.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
-)
+MIN_PRIOR_WIDTH = 1e-6
+MIN_CUTOFF_HZ = 0.01
 
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
-    """Add the ``identify`` and ``excite`` verbs to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    """Add the ``identify`` verb to ``verbs`` (the ``exdyn`` sub-parsers)."""
+    from exdyn_jax.cli.common import number_type
+
+    # narrower priors than this overflow the prior term's weight (1 / width^2)
+    # in the fit's float64 arithmetic, and pin the constants anyway
+    prior_width = number_type(f"a relative width of at least {MIN_PRIOR_WIDTH:g}", lambda v: v >= MIN_PRIOR_WIDTH)
+    # the spline pads each log by 1 / cutoff s: lower cutoffs smooth a log into
+    # a straight line and pad it by more samples than memory holds
+    cutoff = number_type(f"a frequency of at least {MIN_CUTOFF_HZ:g} Hz", lambda v: v >= MIN_CUTOFF_HZ)
     p = verbs.add_parser("identify", help="fit machine and soil parameters to recorded digs", description=DESCRIPTION,
                          formatter_class=formatter)
-    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar); none: the shipped example")
+    p.add_argument("logs", nargs="*", metavar="LOG", help="recorded-dig CSV files (each with its .json sidecar), or machine logs with --map; none: the shipped example")
     g = p.add_argument_group("model")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="prior machine: preset name or a TOML/JSON machine file")
     g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE|none",
@@ -72,7 +76,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--method", choices=("ls", "equation", "simulation"), default="ls", help="estimator")
     g.add_argument("--holdout", type=int, default=None, metavar="K",
                    help="hold out the last K logs to measure the prediction error (default: 1 when there are at least 2 logs)")
-    g.add_argument("--prior", type=positive, default=None, metavar="WIDTH",
+    g.add_argument("--prior", type=prior_width, default=None, metavar="WIDTH",
                    help="Gaussian prior around the prior machine, relative width of every fitted constant (equation, simulation)")
     g.add_argument("--prior-weight", type=non_negative, default=1.0, metavar="W", help="weight of the prior term")
     g.add_argument("--steps", type=positive_int, default=None, metavar="N", help="iteration limit of the nonlinear fit")
@@ -82,16 +86,17 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "are then weighted by what that noise does to the rollouts (default: forces taken as exact)")
     g.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
                    help="optimiser of --method equation: lm (optimistix Levenberg-Marquardt), lbfgs or adam (optax; adam "
-                        "with --form acceleration only) (default: lm)")
+                        "with --form acceleration only)")
     g.add_argument("--window", type=positive, default=0.1, metavar="S",
-                   help="window of the simulation-error fit, s (default 0.1: longer open-loop windows drift far from the "
-                        "data and can diverge in the soil)")
+                   help="window of the simulation-error fit, s (longer open-loop windows drift far from the data and can "
+                        "diverge in the soil)")
     g.add_argument("--start", choices=("auto", "ls", "prior"), default="auto",
                    help="start of the simulation-error fit: 'ls', the physical machine nearest the prior with the "
-                        "least-squares base parameters; 'prior', the prior machine and soil; 'auto' (default), the one of "
+                        "least-squares base parameters; 'prior', the prior machine and soil; 'auto', the one of "
                         "the two with the lower cost at the start")
     g.add_argument("--sensors", default="", metavar="LIST",
-                   help="sensor terms of the simulation-error fit: encoder_offset, force_gain, force_bias, delay")
+                   help="sensor terms of the simulation-error fit, comma-separated: encoder_offset, force_gain, force_bias, "
+                        "delay (default: none)")
     g.add_argument("--form", choices=("integral", "acceleration"), default="integral",
                    help="equation of motion of ls and equation: 'integral' (momentum over intervals, rates only) or "
                         "'acceleration' (per sample, smoothed accelerations)")
@@ -110,28 +115,22 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
     g.add_argument("--rate", type=positive, default=None, metavar="HZ", help="resample every log to this rate (default: keep)")
+    g.add_argument("--map", default=None, metavar="FILE",
+                   help="LOGs are machine logs (MCAP, ROS bags, HDF5, CSV): import them with this mapping file into "
+                        "--out/imported first (see 'exdyn import --help')")
     g.add_argument("--smoothing", choices=("savgol", "spline"), default="savgol", help="how qd, qdd are obtained from the angles")
     g.add_argument("--smoothing-window", type=positive, default=0.1, metavar="S", help="Savitzky-Golay window, s")
     g.add_argument("--smoothing-order", type=positive_int, default=3, metavar="N", help="Savitzky-Golay polynomial order (>= 2)")
-    g.add_argument("--cutoff", type=positive, default=None, metavar="HZ", help="smoothing-spline cutoff, Hz (default 5)")
+    g.add_argument("--cutoff", type=cutoff, default=None, metavar="HZ", help="smoothing-spline cutoff, Hz (default 5)")
     g.add_argument("--angle-source", choices=("angles", "strokes"), default="angles",
                    help="joint angles from the angle columns or from the ram-length columns")
     g = p.add_argument_group("output")
-    g.add_argument("--out", default="runs/id", metavar="DIR", help="output folder")
+    g.add_argument("--out", default="runs/id", metavar="DIR",
+                   help="output folder; one that exists and is not empty is refused unless --overwrite")
+    g.add_argument("--overwrite", action="store_true", help="write into a non-empty --out, replacing an earlier run's files")
     g.add_argument("--no-figures", action="store_true", help="skip the figures")
     g.add_argument("--no-progress", action="store_true", help="no progress messages")
 
-    e = verbs.add_parser("excite", help="design an exciting trajectory for identification", description=EXCITE_DESCRIPTION,
-                         formatter_class=formatter)
-    e.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
-    e.add_argument("--duration", type=positive, default=10.0, metavar="S", help="length of the trajectory, s (one period)")
-    e.add_argument("--sample-rate", type=positive, default=100.0, metavar="HZ", help="sample rate of the design and of excitation.csv")
-    e.add_argument("--harmonics", type=positive_int, default=5, metavar="N", help="Fourier harmonics per joint")
-    e.add_argument("--steps", type=positive_int, default=1000, metavar="N", help="optimiser steps (Adam)")
-    e.add_argument("--starts", type=positive_int, default=1, metavar="N", help="random starts (the best is kept)")
-    e.add_argument("--margin", type=non_negative, default=0.05, metavar="FRAC", help="margin kept from every limit, fraction of its range")
-    e.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    e.add_argument("--out", default="runs/excite", metavar="DIR", help="output folder")
     return p
 
 
@@ -139,7 +138,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
 
 
 def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     items = tuple(x.strip() for x in text.split(",") if x.strip())
     bad = [x for x in items if x not in allowed]
@@ -149,7 +148,7 @@ def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def _prior_soil(text: str):
-    from exdyn_jax.cli import UsageError, _existing_file
+    from exdyn_jax.cli.common import UsageError, existing_file
     from exdyn_jax.config_io import ConfigError, load_soil
     from exdyn_jax.soil import AlekseevaSoil
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
@@ -158,7 +157,7 @@ def _prior_soil(text: str):
         return None, None
     if text in PRESET_NAMES and not Path(text).exists():
         return soil_preset(text, "alekseeva"), None
-    _existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
+    existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
     try:
         cfg = load_soil(text)
     except ConfigError as exc:
@@ -168,15 +167,19 @@ def _prior_soil(text: str):
     return cfg.soil, cfg
 
 
-def _prepare(args):
-    """Check every option and load every log; UsageError before any work."""
-    from exdyn_jax.cli import UsageError, machine_option
+def _prepare(args, staged: list):
+    """Check every option and load every log; UsageError before any work.
+    Also returns notes to print: what the data change of the options."""
+    from exdyn_jax.cli.common import UsageError, check_out, machine_option
     from exdyn_jax.soil import SoilContact
     from identification.data import LogError, Smoothing, load_logs
     from identification.examples import example_logs
-    from identification.identify import FIT_GROUPS
+    from identification.identify import FIT_GROUPS, is_free_air
     from identification.simulation_error import SENSOR_TERMS
 
+    notes: list[str] = []
+    out = Path(args.out)
+    check_out(out, overwrite=args.overwrite)
     machine = machine_option(args.machine)
     soil, soil_cfg = _prior_soil(args.soil)
     fit = _list(args.fit, "--fit", FIT_GROUPS)
@@ -197,9 +200,23 @@ def _prepare(args):
     if args.smoothing == "savgol" and args.smoothing_order < 2:
         raise UsageError(f"--smoothing-order {args.smoothing_order}: must be >= 2 (qdd needs a quadratic)")
     paths = [Path(p) for p in args.logs] or example_logs()
+    pending = None
+    if args.map is not None:  # machine logs: imported in memory now, written into --out/imported before loading
+        from exdyn_jax.cli.common import import_for_identify
+
+        if not args.logs:
+            raise UsageError("--map: give the machine logs (LOG...) to import")
+        pending = import_for_identify(paths, args.map, Path(args.out), rate=args.rate)
+        paths = pending.paths
     for p in paths:
-        if not p.is_file():
+        if pending is None and not p.is_file():
             raise UsageError(f"LOG {p}: no such file")
+    seen: dict[Path, Path] = {}
+    for p in paths:
+        # the same samples twice would be counted as independent data (standard errors too small)
+        if p.resolve() in seen:
+            raise UsageError(f"LOG {p}: given twice (also as {seen[p.resolve()]})")
+        seen[p.resolve()] = p
     cut_depths = None
     if args.cut_depth is not None:
         try:
@@ -208,8 +225,8 @@ def _prepare(args):
             raise UsageError(f"--cut-depth {args.cut_depth!r}: expected numbers in m separated by commas") from None
         if len(cut_depths) not in (1, len(paths)):
             raise UsageError(f"--cut-depth: give one depth or one per log ({len(paths)}), got {len(cut_depths)}")
-        if any(not h > 0 for h in cut_depths):
-            raise UsageError(f"--cut-depth {args.cut_depth}: depths must be positive (m)")
+        if any(not (math.isfinite(h) and h > 0) for h in cut_depths):
+            raise UsageError(f"--cut-depth {args.cut_depth}: depths must be positive finite numbers (m)")
     if args.holdout is not None and not 0 <= args.holdout < len(paths):
         raise UsageError(f"--holdout {args.holdout}: must leave at least one of the {len(paths)} logs to fit (0..{len(paths) - 1})")
     if args.smoothing == "savgol":
@@ -221,19 +238,55 @@ def _prepare(args):
         contact = soil_cfg.make_contact(0.0)  # mode, sharpness, velocity scale; each log's ground line replaces the height
     elif soil is not None:
         contact = SoilContact(ground_height=0.0)
+    if pending is not None:
+        staged.append(pending)  # removed again by _run if the fit does not end with its outputs written
+        pending.write()
     try:
         logs = load_logs(paths, machine=machine, rate=args.rate, smoothing=smoothing, angle_source=args.angle_source, contact=contact)
     except LogError as exc:
         raise UsageError(str(exc)) from None
+    # the windows of the simulation-error fit, of the held-out rollouts and of angles.png
+    for log, p in zip(logs, paths):
+        if round(args.window * log.sample_rate) < 1:
+            raise UsageError(f"--window {args.window:g}: shorter than one sample period of {p} ({1 / log.sample_rate:g} s)")
+    longest = max(float(log.t[-1] - log.t[0]) for log in logs)
+    if args.window > longest:
+        raise UsageError(f"--window {args.window:g}: longer than every log (the longest lasts {longest:g} s)")
+    if "soil" in fit and all(is_free_air(log) for log in logs):
+        notes.append("every log is in free air (sidecar free_air): the soil is not fitted and no soil file is written")
+        fit = tuple(g for g in fit if g != "soil")
+        if not fit:
+            raise UsageError("--fit soil: every log is in free air (sidecar free_air), so there is no soil to fit")
     if args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
-    return machine, soil, fit, sensors, cut_depths, logs, paths, out
+    return machine, soil, fit, sensors, cut_depths, logs, paths, out, notes
 
 
 # ----------------------------------------------------------------------------- outputs
+
+
+def fitted_contact(logs) -> dict[str, Any]:
+    """The ``[contact]`` table of a fitted soil file: the contact settings of
+    the dig logs it was fitted on, with their ground line when they share one.
+
+    Free-air logs do not count: their ground line is moved out of reach for
+    the fit, and a soil file carrying it would make every dig run in air.
+    When the digs' ground lines differ, the file has none and a dig uses its
+    plan's."""
+    import numpy as np
+
+    from identification.identify import is_free_air
+
+    digs = [log for log in logs if not is_free_air(log)]
+    if not digs:
+        return {}
+    c = digs[0].contact
+    out: dict[str, Any] = {"sharpness": float(np.asarray(c.sharpness)), "velocity_scale": float(np.asarray(c.velocity_scale)),
+                           "mode": c.mode, "payload": bool(c.payload)}
+    grounds = {float(log.ground_height) for log in digs}
+    if len(grounds) == 1:
+        out = {"ground_height": grounds.pop(), **out}
+    return out
 
 
 def _soil_products(soil) -> dict[str, float]:
@@ -278,8 +331,9 @@ def _predictions(ident) -> list[dict[str, Any]]:
     global _predicted_torques_jit
     if _predicted_torques_jit is None:
         # one program for every log of a length (the machine, soil and contact
-        # are its arguments), not one per log: 11 logs took 8-11 s, as long as
-        # a whole least-squares fit, when each log compiled its own
+        # are its arguments), not one per log: a compilation per log costs as
+        # much as a whole least-squares fit once there are a few logs
+        # (docs/benchmarks.md, "Compile times and the compilation cache")
         _predicted_torques_jit = jax.jit(_predicted_torques)
     out = []
     for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
@@ -343,15 +397,15 @@ def _report(ident, paths, logs, wall_s: float) -> dict[str, Any]:
     return report
 
 
-def _plot(ident, preds, d: Path) -> None:
+def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     import numpy as np
 
     from exdyn_jax.names import JOINT_NAMES
-    from exdyn_jax.plotting import _new_figure, save_figure
+    from exdyn_jax.plotting import new_figure, save_figure
 
     ram_names = ("boom", "arm", "bucket")
     # forces: measured against predicted, per ram, logs one after another
-    fig = _new_figure((10, 7.5))
+    fig = new_figure((10, 7.5))
     axes = fig.subplots(3, 1, sharex=True)
     offset = 0.0
     for i, p in enumerate(preds):
@@ -373,7 +427,7 @@ def _plot(ident, preds, d: Path) -> None:
     save_figure(fig, d / "forces.png")
 
     # residuals of the joint torques
-    fig = _new_figure((10, 6))
+    fig = new_figure((10, 6))
     axes = fig.subplots(3, 2, gridspec_kw={"width_ratios": [3, 1]})
     offset = 0.0
     for p in preds:
@@ -394,47 +448,118 @@ def _plot(ident, preds, d: Path) -> None:
     save_figure(fig, d / "residuals.png")
 
     # joint angles: measured against the open-loop simulation of the fitted machine, in windows
-    sim = _simulated_angles(ident)
-    fig = _new_figure((10, 7))
+    say(f"figures: simulating the joint angles open loop in {sim_window(ident):g} s windows (compiling the rollout on the "
+        f"first run; cached afterwards)")
+    save_figure(plot_angles(_simulated_angles(ident), sim_window(ident), ident.method), d / "angles.png")
+    if any(s is not None for s in ident.soils):
+        save_figure(plot_soil(soil_entries(ident), per_dig=bool(ident.options["soil_per_dig"]), method=ident.method), d / "soil.png")
+
+
+def plot_angles(sim, window_s: float, method: str):
+    """Measured joint angles against the fitted machine's open-loop rollouts
+    from each window's start, logs one after another; ``sim`` as
+    :func:`_simulated_angles` returns it. Returns the Figure.
+
+    The measured line is drawn above the simulated one (dashed, thin), so
+    that it stays visible where the two agree."""
+    from exdyn_jax.names import JOINT_NAMES
+    from exdyn_jax.plotting import new_figure
+
+    fig = new_figure((10, 7))
     axes = fig.subplots(3, 1, sharex=True)
     offset = 0.0
-    for i, (log, q_sim, kind) in enumerate(sim):
+    labelled: set[str] = set()
+    for log, q_sim, kind in sim:
         t = log.t - log.t[0] + offset
+        sim_label = "simulated, held-out log" if kind == "held-out" else "simulated, fitted log"
         for j, ax in enumerate(axes):
-            ax.plot(t, log.q_measured[:, j], color="0.6", lw=0.8, label="measured" if i == 0 else None)
-            ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.0,
-                    label="simulated from each window's start" if i == 0 else None)
+            ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.6, zorder=2,
+                    label=sim_label if sim_label not in labelled else None)
+            ax.plot(t, log.q_measured[:, j], color="k", lw=0.7, ls=(0, (4, 2)), zorder=3,
+                    label="measured" if "measured" not in labelled else None)
+            if j == 0:
+                labelled |= {sim_label, "measured"}
         offset = t[-1] + 0.2
+        for ax in axes:
+            ax.axvline(offset - 0.1, color="0.85", lw=0.8)
     for j, ax in enumerate(axes):
         ax.set_ylabel(f"{JOINT_NAMES[j]} (rad)")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(f"joint angles: measured and simulated open loop by the fitted machine ({sim_window(ident):g} s windows)")
+    axes[0].set_title(f"joint angles: measured, and simulated open loop by the fitted machine ({method}) from the measured "
+                      f"state every {window_s:g} s", fontsize=10)
     axes[-1].set_xlabel("time, logs one after another (s)")
-    save_figure(fig, d / "angles.png")
+    return fig
 
-    # soil products per dig
-    if any(s is not None for s in ident.soils):
-        fig = _new_figure((8, 4.5))
-        axes = fig.subplots(1, 3)
-        per_dig = ident.ls.soil_by_dig()
-        digs = [(log, s) for log, s in zip(ident.train, ident.soils) if s is not None]
-        labels = [(log.source.parent.name if log.source is not None else f"log {i}") for i, (log, _) in enumerate(digs)]
-        for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
-            vals = [_soil_products(s)[name] for _, s in digs]
-            axes[k].bar(range(len(vals)), vals, color="C0", alpha=0.7, label=f"fitted ({ident.method})")
-            ls_vals = [per_dig.get(g if ident.options["soil_per_dig"] else 0, {}) for g in range(len(vals))]
-            for g, entry in enumerate(ls_vals):
-                hit = next(((e, s) for n, (e, s) in entry.items() if n.startswith(name)), None)
-                if hit is not None and np.isfinite(hit[0]):
-                    axes[k].errorbar([g], [hit[0]], yerr=[2 * hit[1] if np.isfinite(hit[1]) else 0], fmt="o", color="C3",
-                                     label="least squares, 2 sigma" if g == 0 else None)
-            axes[k].set_xticks(range(len(vals)), labels, rotation=30, fontsize=8)
-            axes[k].set_title(name, fontsize=10)
-            axes[k].grid(alpha=0.3)
-        axes[0].legend(fontsize=7)
-        fig.suptitle("soil constants of eq. (86) per dig")
-        save_figure(fig, d / "soil.png")
+
+def soil_entries(ident) -> list[dict[str, Any]]:
+    """One entry per dig, fitted then held out, for :func:`plot_soil`: its
+    label, role, the soil products the fit gives it (or uses to predict it,
+    held out) and least squares' estimate with its standard error."""
+    import numpy as np
+
+    per_dig = ident.ls.soil_by_dig()
+    shared = not ident.options["soil_per_dig"]
+    out = []
+    g = 0
+    for kind, logs, soils in (("fit", ident.train, ident.soils), ("held-out", ident.holdout, ident.holdout_soils)):
+        for i, (log, s) in enumerate(zip(logs, soils)):
+            if s is None:
+                continue
+            ls = {}
+            if kind == "fit":
+                entry = per_dig.get(0 if shared else g, {})
+                for name in _soil_products(s):
+                    hit = next(((e, se) for n, (e, se) in entry.items() if n.startswith(name)), None)
+                    if hit is not None and np.isfinite(hit[0]):
+                        ls[name] = (float(hit[0]), float(hit[1]))
+                g += 1
+            label = log.source.parent.name if log.source is not None else f"log {i}"
+            out.append({"label": label, "kind": kind, "products": _soil_products(s), "least_squares": ls})
+    return out
+
+
+def plot_soil(entries, *, per_dig: bool, method: str):
+    """The soil products of eq. (86) of every dig (bars: the fit's values, for
+    a held-out dig the values used to predict it; points: least squares with
+    two standard errors). Returns the Figure."""
+    import numpy as np
+
+    from exdyn_jax.plotting import new_figure
+    from identification.regressor import PARAMETER_NAMES, PARAMETER_UNITS
+
+    units = dict(zip(PARAMETER_NAMES, PARAMETER_UNITS))
+    fig = new_figure((9, 4.8))
+    axes = fig.subplots(1, 3)
+    labels = [e["label"] for e in entries]
+    legend: dict[str, Any] = {}
+    held_label = "held out: the values used to predict it" + ("" if not per_dig else " (mean of the fitted digs)")
+    for k, name in enumerate(("k_p k_s", "k_p mu N", "k_p eps")):
+        ax = axes[k]
+        seen: set[str] = set()
+        for x, e in enumerate(entries):
+            held = e["kind"] == "held-out"
+            lab = held_label if held else f"fitted ({method})"
+            ax.bar([x], [e["products"][name]], color="C1" if held else "C0", alpha=0.7, hatch="//" if held else None,
+                   label=lab if lab not in seen else None)
+            seen.add(lab)
+            if name in e["least_squares"]:
+                est, se = e["least_squares"][name]
+                lab = "least squares, 2 standard errors"
+                ax.errorbar([x], [est], yerr=[2 * se if np.isfinite(se) else 0], fmt="o", color="C3",
+                            label=lab if lab not in seen else None)
+                seen.add(lab)
+        ax.set_xticks(range(len(labels)), labels, rotation=30, fontsize=8)
+        ax.set_title(name, fontsize=10)
+        ax.set_ylabel(f"{name} ({units[name]})")
+        ax.grid(alpha=0.3)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(lab, h)
+    # below the axes, not over one of them: the held-out entry's text is long
+    fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncol=3, fontsize=7)
+    n_fit = sum(e["kind"] == "fit" for e in entries)
+    fig.suptitle("soil constants of eq. (86), " + ("fitted per dig" if per_dig else f"one set shared by the {n_fit} fitted digs"))
+    return fig
 
 
 def sim_window(ident) -> float:
@@ -469,46 +594,70 @@ def _simulated_angles(ident):
 
 
 def run(args) -> int:
-    import jax
+    """Run ``exdyn identify``; returns the exit status."""
+    from exdyn_jax.cli.common import float64
 
-    prev = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", True)
-    try:
-        if args.verb == "excite":
-            return _excite(args)
+    with float64():
         return _run(args)
-    finally:
-        jax.config.update("jax_enable_x64", prev)
 
 
 def _run(args) -> int:
-    from exdyn_jax._io import atomic_write_text
-    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    """``exdyn identify``; with ``--map``, the logs imported into ``--out``
+    stay only when the fit's own outputs are written too."""
+    staged: list = []
+    status = 1
+    try:
+        status = _identify(args, staged)
+        return status
+    finally:
+        if status != 0:  # an error, a failed fit or Ctrl-C: nothing of this run stays
+            for pending in staged:
+                pending.discard()
+
+
+def _identify(args, staged: list) -> int:
+    from exdyn_jax.cli.common import UsageError, json_safe, stamped_progress, write_run
+    from exdyn_jax.io import atomic_write_text
     from exdyn_jax.config_io import save_soil
     from exdyn_jax.machine import save_machine
     from identification.identify import IdentifyError, identify
+    from identification.regressor import TooFewEquations
 
     prog = "exdyn identify"
     t_start = time.perf_counter()
     try:
-        machine, soil, fit, sensors, cut_depths, logs, paths, out = _prepare(args)
+        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes = _prepare(args, staged)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    for note in notes:
+        print(f"{prog}: note: {note}", file=sys.stderr)
     if not args.logs:
         print(f"{prog}: no LOG given: fitting the shipped example ({len(paths)} logs in {paths[0].parent.parent})", file=sys.stderr)
-    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True))
+    say = (lambda msg: None) if args.no_progress else stamped_progress(t_start)
+    try:
+        options = _fit_options(args)
+    except ValueError as exc:  # the option objects name the field
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
     try:
         ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
-                         cut_depths=cut_depths, exclude_stall=not args.keep_stall, prior=args.prior, prior_weight=args.prior_weight,
-                         window_s=args.window, sensors=sensors, steps=args.steps, progress=say, form=args.form,
-                         interval_s=args.interval, hold=None if args.force_hold == "auto" else args.force_hold, reject=args.reject,
-                         switch_fraction=args.switch_fraction or None, start=args.start, optimizer=args.optimizer,
-                         force_noise=args.force_noise)
+                         cut_depths=cut_depths, hold=None if args.force_hold == "auto" else args.force_hold, sensors=sensors,
+                         force_noise=args.force_noise, start=args.start, optimizer=args.optimizer,
+                         steps=None if args.method == "simulation" else args.steps, progress=say, **options)
     except IdentifyError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    say("writing outputs")
+    except TooFewEquations as exc:  # the logs, as resampled and selected, cannot determine the parameters
+        hint = (" (a larger --reject)" if args.reject is not None else
+                " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)")
+        print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
+        return 2
+    except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
+        print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
+        return 1
+    say("predicting every log's ram forces with the fitted machine (compiling the prediction program on the first run; "
+        "cached afterwards)")
     preds = _predictions(ident)
     report = _report(ident, paths, logs, time.perf_counter() - t_start)
 
@@ -521,26 +670,43 @@ def _run(args) -> int:
                     if s is None:
                         continue
                     save_soil(d / f"soil_{log.source.parent.name if log.source else 'log'}_{log.source.stem if log.source else ''}.toml",
-                              s, ident.train[0].contact)
+                              s, fitted_contact([log]))
             else:
-                save_soil(d / "fitted_soil.toml", fitted[0], ident.train[0].contact)
+                save_soil(d / "fitted_soil.toml", fitted[0], fitted_contact(ident.train))
         atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
         if not args.no_figures:
-            _plot(ident, preds, d)
+            _plot(ident, preds, d, say)
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
-        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+        atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
 
-    names = _write_outputs(out, writer)
+    say(f"writing {out}")
+    names = write_run(prog, out, writer, ours=tuple(p.out.name for p in staged))
     print(_summary_table(ident))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
 
 
+def _fit_options(args) -> dict:
+    """The option objects of :func:`identification.identify.identify` from
+    ``exdyn identify``'s options (``--steps`` is the simulation-error fit's
+    step limit with ``--method simulation``, else the equation-error fit's)."""
+    from identification.options import Equations, Prior, Selection, Shooting, Solver
+
+    return dict(
+        selection=Selection(exclude_stall=not args.keep_stall, switch_fraction=args.switch_fraction or None, reject=args.reject),
+        equations=Equations(form=args.form, interval_s=args.interval),
+        prior=Prior(args.prior, args.prior_weight),
+        shooting=Shooting(window_s=args.window),
+        solver=Solver(max_steps=args.steps) if args.method == "simulation" and args.steps is not None else Solver(),
+    )
+
+
 def _summary_table(ident) -> str:
     import numpy as np
 
-    lines = [f"exdyn identify: {ident.method}, {len(ident.train)} logs fitted, {len(ident.holdout)} held out", "",
+    n = len(ident.train)
+    lines = [f"exdyn identify: {ident.method}, {n} log{'s' if n != 1 else ''} fitted, {len(ident.holdout)} held out", "",
              f"  {'base parameter':44s} {'estimate':>12s} {'std error':>10s}"]
     for n, e, s in zip(ident.base_names, ident.base_estimate, ident.base_std_error):
         rel = f"{100 * s / abs(e):9.2f}%" if np.isfinite(s) and np.isfinite(e) and e else "  undetermined"
@@ -556,32 +722,3 @@ def _summary_table(ident) -> str:
             lines.append("  held-out integral-form error (RMS / RMS measured): "
                          + ", ".join(f"{x:.3f}" if x is not None else "-" for x in integ))
     return "\n".join(lines)
-
-
-def _excite(args) -> int:
-    from exdyn_jax.cli import UsageError, _write_outputs, machine_option
-    from identification.design import (
-        ExcitationError,
-        design_excitation,
-        write_excitation,
-    )
-
-    prog = "exdyn excite"
-    try:
-        machine = machine_option(args.machine)
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out {out}: exists and is not a folder")
-    except UsageError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        design = design_excitation(machine, duration=args.duration, sample_rate=args.sample_rate, n_harmonics=args.harmonics,
-                                   steps=args.steps, seed=args.seed, margin=args.margin, n_starts=args.starts)
-    except ExcitationError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    names = _write_outputs(out, lambda d: write_excitation(design, d))
-    print(f"condition number of the scaled base regressor: {design.condition_number_start:.4g} at the start, {design.condition_number:.4g} designed ({design.elapsed_s:.1f} s)")
-    print(f"\nwrote {out}/: {' '.join(names)}")
-    return 0

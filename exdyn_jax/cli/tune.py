@@ -1,6 +1,6 @@
 """``exdyn tune``: tune the controller gains to a step-response spec and write the evidence.
 
-Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli`). Writes
+Registered as a verb of the ``exdyn`` command (:mod:`exdyn_jax.cli.main`). Writes
 into ``--out``: ``gains.toml`` (usable by ``exdyn dig --gains``),
 ``report.json`` (spec, per joint and experiment the metrics before and after,
 the baselines, timings), ``steps.csv`` (the sampled step responses before and
@@ -21,6 +21,8 @@ from typing import Any
 
 from exdyn_jax.names import JOINT_NAMES
 
+__all__ = ["DESCRIPTION", "add_parser", "run"]
+
 DESCRIPTION = (
     "Tune per-joint Kp, Kd, Kf so that joint steps of the closed loop (with the primary controller's\n"
     "mass offset) meet an overshoot and settling spec, robustly over a set of experiments: the three\n"
@@ -33,7 +35,7 @@ DESCRIPTION = (
     "Also verifies the paper's printed gains (--compare) on the same set and reports what they give;\n"
     "with --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
     "Exit status: 0 spec met, 1 spec not met (best gains and the binding constraints written),\n"
-    "2 bad input (nothing written)."
+    "2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
 )
 
 
@@ -80,7 +82,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
 
 
 def _floats(text: str, option: str, n: int | None = None) -> list[float]:
-    from exdyn_jax.cli import UsageError
+    from exdyn_jax.cli.common import UsageError
 
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -94,7 +96,7 @@ def _floats(text: str, option: str, n: int | None = None) -> list[float]:
 
 def _prepare(args):
     """Check every input and build what the run needs; raise UsageError naming the option."""
-    from exdyn_jax.cli import UsageError, _check_out, _existing_file, machine_option
+    from exdyn_jax.cli.common import UsageError, check_out, existing_file, machine_option
     from exdyn_jax.config_io import ConfigError, load_gains, load_soil
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.scenario import drag_pose, named_gains
@@ -118,15 +120,19 @@ def _prepare(args):
                   "robust_overshoot": "--robust-overshoot", "robust_settling_time": "--robust-settling"}
         name = str(exc).split(":", 1)[0]
         raise UsageError(f"{option.get(name, name)}: {str(exc).split(':', 1)[1].strip()}") from None
+    if args.rate * args.settling < 10:  # the metrics are read from the responses at the control rate
+        raise UsageError(f"--rate {args.rate:g}: the settling time --settling {args.settling:g} s spans "
+                         f"{args.rate * args.settling:.3g} control periods; the metrics need at least 10 "
+                         f"(--rate {10 / args.settling:g} Hz or more)")
     if args.horizon < 1.5 * args.robust_settling:
         raise UsageError(f"--horizon {args.horizon}: must be at least 1.5 x --robust-settling ({1.5 * args.robust_settling:g} s) to see a response settle")
     out = Path(args.out)
-    _check_out(out)
+    check_out(out)
     machine = machine_option(args.machine)
     if args.soil == "silty_clay_1996":
         soil, contact = silty_clay_1996(), None
     else:
-        _existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
+        existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
         try:
             cfg = load_soil(args.soil)
         except ConfigError as exc:
@@ -158,7 +164,7 @@ def _prepare(args):
     if args.start == "second-order":
         initial, start_label = second_order_design(spec, kf=min(0.9, args.kf_max)), "second-order design for the spec, Kf = 0.9"
     elif Path(args.start).suffix == ".toml" or Path(args.start).exists():
-        _existing_file(args.start, "--start")
+        existing_file(args.start, "--start")
         try:
             initial, start_label = load_gains(args.start).gains, args.start
         except ConfigError as exc:
@@ -169,6 +175,13 @@ def _prepare(args):
         except ValueError as exc:
             raise UsageError(f"--start: {exc}") from None
         start_label = args.start
+    import numpy as np
+
+    for name in ("kp", "kd"):  # the tuner searches the gains' logarithms (a Kf below 0.1 starts at 0.1)
+        values = np.broadcast_to(np.asarray(getattr(initial, name), float), (3,))
+        if not np.all(values > 0):
+            k = int(np.flatnonzero(~(values > 0))[0])
+            raise UsageError(f"--start {args.start}: {name}[{k}] = {values[k]:g}; the tuner starts from positive Kp and Kd")
     return spec, machine, soil, contact, experiments, initial, start_label, out, compare
 
 
@@ -276,8 +289,8 @@ def _run(args) -> int:
     import numpy as np
 
     from exdyn_jax import __version__
-    from exdyn_jax._io import atomic_write_text
-    from exdyn_jax.cli import UsageError, _json_safe, _write_outputs
+    from exdyn_jax.cli.common import UsageError, json_safe, write_outputs
+    from exdyn_jax.io import atomic_write_text
     from exdyn_jax.config_io import save_gains
     from tuning.baselines import nelder_mead
     from tuning.plotting import plot_step_responses
@@ -292,16 +305,38 @@ def _run(args) -> int:
     options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
                            shared_kf=not args.per_joint_kf, design_start=not args.no_design_start)
     progress = not args.no_progress
-    result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+
+    def say(line: str) -> None:  # what the run is doing where it waits without a bar
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+
+    say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
+        f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
+    import jax
+
+    try:
+        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+    except jax.errors.JaxRuntimeError as exc:
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        steps = int(round(args.horizon * args.rate)) + 1
+        print(f"{prog}: error: out of memory simulating {len(experiments)} experiments of {steps} steps "
+              f"(--horizon x --rate) with their derivatives; lower --rate or --horizon, or use fewer experiments",
+              file=sys.stderr)
+        return 2
     compared = {}
+    if compare:
+        say(f"verifying {', '.join(compare)} on the same experiments")
     for name, gains in compare.items():
         check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate)
         compared[name] = (gains, check, metrics, res)
     baseline = None
     if args.baseline:
+        say(f"running the Nelder-Mead baseline: at most {args.baseline_evaluations} evaluations")
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
                                max_evaluations=args.baseline_evaluations, kf_max=args.kf_max,
                                shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, progress=progress)
+    if not args.no_dig_check:
+        say("checking the gains on the default dig")
     dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
     horizon = args.horizon
     t = np.asarray(result.responses.t)
@@ -353,9 +388,9 @@ def _run(args) -> int:
         plot_step_responses(t, experiments, result.initial_y, result.responses.y, result.responses.target, spec, d / "steps.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
-        atomic_write_text(d / "report.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+        atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
 
-    names = _write_outputs(out, writer)
+    names = write_outputs(out, writer)
     print(_table(rows, horizon))
     print(f"\ntuner: {result.iterations} iterations, {result.wall_time:.1f} s (first evaluation incl. compilation {result.compile_time:.1f} s)")
     if baseline is not None:
