@@ -123,6 +123,43 @@ def _atan2_jvp(primals, tangents):
     return atan2(y, x), (x * dy - y * dx) / (x * x + y * y)
 
 
+def inv_sqrt(x):
+    """``1 / sqrt(x)``, written so that XLA:CPU vectorises it in float64.
+
+    Why: XLA rewrites ``1 / sqrt(x)`` and ``a / sqrt(x)`` into ``rsqrt``, and
+    XLA:CPU emits a float64 ``rsqrt`` as a call that LLVM's loop vectoriser
+    cannot widen without AVX-512: every kernel that holds one then runs one
+    element at a time on AVX2 hosts (docs/benchmarks.md, "Batched digs").
+    ``sqrt(x) / x`` is a vector square root and a vector division on every x86
+    extension (within an ulp of ``rsqrt``); float32 keeps ``rsqrt``, which is
+    vectorised everywhere. ``x`` must be positive and finite.
+    """
+    x = jnp.asarray(x)
+    if x.dtype == jnp.float64:
+        return jnp.sqrt(x) / x
+    return lax.rsqrt(x)
+
+
+@jax.custom_jvp
+def vector_sqrt(x):
+    """``sqrt(x)`` whose derivative XLA:CPU vectorises in float64.
+
+    JAX's derivative of ``sqrt`` divides by the root, which XLA turns into an
+    ``rsqrt`` (see :func:`inv_sqrt`); this one multiplies by ``0.5 sqrt(x) / x``
+    instead. ``x`` must be positive where it is differentiated.
+    """
+    return jnp.sqrt(x)
+
+
+@vector_sqrt.defjvp
+def _vector_sqrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    root = jnp.sqrt(x)
+    if jnp.result_type(x) == jnp.float64:
+        return root, dx * (0.5 * root / x)
+    return root, dx * (0.5 * lax.rsqrt(x))
+
+
 def runtime_identity(flag, tree):
     """An identity XLA cannot see through: a fusion barrier on CPU.
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from exdyn_jax._trig import inv_sqrt
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
@@ -169,14 +170,25 @@ def _linear_solve_jvp(factor_of, substitute, primals, tangents):
     return x, substitute(factor, r)
 
 
+def _root_divisor(x):
+    # sqrt(x) to divide by. XLA rewrites a division by a square root into a
+    # product with an rsqrt, which XLA:CPU does not vectorise in float64 without
+    # AVX-512 (see _trig.inv_sqrt); a root written as x * (sqrt(x) / x) is not
+    # rewritten. The divisions stay divisions: as products with reciprocals,
+    # XLA copies them into every consumer (4.7 times the multiplies of the
+    # batched step, 5 times slower).
+    x = jnp.asarray(x)
+    return x * inv_sqrt(x) if x.dtype == jnp.float64 else jnp.sqrt(x)
+
+
 def _cholesky_factor(D):
     d00, d01, d02, d11, d12, d22 = D
-    l00 = jnp.sqrt(d00)
+    l00 = _root_divisor(d00)
     l10 = d01 / l00
     l20 = d02 / l00
-    l11 = jnp.sqrt(d11 - l10 * l10)
+    l11 = _root_divisor(d11 - l10 * l10)
     l21 = (d12 - l20 * l10) / l11
-    l22 = jnp.sqrt(d22 - l20 * l20 - l21 * l21)
+    l22 = _root_divisor(d22 - l20 * l20 - l21 * l21)
     return l00, l10, l20, l11, l21, l22
 
 

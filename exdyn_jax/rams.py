@@ -17,6 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from exdyn_jax._trig import inv_sqrt, vector_sqrt
 from exdyn_jax.kinematics import ChainGeometry, _unpack, chain_geometry
 from exdyn_jax.machine import Machine
 
@@ -74,7 +75,7 @@ def four_bar_pin_xz(l_LK, l_PK, Lx, Lz, Px, Pz):
     (outside the arm). Returns ``(Kx, Kz)``."""
     dx, dz = Px - Lx, Pz - Lz
     d2 = dx * dx + dz * dz
-    inv = jax.lax.rsqrt(d2)  # one reciprocal square root instead of a root and three divisions
+    inv = inv_sqrt(d2)  # one reciprocal square root instead of a root and three divisions
     ex, ez = dx * inv, dz * inv
     a = 0.5 * (d2 + l_LK * l_LK - l_PK * l_PK) * inv
     h = jnp.sqrt(l_LK * l_LK - a * a)
@@ -117,7 +118,7 @@ def _boom_ram_length(machine: Machine, c, s):
     cb = c * jnp.cos(g.sigma11) - s * jnp.sin(g.sigma11)
     sb = s * jnp.cos(g.sigma11) + c * jnp.sin(g.sigma11)
     dx, dz = g.d_AB * cb - g.d_EH, g.d_AB * sb + g.d_AH  # B - E
-    return jnp.sqrt(dx * dx + dz * dz)
+    return vector_sqrt(dx * dx + dz * dz)
 
 
 def _arm_ram_length(machine: Machine, c, s):
@@ -126,7 +127,7 @@ def _arm_ram_length(machine: Machine, c, s):
     sf = s * jnp.cos(g.sigma8) + c * jnp.sin(g.sigma8)
     dx = a2 + g.d_CF * cf - g.d_AI * jnp.cos(g.sigma10)  # F - I in the boom frame
     dz = g.d_CF * sf - g.d_AI * jnp.sin(g.sigma10)
-    return jnp.sqrt(dx * dx + dz * dz)
+    return vector_sqrt(dx * dx + dz * dz)
 
 
 def _bucket_ram_length(machine: Machine, c, s):
@@ -136,7 +137,7 @@ def _bucket_ram_length(machine: Machine, c, s):
     Lx, Lz = g.d_CL * jnp.cos(g.sigma6), g.d_CL * jnp.sin(g.sigma6)  # arm frame, origin C
     Kx, Kz = four_bar_pin_xz(g.l_LK, g.l_PK, Lx, Lz, a3 + g.d_DP * cp, g.d_DP * sp)
     dx, dz = Kx - g.d_CJ * jnp.cos(g.sigma7), Kz - g.d_CJ * jnp.sin(g.sigma7)  # K - J
-    return jnp.sqrt(dx * dx + dz * dz)
+    return vector_sqrt(dx * dx + dz * dz)
 
 
 _RAM_LENGTHS = (_boom_ram_length, _arm_ram_length, _bucket_ram_length)

@@ -74,7 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
-from exdyn_jax._trig import sincos
+from exdyn_jax._trig import inv_sqrt, sincos
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 
@@ -685,7 +685,7 @@ def tip_force_xz(soil: Soil, contact: SoilContact, tip_z, tip_vx, tip_vz, cut_le
     F_r = resistance_magnitude(soil, cut_length, contact)
     e = engagement(contact, tip_z)
     # regularised unit vector against the motion: |u| = |v| / sqrt(|v|^2 + vs^2) < 1
-    inv = 1.0 / jnp.sqrt(tip_vx * tip_vx + tip_vz * tip_vz + contact.velocity_scale**2)
+    inv = inv_sqrt(tip_vx * tip_vx + tip_vz * tip_vz + contact.velocity_scale**2)
     ux, uz = -tip_vx * inv, -tip_vz * inv
     # turn by -offset: with F_t = F_r cos a, F_n = -F_r sin a, eq. (47) is R(theta_dg) [F_t, F_n]
     # = F_r R(theta_dg - a) e_x, i.e. the digging direction rotated clockwise by a

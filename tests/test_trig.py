@@ -2,7 +2,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.trig import atan2, primal_identity, runtime_identity, sincos
+from jax.test_util import check_grads
+
+from exdyn_jax.trig import atan2, inv_sqrt, primal_identity, runtime_identity, sincos, vector_sqrt
 
 
 def test_sincos_matches_numpy_to_an_ulp_over_joint_angles():
@@ -69,3 +71,37 @@ def test_primal_identity_materialises_values_and_passes_tangents():
     assert _cond_outputs(jvp_of(primal_identity), x, t) == [1]  # the value only
     g = jax.grad(lambda v: jnp.sum(primal_identity(flag, v) ** 2))(x)
     np.testing.assert_array_equal(np.asarray(g), 2 * np.asarray(x))
+
+
+def _compiled_ops(fn, x):
+    return jax.jit(fn).lower(x).compile().as_text()
+
+
+def test_inv_sqrt_is_the_reciprocal_root_without_an_rsqrt_in_float64():
+    """Within 2 ulp of 1/sqrt in both precisions; in float64 the compiled program
+    holds no rsqrt (XLA:CPU leaves float64 rsqrt scalar without AVX-512), also
+    where XLA would rewrite a division by the root."""
+    x = np.geomspace(1e-300, 1e300, 100001)
+    want = 1.0 / np.sqrt(x)
+    got = np.asarray(jax.jit(inv_sqrt)(jnp.asarray(x)))
+    assert np.all(np.abs(got - want) <= 2 * np.spacing(want))
+    x32 = np.geomspace(1e-30, 1e30, 10001).astype(np.float32)
+    got32 = np.asarray(jax.jit(inv_sqrt)(jnp.asarray(x32)))
+    assert got32.dtype == np.float32
+    np.testing.assert_allclose(got32, 1.0 / np.sqrt(x32.astype(np.float64)), rtol=3e-7)
+    x = jnp.linspace(0.5, 2.0, 64)
+    assert " rsqrt(" not in _compiled_ops(lambda v: 3.0 * inv_sqrt(v), x)
+    assert " rsqrt(" in _compiled_ops(lambda v: 3.0 / jnp.sqrt(v), x)  # what inv_sqrt avoids
+    check_grads(inv_sqrt, (x,), order=2, modes=("fwd", "rev"))
+
+
+def test_vector_sqrt_differentiates_without_an_rsqrt_in_float64():
+    x = jnp.linspace(0.1, 9.0, 64)
+    np.testing.assert_array_equal(np.asarray(vector_sqrt(x)), np.sqrt(np.asarray(x)))
+    np.testing.assert_allclose(jax.vmap(jax.grad(vector_sqrt))(x), 0.5 / np.sqrt(np.asarray(x)), rtol=4e-16)
+    check_grads(vector_sqrt, (x,), order=2, modes=("fwd", "rev"))
+    tangent = lambda v: jax.jvp(vector_sqrt, (v,), (jnp.ones_like(v),))[1]
+    assert " rsqrt(" not in _compiled_ops(tangent, x)
+    assert " rsqrt(" in _compiled_ops(lambda v: jax.jvp(jnp.sqrt, (v,), (jnp.ones_like(v),))[1], x)
+    x32 = x.astype(jnp.float32)
+    np.testing.assert_allclose(jax.vmap(jax.grad(vector_sqrt))(x32), 0.5 / np.sqrt(np.asarray(x, np.float64)), rtol=3e-7)
