@@ -3,9 +3,9 @@
 One dig of the batch is :func:`exdyn_jax.simulation.simulate` (summary only) on
 a scenario built from a base scenario (:class:`DigBase`) and one row of sampled
 parameters (:class:`montecarlo.spec.Samples`). The batch function maps that over
-the rows with ``vmap``, splits the rows over the local devices with
-``jax.shard_map`` and is compiled for one shape only: ``block`` rows per
-device. :func:`montecarlo.runner.run_montecarlo` runs a whole Monte-Carlo in
+the rows with ``vmap`` and is compiled for one shape only: ``block`` rows; a
+call gives each local device its ``block`` rows and runs the same program on
+all of them at once. :func:`montecarlo.runner.run_montecarlo` runs a whole Monte-Carlo in
 calls of that shape and writes each finished chunk at once
 (:mod:`montecarlo.storage`), so an interrupted run resumes where it stopped.
 
@@ -146,7 +146,7 @@ class DigBatch:
             simulated as that model, several as a ``MixedSoil`` whose one-hot
             weights pick each sample's form.
         dtype: ``float64`` or ``float32``.
-        devices: the local devices to shard the batch over (default: all).
+        devices: the local devices to split the batch over (default: all).
         block: rows per device of the one compiled shape; a call takes
             ``block * len(devices)`` rows (:attr:`rows`), and :meth:`__call__`
             splits and pads any number of rows into such calls.
@@ -292,13 +292,11 @@ class DigBatch:
         return out
 
     def _build(self):
-        from jax.sharding import Mesh
-        from jax.sharding import PartitionSpec as P
-
-        if len(self.devices) == 1:
-            return self._batch
-        mesh = Mesh(np.asarray(self.devices), ("batch",))
-        return jax.shard_map(self._batch, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"))
+        # one program of ``block`` rows, compiled for each device alike: a
+        # program partitioned over several devices (shard_map) rounds in other
+        # last bits than the one-device program, so the device count would change
+        # the results; the same per-device program makes them independent of it
+        return self._batch
 
     # -- calling ---------------------------------------------------------------------
 
@@ -308,26 +306,43 @@ class DigBatch:
         onehot = np.stack([(np.asarray(models) == m) for m in SOIL_MODELS], axis=-1).astype(self.dtype)
         return v, onehot
 
-    def lower(self, batch: int | None = None):
-        """The lowered batch function for ``batch`` rows (default :attr:`rows`, the
-        shape the engine runs; other sizes are for inspection and benchmarks)."""
-        batch = self.rows if batch is None else int(batch)
-        v = {k: jax.ShapeDtypeStruct((batch,), self.dtype) for k in self.names}
-        w = jax.ShapeDtypeStruct((batch, len(SOIL_MODELS)), self.dtype)
+    def lower(self, batch: int | None = None, device=None):
+        """The lowered batch function for ``batch`` rows on ``device`` (default
+        :attr:`block` rows, the shape each device runs, on the first device;
+        other sizes are for inspection and benchmarks)."""
+        from jax.sharding import SingleDeviceSharding
+
+        batch = self.block if batch is None else int(batch)
+        sharding = SingleDeviceSharding(self.devices[0] if device is None else device)
+        v = {k: jax.ShapeDtypeStruct((batch,), self.dtype, sharding=sharding) for k in self.names}
+        w = jax.ShapeDtypeStruct((batch, len(SOIL_MODELS)), self.dtype, sharding=sharding)
         return self._fn.lower(v, w)
 
     def compile(self):
-        """The compiled call of :attr:`rows` rows (compiled once, then kept)."""
+        """The compiled program of :attr:`block` rows for each device (compiled
+        once, then kept); returns the first device's."""
         if self._compiled is None:
-            self._compiled = self.lower().compile()
-        return self._compiled
+            from concurrent.futures import ThreadPoolExecutor
+
+            lowered = [self.lower(device=d) for d in self.devices]
+            with ThreadPoolExecutor(len(lowered)) as pool:  # XLA compiles without the GIL: side by side
+                self._compiled = list(pool.map(lambda low: low.compile(), lowered))
+        return self._compiled[0]
 
     def run_call(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
-        """One call of exactly :attr:`rows` rows: ``{output: (rows,)}``."""
+        """One call of exactly :attr:`rows` rows: ``{output: (rows,)}``; device
+        ``k`` runs rows ``k * block`` to ``(k + 1) * block``, all devices at once."""
         if len(models) != self.rows:
             raise ValueError(f"a call takes {self.rows} rows ({self.block} per device), got {len(models)}")
-        out = jax.device_get(self.compile()(*self.inputs(values, models)))
-        return {k: np.asarray(out[k]) for k in OUTPUTS}
+        self.compile()
+        v, w = self.inputs(values, models)
+        pending = []
+        for k, (device, program) in enumerate(zip(self.devices, self._compiled)):
+            rows = slice(k * self.block, (k + 1) * self.block)
+            args = jax.device_put(({n: a[rows] for n, a in v.items()}, w[rows]), device)
+            pending.append(program(*args))  # dispatched asynchronously: the devices run together
+        parts = jax.device_get(pending)
+        return {key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in OUTPUTS}
 
     def __call__(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
         """Any number of rows, in calls of :attr:`rows` (the last one padded)."""

@@ -183,7 +183,7 @@ def run_montecarlo(
             more than the free memory is a :class:`RunError` before anything
             is written.
         dtype: ``float64`` or ``float32`` for the simulation.
-        devices: local devices to shard each call over (default: all).
+        devices: local devices to split each call over (default: all).
         resume: continue the run in ``out`` (skipping finished chunks); without
             it an existing run there is an error.
         fmt: chunk files ``"auto"`` (Parquet if pyarrow), ``"parquet"`` or ``"csv"``;

@@ -582,6 +582,20 @@ def test_same_bits_for_any_chunking_devices_processes_and_resume(spec_file, tmp_
 
 
 @pytest.mark.slow
+def test_one_and_two_devices_give_the_same_bits_at_the_default_block(tmp_path):
+    """The shipped spec's five-second digs at the default block: one device, and
+    two devices each running its half of a call, give the same bits (a program
+    partitioned over two devices by shard_map differed here in 10 of 48 rows,
+    by up to 1e-12)."""
+    common = ["--n", "48", "--seed", "5", "--chunk", "16", "--no-progress", "--no-figures", "--format", "csv"]
+    assert main(["montecarlo", *common, "--devices", "1", "--out", str(tmp_path / "one")]) == 0
+    rc, _, err = _run_cli([*common, "--devices", "2", "--out", str(tmp_path / "two")])
+    assert rc == 0, err
+    assert json.loads((tmp_path / "two" / "summary.json").read_text())["run"]["devices"] == 2
+    _assert_same(_table(tmp_path / "one"), _table(tmp_path / "two"))
+
+
+@pytest.mark.slow
 def test_a_chunk_larger_than_the_run_is_the_run(reference_run, spec_file, tmp_path):
     out = tmp_path / "big-chunk"
     rc = main(["montecarlo", "--spec", str(spec_file), "--n", "4", "--chunk", "100000000", "--duration", DURATION,
