@@ -375,7 +375,7 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
 
 
 @functools.partial(jax.jit, static_argnames=("duration", "rate", "substeps"))
-def simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int):
+def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int):
     """The step responses of every experiment of ``experiments`` with ``gains``,
     ``duration`` s at ``rate`` Hz (``substeps`` RK4 steps per period): the
     primal simulation that the derivative-free tuner runs."""
@@ -417,11 +417,10 @@ def simulate_steps(
         raise ExperimentError(f"duration and rate must be positive, got {duration} s and {rate} Hz")
     if len(experiments) == 0:
         raise ExperimentError("experiments: the set is empty")
-    return simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
+    return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
 
 
 __all__ = [
-    "simulate_steps",
     "DEFAULT_STEP_SIZES",
     "JOINT_NAMES",
     "ExperimentError",
