@@ -398,6 +398,9 @@ def test_simulator_runs_with_every_model(drag_reference):
         out[name] = s
     # one-hot FEE weights: the mixed soil is the FEE soil; the models give different work
     for a, b in zip(out["mixed"], out["fee"]):
+        if a is None:  # a field only a batch of planned paths fills (reference_outside)
+            assert b is None
+            continue
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
     assert abs(float(out["fee"].energy) / float(out["zelenin"].energy) - 1) > 0.05
 
