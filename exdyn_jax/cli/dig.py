@@ -70,7 +70,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
             "The summary names the reading of the printed gains that ran and the option for the other;\n"
             "a soil whose ground line the planned edge path never goes below is refused (--soil none runs\n"
             "in free air).\n\n"
-            "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written)."
+            "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written),\n"
+            "130 interrupted by Ctrl-C (nothing written)."
         ),
         formatter_class=formatter,
     )

@@ -22,7 +22,7 @@ DESCRIPTION = (
     "and excitation_path.csv, the bucket-edge path as waypoints: 'exdyn dig --soil none --waypoints\n"
     "excitation_path.csv --record --out runs/excitation' records it in simulation. An --out that\n"
     "exists and is not empty is refused unless --overwrite.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
+    "Exit status: 0 done, 2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
 )
 
 MIN_SAMPLES = 8  # identification.design: 3 N regressor rows must exceed its 15 columns

@@ -45,7 +45,8 @@ DESCRIPTION = (
     "residuals.png, angles.png (measured against simulated joint angles) and soil.png. The fitted\n"
     "soil carries the ground line of the dig logs it was fitted on. An --out that exists and is not\n"
     "empty is refused unless --overwrite.\n\n"
-    "Exit status: 0 done, 1 the fit failed numerically (nothing written), 2 bad input (nothing written)."
+    "Exit status: 0 done, 1 the fit failed numerically (nothing written), 2 bad input (nothing written),\n"
+    "130 interrupted by Ctrl-C (nothing written)."
 )
 
 MIN_PRIOR_WIDTH = 1e-6

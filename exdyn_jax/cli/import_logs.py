@@ -29,7 +29,7 @@ DESCRIPTION = (
     "Writes into --out: <log>.csv + <log>.json per dig (<log>_01, <log>_02, ... when a log gives\n"
     "several) and import_report.json (per log: signals, message rates, clock findings, digs).\n"
     "Needs the optional extra 'logs' for MCAP, bags and HDF5: pip install 'exdyn-jax[logs]'.\n\n"
-    "Exit status: 0 done, 2 bad input (nothing written)."
+    "Exit status: 0 done, 2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
 )
 
 
