@@ -209,8 +209,8 @@ def rk4_step(machine: Machine, env: Environment | None, state: PlantState, ram_f
 # stage scan stacks every intermediate of the right-hand side, about 280
 # scalars, as a (4,) residual, and XLA:CPU copies each of them between the
 # forward and the backward stage loops, a kernel apiece every step. Saving
-# only the stage's 7 inputs made the 1 s dig's gradient 2.2 times faster
-# (checkpointed 271 -> 122 ms) and its compile 21 -> 13 s.
+# only the stage's 7 inputs is much faster to run and to compile
+# (docs/benchmarks.md, "Layout choices of the single dig").
 # ``operands`` is ``(machine, env)``, or with a ``layout`` the packed
 # ``(vectors, others)`` of exdyn_jax._packed, from which ``pick`` takes them.
 # The packed constants are the single-trajectory program, which solves for the
@@ -439,10 +439,11 @@ def _scan_in_chunks(step, carry, xs, chunk: int, unroll: int = 1):
 
     The steps are padded to a whole number of chunks by repeating the last
     input; a padded step leaves the carry as it was, and its outputs are
-    dropped. Measured on the paper's 5 s dig (same process, interleaved,
-    ``benchmarks/bench_dig.py --chunk-ab``): the forward run 43.9 -> 35.1 ms,
-    recording 36.7 -> 32.2 ms; the checkpointed gradient of a 1 s dig is the
-    same within noise (220 against 212 ms)."""
+    dropped. Why: the inner loop's body then touches only its chunk of the
+    inputs, small enough for XLA:CPU's sequential executor (see
+    ``_SEQUENTIAL_BYTES``), which makes the single dig's forward run faster;
+    the gradient is unchanged (docs/benchmarks.md, "Layout choices of the
+    single dig")."""
     n = jax.tree_util.tree_leaves(xs)[0].shape[0]
     if chunk <= 1 or n < 2 * chunk:
         return jax.lax.scan(step, carry, xs, unroll=unroll)
@@ -689,14 +690,13 @@ def simulate(
         pack: the single-trajectory program (static). The loops get the
             machine, controller and soil as a few short vectors
             (:mod:`exdyn_jax._packed`), so that reverse mode accumulates their
-            cotangents as vectors (the checkpointed gradient of the paper's
-            5 s dig 377 -> 273 ms), and the plant solves for its accelerations
-            by the adjugate (:func:`~exdyn_jax.dynamics.adjugate_solve_scalar`:
-            the forward run 12-18 % faster in three interleaved A/Bs of the
-            solve alone on the 1 s dig). Pass False under ``vmap``:
-            batched, the vectors no longer fit (the tuner's vmapped
-            forward-mode program ran 0.31 -> 0.42-0.55 s) and the Cholesky
-            solve is the faster one. The two agree to rounding.
+            cotangents as vectors (a faster gradient), and the plant solves
+            for its accelerations by the adjugate
+            (:func:`~exdyn_jax.dynamics.adjugate_solve_scalar`, faster for one
+            trajectory). Pass False under ``vmap``: batched, the vectors no
+            longer fit and the Cholesky solve is the faster one. The two agree
+            to rounding (figures: docs/benchmarks.md, "Layout choices of the
+            single dig").
 
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
@@ -752,8 +752,7 @@ def simulate(
 
     if checkpoint:
         # the step runs inside a scan, which already keeps the recomputation
-        # apart; without the CSE barriers the 1 s dig's gradient was 4-6 %
-        # faster (three interleaved A/Bs, 36.4 -> 35.1, 35.9 -> 34.6, 36.5 -> 34.5 ms)
+        # apart, and the CSE barriers only slowed the gradient down
         step = jax.checkpoint(step, prevent_cse=False)
     packed0 = _pack_carry(state0, (state0.q, state0.qd), acc0)
     packed0 = _follow(packed0, packed0[0][0])  # see _follow: saves re-tracing under vmap and jvp
@@ -947,8 +946,8 @@ def simulate_batch(
         :class:`SimSummary` whose leaves carry the leading batch axis ``B``.
 
     Mark only the leaves that vary: a batched leaf turns the arithmetic on it
-    into per-sample work in every step (all five arguments batched measured 1.5x
-    slower than only ``k_s`` batched, same samples).
+    into per-sample work in every step (all five arguments batched ran about
+    1.5 times slower than only ``k_s`` batched, on the same samples).
 
     Memory: with a sampled :class:`~exdyn_jax.reference.Reference`, the per-step
     inputs that depend on the soil or the controller (the desired load, in
