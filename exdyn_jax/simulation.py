@@ -525,10 +525,14 @@ def _load_columns(machine, soil, contact, controller: Controller, ref: Reference
     if controller.gains.space != "acceleration":
         columns.append(feedforward_torque(nominal, controller.gains, ref.q, ref.qd, ref.qdd, load_d))
     if key is not None:
-        n, dtype = ref.q.shape[0], jnp.result_type(ref.q)
-        nz = jax.random.normal(key, (2, n, 3), dtype)
-        columns += [nz[0] * controller.noise_q, nz[1] * controller.noise_qd]
+        columns.append(_noise_columns(key, controller, ref.q.shape[0], jnp.result_type(ref.q)))
     return jnp.concatenate(columns, axis=1)
+
+
+def _noise_columns(key, controller: Controller, n: int, dtype):
+    """The sensor noise of q and qd for ``n`` steps, ``(n, 6)``."""
+    nz = jax.random.normal(key, (2, n, 3), dtype)
+    return jnp.concatenate([nz[0] * controller.noise_q, nz[1] * controller.noise_qd], axis=1)
 
 
 def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool):
@@ -1024,19 +1028,10 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         """One control period of one sample (vmapped over the batch)."""
         state, meas_prev, acc = carry
         env = None if s is None else Environment(s, c)
-        h = period / substeps
         x = _split_inputs(step_index, ref_row, load_row, torque_space=torque_space, noisy=noisy)
-
-        def integrate(st, pt, soil_terms, forces):
-            for i in range(substeps):  # static, small
-                st = _rk4_unrolled(m, env, st, forces, h, first=(pt, soil_terms) if i == 0 else None, barrier=barrier)
-            return st
-
-        new, meas_now, acc, _ = _control_step(
-            m, nominal_machine(m, k.mass_offset), env, k, period, _loop_constants(m, dtype, divergence_tolerance),
-            x, state, meas_prev, acc, n=n, noisy=noisy, record=False, integrate=integrate, barrier=barrier,
-        )
-        return new, (meas_now if controller.delay else None), acc
+        return _batch_period(m, env, k, period, x, state, meas_prev, acc, substeps=substeps, n=n, noisy=noisy,
+                             bounds=_loop_constants(m, dtype, divergence_tolerance), delay=controller.delay,
+                             barrier=barrier)
 
     step_one = jax.vmap(
         one, in_axes=(m_ax, s_ax, c_ax, k_ax, 0 if ref_batched else None, 1 if ref_batched else None,
@@ -1058,6 +1053,25 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         return _summary(env, r.t[0], r.t[1] - r.t[0], n, fin, a)
 
     return jax.vmap(summarize, in_axes=(s_ax, c_ax, r_ax, 0, 0))(soil, contact, ref, final, acc)
+
+
+def _batch_period(m, env, k, period, x, state, meas_prev, acc, *, substeps: int, n: int, noisy: bool, bounds, delay,
+                  barrier):
+    """One control period of one sample of a batch from its per-step inputs
+    ``x`` (as :func:`_split_inputs` gives them), ``substeps`` unrolled RK4 steps
+    (the first reusing the controller's kinematics and soil terms): ``(state,
+    measurement carried for the delay or None, figure-of-merit accumulators)``."""
+    h = period / substeps
+
+    def integrate(st, pt, soil_terms, forces):
+        for i in range(substeps):  # static, small
+            st = _rk4_unrolled(m, env, st, forces, h, first=(pt, soil_terms) if i == 0 else None, barrier=barrier)
+        return st
+
+    new, meas_now, acc, _ = _control_step(m, nominal_machine(m, k.mass_offset), env, k, period, bounds, x, state,
+                                          meas_prev, acc, n=n, noisy=noisy, record=False, integrate=integrate,
+                                          barrier=barrier)
+    return new, (meas_now if delay else None), acc
 
 
 def _planned_inputs(machine, soil, contact, controller: Controller, path, t, period, plan_carry, nominal_soil, *,
@@ -1105,13 +1119,8 @@ def _simulate_planned_batch(machine, soil, contact, controller, ref: PathReferen
     period = ref.t[1] - ref.t[0]
     keys = jax.random.split(key, batch) if noisy else None
     noise = None
-    if noisy:  # (N, 6, B): the sensor noise of q and qd, drawn as _load_columns draws it
-
-        def noise_columns(k_, c):
-            nz = jax.random.normal(k_, (2, n, 3), dtype)
-            return jnp.concatenate([nz[0] * c.noise_q, nz[1] * c.noise_qd], axis=1)
-
-        noise = jax.vmap(noise_columns, in_axes=(0, k_ax), out_axes=2)(keys, controller)
+    if noisy:  # (N, 6, B): the sensor noise of q and qd, as a sampled reference's columns hold it
+        noise = jax.vmap(lambda k_, c: _noise_columns(k_, c, n, dtype), in_axes=(0, k_ax), out_axes=2)(keys, controller)
 
     def start(m, r_path):
         first = reference_at(m, r_path, ref.t[0])
@@ -1132,23 +1141,15 @@ def _simulate_planned_batch(machine, soil, contact, controller, ref: PathReferen
         """One control period of one sample (vmapped over the batch)."""
         state, meas_prev, acc, plan = carry
         env = None if s is None else Environment(s, c)
-        h = period / substeps
         x, plan = _planned_inputs(m, s, c, k, path, t, period, plan, nominal_soil, torque_space=torque_space,
                                   barrier=barrier)
         x["k"] = step_index
         if noisy:
             x["noise_q"], x["noise_qd"] = tuple(noise_row[i] for i in range(3)), tuple(noise_row[i] for i in range(3, 6))
-
-        def integrate(st, pt, soil_terms, forces):
-            for i in range(substeps):  # static, small
-                st = _rk4_unrolled(m, env, st, forces, h, first=(pt, soil_terms) if i == 0 else None, barrier=barrier)
-            return st
-
-        new, meas_now, acc, _ = _control_step(
-            m, nominal_machine(m, k.mass_offset), env, k, period, _loop_constants(m, dtype, divergence_tolerance),
-            x, state, meas_prev, acc, n=n, noisy=noisy, record=False, integrate=integrate, barrier=barrier,
-        )
-        return new, (meas_now if controller.delay else None), acc, plan
+        new, meas, acc = _batch_period(m, env, k, period, x, state, meas_prev, acc, substeps=substeps, n=n, noisy=noisy,
+                                       bounds=_loop_constants(m, dtype, divergence_tolerance), delay=controller.delay,
+                                       barrier=barrier)
+        return new, meas, acc, plan
 
     step_one = jax.vmap(one, in_axes=(m_ax, s_ax, c_ax, k_ax, path_ax, None, 1 if noisy else None, None, None, 0))
 
