@@ -50,6 +50,8 @@ class RunResult:
         chunks_run, chunks_skipped: chunks simulated in this call / found done.
         compile_s: compile time of the batch function, s.
         run_s: wall time of the chunks simulated here (compile apart), s.
+        classes: the table by soil class of classes.csv (process 0;
+            :func:`montecarlo.summary.class_table`).
     """
 
     out: Path
@@ -59,6 +61,7 @@ class RunResult:
     chunks_skipped: int
     compile_s: float
     run_s: float
+    classes: dict[str, np.ndarray] | None = None
 
 
 def _barrier(name: str) -> None:
@@ -371,7 +374,8 @@ def run_montecarlo(
         for i, r in enumerate(("boom", "arm", "bucket"))
     }
     stats = summarize(table, sampled=list(names), limits=limits)
-    storage.write_table(out / "classes.csv", class_table(table))
+    classes = class_table(table)
+    storage.write_table(out / "classes.csv", classes)
     simulated = sum(min(size, n - c * size) for c in todo)
     run_info = {
         "n": int(n),
@@ -402,7 +406,7 @@ def run_montecarlo(
         summary["figures"] = [p.name for p in plot_summary(table, out, sampled=list(names))]
     run_info["total_s"] = time.perf_counter() - t_start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s)
+    return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s, classes)
 
 
 __all__ = ["RunError", "RunResult", "run_montecarlo", "sample_table"]

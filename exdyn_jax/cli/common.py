@@ -114,6 +114,17 @@ def existing_file(text: str, option: str, hint: str = "") -> Path:
     return p
 
 
+def load_option_file(text: str, option: str, load, errors, hint: str = ""):
+    """``load(text)`` for the file given to ``option``; UsageError naming the
+    option if it is not a file (``hint`` as in :func:`existing_file`) or if
+    ``load`` raises one of ``errors`` (an exception class or a tuple of them)."""
+    existing_file(text, option, hint)
+    try:
+        return load(text)
+    except errors as exc:
+        raise UsageError(f"{option}: {exc}") from None
+
+
 def check_out(out: Path, overwrite: bool | None = None) -> None:
     """UsageError unless ``--out`` can be created or written as a folder, and,
     unless ``overwrite`` (``None``: no such rule), unless it is new or empty.
@@ -169,12 +180,12 @@ def machine_option(text: str, option: str = "--machine"):
     """The machine a ``--machine NAME|FILE`` option names; UsageError otherwise."""
     from exdyn_jax.machine import PRESETS, MachineError, load_machine
 
-    if text not in PRESETS:
-        existing_file(text, option, f" (and not a preset: {', '.join(PRESETS)})")
-    try:
-        return load_machine(text)
-    except MachineError as exc:
-        raise UsageError(f"{option}: {exc}") from None
+    if text in PRESETS:
+        try:
+            return load_machine(text)
+        except MachineError as exc:
+            raise UsageError(f"{option}: {exc}") from None
+    return load_option_file(text, option, load_machine, MachineError, f" (and not a preset: {', '.join(PRESETS)})")
 
 
 def gains_option(text: str, machine, plan, option: str = "--gains"):
@@ -192,11 +203,7 @@ def gains_option(text: str, machine, plan, option: str = "--gains"):
         except (ReachError, GainsError) as exc:
             raise UsageError(f"{option} {text}: {exc}") from None
     if Path(text).suffix.lower() == ".toml" or Path(text).exists():
-        existing_file(text, option)
-        try:
-            cfg = load_gains(text)
-        except ConfigError as exc:
-            raise UsageError(f"{option}: {exc}") from None
+        cfg = load_option_file(text, option, load_gains, ConfigError)
         return cfg.gains, cfg.mass_offset
     raise UsageError(f"{option} {text!r}: not one of {', '.join(GAIN_CHOICES)} and no such gains file")
 

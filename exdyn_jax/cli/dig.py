@@ -28,9 +28,9 @@ from typing import Any
 from exdyn_jax.cli.common import (
     UsageError,
     check_out,
-    existing_file,
     float64,
     gains_option,
+    load_option_file,
     machine_option,
     number_type,
     write_run,
@@ -169,29 +169,18 @@ def _prepare(args):
     elif args.soil.lower() == "none":
         soil, soil_label = None, "none (free air)"
     else:
-        existing_file(args.soil, "--soil", f" (and not 'none' or a preset NAME[:MODEL] with NAME one of {', '.join(PRESET_NAMES)})")
-        try:
-            soil_cfg = load_soil(args.soil)
-        except ConfigError as exc:
-            raise UsageError(f"--soil: {exc}") from None
+        soil_cfg = load_option_file(args.soil, "--soil", load_soil, ConfigError,
+                                    f" (and not 'none' or a preset NAME[:MODEL] with NAME one of {', '.join(PRESET_NAMES)})")
         soil, soil_label = soil_cfg.soil, args.soil
 
     # plan / path
     path = None
     if args.plan is not None:
-        existing_file(args.plan, "--plan")
-        try:
-            plan = load_plan(args.plan)
-        except ConfigError as exc:
-            raise UsageError(f"--plan: {exc}") from None
+        plan = load_option_file(args.plan, "--plan", load_plan, ConfigError)
     else:
         plan = default_dig_plan(soil)
     if args.waypoints is not None:
-        existing_file(args.waypoints, "--waypoints")
-        try:
-            path = load_path_csv(args.waypoints)
-        except TrajectoryError as exc:
-            raise UsageError(f"--waypoints: {exc}") from None
+        path = load_option_file(args.waypoints, "--waypoints", load_path_csv, TrajectoryError)
     contact = soil_cfg.make_contact(plan.ground_height) if soil_cfg is not None else SoilContact(ground_height=plan.ground_height)
 
     # gains

@@ -149,7 +149,7 @@ def _list(text: str, option: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def _prior_soil(text: str):
-    from exdyn_jax.cli.common import UsageError, existing_file
+    from exdyn_jax.cli.common import UsageError, load_option_file
     from exdyn_jax.config_io import ConfigError, load_soil
     from exdyn_jax.soil import AlekseevaSoil
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
@@ -158,11 +158,7 @@ def _prior_soil(text: str):
         return None, None
     if text in PRESET_NAMES and not Path(text).exists():
         return soil_preset(text, "alekseeva"), None
-    existing_file(text, "--soil", f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
-    try:
-        cfg = load_soil(text)
-    except ConfigError as exc:
-        raise UsageError(f"--soil: {exc}") from None
+    cfg = load_option_file(text, "--soil", load_soil, ConfigError, f" (and not 'none' or a soil class: {', '.join(PRESET_NAMES)})")
     if not isinstance(cfg.soil, AlekseevaSoil):
         raise UsageError(f"--soil {text}: identification fits eq. (86) (model = \"alekseeva\"), the file has a {type(cfg.soil).__name__}")
     return cfg.soil, cfg
@@ -408,17 +404,16 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     # forces: measured against predicted, per ram, logs one after another
     fig = new_figure((10, 7.5))
     axes = fig.subplots(3, 1, sharex=True)
-    offset = 0.0
-    for i, p in enumerate(preds):
+    labelled: set[str] = set()
+    for p, t in zip(preds, _end_to_end([p["log"] for p in preds])):
         log = p["log"]
-        t = log.t - log.t[0] + offset
+        label = "predicted (held out)" if p["kind"] == "held-out" else "predicted (fit)"
         for j, ax in enumerate(axes):
-            ax.plot(t, log.ram_force[:, j] / 1e3, color="0.6", lw=0.8, label="measured" if i == 0 else None)
+            ax.plot(t, log.ram_force[:, j] / 1e3, color="0.6", lw=0.8, label=None if "measured" in labelled else "measured")
             ax.plot(t, p["force_predicted"][:, j] / 1e3, color="C1" if p["kind"] == "held-out" else "C0", lw=1.0,
-                    label=("predicted (held out)" if p["kind"] == "held-out" else "predicted (fit)") if (i == 0 or p["kind"] == "held-out" and preds[i - 1]["kind"] != "held-out") else None)
-        offset = t[-1] + 0.2
-        for ax in axes:
-            ax.axvline(offset - 0.1, color="0.85", lw=0.8)
+                    label=None if label in labelled else label)
+            ax.axvline(t[-1] + 0.5 * LOG_GAP_S, color="0.85", lw=0.8)
+        labelled |= {label, "measured"}
     for j, ax in enumerate(axes):
         ax.set_ylabel(f"F {ram_names[j]} (kN)")
         ax.grid(alpha=0.3)
@@ -430,14 +425,10 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
     # residuals of the joint torques
     fig = new_figure((10, 6))
     axes = fig.subplots(3, 2, gridspec_kw={"width_ratios": [3, 1]})
-    offset = 0.0
-    for p in preds:
-        log = p["log"]
-        t = log.t - log.t[0] + offset
+    for p, t in zip(preds, _end_to_end([p["log"] for p in preds])):
         r = (p["tau_measured"] - p["tau_predicted"]) / 1e3
         for j in range(3):
             axes[j, 0].plot(t, r[:, j], lw=0.6, color="C1" if p["kind"] == "held-out" else "C0")
-        offset = t[-1] + 0.2
     allr = np.concatenate([(p["tau_measured"] - p["tau_predicted"]) / 1e3 for p in preds])
     for j in range(3):
         axes[j, 0].set_ylabel(f"{JOINT_NAMES[j]} (kN m)")
@@ -456,6 +447,23 @@ def _plot(ident, preds, d: Path, say=lambda msg: None) -> None:
         save_figure(plot_soil(soil_entries(ident), per_dig=bool(ident.options["soil_per_dig"]), method=ident.method), d / "soil.png")
 
 
+#: gap between consecutive logs on the figures' shared time axis, s
+LOG_GAP_S = 0.2
+
+
+def _end_to_end(logs) -> list:
+    """Each log's times on one axis, the logs one after another ``LOG_GAP_S``
+    apart (a separator line goes in the middle of each gap)."""
+    import numpy as np
+
+    out, offset = [], 0.0
+    for log in logs:
+        t = np.asarray(log.t) - log.t[0] + offset
+        out.append(t)
+        offset = t[-1] + LOG_GAP_S
+    return out
+
+
 def plot_angles(sim, window_s: float, method: str):
     """Measured joint angles against the fitted machine's open-loop rollouts
     from each window's start, logs one after another; ``sim`` as
@@ -468,21 +476,16 @@ def plot_angles(sim, window_s: float, method: str):
 
     fig = new_figure((10, 7))
     axes = fig.subplots(3, 1, sharex=True)
-    offset = 0.0
     labelled: set[str] = set()
-    for log, q_sim, kind in sim:
-        t = log.t - log.t[0] + offset
+    for (log, q_sim, kind), t in zip(sim, _end_to_end([log for log, _, _ in sim])):
         sim_label = "simulated, held-out log" if kind == "held-out" else "simulated, fitted log"
         for j, ax in enumerate(axes):
             ax.plot(t[: q_sim.shape[0]], q_sim[:, j], color="C1" if kind == "held-out" else "C0", lw=1.6, zorder=2,
                     label=sim_label if sim_label not in labelled else None)
             ax.plot(t, log.q_measured[:, j], color="k", lw=0.7, ls=(0, (4, 2)), zorder=3,
                     label="measured" if "measured" not in labelled else None)
-            if j == 0:
-                labelled |= {sim_label, "measured"}
-        offset = t[-1] + 0.2
-        for ax in axes:
-            ax.axvline(offset - 0.1, color="0.85", lw=0.8)
+            ax.axvline(t[-1] + 0.5 * LOG_GAP_S, color="0.85", lw=0.8)
+        labelled |= {sim_label, "measured"}
     for j, ax in enumerate(axes):
         ax.set_ylabel(f"{JOINT_NAMES[j]} (rad)")
         ax.grid(alpha=0.3)

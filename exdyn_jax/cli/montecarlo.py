@@ -116,15 +116,7 @@ def _prepare(args):
     """Check every input; build the base scenario and the spec. Raises UsageError naming the option."""
     import numpy as np
 
-    from exdyn_jax.cli.common import (
-        UsageError,
-        gains_option,
-        machine_option,
-    )
-    from exdyn_jax.cli.common import (
-        check_out as _check_out,
-        existing_file as _existing_file,
-    )
+    from exdyn_jax.cli.common import UsageError, check_out, existing_file, gains_option, load_option_file, machine_option
     from exdyn_jax.config_io import ConfigError, load_plan, load_soil
     from exdyn_jax.controller import Controller
     from exdyn_jax.kinematics import ReachError
@@ -141,10 +133,10 @@ def _prepare(args):
     from montecarlo.spec import SpecError, default_spec_path, load_spec
 
     out = Path(args.out)
-    _check_out(out)
+    check_out(out)
     spec_path = Path(args.spec) if args.spec is not None else default_spec_path()
     if args.spec is not None:
-        _existing_file(args.spec, "--spec")
+        existing_file(args.spec, "--spec")
     try:
         spec = load_spec(spec_path)
     except SpecError as exc:
@@ -153,11 +145,7 @@ def _prepare(args):
     machine = machine_option(args.machine)
 
     if args.plan is not None:
-        _existing_file(args.plan, "--plan")
-        try:
-            plan = validate_plan(load_plan(args.plan))
-        except (ConfigError, TrajectoryError) as exc:
-            raise UsageError(f"--plan: {exc}") from None
+        plan = load_option_file(args.plan, "--plan", lambda p: validate_plan(load_plan(p)), (ConfigError, TrajectoryError))
     else:
         plan = default_dig_plan()
     duration = args.duration
@@ -182,11 +170,8 @@ def _prepare(args):
     elif cs in PRESET_NAMES:
         controller_soil = soil_preset(cs)
     else:
-        _existing_file(cs, "--controller-soil", f" (and not 'true' or a preset: {', '.join(PRESET_NAMES)})")
-        try:
-            controller_soil = load_soil(cs).soil
-        except ConfigError as exc:
-            raise UsageError(f"--controller-soil: {exc}") from None
+        controller_soil = load_option_file(cs, "--controller-soil", load_soil, ConfigError,
+                                           f" (and not 'true' or a preset: {', '.join(PRESET_NAMES)})").soil
 
     base = DigBase(
         machine=machine,
@@ -271,13 +256,11 @@ def interrupted(args, argv: list[str]) -> str:
 def _print_timing_and_classes(result) -> None:
     """How long the user waited (the first chunk on disk, the whole run) and the
     end-of-run table by soil class, also written to classes.csv."""
-    from montecarlo.summary import class_table
-
     run = result.summary["run"]
     first, total = run.get("first_chunk_s"), run.get("total_s")
     rate = f"; {run['steps_per_s'] / 1e6:.2f} M controller steps/s" if run.get("steps_per_s") else ""
     print(f"  first chunk written after {_fmt(first, '.1f')} s; all done in {_fmt(total, '.1f')} s{rate}")
-    t = class_table(result.table)
+    t = result.classes
     print(f"  {'soil class':14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'diverged':>9s} "
           f"{'unreach.':>9s} {'saturated':>10s}")
     for i, name in enumerate(t["soil_class"]):

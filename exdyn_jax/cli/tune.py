@@ -96,7 +96,7 @@ def _floats(text: str, option: str, n: int | None = None) -> list[float]:
 
 def _prepare(args):
     """Check every input and build what the run needs; raise UsageError naming the option."""
-    from exdyn_jax.cli.common import UsageError, check_out, existing_file, machine_option
+    from exdyn_jax.cli.common import UsageError, check_out, existing_file, load_option_file, machine_option
     from exdyn_jax.config_io import ConfigError, load_gains, load_soil
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.scenario import drag_pose, named_gains
@@ -132,11 +132,7 @@ def _prepare(args):
     if args.soil == "silty_clay_1996":
         soil, contact = silty_clay_1996(), None
     else:
-        existing_file(args.soil, "--soil", " (and not 'silty_clay_1996')")
-        try:
-            cfg = load_soil(args.soil)
-        except ConfigError as exc:
-            raise UsageError(f"--soil: {exc}") from None
+        cfg = load_option_file(args.soil, "--soil", load_soil, ConfigError, " (and not 'silty_clay_1996')")
         soil, contact = cfg.soil, cfg.make_contact()
     offsets = _floats(args.mass_offsets, "--mass-offsets")
     if any(not v > -1 for v in offsets):
