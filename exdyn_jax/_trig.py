@@ -154,10 +154,7 @@ def vector_sqrt(x):
 @vector_sqrt.defjvp
 def _vector_sqrt_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    root = jnp.sqrt(x)
-    if jnp.result_type(x) == jnp.float64:
-        return root, dx * (0.5 * root / x)
-    return root, dx * (0.5 * lax.rsqrt(x))
+    return jnp.sqrt(x), dx * (0.5 * inv_sqrt(x))
 
 
 def runtime_identity(flag, tree):

@@ -177,8 +177,12 @@ class DigBatch:
         self.shared_reference = None
         if not self.per_plan:
             self.shared_reference = self._reference(b.plan)
-        # throughput first: XLA's fusion emitters even where the CLI compiles for speed of compilation
-        self._fn = jax.jit(self._build(), compiler_options=BATCH_COMPILER_OPTIONS)
+        # one program of ``block`` rows, compiled for each device alike: a program
+        # partitioned over several devices (shard_map) rounds in other last bits
+        # than the one-device program, so the device count would change the
+        # results. Throughput first: XLA's fusion emitters even where the CLI
+        # compiles for speed of compilation.
+        self._fn = jax.jit(self._batch, compiler_options=BATCH_COMPILER_OPTIONS)
 
     # -- one chunk (or one device's share of it) --------------------------------------
 
@@ -291,13 +295,6 @@ class DigBatch:
         out["failed"] = s.diverged | unreachable
         return out
 
-    def _build(self):
-        # one program of ``block`` rows, compiled for each device alike: a
-        # program partitioned over several devices (shard_map) rounds in other
-        # last bits than the one-device program, so the device count would change
-        # the results; the same per-device program makes them independent of it
-        return self._batch
-
     # -- calling ---------------------------------------------------------------------
 
     def inputs(self, values: Mapping[str, np.ndarray], models: np.ndarray):
@@ -306,16 +303,14 @@ class DigBatch:
         onehot = np.stack([(np.asarray(models) == m) for m in SOIL_MODELS], axis=-1).astype(self.dtype)
         return v, onehot
 
-    def lower(self, batch: int | None = None, device=None):
-        """The lowered batch function for ``batch`` rows on ``device`` (default
-        :attr:`block` rows, the shape each device runs, on the first device;
-        other sizes are for inspection and benchmarks)."""
+    def lower(self, device=None):
+        """The lowered batch function of :attr:`block` rows on ``device`` (default:
+        the first device)."""
         from jax.sharding import SingleDeviceSharding
 
-        batch = self.block if batch is None else int(batch)
         sharding = SingleDeviceSharding(self.devices[0] if device is None else device)
-        v = {k: jax.ShapeDtypeStruct((batch,), self.dtype, sharding=sharding) for k in self.names}
-        w = jax.ShapeDtypeStruct((batch, len(SOIL_MODELS)), self.dtype, sharding=sharding)
+        v = {k: jax.ShapeDtypeStruct((self.block,), self.dtype, sharding=sharding) for k in self.names}
+        w = jax.ShapeDtypeStruct((self.block, len(SOIL_MODELS)), self.dtype, sharding=sharding)
         return self._fn.lower(v, w)
 
     def compile(self):
