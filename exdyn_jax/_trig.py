@@ -1,13 +1,17 @@
-"""Trigonometry for the inner loop: one range reduction for sin and cos.
+"""Elementary functions for the inner loop, written for what XLA:CPU does with them.
 
-Why: XLA:CPU evaluates ``sin`` and ``cos`` separately, each with a long generic
-range reduction, and in a batched scan body it copies them into every fusion
-that consumes them (measured: 3 sine/cosine pairs in the jaxpr became 24 + 24 in
-the optimised HLO of the digging model's forward dynamics). :func:`sincos`
-shares the quadrant and the reduced argument between the two and evaluates the
-fdlibm kernels on [-pi/4, pi/4], so each copy XLA makes is short; both the
-single dig and the batch run faster for it (figures in ``docs/benchmarks.md``,
-"The single dig and its gradient").
+* :func:`sincos`: one range reduction for sin and cos. XLA:CPU evaluates
+  ``sin`` and ``cos`` separately, each with a long generic range reduction,
+  and in a batched scan body copies them into every fusion that consumes
+  them; sharing the quadrant and the reduced argument and evaluating the
+  fdlibm kernels on [-pi/4, pi/4] keeps each copy short (docs/benchmarks.md,
+  "The single dig and its gradient").
+* :func:`atan2`: selects and polynomials, which vectorise where XLA:CPU's
+  ``atan2`` does not.
+* :func:`inv_sqrt`, :func:`vector_sqrt`: square roots that XLA does not turn
+  into a float64 ``rsqrt``, which XLA:CPU leaves scalar without AVX-512.
+* :func:`runtime_identity`, :func:`primal_identity`: identities XLA cannot see
+  through, used as fusion barriers.
 """
 
 from __future__ import annotations

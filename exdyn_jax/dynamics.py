@@ -174,9 +174,9 @@ def _root_divisor(x):
     # sqrt(x) to divide by. XLA rewrites a division by a square root into a
     # product with an rsqrt, which XLA:CPU does not vectorise in float64 without
     # AVX-512 (see _trig.inv_sqrt); a root written as x * (sqrt(x) / x) is not
-    # rewritten. The divisions stay divisions: as products with reciprocals,
-    # XLA copies them into every consumer (4.7 times the multiplies of the
-    # batched step, 5 times slower).
+    # rewritten. The divisions stay divisions: XLA copies products with
+    # reciprocals into every consumer, which makes the batched step much slower
+    # (docs/benchmarks.md, "float64 on AVX2").
     x = jnp.asarray(x)
     return x * inv_sqrt(x) if x.dtype == jnp.float64 else jnp.sqrt(x)
 
