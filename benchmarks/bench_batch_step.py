@@ -76,6 +76,7 @@ def main(argv=None):
     import numpy as np
     from jax.sharding import Mesh, PartitionSpec
 
+    from exdyn_jax.sim_options import SimOptions
     from exdyn_jax.reference import Reference
     from exdyn_jax.scenario import paper_scenario, plan_reference
     from exdyn_jax.simulation import simulate, simulate_batch
@@ -131,7 +132,8 @@ def main(argv=None):
                 def run(values):
                     return simulate_batch(
                         machine, dataclasses.replace(soil, k_s=values), contact, ctrl, ref,
-                        in_axes=(None, soil_axes, None, None, None), fusion_barrier=path == "new",
+                        in_axes=(None, soil_axes, None, None, None),
+                        options=SimOptions.batch(fusion_barriers="kinematics" if path == "new" else "off"),
                     )
 
             if len(devices) > 1:

@@ -27,10 +27,16 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
+from exdyn_jax.sim_options import SimOptions  # noqa: E402
 from exdyn_jax.reference import Reference  # noqa: E402
 from exdyn_jax.scenario import paper_scenario, plan_reference  # noqa: E402
 from exdyn_jax.simulation import simulate  # noqa: E402
 
+
+
+def _layout(pack: bool, **changes) -> SimOptions:
+    """The single-trajectory layout, with its constants packed or plain."""
+    return SimOptions(**changes) if pack else SimOptions(constants="plain", solve="cholesky", **changes)
 
 def _cast(tree, dtype):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
@@ -94,7 +100,7 @@ def main(argv=None):
 
     if args.chunk_ab:
         fargs = (m, soil, contact, ctrl, ref)
-        progs = {c: simulate.lower(*fargs, record=False, chunk=c).compile() for c in (1, None)}
+        progs = {c: simulate.lower(*fargs, record=False, options=SimOptions(chunk=c)).compile() for c in (1, None)}
         times = {c: [] for c in progs}
         for _ in range(max(3, args.repeats)):
             for c, prog in progs.items():
@@ -106,11 +112,11 @@ def main(argv=None):
     if args.pack_ab:
         def pack_loss(machine, gains, pack):
             c = dataclasses.replace(ctrl, gains=gains)
-            return simulate(machine, soil, contact, c, ref, record=False, checkpoint=True, pack=pack).summary.mse
+            return simulate(machine, soil, contact, c, ref, record=False, options=_layout(pack, checkpoint=True)).summary.mse
 
         programs = {}
         for pack in (False, True):
-            fwd = simulate.lower(m, soil, contact, ctrl, ref, record=False, pack=pack).compile()
+            fwd = simulate.lower(m, soil, contact, ctrl, ref, record=False, options=_layout(pack)).compile()
             grad = jax.jit(jax.grad(pack_loss, argnums=(0, 1)), static_argnums=2).lower(m, ctrl.gains, pack).compile()
             programs[pack] = ((fwd, (m, soil, contact, ctrl, ref)), (grad, (m, ctrl.gains)))
         times = {pack: ([], []) for pack in programs}
@@ -128,7 +134,7 @@ def main(argv=None):
         k_s = jnp.linspace(0.5, 1.5, args.batch) * soil.k_s
 
         def batch_mse(ks):
-            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False, chunk=1, pack=False).summary.mse  # noqa: E731
+            one = lambda k: simulate(m, dataclasses.replace(soil, k_s=k), contact, ctrl, ref, record=False, options=SimOptions.vmapped()).summary.mse  # noqa: E731
             return jax.vmap(one)(ks)
 
         t0 = time.perf_counter()
@@ -146,7 +152,7 @@ def main(argv=None):
 
         def loss(machine, gains):
             c = ctrl.__class__(gains=gains, mass_offset=ctrl.mass_offset, noise_q=ctrl.noise_q, noise_qd=ctrl.noise_qd, delay=ctrl.delay)
-            return simulate(machine, soil, contact, c, ref, record=False, checkpoint=checkpoint).summary.mse
+            return simulate(machine, soil, contact, c, ref, record=False, options=SimOptions(checkpoint=checkpoint)).summary.mse
 
         grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
         t0 = time.perf_counter()

@@ -25,6 +25,7 @@ import time
 
 import jax
 
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.xla_options import use_fast_compile
 
 
@@ -53,7 +54,7 @@ def main(argv=None):
     fargs = (m, soil, contact, ctrl, ref)
 
     def loss(machine, gains):
-        return simulate(machine, soil, contact, dataclasses.replace(ctrl, gains=gains), ref, record=False, checkpoint=True).summary.mse
+        return simulate(machine, soil, contact, dataclasses.replace(ctrl, gains=gains), ref, record=False, options=SimOptions(checkpoint=True)).summary.mse
 
     builds = {"cli": {}, "tests": {"xla_llvm_disable_expensive_passes": True}}
     programs = {}

@@ -27,7 +27,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from exdyn_jax._trig import inv_sqrt
+from exdyn_jax._xla.elementary import inv_sqrt
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry
 from exdyn_jax.machine import Machine
 
@@ -173,7 +173,7 @@ def _linear_solve_jvp(factor_of, substitute, primals, tangents):
 def _root_divisor(x):
     # sqrt(x) to divide by. XLA rewrites a division by a square root into a
     # product with an rsqrt, which XLA:CPU does not vectorise in float64 without
-    # AVX-512 (see _trig.inv_sqrt); a root written as x * (sqrt(x) / x) is not
+    # AVX-512 (see _xla.elementary.inv_sqrt); a root written as x * (sqrt(x) / x) is not
     # rewritten. The divisions stay divisions: XLA copies products with
     # reciprocals into every consumer, which makes the batched step much slower
     # (docs/benchmarks.md, "float64 on AVX2").

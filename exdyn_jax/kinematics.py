@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax._trig import runtime_identity, sincos
+from exdyn_jax._xla.barriers import runtime_identity
+from exdyn_jax._xla.elementary import sincos
 from exdyn_jax.machine import Machine
 
 
@@ -132,11 +133,11 @@ def chain_geometry(machine: Machine, q2, q3, q4, *, barrier=None) -> ChainGeomet
     """Link directions, joint and centre-of-mass positions for scalar joint angles.
 
     Only three sine/cosine pairs are evaluated (of the absolute link angles, by
-    :func:`exdyn_jax._trig.sincos`); the centre-of-mass directions follow by
+    :func:`exdyn_jax._xla.elementary.sincos`); the centre-of-mass directions follow by
     angle addition with the constant offsets ``sigma_i``, which keeps the
     transcendental count low in the simulator's inner loop. ``barrier``, a
     run-time boolean ``True``, materialises the trigonometry once for large
-    batches (see :func:`exdyn_jax._trig.runtime_identity`).
+    batches (see :func:`exdyn_jax._xla.barriers.runtime_identity`).
     """
     lk = machine.links
     phi = (q2, q2 + q3, q2 + q3 + q4)

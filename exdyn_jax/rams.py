@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from exdyn_jax._trig import inv_sqrt, vector_sqrt
+from exdyn_jax._xla.elementary import inv_sqrt, vector_sqrt
 from exdyn_jax.kinematics import ChainGeometry, _unpack, chain_geometry
 from exdyn_jax.machine import Machine
 

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass
-from exdyn_jax._trig import atan2, runtime_identity, sincos
+from exdyn_jax._xla.barriers import runtime_identity
+from exdyn_jax._xla.elementary import atan2, sincos
 from exdyn_jax.kinematics import ReachError, _ik_raw, _is_traced, check_joint_targets
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths
@@ -413,7 +414,7 @@ class ReferencePoint(NamedTuple):
 def _ik_polynomial(machine: Machine, x, z, phi, barrier=None):
     """:func:`exdyn_jax.kinematics`' closed-form IK (the same branch, theta3 < 0)
     with ``sin``/``cos`` from one shared reduction and ``atan2`` from polynomials
-    (:mod:`exdyn_jax._trig`), so that it vectorises inside a batched time loop;
+    (:mod:`exdyn_jax._xla.elementary`), so that it vectorises inside a batched time loop;
     equal to it to about an ulp. ``theta3 = -acos(c3)`` is taken as
     ``atan2(-sqrt((1 - c3)(1 + c3)), c3)``, whose sine and cosine are then known."""
     lk = machine.links
@@ -423,7 +424,7 @@ def _ik_polynomial(machine: Machine, x, z, phi, barrier=None):
     zw = z - a4 * s_phi
     c3 = (xw**2 + zw**2 - a2**2 - a3**2) / (2 * a2 * a3)
     s3 = -jnp.sqrt((1 - c3) * (1 + c3))  # NaN out of reach, as acos
-    # the barriers (see exdyn_jax._trig.runtime_identity) keep XLA from copying
+    # the barriers (see exdyn_jax._xla.barriers.runtime_identity) keep XLA from copying
     # these polynomials, and their derivatives, into every kernel that reads them
     xw, zw, c3, s3 = runtime_identity(barrier, (xw, zw, c3, s3))
     theta3 = atan2(s3, c3)
@@ -438,7 +439,7 @@ def reference_at(machine: Machine, path: PiecewisePath, t, barrier=None) -> Refe
     :func:`sample_reference` stores there (to about an ulp: the IK's
     trigonometry is computed by polynomials that vectorise, for evaluation
     inside a batched time loop), with exact derivatives by nested forward mode.
-    ``barrier``: see :func:`exdyn_jax._trig.runtime_identity` (for large batches)."""
+    ``barrier``: see :func:`exdyn_jax._xla.barriers.runtime_identity` (for large batches)."""
 
     def point(tt):
         p = runtime_identity(barrier, evaluate_path(path, tt))

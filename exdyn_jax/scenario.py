@@ -20,6 +20,7 @@ from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_ga
 from exdyn_jax.machine import Machine, koivo1996
 from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import SimResult, simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996
 
@@ -110,7 +111,7 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
     s = scenario
 
     def go():
-        out = simulate(s.machine, s.soil, s.contact, s.controller, ref, key=key, substeps=s.substeps, record=record)
+        out = simulate(s.machine, s.soil, s.contact, s.controller, ref, key=key, options=SimOptions(substeps=s.substeps), record=record)
         return jax.block_until_ready(out)
 
     t0 = time.perf_counter()

@@ -74,7 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax._pytree import pytree_dataclass, static_field
-from exdyn_jax._trig import inv_sqrt, sincos
+from exdyn_jax._xla.elementary import inv_sqrt, sincos
 from exdyn_jax.kinematics import tip_jacobian, tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.controller import Controller
 from exdyn_jax.kinematics import tip_position
 from exdyn_jax.machine import Machine
@@ -391,7 +392,7 @@ def joint_step_experiment(
         from exdyn_jax.soil import SoilContact
 
         contact = SoilContact()
-    res = simulate(machine, soil, contact, controller, ref, q0=q_op, qd0=np.zeros(3), substeps=substeps)
+    res = simulate(machine, soil, contact, controller, ref, q0=q_op, qd0=np.zeros(3), options=SimOptions(substeps=substeps))
     res = jax.device_get(res)
     q = np.asarray(res.q)
     return StepExperiment(

@@ -57,6 +57,7 @@ import numpy as np
 
 from exdyn_jax.machine import Machine
 from exdyn_jax.messages import shown
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
@@ -380,8 +381,8 @@ def _soil_choice(result, held_out_soil, n_logs: int) -> tuple[str, list[int] | N
 @functools.partial(jax.jit, static_argnames=("substeps",), compiler_options=BATCH_COMPILER_OPTIONS)  # vmapped: see simulation_error._batch_jit
 def _window_rollouts(machine: Machine, soils, contacts, q0, qd0, forces, slopes, dt, cut0, *, substeps: int):
     def one(soil, contact, q_start, qd_start, f, slope, c0):
-        return rollout(machine, q_start, qd_start, substep_forces(f, slope, substeps), dt, soil, contact, c0, substeps=substeps,
-                       fusion_barrier=True).q  # vmapped over the windows
+        return rollout(machine, q_start, qd_start, substep_forces(f, slope, substeps), dt, soil, contact, c0,
+                       options=SimOptions.vmapped(substeps=substeps, fusion_barriers="full")).q  # vmapped over the windows
 
     return jax.vmap(one)(soils, contacts, q0, qd0, forces, slopes, cut0)
 

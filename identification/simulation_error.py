@@ -89,6 +89,7 @@ from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.messages import shown
 from exdyn_jax.names import JOINT_NAMES
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
@@ -388,8 +389,8 @@ def _window_run(problem: SimulationProblem, machine, soil, sens, state, forces_p
     # per window, which costs less than the recomputation
     # (docs/identification-simulation.md, "The windows' rollouts behind fusion
     # barriers")
-    traj = rollout(machine, state[:3], state[3:6], substep_forces(f, slope, s), problem.dt, soil, contact, cut0, substeps=s,
-                   fusion_barrier=True)
+    traj = rollout(machine, state[:3], state[3:6], substep_forces(f, slope, s), problem.dt, soil, contact, cut0,
+                   options=SimOptions.vmapped(substeps=s, fusion_barriers="full"))
     return traj.q + sens["encoder_offset"], _end_state(traj, soil is not None)
 
 
@@ -1157,8 +1158,8 @@ def _force_sensitivity(problem: SimulationProblem, machine, soil, sens, state, f
     def period(v):  # v = (x_k, f_k, f_k+1) -> x_k+1
         x = v[:n_s]
         forces = substep_forces(v[n_s:].reshape(2, 3), slope, s)
-        traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0, substeps=s,
-                       fusion_barrier=True)  # as the window's (one period: XLA folds the barrier's predicate)
+        traj = rollout(machine, x[:3], x[3:6], forces, problem.dt, soil_w, contact_w, x[6] if with_soil else 0.0,
+                       options=SimOptions.vmapped(substeps=s, fusion_barriers="full"))  # as the window's (one period: XLA folds the barrier's predicate)
         return _end_state(traj, with_soil)
 
     basis = jnp.eye(n_s + 6, dtype=f.dtype)

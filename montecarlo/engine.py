@@ -48,6 +48,7 @@ from exdyn_jax.reference import (
     reference_outside,
     sample_reference,
 )
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import simulate_batch
 from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
 from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
@@ -275,7 +276,7 @@ class DigBatch:
         s = simulate_batch(
             machine, soil, contact, ctrl, ref,
             in_axes=(machine_axes, soil_axes, contact_axes, c_axes, ref_axes),
-            nominal_soil=b.controller_soil, substeps=b.substeps,
+            nominal_soil=b.controller_soil, options=SimOptions.batch(substeps=b.substeps),
         )
         out = {
             "mse": s.mse, "rms": s.rms,

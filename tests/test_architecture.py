@@ -184,11 +184,7 @@ def test_verb_modules_import_only_the_common_helpers_of_the_command_line():
 
 #: private names still imported across packages, each with the reason; the
 #: test below fails when one is no longer imported, so the list cannot go stale
-PENDING = {
-    "tests.test_simulation: exdyn_jax.simulation._chunk_rows": "the test checks that the default scan is chunked; "
-    "the chunking becomes a SimOptions field of the one simulator core (issue 27), which the test will read instead",
-    "tests.test_simulation: exdyn_jax.simulation._reference_columns": "as _chunk_rows",
-}
+PENDING: dict[str, str] = {}
 
 
 def _private_imports(modules=None, imports=None) -> dict[str, int]:

@@ -35,7 +35,8 @@ from exdyn_jax.dynamics import com_positions  # noqa: E402
 from exdyn_jax.rams import ram_lever_arms  # noqa: E402
 from exdyn_jax.reference import Reference  # noqa: E402
 from exdyn_jax.scenario import paper_scenario, plan_reference  # noqa: E402
-from exdyn_jax.simulation import Environment, PlantState, desired_load, plant_derivative, simulate  # noqa: E402
+from exdyn_jax.plant import Plant, PlantState, plant_derivative  # noqa: E402
+from exdyn_jax.simulation import desired_load, simulate  # noqa: E402
 from exdyn_jax.soil import SoilContact, soil_force  # noqa: E402
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -176,8 +177,8 @@ def test_numpy_plant_derivative_matches_jax(scen, full_ref, mode):
     got = np.stack(ncl._plant_derivative(inp, state, tuple(forces.T)), axis=1)
 
     def one(qq, ww, cc, kk, ff):
-        env = Environment(dataclasses.replace(scen.soil, k_s=kk), contact)
-        d = plant_derivative(scen.machine, env, PlantState(qq, ww, cc), ff)
+        plant = Plant(scen.machine, dataclasses.replace(scen.soil, k_s=kk), contact)
+        d = plant_derivative(plant, PlantState(qq, ww, cc), ff)
         return jnp.stack([*d.q, *d.qd, d.cut])
 
     want = np.asarray(jax.jit(jax.vmap(one))(q, qd, cut, k_s, forces))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax import scenario as sc
 from exdyn_jax.dynamics import inverse_dynamics, mass_matrix
 from exdyn_jax.kinematics import tip_position
@@ -83,7 +84,7 @@ def open_loop(true_machine, scen):
     t = np.arange(501) * 1e-3
     wiggle = 1.0 + 0.02 * np.sin(2 * np.pi * np.array([3.0, 5.0, 7.0]) * t[:, None] + np.array([0.0, 1.0, 2.0]))
     forces = np.asarray(hold)[None, :] * wiggle
-    traj = rollout(true_machine, q0, jnp.zeros(3), jnp.asarray(forces[:-1]), 1e-3, substeps=10)
+    traj = rollout(true_machine, q0, jnp.zeros(3), jnp.asarray(forces[:-1]), 1e-3, options=SimOptions.vmapped(substeps=10))
     return t, np.asarray(traj.q), np.asarray(traj.qd), forces
 
 

@@ -2,7 +2,6 @@
 
 import copy
 import math
-import time
 import tomllib
 
 import numpy as np
@@ -128,16 +127,29 @@ def test_adding_a_parameter_leaves_the_other_draws_alone():
     assert "kf" in b.values and "kf" not in a.values
 
 
-def test_draws_are_vectorised():
+def test_draws_are_vectorised(monkeypatch):
+    """A draw makes the same number of quantile calls for 2 000 samples as for
+    100 000 (every class occurs in both): one array call per quantity and
+    class, not one per sample."""
+    import montecarlo.spec as spec_module
+
+    calls = []
+    for cls in (spec_module.Uniform, spec_module.Normal, spec_module.LogNormal, spec_module.TruncNormal):
+        real = cls.quantile
+
+        def counted(self, u, real=real):
+            calls.append(np.size(u))
+            return real(self, u)
+
+        monkeypatch.setattr(cls, "quantile", counted)
     s = load_spec(default_spec_path())
-    draw_samples(s, 1000, 0)
-    t0 = time.perf_counter()
-    smp = draw_samples(s, 100_000, 0)
-    elapsed = time.perf_counter() - t0
-    assert len(smp) == 100_000
-    # the bound is loose for a loaded machine, yet a Python loop per sample, orders of
-    # magnitude slower than the vectorised draw, would exceed it
-    assert elapsed < 3.0, elapsed
+    counts = []
+    for n in (2_000, 100_000):
+        calls.clear()
+        smp = draw_samples(s, n, 0)
+        assert len(smp) == n
+        counts.append(len(calls))
+    assert counts[0] == counts[1] > 0
 
 
 # ----------------------------------------------------------------------------- mixtures and classes

@@ -32,9 +32,13 @@ from exdyn_jax.reference import (
     sample_reference,
     spline_path,
 )
-from exdyn_jax.simulation import Environment, PlantState, plant_derivative, rk4_step, rollout, simulate
+from exdyn_jax.integrator import rk4
+from exdyn_jax.plant import Plant, PlantState, plant_derivative
+from exdyn_jax.sim_options import SimOptions
+from exdyn_jax.simulation import reference_columns, rollout, simulate
 
 KEY = jax.random.PRNGKey(0)
+FIVE = SimOptions.vmapped(substeps=5)
 N_FULL = 5001  # samples of the default 5 s dig at 1 kHz
 
 
@@ -136,7 +140,7 @@ def test_exact_model_free_air(scen, ref):
     decrease with substeps.
     """
     r1 = run(scen, exact_controller(), ref, soil=None)
-    r2 = run(scen, exact_controller(), ref, soil=None, substeps=2)
+    r2 = run(scen, exact_controller(), ref, soil=None, options=SimOptions(substeps=2))
     for r in (r1, r2):
         assert not r.summary.diverged
         assert r.summary.rms < 5e-8
@@ -228,7 +232,7 @@ def test_divergence_negative_gains(scen, ref):
     # the step that was refused: the recorded (applied) forces from the frozen state
     scalars = lambda v: tuple(jnp.asarray(x) for x in v)  # noqa: E731
     state = PlantState(scalars(r.q[k]), scalars(r.qd[k]), jnp.zeros(()))
-    new = rk4_step(m, None, state, scalars(r.ram_force[k]), 1e-3)
+    new = rk4(Plant(m), state, scalars(r.ram_force[k]), 1e-3)
     q_new = np.array([float(new.q[i]) for i in range(3)])
     assert np.any((q_new < lo) | (q_new > hi))
     assert np.isfinite(r.summary.mse)
@@ -296,13 +300,13 @@ def test_delay_changes_result(scen, ref):
 # ----------------------------------------------------------------------------- rollout vs scipy
 
 
-def _ivp_rollout(machine, env, q0, qd0, forces, dt, cut0=0.0):
+def _ivp_rollout(plant, q0, qd0, forces, dt, cut0=0.0):
     """Integrate the plant ODE by DOP853 (rtol 1e-10, atol 1e-12), one hold interval at a time."""
 
     @jax.jit
     def f(y, F):
         st = PlantState(y[:3], y[3:6], y[6])
-        d = plant_derivative(machine, env, st, F)
+        d = plant_derivative(plant, st, F)
         return jnp.concatenate([jnp.ravel(jnp.asarray(x)) for x in jax.tree_util.tree_leaves(d)])
 
     y = np.concatenate([q0, qd0, [cut0]]).astype(float)
@@ -330,12 +334,12 @@ def test_rollout_matches_solve_ivp(scen, default_runs, with_soil, a):
     forces = r.ram_force[a:b]
     q0, qd0 = r.q[a], r.qd[a]
     soil, contact = (scen.soil, scen.contact) if with_soil else (None, None)
-    env = Environment(soil, contact) if with_soil else None
+    plant = Plant(scen.machine, soil, contact)
     # the closed loop's cut length at t = 1.0 s, from its fill (V_s = b h cut far below a full bucket)
     cut0 = float(r.fill[a] * scen.soil.V_b / (scen.soil.b * scen.soil.h)) if with_soil else 0.0
     traj = jax.device_get(rollout(scen.machine, q0, qd0, forces, 1e-3, soil, contact, cut0))
     assert traj.q.shape == (b - a + 1, 3) and traj.cut.shape == (b - a + 1,)
-    ivp = _ivp_rollout(scen.machine, env, q0, qd0, forces, 1e-3, cut0)
+    ivp = _ivp_rollout(plant, q0, qd0, forces, 1e-3, cut0)
     np.testing.assert_allclose(traj.q, ivp[:, :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(traj.qd, ivp[:, 3:6], rtol=0, atol=1e-6)
     np.testing.assert_allclose(traj.cut, ivp[:, 6], rtol=0, atol=1e-6)
@@ -358,13 +362,13 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
     sensor noise and delay (more input columns, smaller chunks). Two pairs of
     programs (recorded without noise, summary only with it), not more: each
     pair is two full compilations of the dig."""
-    from exdyn_jax.simulation import _chunk_rows, _reference_columns
+    from exdyn_jax.xla_options import chunk_rows
 
     short = Reference(*[jnp.asarray(f[1000:2001]) for f in ref])
-    assert _chunk_rows(_reference_columns(short)) >= 2
+    assert chunk_rows(reference_columns(short)) >= 2
     noisy = dataclasses.replace(scen.controller, noise_q=jnp.float64(1e-4), noise_qd=jnp.float64(1e-3), delay=1)
     for ctrl, key, record in ((scen.controller, None, True), (noisy, jax.random.PRNGKey(3), False)):
-        a = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record, chunk=1)
+        a = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record, options=SimOptions(chunk=1))
         b = simulate(scen.machine, scen.soil, scen.contact, ctrl, short, key=key, record=record)
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -376,7 +380,7 @@ def test_chunked_scan_is_the_plain_scan(scen, ref):
 
 @pytest.mark.slow
 def test_packed_constants_change_nothing(scen, ref):
-    """The single-trajectory program (``pack``, the default: the loops'
+    """The single-trajectory program (packed constants, the default: the loops'
     constants packed into short vectors, the inertia matrix solved by its
     adjugate) gives the plain program's results to rounding, the same flags
     and step counts exactly, and the same derivative of the loss along a
@@ -387,7 +391,7 @@ def test_packed_constants_change_nothing(scen, ref):
     ``test_gradients_match_finite_differences``)."""
     short = Reference(*[jnp.asarray(f[1000:1201]) for f in ref])
     args = (scen.machine, scen.soil, scen.contact, scen.controller, short)
-    a, b = simulate(*args, pack=False), simulate(*args)
+    a, b = simulate(*args, options=SimOptions(constants="plain", solve="cholesky")), simulate(*args)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         x, y = np.asarray(x), np.asarray(y)
         if np.issubdtype(x.dtype, np.floating):
@@ -397,7 +401,8 @@ def test_packed_constants_change_nothing(scen, ref):
 
     def loss(machine, gains, pack):
         ctrl = dataclasses.replace(scen.controller, gains=gains)
-        return simulate(machine, scen.soil, scen.contact, ctrl, short, record=False, checkpoint=True, pack=pack).summary.mse
+        return simulate(machine, scen.soil, scen.contact, ctrl, short, record=False,
+                        options=SimOptions(checkpoint=True, **({} if pack else dict(constants="plain", solve="cholesky")))).summary.mse
 
     primals = (scen.machine, scen.controller.gains)
     leaves, tree = jax.tree_util.tree_flatten(primals)
@@ -439,20 +444,20 @@ def test_rollout_takes_one_force_per_substep(scen, default_runs):
     cut0 = float(r.fill[a] * scen.soil.V_b / (scen.soil.b * scen.soil.h))
     args = (scen.machine, q0, qd0)
     env = (5e-3, scen.soil, scen.contact, cut0)
-    held = jax.device_get(rollout(*args, forces[:, 0], *env, substeps=5))
-    same = jax.device_get(rollout(*args, np.repeat(forces[:, :1], 5, axis=1), *env, substeps=5))
+    held = jax.device_get(rollout(*args, forces[:, 0], *env, options=FIVE))
+    same = jax.device_get(rollout(*args, np.repeat(forces[:, :1], 5, axis=1), *env, options=FIVE))
     np.testing.assert_array_equal(same.q, held.q)
     np.testing.assert_array_equal(same.cut, held.cut)
-    per_step = jax.device_get(rollout(*args, forces, *env, substeps=5))
+    per_step = jax.device_get(rollout(*args, forces, *env, options=FIVE))
     np.testing.assert_allclose(per_step.q[1:], np.asarray(r.q)[a + 5:a + 5 * n + 1:5], rtol=0, atol=1e-6)
     assert np.max(np.abs(held.q[1:] - np.asarray(r.q)[a + 5:a + 5 * n + 1:5])) > 1e-5  # holding is an error here
     with pytest.raises(ValueError, match="ram_forces: .* needs 5 forces per period"):
-        rollout(*args, forces[:, :4], *env, substeps=5)
+        rollout(*args, forces[:, :4], *env, options=FIVE)
 
 
 @pytest.mark.slow
 def test_rollout_fusion_barrier_changes_values_by_rounding_only(scen, default_runs):
-    """``rollout(..., fusion_barrier=True)`` vmapped over windows (as the
+    """``rollout`` with ``fusion_barriers="full"`` vmapped over windows (as the
     identification runs it): the angles and their forward-mode tangents along
     a mass and a window's start angle are the plain rollout's to rounding;
     the barriers (geometry, ram levers and tip Jacobian, soil terms, the
@@ -469,7 +474,7 @@ def test_rollout_fusion_barrier_changes_values_by_rounding_only(scen, default_ru
     def angles(mass_scale, dq, barrier):
         machine = dataclasses.replace(m, links=dataclasses.replace(m.links, mass=m.links.mass * mass_scale))
         one = lambda a, b, f, c: rollout(machine, a.at[1].add(dq), b, f, 5e-3, scen.soil, scen.contact, c,  # noqa: E731
-                                         substeps=5, fusion_barrier=barrier).q
+                                         options=SimOptions.vmapped(substeps=5, fusion_barriers="full" if barrier else "off")).q
         return jax.vmap(one)(q0, qd0, forces, cut0)
 
     def tangents(barrier):
@@ -502,7 +507,7 @@ def grad_setup(scen, ref):
         soil = dataclasses.replace(scen.soil, k_s=soil_ks_eps[0], eps=soil_ks_eps[1])
         g = dataclasses.replace(gains, kp=kp_kd[0], kd=kp_kd[1])
         ctrl = Controller(gains=g, mass_offset=0.1)
-        res = simulate(machine, soil, scen.contact, ctrl, reference, nominal_soil=nominal_soil, checkpoint=ck)
+        res = simulate(machine, soil, scen.contact, ctrl, reference, nominal_soil=nominal_soil, options=SimOptions(checkpoint=ck))
         return res.summary.mse, res.summary.peak_force_ratio
 
     p0 = (

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax import scenario as sc
 from exdyn_jax.controller import Controller, second_order_gains
 from exdyn_jax.reference import Reference, sample_reference
@@ -106,7 +107,8 @@ def soil_batch(scen, ref5):
 
     def new(k, barrier):
         soils = dataclasses.replace(scen.soil, k_s=k)
-        return simulate_batch(m, soils, contact, ctrl, ref, in_axes=(None, soil_axes, None, None, None), fusion_barrier=barrier)
+        return simulate_batch(m, soils, contact, ctrl, ref, in_axes=(None, soil_axes, None, None, None),
+                              options=SimOptions.batch(fusion_barriers="kinematics" if barrier else "off"))
 
     compiled = {b: jax.jit(lambda k, b=b: new(k, b)).lower(k_s).compile() for b in (True, False)}
     return dict(
@@ -233,9 +235,10 @@ def test_batched_machine_free_air_two_substeps(scen, ref5):
     ctrl = scen.controller
 
     vmapped = jax.jit(
-        jax.vmap(lambda mm: simulate(mm, None, None, ctrl, ref, substeps=2, record=False).summary, in_axes=(m_axes,))
+        jax.vmap(lambda mm: simulate(mm, None, None, ctrl, ref, options=SimOptions.vmapped(substeps=2), record=False).summary, in_axes=(m_axes,))
     )(machines)
-    batch = jax.jit(lambda mm: simulate_batch(mm, None, None, ctrl, ref, in_axes=(m_axes, None, None, None, None), substeps=2))(
+    batch = jax.jit(lambda mm: simulate_batch(mm, None, None, ctrl, ref, in_axes=(m_axes, None, None, None, None),
+                                                 options=SimOptions.batch(substeps=2)))(
         machines
     )
     assert_summaries_match(batch, vmapped)

@@ -38,6 +38,7 @@ from exdyn_jax.kinematics import inverse_kinematics, tip_position
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
+from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.step_response import joint_index
@@ -364,9 +365,8 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
     ref = Reference(t=t, cartesian=jnp.broadcast_to(cart, (n, 3)), cartesian_rate=zeros, q=jnp.broadcast_to(q_d, (n, 3)), qd=zeros, qdd=zeros)
     ctrl = Controller(gains=gains, mass_offset=mass_offset)
     res = simulate(
-        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload), substeps=substeps,
-        chunk=1,  # vmapped over the experiments: a plain scan (see simulate's chunk)
-        pack=False,  # and the constants as they are (see simulate's pack)
+        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload),
+        options=SimOptions.vmapped(substeps=substeps),  # vmapped over the experiments
     )
     y = res.q @ joint_onehot - q_start @ joint_onehot
     target = (q_end - q_start) @ joint_onehot

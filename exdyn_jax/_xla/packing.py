@@ -10,6 +10,11 @@ accepts), they accumulate as a few vector adds, and the unpacking's
 transpose (the vectors back to the leaves) runs once, outside the loops.
 Inside a loop body the unpacked leaves are slices of the vectors, which XLA
 fuses into their readers: the forward program is unchanged in cost.
+
+Trade-off: under ``vmap`` the batched leaves no longer fit in the short
+vectors, and the unpacking then costs more than it saves; the batch layouts
+pass the constants as they are (:class:`exdyn_jax.sim_options.SimOptions`
+``constants="plain"``).
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+__all__ = ["CHUNK", "Layout", "pack", "unpack"]
 
 CHUNK = 64
 

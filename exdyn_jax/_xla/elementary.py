@@ -10,8 +10,6 @@
   ``atan2`` does not.
 * :func:`inv_sqrt`, :func:`vector_sqrt`: square roots that XLA does not turn
   into a float64 ``rsqrt``, which XLA:CPU leaves scalar without AVX-512.
-* :func:`runtime_identity`, :func:`primal_identity`: identities XLA cannot see
-  through, used as fusion barriers.
 """
 
 from __future__ import annotations
@@ -20,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+__all__ = ["atan2", "inv_sqrt", "sincos", "vector_sqrt"]
 
 # Cody-Waite split of pi/2 and the fdlibm kernel coefficients of sin and cos on
 # [-pi/4, pi/4] (|error| < 1 ulp there).
@@ -159,42 +159,3 @@ def vector_sqrt(x):
 def _vector_sqrt_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return jnp.sqrt(x), dx * (0.5 * inv_sqrt(x))
-
-
-def runtime_identity(flag, tree):
-    """An identity XLA cannot see through: a fusion barrier on CPU.
-
-    ``lax.cond`` on a run-time predicate that is always true, with branches that
-    are not pure pass-throughs (JAX would forward those and drop the cond);
-    floating, integer and boolean leaves keep their dtype.
-    Every value crossing it is materialised once, so downstream fusions read it
-    instead of recomputing it. It costs microseconds per evaluation, so it pays
-    only for large batches; ``flag=None`` makes it a no-op.
-    """
-    if flag is None:
-        return tree
-    return lax.cond(flag, lambda t: jax.tree_util.tree_map(_touch, t), lambda t: t, tree)
-
-
-def _touch(v):
-    # an operation that is the identity but that neither JAX nor XLA folds away
-    # (x + 0.0 is not x for x = -0.0; x ^ 0 on booleans and integers keeps the dtype)
-    if jnp.issubdtype(jnp.result_type(v), jnp.inexact):
-        return v + 0.0
-    return v ^ jnp.zeros_like(v)
-
-
-@jax.custom_jvp
-def primal_identity(flag, tree):
-    """:func:`runtime_identity` on the values only: in forward mode the
-    tangents pass straight through (no barrier), so that a batch of tangent
-    directions reads the values materialised once per trajectory instead of
-    recomputing them in every direction's lane, while the tangent arithmetic
-    still fuses freely."""
-    return runtime_identity(flag, tree)
-
-
-@primal_identity.defjvp
-def _primal_identity_jvp(primals, tangents):
-    flag, tree = primals
-    return runtime_identity(flag, tree), tangents[1]
