@@ -50,6 +50,15 @@ _SOURCES = {
     "simulate_batch": "exdyn_jax.simulation",
     "SimResult": "exdyn_jax.simulation",
     "SimSummary": "exdyn_jax.simulation",
+    "SimOptions": "exdyn_jax.sim_options",
+    "Plant": "exdyn_jax.plant",
+    "PlantState": "exdyn_jax.plant",
+    "plant_derivative": "exdyn_jax.plant",
+    "rk4": "exdyn_jax.integrator",
+    "State": "exdyn_jax.closed_loop",
+    "StepInputs": "exdyn_jax.closed_loop",
+    "Signals": "exdyn_jax.closed_loop",
+    "step": "exdyn_jax.closed_loop",
     "Scenario": "exdyn_jax.scenario",
     "paper_scenario": "exdyn_jax.scenario",
     "run_scenario": "exdyn_jax.scenario",
@@ -104,6 +113,10 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from exdyn_jax._pytree import replace  # noqa: F401
     from exdyn_jax.simulation import SimResult, SimSummary, rollout, simulate, simulate_batch  # noqa: F401
     from exdyn_jax.scenario import Scenario, paper_scenario, run_scenario  # noqa: F401
+    from exdyn_jax.sim_options import SimOptions  # noqa: F401
+    from exdyn_jax.plant import Plant, PlantState, plant_derivative  # noqa: F401
+    from exdyn_jax.integrator import rk4  # noqa: F401
+    from exdyn_jax.closed_loop import Signals, State, StepInputs, step  # noqa: F401
     from exdyn_jax.machine import Machine, MachineError, koivo1996, koivo1996_centroidal, load_machine, save_machine, validate_machine  # noqa: F401
     from exdyn_jax.kinematics import ReachError, inverse_kinematics, tip_jacobian, tip_position  # noqa: F401
     from exdyn_jax.dynamics import bias_forces, coriolis_torques, energies, forward_dynamics, friction_torques, gravity_torques, inverse_dynamics, mass_matrix  # noqa: F401

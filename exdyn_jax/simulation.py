@@ -2,7 +2,7 @@
 
 Every loop here is a thin ``lax.scan`` over one pure function:
 :func:`simulate` and :func:`simulate_batch` over the closed loop's
-:func:`exdyn_jax.step.step` (for batches vmapped over the samples),
+:func:`exdyn_jax.closed_loop.step` (for batches vmapped over the samples),
 :func:`rollout` over the plant's RK4 step (:func:`exdyn_jax.integrator.rk4`).
 What differs between them is only the layout of the compiled program
 (:class:`~exdyn_jax.sim_options.SimOptions`): the same results to rounding.
@@ -40,7 +40,7 @@ from exdyn_jax.machine import Machine
 from exdyn_jax.plant import Plant, PlantState
 from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.step import Signals, State, StepInputs, fusion_barrier, step
+from exdyn_jax.closed_loop import Signals, State, StepInputs, fusion_barrier, step
 
 __all__ = [
     "SimResult",
@@ -250,7 +250,7 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period)
 
 def _closed_loop_period(plant: Plant, controller: Controller, state: State, acc, inputs: StepInputs, period, *,
                         n: int, bounds, options: SimOptions, nominal=None, packed=None):
-    """:func:`~exdyn_jax.step.step`, then the divergence test and the figures of merit.
+    """:func:`~exdyn_jax.closed_loop.step`, then the divergence test and the figures of merit.
 
     A period that leaves the joint bounds or makes the state non-finite is not
     taken: the state stays frozen from then on and ``diverged_at`` keeps the
@@ -327,7 +327,7 @@ def _three(row, i):
 
 
 def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool) -> StepInputs:
-    """A period's :class:`~exdyn_jax.step.StepInputs` from its rows of the tables."""
+    """A period's :class:`~exdyn_jax.closed_loop.StepInputs` from its rows of the tables."""
     load_d = _three(load_row, 0)
     ff, i = (_three(load_row, 3), 6) if torque_space else (load_d, 3)  # feedforward_torque is load_d in acceleration space
     noise = (_three(load_row, i), _three(load_row, i + 3)) if noisy else (None, None)
@@ -739,7 +739,7 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
 
 def _planned_inputs(machine, soil, contact, controller: Controller, path, t, period, plan_carry, nominal_soil, *,
                     torque_space: bool, barrier=None):
-    """One sample's :class:`~exdyn_jax.step.StepInputs` from its path at instant ``t``
+    """One sample's :class:`~exdyn_jax.closed_loop.StepInputs` from its path at instant ``t``
     (what :func:`reference_columns` and :func:`_load_columns` store for a sampled
     reference) and the planned-path carry: ``(inputs, plan_carry)``.
 
