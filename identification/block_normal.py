@@ -20,10 +20,16 @@ states by a block-tridiagonal Cholesky factorisation (a forward and a backward
 ``O(W (n_s^3 + n_s^2 n_p) + n_p^3)`` instead of the dense ``O((n_p + W n_s)^3)``.
 With 600 windows of 7 states that is the difference between a millisecond and
 seconds per step.
+
+:class:`BlockSolve` is this module's normal-equations solve for the shared
+Levenberg-Marquardt (:mod:`exdyn_jax.levenberg_marquardt`): the solver sees
+flat vectors ``(n_p + W n_s,)``, parameters first, then the window states
+window by window.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -156,4 +162,55 @@ def dense(normal: BlockNormal):
     return H, jnp.concatenate([normal.gp, normal.gs.reshape(-1)])
 
 
-__all__ = ["BlockNormal", "dense", "diagonal", "matvec", "solve", "tridiagonal_solve"]
+def _split(normal: BlockNormal, v):
+    """A flat vector ``(n_p + W n_s,)`` as ``((n_p,), (W, n_s))``."""
+    n_p, (w, n_s) = normal.hpp.shape[0], normal.gs.shape
+    return v[:n_p], v[n_p:].reshape(w, n_s)
+
+
+def hold(normal: BlockNormal, held_p, held_s):
+    """``normal`` with the unknowns where ``held_p`` ``(n_p,)`` and ``held_s``
+    ``(W, n_s)`` (bool) are true held: their rows and columns those of the
+    identity, their gradient zero, so that a step leaves them where they are."""
+    n_p, n_s = normal.hpp.shape[0], normal.gs.shape[1]
+    eye_p = jnp.eye(n_p, dtype=normal.hpp.dtype)
+    eye_s = jnp.eye(n_s, dtype=normal.hss.dtype)
+    held_next = jnp.concatenate([held_s[1:], jnp.zeros_like(held_s[:1])])
+    return normal._replace(
+        hpp=jnp.where(held_p[:, None] | held_p[None, :], eye_p, normal.hpp),
+        hps=jnp.where(held_p[None, :, None] | held_s[:, None, :], 0.0, normal.hps),
+        hss=jnp.where(held_s[:, :, None] | held_s[:, None, :], eye_s, normal.hss),
+        hsn=jnp.where(held_s[:, :, None] | held_next[:, None, :], 0.0, normal.hsn),
+        gp=jnp.where(held_p, 0.0, normal.gp), gs=jnp.where(held_s, 0.0, normal.gs),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockSolve:
+    """The normal-equations solve of :mod:`exdyn_jax.levenberg_marquardt` for
+    :class:`BlockNormal`: :func:`solve`'s block elimination, on flat vectors
+    ``(n_p + W n_s,)`` (parameters, then each window's state)."""
+
+    def diagonal(self, normal: BlockNormal):
+        d_p, d_s = diagonal(normal)
+        return jnp.concatenate([d_p, d_s.reshape(-1)])
+
+    def gradient(self, normal: BlockNormal):
+        return jnp.concatenate([normal.gp, normal.gs.reshape(-1)])
+
+    def curvature(self, normal: BlockNormal, v):
+        vp, vs = _split(normal, v)
+        hp, hs = matvec(normal, vp, vs)
+        return vp @ hp + jnp.sum(vs * hs)
+
+    def solve(self, normal: BlockNormal, damping):
+        d_p, d_s = _split(normal, damping)
+        dp, ds = solve(normal, d_p, d_s)
+        return jnp.concatenate([dp, ds.reshape(-1)])
+
+    def hold(self, normal: BlockNormal, held):
+        held_p, held_s = _split(normal, held)
+        return hold(normal, held_p, held_s)
+
+
+__all__ = ["BlockNormal", "BlockSolve", "dense", "diagonal", "hold", "matvec", "solve", "tridiagonal_solve"]
