@@ -28,7 +28,7 @@ from types import MappingProxyType
 import numpy as np
 
 FORCE_HOLDS = ("zero-order", "linear", "linear-held")  # how a logged force acts between samples
-SOLVERS = ("block", "optimistix")  # the simulation-error fit's solvers
+SOLVERS = ("block",)  # the simulation-error fit's solvers
 FORMS = ("integral", "acceleration")  # the equation of motion of the equation-based fits
 DEFAULT_INTERVAL_S = 0.1  # s: integral-form interval (20 samples at 200 Hz)
 DEFAULT_STALL_SPEED = 0.05  # m/s: five times the soil's default velocity scale
@@ -139,17 +139,17 @@ class Solver:
     """The simulation-error fit's solver and its stopping rules.
 
     Attributes:
-        name: ``"block"`` (default: block Levenberg-Marquardt) or
-            ``"optimistix"`` (``optimistix.LevenbergMarquardt`` on the dense
-            Jacobian); see :data:`SOLVERS`.
+        name: ``"block"``, the only one (:data:`SOLVERS`): the project's
+            Levenberg-Marquardt (:mod:`exdyn_jax.levenberg_marquardt`) with
+            the block solve of multiple shooting.
         max_steps: step limit of each of the two parameter stages (default 100).
         state_steps: step limit of the first stage, the window states alone
             (default 20).
-        max_step: largest change of a shared unknown per step (block solver;
-            ``z`` units: 1 is a factor e on a positive constant; default 1).
+        max_step: largest change of a shared unknown per step (``z`` units:
+            1 is a factor e on a positive constant; default 1).
         rtol, atol: stop when a step changes every unknown by at most
             ``atol + rtol |x|`` and the cost by at most ``atol + rtol cost``
-            (defaults 1e-10, 1e-12; optimistix's Cauchy test for ``"optimistix"``).
+            (defaults 1e-10, 1e-12).
         svd_rtol: relative singular-value threshold of the undetermined
             directions (default 1e-7).
     """

@@ -44,19 +44,15 @@ Start values: the nominal machine and soil, sensors neutral (offset 0, gain 1,
 bias 0, delay 0), window states from the smoothed ``q``, ``qd`` and the cut
 length of the log at each window start.
 
-Solvers (``solver=``):
-
-* ``"block"`` (default): Levenberg-Marquardt built on the block structure:
-  each window's rows depend only on its own state and the shared parameters,
-  so the Jacobian is ``jax.jvp``-pushed per window (``n_p + n_s`` directions
-  instead of ``n_p + W n_s``), the normal equations are assembled from the
-  blocks (``(n_p + W n_s)^2``, a few hundred squared), damped by Marquardt's
-  diagonal and solved by Cholesky, all in one jit-compiled ``lax.while_loop``.
-* ``"optimistix"``: ``optimistix.least_squares`` with
-  ``optimistix.LevenbergMarquardt`` on the stacked residual, which
-  materialises the dense Jacobian (forward mode over every unknown, every
-  window) and QR-factorises it each step. Same optimum; the docs
-  (``docs/identification-simulation.md``) give the costs measured.
+The solver (``solver=``, only ``"block"``): the project's Levenberg-Marquardt
+(:mod:`exdyn_jax.levenberg_marquardt`) with the block solve of multiple
+shooting (:class:`identification.block_normal.BlockSolve`). Each window's rows
+depend only on its own state and the shared parameters, so the Jacobian is
+``jax.jvp``-pushed per window (``n_p + n_s`` directions instead of ``n_p + W
+n_s``), the normal equations are assembled in block form, damped by
+Marquardt's diagonal and solved by eliminating the window states (a block
+Cholesky sweep) before the small Schur complement of the parameters, all in
+one jit-compiled ``lax.while_loop``.
 
 Uncertainty (Gauss-Newton at the optimum, marginal over the window states):
 the parameter columns of the Jacobian are projected off the window-state
@@ -83,8 +79,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
+from exdyn_jax.levenberg_marquardt import LMOptions, LMState, advance, init
 from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.machine import Machine
 from exdyn_jax.messages import shown
@@ -93,8 +89,7 @@ from exdyn_jax.simulation import rollout
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from identification import background_compile
-from identification.block_normal import BlockNormal, diagonal, matvec, tridiagonal_solve
-from identification.block_normal import solve as block_solve
+from identification.block_normal import BlockNormal, BlockSolve, tridiagonal_solve
 from identification.data import DigLog, Windows, split_windows
 from identification.options import FORCE_HOLDS, SOLVERS, Prior, Shooting, Solver
 from identification.equation_error import (
@@ -116,7 +111,6 @@ from identification.progress import (
     FitProgress,
     ProgressFn,
     run_in_blocks,
-    strongly_typed,
 )
 from identification.regressor import LINK_LABELS, parameter_vector
 
@@ -664,25 +658,23 @@ def _normal_equations(problem: SimulationProblem, x):
 def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_only, *, max_steps: int,
                   progress: ProgressFn | None = None, stage: str = "Levenberg-Marquardt", ftol: float = 0.0,
                   gtol: float = 0.0, carry=None):
-    """Levenberg-Marquardt on the block normal equations.
+    """The shared Levenberg-Marquardt (:mod:`exdyn_jax.levenberg_marquardt`)
+    on the block normal equations (:class:`~identification.block_normal.BlockSolve`).
 
-    Marquardt's diagonal scaling with Nielsen's damping update (damping kept
-    above 1e-9 so that the steps along directions the data barely see stay
-    bounded); every shared unknown moves by at most ``max_step`` per step (in
-    ``z`` a factor e: a log-parameter the data push towards zero must not jump
-    there in one step, where its column would vanish and it could never come
-    back). ``states_only`` (a traced bool) holds the shared unknowns (fits
-    the window states only). Each iteration evaluates the cost of one trial
-    point (its rollouts alone) and keeps the point if the cost fell by at
-    least 1e-4 of the predicted reduction; only then are its Jacobian blocks
-    pushed forward (in a ``lax.cond``), so a rejected trial costs a primal
-    rollout of every window, about a twentieth of an accepted one. Stops
-    when an accepted step moves every unknown by at most ``atol + rtol |x|``
-    and the cost by at most ``atol + rtol cost``, or when
-    an accepted step lowers the cost by at most ``ftol`` of it, or when it
-    lowers it by at most ``gtol`` of it and the next trial step's predicted
-    reduction is at most ``gtol`` of it too (0 disables either test), or after
-    ``max_steps`` evaluations.
+    Its default rules: Marquardt's diagonal scaling, Nielsen's damping update
+    (damping kept above 1e-9 so that the steps along directions the data
+    barely see stay bounded), a trial taken when the cost fell by at least
+    1e-4 of the predicted reduction. Every shared unknown moves by at most
+    ``max_step`` per step (in ``z`` a factor e: a log-parameter the data push
+    towards zero must not jump there in one step, where its column would
+    vanish and it could never come back); the window states are not limited.
+    ``states_only`` (a traced bool) holds the shared unknowns (fits the
+    window states only). Each iteration evaluates the cost of one trial point
+    (its rollouts alone); only a taken step's Jacobian blocks are pushed
+    forward, so a rejected trial costs a primal rollout of every window,
+    about a twentieth of an accepted one. Stops by the solver's tests with
+    ``rtol``, ``atol``, ``ftol`` and ``gtol`` (0 disables the last two), or
+    after ``max_steps`` evaluations.
 
     The loop (:func:`_lm_advance`) takes its step limit at run time, so one
     compiled program serves every stage and every ``max_steps``; with
@@ -700,21 +692,21 @@ def _run_block_lm(problem: SimulationProblem, x0, rtol, atol, max_step, states_o
         carry = _lm_start(problem, jnp.asarray(x0))
     states_only = jnp.asarray(states_only)
 
-    def advance(c, limit):
+    def advance_to(c, limit):
         return _lm_advance(problem, c, jnp.asarray(limit), rtol, atol, max_step, states_only, ftol, gtol)
 
     def status(c):
-        return int(c["k"]), float(c["cost"]), bool(c["done"])
+        return int(c.steps), float(c.cost), bool(c.done)
 
-    c = run_in_blocks(advance, carry, max_steps=int(max_steps), status=status, stage=stage, progress=progress)
-    return c["x"], c["k"], c["accepted"], c["converged"], c["cost"], c["blocks"]
+    c = run_in_blocks(advance_to, carry, max_steps=int(max_steps), status=status, stage=stage, progress=progress)
+    return c.x, c.steps, c.accepted, c.converged, c.cost, c.aux
 
 
 def _start_cost(problem: SimulationProblem, x0, rtol, atol, max_step):
     """The cost at ``x0`` alone (its windows' rollouts, no Jacobian), by the
     compiled loop: its first trial, flagged as a probe that takes no step."""
-    carry = dict(_lm_start(problem, jnp.asarray(x0)), probe=jnp.asarray(True))
-    return _lm_advance(problem, carry, jnp.asarray(1), rtol, atol, max_step, jnp.asarray(True), 0.0, 0.0)["trial_cost"]
+    carry = _lm_start(problem, jnp.asarray(x0))._replace(probe=jnp.asarray(True))
+    return _lm_advance(problem, carry, jnp.asarray(1), rtol, atol, max_step, jnp.asarray(True), 0.0, 0.0).trial_cost
 
 
 def _first_evaluation(problem: SimulationProblem, x0, rtol, atol, max_step):
@@ -724,20 +716,8 @@ def _first_evaluation(problem: SimulationProblem, x0, rtol, atol, max_step):
     return _lm_advance(problem, carry, jnp.asarray(1), rtol, atol, max_step, jnp.asarray(True), 0.0, 0.0)
 
 
-def _held_normal(normal: BlockNormal, states_only):
-    """``normal`` with the shared unknowns held when ``states_only`` (a traced
-    bool): their rows and columns replaced by those of the identity, their
-    gradient by zero, so that the step leaves them where they are."""
-    n_p = normal.hpp.shape[0]
-    eye = jnp.eye(n_p, dtype=normal.hpp.dtype)
-    return normal._replace(
-        hpp=jnp.where(states_only, eye, normal.hpp), hps=jnp.where(states_only, 0.0, normal.hps),
-        gp=jnp.where(states_only, 0.0, normal.gp),
-    )
-
-
 @_batch_jit
-def _lm_start(problem: SimulationProblem, x0):
+def _lm_start(problem: SimulationProblem, x0) -> LMState:
     """The Levenberg-Marquardt loop state before the first evaluation."""
     n_p, dtype = problem.n_parameters, x0.dtype
     w, n_s = problem.n_windows, problem.n_state
@@ -749,85 +729,26 @@ def _lm_start(problem: SimulationProblem, x0):
     blocks = (zeros(w, r), zeros(w, n_s), zeros(w, r + n_s, n_p + n_s))
     normal = BlockNormal(jnp.eye(n_p, dtype=dtype), zeros(w, n_p, n_s), jnp.broadcast_to(jnp.eye(n_s, dtype=dtype), (w, n_s, n_s)),
                          zeros(w, n_s, n_s), zeros(n_p), zeros(w, n_s))
-    return strongly_typed(dict(
-        x=x0, blocks=blocks,
-        normal=normal, cost=jnp.asarray(jnp.inf, dtype), trial=x0,
-        predicted=jnp.asarray(1.0, dtype), lam=jnp.asarray(1e-3, dtype), nu=jnp.asarray(2.0, dtype),
-        k=jnp.asarray(0), done=jnp.asarray(False), accepted=jnp.asarray(0), converged=jnp.asarray(False),
-        probe=jnp.asarray(False), trial_cost=jnp.asarray(jnp.inf, dtype),
-    ))
+    return init(LMOptions(), x0, normal, blocks)
 
 
 @_batch_jit
-def _lm_advance(problem: SimulationProblem, carry, limit, rtol, atol, max_step, states_only, ftol=0.0, gtol=0.0):
+def _lm_advance(problem: SimulationProblem, carry: LMState, limit, rtol, atol, max_step, states_only, ftol=0.0, gtol=0.0):
     """Levenberg-Marquardt steps from ``carry`` until its counter reaches ``limit``
     or it stops (see :func:`_run_block_lm`). The normal equations stay in block
     form (:mod:`identification.block_normal`): each step costs ``O(W)`` in the
     number of windows, not ``O(W^3)``."""
-    n_p, n = problem.n_parameters, carry["x"].shape[0]
+    n_p, n = problem.n_parameters, carry.x.shape[0]
     w, n_s = problem.n_windows, problem.n_state
-    dtype = carry["x"].dtype
-    tiny = jnp.finfo(dtype).eps
-    bound = jnp.where(jnp.arange(n) < n_p, max_step, jnp.inf)
+    shared = jnp.arange(n) < n_p
+    options = LMOptions(rtol=rtol, atol=atol, ftol=ftol, gtol=gtol, max_step=jnp.where(shared, max_step, jnp.inf))
 
     def evaluate(x):
         blocks = _window_blocks(problem, x[:n_p], x[n_p:].reshape(w, n_s))
         normal, c = _assemble_blocks(problem, x, blocks)
-        return blocks, _held_normal(normal, states_only), c
+        return normal, c, blocks
 
-    def propose(x, normal, lam):
-        d_p, d_s = diagonal(normal)
-        top = jnp.maximum(jnp.max(d_p), jnp.max(d_s))
-        # a column without effect still gets damped
-        d_p, d_s = jnp.maximum(d_p, tiny * top), jnp.maximum(d_s, tiny * top)
-        dp, ds = block_solve(normal, lam * d_p, lam * d_s)
-        step = jnp.clip(jnp.concatenate([dp, ds.reshape(-1)]), -bound, bound)
-        sp, ss = step[:n_p], step[n_p:].reshape(w, n_s)
-        hp, hs = matvec(normal, sp, ss)
-        g = jnp.concatenate([normal.gp, normal.gs.reshape(-1)])
-        return x + step, -(g @ step) - 0.5 * (sp @ hp + jnp.sum(ss * hs))
-
-    def cond(carry):
-        return (carry["k"] < limit) & ~carry["done"]
-
-    def body(c):
-        # the trial point's cost alone (its rollouts): a rejected trial costs no Jacobian
-        cost_trial = _cost(problem, c["trial"])
-        actual = c["cost"] - cost_trial
-        rho = actual / jnp.where(c["predicted"] > 0, c["predicted"], jnp.inf)
-        rho = jnp.where(jnp.isinf(c["cost"]), 1.0, rho)  # the start point
-        # a probe (see _start_cost) only wants the cost: it takes no step
-        ok = jnp.isfinite(cost_trial) & (rho > 1e-4) & ~c["probe"]
-        # the Jacobian blocks only where the step is taken (a conditional: one branch runs)
-        blocks, normal, cost_new = jax.lax.cond(
-            ok, lambda: evaluate(c["trial"]), lambda: (c["blocks"], c["normal"], c["cost"]))
-        ok = ok & jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(normal.gp)) & jnp.all(jnp.isfinite(normal.gs))
-        step = c["trial"] - c["x"]
-        small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(c["x"])) & (jnp.abs(actual) <= atol + rtol * cost_trial)
-        # the cost has stopped falling: a creep along a flat valley of the cost
-        small = small | (jnp.isfinite(c["cost"]) & (actual <= ftol * cost_trial))
-        pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
-        x, blocks, normal, cost = pick((c["trial"], blocks, normal, cost_new), (c["x"], c["blocks"], c["normal"], c["cost"]))
-        lam, nu = c["lam"], c["nu"]
-        lam = jnp.where(ok, jnp.maximum(1e-9, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)), lam * nu)
-        nu = jnp.where(ok, 2.0, 2.0 * nu)
-        trial, predicted = propose(x, normal, lam)
-        # the cost has stopped falling and the next step promises no more
-        small = small | (jnp.isfinite(c["cost"]) & (actual <= gtol * cost_trial) & (predicted <= gtol * cost))
-        # a start point whose rollouts are not finite ends the loop: nothing to descend from
-        done = (ok & small) | (lam > 1e16) | (jnp.isinf(c["cost"]) & ~ok)
-        return dict(x=x, blocks=blocks, normal=normal, cost=cost, trial=trial, predicted=predicted, lam=lam, nu=nu,
-                    k=c["k"] + 1, done=done | c["probe"], accepted=c["accepted"] + ok.astype(int), converged=ok & small,
-                    probe=c["probe"], trial_cost=cost_trial)
-
-    return jax.lax.while_loop(cond, body, carry)
-
-
-@functools.partial(_batch_jit, static_argnames=("max_steps", "rtol", "atol"))
-def _run_optimistix(problem: SimulationProblem, x0, *, rtol: float, atol: float, max_steps: int):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    sol = optx.least_squares(lambda x, pr: stacked_residual(pr, x), solver, x0, args=problem, max_steps=max_steps, throw=False)
-    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    return advance(options, BlockSolve(), functools.partial(_cost, problem), evaluate, carry, limit, held=shared & states_only)
 
 
 def _compile_loop(problem: SimulationProblem):
@@ -854,7 +775,7 @@ def _loop_shaped(problem: SimulationProblem, whitened: bool) -> SimulationProble
 
 
 def precompile_simulation_fit(machine: Machine, logs_or_windows, **options):
-    """Start compiling :func:`fit_simulation_error`'s loop (block solver) in a
+    """Start compiling :func:`fit_simulation_error`'s loop in a
     background thread, and return at once.
 
     The loop's compilation is the largest single cost of a fit (figures in
@@ -1377,9 +1298,9 @@ class SimulationFitResult:
         dof: degrees of freedom.
         cost: ``0.5 ||r||^2`` at the end (all rows).
         iterations: trial points evaluated, all stages; jacobians: steps accepted
-            (with the block solver each evaluation includes the Jacobian blocks).
+            (each taken step includes the Jacobian blocks).
         converged: whether the solver met its tolerances.
-        solver: ``"block"`` or ``"optimistix"``.
+        solver: ``"block"`` (:data:`~identification.options.SOLVERS`).
         problem: the :class:`SimulationProblem`; x: ``(n_p + W n_s,)`` the solution.
         start_costs: with several ``start`` candidates, the window-states
             stage's cost at each (soft continuity, or with ``force_noise`` the
@@ -1634,10 +1555,8 @@ def fit_simulation_error(
             controller's rate with one sub-step per control period: each
             sub-step gets the line's value at its start, so the first gets
             the logged sample itself); one value, or one per log.
-        solver: a :class:`~identification.options.Solver`: ``"block"`` (block
-            Levenberg-Marquardt, default) or ``"optimistix"``
-            (``optimistix.LevenbergMarquardt`` on the dense Jacobian), the step
-            limits of the stages, the block solver's largest step, the stopping
+        solver: a :class:`~identification.options.Solver`: the step limits
+            of the stages, the largest step of a shared unknown, the stopping
             tolerances and the threshold of the undetermined directions.
         progress: called with an :class:`~identification.progress.FitProgress`
             (stage, step, cost) about twice a second while each stage runs, and
@@ -1656,12 +1575,11 @@ def fit_simulation_error(
         shooting=shooting, prior=prior,
     )
     rtol, atol, max_step = solver.rtol, solver.atol, solver.max_step
-    if solver.name == "block":  # the loop compiles beside the force-noise weights (or was started by the caller)
-        _start_loop_compilation(problem, force_noise is not None)
+    # the loop compiles beside the force-noise weights (or was started by the caller)
+    _start_loop_compilation(problem, force_noise is not None)
     if force_noise is not None:
         problem = _with_force_noise(problem, force_noise, noise_scale)
-    if solver.name == "block":
-        background_compile.wait(_loop_key(problem))
+    background_compile.wait(_loop_key(problem))
     # soft continuity (as much as one angle sample) for the first two stages;
     # with the forces' noise modelled, the continuity rows are weighted by the
     # defects that noise causes, and the window-states stage keeps those
@@ -1729,9 +1647,8 @@ def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = No
 
     Returns:
         ``(x, evaluations, Jacobians, converged, blocks)``, ``blocks`` the
-        window rows, end states and Jacobians at ``x``. With the block
-        solver, the statistics' programs start compiling in the background
-        after the first stage.
+        window rows, end states and Jacobians at ``x``. The statistics'
+        programs start compiling in the background after the first stage.
 
     Raises:
         FloatingPointError: the rollouts are not finite at the start values
@@ -1744,30 +1661,17 @@ def solve_stages(problem: SimulationProblem, soft: SimulationProblem | None = No
                                 carry=first)
     if not np.isfinite(float(cost0)):
         raise FloatingPointError(_nonfinite_message(problem, x0))
-    if solver.name == "block":
-        # the statistics' programs compile while the last stage runs
-        background_compile.start(_statistics_key(problem), _compile_statistics, problem)
-        # the soft stage need not be converged tightly: the last stage finishes the job
-        if problem.whitened:  # the continuity rows are weighted by their noise already: no soft stage
-            s1 = j1 = 0
-        else:
-            x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
-                                               progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
-        x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2],
-                                             gtol=FINAL_GTOL_NOISE if problem.whitened else FINAL_GTOL)
-        steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
+    # the statistics' programs compile while the last stage runs
+    background_compile.start(_statistics_key(problem), _compile_statistics, problem)
+    # the soft stage need not be converged tightly: the last stage finishes the job
+    if problem.whitened:  # the continuity rows are weighted by their noise already: no soft stage
+        s1 = j1 = 0
     else:
-        s1 = 0
-        if not problem.whitened:
-            x, s1, _ = _run_optimistix(soft, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
-            if progress is not None:
-                progress(FitProgress(STAGES[1], int(s1), int(max_steps), float(_cost_jit(soft, x)), True))
-        x, s2, converged = _run_optimistix(problem, x, rtol=rtol, atol=atol, max_steps=int(max_steps))
-        if progress is not None:
-            progress(FitProgress(STAGES[2], int(s2), int(max_steps), float(_cost_jit(problem, x)), True))
-        steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(s1) + int(s2)
-        n_p = problem.n_parameters
-        blocks = _blocks_jit(problem, x[:n_p], x[n_p:].reshape(problem.n_windows, problem.n_state))
+        x, s1, j1, _, _, _ = _run_block_lm(soft, x, 1e3 * rtol, 1e3 * atol, max_step, False, max_steps=int(max_steps),
+                                           progress=progress, stage=STAGES[1], ftol=SOFT_FTOL)
+    x, s2, j2, converged, _, blocks = lm(problem, x, states_only=False, max_steps=int(max_steps), stage=STAGES[2],
+                                         gtol=FINAL_GTOL_NOISE if problem.whitened else FINAL_GTOL)
+    steps, n_jac = int(s0) + int(s1) + int(s2), int(j0) + int(j1) + int(j2)
     return x, steps, n_jac, converged, blocks
 
 

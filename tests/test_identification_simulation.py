@@ -528,27 +528,6 @@ def test_delay_shifts_the_forces(tiny):
     np.testing.assert_allclose(f, problem.forces[0][problem.pad + 1:problem.pad + 1 + problem.n_samples])
 
 
-@pytest.mark.slow  # compiles optimistix's solver
-def test_optimistix_solver_reaches_the_true_friction(scen, sim, true_machine, true_soil, nominal):
-    """On a small problem (friction only, 0.5 s of free-air motion) the
-    optimistix solver reaches the true friction, as the block solver does on
-    the full problem (``test_noise_free_dig_recovers_base_parameters_and_soil``;
-    on this one they agree to 1e-10, measured; the block fit is not repeated
-    here: its compiled loop is the costliest compilation of a fit,
-    docs/benchmarks.md, "(c) simulation error")."""
-    log = make_log(scen, sim, nominal)
-    win = split_windows(log, WINDOW)
-    keep = np.arange(5)
-    win = dataclasses.replace(win, **{f.name: (getattr(win, f.name)[keep] if np.ndim(getattr(win, f.name)) else getattr(win, f.name))
-                                     for f in dataclasses.fields(win) if getattr(win, f.name) is not None})
-    start = dataclasses.replace(true_machine, friction=nominal.friction)
-    kw = dict(soil=true_soil, contact=scen.contact, fit=("friction",))
-    b = S.fit_simulation_error(start, win, **kw, solver=Solver("optimistix", rtol=1e-10, atol=1e-14))
-    assert b.solver == "optimistix" and b.converged
-    np.testing.assert_allclose(b.theta(), R.parameter_vector(true_machine, true_soil), rtol=1e-6, atol=0)
-    assert np.all(b.residual_rms < 1e-9)
-
-
 def test_input_errors(nominal, exact_log, start_soil, scen):
     kw = dict(soil=start_soil, contact=scen.contact)
     fit = S.fit_simulation_error
