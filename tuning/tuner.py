@@ -26,11 +26,13 @@ differentiated. The verification is exact. The residuals take the exact
 overshoot and settling time of the same simulation as their values (what the
 spec is checked on) and the smooth metrics' derivatives. Unless the start is
 the second-order design for the spec, that design is simulated as the second
-iterate and the search goes on from the better of the two. The steps are Levenberg-Marquardt steps on the residual
-vector (default) or Adam steps (optax) on half its squared norm; after each, the
-exact metrics of the same simulation (:func:`tuning.metrics.exact_metrics`) are
-checked against the spec, and the run stops as soon as it holds. The result is
-the best iterate: the first that meets the spec, else the lowest objective.
+iterate and the search goes on from the better of the two. The steps are the
+project's Levenberg-Marquardt steps (:mod:`exdyn_jax.levenberg_marquardt`, with
+the tuner's rules: :func:`lm_options`) on the residual vector (default) or Adam
+steps (optax) on half its squared norm; after each, the exact metrics of the
+same simulation (:func:`tuning.metrics.exact_metrics`) are checked against the
+spec, and the run stops as soon as it holds. The result is the best iterate:
+the first that meets the spec, else the lowest objective.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ import numpy as np
 import optax
 
 from exdyn_jax.controller import Gains, second_order_gains
+from exdyn_jax.levenberg_marquardt import DenseNormal, DenseSolve, LMOptions, acceptance, propose, update_damping
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from tuning.experiments import (
@@ -94,6 +97,16 @@ def log_gains(gains: Gains, kf_floor: float = 0.1) -> np.ndarray:
 
 
 METHODS = ("gauss-newton", "adam")
+
+# The tuner's Levenberg-Marquardt rules (see lm_options). Each trial costs a
+# simulation of the whole set and the spec check decides the run, so the
+# damping moves by fixed factors, every trial that lowers the objective is
+# taken, and the small ridge keeps the damped system regular where a column
+# (a gain the metrics barely see) vanishes.
+DAMPING_UP = 4.0
+DAMPING_DOWN = 3.0
+DAMPING_MIN = 1e-7
+RIDGE = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,6 +188,22 @@ class TunerOptions:
         for name in ("learning_rate", "damping", "duration", "rate", "kf_max"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+
+
+def lm_options(options: TunerOptions) -> LMOptions:
+    """The Levenberg-Marquardt rules of :func:`tune` as
+    :class:`~exdyn_jax.levenberg_marquardt.LMOptions`: damping from
+    ``options.damping``, times :data:`DAMPING_UP` after a rejected trial and
+    divided by :data:`DAMPING_DOWN` (not below :data:`DAMPING_MIN`) after a
+    taken one; a trial is taken when it lowers the objective; Marquardt's
+    diagonal without a floor plus :data:`RIDGE`; the whole step scaled down
+    until no log-gain moves by more than ``options.max_step``."""
+    return LMOptions(damping=options.damping, damping_rule="factors", damping_up=DAMPING_UP, damping_down=DAMPING_DOWN,
+                     damping_min=DAMPING_MIN, accept_ratio=0.0, diagonal_floor=0.0, ridge=RIDGE, max_step=options.max_step,
+                     step_limit="scale")
+
+
+_propose = jax.jit(propose, static_argnames=("solve",))
 
 
 def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, rate, n, theta_own, q_op, step, mass_offset, payload, depth, onehot):
@@ -518,34 +547,32 @@ def tune(
                 best = current if better(current, best) else best
                 done = record(current, it) and options.stop_when_met
         else:
-            lam = options.damping
+            # the search variables z (theta = tie z): a tied log-gain is the
+            # first entry of theta that it sets
+            pick = np.argmax(tie > 0, axis=0)
+            lm = lm_options(options)
+            # the force log-gains are bounded above: one at its bound that the
+            # step would raise is held there (the solver's active set), so the
+            # other gains' step does not count on it
+            upper = jnp.asarray(np.where(kf_var, math.log(options.kf_max), np.inf))
+            lam, nu = jnp.asarray(lm.damping), jnp.asarray(lm.damping_up)
             while not done and it < options.iterations:
                 jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9) @ tie
                 r = np.asarray(current.residuals)
-                # force gains at their bound that the step would raise are held there
-                # (an active set), so the other gains' step does not count on them
-                at_kf_max = kf_var & (np.max(np.asarray(current.theta)[2]) >= math.log(options.kf_max) - 1e-9)
-                held = np.zeros(tie.shape[1], bool)
-                for _ in range(4):
-                    j_free = np.where(held[None, :], 0.0, jr)
-                    jtj = j_free.T @ j_free
-                    step = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)) + 1e-9 * np.eye(len(held)), j_free.T @ r)
-                    step[held] = 0.0
-                    newly = at_kf_max & ~held & (step > 0)
-                    if not newly.any():
-                        break
-                    held |= newly
-                step = tie @ step
-                # a trust region in log-gain units: the metrics are strongly nonlinear far out
-                step *= min(1.0, options.max_step / max(np.max(np.abs(step)), 1e-300))
-                trial = evaluate(project(current.theta + jnp.asarray(step.reshape(3, 3)), options.kf_max))
+                z = jnp.asarray(np.asarray(current.theta).reshape(-1)[pick])
+                # a step limit in log-gain units: the metrics are strongly nonlinear far out
+                z_trial, predicted = _propose(lm, DenseSolve(), z, DenseNormal(jnp.asarray(jr.T @ jr), jnp.asarray(jr.T @ r)), lam,
+                                              upper=upper)
+                trial = evaluate(jnp.asarray((tie @ np.asarray(z_trial)).reshape(3, 3)))
                 it += 1
                 best = trial if better(trial, best) else best
                 done = record(trial, it) and options.stop_when_met
-                if trial.value < current.value or ok(trial):
-                    current, lam = trial, max(lam / 3.0, 1e-7)
-                else:
-                    lam *= 4.0
+                # a trial that meets the spec is taken even where the objective rose
+                taken, rho, _ = acceptance(lm, current.value, trial.value, predicted)
+                taken = bool(taken) or ok(trial)
+                lam, nu = update_damping(lm, lam, nu, taken, rho)
+                if taken:
+                    current = trial
     finally:  # also on Ctrl-C: the bar's line ends before what follows
         if bar is not None:
             bar.close()
@@ -572,4 +599,4 @@ def tune(
     )
 
 
-__all__ = ["metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["DAMPING_DOWN", "DAMPING_MIN", "DAMPING_UP", "RIDGE", "lm_options", "metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
