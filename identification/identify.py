@@ -58,6 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exdyn_jax.levenberg_marquardt import LMOptions, least_squares
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil
 from identification.data import DigLog, LogError, Windows, edge_kinematics, select_windows, split_windows
@@ -77,7 +78,7 @@ from identification.options import (  # the defaults stay importable from here
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
 EQUATION_OPTIMIZERS = ("lm", "lbfgs", "adam")  # the equation-error fit's optimiser
-_OPTIMIZER_NAMES = {"lm": "Levenberg-Marquardt (optimistix)", "lbfgs": "optax L-BFGS", "adam": "optax Adam"}
+_OPTIMIZER_NAMES = {"lm": "Levenberg-Marquardt", "lbfgs": "optax L-BFGS", "adam": "optax Adam"}
 MISFIT_VARIANCE = 10.0  # above this residual variance (in angle-noise units) the simulation-error fit warns
 FIT_GROUPS = ("inertial", "friction", "soil")
 SIMULATION_STEP = 1e-3  # s: the RK4 step of the simulation-error fit is at most this (exdyn dig's default)
@@ -339,7 +340,8 @@ def nearest_physical(machine: Machine, soil: AlekseevaSoil | None, B, beta, fit:
 
     Solves ``min_z sum_i ((B theta(z) - beta)_i / |beta_i|)^2 + prior_rel^2
     |z - z0|^2`` over the fitted entries of the log-parametrised physical
-    constants ``z`` (optimistix Levenberg-Marquardt), so masses, distances,
+    constants ``z`` (the project's Levenberg-Marquardt,
+    :func:`exdyn_jax.levenberg_marquardt.least_squares`), so masses, distances,
     inertias, friction and soil constants stay positive. Undetermined base
     parameters (NaN) are left out.
 
@@ -383,8 +385,6 @@ def _nearest_physical_solve(machine: Machine, Bj, target, scale, z0, k_p, prior_
     each small step compiles on its own: seconds beside a background
     compilation). Returns the physical values ``p``, the machine with them,
     and its base parameters ``Bj theta``."""
-    import optimistix as optx
-
     from identification.equation_error import machine_with_physical, to_physical
 
     idx = jnp.asarray(free, dtype=int)
@@ -396,8 +396,8 @@ def _nearest_physical_solve(machine: Machine, Bj, target, scale, z0, k_p, prior_
         z = z0.at[idx].set(zf)
         return jnp.concatenate([(Bj @ theta_of(z) - target) / scale, prior_rel * (zf - z0[idx])])
 
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), z0[idx], max_steps=max_steps, throw=False)
-    z = z0.at[idx].set(sol.value)
+    sol = least_squares(residual, z0[idx], None, LMOptions(max_steps=max_steps, rtol=1e-12, atol=1e-12))
+    z = z0.at[idx].set(sol.x)
     p = to_physical(z)
     return p, machine_with_physical(machine, p), Bj @ theta_of(z)
 
@@ -540,7 +540,7 @@ def identify(
             (default), whichever of the two has the lower cost at the start.
             The prior stays centred on ``machine`` and ``soil`` either way.
         optimizer: the equation-error fit's optimiser (one of
-            :data:`EQUATION_OPTIMIZERS`): ``"lm"`` (default), optimistix's
+            :data:`EQUATION_OPTIMIZERS`): ``"lm"`` (default), the project's
             Levenberg-Marquardt; ``"lbfgs"``, optax's L-BFGS; ``"adam"``
             (acceleration form only). Unused by the other methods.
         steps: iteration limit of the equation-error fit (default: the
