@@ -34,13 +34,13 @@ angles)::
     L(z) = [ sum r^2 + prior_weight * sum_p ((z_p - z0_p) / s_p)^2 ] / (2 M)
 
 (M = 3 N equations). It is a nonlinear least-squares problem in ``z``, and
-by default the project's Levenberg-Marquardt solves it (``method="lm"``:
-:func:`exdyn_jax.levenberg_marquardt.least_squares` on the stacked residual,
-exact Jacobians by forward mode, one compiled call). Gradient descent with
-optax is there as a user option (``"lbfgs"``, ``optax.lbfgs`` with its zoom
-line search, or ``"adam"``), in one jit-compiled loop (``lax.while_loop`` or
-``lax.scan``); Levenberg-Marquardt needs far fewer steps for the same loss
-(see ``docs/identification-ls.md``).
+by default optimistix's Levenberg-Marquardt solves it (``method="lm"``:
+``optimistix.least_squares`` on the stacked residual, exact Jacobians by
+forward mode, one compiled call). Gradient descent with optax is there too
+(``"lbfgs"``, ``optax.lbfgs`` with its zoom line search, or ``"adam"``), in one
+jit-compiled loop (``lax.while_loop`` or ``lax.scan``). On the 60 s benchmark
+logs the two reach the same loss to the last digit; Levenberg-Marquardt in
+29-41 steps, where L-BFGS used all its 1000 (see ``docs/identification-ls.md``).
 
 Uncertainty: the Gauss-Newton approximation at the optimum. ``J`` = ``jax.jacfwd``
 of the stacked residual (data rows, then the prior rows
@@ -82,10 +82,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import optimistix as optx
 
 from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.dynamics import inverse_dynamics
-from exdyn_jax.levenberg_marquardt import LMOptions, least_squares
 from exdyn_jax.kinematics import tip_position, tip_velocity
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
@@ -127,7 +127,7 @@ GROUPS = {
 METHODS = ("lm", "lbfgs", "adam")
 _DEFAULT_STEPS = {"lm": 200, "lbfgs": 1000, "adam": 3000}
 _DEFAULT_LEARNING_RATE = {"lm": None, "lbfgs": None, "adam": 1e-2}
-# lm: the solver's relative and absolute step and cost tolerances; lbfgs: the
+# lm: optimistix's relative and absolute step and cost tolerances; lbfgs: the
 # largest gradient entry of the loss
 _DEFAULT_TOL = {"lm": 1e-8, "lbfgs": 1e-13, "adam": None}
 # A fitted parameter whose squared loading on the undetermined directions
@@ -545,22 +545,22 @@ def _lbfgs_advance(problem, carry, limit, tol, *, steps: int, learning_rate, mem
 @functools.partial(jax.jit, static_argnames=("residual", "steps", "tol"))
 def solve_levenberg_marquardt(problem, z_init, *, residual, steps: int = 200, tol: float = 1e-8):
     """Minimise half the squared norm of ``residual(problem, z)`` from ``z_init``
-    (``(k,)``) by the project's Levenberg-Marquardt
-    (:func:`exdyn_jax.levenberg_marquardt.least_squares`: exact Jacobians by
-    forward mode, its default rules) in one compiled call.
+    (``(k,)``) by ``optimistix.LevenbergMarquardt`` (exact Jacobians by forward
+    mode) in one compiled call.
 
     ``residual``: e.g. :func:`stacked_residual` with an :class:`EquationProblem`
     or :func:`rows_residual` with a :class:`RowsProblem` (static: a function).
-    ``tol``: the solver's ``rtol`` and ``atol`` (a taken step that changes
-    every entry of ``z`` and the cost by at most ``atol + rtol |.|`` ends the
-    run). Returns ``(z, steps taken, converged)``, the last two as arrays."""
-    sol = least_squares(lambda z, pr: residual(pr, z), z_init, problem, LMOptions(max_steps=steps, rtol=tol, atol=tol))
-    return sol.x, sol.steps, sol.converged
+    ``tol``: optimistix's ``rtol`` and ``atol`` (a step that changes ``z`` and
+    the cost by at most ``atol + rtol |.|`` ends the run). Returns ``(z,
+    steps taken, converged)``, the last two as arrays."""
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+    sol = optx.least_squares(lambda z, pr: residual(pr, z), solver, z_init, args=problem, max_steps=steps, throw=False)
+    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
 def _run_lm(problem, z_init, tol, *, steps: int, residual, loss, progress: ProgressFn | None = None,
             stage: str = "Levenberg-Marquardt"):
-    """:func:`solve_levenberg_marquardt` on ``residual(problem, z)`` from ``z_init``.
+    """``optimistix.LevenbergMarquardt`` on ``residual(problem, z)`` from ``z_init``.
 
     One compiled call (no host callback inside it, so the persistent
     compilation cache keeps it); ``progress`` gets a report before it and one
@@ -652,7 +652,7 @@ class EquationFitResult:
         soils: ``(G,)`` tuple of fitted soils, one per dig (geometry as
             given), or ``None``.
         converged: the optimiser's own stopping test held before its step
-            limit (``"lm"``: the solver's step and cost tolerances;
+            limit (``"lm"``: optimistix's step and cost tolerances;
             ``"lbfgs"``: the gradient tolerance); ``None`` for Adam, which
             runs all its steps.
     """
@@ -808,7 +808,7 @@ def fit_equation_error(
         learning_rate: Adam's step (default 1e-2, in the log-parameters);
             L-BFGS: None uses the zoom line search's step (default); unused
             by ``"lm"``.
-        method: ``"lm"`` (default: the project's Levenberg-Marquardt on the
+        method: ``"lm"`` (default: ``optimistix.LevenbergMarquardt`` on the
             stacked residual, stops when a step changes ``z`` and the cost by
             at most ``tol`` relative and absolute), ``"lbfgs"``
             (``optax.lbfgs``, stops when the largest gradient entry of the loss
@@ -1114,7 +1114,7 @@ def fit_equation_error_rows(
 
     Minimises ``||w (y - Y theta(z))||^2`` plus the priors over the fitted
     entries of ``z`` (the log-parametrised physical constants of the module
-    docstring) by Levenberg-Marquardt or ``optax.lbfgs``, on the
+    docstring) by Levenberg-Marquardt (optimistix) or ``optax.lbfgs``, on the
     compressed problem of
     :class:`RowsProblem`; the Gauss-Newton statistics are those of the full
     set of equations (``sigma^2 = ||w r||^2 / (M - rank)``).
