@@ -7,6 +7,7 @@ __all__ = [
     "GAIN_CHOICES",
     "PAPER_MSE",
     "JOINT_NAMES",
+    "RAMS",
 ]
 
 
@@ -20,3 +21,7 @@ PAPER_MSE = 8.095e-4
 
 #: The digging model's joints, in order (theta2, theta3, theta4).
 JOINT_NAMES = ("boom", "arm", "bucket")
+
+#: The hydraulic rams, in the order of the joints they drive (boom, arm and
+#: bucket cylinders): the names of every per-ram output and figure.
+RAMS = ("boom", "arm", "bucket")

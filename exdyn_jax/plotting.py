@@ -19,11 +19,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from exdyn_jax._io import atomic_write_bytes
+from exdyn_jax.names import RAMS
 
 __all__ = ["DPI", "figure_png", "new_figure", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
 
 DPI = 120
-RAMS = ("boom", "arm", "bucket")
 JOINTS = (r"$\theta_2$ (boom)", r"$\theta_3$ (arm)", r"$\theta_4$ (bucket)")
 
 

@@ -50,6 +50,7 @@ import numpy as np
 
 from exdyn_jax._io import atomic_write_text
 from exdyn_jax.messages import shown
+from exdyn_jax.names import RAMS
 
 __all__ = [
     "FORMAT_NAME",
@@ -70,7 +71,6 @@ FORMAT_VERSION = 1
 #: Return (tank) pressure of the low-pressure chamber in synthetic records, Pa.
 RETURN_PRESSURE = 0.5e6
 
-RAMS = ("boom", "arm", "bucket")
 COLS_T = ("t",)
 COLS_Q = ("theta2", "theta3", "theta4")
 COLS_QD = ("theta2_dot", "theta3_dot", "theta4_dot")

@@ -34,6 +34,7 @@ from scipy import stats as _stats
 
 from exdyn_jax.plotting import DPI, save_figure
 from exdyn_jax.plotting import new_figure as _new_figure
+from exdyn_jax.names import RAMS
 from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES
 
@@ -50,7 +51,6 @@ __all__ = [
     "summarize",
 ]
 
-RAMS = ("boom", "arm", "bucket")
 #: numeric outputs of a dig (SI) that get statistics
 OUTPUTS = (
     "mse", "rms", "max_edge_error_x", "max_edge_error_z",
