@@ -53,6 +53,8 @@ _SOURCES = {
     "Scenario": "exdyn_jax.scenario",
     "paper_scenario": "exdyn_jax.scenario",
     "run_scenario": "exdyn_jax.scenario",
+    "vary": "exdyn_jax.variation",
+    "simulate_varied": "exdyn_jax.variation",
     "soil_force": "exdyn_jax.soil",
     "tip_force": "exdyn_jax.soil",
     "Machine": "exdyn_jax.machine",
@@ -104,6 +106,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from exdyn_jax._pytree import replace  # noqa: F401
     from exdyn_jax.simulation import SimResult, SimSummary, rollout, simulate, simulate_batch  # noqa: F401
     from exdyn_jax.scenario import Scenario, paper_scenario, run_scenario  # noqa: F401
+    from exdyn_jax.variation import simulate_varied, vary  # noqa: F401
     from exdyn_jax.machine import Machine, MachineError, koivo1996, koivo1996_centroidal, load_machine, save_machine, validate_machine  # noqa: F401
     from exdyn_jax.kinematics import ReachError, inverse_kinematics, tip_jacobian, tip_position  # noqa: F401
     from exdyn_jax.dynamics import bias_forces, coriolis_torques, energies, forward_dynamics, friction_torques, gravity_torques, inverse_dynamics, mass_matrix  # noqa: F401

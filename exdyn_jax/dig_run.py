@@ -109,24 +109,15 @@ def float64(enabled: bool = True):
 
 
 def cast_scenario(scenario, dtype):
-    """Every floating leaf of the scenario's pytrees cast to ``dtype``."""
+    """Every floating leaf of the scenario cast to ``dtype`` (the scenario is one
+    pytree: integer and bool leaves and the static run options are kept)."""
     import jax
     import numpy as np
 
-    def cast(tree):
-        if tree is None:
-            return None
-        return jax.tree_util.tree_map(lambda x: np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else x, tree)
+    def cast(x):
+        return np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else x
 
-    return dataclasses.replace(
-        scenario,
-        machine=cast(scenario.machine),
-        soil=cast(scenario.soil),
-        contact=cast(scenario.contact),
-        plan=cast(scenario.plan),
-        controller=cast(scenario.controller),
-        path=cast(scenario.path),
-    )
+    return jax.tree_util.tree_map(cast, scenario)
 
 
 def default_dig(machine, soil, *, path=None, rate: float = 1000.0, substeps: int = 1, duration: float | None = None,

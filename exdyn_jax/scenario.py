@@ -1,5 +1,11 @@
 """Scenarios: a machine, a soil, a dig plan and a controller, run as one.
 
+A :class:`Scenario` is the one description of a dig that ``exdyn dig``,
+``exdyn montecarlo`` (its base scenario) and the tuner's step experiments
+share. It is a pytree: :func:`exdyn_jax.vary.vary` turns it into a batch by
+tree paths (``"soil.phi"``, ``"controller.gains.kp"``) for
+:func:`exdyn_jax.simulation.simulate_batch`.
+
 :func:`paper_scenario` is the paper's experiment: machine ``koivo1996``, soil
 ``silty_clay_1996``, +10 % mass offset in the primary controller, the planned
 dig of :func:`exdyn_jax.reference.default_dig_plan`, control at 1 kHz with RK4
@@ -9,50 +15,72 @@ at 1 ms. :func:`run_scenario` plans the reference, simulates and returns both;
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Any
 
 import jax
 import numpy as np
 
+from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
 from exdyn_jax.machine import Machine, koivo1996
-from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE
+from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE, RAMS
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
 from exdyn_jax.simulation import SimResult, simulate
-from exdyn_jax.soil import AlekseevaSoil, SoilContact, silty_clay_1996
+from exdyn_jax.soil import SoilContact, silty_clay_1996
+
+__all__ = ["Scenario", "drag_pose", "named_gains", "paper_scenario", "plan_reference", "run_scenario", "summarize"]
 
 
-
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Scenario:
-    """Everything one closed-loop dig needs.
+    """Everything one closed-loop dig needs, as one pytree.
+
+    Its numbers are leaves (``jit``, ``vmap`` and ``grad`` see through it, and
+    :func:`exdyn_jax.vary.vary` batches any of them by its tree path); the run
+    options that fix the shape of the computation are static.
 
     Attributes:
         machine: the true plant.
-        soil: Alekseeva soil, or ``None`` for free air.
+        soil: the soil pytree (Alekseeva, FEE, Zelenin or mixed), or ``None``
+            for free air.
         contact: ground line and contact settings.
         plan: the dig plan (used unless ``path`` is given).
         controller: gains, mass offset, sensor noise, delay.
         path: an explicit Cartesian path (waypoints or CSV) replacing the plan.
-        rate: controller rate, Hz.
-        substeps: RK4 steps per control period.
-        duration: simulated time, s (default: the path's duration).
+        controller_soil: the soil model the controller plans its desired load
+            with, or ``None`` to give it the true soil.
+        rate: static; controller rate, Hz.
+        substeps: static; RK4 steps per control period.
+        duration: static; simulated time, s (default: the path's duration).
     """
 
     machine: Machine
-    soil: AlekseevaSoil | None
+    soil: Any
     contact: SoilContact
     plan: DigPlan
     controller: Controller
     path: PiecewisePath | None = None
-    rate: float = 1000.0
-    substeps: int = 1
-    duration: float | None = None
+    controller_soil: Any = None
+    rate: float = static_field(default=1000.0)
+    substeps: int = static_field(default=1)
+    duration: float | None = static_field(default=None)
 
     def reference_path(self) -> PiecewisePath:
+        """The Cartesian path the dig follows: ``path``, or the plan's."""
         return self.path if self.path is not None else dig_path(validate_plan(self.plan))
+
+    def dig_duration(self) -> float:
+        """Simulated time, s: ``duration``, or the reference path's."""
+        if self.duration is not None:
+            return float(self.duration)
+        breaks = np.asarray(self.reference_path().breaks)
+        return float(breaks[-1] - breaks[0])
+
+    @property
+    def steps(self) -> int:
+        """Controller steps of one dig."""
+        return int(round(self.dig_duration() * self.rate)) + 1
 
 
 def named_gains(name: str, machine: Machine, q_operating=None) -> Gains:
@@ -80,7 +108,8 @@ def paper_scenario(gains: str | Gains = "paper-acceleration", *, mass_offset: fl
     if isinstance(gains, str):
         q_op = drag_pose(machine, plan)
         gains = named_gains(gains, machine, q_op)
-    return Scenario(machine, soil, contact, plan, Controller(gains=gains, mass_offset=mass_offset))
+    return Scenario(machine=machine, soil=soil, contact=contact, plan=plan,
+                    controller=Controller(gains=gains, mass_offset=mass_offset))
 
 
 def drag_pose(machine: Machine, plan: DigPlan):
@@ -110,7 +139,8 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
     s = scenario
 
     def go():
-        out = simulate(s.machine, s.soil, s.contact, s.controller, ref, key=key, substeps=s.substeps, record=record)
+        out = simulate(s.machine, s.soil, s.contact, s.controller, ref, nominal_soil=s.controller_soil, key=key,
+                       substeps=s.substeps, record=record)
         return jax.block_until_ready(out)
 
     t0 = time.perf_counter()
@@ -126,7 +156,6 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
     s = result.summary
     m = scenario.machine
     f = lambda x: np.asarray(x, dtype=float).tolist()  # noqa: E731
-    rams = ("boom", "arm", "bucket")
     peak = np.asarray(s.peak_ram_force)
     return {
         "tracking": {
@@ -146,7 +175,7 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
                 "pull_limit_N": float(np.asarray(m.rams.force_pull)[i]),
                 "saturation_time_s": float(np.asarray(s.saturation_time)[i]),
             }
-            for i, r in enumerate(rams)
+            for i, r in enumerate(RAMS)
         },
         "bucket_fill": float(s.fill),
         "dig_time_s": float(s.dig_time),

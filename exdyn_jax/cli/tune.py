@@ -258,7 +258,7 @@ def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
     con = SoilContact(ground_height=plan.ground_height) if contact is None else contact
     out, ref = {}, None
     for name, g in gains.items():
-        scenario = Scenario(machine, soil, con, plan, Controller(gains=g, mass_offset=0.1))
+        scenario = Scenario(machine=machine, soil=soil, contact=con, plan=plan, controller=Controller(gains=g, mass_offset=0.1))
         ref = plan_reference(scenario) if ref is None else ref  # the same path for every set of gains
         result = simulate(machine, soil, con, scenario.controller, ref)
         summary = summarize(scenario, jax.device_get(result))
