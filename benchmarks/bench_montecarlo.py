@@ -73,15 +73,16 @@ def main(argv=None):
     from exdyn_jax.reference import Reference
     from exdyn_jax.scenario import paper_scenario, plan_reference
     from exdyn_jax.soil_classes import SOIL_PROPERTIES
-    from montecarlo.engine import DigBase, DigBatch
+    from exdyn_jax import replace
+    from montecarlo.engine import DigBatch
     from montecarlo.host import cpu_line
 
     scen = paper_scenario("paper-acceleration")
     devices = jax.local_devices()
     dev = devices[0]
     steps = int(round(args.duration * scen.rate)) + 1
-    base = DigBase(scen.machine, scen.plan, scen.contact, scen.controller, controller_soil=scen.soil,
-                   rate=scen.rate, duration=args.duration, soil_defaults=dict(k_p=1.0005, mu=0.1, N=1.0))
+    base = replace(scen, controller_soil=scen.soil, duration=args.duration)
+    soil_defaults = dict(k_p=1.0005, mu=0.1, N=1.0)
     print(cpu_line())
     print(f"xla_flags={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"device={dev.platform}:{dev.device_kind} x {len(devices)}  steps/dig={steps} (1 ms, RK4, Alekseeva soil, rams, "
@@ -108,7 +109,8 @@ def main(argv=None):
                 compile_s[plan] = 0.0
                 if key not in compiled_for:
                     t0 = time.perf_counter()
-                    compiled_for[key] = DigBatch(base, names[plan], ("alekseeva",), np.dtype(dtype), devices, block=size)
+                    compiled_for[key] = DigBatch(base, names[plan], ("alekseeva",), np.dtype(dtype), devices, block=size,
+                                                   soil_defaults=soil_defaults)
                     compiled_for[key].compile()
                     compile_s[plan] = time.perf_counter() - t0
                 fns[plan] = compiled_for[key]

@@ -1,9 +1,12 @@
 """The batch engine: many closed-loop digs over sampled conditions.
 
 One dig of the batch is :func:`exdyn_jax.simulation.simulate` (summary only) on
-a scenario built from a base scenario (:class:`DigBase`) and one row of sampled
-parameters (:class:`montecarlo.spec.Samples`). The batch function maps that over
-the rows with ``vmap`` and is compiled for one shape only: ``block`` rows; a
+a base :class:`~exdyn_jax.scenario.Scenario` with one row of sampled parameters
+(:class:`montecarlo.spec.Samples`) put in by :func:`exdyn_jax.variation.vary`:
+each sampled name goes to the tree paths of :data:`PARAMETER_PATHS` (the soil
+properties to the soil's fields of that name), so only the sampled leaves carry
+the batch axis. The batch function runs the rows together
+(:func:`~exdyn_jax.simulation.simulate_batch`) and is compiled for one shape only: ``block`` rows; a
 call gives each local device its ``block`` rows and runs the same program on
 all of them at once. :func:`montecarlo.runner.run_montecarlo` runs a whole Monte-Carlo in
 calls of that shape and writes each finished chunk at once
@@ -35,26 +38,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.pytree import replace
-from exdyn_jax.controller import Controller
 from exdyn_jax.machine import Machine
-from exdyn_jax.reference import (
-    DigPlan,
-    PathReference,
-    PiecewisePath,
-    Reference,
-    dig_path,
-    path_reference,
-    reference_outside,
-    sample_reference,
-)
-from exdyn_jax.simulation import simulate_batch
-from exdyn_jax.soil import SOIL_MODELS, MixedSoil, SoilContact
-from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
+from exdyn_jax.names import RAMS
+from exdyn_jax.reference import Reference, dig_path, reference_outside, sample_reference
+from exdyn_jax.scenario import Scenario
+from exdyn_jax.soil import SOIL_MODELS
+from exdyn_jax.soil_classes import SOIL_CLASSES, SOIL_PROPERTIES, make_soil
+from exdyn_jax.variation import leaf_paths, scale, simulate_varied, vary
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
 from montecarlo.spec import NON_SOIL_PARAMETERS, SOIL_QUANTITIES
 
-RAMS = ("boom", "arm", "bucket")
 # columns of the per-sample results, after the sample index, class, model and the sampled values
 OUTPUTS = (
     "mse", "rms", "max_edge_error_x", "max_edge_error_z",
@@ -67,50 +60,28 @@ OUTPUTS = (
 FLAGS = ("diverged", "saturated", "unreachable", "failed")
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
+#: where each sampled non-soil parameter goes in the scenario: ``(form, tree
+#: paths)``, the form ``"set"`` (the sample is the value) or ``"scale"`` (the
+#: sample multiplies the base value). A derived quantity goes to every leaf it
+#: sets: the cut depth is the plan's and the soil slice's thickness ``h``, the
+#: ground height the plan's and the contact's, the mass scale scales the link
+#: masses and their inertias alike. ``soil.NAME`` stands for every field
+#: ``NAME`` of the soil (each member's, for a mixed soil); the soil properties
+#: themselves go to ``soil.PROPERTY``.
+PARAMETER_PATHS = {
+    "cut_depth": ("set", ("plan.cut_depth", "soil.h")),
+    "ground_height": ("set", ("plan.ground_height", "contact.ground_height")),
+    "mass_offset": ("set", ("controller.mass_offset",)),
+    "kp_scale": ("scale", ("controller.gains.kp",)),
+    "kd_scale": ("scale", ("controller.gains.kd",)),
+    "kf": ("set", ("controller.gains.kf",)),
+    "mass_scale": ("scale", tuple(f"machine.links.{f}" for f in ("mass", "inertia_xx", "inertia_yy", "inertia_zz"))),
+}
 #: rows per device of every compiled call: a multiple of the widest vector loop
 #: (so no row falls in a remainder loop), large enough that the batched step's
 #: fixed cost per control period is spread over many samples, and small enough
 #: that the default run (1000 digs) on a two-core host fills one call
 DEFAULT_BLOCK = 512
-
-
-@dataclasses.dataclass(frozen=True)
-class DigBase:
-    """The base scenario every sample varies.
-
-    Attributes:
-        machine: the true plant (its masses scaled per sample by ``mass_scale``).
-        plan: the dig plan; ``cut_depth`` and ``ground_height`` are replaced per
-            sample when sampled. Its ``cut_width`` and ``fill_volume`` are the
-            soil's ``b`` and ``V_b``.
-        contact: contact settings (smooth mode); ``ground_height`` follows the plan.
-        controller: gains and mass offset (``kp_scale``, ``kd_scale``, ``kf``,
-            ``mass_offset`` replace them per sample when sampled).
-        controller_soil: the soil model the controller plans its desired load
-            with (a fixed soil: the controller does not know the sampled soil),
-            or ``None`` to give it the true soil of each sample.
-        rate: controller rate, Hz (the control period is the step of RK4 times
-            ``substeps``).
-        duration: simulated time, s.
-        substeps: RK4 steps per control period.
-        soil_defaults: keyword arguments of :func:`exdyn_jax.soil_classes.make_soil`
-            other than the geometry (``k_p``, ``mu``, ``rake`` ...).
-    """
-
-    machine: Machine
-    plan: DigPlan
-    contact: SoilContact
-    controller: Controller
-    controller_soil: Any = None
-    rate: float = 1000.0
-    duration: float = 5.0
-    substeps: int = 1
-    soil_defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-
-    @property
-    def steps(self) -> int:
-        """Controller steps of one dig."""
-        return int(round(self.duration * self.rate)) + 1
 
 
 def cast_tree(tree, dtype):
@@ -139,9 +110,16 @@ class DigBatch:
     only used when more than one model form is sampled).
 
     Args:
-        base: :class:`DigBase`.
+        base: the :class:`~exdyn_jax.scenario.Scenario` every sample varies: its
+            machine, plan (``cut_width`` and ``fill_volume`` are the soil's ``b``
+            and ``V_b``), contact (smooth mode), controller, ``controller_soil``
+            (the soil model the controller plans its desired load with: a fixed
+            soil, as the controller does not know the sampled one; ``None``
+            gives it each sample's true soil), rate, substeps and duration
+            (default: the plan's). Its ``soil`` is not used: each sample's soil
+            is built from its sampled properties.
         names: the sampled names (``montecarlo.spec``'s soil quantities and any of
-            its ``NON_SOIL_PARAMETERS``).
+            its ``NON_SOIL_PARAMETERS``; where each goes: :data:`PARAMETER_PATHS`).
         models: model forms present (subset of ``SOIL_MODELS``); one form is
             simulated as that model, several as a ``MixedSoil`` whose one-hot
             weights pick each sample's form.
@@ -150,9 +128,13 @@ class DigBatch:
         block: rows per device of the one compiled shape; a call takes
             ``block * len(devices)`` rows (:attr:`rows`), and :meth:`__call__`
             splits and pads any number of rows into such calls.
+        soil_defaults: keyword arguments of :func:`exdyn_jax.soil_classes.make_soil`
+            other than the geometry (``k_p``, ``mu``, ``rake`` ...), the same
+            for every sample.
     """
 
-    def __init__(self, base: DigBase, names, models, dtype=np.float64, devices=None, block: int = DEFAULT_BLOCK):
+    def __init__(self, base: Scenario, names, models, dtype=np.float64, devices=None, block: int = DEFAULT_BLOCK,
+                 soil_defaults: Mapping[str, Any] | None = None):
         unknown = [n for n in names if n not in SOIL_QUANTITIES and n not in NON_SOIL_PARAMETERS]
         if unknown:
             raise ValueError(f"unknown sampled parameter(s): {', '.join(unknown)}")
@@ -160,12 +142,10 @@ class DigBatch:
         if bad or not models:
             raise ValueError(f"model forms must be among {SOIL_MODELS}, got {list(models)}")
         self.dtype = np.dtype(dtype)
-        self.base = dataclasses.replace(
-            base,
-            **{f: cast_tree(getattr(base, f), self.dtype) for f in ("machine", "plan", "contact", "controller", "controller_soil")},
-        )
         self.names = tuple(names)
         self.models = tuple(m for m in SOIL_MODELS if m in models)
+        soil = self._template_soil(base, dict(soil_defaults or {}))
+        self.base = cast_tree(dataclasses.replace(base, soil=soil, duration=base.dig_duration()), self.dtype)
         self.devices = list(jax.local_devices() if devices is None else devices)
         if int(block) < 1:
             raise ValueError(f"block must be at least 1, got {block}")
@@ -186,97 +166,50 @@ class DigBatch:
 
     # -- one chunk (or one device's share of it) --------------------------------------
 
-    def _reference(self, plan: DigPlan) -> Reference:
+    def _template_soil(self, base: Scenario, defaults):
+        """The soil every sample varies: the model form (``"mixed"`` for several)
+        with the base geometry and ``defaults``; its properties are placeholders
+        (a class's central values) that every sample replaces."""
+        plan = base.plan
+        model = self.models[0] if len(self.models) == 1 else "mixed"
+        if model == "mixed":
+            defaults["weights"] = np.eye(len(SOIL_MODELS))[0]
+        props = next(iter(SOIL_CLASSES.values())).central()
+        return make_soil(model, props, b=plan.cut_width, h=plan.cut_depth, V_b=plan.fill_volume, **defaults)
+
+    def _reference(self, plan) -> Reference:
         b = self.base
         ref = sample_reference(b.machine, dig_path(plan), b.rate, b.duration, check=False)
         return cast_tree(ref, self.dtype)
 
-    def _soil(self, v: Mapping[str, Any], weights):
-        """The batch's soils and their ``in_axes``: only the sampled leaves carry the
-        batch axis (a batched constant would cost per-sample work in every step)."""
-        b = self.base
-        h = v["cut_depth"] if "cut_depth" in v else b.plan.cut_depth
-        model = self.models[0] if len(self.models) == 1 else "mixed"
-        kw = dict(b.soil_defaults)
-        if model == "mixed":
-            kw["weights"] = weights
-        soil = make_soil(model, {k: v[k] for k in SOIL_PROPERTIES},
-                         b=b.plan.cut_width, h=h, V_b=b.plan.fill_volume, **kw)
-        varying = set(SOIL_PROPERTIES) | {"weights"} | ({"h"} if "cut_depth" in v else set())
-
-        def split(node):
-            if isinstance(node, MixedSoil):
-                parts = {f.name: split(getattr(node, f.name)) for f in dataclasses.fields(node) if f.name != "weights"}
-                vals = {k: p[0] for k, p in parts.items()}
-                axes = {k: p[1] for k, p in parts.items()}
-                return (dataclasses.replace(node, weights=node.weights, **vals),
-                        dataclasses.replace(node, weights=0, **axes))
-            vals, axes = {}, {}
-            for f in dataclasses.fields(node):
-                if f.metadata.get("static", False):
-                    continue
-                leaf = jnp.asarray(getattr(node, f.name), self.dtype)
-                if f.name in varying:
-                    vals[f.name], axes[f.name] = leaf, 0
-                else:  # constant over the batch: one scalar
-                    vals[f.name], axes[f.name] = leaf.reshape(-1)[0], None
-            return dataclasses.replace(node, **vals), dataclasses.replace(node, **axes)
-
-        return split(soil)
+    def changes(self, v: Mapping[str, Any], weights) -> dict[str, Any]:
+        """The :func:`~exdyn_jax.variation.vary` changes of a chunk: ``{tree path:
+        values}`` for the sampled values ``v`` and the one-hot model ``weights``.
+        Only the sampled leaves are named: every other leaf stays one unbatched
+        number (a batched constant would cost per-sample work in every step)."""
+        soil = self.base.soil
+        out: dict[str, Any] = {}
+        for name in SOIL_PROPERTIES:
+            for path in leaf_paths(soil, name, "soil"):
+                out[path] = v[name]
+        if len(self.models) > 1:
+            out["soil.weights"] = weights
+        for name in self.names:
+            if name not in PARAMETER_PATHS:
+                continue
+            form, paths = PARAMETER_PATHS[name]
+            value = scale(v[name]) if form == "scale" else v[name]
+            for path in paths:
+                head, _, field = path.partition(".")
+                for p in (leaf_paths(soil, field, "soil") if head == "soil" else [path]):
+                    out[p] = value
+        return out
 
     def _batch(self, v: Mapping[str, Any], weights):
-        b = self.base
-        dt = self.dtype
-        none = lambda tree: jax.tree_util.tree_map(lambda _: None, tree)
         n = weights.shape[0]
-        plan = b.plan
-        if self.per_plan:
-            # each sample's plan as its path's coefficients, evaluated inside the time
-            # loop: a few numbers per sample instead of an (N, 17) table read every step;
-            # the breaks follow the durations, which every sample shares
-            depth = v.get("cut_depth", jnp.broadcast_to(jnp.asarray(plan.cut_depth, dt), (n,)))
-            ground = v.get("ground_height", jnp.broadcast_to(jnp.asarray(plan.ground_height, dt), (n,)))
-            coeffs = jax.vmap(lambda d, g: dig_path(replace(plan, cut_depth=d, ground_height=g)).coeffs)(depth, ground)
-            shared = path_reference(dig_path(plan), b.rate, b.duration)
-            ref = PathReference(t=jnp.asarray(shared.t, dt), path=PiecewisePath(breaks=shared.path.breaks, coeffs=coeffs))
-            ref_axes = PathReference(t=None, path=PiecewisePath(breaks=None, coeffs=0))
-            unreachable = None
-        else:
-            ref, ref_axes = self.shared_reference, None
-            unreachable = jnp.zeros((n,), bool)
-        soil, soil_axes = self._soil(v, weights)
-        contact, contact_axes = b.contact, None
-        if "ground_height" in v:
-            contact = replace(b.contact, ground_height=v["ground_height"])
-            contact_axes = replace(none(b.contact), ground_height=0)
-        machine, machine_axes = b.machine, None
-        if "mass_scale" in v:
-            s = v["mass_scale"][:, None]
-            lk = machine.links
-            links = replace(lk, mass=lk.mass * s, inertia_zz=lk.inertia_zz * s, inertia_xx=lk.inertia_xx * s,
-                            inertia_yy=lk.inertia_yy * s)
-            machine = replace(machine, links=links)
-            m_axes = none(b.machine)
-            machine_axes = replace(m_axes, links=replace(m_axes.links, mass=0, inertia_zz=0, inertia_xx=0, inertia_yy=0))
-        ctrl = b.controller
-        g = ctrl.gains
-        c_axes = none(ctrl)
-        g_axes = c_axes.gains
-        gains = g
-        if "kp_scale" in v:
-            gains, g_axes = replace(gains, kp=g.kp * v["kp_scale"][:, None]), replace(g_axes, kp=0)
-        if "kd_scale" in v:
-            gains, g_axes = replace(gains, kd=g.kd * v["kd_scale"][:, None]), replace(g_axes, kd=0)
-        if "kf" in v:
-            gains, g_axes = replace(gains, kf=jnp.broadcast_to(v["kf"][:, None], (n, 3)).astype(dt)), replace(g_axes, kf=0)
-        ctrl, c_axes = replace(ctrl, gains=gains), replace(c_axes, gains=g_axes)
-        if "mass_offset" in v:
-            ctrl, c_axes = replace(ctrl, mass_offset=v["mass_offset"]), replace(c_axes, mass_offset=0)
-        s = simulate_batch(
-            machine, soil, contact, ctrl, ref,
-            in_axes=(machine_axes, soil_axes, contact_axes, c_axes, ref_axes),
-            nominal_soil=b.controller_soil, substeps=b.substeps,
-        )
+        batched, axes = vary(self.base, self.changes(v, weights))
+        s = simulate_varied(batched, axes, reference=self.shared_reference)
+        unreachable = s.reference_outside if self.per_plan else jnp.zeros((n,), bool)
         out = {
             "mse": s.mse, "rms": s.rms,
             "max_edge_error_x": s.max_tip_error[:, 0], "max_edge_error_z": s.max_tip_error[:, 1],
@@ -289,8 +222,6 @@ class DigBatch:
             out[f"saturation_time_{r}"] = s.saturation_time[:, i]
         out["diverged"] = s.diverged
         out["saturated"] = jnp.any(s.saturation_time > 0, axis=-1)
-        if unreachable is None:
-            unreachable = s.reference_outside
         out["unreachable"] = unreachable
         out["failed"] = s.diverged | unreachable
         return out
@@ -362,4 +293,4 @@ def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
 
 
-__all__ = ["DEFAULT_BLOCK", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "RAMS", "DigBase", "DigBatch", "cast_tree", "padded", "reference_flags"]
+__all__ = ["DEFAULT_BLOCK", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "PARAMETER_PATHS", "RAMS", "DigBatch", "cast_tree", "padded", "reference_flags"]

@@ -29,7 +29,8 @@ import numpy as np
 
 from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
-from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBase, DigBatch, padded
+from exdyn_jax.scenario import Scenario
+from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBatch, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
 
 VERSION = 2  # 2: the compiled block is part of a run's identity
@@ -145,7 +146,7 @@ def _resumed_format(there: str, requested: str | None, resolved: str, out: Path)
 
 
 def run_montecarlo(
-    base: DigBase,
+    base: Scenario,
     spec: MonteCarloSpec,
     n: int,
     out: str | Path,
@@ -166,7 +167,8 @@ def run_montecarlo(
     """Run ``n`` sampled digs, write them to ``out`` chunk by chunk, and summarise them.
 
     Args:
-        base: the base scenario (:class:`montecarlo.engine.DigBase`).
+        base: the base scenario (:class:`exdyn_jax.scenario.Scenario`; see
+            :class:`montecarlo.engine.DigBatch` for what each part means there).
         spec: what to sample (:class:`montecarlo.spec.MonteCarloSpec`).
         n: number of samples.
         out: run folder (created).

@@ -501,15 +501,16 @@ def test_every_row_of_a_call_computes_the_same_bits():
     from exdyn_jax.reference import default_dig_plan
     from exdyn_jax.scenario import named_gains
     from exdyn_jax.soil import SoilContact, silty_clay_1996
-    from montecarlo.engine import DEFAULT_BLOCK, DigBase, DigBatch
+    from exdyn_jax.scenario import Scenario
+    from montecarlo.engine import DEFAULT_BLOCK, DigBatch
     from montecarlo.spec import default_spec_path, draw_samples, load_spec
 
     import jax
 
     machine, plan = koivo1996(), default_dig_plan()
-    base = DigBase(machine, plan, SoilContact(ground_height=plan.ground_height),
-                   Controller(gains=named_gains("paper-acceleration", machine), mass_offset=0.1),
-                   controller_soil=silty_clay_1996(), duration=0.2)
+    base = Scenario(machine=machine, soil=None, contact=SoilContact(ground_height=plan.ground_height), plan=plan,
+                    controller=Controller(gains=named_gains("paper-acceleration", machine), mass_offset=0.1),
+                    controller_soil=silty_clay_1996(), duration=0.2)
     samples = draw_samples(load_spec(default_spec_path()), DEFAULT_BLOCK, seed=11)  # the shipped spec: plans per sample
     batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64, devices=jax.local_devices()[:1])
     assert batch.rows == DEFAULT_BLOCK
@@ -639,13 +640,14 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
     from exdyn_jax.simulation import simulate
     from exdyn_jax.soil import SoilContact, silty_clay_1996
     from exdyn_jax.soil_classes import SOIL_PROPERTIES, make_soil
-    from montecarlo.engine import DigBase, DigBatch
+    from exdyn_jax.scenario import Scenario
+    from montecarlo.engine import DigBatch
     from montecarlo.spec import draw_samples, load_spec
 
     machine, plan = koivo1996(), default_dig_plan()
     gains = named_gains("paper-acceleration", machine)
-    base = DigBase(machine, plan, SoilContact(ground_height=plan.ground_height), Controller(gains=gains, mass_offset=0.1),
-                   controller_soil=silty_clay_1996(), duration=1.6)
+    base = Scenario(machine=machine, soil=None, contact=SoilContact(ground_height=plan.ground_height), plan=plan,
+                    controller=Controller(gains=gains, mass_offset=0.1), controller_soil=silty_clay_1996(), duration=1.6)
     samples = draw_samples(load_spec(spec_file), 4, seed=5)
     batch = DigBatch(base, tuple(samples.values), sorted(set(samples.model)), np.float64, block=8)
     got = batch(samples.values, samples.model)

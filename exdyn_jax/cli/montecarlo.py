@@ -129,7 +129,7 @@ def _prepare(args):
     )
     from exdyn_jax.soil import SoilContact
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
-    from montecarlo.engine import DigBase
+    from exdyn_jax.scenario import Scenario
     from montecarlo.spec import SpecError, default_spec_path, load_spec
 
     out = Path(args.out)
@@ -173,8 +173,9 @@ def _prepare(args):
         controller_soil = load_option_file(cs, "--controller-soil", load_soil, ConfigError,
                                            f" (and not 'true' or a preset: {', '.join(PRESET_NAMES)})").soil
 
-    base = DigBase(
+    base = Scenario(
         machine=machine,
+        soil=None,  # each sample's soil is built from its draws
         plan=plan,
         contact=SoilContact(ground_height=plan.ground_height),
         controller=Controller(gains=gains, mass_offset=np.float64(mass_offset)),
