@@ -160,6 +160,28 @@ def test_experiments_start_at_rest_and_end_at_the_final_value():
     assert np.max(np.abs(q - q[:, :1])) < 1e-9
 
 
+def test_scenario_steps_run_the_scenarios_parts():
+    """The step experiments of a dig scenario: poses along its plan's drag, run on
+    its machine, soil, contact and gains; the same responses as simulate_steps
+    given those parts."""
+    from exdyn_jax import replace
+    from exdyn_jax.scenario import paper_scenario
+    from tuning.experiments import nominal_experiments, scenario_experiments, scenario_steps, step_contact
+
+    scen = paper_scenario("second-order")
+    ex = scenario_experiments(scen, robust=False)
+    want_ex = nominal_experiments(scen.machine, scen.plan)
+    np.testing.assert_array_equal(ex.q_operating, want_ex.q_operating)
+    assert ex.labels == want_ex.labels
+    got = scenario_steps(scen, ex, duration=0.05)
+    want = simulate_steps(scen.machine, scen.soil, scen.controller.gains, ex, contact=scen.contact, duration=0.05)
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert step_contact(scen.contact).payload
+    with pytest.raises(ExperimentError, match="need a soil"):
+        scenario_steps(replace(scen, soil=None), ex)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("space", ["acceleration", "torque"])
 @pytest.mark.parametrize("settling, payload", [(0.1, 20.0), (0.5, 300.0)])

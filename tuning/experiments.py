@@ -16,7 +16,11 @@ measured against the final value: the equilibrium of the stepped reference.
 
 A :class:`StepExperiments` holds ``E`` experiments as arrays with a leading axis
 ``E`` (a pytree: vmap and differentiate through it); :func:`simulate_steps`
-runs them all at once for one set of gains.
+runs them all at once for one set of gains. What the experiments share is a
+dig's :class:`~exdyn_jax.scenario.Scenario`: :func:`scenario_experiments`
+places the set along the drag of a scenario's plan, and
+:func:`scenario_steps` runs it on the scenario's machine, soil, contact,
+controller gains, rate and substeps.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from exdyn_jax.kinematics import inverse_kinematics, tip_position
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
+from exdyn_jax.scenario import Scenario
 from exdyn_jax.simulation import simulate
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
 from exdyn_jax.step_response import joint_index
@@ -420,6 +425,26 @@ def simulate_steps(
     return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
 
 
+def scenario_steps(scenario: Scenario, experiments: StepExperiments, *, duration: float = 0.3) -> StepResponses:
+    """:func:`simulate_steps` on a scenario: its machine, soil, contact (with the
+    payload switched on, :func:`step_contact`), controller gains, rate and
+    substeps, ``duration`` s per step. Each experiment's own mass offset
+    replaces the controller's; the scenario's plan only places the poses
+    (:func:`scenario_experiments`)."""
+    if scenario.soil is None:
+        raise ExperimentError("scenario: the step experiments need a soil (the engaged bucket and the payload); got None")
+    return simulate_steps(scenario.machine, scenario.soil, scenario.controller.gains, experiments, contact=scenario.contact,
+                          duration=duration, rate=scenario.rate, substeps=scenario.substeps)
+
+
+def scenario_experiments(scenario: Scenario, *, robust: bool = True, **options) -> StepExperiments:
+    """The step experiments of a scenario: :func:`robust_experiments` (or, with
+    ``robust=False``, :func:`nominal_experiments`) of its machine along the drag
+    of its plan; ``options`` go to that function."""
+    make = robust_experiments if robust else nominal_experiments
+    return make(scenario.machine, scenario.plan, **options)
+
+
 __all__ = [
     "DEFAULT_STEP_SIZES",
     "JOINT_NAMES",
@@ -431,6 +456,8 @@ __all__ = [
     "make_experiments",
     "nominal_experiments",
     "robust_experiments",
+    "scenario_experiments",
+    "scenario_steps",
     "simulate_steps",
     "step_contact",
 ]
