@@ -18,7 +18,7 @@ for a leaf of shape ``S``:
 * :func:`scale` of either form: each sample's factor on the scenario's value
   (``vary.scale`` is the same function).
 
-Floating values are cast to the leaf's dtype. Only the named leaves carry the
+Values are cast to the dtype of a floating leaf. Only the named leaves carry the
 batch axis: every other leaf stays as it is, shared by the batch, because a
 batched constant costs per-sample work in every step of the batch simulator.
 A varied dig plan gives each sample its own path, evaluated inside the time
@@ -125,7 +125,7 @@ def _batched_leaf(path: str, leaf, values):
     factor = isinstance(values, Scale)
     v = jnp.asarray(values.values if factor else values)
     dtype = getattr(leaf, "dtype", None)
-    if dtype is not None and jnp.issubdtype(dtype, jnp.floating) and jnp.issubdtype(v.dtype, jnp.floating):
+    if dtype is not None and jnp.issubdtype(dtype, jnp.floating):
         v = jnp.asarray(v, dtype)
     shape = tuple(np.shape(leaf))
     what = "factors" if factor else "values"
@@ -208,8 +208,8 @@ def leaf_paths(tree, name: str, prefix: str) -> list[str]:
 
 def batch_size(batched: Scenario, axes: Scenario) -> int | None:
     """``B``, the samples of a varied scenario (``None`` if nothing is varied)."""
-    pairs = zip(jax.tree_util.tree_leaves(axes, is_leaf=_is_none), jax.tree_util.tree_leaves(batched))
-    sizes = {int(np.shape(x)[0]) for a, x in pairs if a == 0}
+    sizes = set()
+    jax.tree_util.tree_map(lambda a, x: sizes.add(int(np.shape(x)[0])) if a == 0 else None, axes, batched, is_leaf=_is_none)
     return sizes.pop() if sizes else None
 
 

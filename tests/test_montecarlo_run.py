@@ -730,3 +730,58 @@ def test_another_block_agrees_to_the_stated_tolerance(reference_run, spec_file, 
     for k in OUTPUTS:
         if a[k].dtype.kind == "f":
             np.testing.assert_allclose(b[k], a[k], rtol=rtol, atol=0, err_msg=k)
+
+
+@pytest.mark.parametrize("models", [("alekseeva",), ("alekseeva", "fee", "zelenin")])
+def test_every_sampled_name_lands_on_its_tree_paths(models):
+    """The engine's mapping from sampled names to tree paths: every non-soil
+    parameter has one, every soil property goes to each soil field of its name
+    (each member's, in a mixed soil), and only those leaves carry the batch axis."""
+    import jax
+
+    from exdyn_jax import koivo1996
+    from exdyn_jax.controller import Controller
+    from exdyn_jax.reference import default_dig_plan
+    from exdyn_jax.scenario import Scenario, named_gains
+    from exdyn_jax.soil import SoilContact
+    from exdyn_jax.soil_classes import SOIL_PROPERTIES
+    from exdyn_jax.variation import vary
+    from montecarlo.engine import PARAMETER_PATHS, DigBatch
+    from montecarlo.spec import NON_SOIL_PARAMETERS, SOIL_QUANTITIES
+
+    assert set(PARAMETER_PATHS) == set(NON_SOIL_PARAMETERS)
+    machine, plan = koivo1996(), default_dig_plan()
+    base = Scenario(machine=machine, soil=None, contact=SoilContact(ground_height=plan.ground_height), plan=plan,
+                    controller=Controller(gains=named_gains("paper-acceleration", machine), mass_offset=0.1), duration=0.2)
+    names = (*SOIL_QUANTITIES, *NON_SOIL_PARAMETERS)
+    batch = DigBatch(base, names, models, np.float64, devices=jax.local_devices()[:1], block=2)
+    n = 2
+    v = {k: np.full(n, 0.5) for k in names}
+    weights = np.tile(np.eye(3)[0], (n, 1))
+    changes = batch.changes(v, weights)
+    batched, axes = vary(batch.base, changes)
+    members = ("alekseeva", "fee", "zelenin") if len(models) > 1 else None
+    if members:
+        assert changes["soil.weights"] is weights
+        assert {"soil.alekseeva.h", "soil.fee.h", "soil.zelenin.h", "soil.fee.phi", "soil.zelenin.blow_count"} <= set(changes)
+    else:
+        assert {"soil.h", "soil.k_s", "soil.density", "soil.eps"} <= set(changes) and "soil.phi" not in changes
+    assert {"plan.cut_depth", "plan.ground_height", "contact.ground_height", "controller.gains.kf",
+            "machine.links.inertia_yy"} <= set(changes)
+    varied = {path for path, a in _axes_paths(axes) if a == 0}
+    assert varied == set(changes)
+    # the geometry and everything not sampled stays one shared number
+    assert ("soil.fee.V_b" if members else "soil.b") not in varied
+    assert "machine.links.length" not in varied and "controller.gains.kd" in varied
+    assert all(p.startswith("soil.") for p in changes if p.rpartition(".")[2] in SOIL_PROPERTIES)
+
+
+def _axes_paths(tree, prefix=""):
+    import dataclasses
+
+    if dataclasses.is_dataclass(tree):
+        for f in dataclasses.fields(tree):
+            if not f.metadata.get("static", False):
+                yield from _axes_paths(getattr(tree, f.name), f"{prefix}.{f.name}" if prefix else f.name)
+    else:
+        yield prefix, tree

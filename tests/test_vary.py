@@ -159,6 +159,7 @@ def test_batch_equals_a_loop_in_free_air(base):
         "machine.links.mass": np.asarray(free.machine.links.mass) * np.array([[1.0], [1.05]]),
         "controller.mass_offset": np.array([0.1, 0.0]),
     })
+    assert batch_size(batched, axes) == 2
     got = simulate_varied(batched, axes, fusion_barrier=False)
     assert got.mse.shape == (2,)
     for i, want in enumerate(_loop(batched, axes, 2)):
