@@ -161,7 +161,7 @@ def test_batch_equals_a_loop_in_free_air(base):
         "controller.mass_offset": np.array([0.1, 0.0]),
     })
     assert batch_size(batched, axes) == 2
-    got = simulate_varied(batched, axes, fusion_barrier=False)
+    got = simulate_varied(batched, axes, options=SimOptions.batch(fusion_barriers="off"))
     assert got.mse.shape == (2,)
     for i, want in enumerate(_loop(batched, axes, 2)):
         _assert_same(got, want, i)
@@ -176,7 +176,7 @@ def test_batch_equals_a_loop_in_soil_with_per_sample_plans(base):
         "plan.cut_depth": np.array([0.5, 0.4]),
         "soil.h": np.array([0.5, 0.4]),
     })
-    got = simulate_varied(batched, axes, fusion_barrier=False)
+    got = simulate_varied(batched, axes, options=SimOptions.batch(fusion_barriers="off"))
     assert not np.any(got.reference_outside)
     for i, want in enumerate(_loop(batched, axes, 2, per_sample_plan=True)):
         _assert_same(got, want, i)
