@@ -3,7 +3,8 @@
 A :class:`Machine` holds everything the model needs about one excavator: the DH
 link lengths, the mass properties of boom, arm and bucket, the pin geometry of
 the three hydraulic rams and the bucket four-bar, ram bores and stroke limits,
-joint limits, friction and the swing drive. Every number is a pytree leaf, so a
+joint limits, friction, the swing drive and the hydraulic drive's parameters
+(:class:`Hydraulics`, ``docs/hydraulics.md``). Every number is a pytree leaf, so a
 batch of machines is a ``Machine`` whose leaves carry a leading batch axis, and
 ``jax.grad`` can differentiate with respect to any of them.
 
@@ -23,6 +24,7 @@ import json
 import math
 import os
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +43,10 @@ __all__ = [
     "Joints",
     "Friction",
     "Swing",
+    "Hydraulics",
     "Machine",
     "koivo1996",
+    "koivo1996_hydraulics",
     "koivo1996_centroidal",
     "PRESETS",
     "preset",
@@ -204,11 +208,83 @@ class Swing:
 
 
 @pytree_dataclass
+class Hydraulics:
+    """The hydraulic drive of the three rams in its reference configuration
+    (``docs/hydraulics.md``; the equations are in :mod:`exdyn_jax.hydraulics`).
+
+    Scalars unless marked ``(3,)`` (boom, arm, bucket). Pressures are absolute, Pa.
+
+    Attributes:
+        supply_pressure: ``p_s``, the pressure-compensated pump's pressure, Pa.
+        tank_pressure: ``p_t``, the return line's pressure, Pa.
+        bulk_modulus: ``beta``, effective bulk modulus of oil, hoses and steel, Pa.
+        valve_rated_flow: ``(3,)`` ``Q_rated``, a metering land's flow at
+            ``valve_rated_drop``, m^3/s.
+        valve_rated_drop: ``dp_rated``, per metering land, Pa.
+        laminar_drop: ``dp_lam``, below which the orifice law turns linear, Pa.
+        spool_time_constant: ``(3,)`` ``tau_v``, the spool's first-order lag, s.
+        dead_volume_head, dead_volume_rod: ``(3,)`` ``V_h0``, ``V_r0``, each
+            chamber's volume at its stroke end, hoses included, m^3 (the boom's
+            two cylinders together).
+        leakage: ``(3,)`` ``C_leak``, internal leakage across the piston, m^3/(s Pa).
+        relief_overpressure: ``dp_relief``: a port relief passes ``Q_rated`` at
+            ``rams.relief_pressure + dp_relief + ramp_smoothing / 2``, Pa.
+        makeup_underpressure: ``dp_makeup``: a make-up valve passes ``Q_rated`` at
+            ``dp_makeup + ramp_smoothing / 2`` below tank pressure, Pa.
+        ramp_smoothing: ``d_s``, width of the relief and make-up ramps, Pa.
+        end_stop_stiffness: ``(3,)`` ``k_e``, the stroke-end cushions, N/m.
+        end_stop_damping: ``(3,)`` ``c_e``, N s/m.
+        end_stop_smoothing: ``d_e``, width of the end stops' ramp, m.
+    """
+
+    supply_pressure: Any
+    tank_pressure: Any
+    bulk_modulus: Any
+    valve_rated_flow: Any
+    valve_rated_drop: Any
+    laminar_drop: Any
+    spool_time_constant: Any
+    dead_volume_head: Any
+    dead_volume_rod: Any
+    leakage: Any
+    relief_overpressure: Any
+    makeup_underpressure: Any
+    ramp_smoothing: Any
+    end_stop_stiffness: Any
+    end_stop_damping: Any
+    end_stop_smoothing: Any
+
+
+def koivo1996_hydraulics() -> Hydraulics:
+    """The reference drive of the ``koivo1996`` machine (``docs/hydraulics.md``)."""
+    return Hydraulics(
+        supply_pressure=_arr(30e6),
+        tank_pressure=_arr(0.5e6),
+        bulk_modulus=_arr(1.0e9),
+        valve_rated_flow=_arr([1.5e-3, 1.25e-3, 0.85e-3]),
+        valve_rated_drop=_arr(3.5e6),
+        laminar_drop=_arr(0.2e6),
+        spool_time_constant=_arr([0.01, 0.01, 0.01]),
+        dead_volume_head=_arr([2.0e-3, 1.5e-3, 1.0e-3]),
+        dead_volume_rod=_arr([2.0e-3, 1.5e-3, 1.0e-3]),
+        leakage=_arr([0.0, 0.0, 0.0]),
+        relief_overpressure=_arr(1.0e6),
+        makeup_underpressure=_arr(0.5e6),
+        ramp_smoothing=_arr(0.05e6),
+        end_stop_stiffness=_arr([2e8, 1e8, 1e8]),
+        end_stop_damping=_arr([2e6, 1e6, 1e6]),
+        end_stop_smoothing=_arr(1e-3),
+    )
+
+
+@pytree_dataclass
 class Machine:
-    """One excavator: links, linkage, rams, joint limits, friction, swing, gravity.
+    """One excavator: links, linkage, rams, joint limits, friction, swing, gravity
+    and the hydraulic drive.
 
     ``gravity`` is the magnitude of g (m/s^2), acting along -z0.
-    ``name`` is static metadata.
+    ``hydraulics`` is used only by the hydraulic plant (:mod:`exdyn_jax.hydraulics`);
+    the paper's force-driven model ignores it. ``name`` is static metadata.
     """
 
     links: Links
@@ -218,6 +294,7 @@ class Machine:
     friction: Friction
     swing: Swing
     gravity: Any
+    hydraulics: Hydraulics = dataclasses.field(default_factory=lambda: koivo1996_hydraulics())
     name: str = static_field(default="custom")
 
     def astype(self, dtype) -> "Machine":
@@ -232,12 +309,17 @@ _SECTIONS: dict[str, type] = {
     "joints": Joints,
     "friction": Friction,
     "swing": Swing,
+    "hydraulics": Hydraulics,
 }
+#: sections a file may leave out: they take these defaults (and the loader says so)
+_DEFAULT_SECTIONS = {"hydraulics": lambda: koivo1996_hydraulics()}
 _VECTOR_FIELDS = {
     "links": {"length", "mass", "inertia_zz", "inertia_xx", "inertia_yy", "com_distance", "com_angle"},
     "rams": {"bore", "rod", "count", "length_min", "length_max"},
     "joints": {"lower", "upper"},
     "friction": {"viscous", "coulomb"},
+    "hydraulics": {"valve_rated_flow", "spool_time_constant", "dead_volume_head", "dead_volume_rod", "leakage",
+                   "end_stop_stiffness", "end_stop_damping"},
 }
 
 
@@ -281,7 +363,8 @@ def koivo1996() -> Machine:
         velocity_scale=_arr(0.01),
     )
     swing = Swing(inertia=_arr(40000.0), mass=_arr(7000.0), torque_limit=_arr(45e3), viscous=_arr(8000.0))
-    return Machine(links, linkage, rams, joints, friction, swing, gravity=_arr(9.81), name="koivo1996")
+    return Machine(links, linkage, rams, joints, friction, swing, gravity=_arr(9.81), hydraulics=koivo1996_hydraulics(),
+                   name="koivo1996")
 
 
 def koivo1996_centroidal() -> Machine:
@@ -332,7 +415,9 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
     """Check a machine and return it unchanged, or raise :class:`MachineError`.
 
     Checks: every leaf finite with the right shape; positive masses, inertias,
-    lengths, bores and relief pressure; the principal moments of each link form a
+    lengths, bores and relief pressure; the drive's pressures, flows, volumes,
+    time constants and ramp widths positive (tank pressure, leakage and end-stop
+    damping non-negative) with the tank below the supply pressure; the principal moments of each link form a
     physical inertia (triangle inequality); rod smaller than bore; lower limit
     below upper limit for joints and ram lengths; the bucket four-bar assembles
     over the whole theta4 range. The message names the field as
@@ -397,6 +482,17 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
     for name in ("inertia", "mass", "torque_limit"):
         positive("swing", name)
     positive("swing", "viscous", allow_zero=True)
+    # the drive: positive where a law divides by it or takes its root; leakage,
+    # tank pressure and the end stops' damping may be zero
+    for name in ("supply_pressure", "bulk_modulus", "valve_rated_flow", "valve_rated_drop", "laminar_drop",
+                 "spool_time_constant", "dead_volume_head", "dead_volume_rod", "relief_overpressure",
+                 "makeup_underpressure", "ramp_smoothing", "end_stop_stiffness", "end_stop_smoothing"):
+        positive("hydraulics", name)
+    for name in ("tank_pressure", "leakage", "end_stop_damping"):
+        positive("hydraulics", name, allow_zero=True)
+    hy = vals["hydraulics"]
+    if hy["tank_pressure"] >= hy["supply_pressure"]:
+        fail("hydraulics.tank_pressure", f"must be below the supply pressure {hy['supply_pressure']}, got {hy['tank_pressure']}")
 
     theta4 = np.linspace(vals["joints"]["lower"][2], vals["joints"]["upper"][2], 401)
     gap = _four_bar_gap(vals["linkage"], float(lk["length"][1]), theta4)
@@ -425,7 +521,9 @@ def machine_to_dict(machine: Machine) -> dict[str, Any]:
 def machine_from_dict(data: dict[str, Any], source: str | None = None) -> Machine:
     """Build and validate a machine from the nested-dict layout.
 
-    Unknown or missing sections and keys raise :class:`MachineError` naming them.
+    Unknown or missing sections and keys raise :class:`MachineError` naming them,
+    except a missing ``hydraulics`` section: it takes the ``koivo1996`` drive
+    (:func:`koivo1996_hydraulics`) with a :class:`UserWarning` that says so.
     """
     where = f"{source}: " if source else ""
     if not isinstance(data, dict):
@@ -435,10 +533,15 @@ def machine_from_dict(data: dict[str, Any], source: str | None = None) -> Machin
     if unknown:
         raise MachineError(f"{where}unknown key {unknown[0]!r} (known: {', '.join(sorted(known_top))})")
     for key in ("gravity", *_SECTIONS):
-        if key not in data:
+        if key not in data and key not in _DEFAULT_SECTIONS:
             raise MachineError(f"{where}missing key {key!r}")
     parts = {}
     for sec, cls in _SECTIONS.items():
+        if sec not in data:
+            warnings.warn(f"{where}no [{sec}] table: using the koivo1996 defaults (docs/hydraulics.md)",
+                          UserWarning, stacklevel=2)
+            parts[sec] = _DEFAULT_SECTIONS[sec]()
+            continue
         table = data[sec]
         if not isinstance(table, dict):
             raise MachineError(f"{where}{sec}: must be a table")

@@ -15,10 +15,12 @@ import tomli_w
 
 from exdyn_jax import dynamics as dyn
 from exdyn_jax.machine import (
+    Hydraulics,
     Machine,
     MachineError,
     koivo1996,
     koivo1996_centroidal,
+    koivo1996_hydraulics,
     load_machine,
     machine_to_dict,
     preset,
@@ -138,7 +140,7 @@ def _assert_same_machine(a: Machine, b: Machine):
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)
     assert ta == tb
-    assert len(la) == len(lb) == 40  # every number of the machine
+    assert len(la) == len(lb) == 56  # every number of the machine (40, and 16 of the drive)
     for x, y in zip(la, lb):
         x, y = np.asarray(x), np.asarray(y)
         assert x.shape == y.shape
@@ -289,6 +291,28 @@ CASES = [
     ("four-bar", _set((("linkage", "l_LK"), 0.05)), ["linkage.l_LK", "four-bar", "assemble"]),
     ("non-positive-pin-distance", _set((("linkage", "d_AB"), 0.0)), ["linkage.d_AB", "positive"]),
     ("zero-velocity-scale", _set((("friction", "velocity_scale"), 0.0)), ["friction.velocity_scale", "positive"]),
+    ("hydraulics-nan", _set((("hydraulics", "bulk_modulus"), float("nan"))), ["hydraulics.bulk_modulus", "finite"]),
+    ("hydraulics-inf-element", _set((("hydraulics", "dead_volume_rod", 2), float("inf"))),
+     ["hydraulics.dead_volume_rod[2]", "finite"]),
+    ("hydraulics-zero-flow", _set((("hydraulics", "valve_rated_flow", 1), 0.0)), ["hydraulics.valve_rated_flow[1]", "positive"]),
+    ("hydraulics-zero-volume", _set((("hydraulics", "dead_volume_head", 0), 0.0)), ["hydraulics.dead_volume_head[0]", "positive"]),
+    ("hydraulics-zero-time-constant", _set((("hydraulics", "spool_time_constant", 2), 0.0)),
+     ["hydraulics.spool_time_constant[2]", "positive"]),
+    ("hydraulics-negative-supply", _set((("hydraulics", "supply_pressure"), -30e6)), ["hydraulics.supply_pressure", "positive"]),
+    ("hydraulics-zero-laminar-drop", _set((("hydraulics", "laminar_drop"), 0.0)), ["hydraulics.laminar_drop", "positive"]),
+    ("hydraulics-zero-ramp", _set((("hydraulics", "ramp_smoothing"), 0.0)), ["hydraulics.ramp_smoothing", "positive"]),
+    ("hydraulics-negative-leakage", _set((("hydraulics", "leakage", 0), -1e-12)), ["hydraulics.leakage[0]", "non-negative"]),
+    ("hydraulics-negative-damping", _set((("hydraulics", "end_stop_damping", 1), -1.0)),
+     ["hydraulics.end_stop_damping[1]", "non-negative"]),
+    ("hydraulics-tank-above-supply", _set((("hydraulics", "tank_pressure"), 40e6)), ["hydraulics.tank_pressure", "supply"]),
+    ("hydraulics-wrong-shape-vector", _set((("hydraulics", "end_stop_stiffness"), [2e8, 1e8])),
+     ["hydraulics.end_stop_stiffness", "shape", "(3,)", "(2,)"]),
+    ("hydraulics-wrong-shape-scalar", _set((("hydraulics", "bulk_modulus"), [1e9, 1e9, 1e9])),
+     ["hydraulics.bulk_modulus", "shape", "scalar"]),
+    ("hydraulics-non-numeric", _set((("hydraulics", "bulk_modulus"), "stiff")), ["hydraulics.bulk_modulus", "not a number"]),
+    ("hydraulics-unknown-key", _set((("hydraulics", "pump_flow"), 1.0)), ["hydraulics.pump_flow", "unknown key"]),
+    ("hydraulics-missing-key", _del("hydraulics", "bulk_modulus"), ["hydraulics.bulk_modulus", "missing key"]),
+    ("hydraulics-not-table", _set((("hydraulics",), 1.0)), ["hydraulics", "table"]),
 ]
 
 
@@ -316,6 +340,34 @@ def test_unmodified_dict_loads(tmp_path):
     path = tmp_path / "ok.toml"
     path.write_text(tomli_w.dumps(_data()))
     _assert_same_machine(load_machine(path), koivo1996())
+
+
+@pytest.mark.parametrize("fmt", ["toml", "json"])
+def test_a_file_without_hydraulics_gets_the_defaults_and_says_so(tmp_path, fmt):
+    data = _data()
+    del data["hydraulics"]
+    path = tmp_path / f"old.{fmt}"
+    path.write_text(tomli_w.dumps(data) if fmt == "toml" else json.dumps(data))
+    with pytest.warns(UserWarning, match=r"no \[hydraulics\] table: using the koivo1996 defaults") as record:
+        m = load_machine(path)
+    assert str(path) in str(record[0].message)
+    _assert_same_machine(m, koivo1996())
+
+
+def test_hydraulics_defaults_and_round_trip(tmp_path):
+    m = koivo1996()
+    h = m.hydraulics
+    assert isinstance(h, Hydraulics)
+    np.testing.assert_array_equal(h.valve_rated_flow, [1.5e-3, 1.25e-3, 0.85e-3])
+    assert float(h.supply_pressure) == 30e6 and float(h.tank_pressure) == 0.5e6 and float(h.bulk_modulus) == 1e9
+    _assert_same_machine(koivo1996_centroidal(), dataclasses.replace(
+        koivo1996_centroidal(), hydraulics=koivo1996_hydraulics()))
+    text = save_machine(m, tmp_path / "m.toml").read_text()
+    assert "[hydraulics]" in text
+    changed = dataclasses.replace(m, hydraulics=dataclasses.replace(h, bulk_modulus=np.array(1.4e9),
+                                                                    leakage=np.array([1e-12, 0.0, 2e-12])))
+    for suffix in (".toml", ".json"):
+        _assert_same_machine(changed, load_machine(save_machine(changed, tmp_path / f"changed{suffix}")))
 
 
 def test_validate_machine_object_names_field_and_source(machine):
