@@ -5,7 +5,10 @@
 
 :class:`Plant` is the model data (parameters as pytree leaves), :class:`PlantState`
 the integrated state, :func:`plant_derivative` its time derivative for held
-ram forces. Inside the simulator every state entry is a scalar (a 3-tuple of
+inputs. The paper's plant takes the ram forces as its inputs; with a hydraulic
+drive (a :class:`~exdyn_jax.hydraulic_drive.DriveState` in ``PlantState.drive``)
+the inputs are the spool commands and the ram forces come from the chamber
+pressures (``docs/hydraulics.md``). Inside the simulator every state entry is a scalar (a 3-tuple of
 scalars for the joints), so that under ``vmap`` each is one ``(B,)`` array and
 XLA vectorises across the batch. A new state of the plant is a new field of
 :class:`PlantState` and its rate in :func:`plant_derivative`: the integrator,
@@ -21,6 +24,7 @@ import jax.numpy as jnp
 from exdyn_jax import soil as soil_lib
 from exdyn_jax._xla.barriers import primal_identity
 from exdyn_jax.dynamics import adjugate_solve_scalar, cholesky_solve_scalar, forward_dynamics_scalar
+from exdyn_jax.hydraulic_drive import drive_derivative
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry, chain_tip_jacobian
 from exdyn_jax.machine import Machine
 from exdyn_jax.rams import ram_lengths_and_levers
@@ -48,12 +52,15 @@ class Plant(NamedTuple):
 
 class PlantState(NamedTuple):
     """State of the plant: joint angles ``q`` rad, rates ``qd`` rad/s (3-tuples of
-    scalars inside the simulator, ``(3,)`` or ``(N, 3)`` arrays outside it) and the
-    soil state ``cut`` (the cut length sum(dx), m)."""
+    scalars inside the simulator, ``(3,)`` or ``(N, 3)`` arrays outside it), the
+    soil state ``cut`` (the cut length sum(dx), m) and the hydraulic drive's state
+    ``drive`` (a :class:`~exdyn_jax.hydraulic_drive.DriveState`), or ``None`` for
+    the paper's force-driven plant (an empty subtree: nothing to integrate)."""
 
     q: Any
     qd: Any
     cut: Any
+    drive: Any = None
 
 
 class Configuration(NamedTuple):
@@ -129,12 +136,15 @@ _SOLVES = {"adjugate": adjugate_solve_scalar, "cholesky": cholesky_solve_scalar}
 
 def plant_derivative(plant: Plant, state: PlantState, ram_forces, *, solve: str = "cholesky", barrier=None,
                      barrier_solve: bool = False, at=None) -> PlantState:
-    """Time derivative of the plant state for held ram forces (3-tuple or ``(3,)``, N).
+    """Time derivative of the plant state for held inputs (3-tuple or ``(3,)``).
 
     Args:
         plant: the machine and the soil.
-        state: ``q`` and ``qd`` as 3-tuples of scalars or ``(3,)`` arrays.
-        ram_forces: the ram forces, N.
+        state: ``q`` and ``qd`` as 3-tuples of scalars or ``(3,)`` arrays; with
+            a ``drive``, its entries as 3-tuples too.
+        ram_forces: the ram forces, N; with a ``drive`` (a static choice: the
+            state's structure), the spool commands (dimensionless), the ram
+            forces then being ``p_h A_h - p_r A_r + F_stop``.
         solve: ``"cholesky"`` or ``"adjugate"`` (see :mod:`exdyn_jax.dynamics`).
         barrier: see :func:`configuration`; with ``barrier_solve`` the ram
             levers, the edge Jacobian and the inertia solve's inputs and
@@ -142,7 +152,8 @@ def plant_derivative(plant: Plant, state: PlantState, ram_forces, *, solve: str 
         at: ``(Configuration, SoilTerms)`` at ``state`` when the caller has them.
 
     Returns:
-        :class:`PlantState` of 3-tuples: ``(qd, qdd, cut rate)``.
+        :class:`PlantState` of 3-tuples: ``(qd, qdd, cut rate)``, and with a
+        drive its rates (a :class:`~exdyn_jax.hydraulic_drive.DriveState`).
     """
     q, qd = tuple(state.q[i] for i in range(3)), tuple(state.qd[i] for i in range(3))
     if at is None:
@@ -150,13 +161,17 @@ def plant_derivative(plant: Plant, state: PlantState, ram_forces, *, solve: str 
         soil = soil_terms(plant, here, qd, state.cut, barrier)
     else:
         here, soil = at
+    drive_rates = None
+    if state.drive is not None:  # the inputs are spool commands: the forces come from the drive
+        ram_rates = tuple(here.levers[i] * qd[i] for i in range(3))
+        ram_forces, drive_rates = drive_derivative(plant.machine, here.lengths, ram_rates, state.drive, ram_forces)
     tau = tuple(here.levers[i] * ram_forces[i] for i in range(3))
     solver = _SOLVES[solve]
     if barrier is not None and barrier_solve:
         solver = _behind_barrier(barrier, solver)
     qdd = forward_dynamics_scalar(plant.machine, here.geo, qd, tau, f_tip=soil.force, payload_mass=soil.payload,
                                   solve=solver)
-    return PlantState(qd, qdd, soil.cut_rate)
+    return PlantState(qd, qdd, soil.cut_rate, drive_rates)
 
 
 def _behind_barrier(barrier, solve):

@@ -1,0 +1,214 @@
+"""The hydraulic drive of the rams: parameters, rest state and open-loop rollout.
+
+The paper's digging model takes the ram forces as inputs. Here each ram is a
+double-acting cylinder behind a proportional valve, and its force comes from
+the two chamber pressures (``docs/hydraulics.md``, the reference configuration):
+
+    F = p_h A_h - p_r A_r + F_stop
+    dp_h/dt = beta / V_h (Q_h - A_h Ldot - Q_leak - Q_relief(p_h) + Q_makeup(p_h))
+    dp_r/dt = beta / V_r (Q_r + A_r Ldot + Q_leak - Q_relief(p_r) + Q_makeup(p_r))
+    du/dt   = (clip(u_cmd, -1, 1) - u) / tau_v
+
+The drive's state is one more field of the plant state
+(:class:`~exdyn_jax.plant.PlantState` ``drive``, a :class:`DriveState`), so the
+one RK4 (:func:`~exdyn_jax.integrator.rk4`) integrates it as it integrates the
+links. The parameters are ``machine.hydraulics`` (:class:`Hydraulics`); the
+equations' pieces are small pure functions, re-exported here from
+:mod:`exdyn_jax.hydraulic_drive`.
+
+Entry points: :func:`rest_state` (a pose held still with the valves closed)
+and :func:`hydraulic_rollout` (the open loop driven by sampled spool commands).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from exdyn_jax.closed_loop import fusion_barrier
+from exdyn_jax.dynamics import gravity_torques
+from exdyn_jax.hydraulic_drive import (
+    DriveState,
+    RamParameters,
+    chamber_volumes,
+    drive_derivative,
+    end_stop_force,
+    makeup_flow,
+    orifice,
+    pressure_rates,
+    ram_force,
+    ram_parameters,
+    ramp,
+    relief_flow,
+    spool_rate,
+    valve_flows,
+)
+from exdyn_jax.integrator import rk4
+from exdyn_jax.machine import Hydraulics, Machine, koivo1996_hydraulics
+from exdyn_jax.plant import Plant, PlantState
+from exdyn_jax.rams import ram_lever_arms
+from exdyn_jax.sim_options import SimOptions
+
+__all__ = [
+    "SUBSTEPS",
+    "DriveState",
+    "HydraulicTrajectory",
+    "Hydraulics",
+    "RamParameters",
+    "chamber_volumes",
+    "drive_derivative",
+    "end_stop_force",
+    "holding_forces",
+    "hydraulic_rollout",
+    "hydraulic_stiffness",
+    "koivo1996_hydraulics",
+    "makeup_flow",
+    "orifice",
+    "pressure_rates",
+    "ram_force",
+    "ram_parameters",
+    "ramp",
+    "relief_flow",
+    "rest_state",
+    "spool_rate",
+    "valve_flows",
+]
+
+#: RK4 steps per sample of :func:`hydraulic_rollout` by default, for samples of
+#: 1 ms: explicit RK4 needs steps well inside its stability limit to meet the
+#: reference configuration's accuracy (``docs/hydraulics.md``, "Integration").
+SUBSTEPS = 4
+
+
+class HydraulicTrajectory(NamedTuple):
+    """An open-loop run of the hydraulic plant, ``N + 1`` rows (the initial state first).
+
+    Attributes:
+        t: ``(N+1,)`` s; q ``(N+1, 3)`` rad; qd ``(N+1, 3)`` rad/s;
+        p_head, p_rod: ``(N+1, 3)`` chamber pressures, Pa (absolute);
+        spool: ``(N+1, 3)`` spool positions (dimensionless);
+        cut: ``(N+1,)`` the cut length, m (zeros in free air).
+    """
+
+    t: Any
+    q: Any
+    qd: Any
+    p_head: Any
+    p_rod: Any
+    spool: Any
+    cut: Any
+
+
+def holding_forces(machine: Machine, q):
+    """Ram forces that hold pose ``q`` (3,) still against gravity, ``F_hold = Gamma^-1 G``, ``(3,)`` N."""
+    q = jnp.asarray(q)
+    return gravity_torques(machine, q) / ram_lever_arms(machine, q)
+
+
+def hydraulic_stiffness(machine: Machine, lengths):
+    """Each sealed ram's stiffness ``k_h = beta (A_h^2 / V_h + A_r^2 / V_r)`` at ram
+    lengths ``(3,)`` m, ``(3,)`` N/m."""
+    p = ram_parameters(machine)
+    v_h, v_r = chamber_volumes(jnp.asarray(lengths), p)
+    return p.bulk_modulus * (p.area_head**2 / v_h + p.area_rod**2 / v_r)
+
+
+def rest_state(machine: Machine, q0) -> PlantState:
+    """The plant at rest at pose ``q0`` ``(3,)`` rad with the valves closed.
+
+    ``qd = 0``, spools at 0, cut length 0, and the chamber pressures that give
+    the holding force ``F_hold = Gamma^-1 G`` (:func:`holding_forces`) with the
+    low-pressure chamber at tank pressure: ``p_r = p_t``,
+    ``p_h = (F_hold + p_t A_r) / A_h`` if ``F_hold >= p_t (A_h - A_r)``, else
+    ``p_h = p_t``, ``p_r = (p_t A_h - F_hold) / A_r``. Inside the strokes and
+    with no leakage this is an exact equilibrium of the drive (every ramp is
+    zero there); the caller keeps ``q0`` inside the strokes and the pressures
+    below the relief setting.
+
+    Returns:
+        :class:`~exdyn_jax.plant.PlantState` of arrays: ``q``, ``qd`` ``(3,)``,
+        ``cut`` scalar, ``drive`` a :class:`DriveState` of ``(3,)`` arrays.
+    """
+    q0 = jnp.asarray(q0)
+    p = ram_parameters(machine)
+    f_hold = holding_forces(machine, q0)
+    pt = jnp.asarray(p.tank_pressure, q0.dtype)
+    head_loaded = f_hold >= pt * (p.area_head - p.area_rod)
+    p_head = jnp.where(head_loaded, (f_hold + pt * p.area_rod) / p.area_head, pt)
+    p_rod = jnp.where(head_loaded, pt, (pt * p.area_head - f_hold) / p.area_rod)
+    zero = jnp.zeros_like(q0)
+    return PlantState(q0, zero, jnp.zeros((), q0.dtype), DriveState(p_head, p_rod, zero))
+
+
+def _three(x):
+    return tuple(x[..., i] for i in range(3))
+
+
+@functools.partial(jax.jit, static_argnames=("options",))
+def hydraulic_rollout(machine: Machine, s0: PlantState, u_cmd, dt, soil=None, contact=None, *,
+                      options: SimOptions = SimOptions.vmapped(substeps=SUBSTEPS)) -> HydraulicTrajectory:
+    """Open-loop simulation of the hydraulic plant driven by sampled spool commands.
+
+    The hydraulic sibling of :func:`exdyn_jax.simulation.rollout`: a scan over
+    the one RK4 with the drive's state in the plant state.
+
+    Args:
+        machine: the machine (``machine.hydraulics`` the drive).
+        s0: the initial :class:`~exdyn_jax.plant.PlantState` with a ``drive``
+            (e.g. :func:`rest_state`): ``q``, ``qd`` ``(3,)``, ``cut`` scalar,
+            ``drive`` a :class:`DriveState` of ``(3,)`` arrays.
+        u_cmd: ``(N, 3)`` spool commands (dimensionless, clipped to -1 .. 1),
+            each held for one ``dt`` (zero-order hold).
+        dt: sample period, s; each takes ``options.substeps`` RK4 steps
+            (default :data:`SUBSTEPS`, chosen for ``dt = 1 ms``: keep
+            ``dt / substeps`` at 0.25 ms or less).
+        soil, contact: a soil and its :class:`~exdyn_jax.soil.SoilContact`
+            (both or neither; neither = free air), as for ``rollout``.
+        options: static layout; ``substeps``, ``stages``, ``solve``,
+            ``checkpoint`` and ``fusion_barriers`` apply.
+
+    Returns:
+        :class:`HydraulicTrajectory` with ``N + 1`` rows.
+    """
+    if s0.drive is None:
+        raise ValueError("hydraulic_rollout: s0 has no drive state (start from rest_state(machine, q0))")
+    plant = Plant(machine, soil, contact)
+    q0 = jnp.asarray(s0.q)
+    dtype = q0.dtype
+    d = s0.drive
+    state0 = PlantState(_three(q0), _three(jnp.asarray(s0.qd, dtype)), jnp.asarray(s0.cut, dtype),
+                        DriveState(*(_three(jnp.asarray(x, dtype)) for x in (d.p_head, d.p_rod, d.spool))))
+    u = jnp.asarray(u_cmd, dtype)
+    if u.ndim != 2 or u.shape[1] != 3:
+        raise ValueError(f"hydraulic_rollout: u_cmd must have shape (N, 3), got {u.shape}")
+    substeps = options.substeps
+    h = dt / substeps
+
+    def period(state, xs):
+        command, index = xs
+        barrier = fusion_barrier(options, index)
+
+        def sub_step(state, _):
+            return rk4(plant, state, _three(command), h, stages=options.stages, solve=options.solve,
+                       barrier=barrier, barrier_solve=options.fusion_barriers == "full"), None
+
+        if substeps == 1:
+            new, _ = sub_step(state, None)
+        else:  # a loop, not unrolled: one copy of the plant in the compiled program
+            new, _ = jax.lax.scan(sub_step, state, None, length=substeps)
+        return new, new
+
+    if options.checkpoint:
+        period = jax.checkpoint(period)
+    _, traj = jax.lax.scan(period, state0, (u, jnp.arange(u.shape[0])))
+    traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), state0, traj)
+    t = jnp.arange(u.shape[0] + 1, dtype=dtype) * dt
+
+    def stack(x):
+        return jnp.stack(x, axis=-1)
+
+    return HydraulicTrajectory(t, stack(traj.q), stack(traj.qd), stack(traj.drive.p_head), stack(traj.drive.p_rod),
+                               stack(traj.drive.spool), traj.cut)
