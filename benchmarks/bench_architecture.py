@@ -152,16 +152,16 @@ def _mc_inputs(scen, batch: int):
     return {k: values[k] for k in SOIL_PROPERTIES}, np.full(batch, "alekseeva")
 
 
-def _mc_runner_blocked(engine, base, names, dtype, devices, batch, chunk):
+def _mc_runner_blocked(engine, base, names, dtype, devices, batch, chunk, **extra):
     """The engine that compiles one block of rows per device (the new tree):
     ``DigBatch(..., block=)``, ``compile()``, then ``__call__`` splits and pads."""
     block = int(math.ceil(min(chunk, batch) / len(devices)))
-    fn = engine.DigBatch(base, names, ("alekseeva",), dtype, devices, block=block)
+    fn = engine.DigBatch(base, names, ("alekseeva",), dtype, devices, block=block, **extra)
     fn.compile()
     return fn
 
 
-def _mc_runner_sharded(engine, base, names, dtype, devices, batch, chunk):
+def _mc_runner_sharded(engine, base, names, dtype, devices, batch, chunk, **extra):
     """The engine compiled per chunk size, sharded with shard_map (the old tree):
     ``lower(size).compile()``, then the chunks padded and fed as its bench does."""
     import jax
@@ -197,14 +197,20 @@ def work_mc(p: dict) -> dict:
     scen = paper_scenario("paper-acceleration")
     devices = jax.local_devices()
     steps = int(round(p["duration"] * scen.rate)) + 1
-    base = engine.DigBase(scen.machine, scen.plan, scen.contact, scen.controller, controller_soil=scen.soil,
-                          rate=scen.rate, duration=p["duration"], soil_defaults=dict(k_p=1.0005, mu=0.1, N=1.0))
+    soil_defaults = dict(k_p=1.0005, mu=0.1, N=1.0)
+    if hasattr(engine, "DigBase"):  # the base of the older engines
+        base = engine.DigBase(scen.machine, scen.plan, scen.contact, scen.controller, controller_soil=scen.soil,
+                              rate=scen.rate, duration=p["duration"], soil_defaults=soil_defaults)
+        extra = {}
+    else:  # a Scenario, the soil defaults given to the engine
+        base = dataclasses.replace(scen, controller_soil=scen.soil, duration=p["duration"])
+        extra = {"soil_defaults": soil_defaults}
     values, models = _mc_inputs(scen, p["batch"])
     # the engine's API changed between the trees: a `block` argument marks the new one
     blocked = "block" in inspect.signature(engine.DigBatch.__init__).parameters
     build = _mc_runner_blocked if blocked else _mc_runner_sharded
     t0 = time.perf_counter()
-    fn = build(engine, base, tuple(SOIL_PROPERTIES), np.dtype(p["dtype"]), devices, p["batch"], p["chunk"])
+    fn = build(engine, base, tuple(SOIL_PROPERTIES), np.dtype(p["dtype"]), devices, p["batch"], p["chunk"], **extra)
     compile_s = time.perf_counter() - t0
     out = fn(values, models)  # one untimed call: first-call dispatch and allocation
     assert np.all(np.isfinite(out["mse"])), "non-finite mse in the batch"
