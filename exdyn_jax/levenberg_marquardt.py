@@ -33,7 +33,10 @@ equations ``H``, ``g = J^T r``) and a trial point ``x + s`` proposed from them:
 The loop (:func:`advance`) stops when a taken step moves every unknown by at
 most ``atol + rtol |x|`` and the cost by at most ``atol + rtol f``; when a
 taken step lowers the cost by at most ``ftol f``; when it lowers it by at most
-``gtol f`` and the next step promises no more; when the damping exceeds
+``gtol f`` and the next step promises no more; when a taken step leaves a
+next trial that promises at most ``ptol f`` (the residuals would change by at
+most ``sqrt(ptol) |r|``: a minimum with a nonzero residual, where the cost's
+rounding would soon hide any reduction); when the damping exceeds
 ``damping_max``; or at its step limit. It runs in one ``lax.while_loop`` whose
 step limit is a run-time value, so one compiled program serves every block of
 steps between progress reports. Callers that must judge each trial on the host
@@ -86,6 +89,12 @@ class LMOptions:
             (0: off).
         gtol: stop when a taken step lowers the cost by at most ``gtol f`` and
             the next trial's predicted reduction is at most ``gtol f`` too (0: off).
+        ptol: stop when, after a taken step, the next trial's predicted
+            reduction is at most ``ptol f`` in magnitude (0: off). That reduction is at
+            least ``|J s|^2 / 2`` for the damped step ``s``, so the step would
+            change the residuals by at most ``sqrt(ptol) |r|`` to first order:
+            a test of the gradient in the metric of the damped normal
+            equations, for fits whose minimum has a nonzero residual.
         max_step: the step limit, a scalar or ``(n,)`` per unknown (``inf``: none).
         damping: the initial damping ``lam`` (relative to the scaled diagonal).
         damping_up: ``"nielsen"``: the first growth factor after a rejection
@@ -113,6 +122,7 @@ class LMOptions:
     atol: Any = 1e-12
     ftol: Any = 0.0
     gtol: Any = 0.0
+    ptol: Any = 0.0
     max_step: Any = math.inf
     damping: Any = 1e-3
     damping_up: Any = 2.0
@@ -133,7 +143,7 @@ class LMOptions:
             raise ValueError(f"LMOptions.step_limit: expected one of {STEP_LIMITS}, got {self.step_limit!r}")
         if _is_number(self.max_steps) and not (isinstance(self.max_steps, int) and self.max_steps >= 0):
             raise ValueError(f"LMOptions.max_steps: must be an integer >= 0, got {self.max_steps!r}")
-        for name in ("rtol", "atol", "ftol", "gtol", "ridge", "accept_ratio", "bound_tol", "damping_min"):
+        for name in ("rtol", "atol", "ftol", "gtol", "ptol", "ridge", "accept_ratio", "bound_tol", "damping_min"):
             value = getattr(self, name)
             if _is_number(value) and not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"LMOptions.{name}: must be a finite number >= 0, got {value!r}")
@@ -383,6 +393,9 @@ def advance(options: LMOptions, solve: NormalSolve, cost_fn: Callable, evaluate:
         trial, predicted = propose(options, solve, x, normal, damping, lower=lower, upper=upper)
         # the cost has stopped falling and the next step promises no more
         small = small | (jnp.isfinite(s.cost) & (actual <= options.gtol * cost_trial) & (predicted <= options.gtol * cost))
+        # the next step would hardly change the residuals (off at ptol 0; the magnitude, since a
+        # clipped step, whose direction changed, can promise a rise)
+        small = small | ((options.ptol > 0) & (jnp.abs(predicted) <= options.ptol * cost))
         # a start point whose residuals are not finite ends the loop: nothing to descend from
         done = (ok & small) | (damping > options.damping_max) | (jnp.isinf(s.cost) & ~ok)
         return LMState(x=x, cost=cost, normal=normal, aux=aux, trial=trial, predicted=predicted, damping=damping, growth=growth,

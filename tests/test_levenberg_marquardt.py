@@ -142,6 +142,8 @@ def test_options_are_checked_and_are_a_pytree():
         lm.LMOptions(step_limit="trust")
     with pytest.raises(ValueError, match="LMOptions.rtol"):
         lm.LMOptions(rtol=-1.0)
+    with pytest.raises(ValueError, match="LMOptions.ptol"):
+        lm.LMOptions(ptol=float("nan"))
     with pytest.raises(ValueError, match="LMOptions.damping_up"):
         lm.LMOptions(damping_up=1.0)
     leaves = jax.tree_util.tree_leaves(lm.LMOptions())
@@ -151,3 +153,51 @@ def test_options_are_checked_and_are_a_pytree():
     f(lm.LMOptions(rtol=1e-8), jnp.zeros(2))
     f(lm.LMOptions(rtol=1e-9), jnp.zeros(2))
     assert f._cache_size() == 1
+
+
+def test_an_undetermined_direction_still_reaches_a_zero_residual():
+    """Residuals that see only ``x0 + x1``: the fit reaches a zero residual (the
+    step test ends it, ``ptol`` on or off), and the direction the residuals do
+    not see is left where it started."""
+    res = lambda v, _: jnp.stack([jnp.exp(v[0] + v[1]) - 2.0, jnp.sin(v[0] + v[1]) - jnp.sin(jnp.log(2.0)), v[2] ** 2 - 4.0])
+    x0 = jnp.asarray([0.0, 1.5, 1.0])
+    for opts in (lm.LMOptions(rtol=1e-8, atol=1e-8), lm.LMOptions(rtol=1e-8, atol=1e-8, ptol=1e-14)):
+        out = lm.least_squares(res, x0, None, opts)
+        x = np.asarray(out.x)
+        assert float(out.cost) < 1e-20 and bool(out.converged) and int(out.steps) < 20
+        np.testing.assert_allclose([x[0] + x[1], x[2]], [np.log(2.0), 2.0], rtol=1e-12)
+        np.testing.assert_allclose(x[0] - x[1], -1.5, rtol=1e-12)
+
+
+def test_ptol_ends_a_fit_with_a_nonzero_residual_at_its_minimum():
+    """A noisy exponential decay: with step tolerances tighter than the
+    rounding allows, the loop ends on its damping limit, not converged; with
+    ``ptol`` it stops at the first taken step whose next trial promises at
+    most ``ptol f``, converged, at the same minimum, in fewer steps."""
+    rng = np.random.default_rng(3)
+    t = jnp.linspace(0.0, 4.0, 40)
+    y = jnp.asarray(2.0 * np.exp(-1.3 * np.asarray(t)) + 0.5 + 0.05 * rng.normal(size=40))
+    res = lambda v, _: v[0] * jnp.exp(-v[1] * t) + v[2] - y
+    x0 = jnp.asarray([1.0, 0.5, 0.0])
+    tight = lm.least_squares(res, x0, None, lm.LMOptions(rtol=1e-14, atol=1e-14, max_steps=200))
+    assert not bool(tight.converged) and int(tight.steps) < 200  # the damping limit ended it
+    opts = lm.LMOptions(rtol=1e-14, atol=1e-14, ptol=1e-14, max_steps=200)
+    out = lm.least_squares(res, x0, None, opts)
+    assert bool(out.converged) and int(out.steps) < int(tight.steps)
+    np.testing.assert_allclose(np.asarray(out.x), np.asarray(tight.x), rtol=1e-7)
+    np.testing.assert_allclose(float(out.cost), float(tight.cost), rtol=1e-13)
+    # where it stopped: the last step was taken and the next trial promises at most ptol f
+    fun = lambda v: res(v, None)
+
+    def evaluate(v):
+        normal, cost = lm.dense_normal(jax.jacfwd(fun)(v), fun(v))
+        return normal, cost, None
+
+    state = lm.init(opts, x0, lm.DenseNormal(jnp.eye(3), jnp.zeros(3)))
+    cost_fn = lambda v: 0.5 * (fun(v) @ fun(v))
+    state = lm.advance(opts, lm.DenseSolve(), cost_fn, evaluate, state, 200)
+    assert bool(state.converged) and int(state.steps) == int(out.steps)
+    assert abs(float(state.predicted)) <= 1e-14 * float(state.cost)
+    before = lm.advance(opts, lm.DenseSolve(), cost_fn, evaluate, lm.init(opts, x0, lm.DenseNormal(jnp.eye(3), jnp.zeros(3))),
+                        int(out.steps) - 1)
+    assert not bool(before.done) and abs(float(before.predicted)) > 1e-14 * float(before.cost)
