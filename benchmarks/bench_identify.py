@@ -195,7 +195,7 @@ def main() -> None:
         return compile_s, run_s, sol.nfev + sol.njev * z0.size, sol
 
     def ours_lm(problem, residual, z0):
-        """optimistix's Levenberg-Marquardt as the equation-error fit runs it."""
+        """The project's Levenberg-Marquardt as the equation-error fit runs it."""
         jax.clear_caches()
         t0 = time.perf_counter()
         compiled = ee.solve_levenberg_marquardt.lower(problem, jnp.asarray(z0), residual=residual, steps=200, tol=1e-8).compile()
@@ -226,7 +226,7 @@ def main() -> None:
         return np.asarray(ee.theta_of_unconstrained(prior_machine, jnp.asarray(z), k_p))
 
     c_s, r_s, taken, ok, zf = ours_lm(problem_r, ee.rows_residual, z0)
-    solvers.append(("ours: LM (optimistix), exact Jacobian", "integral, compressed (22 rows)", c_s, r_s, f"{taken} steps, converged {ok}",
+    solvers.append(("ours: LM, exact Jacobian", "integral, compressed (22 rows)", c_s, r_s, f"{taken} steps, converged {ok}",
                     rel_error(base, B @ theta_of(zf))))
     compressed = jax.jit(lambda z: ee.rows_residual(problem_r, z))
     c_s, r_s, n_eval, sol = scipy_fd(compressed, z0)
@@ -258,7 +258,7 @@ def main() -> None:
     for label, prob, res in ((f"acceleration, compressed ({problem_a.R.shape[0]} rows)", problem_a, ee.rows_residual),
                              (f"acceleration, per sample ({n_rows} rows)", problem, ee.stacked_residual)):
         c_s, r_s, taken, ok, zf = ours_lm(prob, res, z0)
-        solvers.append(("ours: LM (optimistix), exact Jacobian", label, c_s, r_s, f"{taken} steps, converged {ok}",
+        solvers.append(("ours: LM, exact Jacobian", label, c_s, r_s, f"{taken} steps, converged {ok}",
                         rel_error(base, B @ theta_of(zf))))
         fun = jax.jit(functools.partial(res, prob))
         c_s, r_s, n_eval, sol = scipy_fd(fun, z0)

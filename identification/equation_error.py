@@ -34,13 +34,14 @@ angles)::
     L(z) = [ sum r^2 + prior_weight * sum_p ((z_p - z0_p) / s_p)^2 ] / (2 M)
 
 (M = 3 N equations). It is a nonlinear least-squares problem in ``z``, and
-by default optimistix's Levenberg-Marquardt solves it (``method="lm"``:
-``optimistix.least_squares`` on the stacked residual, exact Jacobians by
-forward mode, one compiled call). Gradient descent with optax is there too
-(``"lbfgs"``, ``optax.lbfgs`` with its zoom line search, or ``"adam"``), in one
-jit-compiled loop (``lax.while_loop`` or ``lax.scan``). On the 60 s benchmark
-logs the two reach the same loss to the last digit; Levenberg-Marquardt in
-29-41 steps, where L-BFGS used all its 1000 (see ``docs/identification-ls.md``).
+by default the project's Levenberg-Marquardt solves it (``method="lm"``:
+:func:`exdyn_jax.levenberg_marquardt.least_squares` on the stacked residual,
+exact Jacobians by forward mode, a dense solve, every entry of a step clipped
+at :data:`LM_MAX_STEP`, one compiled call). Gradient descent with optax is
+there too (``"lbfgs"``, ``optax.lbfgs`` with its zoom line search, or
+``"adam"``), in one jit-compiled loop (``lax.while_loop`` or ``lax.scan``).
+Both reach the same loss; Levenberg-Marquardt in far fewer steps (see
+``docs/identification-ls.md``).
 
 Uncertainty: the Gauss-Newton approximation at the optimum. ``J`` = ``jax.jacfwd``
 of the stacked residual (data rows, then the prior rows
@@ -82,11 +83,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import optimistix as optx
 
 from exdyn_jax.pytree import pytree_dataclass, static_field
 from exdyn_jax.dynamics import inverse_dynamics
 from exdyn_jax.kinematics import tip_position, tip_velocity
+from exdyn_jax.levenberg_marquardt import LMOptions, least_squares
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact, tip_force
 from identification.least_squares import (
@@ -127,9 +128,20 @@ GROUPS = {
 METHODS = ("lm", "lbfgs", "adam")
 _DEFAULT_STEPS = {"lm": 200, "lbfgs": 1000, "adam": 3000}
 _DEFAULT_LEARNING_RATE = {"lm": None, "lbfgs": None, "adam": 1e-2}
-# lm: optimistix's relative and absolute step and cost tolerances; lbfgs: the
+# lm: the solver's relative and absolute step and cost tolerances; lbfgs: the
 # largest gradient entry of the loss
 _DEFAULT_TOL = {"lm": 1e-8, "lbfgs": 1e-13, "adam": None}
+# Levenberg-Marquardt's largest change of one unknown per step: a factor e of
+# a physical constant (the unknowns are logarithms) or one radian of an angle.
+# Marquardt's scaling damps a column of almost no effect (a constant in a
+# direction the data hardly see) almost not at all, so without a limit one
+# step can send such a constant to zero or infinity, where its column
+# vanishes and the fit stalls at a stationary point with a nonzero residual.
+LM_MAX_STEP = 1.0
+# Levenberg-Marquardt's least ptol: a smaller promised reduction of the cost
+# is lost in its rounding, so the trial could not be judged and the run would
+# end on its damping limit instead of a stopping test.
+LM_PTOL_FLOOR = 100 * float(np.finfo(np.float64).eps)
 # A fitted parameter whose squared loading on the undetermined directions
 # exceeds this gets an infinite standard error (as in least_squares).
 _LOADING_TOL = 1e-6
@@ -545,22 +557,28 @@ def _lbfgs_advance(problem, carry, limit, tol, *, steps: int, learning_rate, mem
 @functools.partial(jax.jit, static_argnames=("residual", "steps", "tol"))
 def solve_levenberg_marquardt(problem, z_init, *, residual, steps: int = 200, tol: float = 1e-8):
     """Minimise half the squared norm of ``residual(problem, z)`` from ``z_init``
-    (``(k,)``) by ``optimistix.LevenbergMarquardt`` (exact Jacobians by forward
-    mode) in one compiled call.
+    (``(k,)``) by the project's Levenberg-Marquardt
+    (:func:`exdyn_jax.levenberg_marquardt.least_squares`: exact Jacobians by
+    forward mode, a dense solve) in one compiled call.
 
     ``residual``: e.g. :func:`stacked_residual` with an :class:`EquationProblem`
     or :func:`rows_residual` with a :class:`RowsProblem` (static: a function).
-    ``tol``: optimistix's ``rtol`` and ``atol`` (a step that changes ``z`` and
-    the cost by at most ``atol + rtol |.|`` ends the run). Returns ``(z,
-    steps taken, converged)``, the last two as arrays."""
-    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
-    sol = optx.least_squares(lambda z, pr: residual(pr, z), solver, z_init, args=problem, max_steps=steps, throw=False)
-    return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    ``tol``: the solver's ``rtol`` and ``atol`` (a taken step that changes
+    every entry of ``z`` and the cost by at most ``atol + rtol |.|`` ends the
+    run, the test that a zero residual meets) and its ``ptol``, ``tol^2`` but
+    at least :data:`LM_PTOL_FLOOR` (the run ends when the next step would
+    change the residuals by at most about ``tol |r|``, the test that a
+    minimum with noise meets). Every entry of a step is clipped at
+    :data:`LM_MAX_STEP`. Returns ``(z, trial points evaluated, converged)``,
+    the last two as arrays."""
+    options = LMOptions(max_steps=steps, rtol=tol, atol=tol, ptol=max(tol * tol, LM_PTOL_FLOOR), max_step=LM_MAX_STEP)
+    sol = least_squares(lambda z, pr: residual(pr, z), z_init, problem, options)
+    return sol.x, sol.steps, sol.converged
 
 
 def _run_lm(problem, z_init, tol, *, steps: int, residual, loss, progress: ProgressFn | None = None,
             stage: str = "Levenberg-Marquardt"):
-    """``optimistix.LevenbergMarquardt`` on ``residual(problem, z)`` from ``z_init``.
+    """:func:`solve_levenberg_marquardt` on ``residual(problem, z)`` from ``z_init``.
 
     One compiled call (no host callback inside it, so the persistent
     compilation cache keeps it); ``progress`` gets a report before it and one
@@ -652,7 +670,7 @@ class EquationFitResult:
         soils: ``(G,)`` tuple of fitted soils, one per dig (geometry as
             given), or ``None``.
         converged: the optimiser's own stopping test held before its step
-            limit (``"lm"``: optimistix's step and cost tolerances;
+            limit (``"lm"``: the solver's step and cost tolerances;
             ``"lbfgs"``: the gradient tolerance); ``None`` for Adam, which
             runs all its steps.
     """
@@ -808,9 +826,9 @@ def fit_equation_error(
         learning_rate: Adam's step (default 1e-2, in the log-parameters);
             L-BFGS: None uses the zoom line search's step (default); unused
             by ``"lm"``.
-        method: ``"lm"`` (default: ``optimistix.LevenbergMarquardt`` on the
-            stacked residual, stops when a step changes ``z`` and the cost by
-            at most ``tol`` relative and absolute), ``"lbfgs"``
+        method: ``"lm"`` (default: the project's Levenberg-Marquardt on the
+            stacked residual, stops when a taken step changes ``z`` and the
+            cost by at most ``tol`` relative and absolute), ``"lbfgs"``
             (``optax.lbfgs``, stops when the largest gradient entry of the loss
             is at most ``tol``) or ``"adam"`` (``optax.adam``, runs all steps).
         tol: the stopping tolerance of ``method`` (default 1e-8 for ``"lm"``,
@@ -926,6 +944,8 @@ def fit_equation_error(
 __all__ = [
     "GROUPS",
     "IS_LOG",
+    "LM_MAX_STEP",
+    "LM_PTOL_FLOOR",
     "PHYSICAL_NAMES",
     "PHYSICAL_UNITS",
     "SOIL_PHYSICAL_NAMES",
@@ -1114,7 +1134,7 @@ def fit_equation_error_rows(
 
     Minimises ``||w (y - Y theta(z))||^2`` plus the priors over the fitted
     entries of ``z`` (the log-parametrised physical constants of the module
-    docstring) by Levenberg-Marquardt (optimistix) or ``optax.lbfgs``, on the
+    docstring) by Levenberg-Marquardt or ``optax.lbfgs``, on the
     compressed problem of
     :class:`RowsProblem`; the Gauss-Newton statistics are those of the full
     set of equations (``sigma^2 = ||w r||^2 / (M - rank)``).

@@ -190,7 +190,7 @@ def test_progress_is_reported_and_changes_nothing(fitted_and_progress, nominal, 
 
 @pytest.mark.slow
 def test_levenberg_marquardt_is_the_default_and_agrees_with_lbfgs(fitted, nominal, data, scen, true_machine, true_soil):
-    """optimistix's Levenberg-Marquardt (the default) reaches the L-BFGS fit's
+    """The project's Levenberg-Marquardt (the default) reaches the L-BFGS fit's
     torques and base parameters in far fewer steps, says it converged, and
     reports before and after its one compiled call."""
     events = []
