@@ -78,7 +78,7 @@ from identification.options import (  # the defaults stay importable from here
 METHODS = ("ls", "equation", "simulation")
 STARTS = ("auto", "ls", "prior")  # the simulation-error fit's start
 EQUATION_OPTIMIZERS = ("lm", "lbfgs", "adam")  # the equation-error fit's optimiser
-_OPTIMIZER_NAMES = {"lm": "Levenberg-Marquardt (optimistix)", "lbfgs": "optax L-BFGS", "adam": "optax Adam"}
+_OPTIMIZER_NAMES = {"lm": "Levenberg-Marquardt (exdyn_jax.levenberg_marquardt)", "lbfgs": "optax L-BFGS", "adam": "optax Adam"}
 MISFIT_VARIANCE = 10.0  # above this residual variance (in angle-noise units) the simulation-error fit warns
 FIT_GROUPS = ("inertial", "friction", "soil")
 SIMULATION_STEP = 1e-3  # s: the RK4 step of the simulation-error fit is at most this (exdyn dig's default)
@@ -540,8 +540,8 @@ def identify(
             (default), whichever of the two has the lower cost at the start.
             The prior stays centred on ``machine`` and ``soil`` either way.
         optimizer: the equation-error fit's optimiser (one of
-            :data:`EQUATION_OPTIMIZERS`): ``"lm"`` (default), optimistix's
-            Levenberg-Marquardt; ``"lbfgs"``, optax's L-BFGS; ``"adam"``
+            :data:`EQUATION_OPTIMIZERS`): ``"lm"`` (default), the project's
+            Levenberg-Marquardt (:mod:`exdyn_jax.levenberg_marquardt`); ``"lbfgs"``, optax's L-BFGS; ``"adam"``
             (acceleration form only). Unused by the other methods.
         steps: iteration limit of the equation-error fit (default: the
             optimiser's). The simulation-error fit's are ``solver``'s.

@@ -25,8 +25,8 @@ DESCRIPTION = (
     "(three digs of a perturbed machine in sandy loam at cut depths 0.3, 0.4, 0.5 m, 200 Hz, noisy).\n\n"
     "Methods: ls (linear least squares on the identifiable base parameters; the machine file comes\n"
     "from the physically consistent fit on the same data), equation (physically consistent fit of\n"
-    "the physical constants on the equation error, log-parametrised; optimistix's Levenberg-Marquardt\n"
-    "by default, --optimizer lbfgs for optax's L-BFGS), simulation\n"
+    "the physical constants on the equation error, log-parametrised; Levenberg-Marquardt\n"
+    "(exdyn_jax.levenberg_marquardt) by default, --optimizer lbfgs for optax's L-BFGS), simulation\n"
     "(multiple-shooting fit of the simulated joint angles, driven by the logged ram forces,\n"
     "Levenberg-Marquardt).\n\n"
     "ls and equation use the integral (momentum) form of the equation of motion by default: the\n"
@@ -86,7 +86,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "pressure noise; with pressure columns, of each pressure sensor); the angle and continuity rows "
                         "are then weighted by what that noise does to the rollouts (default: forces taken as exact)")
     g.add_argument("--optimizer", choices=("lm", "lbfgs", "adam"), default="lm",
-                   help="optimiser of --method equation: lm (optimistix Levenberg-Marquardt), lbfgs or adam (optax; adam "
+                   help="optimiser of --method equation: lm (Levenberg-Marquardt, exdyn_jax.levenberg_marquardt), lbfgs or adam (optax; adam "
                         "with --form acceleration only)")
     g.add_argument("--window", type=positive, default=0.1, metavar="S",
                    help="window of the simulation-error fit, s (longer open-loop windows drift far from the data and can "
