@@ -11,6 +11,7 @@ controller has already evaluated (:class:`exdyn_jax.sim_options.SimOptions`
 from __future__ import annotations
 
 import functools
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,38 +52,45 @@ def rk4(plant: Plant, state: PlantState, ram_forces, dt, *, stages: str = "scan"
     x0 = stack_scalars(state)
     size = x0.shape[0]
 
-    # rematerialised in reverse mode: otherwise the stage scan stacks every
-    # intermediate of the right-hand side as a (4,) residual, and XLA:CPU copies
-    # each of them between the forward and backward stage loops, a kernel apiece
-    # every step; saving only the stage's inputs is faster to run and to compile.
-    # prevent_cse is off because the scan already keeps the recomputation apart.
-    @functools.partial(jax.checkpoint, prevent_cse=False)
-    def derivative(trial, operands, forces, flag):
-        here = pick_plant(operands)
-        k = plant_derivative(here, unstack_scalars(trial, state), forces, solve=solve, barrier=flag,
-                             barrier_solve=barrier_solve)
-        return stack_scalars(k)
-
     if packed is None:
-        operands = plant
-
-        def pick_plant(ops):
-            return ops
+        operands, layout, pick = plant, None, None
     else:
         vectors, others, layout, pick = packed
         operands = (vectors, others)
-
-        def pick_plant(ops):
-            return pick(unpack(ops[0], ops[1], layout))
+    treedef = jax.tree_util.tree_structure(state)
+    rule = _StageRule(treedef, layout, pick, solve, barrier_solve)
 
     # the stage carry is one flat array: XLA:CPU emits a kernel per carry element
     def stage(carry, coef):
         trial, total = carry[:size], carry[size:]
-        k = derivative(trial, operands, ram_forces, barrier)
+        k = _stage_derivative(trial, operands, ram_forces, barrier, rule)
         return jnp.concatenate([x0 + coef[0] * k, total + coef[1] * k]), None
 
     out, _ = jax.lax.scan(stage, jnp.concatenate([x0, x0]), jnp.stack([offsets, weights], axis=1))
     return unstack_scalars(out[size:], state)
+
+
+class _StageRule(NamedTuple):
+    """The static part of a scanned stage: the state's structure, the packing and the solve."""
+
+    treedef: Any
+    layout: Any
+    pick: Any
+    solve: str
+    barrier_solve: bool
+
+
+# Rematerialised in reverse mode: otherwise the stage scan stacks every
+# intermediate of the right-hand side as a (4,) residual, and XLA:CPU copies
+# each of them between the forward and backward stage loops, a kernel apiece
+# every step; saving only the stage's inputs is faster to run and to compile.
+# prevent_cse is off because the scan already keeps the recomputation apart.
+@functools.partial(jax.checkpoint, prevent_cse=False, static_argnums=(4,))
+def _stage_derivative(trial, operands, ram_forces, barrier, rule: _StageRule):
+    plant = operands if rule.layout is None else rule.pick(unpack(operands[0], operands[1], rule.layout))
+    state = jax.tree_util.tree_unflatten(rule.treedef, [trial[i] for i in range(rule.treedef.num_leaves)])
+    k = plant_derivative(plant, state, ram_forces, solve=rule.solve, barrier=barrier, barrier_solve=rule.barrier_solve)
+    return stack_scalars(k)
 
 
 def _rk4_written_out(plant, state, ram_forces, dt, dtype, *, solve, barrier, barrier_solve, first):

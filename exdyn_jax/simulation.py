@@ -22,6 +22,7 @@ machines, controllers, dig plans) and returns their summaries, equal to
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -394,6 +395,9 @@ def simulate(
     """
     ref = reference
     dtype = jnp.result_type(ref.q)
+    # the force model reads none of the drive's parameters: kept out of the loop's
+    # constants, they would be packed, unpacked and carried through reverse mode
+    machine = dataclasses.replace(machine, hydraulics=None)
     plant = Plant(machine, soil, contact)
     nominal = nominal_machine(machine, controller.mass_offset)
     n = ref.q.shape[0]
