@@ -192,8 +192,15 @@ def test_ctrl_c_inside_a_garbage_collection_callback_is_not_lost(tmp_path, capsy
         return 0
 
     monkeypatch.setattr(montecarlo_verb, "run", run)
+    # Python's Ctrl-C handler, as in a terminal, even where the test process
+    # inherited SIGINT ignored (started from a background job)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = tmp_path / "mc"
-    assert main(["montecarlo", "--out", str(out)]) == 130
+    try:
+        status = main(["montecarlo", "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert status == 130
     assert not finished
     err = capsys.readouterr().err
     assert err.splitlines() == [f"exdyn montecarlo: interrupted before the first chunk; nothing was written to {out}; "
