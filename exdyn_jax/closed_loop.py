@@ -2,6 +2,10 @@
 
     measure -> control -> clip to the rams' force limits -> integrate the plant
 
+On the hydraulic drive (a plant state with a ``drive``) the clipped ram
+forces go through the inner loop (:mod:`exdyn_jax.inner_loop`) to spool
+commands, and the plant integrates the pressures too.
+
 In the style of MuJoCo MJX, the model data (:class:`~exdyn_jax.plant.Plant`,
 :class:`~exdyn_jax.controller.Controller`) are kept apart from the
 :class:`State` (the plant's state and the controller's memory) and from the
@@ -15,14 +19,17 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from exdyn_jax.controller import Controller, control_torque_scalar, nominal_machine
+from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters
+from exdyn_jax.inner_loop import default_inner_loop, spool_commands
 from exdyn_jax.integrator import rk4
 from exdyn_jax.plant import Plant, PlantState, configuration, soil_terms
 from exdyn_jax.sim_options import SimOptions
 
-__all__ = ["Signals", "State", "StepInputs", "fusion_barrier", "step"]
+__all__ = ["DriveSignals", "Signals", "State", "StepInputs", "drive_force_limits", "fusion_barrier", "step"]
 
 
 class State(NamedTuple):
@@ -31,7 +38,8 @@ class State(NamedTuple):
     Attributes:
         plant: the :class:`~exdyn_jax.plant.PlantState` (joints as 3-tuples of scalars).
         measured: the previous period's measurement ``(q, qd)`` (3-tuples) for a
-            controller with a one-sample delay; ``None`` otherwise.
+            controller with a one-sample delay, on the hydraulic drive
+            ``(q, qd, (p_head, p_rod))``; ``None`` without a delay.
     """
 
     plant: PlantState
@@ -49,6 +57,8 @@ class StepInputs(NamedTuple):
         ff: the feed-forward torque (torque-space gains) or ``load_d``
             (computed-torque gains), N m.
         noise_q, noise_qd: the sensor noise added to the measurement, or ``None``.
+        noise_p: on the hydraulic drive, the pressure sensors' noise
+            ``(head, rod)`` (3-tuples, Pa), or ``None``.
     """
 
     k: Any
@@ -60,6 +70,24 @@ class StepInputs(NamedTuple):
     ff: tuple
     noise_q: Any = None
     noise_qd: Any = None
+    noise_p: Any = None
+
+
+class DriveSignals(NamedTuple):
+    """The hydraulic drive's signals at a period's start (3-tuples per ram).
+
+    Attributes:
+        p_head, p_rod: chamber pressures, Pa (absolute); spool: spool
+        positions; spool_cmd: spool commands (after the valve's clip);
+        relief: whether a port relief of the ram is open (a chamber above
+        ``rams.relief_pressure``).
+    """
+
+    p_head: tuple
+    p_rod: tuple
+    spool: tuple
+    spool_cmd: tuple
+    relief: tuple
 
 
 class Signals(NamedTuple):
@@ -70,7 +98,10 @@ class Signals(NamedTuple):
         ram_length: m; ram_force: applied (clipped) force, N; ram_force_cmd:
         commanded force, N; ram_power: ``F_k * dL_k/dt``, W; f_tip: soil force
         on the edge ``(fx, fz)``, N; saturated: whether each ram is at a force
-        limit; cut: the cut length, m.
+        limit (on the hydraulic drive: its spool command saturated or a relief
+        open); cut: the cut length, m; drive: :class:`DriveSignals` on the
+        hydraulic drive, else ``None``. On the drive ``ram_force`` is the
+        force of the pressures and end stops.
     """
 
     q: tuple
@@ -83,6 +114,18 @@ class Signals(NamedTuple):
     f_tip: tuple
     saturated: tuple
     cut: Any
+    drive: Any = None
+
+
+def drive_force_limits(machine):
+    """The forces the drive can exert, ``(push, pull)`` 3-tuples, N: one chamber at
+    supply, the other at tank pressure, ``p_s A_h - p_t A_r`` and ``p_s A_r - p_t A_h``."""
+    push, pull = [], []
+    for i in range(3):
+        p = ram_parameters(machine, i)
+        push.append(p.supply_pressure * p.area_head - p.tank_pressure * p.area_rod)
+        pull.append(p.supply_pressure * p.area_rod - p.tank_pressure * p.area_head)
+    return tuple(push), tuple(pull)
 
 
 def fusion_barrier(options: SimOptions, k):
@@ -113,13 +156,21 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
     barrier = fusion_barrier(options, inputs.k)
     machine = plant.machine
     nominal = nominal_machine(machine, controller.mass_offset) if nominal is None else nominal
-    q, qd, cut = state.plant.q, state.plant.qd, state.plant.cut
+    q, qd, cut, drive = state.plant.q, state.plant.qd, state.plant.cut, state.plant.drive
     here = configuration(machine, q, barrier)
     if inputs.noise_q is not None:
         measured = (tuple(q[i] + inputs.noise_q[i] for i in range(3)), tuple(qd[i] + inputs.noise_qd[i] for i in range(3)))
     else:
         measured = (q, qd)
-    q_m, qd_m = state.measured if controller.delay else measured
+    if drive is not None:
+        if inputs.noise_p is not None:
+            n_h, n_r = inputs.noise_p
+            pressures = (tuple(drive.p_head[i] + n_h[i] for i in range(3)), tuple(drive.p_rod[i] + n_r[i] for i in range(3)))
+        else:
+            pressures = (drive.p_head, drive.p_rod)
+        measured = (*measured, pressures)
+    used = state.measured if controller.delay else measured
+    q_m, qd_m = used[0], used[1]
     at_m = here if q_m is q else configuration(machine, q_m, barrier)
 
     soil = soil_terms(plant, here, qd, cut, barrier)
@@ -130,18 +181,50 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
     tau = control_torque_scalar(nominal, controller.gains, at_m.geo, qd_m, e_m, ed_m, inputs.qdd_d, inputs.ff, load,
                                 inputs.load_d)
     cmd = tuple(tau[i] / at_m.levers[i] for i in range(3))  # Gamma^-1 tau (Gamma is diagonal)
-    push, pull = machine.rams.force_push, machine.rams.force_pull
+    if drive is None:
+        push, pull = machine.rams.force_push, machine.rams.force_pull
+    else:
+        push, pull = drive_force_limits(machine)
     forces = tuple(jnp.clip(cmd[i], -pull[i], push[i]) for i in range(3))
-    saturated = tuple(forces[i] != cmd[i] for i in range(3))
+    ram_rates = tuple(here.levers[i] * qd[i] for i in range(3))
+    drive_signals = None
+    if drive is None:
+        inputs_held = forces
+        applied = forces
+        saturated = tuple(forces[i] != cmd[i] for i in range(3))
+    else:
+        loop = default_inner_loop(machine) if controller.inner is None else controller.inner
+        p_h_m, p_r_m = used[2]
+        speed_d = tuple(at_m.levers[i] * inputs.qd_d[i] for i in range(3))
+        speed_cmd = tuple(at_m.levers[i] * (inputs.qd_d[i] + loop.position_gain[i] * e_m[i]) for i in range(3))
+        inputs_held = spool_commands(loop, machine, force_cmd=forces, speed_d=speed_d, speed_cmd=speed_cmd,
+                                     p_head=p_h_m, p_rod=p_r_m)
+        applied, relief = [], []
+        for i in range(3):
+            p = ram_parameters(machine, i)
+            stop = end_stop_force(here.lengths[i], ram_rates[i], p)
+            applied.append(ram_force(drive.p_head[i], drive.p_rod[i], stop, p))
+            relief.append((drive.p_head[i] > p.relief_pressure) | (drive.p_rod[i] > p.relief_pressure))
+        applied, relief = tuple(applied), tuple(relief)
+        saturated = tuple((jnp.abs(inputs_held[i]) >= 1.0) | relief[i] for i in range(3))
+        drive_signals = DriveSignals(drive.p_head, drive.p_rod, drive.spool, inputs_held, relief)
 
     h = period / options.substeps
+
+    def sub_step(x, first=None):
+        return rk4(plant, x, inputs_held, h, stages=options.stages, solve=options.solve, barrier=barrier,
+                   barrier_solve=options.fusion_barriers == "full", first=first, packed=packed)
+
     new = state.plant
-    for i in range(options.substeps):  # static, small
-        reuse = i == 0 and options.stages == "unrolled"
-        new = rk4(plant, new, forces, h, stages=options.stages, solve=options.solve, barrier=barrier,
-                  barrier_solve=options.fusion_barriers == "full", first=(here, soil) if reuse else None, packed=packed)
+    if drive is not None and options.substeps > 1:
+        # the drive needs several sub-steps a period: a loop keeps one copy of the plant in the program
+        new, _ = jax.lax.scan(lambda x, _: (sub_step(x), None), new, None, length=options.substeps)
+    else:
+        for i in range(options.substeps):  # static, small
+            reuse = i == 0 and options.stages == "unrolled"
+            new = sub_step(new, (here, soil) if reuse else None)
 
     tip = (here.tip[0] + machine.links.a1, here.tip[1])
-    power = tuple(forces[i] * here.levers[i] * qd[i] for i in range(3))
-    signals = Signals(q, qd, tip, here.lengths, forces, cmd, power, f_tip, saturated, cut)
+    power = tuple(applied[i] * here.levers[i] * qd[i] for i in range(3))
+    signals = Signals(q, qd, tip, here.lengths, applied, cmd, power, f_tip, saturated, cut, drive_signals)
     return State(new, measured if controller.delay else None), signals

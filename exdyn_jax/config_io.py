@@ -463,7 +463,7 @@ def plan_from_dict(data: Mapping[str, Any], source: str | None = None) -> DigPla
     c.table(data, "(top level)")
     c.keys(data, "", ("plan",))
     p = c.table(data["plan"], "plan")
-    c.keys(p, "plan.", _PLAN_FIELDS)
+    c.keys(p, "plan.", _PLAN_FIELDS, ("time_scale",))
     vals = {}
     for name in _PLAN_FIELDS:
         n = _PLAN_LENGTHS.get(name)
@@ -472,6 +472,10 @@ def plan_from_dict(data: Mapping[str, Any], source: str | None = None) -> DigPla
         c.bounded(vals[name], f"plan.{name}", positive=True)
     c.bounded(vals["clearance"], "plan.clearance", non_negative=True)
     c.bounded(vals["curl_back"], "plan.curl_back", non_negative=True)
+    if "time_scale" in p:  # the plan's pace: every phase's duration times this factor
+        scale = np.float64(c.number(p["time_scale"], "plan.time_scale"))
+        c.bounded(scale, "plan.time_scale", positive=True)
+        vals["durations"] = vals["durations"] * scale
     plan = DigPlan(**vals)
     try:
         return validate_plan(plan)

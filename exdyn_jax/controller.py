@@ -144,14 +144,21 @@ class Controller:
             (0.1 = the paper's +10 %).
         noise_q: ``(3,)`` standard deviation of the joint-angle sensor noise, rad.
         noise_qd: ``(3,)`` standard deviation of the joint-rate sensor noise, rad/s.
+        noise_p: ``(3,)`` standard deviation of the chamber-pressure sensors'
+            noise per ram (both chambers), Pa; read on the hydraulic drive only.
+        inner: the hydraulic drive's :class:`~exdyn_jax.inner_loop.InnerLoop`,
+            or ``None`` for :func:`~exdyn_jax.inner_loop.default_inner_loop`
+            (read on the hydraulic drive only).
         delay: static; when true the controller acts on the previous sample's
-            measurement (one-sample delay).
+            measurement (one-sample delay), pressures included.
     """
 
     gains: Gains
     mass_offset: Any = 0.1
     noise_q: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
     noise_qd: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
+    noise_p: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
+    inner: Any = None
     delay: bool = static_field(default=False)
 
 

@@ -23,6 +23,7 @@ __all__ = [
     "SensorLog",
     "PAPER_EXPERIMENT_DOC",
     "RUN_LOG_EXTRAS",
+    "RUN_LOG_DRIVE_EXTRAS",
     "float64",
     "cast_scenario",
     "default_dig",
@@ -44,6 +45,12 @@ RUN_LOG_EXTRAS = {
     "F_boom_cmd, F_arm_cmd, F_bucket_cmd": "commanded ram forces before clipping, N",
     "fill": "bucket fill V_s / V_b",
     "cut_length": "cut length sum(dx) of eq. (86), the soil state, m",
+}
+
+#: the run log's further columns on the hydraulic drive (the pressures are the format's own)
+RUN_LOG_DRIVE_EXTRAS = {
+    "u_cmd_boom, u_cmd_arm, u_cmd_bucket": "spool commands after the valve's clip, dimensionless",
+    "u_boom, u_arm, u_bucket": "spool positions, dimensionless (positive extends)",
 }
 
 
@@ -239,6 +246,12 @@ def run_log_columns(result):
         extras[f"F_{n}_cmd"] = a(result.ram_force_cmd)[:, j]
     extras["fill"] = a(result.fill)
     extras["cut_length"] = a(result.cut)
+    if getattr(result, "p_head", None) is not None:  # the hydraulic drive: its pressures and spools
+        cols["pressure_head"], cols["pressure_rod"] = a(result.p_head), a(result.p_rod)
+        for j, n in enumerate(("boom", "arm", "bucket")):
+            extras[f"u_cmd_{n}"] = a(result.spool_cmd)[:, j]
+        for j, n in enumerate(("boom", "arm", "bucket")):
+            extras[f"u_{n}"] = a(result.spool)[:, j]
     cols.update(extras)
     # keep the rows up to the first non-finite value (only possible after a divergence)
     n = cols["t"].shape[0]
@@ -258,7 +271,8 @@ def write_dig(d: Path, run: DigRun, ref, result, summary_doc: dict[str, Any], *,
     from exdyn_jax.config_io import save_gains, save_soil
     from exdyn_jax.io import atomic_write_text, json_safe
     from exdyn_jax.machine import save_machine
-    from exdyn_jax.plotting import plot_fig5, plot_joint_tracking, plot_ram_forces, plot_soil_force
+    from exdyn_jax.drive_capability import ram_force_limits
+    from exdyn_jax.plotting import plot_drive, plot_fig5, plot_joint_tracking, plot_ram_forces, plot_soil_force
     from exdyn_jax.records import record_from_simulation, write_record
     import numpy as np
 
@@ -269,8 +283,11 @@ def write_dig(d: Path, run: DigRun, ref, result, summary_doc: dict[str, Any], *,
     machine_ref = run.options["machine"] if run.machine_is_preset else "true_machine.toml"
     plot_fig5(ref, result, ground, d / "fig5.png", machine=s.machine)
     plot_joint_tracking(result, d / "joints.png")
-    plot_ram_forces(s.machine, result, d / "rams.png")
+    hydraulic = getattr(result, "p_head", None) is not None
+    plot_ram_forces(s.machine, result, d / "rams.png", limits=ram_force_limits(s.machine) if hydraulic else None)
     plot_soil_force(result, d / "soil.png")
+    if hydraulic:
+        plot_drive(s.machine, result, d / "hydraulics.png")
     # what identification takes as known of the cut, or that there is no soil
     # (the edge may pass the ground line in free air)
     cut_meta = cut_geometry(s.soil) if isinstance(s.soil, AlekseevaSoil) else {"free_air": True} if s.soil is None else {}
@@ -278,7 +295,8 @@ def write_dig(d: Path, run: DigRun, ref, result, summary_doc: dict[str, Any], *,
         d / "dig.csv", run_log_columns(result), machine_ref, ground, s.rate,
         notes=f"exdyn dig run log (noise-free, controller rate); gains {run.gains_label}, soil {run.soil_label}",
         meta={"source": "simulation", "run_log": True, "diverged": summary_doc["diverged"],
-              "extra_columns": RUN_LOG_EXTRAS, "force_hold": "zero-order", **cut_meta},
+              "extra_columns": {**RUN_LOG_EXTRAS, **(RUN_LOG_DRIVE_EXTRAS if hydraulic else {})},
+              "force_hold": "zero-order", "actuator": s.actuator, **cut_meta},
     )
     save_gains(d / "gains.toml", s.controller.gains, mass_offset=float(s.controller.mass_offset),
                meta={"source": "exdyn dig", "gains": run.gains_label})

@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 from exdyn_jax._io import atomic_write_bytes
 from exdyn_jax.names import RAMS
 
-__all__ = ["DPI", "figure_png", "new_figure", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
+__all__ = ["DPI", "figure_png", "new_figure", "plot_drive", "plot_fig5", "plot_joint_tracking", "plot_ram_forces", "plot_soil_force", "save_figure"]
 
 DPI = 120
 JOINTS = (r"$\theta_2$ (boom)", r"$\theta_3$ (arm)", r"$\theta_4$ (bucket)")
@@ -158,9 +158,10 @@ def plot_joint_tracking(result, path=None, *, dpi: int = DPI) -> Figure:
     return _finish(fig, path, dpi)
 
 
-def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
+def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI, limits=None) -> Figure:
     """Applied (and commanded) ram forces with the push/pull limits dashed;
-    intervals at a limit are shaded.
+    intervals at a limit are shaded. ``limits`` ``(push, pull)`` (N) replaces the
+    machine's ram limits (the hydraulic drive's are those of its pressures).
 
     Each axis spans both limits and the applied force. The command runs past
     the limits exactly when the ram is held at one, sometimes by orders of
@@ -173,8 +174,8 @@ def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
     F = _np(result.ram_force) / 1e3
     cmd = None if result.ram_force_cmd is None else _np(result.ram_force_cmd) / 1e3
     sat = None if result.saturated is None else np.asarray(result.saturated, dtype=bool)
-    push = _np(machine.rams.force_push) / 1e3
-    pull = _np(machine.rams.force_pull) / 1e3
+    push, pull = (machine.rams.force_push, machine.rams.force_pull) if limits is None else limits
+    push, pull = _np(push) / 1e3, _np(pull) / 1e3
     fig = _new_figure((9.0, 7.0))
     axes = fig.subplots(3, 1, sharex=True)
     for j, ax in enumerate(axes):
@@ -211,6 +212,45 @@ def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI) -> Figure:
         ax.legend(loc="lower right", fontsize=7, ncol=2)
         _divergence_marker(ax, result)
     axes[0].set_title("ram forces (positive extends)")
+    axes[-1].set_xlabel("t (s)")
+    return _finish(fig, path, dpi)
+
+
+def plot_drive(machine, result, path=None, *, dpi: int = DPI) -> Figure:
+    """The hydraulic drive of a closed-loop run: each ram's chamber pressures
+    (MPa) against the supply and relief settings, and its spool command and
+    position on a twin axis; intervals with a relief open are shaded."""
+    _check_recorded(result)
+    if getattr(result, "p_head", None) is None:
+        raise ValueError("plot_drive: the result has no drive signals (simulate with actuator='hydraulic')")
+    t = _np(result.t)
+    ph, pr = _np(result.p_head) / 1e6, _np(result.p_rod) / 1e6
+    u, u_cmd = _np(result.spool), _np(result.spool_cmd)
+    supply = float(_np(machine.hydraulics.supply_pressure)) / 1e6
+    relief = float(_np(machine.rams.relief_pressure)) / 1e6
+    fig = _new_figure((9.0, 8.0))
+    axes = fig.subplots(3, 1, sharex=True)
+    for j, ax in enumerate(axes):
+        ax.plot(t, ph[:, j], color="tab:blue", lw=1.0, label="head")
+        ax.plot(t, pr[:, j], color="tab:green", lw=1.0, label="rod")
+        ax.axhline(supply, color="0.4", ls=":", lw=0.9, label=f"supply {supply:g} MPa")
+        ax.axhline(relief, color="tab:red", ls="--", lw=0.9, label=f"relief {relief:g} MPa")
+        open_ = (ph[:, j] > relief) | (pr[:, j] > relief)
+        if open_.any():
+            ax.fill_between(t, 0, 1, where=open_, transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.12, lw=0,
+                            label="relief open")
+        ax.set_ylabel(f"{RAMS[j]} (MPa)")
+        ax.grid(alpha=0.3)
+        ax2 = ax.twinx()
+        ax2.plot(t, u_cmd[:, j], color="0.6", lw=0.7, label="spool command")
+        ax2.plot(t, u[:, j], color="tab:orange", lw=1.0, label="spool")
+        ax2.set_ylim(-1.1, 1.1)
+        ax2.set_ylabel("spool (-1 .. 1)", color="tab:orange")
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=7, ncol=3)
+        _divergence_marker(ax, result)
+    axes[0].set_title("hydraulic drive: chamber pressures and spools (positive opens to extend)")
     axes[-1].set_xlabel("t (s)")
     return _finish(fig, path, dpi)
 

@@ -530,7 +530,11 @@ def record_from_simulation(
             it after the noise); ``None`` or 0 for none.
         key: a JAX PRNG key for the noise (overrides ``seed``).
         seed: NumPy seed for the noise when no ``key`` is given.
-        use_pressures: log chamber pressures (default) instead of ram forces.
+        use_pressures: log chamber pressures (default) instead of ram forces:
+            a run on the hydraulic drive logs its own pressures, and its spool
+            commands and positions as the optional columns ``u_cmd_*``,
+            ``u_*``; a run of the force model pressures that give its forces
+            (:func:`forces_to_pressures`).
         include_rates: also log the (noise-free) joint rates.
         return_pressure: low-chamber pressure, Pa (see :func:`forces_to_pressures`).
         machine_ref, ground_height, notes: sidecar metadata of the record.
@@ -572,12 +576,23 @@ def record_from_simulation(
     fields: dict[str, Any] = {"t": t, "q": q}
     if include_rates:
         fields["qd"] = np.asarray(result.qd, dtype=np.float64)[idx]
+    drive = getattr(result, "p_head", None) is not None  # the hydraulic plant's own pressures
     if use_pressures:
-        p_head, p_rod = forces_to_pressures(machine, force, return_pressure)
+        if drive:
+            p_head = np.asarray(result.p_head, dtype=np.float64)[idx]
+            p_rod = np.asarray(result.p_rod, dtype=np.float64)[idx]
+        else:
+            p_head, p_rod = forces_to_pressures(machine, force, return_pressure)
         fields["pressure_head"] = p_head * (1.0 + pressure_noise_rel * rng.standard_normal(p_head.shape))
         fields["pressure_rod"] = p_rod * (1.0 + pressure_noise_rel * rng.standard_normal(p_rod.shape))
     else:
         fields["ram_force"] = force * (1.0 + pressure_noise_rel * rng.standard_normal(force.shape))
+    extra = {}
+    if drive:  # the spools as the machine's valve controller logs them
+        for j, name in enumerate(RAMS):
+            extra[f"u_cmd_{name}"] = np.asarray(result.spool_cmd, dtype=np.float64)[idx, j]
+        for j, name in enumerate(RAMS):
+            extra[f"u_{name}"] = np.asarray(result.spool, dtype=np.float64)[idx, j]
     meta = {
         "source": "simulation",
         "synthetic": {
@@ -586,8 +601,9 @@ def record_from_simulation(
             "encoder_quantization_rad": float(quantization_rad or 0.0),
             "pressure_noise_rel": float(pressure_noise_rel),
             "return_pressure_pa": float(return_pressure),
+            "pressures": "the hydraulic plant's" if drive else "from the ram forces, low chamber at the return pressure",
             "seed": None if key is not None else seed,
         },
     }
     return DigRecord(**fields, machine=str(machine_ref), ground_height=float(ground_height),
-                     sample_rate=float(sample_rate), notes=notes, meta=meta)
+                     sample_rate=float(sample_rate), notes=notes, meta=meta, extra=extra)

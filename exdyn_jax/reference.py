@@ -21,6 +21,7 @@ breaks a joint or stroke limit is an error naming its time and coordinates.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -276,6 +277,15 @@ def dig_waypoints(plan: DigPlan):
     return times, pts
 
 
+def scale_plan(plan: DigPlan, time_scale: float) -> DigPlan:
+    """The same dig at another pace: every phase's duration times ``time_scale``
+    (> 1 slower; the path in space is unchanged, its speeds divide by the factor
+    and its accelerations by its square)."""
+    if not (math.isfinite(time_scale) and time_scale > 0):
+        raise TrajectoryError(f"time scale must be a positive number, got {time_scale!r}")
+    return dataclasses.replace(plan, durations=np.asarray(plan.durations) * time_scale)
+
+
 def validate_plan(plan: DigPlan) -> DigPlan:
     """Raise :class:`TrajectoryError` naming the field of an unusable plan."""
     for name in ("durations", "cut_depth", "fill_volume", "cut_width"):
@@ -488,6 +498,7 @@ def check_reference(machine: Machine, ref: Reference, *, tolerance: float = 1e-9
 
 
 __all__ = [
+    "scale_plan",
     "DigPlan",
     "PathReference",
     "PiecewisePath",

@@ -24,13 +24,14 @@ import numpy as np
 from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
 from exdyn_jax.machine import Machine, koivo1996
+from exdyn_jax.drive_capability import Feasibility, plan_feasibility, ram_force_limits
 from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE, RAMS
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import SimResult, simulate
 from exdyn_jax.soil import SoilContact, silty_clay_1996
 
-__all__ = ["Scenario", "drag_pose", "named_gains", "paper_scenario", "plan_reference", "run_scenario", "summarize"]
+__all__ = ["Scenario", "drag_pose", "drive_feasibility", "drive_summary", "named_gains", "paper_scenario", "plan_reference", "run_scenario", "summarize"]
 
 
 @pytree_dataclass
@@ -54,6 +55,10 @@ class Scenario:
         rate: static; controller rate, Hz.
         substeps: static; RK4 steps per control period.
         duration: static; simulated time, s (default: the path's duration).
+        actuator: static; ``"force"`` (the paper's rams as ideal force
+            sources) or ``"hydraulic"`` (the drive of ``machine.hydraulics``
+            with the controller's inner loop; ``substeps`` then at least
+            :data:`exdyn_jax.hydraulics.SUBSTEPS` per millisecond).
     """
 
     machine: Machine
@@ -66,6 +71,7 @@ class Scenario:
     rate: float = static_field(default=1000.0)
     substeps: int = static_field(default=1)
     duration: float | None = static_field(default=None)
+    actuator: str = static_field(default="force")
 
     def reference_path(self) -> PiecewisePath:
         """The Cartesian path the dig follows: ``path``, or the plan's."""
@@ -141,7 +147,7 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
 
     def go():
         out = simulate(s.machine, s.soil, s.contact, s.controller, ref, nominal_soil=s.controller_soil, key=key,
-                       options=SimOptions(substeps=s.substeps), record=record)
+                       options=SimOptions(substeps=s.substeps), record=record, actuator=s.actuator)
         return jax.block_until_ready(out)
 
     t0 = time.perf_counter()
@@ -152,13 +158,41 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
     return ref, result, {"first_call_s": t1 - t0, "run_s": t2 - t1}
 
 
+def drive_feasibility(scenario: Scenario, reference: Reference) -> Feasibility:
+    """The planned dig against the hydraulic drive's speed and force capability
+    (:func:`exdyn_jax.drive_capability.plan_feasibility`).
+
+    The planned ram speeds are ``dL/dq qd_d``; the planned forces
+    ``Gamma^-1 (ID(q_d, qd_d, qdd_d) - J^T F_tip_d)`` with the true machine's
+    inverse dynamics (friction included) and the soil force the controller's
+    soil model predicts along the path (the payload's weight left out)."""
+    import jax
+    import jax.numpy as jnp
+
+    from exdyn_jax.dynamics import inverse_dynamics
+    from exdyn_jax.rams import ram_lever_arms
+    from exdyn_jax.simulation import desired_load
+
+    m = scenario.machine
+    ref = jax.tree_util.tree_map(jnp.asarray, reference)
+    soil = scenario.controller_soil if scenario.controller_soil is not None else scenario.soil
+    f_tip, _ = desired_load(soil, scenario.contact, m, ref)
+    tau = jax.vmap(lambda q, qd, qdd, f: inverse_dynamics(m, q, qd, qdd, f_tip=f))(ref.q, ref.qd, ref.qdd, f_tip)
+    levers = jax.vmap(lambda q: ram_lever_arms(m, q))(ref.q)
+    return plan_feasibility(m, ref.t, levers * ref.qd, tau / levers)
+
+
 def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
     """Plain-number summary of a run (JSON-ready), with the paper's figure beside ours."""
     s = result.summary
     m = scenario.machine
     f = lambda x: np.asarray(x, dtype=float).tolist()  # noqa: E731
     peak = np.asarray(s.peak_ram_force)
-    return {
+    if s.drive is None:
+        push, pull = np.asarray(m.rams.force_push), np.asarray(m.rams.force_pull)
+    else:
+        push, pull = (np.asarray(x) for x in ram_force_limits(m))
+    out = {
         "tracking": {
             "mse_rad2": float(s.mse),
             "rms_rad": float(s.rms),
@@ -172,8 +206,8 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
             r: {
                 "peak_force_N": float(peak[i]),
                 "peak_over_limit": float(np.asarray(s.peak_force_ratio)[i]),
-                "push_limit_N": float(np.asarray(m.rams.force_push)[i]),
-                "pull_limit_N": float(np.asarray(m.rams.force_pull)[i]),
+                "push_limit_N": float(push[i]),
+                "pull_limit_N": float(pull[i]),
                 "saturation_time_s": float(np.asarray(s.saturation_time)[i]),
             }
             for i, r in enumerate(RAMS)
@@ -191,5 +225,28 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
             "mass_offset": float(scenario.controller.mass_offset),
             "rate_hz": scenario.rate,
             "substeps": scenario.substeps,
+        },
+        "actuator": scenario.actuator,
+    }
+    if s.drive is not None:
+        out["drive"] = drive_summary(scenario, s.drive)
+    return out
+
+
+def drive_summary(scenario: Scenario, d) -> dict[str, Any]:
+    """The hydraulic drive's part of :func:`summarize`, per ram (JSON-ready)."""
+    relief = float(np.asarray(d.relief_pressure))
+    return {
+        "relief_pressure_Pa": relief,
+        "rams": {
+            r: {
+                "peak_p_head_Pa": float(np.asarray(d.peak_p_head)[i]),
+                "peak_p_rod_Pa": float(np.asarray(d.peak_p_rod)[i]),
+                "peak_over_relief": float(max(np.asarray(d.peak_p_head)[i], np.asarray(d.peak_p_rod)[i]) / relief),
+                "min_pressure_Pa": float(np.asarray(d.min_pressure)[i]),
+                "relief_time_s": float(np.asarray(d.relief_time)[i]),
+                "spool_saturation_time_s": float(np.asarray(d.spool_saturation_time)[i]),
+            }
+            for i, r in enumerate(RAMS)
         },
     }

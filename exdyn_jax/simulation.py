@@ -35,15 +35,20 @@ from exdyn_jax._xla.chunked_scan import chunk_rows, scan_in_chunks
 from exdyn_jax._xla.flat_carry import follow, stack_scalars, unstack_scalars
 from exdyn_jax._xla.packing import pack, unpack
 from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
+from exdyn_jax.hydraulic_drive import DriveState
+from exdyn_jax.hydraulics import SUBSTEPS as DRIVE_SUBSTEPS
+from exdyn_jax.hydraulics import rest_state
 from exdyn_jax.integrator import rk4
 from exdyn_jax.kinematics import tip_jacobian
 from exdyn_jax.machine import Machine
 from exdyn_jax.plant import Plant, PlantState
 from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.closed_loop import Signals, State, StepInputs, fusion_barrier, step
+from exdyn_jax.closed_loop import Signals, State, StepInputs, drive_force_limits, fusion_barrier, step
 
 __all__ = [
+    "ACTUATORS",
+    "DriveSummary",
     "SimResult",
     "SimSummary",
     "desired_load",
@@ -52,6 +57,11 @@ __all__ = [
     "simulate",
     "simulate_batch",
 ]
+
+
+#: The plants a closed loop can drive: the paper's ideal force sources, or the
+#: valve-controlled hydraulic drive (``docs/hydraulics.md``).
+ACTUATORS = ("force", "hydraulic")
 
 
 def _as_tuple_state(q, qd, cut) -> PlantState:
@@ -154,6 +164,27 @@ class SimSummary(NamedTuple):
     diverged: Any
     divergence_time: Any
     reference_outside: Any = None
+    drive: Any = None
+
+
+class DriveSummary(NamedTuple):
+    """Figures of merit of the hydraulic drive over a closed-loop run (``(3,)`` per ram).
+
+    Attributes:
+        peak_p_head, peak_p_rod: highest chamber pressures, Pa.
+        min_pressure: lowest pressure of either chamber, Pa (below zero
+            would mean the loop sucks a chamber empty: a finding, not clipped).
+        relief_pressure: the port reliefs' setting, Pa (scalar).
+        relief_time: time each ram spent with a port relief open, s.
+        spool_saturation_time: time each spool command spent at ``|u| = 1``, s.
+    """
+
+    peak_p_head: Any
+    peak_p_rod: Any
+    min_pressure: Any
+    relief_pressure: Any
+    relief_time: Any
+    spool_saturation_time: Any
 
 
 class SimResult(NamedTuple):
@@ -165,7 +196,9 @@ class SimResult(NamedTuple):
         clipping); ram_force_cmd ``(N, 3)`` N (before clipping); f_tip ``(N, 2)``
         N (soil force on the edge); fill ``(N,)``; saturated ``(N, 3)`` bool;
         summary: :class:`SimSummary`; cut ``(N,)`` m, the cut length
-        ``sum(dx)`` (the soil state; zeros without a soil).
+        ``sum(dx)`` (the soil state; zeros without a soil); on the hydraulic
+        drive ``p_head``, ``p_rod`` ``(N, 3)`` Pa, ``spool``, ``spool_cmd``
+        ``(N, 3)`` (else ``None``).
     """
 
     t: Any
@@ -183,6 +216,10 @@ class SimResult(NamedTuple):
     saturated: Any
     summary: SimSummary
     cut: Any = None
+    p_head: Any = None
+    p_rod: Any = None
+    spool: Any = None
+    spool_cmd: Any = None
 
 
 def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
@@ -203,15 +240,24 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
 
 
 _ACC_FIELDS = ("sum_e2", "max_tip", "peak", "ratio", "sat", "energy", "engaged")
+_DRIVE_ACC_FIELDS = ("peak_ph", "peak_pr", "min_p", "relief", "spool_sat")
 
 
-def _initial_acc(dtype, n: int):
+def _acc_fields(acc) -> tuple:
+    return _ACC_FIELDS + (_DRIVE_ACC_FIELDS if "peak_ph" in acc else ())
+
+
+def _initial_acc(dtype, n: int, drive: bool = False):
     """The figures-of-merit accumulators before the first step; ``diverged_at = n`` means alive."""
     zero = jnp.zeros((), dtype)
-    return dict(
+    acc = dict(
         sum_e2=(zero,) * 3, max_tip=(zero,) * 2, peak=(zero,) * 3, ratio=(zero,) * 3, sat=(zero,) * 3,
         energy=zero, engaged=zero, diverged_at=jnp.asarray(n, jnp.int32),
     )
+    if drive:
+        acc.update(peak_ph=(zero,) * 3, peak_pr=(zero,) * 3, min_p=(jnp.full((), jnp.inf, dtype),) * 3,
+                   relief=(zero,) * 3, spool_sat=(zero,) * 3)
+    return acc
 
 
 def _joint_bounds(machine: Machine, dtype, divergence_tolerance):
@@ -228,7 +274,8 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period)
     rams = plant.machine.rams
     forces = sig.ram_force
     e = tuple(inputs.q_d[i] - sig.q[i] for i in range(3))
-    limit = tuple(jnp.where(forces[i] >= 0, rams.force_push[i], rams.force_pull[i]) for i in range(3))
+    push, pull = (rams.force_push, rams.force_pull) if sig.drive is None else drive_force_limits(plant.machine)
+    limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
     power = sum(jnp.maximum(p, 0.0) for p in sig.ram_power)
     if plant.soil is None:
         engaged = jnp.zeros((), dtype)
@@ -244,8 +291,18 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period)
         energy=old["energy"] + power * period,
         engaged=old["engaged"] + engaged * period,
     )
+    d = sig.drive
+    if d is not None:
+        new.update(
+            peak_ph=tuple(jnp.maximum(old["peak_ph"][i], d.p_head[i]) for i in range(3)),
+            peak_pr=tuple(jnp.maximum(old["peak_pr"][i], d.p_rod[i]) for i in range(3)),
+            min_p=tuple(jnp.minimum(old["min_p"][i], jnp.minimum(d.p_head[i], d.p_rod[i])) for i in range(3)),
+            relief=tuple(old["relief"][i] + d.relief[i].astype(dtype) * period for i in range(3)),
+            spool_sat=tuple(old["spool_sat"][i] + (jnp.abs(d.spool_cmd[i]) >= 1.0).astype(dtype) * period
+                            for i in range(3)),
+        )
     # jnp.where, not a 0/1 weight, so that a NaN of the diverging period cannot leak in
-    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, {k: old[k] for k in _ACC_FIELDS})
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, {k: old[k] for k in _acc_fields(old)})
     return new
 
 
@@ -280,6 +337,11 @@ def _summary(plant: Plant, t0, period, n: int, final: PlantState, acc) -> SimSum
     mse = jnp.mean(mse_joint)
     diverged = acc["diverged_at"] < n
     fill_end = jnp.zeros((), dtype) if plant.soil is None else soil_lib.bucket_fill(plant.soil, final.cut, plant.contact)
+    drive = None
+    if "peak_ph" in acc:
+        drive = DriveSummary(peak_p_head=st(acc["peak_ph"]), peak_p_rod=st(acc["peak_pr"]), min_pressure=st(acc["min_p"]),
+                             relief_pressure=jnp.asarray(plant.machine.rams.relief_pressure, dtype),
+                             relief_time=st(acc["relief"]), spool_saturation_time=st(acc["spool_sat"]))
     return SimSummary(
         mse_joint=mse_joint,
         mse=mse,
@@ -293,6 +355,7 @@ def _summary(plant: Plant, t0, period, n: int, final: PlantState, acc) -> SimSum
         dig_time=acc["engaged"],
         diverged=diverged,
         divergence_time=jnp.where(diverged, t0 + (acc["diverged_at"] + 1) * period, jnp.inf),
+        drive=drive,
     )
 
 
@@ -302,10 +365,11 @@ def reference_columns(ref: Reference):
     return jnp.concatenate([ref.q, ref.qd, ref.qdd, ref.cartesian[:, :2]], axis=1)
 
 
-def _load_columns(machine, soil, contact, controller: Controller, ref: Reference, nominal_soil, key):
+def _load_columns(machine, soil, contact, controller: Controller, ref: Reference, nominal_soil, key, drive=False):
     """Per-step inputs that depend on the soil and the controller: ``(N, K)`` = load_d
     (3), then ff (3) in torque space only (in acceleration space ff is load_d), then
-    the sensor noise of q and qd (3 + 3) if ``key`` is given."""
+    the sensor noise of q and qd (3 + 3) if ``key`` is given, and on the drive
+    that of the head and rod pressures (3 + 3)."""
     nominal = nominal_machine(machine, controller.mass_offset)
     ctrl_soil = soil if nominal_soil is None else nominal_soil
     _, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
@@ -313,44 +377,50 @@ def _load_columns(machine, soil, contact, controller: Controller, ref: Reference
     if controller.gains.space != "acceleration":
         columns.append(feedforward_torque(nominal, controller.gains, ref.q, ref.qd, ref.qdd, load_d))
     if key is not None:
-        columns.append(_noise_columns(key, controller, ref.q.shape[0], jnp.result_type(ref.q)))
+        columns.append(_noise_columns(key, controller, ref.q.shape[0], jnp.result_type(ref.q), drive))
     return jnp.concatenate(columns, axis=1)
 
 
-def _noise_columns(key, controller: Controller, n: int, dtype):
-    """The sensor noise of q and qd for ``n`` steps, ``(n, 6)``."""
+def _noise_columns(key, controller: Controller, n: int, dtype, drive: bool = False):
+    """The sensor noise of q and qd for ``n`` steps, ``(n, 6)``; on the drive also
+    of the head and rod pressures, ``(n, 12)`` (the joints' draws unchanged)."""
     nz = jax.random.normal(key, (2, n, 3), dtype)
-    return jnp.concatenate([nz[0] * controller.noise_q, nz[1] * controller.noise_qd], axis=1)
+    columns = [nz[0] * controller.noise_q, nz[1] * controller.noise_qd]
+    if drive:
+        nzp = jax.random.normal(jax.random.fold_in(key, 1), (2, n, 3), dtype)
+        columns += [nzp[0] * controller.noise_p, nzp[1] * controller.noise_p]
+    return jnp.concatenate(columns, axis=1)
 
 
 def _three(row, i):
     return (row[i], row[i + 1], row[i + 2])
 
 
-def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool) -> StepInputs:
+def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool, drive: bool = False) -> StepInputs:
     """A period's :class:`~exdyn_jax.closed_loop.StepInputs` from its rows of the tables."""
     load_d = _three(load_row, 0)
     ff, i = (_three(load_row, 3), 6) if torque_space else (load_d, 3)  # feedforward_torque is load_d in acceleration space
     noise = (_three(load_row, i), _three(load_row, i + 3)) if noisy else (None, None)
+    noise_p = (_three(load_row, i + 6), _three(load_row, i + 9)) if noisy and drive else None
     return StepInputs(k, _three(ref_row, 0), _three(ref_row, 3), _three(ref_row, 6), (ref_row[9], ref_row[10]),
-                      load_d, ff, *noise)
+                      load_d, ff, *noise, noise_p)
 
 
 def _flatten_carry(state: State, acc):
     """The closed loop's carry as a few stacked arrays (:mod:`exdyn_jax._xla.flat_carry`)."""
-    floats = {k: acc[k] for k in _ACC_FIELDS}
+    floats = {k: acc[k] for k in _acc_fields(acc)}
     return stack_scalars(state.plant), stack_scalars(state.measured), stack_scalars(floats), acc["diverged_at"]
 
 
 def _unflatten_carry(carry, like_state: State, like_acc):
     x, m, a, diverged_at = carry
     state = State(unstack_scalars(x, like_state.plant), None if m is None else unstack_scalars(m, like_state.measured))
-    acc = unstack_scalars(a, {k: like_acc[k] for k in _ACC_FIELDS})
+    acc = unstack_scalars(a, {k: like_acc[k] for k in _acc_fields(like_acc)})
     acc["diverged_at"] = diverged_at
     return state, acc
 
 
-@functools.partial(jax.jit, static_argnames=("record", "options"))
+@functools.partial(jax.jit, static_argnames=("record", "actuator", "options"))
 def simulate(
     machine: Machine,
     soil,
@@ -365,7 +435,8 @@ def simulate(
     key=None,
     divergence_tolerance=0.1,
     record: bool = True,
-    options: SimOptions = SimOptions.single(),
+    actuator: str = "force",
+    options: SimOptions | None = None,
 ) -> SimResult:
     """Simulate the closed-loop dig.
 
@@ -385,19 +456,35 @@ def simulate(
         divergence_tolerance: how far (rad) a joint may leave its limits before
             the run is declared diverged.
         record: store the signals (static); ``False`` keeps only the summary.
+        actuator: static; ``"force"`` (the paper's rams as ideal force
+            sources) or ``"hydraulic"``: the drive of ``machine.hydraulics``,
+            started at rest pressures for the holding forces at ``q0``
+            (:func:`exdyn_jax.hydraulics.rest_state`, spools closed), with the
+            controller's ram forces turned into spool commands by its inner
+            loop (:mod:`exdyn_jax.inner_loop`).
         options: the static layout (:class:`~exdyn_jax.sim_options.SimOptions`):
             RK4 ``substeps`` per control period, ``checkpoint`` for gradients of
-            long runs; :meth:`SimOptions.single` (the default) for one
-            trajectory, :meth:`SimOptions.vmapped` under ``jax.vmap``.
+            long runs; :meth:`SimOptions.single` for one trajectory (the
+            default; on the hydraulic drive with
+            :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps),
+            :meth:`SimOptions.vmapped` under ``jax.vmap``.
 
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
     """
+    if actuator not in ACTUATORS:
+        raise ValueError(f"simulate: actuator must be one of {ACTUATORS}, got {actuator!r}")
+    hydraulic = actuator == "hydraulic"
+    if hydraulic and machine.hydraulics is None:
+        raise ValueError("simulate: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
+    if options is None:
+        options = SimOptions.single(substeps=DRIVE_SUBSTEPS) if hydraulic else SimOptions.single()
     ref = reference
     dtype = jnp.result_type(ref.q)
-    # the force model reads none of the drive's parameters: kept out of the loop's
-    # constants, they would be packed, unpacked and carried through reverse mode
-    machine = dataclasses.replace(machine, hydraulics=None)
+    if not hydraulic:
+        # the force model reads none of the drive's parameters: kept out of the loop's
+        # constants, they would be packed, unpacked and carried through reverse mode
+        machine = dataclasses.replace(machine, hydraulics=None)
     plant = Plant(machine, soil, contact)
     nominal = nominal_machine(machine, controller.mass_offset)
     n = ref.q.shape[0]
@@ -408,13 +495,20 @@ def simulate(
     q_init = ref.q[0] if q0 is None else jnp.asarray(q0, dtype)
     qd_init = ref.qd[0] if qd0 is None else jnp.asarray(qd0, dtype)
     plant0 = _as_tuple_state(q_init, qd_init, cut0)
-    state0 = State(plant0, (plant0.q, plant0.qd) if controller.delay else None)
-    acc0 = _initial_acc(dtype, n)
+    measured0 = (plant0.q, plant0.qd)
+    if hydraulic:
+        rest = rest_state(machine, q_init).drive
+        drive0 = DriveState(*(tuple(jnp.asarray(x, dtype)[i] for i in range(3)) for x in rest))
+        plant0 = plant0._replace(drive=drive0)
+        measured0 = (*measured0, (drive0.p_head, drive0.p_rod))
+    state0 = State(plant0, measured0 if controller.delay else None)
+    acc0 = _initial_acc(dtype, n, drive=hydraulic)
 
     # per-step inputs packed into one (N, K) array: one slice a step instead of ~20
     ref_cols = reference_columns(ref)
     xs = (jnp.arange(n, dtype=jnp.int32),
-          jnp.concatenate([ref_cols, _load_columns(machine, soil, contact, controller, ref, nominal_soil, key)], axis=1))
+          jnp.concatenate([ref_cols, _load_columns(machine, soil, contact, controller, ref, nominal_soil, key,
+                                                   drive=hydraulic)], axis=1))
     n_ref = ref_cols.shape[1]
 
     consts = (plant, nominal, controller, _joint_bounds(machine, dtype, divergence_tolerance))
@@ -427,7 +521,7 @@ def simulate(
     def body(carry, inputs):
         k, row = inputs
         plant_s, nominal_s, controller_s, bounds_s = unpack(vectors, others, layout) if packed else consts
-        x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy)
+        x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy, drive=hydraulic)
         state, acc = _unflatten_carry(carry, state0, acc0) if options.flat_carry else carry
         new, acc, sig = _closed_loop_period(plant_s, controller_s, state, acc, x, period, n=n, bounds=bounds_s,
                                             options=options, nominal=nominal_s, packed=packed)
@@ -447,9 +541,11 @@ def simulate(
     final, acc = _unflatten_carry(carry, state0, acc0) if options.flat_carry else carry
     summary = _summary(plant, ref.t[0], period, n, final.plant, acc)
     if not record:
-        return SimResult._make([None] * (len(SimResult._fields) - 2) + [summary, None])
-    q, qd, tip, L, F, cmd, f_tip, fill, sat, cut = rec
-    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary, cut)
+        return SimResult(**dict.fromkeys(SimResult._fields))._replace(summary=summary)
+    q, qd, tip, L, F, cmd, f_tip, fill, sat, cut = rec[:10]
+    drive_rec = rec[10] if hydraulic else (None,) * 4
+    return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary, cut,
+                     *drive_rec)
 
 
 def _first(consts):
@@ -461,8 +557,12 @@ def _record(plant: Plant, sig: Signals):
     st = jnp.stack
     dtype = jnp.result_type(sig.cut)
     fill = jnp.zeros((), dtype) if plant.soil is None else soil_lib.bucket_fill(plant.soil, sig.cut, plant.contact)
-    return (st(sig.q), st(sig.qd), st(sig.tip), st(sig.ram_length), st(sig.ram_force), st(sig.ram_force_cmd),
-            st(sig.f_tip), fill, st(sig.saturated), sig.cut)
+    row = (st(sig.q), st(sig.qd), st(sig.tip), st(sig.ram_length), st(sig.ram_force), st(sig.ram_force_cmd),
+           st(sig.f_tip), fill, st(sig.saturated), sig.cut)
+    d = sig.drive
+    if d is not None:
+        row = (*row, (st(d.p_head), st(d.p_rod), st(d.spool), st(d.spool_cmd)))
+    return row
 
 
 # ----------------------------------------------------------------------------- batches

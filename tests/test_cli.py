@@ -45,7 +45,8 @@ def finite_numbers(tree, where="summary"):
     """Every number in a JSON tree is finite (None allowed only for divergence_time_s)."""
     if isinstance(tree, dict):
         for k, v in tree.items():
-            if v is None and k in ("divergence_time_s", "kf", "plan", "waypoints"):
+            if v is None and k in ("divergence_time_s", "kf", "plan", "waypoints", "time_scale", "inner_loop",
+                                    "inner_bandwidth_rad_s"):
                 continue
             finite_numbers(v, f"{where}.{k}")
     elif isinstance(tree, list):

@@ -48,6 +48,9 @@ MAX_CONTROL_PERIODS = 1e7
 # likewise for the integration steps, which cost time rather than memory
 MAX_RK4_STEPS = 1e9
 
+#: the longest RK4 step the hydraulic drive takes by default, s
+DRIVE_STEP = 0.25e-3
+
 _mass_offset = number_type("greater than -1", lambda v: v > -1)
 _seed = number_type("a non-negative integer", lambda v: v >= 0, int)
 
@@ -82,6 +85,10 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="soil: 'silty_clay_1996' (the paper's), a soil class NAME[:MODEL] (dry_sand, dense_sand, "
                         "sandy_loam, silty_clay, soft_clay, medium_clay, stiff_clay, gravel; MODEL alekseeva, fee or "
                         "zelenin, default alekseeva), 'none' (free air) or a soil TOML file ([soil] and optional [contact])")
+    g.add_argument("--actuator", choices=("force", "hydraulic"), default="force",
+                   help="force: the paper's rams as ideal force sources (default); hydraulic: valve-controlled rams "
+                        "with pressure dynamics, reliefs and end stops (the machine's [hydraulics] table), the "
+                        "controller's ram forces turned into spool commands by an inner loop")
     g = dig.add_argument_group("controller")
     g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
                    help=f"gains: one of {', '.join(GAIN_CHOICES)} or a gains TOML file ([gains] space, kp, kd, kf)")
@@ -91,6 +98,12 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="mass offset of the controller's nominal model as a fraction (default: the gains file's "
                         "mass_offset, else 0.1 = the paper's +10 %%)")
     g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
+    g.add_argument("--inner-loop", choices=("force", "velocity"), default="force",
+                   help="with --actuator hydraulic: force = a ram-force loop on the measured pressures plus a flow "
+                        "feedforward (default); velocity = the outer loop commands ram speeds through a fixed "
+                        "spool-to-speed map (the gains' kp, kd then unused)")
+    g.add_argument("--inner-bandwidth", type=positive, default=None, metavar="RAD/S",
+                   help="with --actuator hydraulic: the force loop's bandwidth, rad/s (default 60)")
     g = dig.add_argument_group("path")
     src = g.add_mutually_exclusive_group()
     src.add_argument("--plan", default=None, metavar="FILE",
@@ -101,12 +114,17 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                           "replaces the plan")
     g.add_argument("--duration", type=positive, default=None, metavar="S",
                    help="simulated time, s (default: the path's duration)")
+    g.add_argument("--time-scale", type=positive, default=None, metavar="F",
+                   help="slow the plan by this factor (every phase's duration times F; a plan file's own "
+                        "time_scale multiplies with it); with --actuator hydraulic the check before the run says "
+                        "which factor the drive needs")
     g = dig.add_argument_group("integration")
     step = g.add_mutually_exclusive_group()
     step.add_argument("--dt", type=positive, default=None, metavar="S",
                       help="RK4 step, s; must divide the control period (default: one step per period)")
     step.add_argument("--substeps", type=positive_int, default=None, metavar="N",
-                      help="RK4 steps per control period (default: 1)")
+                      help="RK4 steps per control period (default: 1; with --actuator hydraulic steps of "
+                           "0.25 ms or less, 4 at 1 kHz)")
     g.add_argument("--float32", action="store_true", help="simulate in float32 (default: float64)")
     g = dig.add_argument_group("output")
     g.add_argument("--out", default="runs/dig", metavar="DIR",
@@ -143,7 +161,8 @@ def _prepare(args):
     from exdyn_jax.dig_run import DigRun, cast_scenario
     from exdyn_jax.kinematics import ReachError
     from exdyn_jax.machine import PRESETS
-    from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv
+    from exdyn_jax.inner_loop import DEFAULT_FORCE_BANDWIDTH, default_inner_loop
+    from exdyn_jax.reference import TrajectoryError, default_dig_plan, load_path_csv, scale_plan
     from exdyn_jax.scenario import Scenario, plan_reference
     from exdyn_jax.soil import SoilContact, silty_clay_1996
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
@@ -179,6 +198,15 @@ def _prepare(args):
         plan = load_option_file(args.plan, "--plan", load_plan, ConfigError)
     else:
         plan = default_dig_plan(soil)
+    if args.time_scale is not None:
+        if args.waypoints is not None:
+            raise UsageError(f"--time-scale {args.time_scale:g}: scales a dig plan; a --waypoints path carries its own times")
+        plan = scale_plan(plan, args.time_scale)
+    hydraulic = args.actuator == "hydraulic"
+    if hydraulic and machine.hydraulics is None:
+        raise UsageError(f"--actuator hydraulic: the machine {args.machine} has no hydraulic drive")
+    if not hydraulic and (args.inner_bandwidth is not None or args.inner_loop != "force"):
+        raise UsageError("--inner-loop and --inner-bandwidth set the hydraulic drive's inner loop: give --actuator hydraulic")
     if args.waypoints is not None:
         path = load_option_file(args.waypoints, "--waypoints", load_path_csv, TrajectoryError)
     contact = soil_cfg.make_contact(plan.ground_height) if soil_cfg is not None else SoilContact(ground_height=plan.ground_height)
@@ -198,8 +226,10 @@ def _prepare(args):
         if substeps < 1 or abs(ratio - substeps) > 1e-6 * ratio:
             raise UsageError(f"--dt {args.dt:g}: must divide the control period {period:g} s (1 / --rate) "
                              f"into a whole number of steps (got {ratio:g})")
-    else:
-        substeps = args.substeps or 1
+    elif args.substeps is not None:
+        substeps = args.substeps
+    else:  # the drive's pressures need steps of 0.25 ms or less (docs/hydraulics.md, "Integration")
+        substeps = max(1, math.ceil(period / DRIVE_STEP * (1 - 1e-9))) if hydraulic else 1
     dt = period / substeps
     if args.record:
         ratio = args.rate / args.record_rate
@@ -207,16 +237,21 @@ def _prepare(args):
             raise UsageError(f"--record-rate {args.record_rate:g}: must divide the controller rate "
                              f"--rate {args.rate:g} Hz by a whole number (got {ratio:g})")
 
+    inner = None
+    if hydraulic:
+        bandwidth = DEFAULT_FORCE_BANDWIDTH if args.inner_bandwidth is None else args.inner_bandwidth
+        inner = default_inner_loop(machine, args.inner_loop, bandwidth)
     scenario = Scenario(
         machine=machine,
         soil=soil,
         contact=contact,
         plan=plan,
-        controller=Controller(gains=gains, mass_offset=float(mass_offset)),
+        controller=Controller(gains=gains, mass_offset=float(mass_offset), inner=inner),
         path=path,
         rate=float(args.rate),
         substeps=substeps,
         duration=args.duration,
+        actuator=args.actuator,
     )
     if args.float32:
         scenario = cast_scenario(scenario, np.float32)
@@ -257,6 +292,8 @@ def _prepare(args):
         notices.insert(0, f"--soil {args.soil}: its ground line z0 = {float(contact.ground_height):g} m differs from the "
                           f"plan's ({float(plan.ground_height):g} m): the soil starts at the file's, the plan's path "
                           f"is laid out from the plan's")
+    if hydraulic:
+        notices += _drive_notices(scenario, reference)
     options = {
         "machine": args.machine,
         "soil": args.soil,
@@ -265,6 +302,11 @@ def _prepare(args):
         "mass_offset": float(mass_offset),
         "plan": args.plan,
         "waypoints": args.waypoints,
+        "time_scale": args.time_scale,
+        "actuator": args.actuator,
+        "inner_loop": args.inner_loop if hydraulic else None,
+        "inner_bandwidth_rad_s": (DEFAULT_FORCE_BANDWIDTH if args.inner_bandwidth is None else args.inner_bandwidth)
+        if hydraulic else None,
         "duration_s": float(np.asarray(reference.t[-1] - reference.t[0])),
         "rate_hz": float(args.rate),
         "dt_s": dt,
@@ -279,6 +321,33 @@ def _prepare(args):
         "seed": int(args.seed),
     }
     return DigRun(scenario, reference, machine, is_preset, soil_label, gains_label, substeps, dt, options, notices)
+
+
+def _drive_notices(scenario, reference) -> list[str]:
+    """Where the planned dig asks more of the hydraulic drive than it gives
+    (:func:`exdyn_jax.scenario.drive_feasibility`), as notices to print and record."""
+    import numpy as np
+
+    from exdyn_jax.names import RAMS
+    from exdyn_jax.scenario import drive_feasibility
+
+    f = drive_feasibility(scenario, reference)
+    if f.feasible:
+        return []
+    parts = []
+    for i, name in enumerate(RAMS):
+        if f.worst_force_ratio[i] > 1.0:
+            parts.append(f"the {name} ram needs {100 * f.worst_force_ratio[i]:.0f} % of the force the drive holds "
+                         f"(t = {f.worst_force_time[i]:.3f} s)")
+        elif f.worst_speed_ratio[i] > 1.0:
+            parts.append(f"the {name} ram {f.worst_speed_ratio[i]:.2f} times the speed it reaches at full spool "
+                         f"(t = {f.worst_speed_time[i]:.3f} s)")
+    if np.isfinite(f.time_scale):
+        advice = f"the drive reaches these speeds with --time-scale {math.ceil(10 * f.time_scale) / 10:g} or more"
+    else:
+        advice = ("a force beyond the drive's does not go away with a slower pace (the soil and gravity loads stay): "
+                  "expect a ram at its relief and a stall")
+    return [f"--actuator hydraulic: the planned dig asks more than the drive gives: {'; '.join(parts)}; {advice}"]
 
 
 def _soil_reach(scenario, reference, soil_text: str, path_text: str, *, file_ground: bool) -> list[str]:
@@ -329,6 +398,10 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
     lines = [
         f"exdyn dig: machine {opts['machine']}, soil {run.soil_label}, gains {run.gains_label} ({ctrl['space']} space), "
         f"mass offset {100 * ctrl['mass_offset']:+.1f} %",
+        *([f"           hydraulic drive, {opts['inner_loop']} inner loop"
+           + (f" ({opts['inner_bandwidth_rad_s']:g} rad/s)" if opts['inner_loop'] == 'force' else "")
+           + (f", plan slowed {opts['time_scale']:g}x" if opts.get('time_scale') else "")]
+          if opts.get("actuator") == "hydraulic" else []),
         f"           {s.rate:g} Hz control, RK4 {1e3 * run.dt:g} ms ({run.substeps} per period), "
         f"{opts['duration_s']:.3f} s simulated, {'float32' if opts['float32'] else 'float64'}",
         "",
@@ -349,6 +422,15 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
             f"{r['pull_limit_N'] / 1e3:.1f} kN)",
         ))
         rows.append((f"  {name} ram at its limit (s)", f"{r['saturation_time_s']:.3f}", ""))
+    drive = summary.get("drive")
+    if drive is not None:
+        relief = drive["relief_pressure_Pa"]
+        for name, r in drive["rams"].items():
+            rows.append((f"{name} peak p head / rod (MPa)", f"{r['peak_p_head_Pa'] / 1e6:.1f} / {r['peak_p_rod_Pa'] / 1e6:.1f}",
+                         f"{100 * r['peak_over_relief']:5.1f} % of relief ({relief / 1e6:g} MPa); "
+                         f"lowest {r['min_pressure_Pa'] / 1e6:.2f} MPa"))
+            rows.append((f"  {name} relief open / spool at +-1 (s)",
+                         f"{r['relief_time_s']:.3f} / {r['spool_saturation_time_s']:.3f}", ""))
     rows += [
         ("bucket fill V_s/V_b", f"{summary['bucket_fill']:.3f}", ""),
         ("dig time, edge in soil (s)", f"{summary['dig_time_s']:.3f}", ""),
