@@ -82,5 +82,5 @@ def test_controller_is_a_pytree_with_static_delay():
 
     c = Controller(gains=paper_gains(), delay=True)
     leaves, tree = jax.tree_util.tree_flatten(c)
-    assert len(leaves) == 6  # kp, kd, kf, mass_offset, noise_q, noise_qd
+    assert len(leaves) == 7  # kp, kd, kf, mass_offset, noise_q, noise_qd, noise_p (inner=None: no leaves)
     assert jax.tree_util.tree_unflatten(tree, leaves).delay is True

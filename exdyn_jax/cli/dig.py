@@ -86,7 +86,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                         "sandy_loam, silty_clay, soft_clay, medium_clay, stiff_clay, gravel; MODEL alekseeva, fee or "
                         "zelenin, default alekseeva), 'none' (free air) or a soil TOML file ([soil] and optional [contact])")
     g.add_argument("--actuator", choices=("force", "hydraulic"), default="force",
-                   help="force: the paper's rams as ideal force sources (default); hydraulic: valve-controlled rams "
+                   help="force: the paper's rams as ideal force sources; hydraulic: valve-controlled rams "
                         "with pressure dynamics, reliefs and end stops (the machine's [hydraulics] table), the "
                         "controller's ram forces turned into spool commands by an inner loop")
     g = dig.add_argument_group("controller")
@@ -100,7 +100,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
     g.add_argument("--inner-loop", choices=("force", "velocity"), default="force",
                    help="with --actuator hydraulic: force = a ram-force loop on the measured pressures plus a flow "
-                        "feedforward (default); velocity = the outer loop commands ram speeds through a fixed "
+                        "feedforward; velocity = the outer loop commands ram speeds through a fixed "
                         "spool-to-speed map (the gains' kp, kd then unused)")
     g.add_argument("--inner-bandwidth", type=positive, default=None, metavar="RAD/S",
                    help="with --actuator hydraulic: the force loop's bandwidth, rad/s (default 60)")

@@ -1,0 +1,131 @@
+"""The paper's dig on the hydraulic drive next to the force model, in one run.
+
+For the paper's scenario (machine ``koivo1996``, the paper's silty clay) with
+the gains named by ``--gains`` (default: 10 % overshoot / 0.3 s settling, a
+design the drive can follow; ``paper-acceleration`` for the printed gains) at
+each ``--time-scale``, prints for both actuators: tracking MSE, the largest
+edge errors, the spools' saturation time, the reliefs' open time, the lowest
+pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
+
+* convergence: the same dig with the RK4 step halved (8 sub-steps per 1 ms
+  period against the default 4): the largest change in ``q`` (rad) and the
+  largest relative change in the pressures;
+* speed: compile time and the compiled run's median of ``--repeats`` (float64
+  and float32) for both actuators, and the ratio.
+
+    python benchmarks/hydraulic_dig.py --time-scale 1 4 6
+
+CPU, the process's default device; compile times include tracing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import platform
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from exdyn_jax.controller import second_order_gains  # noqa: E402
+from exdyn_jax.dig_run import cast_scenario  # noqa: E402
+from exdyn_jax.reference import scale_plan  # noqa: E402
+from exdyn_jax.scenario import drive_feasibility, paper_scenario, plan_reference  # noqa: E402
+from exdyn_jax.sim_options import SimOptions  # noqa: E402
+from exdyn_jax.simulation import simulate  # noqa: E402
+
+
+def scenario_for(gains: str, time_scale: float):
+    s = paper_scenario(second_order_gains(0.10, 0.3) if gains == "slow-second-order" else gains)
+    return dataclasses.replace(s, plan=scale_plan(s.plan, time_scale))
+
+
+def run(s, ref, actuator, substeps=None, record=True):
+    options = None if substeps is None else SimOptions.single(substeps=substeps)
+    return jax.block_until_ready(simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator=actuator,
+                                          options=options, record=record))
+
+
+def table(gains: str, scales):
+    print(f"gains {gains}")
+    print(f"{'scale':>5} {'actuator':>9} {'MSE rad^2':>10} {'edge x, z mm':>15} {'spool sat s':>18} {'relief s':>18} "
+          f"{'min p MPa':>9} {'speed ratio':>18} {'force ratio':>18}")
+    for ts in scales:
+        s = scenario_for(gains, ts)
+        ref = plan_reference(s)
+        f = drive_feasibility(s, ref)
+        for act in ("force", "hydraulic"):
+            sm = run(s, ref, act, record=False).summary
+            e = 1e3 * np.asarray(sm.max_tip_error)
+            if sm.drive is None:
+                extra = f"{'':>18} {'':>18} {'':>9} {'':>18} {'':>18}"
+            else:
+                d = sm.drive
+                fmt = lambda x: " ".join(f"{v:5.2f}" for v in np.asarray(x))  # noqa: E731
+                extra = (f"{fmt(d.spool_saturation_time):>18} {fmt(d.relief_time):>18} "
+                         f"{1e-6 * float(np.min(d.min_pressure)):9.2f} {fmt(np.minimum(f.worst_speed_ratio, 99)):>18} "
+                         f"{fmt(f.worst_force_ratio):>18}")
+            print(f"{ts:5g} {act:>9} {float(sm.mse):10.3e} {e[0]:7.1f} {e[1]:7.1f} {extra}")
+
+
+def convergence(gains: str, ts: float):
+    s = scenario_for(gains, ts)
+    ref = plan_reference(s)
+    a, b = run(s, ref, "hydraulic", 4), run(s, ref, "hydraulic", 8)
+    dq = float(jnp.max(jnp.abs(a.q - b.q)))
+    dp = max(float(jnp.max(jnp.abs(x - y) / jnp.maximum(jnp.abs(y), 1e5))) for x, y in ((a.p_head, b.p_head),
+                                                                                         (a.p_rod, b.p_rod)))
+    print(f"step halved (4 -> 8 sub-steps per 1 ms), {gains}, time scale {ts:g}: max |dq| {dq:.2e} rad, "
+          f"max relative dp {dp:.2e}")
+
+
+def speed(gains: str, repeats: int):
+    print(f"speed, the 5 s dig (time scale 1), {gains}; median of {repeats} compiled runs")
+    base = scenario_for(gains, 1.0)
+    for dtype in (np.float64, np.float32):
+        s = cast_scenario(base, dtype)
+        ref = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), plan_reference(base))
+        times = {}
+        for act in ("force", "hydraulic"):
+            fn = jax.jit(lambda s, ref, act=act: simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator=act))
+            t0 = time.perf_counter()
+            compiled = fn.lower(s, ref).compile()
+            t_compile = time.perf_counter() - t0
+            jax.block_until_ready(compiled(s, ref))
+            runs = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(s, ref))
+                runs.append(time.perf_counter() - t0)
+            times[act] = statistics.median(runs)
+            steps = ref.t.shape[0]
+            print(f"  {np.dtype(dtype).name:8s} {act:9s} compile {t_compile:6.2f} s  run {1e3 * times[act]:8.1f} ms  "
+                  f"{steps / times[act] / 1e3:8.1f} k control steps/s")
+        print(f"  {np.dtype(dtype).name:8s} hydraulic / force run time: {times['hydraulic'] / times['force']:.2f}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--gains", default="slow-second-order", help="slow-second-order or a named gain set")
+    ap.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 4.0, 6.0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed"))
+    args = ap.parse_args()
+    print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}")
+    if "table" not in args.skip:
+        table(args.gains, args.time_scale)
+    if "convergence" not in args.skip:
+        for ts in (1.0, 4.0):
+            convergence(args.gains, ts)
+    if "speed" not in args.skip:
+        speed(args.gains, args.repeats)
+
+
+if __name__ == "__main__":
+    main()
