@@ -47,6 +47,7 @@ __all__ = [
     "Machine",
     "koivo1996",
     "koivo1996_hydraulics",
+    "KOIVO1996_PUMP_FLOW",
     "koivo1996_centroidal",
     "PRESETS",
     "preset",
@@ -210,7 +211,8 @@ class Swing:
 @pytree_dataclass
 class Hydraulics:
     """The hydraulic drive of the three rams in its reference configuration
-    (``docs/hydraulics.md``; the equations are in :mod:`exdyn_jax.hydraulics`).
+    (``docs/hydraulics.md``; the equations are in :mod:`exdyn_jax.hydraulics`),
+    and its extensions, off by default.
 
     Scalars unless marked ``(3,)`` (boom, arm, bucket). Pressures are absolute, Pa.
 
@@ -235,6 +237,11 @@ class Hydraulics:
         end_stop_stiffness: ``(3,)`` ``k_e``, the stroke-end cushions, N/m.
         end_stop_damping: ``(3,)`` ``c_e``, N s/m.
         end_stop_smoothing: ``d_e``, width of the end stops' ramp, m.
+        pump_flow: ``Q_pump``, the pump's largest flow, m^3/s; used only with
+            ``flow_sharing``.
+        flow_sharing: static: the pump's flow is limited to ``pump_flow`` and
+            shared by the three valves (an extension; ``False``, the default, is
+            the reference configuration's ideal supply).
     """
 
     supply_pressure: Any
@@ -253,6 +260,12 @@ class Hydraulics:
     end_stop_stiffness: Any
     end_stop_damping: Any
     end_stop_smoothing: Any
+    pump_flow: Any = dataclasses.field(default_factory=lambda: _arr(KOIVO1996_PUMP_FLOW))
+    flow_sharing: bool = static_field(default=False)
+
+
+#: The ``koivo1996`` pump's flow, m^3/s (210 L/min; ``docs/hydraulics.md``).
+KOIVO1996_PUMP_FLOW = 3.5e-3
 
 
 def koivo1996_hydraulics() -> Hydraulics:
@@ -274,6 +287,8 @@ def koivo1996_hydraulics() -> Hydraulics:
         end_stop_stiffness=_arr([2e8, 1e8, 1e8]),
         end_stop_damping=_arr([2e6, 1e6, 1e6]),
         end_stop_smoothing=_arr(1e-3),
+        pump_flow=_arr(KOIVO1996_PUMP_FLOW),
+        flow_sharing=False,
     )
 
 
@@ -313,6 +328,10 @@ _SECTIONS: dict[str, type] = {
 }
 #: sections a file may leave out: they take these defaults (and the loader says so)
 _DEFAULT_SECTIONS = {"hydraulics": lambda: koivo1996_hydraulics()}
+#: keys a section's table may leave out: they take the dataclass's defaults, silently
+_OPTIONAL_KEYS = {"hydraulics": {"pump_flow", "flow_sharing"}}
+#: static switches, true or false in a file; every other key is a number or a list of numbers
+_SWITCHES = {"hydraulics": {"flow_sharing"}}
 _VECTOR_FIELDS = {
     "links": {"length", "mass", "inertia_zz", "inertia_xx", "inertia_yy", "com_distance", "com_angle"},
     "rams": {"bore", "rod", "count", "length_min", "length_max"},
@@ -416,8 +435,9 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
 
     Checks: every leaf finite with the right shape; positive masses, inertias,
     lengths, bores and relief pressure; the drive's pressures, flows, volumes,
-    time constants and ramp widths positive (tank pressure, leakage and end-stop
-    damping non-negative) with the tank below the supply pressure; the principal moments of each link form a
+    time constants, ramp widths and pump flow positive (tank pressure, leakage and end-stop
+    damping non-negative) with the tank below the supply pressure, ``flow_sharing`` a
+    boolean; the principal moments of each link form a
     physical inertia (triangle inequality); rod smaller than bore; lower limit
     below upper limit for joints and ram lengths; the bucket four-bar assembles
     over the whole theta4 range. The message names the field as
@@ -433,6 +453,11 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
         obj = getattr(machine, sec)
         vals[sec] = {}
         for f in dataclasses.fields(cls):
+            if f.name in _SWITCHES.get(sec, ()):
+                v = getattr(obj, f.name)
+                if not isinstance(v, (bool, np.bool_)):
+                    fail(f"{sec}.{f.name}", f"must be true or false, got {v!r}")
+                continue
             v = np.asarray(getattr(obj, f.name), dtype=np.float64)
             want = (3,) if f.name in _VECTOR_FIELDS.get(sec, ()) else ()
             if v.shape != want:
@@ -486,7 +511,7 @@ def validate_machine(machine: Machine, source: str | None = None) -> Machine:
     # tank pressure and the end stops' damping may be zero
     for name in ("supply_pressure", "bulk_modulus", "valve_rated_flow", "valve_rated_drop", "laminar_drop",
                  "spool_time_constant", "dead_volume_head", "dead_volume_rod", "relief_overpressure",
-                 "makeup_underpressure", "ramp_smoothing", "end_stop_stiffness", "end_stop_smoothing"):
+                 "makeup_underpressure", "ramp_smoothing", "end_stop_stiffness", "end_stop_smoothing", "pump_flow"):
         positive("hydraulics", name)
     for name in ("tank_pressure", "leakage", "end_stop_damping"):
         positive("hydraulics", name, allow_zero=True)
@@ -514,7 +539,8 @@ def machine_to_dict(machine: Machine) -> dict[str, Any]:
     out: dict[str, Any] = {"name": machine.name, "gravity": float(np.asarray(machine.gravity))}
     for sec, cls in _SECTIONS.items():
         obj = getattr(machine, sec)
-        out[sec] = {f.name: np.asarray(getattr(obj, f.name), dtype=np.float64).tolist() for f in dataclasses.fields(cls)}
+        out[sec] = {f.name: bool(getattr(obj, f.name)) if f.name in _SWITCHES.get(sec, ())
+                    else np.asarray(getattr(obj, f.name), dtype=np.float64).tolist() for f in dataclasses.fields(cls)}
     return out
 
 
@@ -523,7 +549,9 @@ def machine_from_dict(data: dict[str, Any], source: str | None = None) -> Machin
 
     Unknown or missing sections and keys raise :class:`MachineError` naming them,
     except a missing ``hydraulics`` section: it takes the ``koivo1996`` drive
-    (:func:`koivo1996_hydraulics`) with a :class:`UserWarning` that says so.
+    (:func:`koivo1996_hydraulics`) with a :class:`UserWarning` that says so; and
+    the drive's extension keys (``pump_flow``, ``flow_sharing``), which may be
+    left out silently and take their defaults. ``flow_sharing`` is a boolean.
     """
     where = f"{source}: " if source else ""
     if not isinstance(data, dict):
@@ -549,11 +577,19 @@ def machine_from_dict(data: dict[str, Any], source: str | None = None) -> Machin
         extra = sorted(set(table) - set(names))
         if extra:
             raise MachineError(f"{where}{sec}.{extra[0]}: unknown key (known: {', '.join(names)})")
-        missing = [n for n in names if n not in table]
+        optional = _OPTIONAL_KEYS.get(sec, set())
+        missing = [n for n in names if n not in table and n not in optional]
         if missing:
             raise MachineError(f"{where}{sec}.{missing[0]}: missing key")
         fields = {}
         for n in names:
+            if n not in table:
+                continue
+            if n in _SWITCHES.get(sec, ()):
+                if not isinstance(table[n], bool):
+                    raise MachineError(f"{where}{sec}.{n}: must be true or false, got {table[n]!r}")
+                fields[n] = table[n]
+                continue
             try:
                 fields[n] = _arr(table[n])
             except (TypeError, ValueError):

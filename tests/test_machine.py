@@ -140,7 +140,7 @@ def _assert_same_machine(a: Machine, b: Machine):
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)
     assert ta == tb
-    assert len(la) == len(lb) == 56  # every number of the machine (40, and 16 of the drive)
+    assert len(la) == len(lb) == 57  # every number of the machine (40, and 17 of the drive)
     for x, y in zip(la, lb):
         x, y = np.asarray(x), np.asarray(y)
         assert x.shape == y.shape
@@ -310,7 +310,7 @@ CASES = [
     ("hydraulics-wrong-shape-scalar", _set((("hydraulics", "bulk_modulus"), [1e9, 1e9, 1e9])),
      ["hydraulics.bulk_modulus", "shape", "scalar"]),
     ("hydraulics-non-numeric", _set((("hydraulics", "bulk_modulus"), "stiff")), ["hydraulics.bulk_modulus", "not a number"]),
-    ("hydraulics-unknown-key", _set((("hydraulics", "pump_flow"), 1.0)), ["hydraulics.pump_flow", "unknown key"]),
+    ("hydraulics-unknown-key", _set((("hydraulics", "pump_speed"), 1.0)), ["hydraulics.pump_speed", "unknown key"]),
     ("hydraulics-missing-key", _del("hydraulics", "bulk_modulus"), ["hydraulics.bulk_modulus", "missing key"]),
     ("hydraulics-not-table", _set((("hydraulics",), 1.0)), ["hydraulics", "table"]),
 ]
