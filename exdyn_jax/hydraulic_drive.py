@@ -7,6 +7,12 @@ and the spool position (dimensionless, -1 .. 1); its force on the linkage is
 ``F = p_h A_h - p_r A_r + F_stop``. The functions work elementwise, on the
 scalars of the simulator or on ``(3,)`` arrays of the three rams alike.
 
+One extension sits on top of that reference configuration, off by default:
+``Hydraulics.flow_sharing``, a pump of limited flow ``pump_flow`` feeding the
+three valves through a flow-sharing valve block (every valve's meter-in flow
+scaled by one common factor, :func:`sharing_factor`). :func:`supply_flows`
+gives the pump's delivery and :func:`drive_power` the drive's power balance.
+
 This module holds the equations only; :mod:`exdyn_jax.plant` calls
 :func:`drive_derivative` when the plant state carries a :class:`DriveState`,
 and :mod:`exdyn_jax.hydraulics` is the public face (the rest state and the
@@ -23,11 +29,16 @@ import jax.numpy as jnp
 from exdyn_jax.machine import Machine
 
 __all__ = [
+    "FLOW_SHARING_WIDTH",
     "DriveState",
+    "LandFlows",
+    "PowerTerms",
     "RamParameters",
     "chamber_volumes",
     "drive_derivative",
+    "drive_power",
     "end_stop_force",
+    "land_flows",
     "makeup_flow",
     "orifice",
     "pressure_rates",
@@ -35,9 +46,21 @@ __all__ = [
     "ram_parameters",
     "ramp",
     "relief_flow",
+    "sharing_factor",
     "spool_rate",
+    "supply_demand",
+    "supply_flows",
+    "supply_share",
     "valve_flows",
 ]
+
+#: Width of the flow-sharing factor's smooth minimum, as a fraction of the pump
+#: flow: the factor is exactly 1 while the valves ask for at most
+#: ``(1 - FLOW_SHARING_WIDTH / 2)`` of ``pump_flow``, the pump delivers exactly
+#: ``pump_flow`` once they ask for ``(1 + FLOW_SHARING_WIDTH / 2)`` of it or more,
+#: and in between the delivery stays within ``FLOW_SHARING_WIDTH / 8`` of
+#: ``pump_flow`` below ``min(demand, pump_flow)`` (:func:`sharing_factor`).
+FLOW_SHARING_WIDTH = 0.05
 
 
 class DriveState(NamedTuple):
@@ -136,17 +159,79 @@ def ramp(x, width):
     return c * c / (2.0 * width) + jnp.maximum(x - width, 0.0)
 
 
-def valve_flows(spool, p_head, p_rod, p: RamParameters):
+class LandFlows(NamedTuple):
+    """The flows through a valve's four metering lands, m^3/s (positive the way
+    the spool meters them; negative where a chamber is above supply pressure,
+    or below tank pressure, and the land passes flow backwards).
+
+    ``supply_head`` supply to head (``u > 0``), ``head_tank`` head to tank
+    (``u < 0``), ``supply_rod`` supply to rod (``u < 0``), ``rod_tank`` rod to
+    tank (``u > 0``). The meter-in lands' flows carry the flow-sharing factor.
+    """
+
+    supply_head: Any
+    head_tank: Any
+    supply_rod: Any
+    rod_tank: Any
+
+
+def _openings(spool, share):
+    """``(u+, u-)`` and the meter-in lands' openings ``(s u+, s u-)`` (``s = 1`` for ``share=None``)."""
+    up, um = jnp.maximum(spool, 0.0), jnp.maximum(-spool, 0.0)
+    if share is None:  # the reference configuration: an ideal supply
+        return up, um, up, um
+    return up, um, share * up, share * um
+
+
+def valve_flows(spool, p_head, p_rod, p: RamParameters, share=None):
     """Flows into the head and rod chambers through the valve, ``(Q_h, Q_r)`` m^3/s.
 
     ``Q_h = K_v (u+ f(p_s - p_h) - u- f(p_h - p_t))``,
     ``Q_r = K_v (u- f(p_s - p_r) - u+ f(p_r - p_t))`` with ``u+ = max(u, 0)``,
-    ``u- = max(-u, 0)``: positive spool opening extends the ram."""
-    up, um = jnp.maximum(spool, 0.0), jnp.maximum(-spool, 0.0)
+    ``u- = max(-u, 0)``: positive spool opening extends the ram. With flow
+    sharing, ``share`` is the common factor ``s`` (:func:`sharing_factor`) on
+    the meter-in terms (``K_v s u+ f(p_s - p_h)``, ``K_v s u- f(p_s - p_r)``);
+    ``None`` is the reference configuration's ideal supply."""
+    up, um, in_h, in_r = _openings(spool, share)
     ps, pt, lam = p.supply_pressure, p.tank_pressure, p.laminar_drop
-    q_h = p.valve_gain * (up * orifice(ps - p_head, lam) - um * orifice(p_head - pt, lam))
-    q_r = p.valve_gain * (um * orifice(ps - p_rod, lam) - up * orifice(p_rod - pt, lam))
+    q_h = p.valve_gain * (in_h * orifice(ps - p_head, lam) - um * orifice(p_head - pt, lam))
+    q_r = p.valve_gain * (in_r * orifice(ps - p_rod, lam) - up * orifice(p_rod - pt, lam))
     return q_h, q_r
+
+
+def land_flows(spool, p_head, p_rod, p: RamParameters, share=None) -> LandFlows:
+    """The four lands' flows of :func:`valve_flows` one by one (:class:`LandFlows`,
+    m^3/s): ``Q_h = supply_head - head_tank``, ``Q_r = supply_rod - rod_tank``."""
+    up, um, in_h, in_r = _openings(spool, share)
+    ps, pt, lam, k = p.supply_pressure, p.tank_pressure, p.laminar_drop, p.valve_gain
+    return LandFlows(k * (in_h * orifice(ps - p_head, lam)), k * (um * orifice(p_head - pt, lam)),
+                     k * (in_r * orifice(ps - p_rod, lam)), k * (up * orifice(p_rod - pt, lam)))
+
+
+def supply_demand(spool, p_head, p_rod, p: RamParameters):
+    """A valve's demand on the pump, m^3/s: the meter-in flow an ideal supply at
+    ``p_s`` would give it, ``K_v (u+ f(p_s - p_h) + u- f(p_s - p_r))`` (one of
+    the two terms is zero). Negative where the fed chamber is above ``p_s``."""
+    up, um = jnp.maximum(spool, 0.0), jnp.maximum(-spool, 0.0)
+    ps, lam = p.supply_pressure, p.laminar_drop
+    return p.valve_gain * (up * orifice(ps - p_head, lam) + um * orifice(ps - p_rod, lam))
+
+
+def sharing_factor(demand, pump_flow, width=FLOW_SHARING_WIDTH):
+    """The flow-sharing factor ``s``, a smooth ``min(1, Q_pump / demand)`` (dimensionless).
+
+    ``s = Q_pump / (Q_pump + s_w(D - Q_pump + w / 2))`` for the valves' total
+    demand ``D`` (m^3/s, :func:`supply_demand` summed) and the pump's flow
+    ``Q_pump`` (m^3/s), with the ramp :func:`ramp` of width
+    ``w = width * Q_pump``. The denominator is a smooth ``max(D, Q_pump)``,
+    never below either, so ``s`` is exactly 1 for ``D <= Q_pump - w / 2``
+    (zero demand included: no 0/0), exactly ``Q_pump / D`` for
+    ``D >= Q_pump + w / 2``, once differentiable in between, and the delivered
+    flow ``s D`` never exceeds ``min(D, Q_pump)`` nor falls more than
+    ``w / 8`` below it.
+    """
+    w = width * pump_flow
+    return pump_flow / (pump_flow + ramp(demand - pump_flow + 0.5 * w, w))
 
 
 def relief_flow(pressure, p: RamParameters):
@@ -183,16 +268,17 @@ def ram_force(p_head, p_rod, f_stop, p: RamParameters):
     return p_head * p.area_head - p_rod * p.area_rod + f_stop
 
 
-def pressure_rates(length, rate, p_head, p_rod, spool, p: RamParameters):
+def pressure_rates(length, rate, p_head, p_rod, spool, p: RamParameters, share=None):
     """``(dp_h/dt, dp_r/dt)``, Pa/s: the chambers' flow balances through the
     bulk modulus,
 
         dp_h/dt = beta / V_h (Q_h - A_h Ldot - Q_leak - Q_relief(p_h) + Q_makeup(p_h))
         dp_r/dt = beta / V_r (Q_r + A_r Ldot + Q_leak - Q_relief(p_r) + Q_makeup(p_r))
 
-    with ``Q_leak = C_leak (p_h - p_r)``."""
+    with ``Q_leak = C_leak (p_h - p_r)``; ``share`` the flow-sharing factor on
+    the valve's meter-in flows (:func:`valve_flows`; ``None``: the reference)."""
     v_h, v_r = chamber_volumes(length, p)
-    q_h, q_r = valve_flows(spool, p_head, p_rod, p)
+    q_h, q_r = valve_flows(spool, p_head, p_rod, p, share)
     leak = p.leakage * (p_head - p_rod)
     net_h = q_h - p.area_head * rate - leak - relief_flow(p_head, p) + makeup_flow(p_head, p)
     net_r = q_r + p.area_rod * rate + leak - relief_flow(p_rod, p) + makeup_flow(p_rod, p)
@@ -204,8 +290,33 @@ def spool_rate(spool, command, p: RamParameters):
     return (jnp.clip(command, -1.0, 1.0) - spool) / p.spool_time_constant
 
 
+def _ram(x, i):
+    """Ram ``i``'s entry of a 3-tuple, or of an array's last axis."""
+    return x[i] if isinstance(x, (tuple, list)) else jnp.asarray(x)[..., i]
+
+
+def supply_share(machine: Machine, drive: DriveState):
+    """The flow-sharing factor ``s`` at a drive state (:func:`sharing_factor` of
+    the three valves' summed :func:`supply_demand` and ``pump_flow``), or
+    ``None`` when ``machine.hydraulics.flow_sharing`` is off (the reference
+    configuration's ideal supply). ``drive``'s entries are 3-tuples or arrays
+    with the rams on their last axis; ``s`` has their leading shape."""
+    if not machine.hydraulics.flow_sharing:
+        return None
+    demand = 0.0
+    for i in range(3):
+        p = ram_parameters(machine, i)
+        demand = demand + supply_demand(_ram(drive.spool, i), _ram(drive.p_head, i), _ram(drive.p_rod, i), p)
+    return sharing_factor(demand, machine.hydraulics.pump_flow)
+
+
 def drive_derivative(machine: Machine, lengths, rates, drive: DriveState, commands):
     """The three rams' forces and the drive's time derivative.
+
+    With ``machine.hydraulics.flow_sharing`` the valves' demands on the pump
+    come first, then the common factor (:func:`supply_share`), then each ram's
+    flows; without it (the reference configuration) the rams are independent
+    and the arithmetic is the reference's.
 
     Args:
         machine: the machine (``rams`` and ``hydraulics``).
@@ -217,14 +328,104 @@ def drive_derivative(machine: Machine, lengths, rates, drive: DriveState, comman
         ``(forces, DriveState)``: the ram forces (3-tuple, N) and the rates
         ``(dp_h/dt, dp_r/dt, du/dt)`` (3-tuples, Pa/s and 1/s).
     """
+    share = supply_share(machine, drive)
     forces, dp_h, dp_r, du = [], [], [], []
     for i in range(3):
         p = ram_parameters(machine, i)
         L, Ld = lengths[i], rates[i]
         ph, pr, u = drive.p_head[i], drive.p_rod[i], drive.spool[i]
         forces.append(ram_force(ph, pr, end_stop_force(L, Ld, p), p))
-        rh, rr = pressure_rates(L, Ld, ph, pr, u, p)
+        rh, rr = pressure_rates(L, Ld, ph, pr, u, p, share)
         dp_h.append(rh)
         dp_r.append(rr)
         du.append(spool_rate(u, commands[i], p))
     return tuple(forces), DriveState(tuple(dp_h), tuple(dp_r), tuple(du))
+
+
+def supply_flows(machine: Machine, drive: DriveState):
+    """The pump's delivery at a drive state: ``(per_ram, total)``, m^3/s.
+
+    ``per_ram`` is a 3-tuple of the valves' meter-in flows from the supply
+    (``K_v s u+ f(p_s - p_h) + K_v s u- f(p_s - p_r)``, after flow sharing, the
+    flows the pressure equations use), ``total`` their sum, the pump's
+    delivered flow; the pump's power is ``p_s * total`` (W). Without flow
+    sharing it is what the ideal supply delivers (no limit). ``drive``'s entries
+    are 3-tuples or arrays with the rams on their last axis (a trajectory's
+    ``(N, 3)`` columns give ``(N,)`` flows).
+    """
+    share = supply_share(machine, drive)
+    per_ram = []
+    for i in range(3):
+        p = ram_parameters(machine, i)
+        lands = land_flows(_ram(drive.spool, i), _ram(drive.p_head, i), _ram(drive.p_rod, i), p, share)
+        per_ram.append(lands.supply_head + lands.supply_rod)
+    return tuple(per_ram), per_ram[0] + per_ram[1] + per_ram[2]
+
+
+class PowerTerms(NamedTuple):
+    """The drive's power balance at one state, each term summed over the three rams, W.
+
+    ``pump = mechanical + meter_in + meter_out + relief + makeup + leakage + tank + compression``
+    holds identically (to rounding), pressures absolute:
+
+    Attributes:
+        pump: ``p_s Q_s``, the pump's delivered power (``Q_s`` of :func:`supply_flows`).
+        mechanical: ``(p_h A_h - p_r A_r) Ldot``, the pressure forces' power on the links.
+        meter_in: ``(p_s - p) Q``, throttled across the supply-to-chamber lands.
+        meter_out: ``(p - p_t) Q``, throttled across the chamber-to-tank lands.
+        relief: ``(p - p_t) Q_relief``, throttled by the port reliefs.
+        makeup: ``(p_t - p) Q_makeup``, throttled by the make-up valves.
+        leakage: ``(p_h - p_r) Q_leak``, throttled across the pistons.
+        tank: ``p_t (Q_out + Q_relief - Q_makeup)``, carried by the net flow into
+            the tank line at its back-pressure.
+        compression: ``p V / beta dp/dt`` per chamber (``dp/dt`` of
+            :func:`pressure_rates`), into the oil's compression.
+    """
+
+    pump: Any
+    mechanical: Any
+    meter_in: Any
+    meter_out: Any
+    relief: Any
+    makeup: Any
+    leakage: Any
+    tank: Any
+    compression: Any
+
+
+def drive_power(machine: Machine, lengths, rates, drive: DriveState) -> PowerTerms:
+    """The drive's power terms at a state (:class:`PowerTerms`, W), flow sharing as the machine has it.
+
+    Args:
+        machine: the machine (``rams`` and ``hydraulics``).
+        lengths, rates: ram lengths ``L`` (m) and rates ``Ldot`` (m/s),
+            3-tuples or arrays with the rams on their last axis.
+        drive: the :class:`DriveState`, entries of the same kind.
+
+    Returns:
+        :class:`PowerTerms` of the leading shape (scalars for 3-tuples of scalars).
+    """
+    share = supply_share(machine, drive)
+    terms = [0.0] * len(PowerTerms._fields)
+    for i in range(3):
+        p = ram_parameters(machine, i)
+        L, Ld = _ram(lengths, i), _ram(rates, i)
+        ph, pr, u = _ram(drive.p_head, i), _ram(drive.p_rod, i), _ram(drive.spool, i)
+        ps, pt = p.supply_pressure, p.tank_pressure
+        q = land_flows(u, ph, pr, p, share)
+        rel_h, rel_r = relief_flow(ph, p), relief_flow(pr, p)
+        mu_h, mu_r = makeup_flow(ph, p), makeup_flow(pr, p)
+        leak = p.leakage * (ph - pr)
+        v_h, v_r = chamber_volumes(L, p)
+        rh, rr = pressure_rates(L, Ld, ph, pr, u, p, share)
+        ram = (ps * (q.supply_head + q.supply_rod),
+               (ph * p.area_head - pr * p.area_rod) * Ld,
+               (ps - ph) * q.supply_head + (ps - pr) * q.supply_rod,
+               (ph - pt) * q.head_tank + (pr - pt) * q.rod_tank,
+               (ph - pt) * rel_h + (pr - pt) * rel_r,
+               (pt - ph) * mu_h + (pt - pr) * mu_r,
+               (ph - pr) * leak,
+               pt * (q.head_tank + q.rod_tank + rel_h + rel_r - mu_h - mu_r),
+               (ph * v_h * rh + pr * v_r * rr) / p.bulk_modulus)
+        terms = [a + b for a, b in zip(terms, ram)]
+    return PowerTerms(*terms)

@@ -18,6 +18,10 @@ equations' pieces are small pure functions, re-exported here from
 
 Entry points: :func:`rest_state` (a pose held still with the valves closed)
 and :func:`hydraulic_rollout` (the open loop driven by sampled spool commands).
+Both follow ``machine.hydraulics.flow_sharing`` (off in the reference
+configuration): with it, the pump's limited flow is shared by the valves, and
+:func:`supply_flows` and :func:`drive_power` give the pump's delivery and the
+drive's power balance at any state.
 """
 
 from __future__ import annotations
@@ -31,11 +35,16 @@ import jax.numpy as jnp
 from exdyn_jax.closed_loop import fusion_barrier
 from exdyn_jax.dynamics import gravity_torques
 from exdyn_jax.hydraulic_drive import (
+    FLOW_SHARING_WIDTH,
     DriveState,
+    LandFlows,
+    PowerTerms,
     RamParameters,
     chamber_volumes,
     drive_derivative,
+    drive_power,
     end_stop_force,
+    land_flows,
     makeup_flow,
     orifice,
     pressure_rates,
@@ -43,7 +52,11 @@ from exdyn_jax.hydraulic_drive import (
     ram_parameters,
     ramp,
     relief_flow,
+    sharing_factor,
     spool_rate,
+    supply_demand,
+    supply_flows,
+    supply_share,
     valve_flows,
 )
 from exdyn_jax.integrator import rk4
@@ -53,18 +66,23 @@ from exdyn_jax.rams import ram_lever_arms
 from exdyn_jax.sim_options import SimOptions
 
 __all__ = [
+    "FLOW_SHARING_WIDTH",
     "SUBSTEPS",
     "DriveState",
     "HydraulicTrajectory",
     "Hydraulics",
+    "LandFlows",
+    "PowerTerms",
     "RamParameters",
     "chamber_volumes",
     "drive_derivative",
+    "drive_power",
     "end_stop_force",
     "holding_forces",
     "hydraulic_rollout",
     "hydraulic_stiffness",
     "koivo1996_hydraulics",
+    "land_flows",
     "makeup_flow",
     "orifice",
     "pressure_rates",
@@ -73,7 +91,11 @@ __all__ = [
     "ramp",
     "relief_flow",
     "rest_state",
+    "sharing_factor",
     "spool_rate",
+    "supply_demand",
+    "supply_flows",
+    "supply_share",
     "valve_flows",
 ]
 
