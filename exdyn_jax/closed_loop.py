@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from exdyn_jax.controller import Controller, control_torque_scalar, nominal_machine
-from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters
+from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, supply_flows
 from exdyn_jax.inner_loop import default_inner_loop, spool_commands
 from exdyn_jax.integrator import rk4
 from exdyn_jax.plant import Plant, PlantState, configuration, soil_terms
@@ -80,7 +80,8 @@ class DriveSignals(NamedTuple):
         p_head, p_rod: chamber pressures, Pa (absolute); spool: spool
         positions; spool_cmd: spool commands (after the valve's clip);
         relief: whether a port relief of the ram is open (a chamber above
-        ``rams.relief_pressure``).
+        ``rams.relief_pressure``); pump_flow: the pump's delivered flow, m^3/s
+        (scalar; :func:`~exdyn_jax.hydraulic_drive.supply_flows`).
     """
 
     p_head: tuple
@@ -88,6 +89,7 @@ class DriveSignals(NamedTuple):
     spool: tuple
     spool_cmd: tuple
     relief: tuple
+    pump_flow: Any
 
 
 class Signals(NamedTuple):
@@ -207,7 +209,8 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
             relief.append((drive.p_head[i] > p.relief_pressure) | (drive.p_rod[i] > p.relief_pressure))
         applied, relief = tuple(applied), tuple(relief)
         saturated = tuple((jnp.abs(inputs_held[i]) >= 1.0) | relief[i] for i in range(3))
-        drive_signals = DriveSignals(drive.p_head, drive.p_rod, drive.spool, inputs_held, relief)
+        _, pump_flow = supply_flows(machine, drive)
+        drive_signals = DriveSignals(drive.p_head, drive.p_rod, drive.spool, inputs_held, relief, pump_flow)
 
     h = period / options.substeps
 

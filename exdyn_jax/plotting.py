@@ -219,7 +219,8 @@ def plot_ram_forces(machine, result, path=None, *, dpi: int = DPI, limits=None) 
 def plot_drive(machine, result, path=None, *, dpi: int = DPI) -> Figure:
     """The hydraulic drive of a closed-loop run: each ram's chamber pressures
     (MPa) against the supply and relief settings, and its spool command and
-    position on a twin axis; intervals with a relief open are shaded."""
+    position on a twin axis, intervals with a relief open shaded; below, the
+    pump's delivered flow (L/min) against its limit when the valves share it."""
     _check_recorded(result)
     if getattr(result, "p_head", None) is None:
         raise ValueError("plot_drive: the result has no drive signals (simulate with actuator='hydraulic')")
@@ -228,9 +229,9 @@ def plot_drive(machine, result, path=None, *, dpi: int = DPI) -> Figure:
     u, u_cmd = _np(result.spool), _np(result.spool_cmd)
     supply = float(_np(machine.hydraulics.supply_pressure)) / 1e6
     relief = float(_np(machine.rams.relief_pressure)) / 1e6
-    fig = _new_figure((9.0, 8.0))
-    axes = fig.subplots(3, 1, sharex=True)
-    for j, ax in enumerate(axes):
+    fig = _new_figure((9.0, 10.0))
+    axes = fig.subplots(4, 1, sharex=True, height_ratios=(1, 1, 1, 0.7))
+    for j, ax in enumerate(axes[:3]):
         ax.plot(t, ph[:, j], color="tab:blue", lw=1.0, label="head")
         ax.plot(t, pr[:, j], color="tab:green", lw=1.0, label="rod")
         ax.axhline(supply, color="0.4", ls=":", lw=0.9, label=f"supply {supply:g} MPa")
@@ -250,6 +251,16 @@ def plot_drive(machine, result, path=None, *, dpi: int = DPI) -> Figure:
         h2, l2 = ax2.get_legend_handles_labels()
         ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=7, ncol=3)
         _divergence_marker(ax, result)
+    ax = axes[3]
+    if getattr(result, "pump_flow", None) is not None:
+        ax.plot(t, 6e4 * _np(result.pump_flow), color="k", lw=1.0, label="pump flow")
+    h = machine.hydraulics
+    if bool(h.flow_sharing):
+        limit = 6e4 * float(_np(h.pump_flow))
+        ax.axhline(limit, color="tab:red", ls="--", lw=0.9, label=f"pump limit {limit:.0f} L/min (shared)")
+    ax.set_ylabel("pump (L/min)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=7)
     axes[0].set_title("hydraulic drive: chamber pressures and spools (positive opens to extend)")
     axes[-1].set_xlabel("t (s)")
     return _finish(fig, path, dpi)

@@ -236,8 +236,17 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
 def drive_summary(scenario: Scenario, d) -> dict[str, Any]:
     """The hydraulic drive's part of :func:`summarize`, per ram (JSON-ready)."""
     relief = float(np.asarray(d.relief_pressure))
+    h = scenario.machine.hydraulics
     return {
         "relief_pressure_Pa": relief,
+        "pump": {
+            "flow_sharing": bool(h.flow_sharing),
+            "pump_flow_limit_m3_s": float(np.asarray(h.pump_flow)) if h.flow_sharing else None,
+            "energy_J": float(np.asarray(d.pump_energy)),
+            "peak_flow_m3_s": float(np.asarray(d.peak_pump_flow)),
+            "mean_flow_m3_s": float(np.asarray(d.mean_pump_flow)),
+            "time_at_limit_s": float(np.asarray(d.pump_limit_time)),
+        },
         "rams": {
             r: {
                 "peak_p_head_Pa": float(np.asarray(d.peak_p_head)[i]),

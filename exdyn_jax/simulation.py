@@ -177,6 +177,10 @@ class DriveSummary(NamedTuple):
         relief_pressure: the port reliefs' setting, Pa (scalar).
         relief_time: time each ram spent with a port relief open, s.
         spool_saturation_time: time each spool command spent at ``|u| = 1``, s.
+        pump_energy: the pump's delivered energy ``int p_s Q_pump dt``, J.
+        peak_pump_flow, mean_pump_flow: the pump's delivered flow, m^3/s.
+        pump_limit_time: time the pump delivered within 2.5 % of
+            ``hydraulics.pump_flow`` (flow sharing on: the valves shared it), s.
     """
 
     peak_p_head: Any
@@ -185,6 +189,10 @@ class DriveSummary(NamedTuple):
     relief_pressure: Any
     relief_time: Any
     spool_saturation_time: Any
+    pump_energy: Any
+    peak_pump_flow: Any
+    mean_pump_flow: Any
+    pump_limit_time: Any
 
 
 class SimResult(NamedTuple):
@@ -198,7 +206,7 @@ class SimResult(NamedTuple):
         summary: :class:`SimSummary`; cut ``(N,)`` m, the cut length
         ``sum(dx)`` (the soil state; zeros without a soil); on the hydraulic
         drive ``p_head``, ``p_rod`` ``(N, 3)`` Pa, ``spool``, ``spool_cmd``
-        ``(N, 3)`` (else ``None``).
+        ``(N, 3)``, ``pump_flow`` ``(N,)`` m^3/s (else ``None``).
     """
 
     t: Any
@@ -220,6 +228,7 @@ class SimResult(NamedTuple):
     p_rod: Any = None
     spool: Any = None
     spool_cmd: Any = None
+    pump_flow: Any = None
 
 
 def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
@@ -240,7 +249,7 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
 
 
 _ACC_FIELDS = ("sum_e2", "max_tip", "peak", "ratio", "sat", "energy", "engaged")
-_DRIVE_ACC_FIELDS = ("peak_ph", "peak_pr", "min_p", "relief", "spool_sat")
+_DRIVE_ACC_FIELDS = ("peak_ph", "peak_pr", "min_p", "relief", "spool_sat", "pump_volume", "peak_pump", "pump_limit")
 
 
 def _acc_fields(acc) -> tuple:
@@ -256,7 +265,7 @@ def _initial_acc(dtype, n: int, drive: bool = False):
     )
     if drive:
         acc.update(peak_ph=(zero,) * 3, peak_pr=(zero,) * 3, min_p=(jnp.full((), jnp.inf, dtype),) * 3,
-                   relief=(zero,) * 3, spool_sat=(zero,) * 3)
+                   relief=(zero,) * 3, spool_sat=(zero,) * 3, pump_volume=zero, peak_pump=zero, pump_limit=zero)
     return acc
 
 
@@ -300,6 +309,10 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period)
             relief=tuple(old["relief"][i] + d.relief[i].astype(dtype) * period for i in range(3)),
             spool_sat=tuple(old["spool_sat"][i] + (jnp.abs(d.spool_cmd[i]) >= 1.0).astype(dtype) * period
                             for i in range(3)),
+            pump_volume=old["pump_volume"] + d.pump_flow * period,
+            peak_pump=jnp.maximum(old["peak_pump"], d.pump_flow),
+            pump_limit=old["pump_limit"] + (d.pump_flow >= 0.975 * plant.machine.hydraulics.pump_flow).astype(dtype)
+            * period if plant.machine.hydraulics.flow_sharing else old["pump_limit"],
         )
     # jnp.where, not a 0/1 weight, so that a NaN of the diverging period cannot leak in
     new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, {k: old[k] for k in _acc_fields(old)})
@@ -341,7 +354,10 @@ def _summary(plant: Plant, t0, period, n: int, final: PlantState, acc) -> SimSum
     if "peak_ph" in acc:
         drive = DriveSummary(peak_p_head=st(acc["peak_ph"]), peak_p_rod=st(acc["peak_pr"]), min_pressure=st(acc["min_p"]),
                              relief_pressure=jnp.asarray(plant.machine.rams.relief_pressure, dtype),
-                             relief_time=st(acc["relief"]), spool_saturation_time=st(acc["spool_sat"]))
+                             relief_time=st(acc["relief"]), spool_saturation_time=st(acc["spool_sat"]),
+                             pump_energy=plant.machine.hydraulics.supply_pressure * acc["pump_volume"],
+                             peak_pump_flow=acc["peak_pump"], mean_pump_flow=acc["pump_volume"] / (jnp.maximum(steps_done, 1.0) * period),
+                             pump_limit_time=acc["pump_limit"])
     return SimSummary(
         mse_joint=mse_joint,
         mse=mse,
@@ -543,7 +559,7 @@ def simulate(
     if not record:
         return SimResult(**dict.fromkeys(SimResult._fields))._replace(summary=summary)
     q, qd, tip, L, F, cmd, f_tip, fill, sat, cut = rec[:10]
-    drive_rec = rec[10] if hydraulic else (None,) * 4
+    drive_rec = rec[10] if hydraulic else (None,) * 5
     return SimResult(ref.t, q, qd, ref.q, ref.qd, tip, ref.cartesian[:, :2], L, F, cmd, f_tip, fill, sat, summary, cut,
                      *drive_rec)
 
@@ -561,7 +577,7 @@ def _record(plant: Plant, sig: Signals):
            st(sig.f_tip), fill, st(sig.saturated), sig.cut)
     d = sig.drive
     if d is not None:
-        row = (*row, (st(d.p_head), st(d.p_rod), st(d.spool), st(d.spool_cmd)))
+        row = (*row, (st(d.p_head), st(d.p_rod), st(d.spool), st(d.spool_cmd), d.pump_flow))
     return row
 
 

@@ -161,6 +161,27 @@ def test_paper_pace_is_flow_limited():
     assert float(np.max(r.summary.max_tip_error)) > 0.1
 
 
+def test_pump_flow_sharing_in_the_closed_loop():
+    """At the paper's pace the valves ask for more than the pump gives: with flow
+    sharing the delivered flow stays at the limit (within the sharing's smoothing)
+    and the dig falls further behind than on an ideal pump."""
+    s = paper_scenario(SLOW_GAINS)
+    ref = plan_reference(s)
+    h = s.machine.hydraulics
+    runs = {}
+    for sharing in (False, True):
+        m = dataclasses.replace(s.machine, hydraulics=dataclasses.replace(h, flow_sharing=sharing))
+        runs[sharing] = simulate(m, s.soil, s.contact, s.controller, ref, actuator="hydraulic")
+    limit = float(h.pump_flow)
+    shared, ideal = runs[True], runs[False]
+    assert float(jnp.max(shared.pump_flow)) <= limit * (1 + 1e-9)
+    assert float(jnp.max(ideal.pump_flow)) > 1.2 * limit
+    assert float(shared.summary.drive.pump_limit_time) > 0.5 and float(ideal.summary.drive.pump_limit_time) == 0.0
+    np.testing.assert_allclose(float(shared.summary.drive.pump_energy),
+                               float(h.supply_pressure) * float(jnp.sum(shared.pump_flow)) * 1e-3, rtol=1e-12)
+    assert float(shared.summary.mse) > float(ideal.summary.mse)
+
+
 def test_velocity_mode_and_sensor_effects_run(slowed_dig, machine):
     s, ref, _ = slowed_dig
     ctrl = dataclasses.replace(s.controller, inner=default_inner_loop(machine, "velocity"), delay=True,
@@ -197,10 +218,12 @@ def test_exdyn_dig_actuator_hydraulic(tmp_path):
                                      "--gains", "second-order", "--out", out, "--record", "--no-progress"])
     assert code == 0, stderr
     assert "hydraulic drive, force inner loop" in stdout and "relief open / spool at +-1" in stdout
+    assert "pump flow peak / mean (L/min)" in stdout and "limit 210 L/min" in stdout
     assert (out / "hydraulics.png").stat().st_size > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["actuator"] == "hydraulic" and summary["options"]["time_scale"] == 4.0
     assert set(summary["drive"]["rams"]) == {"boom", "arm", "bucket"}
+    assert summary["drive"]["pump"]["flow_sharing"] and summary["options"]["pump"] == "shared"
     log = read_record(out / "dig.csv")
     assert log.has_pressures and {"u_cmd_boom", "u_bucket"} <= set(log.extra)
     rec = read_record(out / "record.csv")

@@ -89,6 +89,10 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="force: the paper's rams as ideal force sources; hydraulic: valve-controlled rams "
                         "with pressure dynamics, reliefs and end stops (the machine's [hydraulics] table), the "
                         "controller's ram forces turned into spool commands by an inner loop")
+    g.add_argument("--pump", choices=("shared", "ideal"), default="shared",
+                   help="with --actuator hydraulic: shared = a pump of limited flow (the [hydraulics] pump_flow) whose "
+                        "flow the valves share when they ask for more; ideal = unlimited flow at supply pressure (the "
+                        "reference configuration)")
     g = dig.add_argument_group("controller")
     g.add_argument("--gains", default="paper-acceleration", metavar="NAME|FILE",
                    help=f"gains: one of {', '.join(GAIN_CHOICES)} or a gains TOML file ([gains] space, kp, kd, kf)")
@@ -205,8 +209,11 @@ def _prepare(args):
     hydraulic = args.actuator == "hydraulic"
     if hydraulic and machine.hydraulics is None:
         raise UsageError(f"--actuator hydraulic: the machine {args.machine} has no hydraulic drive")
-    if not hydraulic and (args.inner_bandwidth is not None or args.inner_loop != "force"):
-        raise UsageError("--inner-loop and --inner-bandwidth set the hydraulic drive's inner loop: give --actuator hydraulic")
+    if not hydraulic and (args.inner_bandwidth is not None or args.inner_loop != "force" or args.pump != "shared"):
+        raise UsageError("--inner-loop, --inner-bandwidth and --pump set the hydraulic drive: give --actuator hydraulic")
+    if hydraulic:
+        machine = dataclasses.replace(
+            machine, hydraulics=dataclasses.replace(machine.hydraulics, flow_sharing=args.pump == "shared"))
     if args.waypoints is not None:
         path = load_option_file(args.waypoints, "--waypoints", load_path_csv, TrajectoryError)
     contact = soil_cfg.make_contact(plan.ground_height) if soil_cfg is not None else SoilContact(ground_height=plan.ground_height)
@@ -305,6 +312,7 @@ def _prepare(args):
         "time_scale": args.time_scale,
         "actuator": args.actuator,
         "inner_loop": args.inner_loop if hydraulic else None,
+        "pump": args.pump if hydraulic else None,
         "inner_bandwidth_rad_s": (DEFAULT_FORCE_BANDWIDTH if args.inner_bandwidth is None else args.inner_bandwidth)
         if hydraulic else None,
         "duration_s": float(np.asarray(reference.t[-1] - reference.t[0])),
@@ -431,6 +439,12 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
                          f"lowest {r['min_pressure_Pa'] / 1e6:.2f} MPa"))
             rows.append((f"  {name} relief open / spool at +-1 (s)",
                          f"{r['relief_time_s']:.3f} / {r['spool_saturation_time_s']:.3f}", ""))
+        pump = drive["pump"]
+        limit = (f"limit {6e4 * pump['pump_flow_limit_m3_s']:.0f} L/min, reached for {pump['time_at_limit_s']:.3f} s"
+                 if pump["flow_sharing"] else "ideal pump (no flow limit)")
+        rows.append(("pump flow peak / mean (L/min)", f"{6e4 * pump['peak_flow_m3_s']:.0f} / {6e4 * pump['mean_flow_m3_s']:.0f}",
+                     limit))
+        rows.append(("pump energy (kJ)", f"{pump['energy_J'] / 1e3:.1f}", ""))
     rows += [
         ("bucket fill V_s/V_b", f"{summary['bucket_fill']:.3f}", ""),
         ("dig time, edge in soil (s)", f"{summary['dig_time_s']:.3f}", ""),
