@@ -7,13 +7,14 @@ each ``--time-scale``, prints for both actuators: tracking MSE, the largest
 edge errors, the spools' saturation time, the reliefs' open time, the lowest
 pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
 
-* convergence: the same dig with the RK4 step halved (8 sub-steps per 1 ms
-  period against the default 4): the largest change in ``q`` (rad) and the
-  largest relative change in the pressures;
+* convergence: the same dig (time scales 1 and 4) with the RK4 step halved
+  (8 sub-steps per 1 ms period against the default 4): the largest change in
+  ``q`` (rad) and the largest relative change in the pressures (relative to
+  the larger of the pressure and 0.1 MPa);
 * speed: compile time and the compiled run's median of ``--repeats`` (float64
   and float32) for both actuators, and the ratio.
 
-    python benchmarks/hydraulic_dig.py --time-scale 1 4 6
+    python benchmarks/hydraulic_dig.py --time-scale 1 2 4 6
 
 CPU, the process's default device; compile times include tracing.
 """
@@ -41,9 +42,14 @@ from exdyn_jax.sim_options import SimOptions  # noqa: E402
 from exdyn_jax.simulation import simulate  # noqa: E402
 
 
+PUMP = {"shared": True}
+
+
 def scenario_for(gains: str, time_scale: float):
     s = paper_scenario(second_order_gains(0.10, 0.3) if gains == "slow-second-order" else gains)
-    return dataclasses.replace(s, plan=scale_plan(s.plan, time_scale))
+    h = dataclasses.replace(s.machine.hydraulics, flow_sharing=PUMP["shared"])
+    return dataclasses.replace(s, machine=dataclasses.replace(s.machine, hydraulics=h),
+                               plan=scale_plan(s.plan, time_scale))
 
 
 def run(s, ref, actuator, substeps=None, record=True):
@@ -115,9 +121,13 @@ def main():
     ap.add_argument("--gains", default="slow-second-order", help="slow-second-order or a named gain set")
     ap.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 4.0, 6.0])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--pump", choices=("shared", "ideal"), default="shared",
+                    help="the drive's pump: flow sharing at hydraulics.pump_flow (the closed loop's default) or ideal")
     ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed"))
     args = ap.parse_args()
-    print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}")
+    PUMP["shared"] = args.pump == "shared"
+    print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}, "
+          f"pump {args.pump}")
     if "table" not in args.skip:
         table(args.gains, args.time_scale)
     if "convergence" not in args.skip:
