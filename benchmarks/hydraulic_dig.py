@@ -12,7 +12,9 @@ pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
   ``q`` (rad) and the largest relative change in the pressures (relative to
   the larger of the pressure and 0.1 MPa);
 * speed: compile time and the compiled run's median of ``--repeats`` (float64
-  and float32) for both actuators, and the ratio.
+  and float32) for both actuators, and the ratio;
+* sweep: the unrecorded dig on the force model and on the drive with 1, 2
+  and 4 RK4 sub-steps, and with the stages written out.
 
     python benchmarks/hydraulic_dig.py --time-scale 1 2 4 6
 
@@ -116,6 +118,30 @@ def speed(gains: str, repeats: int):
         print(f"  {np.dtype(dtype).name:8s} hydraulic / force run time: {times['hydraulic'] / times['force']:.2f}")
 
 
+def sweep(gains: str, repeats: int):
+    """The unrecorded 5 s dig: the force model, and the drive with 1, 2 and 4 sub-steps
+    and with the RK4 stages written out (float64)."""
+    s = scenario_for(gains, 1.0)
+    ref = plan_reference(s)
+    variants = [("force", "force", SimOptions.single())]
+    variants += [(f"hydraulic, {n} sub-steps", "hydraulic", SimOptions.single(substeps=n)) for n in (1, 2, 4)]
+    variants.append(("hydraulic, 4, stages written out", "hydraulic", SimOptions.single(substeps=4, stages="unrolled")))
+    print(f"sweep, the 5 s dig unrecorded, float64, {gains}; median of {repeats} compiled runs")
+    for name, act, opt in variants:
+        fn = jax.jit(lambda s, ref, act=act, opt=opt: simulate(s.machine, s.soil, s.contact, s.controller, ref,
+                                                               actuator=act, options=opt, record=False))
+        t0 = time.perf_counter()
+        compiled = fn.lower(s, ref).compile()
+        t_compile = time.perf_counter() - t0
+        jax.block_until_ready(compiled(s, ref))
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(s, ref))
+            runs.append(time.perf_counter() - t0)
+        print(f"  {name:34s} compile {t_compile:6.2f} s  run {1e3 * statistics.median(runs):8.1f} ms")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--gains", default="slow-second-order", help="slow-second-order or a named gain set")
@@ -123,7 +149,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pump", choices=("shared", "ideal"), default="shared",
                     help="the drive's pump: flow sharing at hydraulics.pump_flow (the closed loop's default) or ideal")
-    ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed"))
+    ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed", "sweep"))
     args = ap.parse_args()
     PUMP["shared"] = args.pump == "shared"
     print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}, "
@@ -135,6 +161,8 @@ def main():
             convergence(args.gains, ts)
     if "speed" not in args.skip:
         speed(args.gains, args.repeats)
+    if "sweep" not in args.skip:
+        sweep(args.gains, args.repeats)
 
 
 if __name__ == "__main__":

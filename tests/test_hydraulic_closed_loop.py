@@ -232,3 +232,20 @@ def test_exdyn_dig_actuator_hydraulic(tmp_path):
     # the options that belong to the drive are refused without it
     code, _, stderr = run_main(["dig", "--inner-loop", "velocity", "--out", tmp_path / "x"])
     assert code == 2 and "--actuator hydraulic" in stderr
+
+
+def test_plan_time_scale_in_files_and_code():
+    from exdyn_jax.config_io import ConfigError, plan_from_dict, plan_to_dict
+    from exdyn_jax.reference import TrajectoryError, default_dig_plan
+
+    plan = default_dig_plan()
+    data = plan_to_dict(plan)
+    data["plan"]["time_scale"] = 2.5
+    slowed = plan_from_dict(data, source="slow.toml")
+    np.testing.assert_allclose(np.asarray(slowed.durations), 2.5 * np.asarray(plan.durations), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(scale_plan(plan, 2.5).durations), np.asarray(slowed.durations), rtol=1e-15)
+    data["plan"]["time_scale"] = -1.0
+    with pytest.raises(ConfigError, match=r"slow\.toml.*plan\.time_scale"):
+        plan_from_dict(data, source="slow.toml")
+    with pytest.raises(TrajectoryError, match="time scale"):
+        scale_plan(plan, 0.0)
