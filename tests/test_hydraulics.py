@@ -302,3 +302,28 @@ def test_gradients_of_a_short_rollout(machine):
     g = jax.jacfwd(final_q)(scales)
     assert np.all(np.abs(np.asarray(g)).max(axis=0) > 1e-6)  # every parameter matters
     check_grads(final_q, (scales,), order=1, modes=("fwd", "rev"), atol=1e-8, rtol=1e-5)
+
+
+def test_a_relief_passes_the_displaced_flow_at_a_stall(machine):
+    """With the port reliefs set below the boom's holding pressure and the valves
+    closed, the boom sinks on its head-side relief: once the creep is steady
+    the relief passes what the ram displaces, K_rel s(p_h - p_relief) = A_h |Ldot|,
+    as the relief's law says (the oil's compression the only other term)."""
+    q0 = np.array([0.3, -1.6, -1.0])
+    p_hold = float(np.asarray(rest_state(machine, q0).drive.p_head)[0])
+    low = dataclasses.replace(machine, rams=dataclasses.replace(machine.rams, relief_pressure=0.6 * p_hold))
+    s0 = rest_state(machine, q0)  # the pressures that held the boom before the relief was lowered
+    traj = hydraulic_rollout(low, s0, np.zeros((800, 3)), DT)
+    p = ram_parameters(low, 0)
+    k = -1  # the last sample: the creep has settled
+    q, qd = traj.q[k], traj.qd[k]
+    rate = float(ram_lever_arms(low, q)[0] * qd[0])
+    assert rate < -1e-3  # the boom sinks
+    relief = float(p.relief_gain * ramp(traj.p_head[k, 0] - p.relief_pressure, p.ramp_smoothing))
+    displaced = float(p.area_head) * abs(rate)
+    assert abs(relief - displaced) < 0.01 * displaced
+    # what remains is the oil's compression, V_h / beta dp_h/dt (dp_h/dt from the samples)
+    v_h = float(p.dead_volume_head + p.area_head * (ram_lengths(low, q)[0] - p.length_min))
+    dp_dt = float(traj.p_head[k, 0] - traj.p_head[k - 2, 0]) / (2 * DT)
+    np.testing.assert_allclose(relief + v_h / float(p.bulk_modulus) * dp_dt, displaced, rtol=2e-4)
+    assert float(traj.p_head[k, 0]) > float(p.relief_pressure)  # held above its setting by the flow
