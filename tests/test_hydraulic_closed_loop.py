@@ -249,3 +249,30 @@ def test_plan_time_scale_in_files_and_code():
         plan_from_dict(data, source="slow.toml")
     with pytest.raises(TrajectoryError, match="time scale"):
         scale_plan(plan, 0.0)
+
+
+@pytest.mark.slow
+def test_gradients_of_a_hydraulic_dig_loss_equal_finite_differences():
+    """d(mse)/d(bulk modulus, valve flows, dead volumes, kp) of a short dig on
+    the drive against central differences."""
+    s = paper_scenario(SLOW_GAINS)
+    s = dataclasses.replace(s, plan=scale_plan(s.plan, 4.0), duration=0.4)
+    ref = plan_reference(s)
+    h0 = s.machine.hydraulics
+
+    def loss(x):
+        beta, q_scale, v_scale, kp_scale = x[0], x[1], x[2], x[3]
+        h = dataclasses.replace(h0, bulk_modulus=beta, valve_rated_flow=h0.valve_rated_flow * q_scale,
+                                dead_volume_head=h0.dead_volume_head * v_scale)
+        m = dataclasses.replace(s.machine, hydraulics=h)
+        ctrl = dataclasses.replace(s.controller, gains=dataclasses.replace(SLOW_GAINS, kp=SLOW_GAINS.kp * kp_scale))
+        r = simulate(m, s.soil, s.contact, ctrl, ref, actuator="hydraulic", record=False)
+        return r.summary.mse
+
+    x0 = jnp.array([float(h0.bulk_modulus), 1.0, 1.0, 1.0])
+    g = np.asarray(jax.jit(jax.grad(loss))(x0))
+    f = jax.jit(loss)
+    for i, step in enumerate((1e6, 1e-4, 1e-4, 1e-4)):
+        e = jnp.zeros(4).at[i].set(step)
+        fd = float(f(x0 + e) - f(x0 - e)) / (2 * step)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9 * abs(float(f(x0))) / step), i
