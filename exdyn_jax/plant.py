@@ -8,7 +8,10 @@ the integrated state, :func:`plant_derivative` its time derivative for held
 inputs. The paper's plant takes the ram forces as its inputs; with a hydraulic
 drive (a :class:`~exdyn_jax.hydraulic_drive.DriveState` in ``PlantState.drive``)
 the inputs are the spool commands and the ram forces come from the chamber
-pressures (``docs/hydraulics.md``). Inside the simulator every state entry is a scalar (a 3-tuple of
+pressures (``docs/hydraulics.md``). Both plants have the rams' stroke-end
+cushions (:func:`exdyn_jax.hydraulic_drive.end_stop_force`, exactly zero inside
+the strokes): the force-driven plant adds them to the applied ram forces, with
+the parameters of :class:`EndStops`. Inside the simulator every state entry is a scalar (a 3-tuple of
 scalars for the joints), so that under ``vmap`` each is one ``(B,)`` array and
 XLA vectorises across the batch. A new state of the plant is a new field of
 :class:`PlantState` and its rate in :func:`plant_derivative`: the integrator,
@@ -17,6 +20,7 @@ the step and the loops carry the state as a pytree and need no change.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -24,12 +28,25 @@ import jax.numpy as jnp
 from exdyn_jax import soil as soil_lib
 from exdyn_jax._xla.barriers import primal_identity
 from exdyn_jax.dynamics import adjugate_solve_scalar, cholesky_solve_scalar, forward_dynamics_scalar
-from exdyn_jax.hydraulic_drive import drive_derivative
+from exdyn_jax.hydraulic_drive import drive_derivative, end_stop_force
 from exdyn_jax.kinematics import ChainGeometry, chain_geometry, chain_tip_jacobian
-from exdyn_jax.machine import Machine
+from exdyn_jax.machine import Machine, koivo1996_hydraulics
 from exdyn_jax.rams import ram_lengths_and_levers
 
-__all__ = ["Configuration", "Plant", "PlantState", "SoilTerms", "configuration", "plant_derivative", "soil_terms"]
+__all__ = [
+    "Configuration",
+    "EndStops",
+    "Plant",
+    "PlantState",
+    "SoilTerms",
+    "configuration",
+    "end_stop_forces",
+    "end_stops",
+    "force_model_machine",
+    "plant_derivative",
+    "soil_terms",
+    "stroke_end_engaged",
+]
 
 
 class Plant(NamedTuple):
@@ -61,6 +78,79 @@ class PlantState(NamedTuple):
     qd: Any
     cut: Any
     drive: Any = None
+
+
+class EndStops(NamedTuple):
+    """The rams' stroke-end cushions, all the force-driven plant reads of the
+    hydraulic drive's parameters (the fields of
+    :class:`~exdyn_jax.machine.Hydraulics` of the same names).
+
+    Attributes:
+        end_stop_stiffness: ``(3,)`` ``k_e``, N/m.
+        end_stop_damping: ``(3,)`` ``c_e``, N s/m.
+        end_stop_smoothing: ``d_e``, the width of the cushions' ramp, m.
+    """
+
+    end_stop_stiffness: Any
+    end_stop_damping: Any
+    end_stop_smoothing: Any
+
+
+def end_stops(machine: Machine) -> EndStops:
+    """The cushions of ``machine``: those of ``machine.hydraulics`` (a
+    :class:`~exdyn_jax.machine.Hydraulics` or an :class:`EndStops`), or, for a
+    machine without a drive (``hydraulics=None``), the ``koivo1996`` drive's,
+    in the dtype of the ram strokes. Zero stiffness and damping turn them off."""
+    h = machine.hydraulics
+    if h is None:
+        dtype = jnp.result_type(machine.rams.length_min)
+        d = koivo1996_hydraulics()
+        return EndStops(*(jnp.asarray(v, dtype) for v in (d.end_stop_stiffness, d.end_stop_damping, d.end_stop_smoothing)))
+    return EndStops(h.end_stop_stiffness, h.end_stop_damping, h.end_stop_smoothing)
+
+
+def force_model_machine(machine: Machine) -> Machine:
+    """``machine`` as the force-driven plant reads it: ``hydraulics`` replaced by
+    its :class:`EndStops`, so that a loop's constants carry the cushions and none
+    of the drive's other parameters."""
+    return dataclasses.replace(machine, hydraulics=end_stops(machine))
+
+
+class _RamStop(NamedTuple):
+    """One ram's cushion, as :func:`~exdyn_jax.hydraulic_drive.end_stop_force` reads it."""
+
+    length_min: Any
+    length_max: Any
+    end_stop_stiffness: Any
+    end_stop_damping: Any
+    end_stop_smoothing: Any
+
+
+def _ram_stop(machine: Machine, stops: EndStops, i: int) -> _RamStop:
+    r = machine.rams
+    return _RamStop(jnp.asarray(r.length_min)[..., i], jnp.asarray(r.length_max)[..., i],
+                    jnp.asarray(stops.end_stop_stiffness)[..., i], jnp.asarray(stops.end_stop_damping)[..., i],
+                    stops.end_stop_smoothing)
+
+
+def end_stop_forces(machine: Machine, lengths, rates) -> tuple:
+    """The cushions' forces on the three rams (3-tuple, N, positive extends) at
+    ram lengths ``L`` (m) and rates ``Ldot`` (m/s), 3-tuples: exactly zero
+    inside the strokes ``machine.rams.length_min .. length_max``."""
+    stops = end_stops(machine)
+    return tuple(end_stop_force(lengths[i], rates[i], _ram_stop(machine, stops, i)) for i in range(3))
+
+
+def stroke_end_engaged(machine: Machine, lengths) -> tuple:
+    """Whether each ram's cushion is engaged (3-tuple of bools): its length
+    ``L`` within the cushions' ``end_stop_smoothing`` of a stroke end, or beyond it."""
+    stops = end_stops(machine)
+    out = []
+    for i in range(3):
+        p = _ram_stop(machine, stops, i)
+        d = p.end_stop_smoothing
+        out.append((lengths[i] <= p.length_min + d) | (lengths[i] >= p.length_max - d))
+    return tuple(out)
 
 
 class Configuration(NamedTuple):
@@ -142,9 +232,10 @@ def plant_derivative(plant: Plant, state: PlantState, ram_forces, *, solve: str 
         plant: the machine and the soil.
         state: ``q`` and ``qd`` as 3-tuples of scalars or ``(3,)`` arrays; with
             a ``drive``, its entries as 3-tuples too.
-        ram_forces: the ram forces, N; with a ``drive`` (a static choice: the
-            state's structure), the spool commands (dimensionless), the ram
-            forces then being ``p_h A_h - p_r A_r + F_stop``.
+        ram_forces: the applied ram forces, N, to which the end stops'
+            ``F_stop`` is added (:func:`end_stop_forces`); with a ``drive`` (a
+            static choice: the state's structure), the spool commands
+            (dimensionless), the ram forces then being ``p_h A_h - p_r A_r + F_stop``.
         solve: ``"cholesky"`` or ``"adjugate"`` (see :mod:`exdyn_jax.dynamics`).
         barrier: see :func:`configuration`; with ``barrier_solve`` the ram
             levers, the edge Jacobian and the inertia solve's inputs and
@@ -162,9 +253,12 @@ def plant_derivative(plant: Plant, state: PlantState, ram_forces, *, solve: str 
     else:
         here, soil = at
     drive_rates = None
+    ram_rates = tuple(here.levers[i] * qd[i] for i in range(3))
     if state.drive is not None:  # the inputs are spool commands: the forces come from the drive
-        ram_rates = tuple(here.levers[i] * qd[i] for i in range(3))
         ram_forces, drive_rates = drive_derivative(plant.machine, here.lengths, ram_rates, state.drive, ram_forces)
+    else:  # the applied forces, and the cushions where a ram is at a stroke end
+        stop = end_stop_forces(plant.machine, here.lengths, ram_rates)
+        ram_forces = tuple(ram_forces[i] + stop[i] for i in range(3))
     tau = tuple(here.levers[i] * ram_forces[i] for i in range(3))
     solver = _SOLVES[solve]
     if barrier is not None and barrier_solve:

@@ -22,7 +22,6 @@ machines, controllers, dig plans) and returns their summaries, equal to
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -38,7 +37,7 @@ from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
 from exdyn_jax.integrator import rk4
 from exdyn_jax.kinematics import tip_jacobian
 from exdyn_jax.machine import Machine
-from exdyn_jax.plant import Plant, PlantState
+from exdyn_jax.plant import Plant, PlantState, force_model_machine
 from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.closed_loop import Signals, State, StepInputs, fusion_barrier, step
@@ -395,9 +394,9 @@ def simulate(
     """
     ref = reference
     dtype = jnp.result_type(ref.q)
-    # the force model reads none of the drive's parameters: kept out of the loop's
-    # constants, they would be packed, unpacked and carried through reverse mode
-    machine = dataclasses.replace(machine, hydraulics=None)
+    # the force model reads only the end stops of the drive's parameters: the others,
+    # kept out of the loop's constants, would be packed, unpacked and carried through reverse mode
+    machine = force_model_machine(machine)
     plant = Plant(machine, soil, contact)
     nominal = nominal_machine(machine, controller.mass_offset)
     n = ref.q.shape[0]
