@@ -17,11 +17,13 @@ Per control period ``k`` (``dt`` = the reference's sample period):
   edot``; ram forces ``Gamma^-1 tau`` clipped at ``[-pull, push]`` and held over
   the period;
 * plant, one classical RK4 step of length ``dt`` of
-  ``D qdd + C qd + G + B = Gamma(q) F_ram + J^T F_tip`` and
+  ``D qdd + C qd + G + B = Gamma(q) (F_ram + F_stop) + J^T F_tip`` and
   ``d(cut)/dt = engagement(z_tip) |xd_tip|``, with ``Gamma(q)`` re-evaluated at
-  every stage (the ram forces are held, not the torques);
-* divergence: a non-finite state or a joint more than ``divergence_tolerance``
-  beyond its limits freezes that sample and stops its figures of merit.
+  every stage (the ram forces are held, not the torques) and ``F_stop`` the
+  stroke-end cushions (exactly zero inside the strokes);
+* divergence: a non-finite state freezes that sample and stops its figures of
+  merit. The stall test and the other figures of merit of ``simulate`` are
+  not computed (the loop returns the MSE and the peak ram forces).
 
 The dynamics are the closed-form ``D``, ``C``, ``G`` of
 :mod:`exdyn_jax.closed_form` (equal to the recursive Newton-Euler the JAX
@@ -57,6 +59,7 @@ import numpy as np
 
 from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
 from exdyn_jax.machine import Machine
+from exdyn_jax.plant import end_stops
 from exdyn_jax.reference import Reference
 from exdyn_jax.simulation import desired_load
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
@@ -79,7 +82,7 @@ class NumpyLoopInputs:
             controller's mass-offset model (closed-form coefficients, friction,
             gravity).
         geometry: dict of Python floats: link lengths, centre-of-mass offsets,
-            ram pins, ram force limits, joint limits of the divergence test.
+            ram pins, ram force limits, the rams' strokes and their cushions.
         soil: dict of Python floats of the true soil except ``k_s``.
         contact: dict: ``ground_height``, ``sharpness``, ``velocity_scale``
             (floats) and ``smooth`` (bool).
@@ -157,8 +160,9 @@ def _dynamics_constants(machine: Machine) -> dict:
     )
 
 
-def _geometry_constants(machine: Machine, divergence_tolerance: float) -> dict:
+def _geometry_constants(machine: Machine) -> dict:
     lk, g, rams = machine.links, machine.linkage, machine.rams
+    stops = end_stops(machine)
     f = lambda x: float(np.asarray(x))  # noqa: E731
     s9, s5, s4 = _floats(lk.com_angle)
     return dict(
@@ -175,8 +179,11 @@ def _geometry_constants(machine: Machine, divergence_tolerance: float) -> dict:
         l_LK=f(g.l_LK), l_PK=f(g.l_PK),
         push=_floats(rams.force_push),
         pull=_floats(rams.force_pull),
-        lower=tuple(v - divergence_tolerance for v in _floats(machine.joints.lower)),
-        upper=tuple(v + divergence_tolerance for v in _floats(machine.joints.upper)),
+        length_min=_floats(rams.length_min),
+        length_max=_floats(rams.length_max),
+        stop_k=_floats(stops.end_stop_stiffness),
+        stop_c=_floats(stops.end_stop_damping),
+        stop_d=f(stops.end_stop_smoothing),
     )
 
 
@@ -217,7 +224,6 @@ def numpy_inputs(
     q0=None,
     qd0=None,
     cut0=0.0,
-    divergence_tolerance: float = 0.1,
     dtype=np.float64,
 ) -> NumpyLoopInputs:
     """Convert a closed-loop problem to :class:`NumpyLoopInputs` (not timed).
@@ -235,8 +241,6 @@ def numpy_inputs(
             varies with ``k_s``; a soil: the same model for every sample.
         q0, qd0: initial state ``(3,)`` or ``(B, 3)`` (default: the reference's
             first sample). cut0: initial cut length, m, scalar or ``(B,)``.
-        divergence_tolerance: rad beyond the joint limits before a sample is
-            declared diverged.
         dtype: ``np.float32`` or ``np.float64``.
 
     Returns:
@@ -288,7 +292,7 @@ def numpy_inputs(
         dtype=dtype,
         plant=_dynamics_constants(machine),
         nominal=_dynamics_constants(nominal),
-        geometry=_geometry_constants(machine, float(divergence_tolerance)),
+        geometry=_geometry_constants(machine),
         soil=_soil_constants(soil),
         contact=dict(
             ground_height=float(np.asarray(contact.ground_height)),
@@ -353,18 +357,20 @@ def _tip(geo, tr):
 def _levers(geo, tr):
     """Lever arms ``dL_k/dtheta_k`` of the three rams (the diagonal of Gamma), m/rad,
     by differentiating the ram lengths of :mod:`exdyn_jax.rams` by hand along
-    ``d(cos, sin)/dtheta = (-sin, cos)``."""
+    ``d(cos, sin)/dtheta = (-sin, cos)``, and the lengths ``L_k``, m."""
     c2, s2 = tr[0], tr[1]
     c3, s3, c4, s4 = tr[6], tr[7], tr[8], tr[9]
     g = geo
     # boom ram: B - E in the upper-structure frame
     cb, sb = c2 * g["c11"] - s2 * g["s11"], s2 * g["c11"] + c2 * g["s11"]
     dx, dz = g["d_AB"] * cb - g["d_EH"], g["d_AB"] * sb + g["d_AH"]
-    lever_boom = g["d_AB"] * (dz * cb - dx * sb) / np.sqrt(dx * dx + dz * dz)
+    length_boom = np.sqrt(dx * dx + dz * dz)
+    lever_boom = g["d_AB"] * (dz * cb - dx * sb) / length_boom
     # arm ram: F - I in the boom frame
     cf, sf = c3 * g["c8"] - s3 * g["s8"], s3 * g["c8"] + c3 * g["s8"]
     dx, dz = g["length"][0] + g["d_CF"] * cf - g["Ix"], g["d_CF"] * sf - g["Iz"]
-    lever_arm = g["d_CF"] * (dz * cf - dx * sf) / np.sqrt(dx * dx + dz * dz)
+    length_arm = np.sqrt(dx * dx + dz * dz)
+    lever_arm = g["d_CF"] * (dz * cf - dx * sf) / length_arm
     # bucket ram: K - J in the arm frame, K from the four-bar (forward-mode by hand)
     cp, sp = c4 * g["cP"] - s4 * g["sP"], s4 * g["cP"] + c4 * g["sP"]
     px, pz = g["length"][1] + g["d_DP"] * cp - g["Lx"], g["d_DP"] * sp - g["Lz"]  # P - L
@@ -382,8 +388,26 @@ def _levers(geo, tr):
     kz = g["Lz"] + a * ez + h * ex - g["Jz"]
     dkx = da * ex + a * dex - dh * ez - h * dez
     dkz = da * ez + a * dez + dh * ex + h * dex
-    lever_bucket = (kx * dkx + kz * dkz) / np.sqrt(kx * kx + kz * kz)
-    return lever_boom, lever_arm, lever_bucket
+    length_bucket = np.sqrt(kx * kx + kz * kz)
+    lever_bucket = (kx * dkx + kz * dkz) / length_bucket
+    return (lever_boom, lever_arm, lever_bucket), (length_boom, length_arm, length_bucket)
+
+
+def _ramp(x, width):
+    c = np.clip(x, 0.0, width)
+    return c * c / (2.0 * width) + np.maximum(x - width, 0.0)
+
+
+def _end_stops(geo, lengths, rates):
+    """The cushions' forces ``F_stop`` (3-tuple of ``(B,)``, N), as
+    :func:`exdyn_jax.hydraulic_drive.end_stop_force`."""
+    d = geo["stop_d"]
+    out = []
+    for i in range(3):
+        e_lo, e_hi = _ramp(geo["length_min"][i] - lengths[i], d), _ramp(lengths[i] - geo["length_max"][i], d)
+        e = e_lo + e_hi
+        out.append(geo["stop_k"][i] * (e_lo - e_hi) - geo["stop_c"][i] * rates[i] * e / (e + d))
+    return tuple(out)
 
 
 def _mass_matrix(P, geo, tr):
@@ -471,7 +495,7 @@ def _dot3(a, b):
 def _point(inp: NumpyLoopInputs, state):
     """What the plant and the controller share at one state: the trigonometry,
     the tip Jacobian, the soil force ``(fx, fz)``, the cut-length rate and the
-    ram lever arms."""
+    ram lever arms and lengths."""
     q2, q3, q4, w2, w3, w4, cut = state
     w = (w2, w3, w4)
     tr = _trig(q2, q3, q4)
@@ -484,11 +508,12 @@ def _plant_derivative(inp: NumpyLoopInputs, state, forces, point=None):
     """``(qd, qdd, d cut/dt)`` of the plant for held ram forces (3-tuples of
     ``(B,)`` arrays); ``point``: :func:`_point` at ``state`` if already known."""
     w = state[3:6]
-    tr, jx, jz, (fx, fz), cut_rate, levers = _point(inp, state) if point is None else point
+    tr, jx, jz, (fx, fz), cut_rate, (levers, lengths) = _point(inp, state) if point is None else point
     geo, P = inp.geometry, inp.plant
     h = _bias(P, geo, tr, w)
     fr = _friction(P, w)
-    rhs = tuple(levers[i] * forces[i] + (jx[i] * fx + jz[i] * fz) - h[i] - fr[i] for i in range(3))
+    stop = _end_stops(geo, lengths, tuple(levers[i] * w[i] for i in range(3)))
+    rhs = tuple(levers[i] * (forces[i] + stop[i]) + (jx[i] * fx + jz[i] * fz) - h[i] - fr[i] for i in range(3))
     qdd = _cholesky_solve(_mass_matrix(P, geo, tr), rhs)
     return (*w, *qdd, cut_rate)
 
@@ -505,7 +530,7 @@ def _control(inp: NumpyLoopInputs, state, k: int, rows):
         ff = tuple(ff_b[i] + inp.k_s * slope[i] for i in range(3))
         load_d = tuple(load_b[i] + inp.k_s * slope[i] for i in range(3))
     point = _point(inp, state)
-    tr, jx, jz, (fx, fz), _, levers = point
+    tr, jx, jz, (fx, fz), _, (levers, _) = point
     load = tuple(-(jx[i] * fx + jz[i] * fz) for i in range(3))  # what a force sensor at the edge reads
     e = tuple(q_d[i] - q[i] for i in range(3))
     ed = tuple(qd_d[i] - w[i] for i in range(3))
@@ -565,7 +590,6 @@ def run_closed_loop(inp: NumpyLoopInputs) -> dict:
         [None] * n if inp.load_d_slope is None else inp.load_d_slope.tolist(),
     )
     state = (*(inp.q0[:, i].copy() for i in range(3)), *(inp.qd0[:, i].copy() for i in range(3)), inp.cut0.copy())
-    lo, hi = inp.geometry["lower"], inp.geometry["upper"]
     sum_e2 = [np.zeros(B, dt) for _ in range(3)]
     peak = [np.zeros(B, dt) for _ in range(3)]
     diverged_at = np.full(B, n, dtype=np.int64)
@@ -576,7 +600,7 @@ def run_closed_loop(inp: NumpyLoopInputs) -> dict:
         new = _rk4(inp, state, forces, h, point)
         ok = alive.copy()
         for i in range(3):
-            ok &= np.isfinite(new[i]) & np.isfinite(new[3 + i]) & (new[i] >= lo[i]) & (new[i] <= hi[i])
+            ok &= np.isfinite(new[i]) & np.isfinite(new[3 + i])
         if not any_dead and ok.all():  # the usual case: nothing to freeze
             state = new
             for i in range(3):
@@ -618,7 +642,7 @@ def simulate_numpy(
 ) -> dict:
     """:func:`numpy_inputs` then :func:`run_closed_loop`: the NumPy counterpart of
     ``vmap(simulate, k_s)(...).summary`` (``options``: ``nominal_soil``, ``q0``,
-    ``qd0``, ``cut0``, ``divergence_tolerance``). Returns the dict of
+    ``qd0``, ``cut0``). Returns the dict of
     :func:`run_closed_loop`."""
     inp = numpy_inputs(machine, soil, contact, controller, reference, batch_k_s=batch_k_s, dtype=dtype, **options)
     return run_closed_loop(inp)

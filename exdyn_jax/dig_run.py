@@ -277,7 +277,7 @@ def write_dig(d: Path, run: DigRun, ref, result, summary_doc: dict[str, Any], *,
     write_record(
         d / "dig.csv", run_log_columns(result), machine_ref, ground, s.rate,
         notes=f"exdyn dig run log (noise-free, controller rate); gains {run.gains_label}, soil {run.soil_label}",
-        meta={"source": "simulation", "run_log": True, "diverged": summary_doc["diverged"],
+        meta={"source": "simulation", "run_log": True, "diverged": summary_doc["diverged"], "stalled": summary_doc["stalled"],
               "extra_columns": RUN_LOG_EXTRAS, "force_hold": "zero-order", **cut_meta},
     )
     save_gains(d / "gains.toml", s.controller.gains, mass_offset=float(s.controller.mass_offset),

@@ -67,7 +67,11 @@ def _check_recorded(result) -> None:
 
 
 def _divergence_marker(ax, result) -> None:
+    """Lines at the start of the first stall and at the divergence, where the run had them."""
     s = getattr(result, "summary", None)
+    if s is not None and bool(np.asarray(getattr(s, "stalled", False))):
+        t_stall = float(np.asarray(s.stall_time))
+        ax.axvline(t_stall, color="darkorange", lw=1.0, ls="--", label=f"stalled, t = {t_stall:.3f} s")
     if s is not None and bool(np.asarray(s.diverged)):
         t_div = float(np.asarray(s.divergence_time))
         ax.axvline(t_div, color="red", lw=1.0, ls=":", label=f"diverged, t = {t_div:.3f} s")

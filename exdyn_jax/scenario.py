@@ -24,13 +24,14 @@ import numpy as np
 from exdyn_jax._pytree import pytree_dataclass, static_field
 from exdyn_jax.controller import Controller, Gains, paper_gains, second_order_gains
 from exdyn_jax.machine import Machine, koivo1996
-from exdyn_jax.names import GAIN_CHOICES, PAPER_MSE, RAMS
+from exdyn_jax.names import GAIN_CHOICES, JOINT_NAMES, PAPER_MSE, RAMS
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
+from exdyn_jax.plant import end_stops
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.simulation import SimResult, simulate
+from exdyn_jax.simulation import STALL_WINDOW, SimResult, simulate
 from exdyn_jax.soil import SoilContact, silty_clay_1996
 
-__all__ = ["Scenario", "drag_pose", "named_gains", "paper_scenario", "plan_reference", "run_scenario", "summarize"]
+__all__ = ["Scenario", "drag_pose", "named_gains", "paper_scenario", "plan_reference", "run_scenario", "stall_limit", "summarize"]
 
 
 @pytree_dataclass
@@ -152,6 +153,33 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
     return ref, result, {"first_call_s": t1 - t0, "run_s": t2 - t1}
 
 
+def stall_limit(scenario: Scenario, result: SimResult, stall_window: float = STALL_WINDOW) -> str | None:
+    """Which limit held the stalled joint's ram through the first stall's window
+    (``stall_window`` s from ``summary.stall_time``, as the run was simulated
+    with): ``"force limit"`` (the commanded force clipped), ``"stroke end"``
+    (its cushion engaged: the ram within ``end_stop_smoothing`` of a stroke end
+    or beyond it), ``"force limit and stroke end"`` (both, at once or in turn);
+    ``None`` without a stall or without recorded signals."""
+    s = result.summary
+    if not bool(s.stalled) or result.saturated is None:
+        return None
+    t = np.asarray(result.t, dtype=float)
+    period = float(t[1] - t[0])
+    k0 = int(round((float(s.stall_time) - float(t[0])) / period))
+    rows = slice(k0, k0 + max(1, int(round(stall_window / period))))
+    j = int(s.stall_joint)
+    rams = scenario.machine.rams
+    d = float(np.asarray(end_stops(scenario.machine).end_stop_smoothing))
+    length = np.asarray(result.ram_length, dtype=float)[rows, j]
+    at_end = (length <= float(np.asarray(rams.length_min)[j]) + d) | (length >= float(np.asarray(rams.length_max)[j]) - d)
+    saturated = np.asarray(result.saturated)[rows, j]
+    if saturated.all() and not at_end.any():
+        return "force limit"
+    if at_end.all() and not saturated.any():
+        return "stroke end"
+    return "force limit and stroke end"
+
+
 def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
     """Plain-number summary of a run (JSON-ready), with the paper's figure beside ours."""
     s = result.summary
@@ -183,6 +211,10 @@ def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:
         "hydraulic_energy_J": float(s.energy),
         "diverged": bool(s.diverged),
         "divergence_time_s": None if not bool(s.diverged) else float(s.divergence_time),
+        "stalled": bool(s.stalled),
+        "stall_time_s": None if not bool(s.stalled) else float(s.stall_time),
+        "stall_joint": None if not bool(s.stalled) else JOINT_NAMES[int(s.stall_joint)],
+        "stall_limit": stall_limit(scenario, result),
         "controller": {
             "space": scenario.controller.gains.space,
             "kp": f(scenario.controller.gains.kp),

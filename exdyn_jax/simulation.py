@@ -11,9 +11,13 @@ What differs between them is only the layout of the compiled program
 reference): jit it, vmap it over any numeric leaf, differentiate it. It returns
 a :class:`SimResult` with the recorded signals (if ``record``) and a
 :class:`SimSummary` of figures of merit accumulated during the run, so that
-batch runs need not store trajectories. Divergence (a non-finite state or a
-joint beyond its limits by more than ``divergence_tolerance``) freezes the state
-and is reported with its time, instead of returning garbage.
+batch runs need not store trajectories. Two ways a dig can fail are told
+apart. Divergence, a non-finite state (numerics), freezes the state and is
+reported with its time, instead of returning garbage. A stall, a joint whose
+tracking error stays above ``stall_error`` for ``stall_window`` seconds while
+its ram is at a limit (its force limit or the cushion at a stroke end), is the
+machine unable to do the dig (physics): the run goes on to its end and the
+summary says when the first stall began and which joint it was.
 
 :func:`simulate_batch` runs the same closed loop for a batch of samples (soils,
 machines, controllers, dig plans) and returns their summaries, equal to
@@ -37,12 +41,14 @@ from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
 from exdyn_jax.integrator import rk4
 from exdyn_jax.kinematics import tip_jacobian
 from exdyn_jax.machine import Machine
-from exdyn_jax.plant import Plant, PlantState, force_model_machine
+from exdyn_jax.plant import Plant, PlantState, force_model_machine, stroke_end_engaged
 from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.closed_loop import Signals, State, StepInputs, fusion_barrier, step
 
 __all__ = [
+    "STALL_ERROR",
+    "STALL_WINDOW",
     "SimResult",
     "SimSummary",
     "desired_load",
@@ -132,8 +138,16 @@ class SimSummary(NamedTuple):
         energy: hydraulic work delivered (positive ram power integrated), J.
         fill: bucket fill ``V_s / V_b`` at the end.
         dig_time: time the edge spent in the soil (engagement > 0.5), s.
-        diverged: whether the run diverged.
+        diverged: whether the run diverged: its state turned non-finite (the
+            state froze there, and the figures of merit stop before it).
         divergence_time: time of divergence, s (``inf`` if none).
+        stalled: whether a joint stalled: its tracking error ``|q_d - q|``
+            stayed above ``stall_error`` for ``stall_window`` s of consecutive
+            control periods while its ram was at a limit (at its force limit,
+            or its cushion engaged at a stroke end). The run went on.
+        stall_time: the start of the first stall's window, s (``inf`` if none).
+        stall_joint: int32, the joint that stalled first (0 boom, 1 arm,
+            2 bucket; the lowest of those that stalled in the same period), -1 if none.
         reference_outside: for a :class:`~exdyn_jax.reference.PathReference`
             (:func:`simulate_batch`), whether the reference left the reach, a
             joint limit or a ram stroke at some instant; ``None`` otherwise (a
@@ -152,6 +166,9 @@ class SimSummary(NamedTuple):
     dig_time: Any
     diverged: Any
     divergence_time: Any
+    stalled: Any
+    stall_time: Any
+    stall_joint: Any
     reference_outside: Any = None
 
 
@@ -202,6 +219,14 @@ def desired_load(nominal_soil, contact, machine: Machine, ref: Reference):
 
 
 _ACC_FIELDS = ("sum_e2", "max_tip", "peak", "ratio", "sat", "energy", "engaged")
+#: the stall test's accumulators (int32): per joint the run of consecutive periods
+#: it has met the stall condition, the first period of the first stall's window
+#: (``n`` while none) and the joint that stalled first (-1 while none)
+_STALL_FIELDS = ("stall_run", "stalled_at", "stall_joint")
+
+#: the stall test's defaults: rad of tracking error, s of consecutive control periods
+STALL_ERROR = 0.05
+STALL_WINDOW = 0.2
 
 
 def _initial_acc(dtype, n: int):
@@ -210,17 +235,39 @@ def _initial_acc(dtype, n: int):
     return dict(
         sum_e2=(zero,) * 3, max_tip=(zero,) * 2, peak=(zero,) * 3, ratio=(zero,) * 3, sat=(zero,) * 3,
         energy=zero, engaged=zero, diverged_at=jnp.asarray(n, jnp.int32),
+        # the stall test
+        stall_run=(jnp.zeros((), jnp.int32),) * 3, stalled_at=jnp.asarray(n, jnp.int32),
+        stall_joint=jnp.asarray(-1, jnp.int32),
     )
 
 
-def _joint_bounds(machine: Machine, dtype, divergence_tolerance):
-    """Joint bounds of the divergence test, ``(3,)`` rad each."""
-    lo = jnp.asarray(machine.joints.lower, dtype) - divergence_tolerance
-    hi = jnp.asarray(machine.joints.upper, dtype) + divergence_tolerance
-    return lo, hi
+def _stall_limits(stall_error, stall_window, period, dtype):
+    """The stall test's thresholds: the tracking error (rad, ``dtype``) and the
+    window as a whole number of control periods (int32, at least one)."""
+    window = jnp.maximum(jnp.round(jnp.asarray(stall_window, dtype) / period), 1.0).astype(jnp.int32)
+    return jnp.asarray(stall_error, dtype), window
 
 
-def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period):
+def _stall_test(acc, plant: Plant, sig: Signals, inputs: StepInputs, stall, n: int):
+    """The stall accumulators after a period (:data:`_STALL_FIELDS`)."""
+    error, window = stall
+    at_end = stroke_end_engaged(plant.machine, sig.ram_length)
+    run = tuple(
+        jnp.where((jnp.abs(inputs.q_d[i] - sig.q[i]) > error) & (sig.saturated[i] | at_end[i]),
+                  acc["stall_run"][i] + 1, 0).astype(jnp.int32)
+        for i in range(3)
+    )
+    fired = tuple(run[i] >= window for i in range(3))
+    first = (acc["stalled_at"] == n) & (fired[0] | fired[1] | fired[2])
+    joint = jnp.where(fired[0], 0, jnp.where(fired[1], 1, 2)).astype(jnp.int32)
+    return dict(
+        stall_run=run,
+        stalled_at=jnp.where(first, inputs.k - window + 1, acc["stalled_at"]).astype(jnp.int32),
+        stall_joint=jnp.where(first, joint, acc["stall_joint"]),
+    )
+
+
+def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period, stall, n: int):
     """The accumulators after a period; a diverging or frozen period does not count
     (the averages divide by the periods before divergence)."""
     dtype = jnp.result_type(sig.cut)
@@ -243,29 +290,27 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period)
         energy=old["energy"] + power * period,
         engaged=old["engaged"] + engaged * period,
     )
+    new.update(_stall_test(acc, plant, sig, inputs, stall, n))
     # jnp.where, not a 0/1 weight, so that a NaN of the diverging period cannot leak in
-    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, {k: old[k] for k in _ACC_FIELDS})
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, {k: old[k] for k in (*_ACC_FIELDS, *_STALL_FIELDS)})
     return new
 
 
 def _closed_loop_period(plant: Plant, controller: Controller, state: State, acc, inputs: StepInputs, period, *,
-                        n: int, bounds, options: SimOptions, nominal=None, packed=None):
-    """:func:`~exdyn_jax.closed_loop.step`, then the divergence test and the figures of merit.
+                        n: int, stall, options: SimOptions, nominal=None, packed=None):
+    """:func:`~exdyn_jax.closed_loop.step`, then the divergence test, the stall
+    test (``stall``: :func:`_stall_limits`) and the figures of merit.
 
-    A period that leaves the joint bounds or makes the state non-finite is not
-    taken: the state stays frozen from then on and ``diverged_at`` keeps the
-    index of that period."""
+    A period that makes the state non-finite is not taken: the state stays
+    frozen from then on and ``diverged_at`` keeps the index of that period."""
     new, sig = step(plant, controller, state, inputs, period, options, nominal=nominal, packed=packed)
-    lo, hi = bounds
     alive = acc["diverged_at"] == n
     ok = alive
     for leaf in jax.tree_util.tree_leaves(new.plant):
         ok = ok & jnp.isfinite(leaf)
-    for i in range(3):
-        ok = ok & (new.plant.q[i] >= lo[i]) & (new.plant.q[i] <= hi[i])
     ok = runtime_identity(fusion_barrier(options, inputs.k), ok)  # read by every carry element: evaluated once
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new.plant, state.plant)
-    out = _accumulate(acc, plant, sig, inputs, ok, period)
+    out = _accumulate(acc, plant, sig, inputs, ok, period, stall, n)
     out["diverged_at"] = jnp.where(alive & ~ok, inputs.k, acc["diverged_at"])
     return State(frozen, new.measured), out, sig
 
@@ -278,6 +323,7 @@ def _summary(plant: Plant, t0, period, n: int, final: PlantState, acc) -> SimSum
     mse_joint = st(acc["sum_e2"]) / jnp.maximum(steps_done, 1.0)
     mse = jnp.mean(mse_joint)
     diverged = acc["diverged_at"] < n
+    stalled = acc["stalled_at"] < n
     fill_end = jnp.zeros((), dtype) if plant.soil is None else soil_lib.bucket_fill(plant.soil, final.cut, plant.contact)
     return SimSummary(
         mse_joint=mse_joint,
@@ -292,6 +338,9 @@ def _summary(plant: Plant, t0, period, n: int, final: PlantState, acc) -> SimSum
         dig_time=acc["engaged"],
         diverged=diverged,
         divergence_time=jnp.where(diverged, t0 + (acc["diverged_at"] + 1) * period, jnp.inf),
+        stalled=stalled,
+        stall_time=jnp.where(stalled, t0 + acc["stalled_at"] * period, jnp.inf),
+        stall_joint=acc["stall_joint"],
     )
 
 
@@ -338,14 +387,16 @@ def _split_inputs(k, ref_row, load_row, *, torque_space: bool, noisy: bool) -> S
 def _flatten_carry(state: State, acc):
     """The closed loop's carry as a few stacked arrays (:mod:`exdyn_jax._xla.flat_carry`)."""
     floats = {k: acc[k] for k in _ACC_FIELDS}
-    return stack_scalars(state.plant), stack_scalars(state.measured), stack_scalars(floats), acc["diverged_at"]
+    stall = stack_scalars({k: acc[k] for k in _STALL_FIELDS})  # int32
+    return stack_scalars(state.plant), stack_scalars(state.measured), stack_scalars(floats), acc["diverged_at"], stall
 
 
 def _unflatten_carry(carry, like_state: State, like_acc):
-    x, m, a, diverged_at = carry
+    x, m, a, diverged_at, stall = carry
     state = State(unstack_scalars(x, like_state.plant), None if m is None else unstack_scalars(m, like_state.measured))
     acc = unstack_scalars(a, {k: like_acc[k] for k in _ACC_FIELDS})
     acc["diverged_at"] = diverged_at
+    acc.update(unstack_scalars(stall, {k: like_acc[k] for k in _STALL_FIELDS}))
     return state, acc
 
 
@@ -362,7 +413,8 @@ def simulate(
     qd0=None,
     cut0=0.0,
     key=None,
-    divergence_tolerance=0.1,
+    stall_error=STALL_ERROR,
+    stall_window=STALL_WINDOW,
     record: bool = True,
     options: SimOptions = SimOptions.single(),
 ) -> SimResult:
@@ -381,8 +433,11 @@ def simulate(
         cut0: initial cut length sum(dx), m (soil already in the bucket; with
             ``contact.payload`` its mass rides at G4 from the start).
         key: PRNG key for the sensor noise (no noise when ``None``).
-        divergence_tolerance: how far (rad) a joint may leave its limits before
-            the run is declared diverged.
+        stall_error, stall_window: the stall test (see :class:`SimSummary`):
+            a joint stalls when its tracking error exceeds ``stall_error`` rad
+            for ``stall_window`` s (rounded to whole control periods, at least
+            one) while its ram is at a limit. Traced: changing them does not
+            recompile.
         record: store the signals (static); ``False`` keeps only the summary.
         options: the static layout (:class:`~exdyn_jax.sim_options.SimOptions`):
             RK4 ``substeps`` per control period, ``checkpoint`` for gradients of
@@ -416,7 +471,7 @@ def simulate(
           jnp.concatenate([ref_cols, _load_columns(machine, soil, contact, controller, ref, nominal_soil, key)], axis=1))
     n_ref = ref_cols.shape[1]
 
-    consts = (plant, nominal, controller, _joint_bounds(machine, dtype, divergence_tolerance))
+    consts = (plant, nominal, controller, _stall_limits(stall_error, stall_window, period, dtype))
     if options.constants == "packed":
         vectors, others, layout = pack(consts)
         packed = (vectors, others, layout, _first)  # what the RK4 stages unpack
@@ -425,10 +480,10 @@ def simulate(
 
     def body(carry, inputs):
         k, row = inputs
-        plant_s, nominal_s, controller_s, bounds_s = unpack(vectors, others, layout) if packed else consts
+        plant_s, nominal_s, controller_s, stall_s = unpack(vectors, others, layout) if packed else consts
         x = _split_inputs(k, row[:n_ref], row[n_ref:], torque_space=torque_space, noisy=noisy)
         state, acc = _unflatten_carry(carry, state0, acc0) if options.flat_carry else carry
-        new, acc, sig = _closed_loop_period(plant_s, controller_s, state, acc, x, period, n=n, bounds=bounds_s,
+        new, acc, sig = _closed_loop_period(plant_s, controller_s, state, acc, x, period, n=n, stall=stall_s,
                                             options=options, nominal=nominal_s, packed=packed)
         rec = _record(plant_s, sig) if record else None
         return (_flatten_carry(new, acc) if options.flat_carry else (new, acc)), rec
@@ -558,7 +613,8 @@ def simulate_batch(
     qd0=None,
     cut0=0.0,
     key=None,
-    divergence_tolerance=0.1,
+    stall_error=STALL_ERROR,
+    stall_window=STALL_WINDOW,
     options: SimOptions = SimOptions.batch(),
 ) -> SimSummary:
     """Closed-loop digs of a batch of samples; summaries only.
@@ -592,7 +648,7 @@ def simulate_batch(
             sample's reference at its first sample; no soil in the bucket).
         key: ``None`` (no sensor noise) or one PRNG key; sample ``i`` draws its
             noise with ``jax.random.split(key, B)[i]``.
-        divergence_tolerance: as for :func:`simulate`.
+        stall_error, stall_window: as for :func:`simulate` (shared by every sample).
         options: the static layout (default :meth:`SimOptions.batch`). Its
             fusion barriers cost a few microseconds each per control step,
             whatever the batch size, and save far more from a few hundred
@@ -630,14 +686,14 @@ def simulate_batch(
         for a in axes
     )
     return _simulate_batch(
-        machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, divergence_tolerance,
+        machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, stall_error, stall_window,
         axes_spec=spec, batch=batch, options=options,
     )
 
 
 @functools.partial(jax.jit, static_argnames=("axes_spec", "batch", "options"))
-def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, divergence_tolerance,
-                    *, axes_spec, batch: int, options: SimOptions):
+def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, stall_error,
+                    stall_window, *, axes_spec, batch: int, options: SimOptions):
     m_ax, s_ax, c_ax, k_ax, r_ax = (jax.tree_util.tree_unflatten(tree, leaves) for tree, leaves in axes_spec)
     ref = reference
     planned = isinstance(ref, PathReference)
@@ -716,7 +772,7 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         x, extra = inputs_of(m, s, c, k_, sample, rows, step_index, extra)
         period = sample if not planned else ref.t[1] - ref.t[0]
         new, acc, _ = _closed_loop_period(Plant(m, s, c), k_, state, acc, x, period, n=n,
-                                          bounds=_joint_bounds(m, dtype, divergence_tolerance), options=options)
+                                          stall=_stall_limits(stall_error, stall_window, period, dtype), options=options)
         return new, acc, extra
 
     step_one = jax.vmap(one, in_axes=(m_ax, s_ax, c_ax, k_ax, *sample_axes, row_axes, None, 0))

@@ -265,7 +265,7 @@ def simulate_varied(batched: Scenario, axes: Scenario, *, reference=None, key=No
     """:func:`~exdyn_jax.simulation.simulate_batch` of a varied scenario: its
     controller soil as the shared ``nominal_soil``; ``options`` (default
     :meth:`SimOptions.batch` with the scenario's ``substeps``) and the other
-    ``keywords`` (``q0``, ``divergence_tolerance`` ...) go to ``simulate_batch``.
+    ``keywords`` (``q0``, ``stall_error`` ...) go to ``simulate_batch``.
     Returns the :class:`~exdyn_jax.simulation.SimSummary` with a leading batch axis."""
     args, in_axes = batch_arguments(batched, axes, reference=reference)
     options = SimOptions.batch(substeps=batched.substeps) if options is None else options

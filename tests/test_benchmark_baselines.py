@@ -186,6 +186,33 @@ def test_numpy_plant_derivative_matches_jax(scen, full_ref, mode):
     assert np.all(got[:, 6] > 0), "the edge should be cutting in every sample"
 
 
+def test_numpy_plant_derivative_matches_jax_at_the_stroke_ends(scen, full_ref):
+    """Joints within 0.02 rad of their limits (the rams' stroke ends): the cushions engage in
+    some rams and not in others, in both implementations alike."""
+    rng = np.random.default_rng(4)
+    m = scen.machine
+    ends = np.where(rng.uniform(size=(16, 3)) < 0.5, np.asarray(m.joints.lower), np.asarray(m.joints.upper))
+    q = ends + rng.uniform(-0.02, 0.02, (16, 3))
+    qd = rng.normal(0.0, 0.3, (16, 3))
+    forces = rng.uniform(-1e5, 2e5, (16, 3))
+    k_s = np.full(16, float(scen.soil.k_s))
+    inp = ncl.numpy_inputs(m, scen.soil, scen.contact, scen.controller, _slice(full_ref, 0, 10), batch_k_s=k_s)
+    got = np.stack(ncl._plant_derivative(inp, (*q.T, *qd.T, np.zeros(16)), tuple(forces.T)), axis=1)
+
+    def one(qq, ww, ff):
+        d = plant_derivative(Plant(m, scen.soil, scen.contact), PlantState(qq, ww, jnp.zeros(())), ff)
+        return jnp.stack([*d.q, *d.qd, d.cut])
+
+    want = np.asarray(jax.jit(jax.vmap(one))(q, qd, forces))
+    assert np.max(np.abs(got - want) / (np.abs(want) + 1e-9)) < 1e-10
+    # the cushions make the difference: without them the accelerations are others
+    bare = dataclasses.replace(m, hydraulics=dataclasses.replace(m.hydraulics, end_stop_stiffness=np.zeros(3),
+                                                                 end_stop_damping=np.zeros(3)))
+    free = ncl.numpy_inputs(bare, scen.soil, scen.contact, scen.controller, _slice(full_ref, 0, 10), batch_k_s=k_s)
+    other = np.stack(ncl._plant_derivative(free, (*q.T, *qd.T, np.zeros(16)), tuple(forces.T)), axis=1)
+    assert np.sum(np.any(np.abs(other - got) > 1e-3 * np.abs(got) + 1e-6, axis=1)) >= 4
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("space", ["acceleration", "torque"])
 def test_numpy_controller_matches_jax(scen, full_ref, space):

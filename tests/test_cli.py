@@ -1,4 +1,4 @@
-"""The ``exdyn`` command line: a short dig end to end, reruns, divergence, every input error.
+"""The ``exdyn`` command line: a short dig end to end, reruns, a stall, divergence, every input error.
 
 All runs use a 1 s horizon at 1 kHz in float64 with the same array shapes and
 static settings, so the simulation compiles once for the whole module.
@@ -42,10 +42,10 @@ def run_main(argv):
 
 
 def finite_numbers(tree, where="summary"):
-    """Every number in a JSON tree is finite (None allowed only for divergence_time_s)."""
+    """Every number in a JSON tree is finite (None allowed only for the failures' keys and unset options)."""
     if isinstance(tree, dict):
         for k, v in tree.items():
-            if v is None and k in ("divergence_time_s", "kf", "plan", "waypoints"):
+            if v is None and k in ("divergence_time_s", "stall_time_s", "stall_joint", "stall_limit", "kf", "plan", "waypoints"):
                 continue
             finite_numbers(v, f"{where}.{k}")
     elif isinstance(tree, list):
@@ -78,6 +78,7 @@ def test_dig_writes_every_file_and_a_finite_summary(dig):
     summary = json.loads((out / "summary.json").read_text())
     finite_numbers(summary)
     assert summary["diverged"] is False and summary["divergence_time_s"] is None
+    assert summary["stalled"] is False and summary["stall_time_s"] is None and summary["stall_joint"] is None
     assert summary["options"]["duration_s"] == pytest.approx(1.0)
     assert summary["options"]["gains"] == "paper-acceleration" and summary["options"]["mass_offset"] == 0.1
     assert summary["tracking"]["paper_mse"] == PAPER_MSE
@@ -222,18 +223,38 @@ def test_rerun_without_overwrite_is_refused(dig):
 
 
 @pytest.mark.slow
+def test_stall_exits_0_and_says_when_which_joint_and_which_limit(tmp_path):
+    """Stiff clay holds the full bucket so hard that the rams cannot lift it out: the arm
+    stalls where its ram reaches its force limit (1.153 s), and the run goes on to its end."""
+    out = tmp_path / "stiff"
+    code, stdout, stderr = run_main(["dig", "--soil", "stiff_clay", "--duration", "1.5", "--out", out, "--no-progress"])
+    assert code == 0, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    finite_numbers(summary)
+    assert summary["stalled"] is True and summary["diverged"] is False and summary["divergence_time_s"] is None
+    assert summary["stall_time_s"] == pytest.approx(1.153, abs=0.01)
+    assert summary["stall_joint"] == "arm" and summary["stall_limit"] == "force limit"
+    row = next(line for line in stdout.splitlines() if "STALLED at t (s)" in line)
+    assert f"{summary['stall_time_s']:.3f}" in row and "arm joint, its ram at its force limit; the run went on" in row
+    assert f"exdyn dig: the arm joint stalled at t = {summary['stall_time_s']:.4f} s (its ram at its force limit)" in stderr
+    assert "DIVERGED" not in stdout and "diverged" not in stderr
+    assert {p.name for p in out.iterdir()} == FILES
+    assert json.loads((out / "dig.json").read_text())["stalled"] is True
+    assert summary["rams"]["arm"]["saturation_time_s"] > 0.3  # the ram sat at its limit from the stall to the end
+
+
+@pytest.mark.slow
 def test_divergence_exits_1_and_still_writes(tmp_path):
-    weak = koivo1996()
-    weak = dataclasses.replace(weak, rams=dataclasses.replace(weak.rams, relief_pressure=np.asarray(1e6)))
-    machine = save_machine(weak, tmp_path / "weak.toml")
+    """The printed computed-torque gains at a 20 Hz control rate slam the rams into their
+    cushions, which RK4 steps of 50 ms cannot integrate: the state turns non-finite."""
     out = tmp_path / "div"
-    code, stdout, stderr = run_main(["dig", *SHORT, "--machine", machine, "--out", out])
+    code, stdout, stderr = run_main(["dig", *SHORT, "--rate", "20", "--out", out])
     assert code == 1
     assert "diverged at t = " in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["diverged"] is True and 0 < summary["divergence_time_s"] <= 1.0
-    assert {p.name for p in out.iterdir()} == FILES | {"true_machine.toml"}
-    assert json.loads((out / "dig.json").read_text())["machine"] == "true_machine.toml"
+    assert {p.name for p in out.iterdir()} == FILES
+    assert json.loads((out / "dig.json").read_text())["diverged"] is True
     assert "DIVERGED" in stdout
 
 

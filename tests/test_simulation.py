@@ -24,6 +24,7 @@ from exdyn_jax.controller import Controller, paper_gains, second_order_gains
 from exdyn_jax.kinematics import ReachError, inverse_kinematics, tip_position
 from exdyn_jax.reference import (
     Reference,
+    default_dig_plan,
     TrajectoryError,
     check_reference,
     evaluate_path,
@@ -32,10 +33,12 @@ from exdyn_jax.reference import (
     sample_reference,
     spline_path,
 )
-from exdyn_jax.integrator import rk4
-from exdyn_jax.plant import Plant, PlantState, plant_derivative
+from exdyn_jax.plant import Plant, PlantState, end_stop_forces, plant_derivative
+from exdyn_jax.rams import ram_lengths
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.simulation import reference_columns, rollout, simulate
+from exdyn_jax.simulation import STALL_ERROR, STALL_WINDOW, reference_columns, rollout, simulate
+from exdyn_jax.soil import SoilContact
+from exdyn_jax.soil_classes import soil_preset
 
 KEY = jax.random.PRNGKey(0)
 FIVE = SimOptions.vmapped(substeps=5)
@@ -100,6 +103,7 @@ def test_default_scenario_tracks_and_fills(default_runs, ref, name):
     s = r.summary
     b = BOUNDS[name]
     assert not s.diverged and s.divergence_time == np.inf
+    assert not s.stalled and s.stall_time == np.inf and s.stall_joint == -1
     assert s.rms < b["rms"] and s.mse == pytest.approx(s.rms**2)
     assert s.max_tip_error[0] < b["tip"][0] and s.max_tip_error[1] < b["tip"][1]
     assert s.fill > 0.95 and r.fill[-1] > 0.95
@@ -179,11 +183,14 @@ def test_exact_model_with_soil(scen, ref):
 
 def test_saturation_reported(scen, ref):
     """Ten times the cutting resistance k_s: every ram hits its limit (measured 1.33 / 0.94 /
-    0.98 s at the limit), tracking degrades (rms 0.021 rad) but the run does not diverge."""
+    0.98 s at the limit), tracking degrades (rms 0.021 rad) and the bucket joint stalls at the
+    end of the drag (measured from 3.04 s), but the run does not diverge."""
     soil = dataclasses.replace(scen.soil, k_s=10 * scen.soil.k_s)
     r = run(scen, scen.controller, ref, soil=soil)
     s = r.summary
     assert not s.diverged
+    assert s.stalled and s.stall_joint == 2 and 2.8 < s.stall_time < 3.3
+    _check_stall(r, scen.machine)
     assert np.all(s.saturation_time > 0.5)
     np.testing.assert_array_equal(s.peak_force_ratio, np.ones(3))
     np.testing.assert_allclose(s.saturation_time, r.saturated.sum(axis=0) * 1e-3, atol=1e-12)
@@ -195,6 +202,149 @@ def test_saturation_reported(scen, ref):
     np.testing.assert_allclose(F[r.saturated], np.where(cmd > 0, push, -pull)[r.saturated], rtol=1e-15)
     np.testing.assert_array_equal(F[~r.saturated], cmd[~r.saturated])
     assert s.rms > 10 * BOUNDS["paper-acceleration"]["rms"]
+
+
+# ----------------------------------------------------------------------------- stalls
+
+
+def _stall_by_definition(r, machine, error=STALL_ERROR, window_s=STALL_WINDOW):
+    """``(first period of the first stall window, joint)`` from the recorded signals, by the
+    definition: ``|q_d - q| > error`` while the ram is at its force limit or within the
+    cushions' smoothing of a stroke end, for ``window_s`` of consecutive periods; ``None``
+    if no joint stalls."""
+    period = float(r.t[1] - r.t[0])
+    window = int(round(window_s / period))
+    d = float(machine.hydraulics.end_stop_smoothing)
+    lo, hi = np.asarray(machine.rams.length_min), np.asarray(machine.rams.length_max)
+    at_limit = r.saturated | (r.ram_length <= lo + d) | (r.ram_length >= hi - d)
+    meets = (np.abs(r.q_des - r.q) > error) & at_limit
+    first = []
+    for j in range(3):
+        run_ = np.zeros(len(r.t) + 1, int)
+        for k, m in enumerate(meets[:, j]):
+            run_[k + 1] = run_[k] + 1 if m else 0
+        full = np.flatnonzero(run_[1:] >= window)
+        first.append((full[0] - window + 1, full[0]) if full.size else None)
+    found = [(end, j, start) for j, f in enumerate(first) if f is not None for start, end in [f]]
+    if not found:
+        return None
+    end, j, start = min(found)  # the first window to fill; the lowest joint on a tie
+    return start, j
+
+
+def _check_stall(r, machine):
+    """The summary's stall is the definition's, applied to the record."""
+    s = r.summary
+    start, joint = _stall_by_definition(r, machine)
+    assert s.stalled and s.stall_joint == joint
+    assert s.stall_time == pytest.approx(r.t[start], abs=1e-12)
+
+
+def _past_the_end(joint, target, n=N_FULL, q0=(0.3, -1.6, -1.0)):
+    """A reference that holds two joints and takes ``joint`` from ``q0`` to ``target``
+    (beyond its limit) in 1 s (minimum jerk), then holds it there: ``n`` samples at 1 kHz."""
+    t = np.arange(n) * 1e-3
+    s = np.clip(t, 0.0, 1.0)
+    q, qd, qdd = np.tile(np.asarray(q0), (n, 1)), np.zeros((n, 3)), np.zeros((n, 3))
+    span = target - q0[joint]
+    q[:, joint] += span * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    qd[:, joint] = span * (30 * s**2 - 60 * s**3 + 30 * s**4)
+    qdd[:, joint] = span * (60 * s - 180 * s**2 + 120 * s**3) * (t < 1.0)
+    return Reference(t, np.zeros((n, 3)), np.zeros((n, 3)), q, qd, qdd)
+
+
+def _beyond_stroke(machine, lengths):
+    """How far each ram is past its nearer stroke end, m (negative inside the stroke)."""
+    lo, hi = np.asarray(machine.rams.length_min), np.asarray(machine.rams.length_max)
+    return np.maximum(lengths - hi, lo - lengths)
+
+
+@pytest.mark.parametrize("joint, target", [(1, -2.85), (1, -0.35), (2, -2.15), (2, 0.65)],
+                         ids=["arm-out", "arm-in", "bucket-out", "bucket-in"])
+def test_cushions_hold_a_ram_past_its_stroke_end(scen, joint, target):
+    """A reference 0.15 rad past a joint limit (the default machine's joint limits are its
+    rams' stroke ends): the controller pushes the ram into its cushion at its force limit, and
+    the cushion holds it a few millimetres past the end (measured 1.7-3.3 mm, 9 mm at most on
+    impact), still, to the end of the run. The joint stalls once its error passes 0.05 rad
+    (its ram is at its force limit by then), the others do not; the run does not diverge."""
+    ref = _past_the_end(joint, target)
+    r = run(scen, scen.controller, ref, soil=None)
+    m = scen.machine
+    beyond = _beyond_stroke(m, r.ram_length)[:, joint]
+    assert 0 < beyond[-1] < 4e-3 and beyond.max() < 1e-2
+    assert np.ptp(beyond[-500:]) < 1e-4
+    np.testing.assert_allclose(r.ram_length, np.asarray(jax.vmap(lambda q: ram_lengths(m, q))(r.q)), rtol=1e-14)
+    s = r.summary
+    assert not s.diverged and s.stalled and s.stall_joint == joint
+    e = np.abs(ref.q[:, joint] - r.q[:, joint])
+    assert s.stall_time == pytest.approx(ref.t[np.argmax(e > STALL_ERROR)], abs=1e-12)
+    assert r.saturated[int(round(s.stall_time * 1e3)), joint]
+    _check_stall(r, m)
+
+
+def test_stiff_clay_stalls_the_arm(scen):
+    """The default dig in stiff clay (``exdyn dig --soil stiff_clay``): the full bucket holds so
+    hard that the rams cannot lift it out. The arm ram reaches its force limit at 1.153 s with the
+    arm already 0.05 rad behind, and the arm stalls there; the run goes on to its end (the rams
+    flail at their limits once the bucket is out) without diverging."""
+    soil = soil_preset("stiff_clay")
+    plan = default_dig_plan(soil)
+    stiff = dataclasses.replace(scen, soil=soil, plan=plan, contact=SoilContact(ground_height=plan.ground_height))
+    ref = jax.device_get(jax.jit(lambda m, p: sample_reference(m, p, stiff.rate, 5.0, check=False))(
+        stiff.machine, stiff.reference_path()))
+    r = run(stiff, stiff.controller, ref)
+    s = r.summary
+    assert not s.diverged and np.all(np.isfinite(r.q))
+    assert s.stalled and s.stall_joint == 1
+    t_sat = ref.t[np.argmax(r.saturated[:, 1])]  # the arm ram's first period at its force limit
+    assert 1.1 < s.stall_time < 1.2 and t_sat <= s.stall_time < t_sat + 0.05
+    _check_stall(r, stiff.machine)
+    assert np.any(r.q[-2] != r.q[-1])  # not frozen: the run went on
+
+
+def test_end_stop_forces_of_the_force_model(scen):
+    """The cushions the force model adds: exactly zero inside the strokes (their ends
+    included), ``-k_e (x - d_e / 2)`` at rest ``x`` past the upper
+    end (beyond the ramp), damping only where engaged; a machine without a drive
+    (``hydraulics=None``) takes the koivo1996 cushions, zero stiffness and damping none."""
+    m = scen.machine
+    h = m.hydraulics
+    lo, hi = np.asarray(m.rams.length_min), np.asarray(m.rams.length_max)
+    three = lambda v: tuple(jnp.asarray(x) for x in v)  # noqa: E731
+    for lengths in (lo, hi, ram_lengths(m, np.array([0.3, -1.6, -1.0]))):
+        f = end_stop_forces(m, three(lengths), three([0.7, -0.7, 0.7]))
+        assert all(float(x) == 0.0 for x in f)
+    x, d = 4e-3, float(h.end_stop_smoothing)
+    f = np.asarray(end_stop_forces(m, three(hi + x), three(np.zeros(3))))
+    np.testing.assert_allclose(f, -np.asarray(h.end_stop_stiffness) * (x - d / 2), rtol=1e-12)
+    f_moving = np.asarray(end_stop_forces(m, three(lo - x), three([-0.1, -0.1, -0.1])))
+    np.testing.assert_allclose(f_moving, np.asarray(h.end_stop_stiffness) * (x - d / 2)
+                               + 0.1 * np.asarray(h.end_stop_damping) * (x - d / 2) / (x - d / 2 + d), rtol=1e-12)
+    bare = dataclasses.replace(m, hydraulics=None)
+    np.testing.assert_array_equal(np.asarray(end_stop_forces(bare, three(hi + x), three(np.zeros(3)))), f)
+    off = dataclasses.replace(m, hydraulics=dataclasses.replace(h, end_stop_stiffness=np.zeros(3), end_stop_damping=np.zeros(3)))
+    assert np.all(np.asarray(end_stop_forces(off, three(hi + x), three(np.ones(3)))) == 0)
+
+
+def test_rollout_rests_on_the_cushions(scen):
+    """Open loop, the push limit on every ram from rest (no controller): each ram runs into its
+    upper stroke end at speed (the force model has no flow limit), overshoots it by a few
+    centimetres and comes to rest against it, the boom last. A machine without a drive runs the
+    same, bit for bit; without cushions (zero stiffness and damping) the arm runs far past its limit."""
+    m = scen.machine
+    forces = np.broadcast_to(np.asarray(m.rams.force_push), (1500, 3))
+    q0 = np.array([0.3, -1.6, -1.0])
+    lengths = lambda tr: np.asarray(jax.vmap(lambda q: ram_lengths(m, q))(tr.q))  # noqa: E731
+    traj = jax.device_get(rollout(m, q0, np.zeros(3), forces, 1e-3))
+    beyond = _beyond_stroke(m, lengths(traj))
+    assert np.all(np.isfinite(traj.q)) and np.all(beyond[-1] > -0.03)  # at the end, or bouncing off it
+    assert np.all(beyond.max(axis=0) < 0.06)  # measured 32, 46 and 14 mm on impact
+    bare = jax.device_get(rollout(dataclasses.replace(m, hydraulics=None), q0, np.zeros(3), forces, 1e-3))
+    np.testing.assert_array_equal(bare.q, traj.q)
+    h = m.hydraulics
+    off = dataclasses.replace(m, hydraulics=dataclasses.replace(h, end_stop_stiffness=np.zeros(3), end_stop_damping=np.zeros(3)))
+    free = jax.device_get(rollout(off, q0, np.zeros(3), forces[:600], 1e-3))
+    assert (np.asarray(m.joints.lower)[1] - free.q[:, 1]).max() > 0.1  # the ram's length peaks there: the joint angle says
 
 
 # ----------------------------------------------------------------------------- divergence
@@ -217,25 +367,21 @@ def _last_good(r):
     return int(moved[-1]) + 1
 
 
-def test_divergence_negative_gains(scen, ref):
-    """Positive feedback drives a joint past its limit + tolerance (measured: at 0.19 s, the
-    bucket joint, last accepted at theta4 = 0.59 rad against its 0.5 rad limit)."""
+def test_positive_feedback_stalls_at_the_stroke_ends(scen, ref):
+    """Negated gains drive every joint into a stroke end at its force limit: the cushions hold
+    the rams there (the boom bounces on its cushion, the negated damping feeding it; measured
+    37 mm past the end at most) and the bucket stalls first (measured from 0.047 s); the state
+    stays finite, so the run does not diverge."""
     g = paper_gains("acceleration")
     ctrl = Controller(gains=dataclasses.replace(g, kp=-g.kp, kd=-g.kd))
     r = run(scen, ctrl, ref, soil=None)
-    k = _last_good(r)
-    _check_frozen(r, ref, k)
-    assert 0.05 < r.summary.divergence_time < 1.0
-    m = scen.machine
-    lo, hi = np.asarray(m.joints.lower) - 0.1, np.asarray(m.joints.upper) + 0.1
-    assert np.all((r.q[k] >= lo) & (r.q[k] <= hi))
-    # the step that was refused: the recorded (applied) forces from the frozen state
-    scalars = lambda v: tuple(jnp.asarray(x) for x in v)  # noqa: E731
-    state = PlantState(scalars(r.q[k]), scalars(r.qd[k]), jnp.zeros(()))
-    new = rk4(Plant(m), state, scalars(r.ram_force[k]), 1e-3)
-    q_new = np.array([float(new.q[i]) for i in range(3)])
-    assert np.any((q_new < lo) | (q_new > hi))
-    assert np.isfinite(r.summary.mse)
+    s = r.summary
+    assert not s.diverged and np.all(np.isfinite(r.q))
+    assert s.stalled and s.stall_joint == 2 and s.stall_time < 0.1
+    _check_stall(r, scen.machine)
+    beyond = _beyond_stroke(scen.machine, r.ram_length)
+    assert np.all(beyond[-1] > 0) and np.all(beyond.max(axis=0) < 0.05)
+    assert np.isfinite(s.mse)
 
 
 def test_divergence_non_finite(scen, ref):
@@ -245,6 +391,7 @@ def test_divergence_non_finite(scen, ref):
     r = run(scen, scen.controller, ref._replace(q=q), soil=None)
     _check_frozen(r, ref, 2500)
     assert r.summary.divergence_time == pytest.approx(2.501)
+    assert not r.summary.stalled and r.summary.stall_joint == -1  # numerics, not the machine
     # the figures of merit stop at the freeze and stay finite
     s = r.summary
     for value in (s.mse, s.max_tip_error, s.peak_ram_force, s.peak_force_ratio, s.saturation_time, s.energy):
@@ -252,9 +399,10 @@ def test_divergence_non_finite(scen, ref):
 
 
 def test_divergence_absurd_time_step(scen):
-    """The printed computed-torque gains at a 20 Hz control rate (Kp T^2 = 1600): diverges
-    within the first second (measured 0.75 s). 5001 samples at 20 Hz, so the compiled
-    free-air variant is reused."""
+    """The printed computed-torque gains at a 20 Hz control rate (Kp T^2 = 1600): the rams
+    slam into their cushions, which one RK4 step of 50 ms cannot integrate, and the state turns
+    non-finite within the first second (measured 0.8 s; the bucket stalls before, from 0.1 s).
+    5001 samples at 20 Hz, so the compiled free-air variant is reused."""
     ref20 = jax.device_get(sample_reference(scen.machine, scen.reference_path(), 20.0, 250.0))
     assert ref20.q.shape == (N_FULL, 3)
     r = run(scen, scen.controller, ref20, soil=None)
@@ -537,7 +685,7 @@ def test_gradients_match_finite_differences(grad_setup, scen):
     vg, value, p0, short = grad_setup
     (v0, ratio), g0 = jax.device_get(vg[False](*p0, short))
     (v1, _), g1 = jax.device_get(vg[True](*p0, short))
-    assert v0 == v1 and np.isfinite(v0) and v0 > 0
+    assert np.isfinite(v0) and v0 > 0 and v1 == pytest.approx(v0, rel=1e-13, abs=0)  # measured 8e-15 apart: other fusions
     for a, b in zip(g0, g1):
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=0)

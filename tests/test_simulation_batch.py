@@ -14,7 +14,8 @@ Runs with rams at their force limits for long stretches are chaotic under the
 clip: there even ``simulate`` alone and ``jax.vmap(simulate)`` (same code, other
 fusions) part after a few hundred steps (measured: 30 % in the hydraulic energy
 for k_s x 1000 over the drag), so the batches here keep the rams below their
-limits, apart from the one sample that is meant to diverge.
+limits, apart from the one sample that is meant to stall: its flags and the
+stall's time and joint agree exactly, its figures of merit to a looser tolerance.
 """
 
 import dataclasses
@@ -59,20 +60,32 @@ def none_like(tree):
     return jax.tree_util.tree_map(lambda _: None, tree)
 
 
-def assert_summaries_match(batch: SimSummary, vmapped: SimSummary):
+EXACT_FIELDS = ("diverged", "divergence_time", "stalled", "stall_time", "stall_joint")
+#: relative tolerance of the figures of merit of a sample that ran at its force limits after a
+#: stall (chaotic under the clip; measured 5e-12 relative over 0.95 s of it)
+CHAOTIC_RTOL = 1e-9
+
+
+def assert_summaries_match(batch: SimSummary, vmapped: SimSummary, chaotic=()):
+    """``chaotic``: indices of samples whose figures of merit are compared at :data:`CHAOTIC_RTOL`."""
     assert batch._fields == vmapped._fields
     b, v = jax.device_get(batch), jax.device_get(vmapped)
-    np.testing.assert_array_equal(b.diverged, v.diverged)
-    np.testing.assert_array_equal(b.divergence_time, v.divergence_time)  # inf where none, else the same step
+    for name in EXACT_FIELDS:  # inf where none, else the same step and joint
+        np.testing.assert_array_equal(getattr(b, name), getattr(v, name), err_msg=name)
+    tame = np.ones(np.shape(b.mse), bool)
+    tame[list(chaotic)] = False
     for name in SimSummary._fields:
         x, y = np.asarray(getattr(b, name)), np.asarray(getattr(v, name))
         assert x.shape == y.shape, name
-        if name in ("diverged", "divergence_time"):
+        if name in EXACT_FIELDS:
             continue
         if name == "reference_outside":  # a PathReference's only
             assert getattr(b, name) is None and getattr(v, name) is None
             continue
         assert np.all(np.isfinite(x)), name
+        if not tame.all():
+            np.testing.assert_allclose(x[~tame], y[~tame], rtol=CHAOTIC_RTOL, atol=1e-300, err_msg=name)
+            x, y = x[tame], y[tame]
         if name in ANGLE_FIELDS:
             np.testing.assert_allclose(np.sqrt(x), np.sqrt(y), rtol=1e-12, atol=1e-12, err_msg=name)
         elif name == "max_tip_error":
@@ -93,8 +106,8 @@ def assert_summaries_match(batch: SimSummary, vmapped: SimSummary):
 def soil_batch(scen, ref5):
     """1 s from t = 1.0 s (the edge enters the soil at 1.05 s and cuts), 8 values of k_s: seven
     from half to three times the paper's, which change the peak ram forces by tens of per cent
-    and the tracking error by 1e-10 rad, and 1e5 times, which throws a joint past its limit
-    as the edge reaches the ground line (the smooth engagement bites a few cm above it)."""
+    and the tracking error by 1e-10 rad, and 1e5 times, which stalls the arm as the
+    edge reaches the ground line (the smooth engagement bites a few cm above it)."""
     ref = window(ref5, 1000, 1001)
     factors = np.array([0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0, 1e5])
     k_s = jnp.asarray(factors * float(scen.soil.k_s))
@@ -120,17 +133,18 @@ def soil_batch(scen, ref5):
 @pytest.mark.parametrize("barrier", [True, False], ids=["barrier", "no-barrier"])
 def test_soil_batch_matches_vmap_of_simulate(soil_batch, barrier):
     """Measured: the figures of merit agree to 2e-13 relative, the tracking errors to 3e-14 rad
-    (both at most, over the eight samples; the diverged one included)."""
+    (both at most, over the seven samples that do not stall)."""
     out, ref = soil_batch["batch"][barrier], soil_batch["vmapped"]
-    assert_summaries_match(out, ref)
+    assert_summaries_match(out, ref, chaotic=[7])
     s = jax.device_get(out)
     assert s.mse.shape == (8,) and s.mse_joint.shape == (8, 3) and s.max_tip_error.shape == (8, 2)
     # the batch is not trivially uniform: the soils change what the rams do
     assert np.all(np.diff(s.peak_ram_force[:7, 0]) < 0)  # boom ram: a stiffer soil holds the bucket up
     assert np.all(s.peak_force_ratio[:7] < 1) and np.all(s.saturation_time[:7] == 0)
-    # and the absurd soil diverges as soon as the edge bites, in both layouts at the same step
-    assert not np.any(s.diverged[:7]) and np.all(np.isinf(s.divergence_time[:7]))
-    assert s.diverged[7] and 1.0 < s.divergence_time[7] < 1.1  # measured 1.045 s
+    # and the absurd soil stalls the arm as soon as the edge bites, in both layouts from the same step
+    assert not np.any(s.diverged) and np.all(np.isinf(s.divergence_time))
+    assert not np.any(s.stalled[:7]) and np.all(np.isinf(s.stall_time[:7])) and np.all(s.stall_joint[:7] == -1)
+    assert s.stalled[7] and 1.0 < s.stall_time[7] < 1.1 and s.stall_joint[7] == 1  # measured 1.035 s
 
 
 @pytest.mark.slow
@@ -149,18 +163,20 @@ def test_fusion_barrier_survives_compilation(soil_batch):
 @pytest.mark.slow
 def test_batched_reference_controller_and_noise(scen, ref5):
     """Per-sample dig plans (three 0.2 s windows of the dig: in free air, entering the soil,
-    in the drag), per-sample gains in torque space with a one-sample delay, sensor noise from one key,
+    in the drag, and the last again with a reference that turns to NaN after 0.1 s),
+    per-sample gains in torque space with a one-sample delay, sensor noise from one key,
     and the controller's soil model fixed."""
     m = scen.machine
-    refs = [window(ref5, start, 201) for start in (500, 1000, 2000)]
+    refs = [window(ref5, start, 201) for start in (500, 1000, 2000, 2000)]
+    refs[3] = refs[3]._replace(q=refs[3].q.at[100:].set(jnp.nan))
     ref = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *refs)
     base = second_order_gains(0.10, 0.1, space="torque", machine=m, q_operating=ref5.q[2000])
-    scale = jnp.asarray([0.8, 1.0, 1.2])
-    gains = dataclasses.replace(base, kp=scale[:, None] * base.kp, kd=scale[:, None] * base.kd, kf=jnp.zeros((3, 3)))
+    scale = jnp.asarray([0.8, 1.0, 1.2, 1.0])
+    gains = dataclasses.replace(base, kp=scale[:, None] * base.kp, kd=scale[:, None] * base.kd, kf=jnp.zeros((4, 3)))
     ctrl = Controller(gains=gains, mass_offset=0.1, noise_q=np.full(3, 1e-5), noise_qd=np.full(3, 1e-4), delay=True)
     ctrl_axes = dataclasses.replace(none_like(ctrl), gains=dataclasses.replace(none_like(gains), kp=0, kd=0, kf=0))
     soil, contact = scen.soil, scen.contact
-    keys = jax.random.split(KEY, 3)
+    keys = jax.random.split(KEY, 4)
 
     def one(c, r, k):
         return simulate(m, soil, contact, c, r, nominal_soil=soil, key=k, record=False).summary
@@ -171,9 +187,12 @@ def test_batched_reference_controller_and_noise(scen, ref5):
     )(ctrl, ref)
     assert_summaries_match(batch, vmapped)
     s = jax.device_get(batch)
-    assert not np.any(s.diverged)
+    # the NaN reference diverges in the period that reads its first NaN, in both layouts
+    np.testing.assert_array_equal(s.diverged, [False, False, False, True])
+    assert s.divergence_time[3] == pytest.approx(2.101, abs=1e-12) and np.all(np.isinf(s.divergence_time[:3]))
+    assert not np.any(s.stalled)
     assert s.dig_time[0] == 0 and s.dig_time[2] > 0.19  # the first window is in the air, the last in the soil
-    assert len(set(np.asarray(s.rms).tolist())) == 3
+    assert len(set(np.asarray(s.rms[:3]).tolist())) == 3
 
 
 def test_path_references_match_the_sampled_ones(scen):
@@ -297,9 +316,10 @@ _SHARDED = textwrap.dedent(
     axes = dataclasses.replace(jax.tree_util.tree_map(lambda _: None, scen.soil), k_s=0)
     k_s = jnp.asarray([0.5, 1.0, 2.0, 1e5]) * scen.soil.k_s
 
-    def run(k):
+    def run(k):  # a stall window of 20 ms: the absurd soil stalls within the 0.1 s
         soils = dataclasses.replace(scen.soil, k_s=k)
-        return simulate_batch(scen.machine, soils, scen.contact, scen.controller, ref, in_axes=(None, axes, None, None, None))
+        return simulate_batch(scen.machine, soils, scen.contact, scen.controller, ref, in_axes=(None, axes, None, None, None),
+                              stall_window=0.02)
 
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     sharded = jax.jit(jax.shard_map(run, mesh=mesh, in_specs=P("batch"), out_specs=P("batch")))(k_s)
@@ -314,8 +334,10 @@ _SHARDED = textwrap.dedent(
             a, b = np.sqrt(a), np.sqrt(b)
         finite = np.isfinite(b)
         assert np.array_equal(finite, np.isfinite(a)) and np.array_equal(a[~finite], b[~finite]), name
-        worst = max(worst, float(np.max(np.abs(a[finite] - b[finite]) / np.maximum(np.abs(b[finite]), 1.0))))
-    print(json.dumps(dict(devices=len(jax.devices()), worst=worst, diverged=np.asarray(sharded.diverged).tolist())))
+        if finite.any():
+            worst = max(worst, float(np.max(np.abs(a[finite] - b[finite]) / np.maximum(np.abs(b[finite]), 1.0))))
+    print(json.dumps(dict(devices=len(jax.devices()), worst=worst, diverged=np.asarray(sharded.diverged).tolist(),
+                          stalled=np.asarray(sharded.stalled).tolist())))
     """
 )
 
@@ -336,4 +358,4 @@ def test_shard_map_over_two_host_devices(tmp_path):
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
     assert out["worst"] < 1e-12  # relative, or absolute below 1 (rad, m, N, s)
-    assert out["diverged"] == [False, False, False, True]
+    assert out["diverged"] == [False] * 4 and out["stalled"] == [False, False, False, True]

@@ -12,8 +12,10 @@ writes are :mod:`exdyn_jax.dig_run`'s, shared with
 
 Every input is checked before anything is simulated or written; a bad input
 prints one ``exdyn dig: error: ...`` line naming the option or file and exits
-with status 2. A run that diverges still writes its outputs (marked in
-``summary.json``) and exits with status 1.
+with status 2. A run that diverges (its state turns non-finite: numerics)
+still writes its outputs (marked in ``summary.json``) and exits with status 1.
+A run in which a joint stalls (the machine cannot do the dig: physics) runs to
+its end, says when, which joint and which limit held its ram, and exits with 0.
 """
 
 from __future__ import annotations
@@ -70,8 +72,12 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
             "The summary names the reading of the printed gains that ran and the option for the other;\n"
             "a soil whose ground line the planned edge path never goes below is refused (--soil none runs\n"
             "in free air).\n\n"
-            "Exit status: 0 ok, 1 the run diverged (outputs still written), 2 bad input (nothing written),\n"
-            "130 interrupted by Ctrl-C (nothing written)."
+            "A joint stalls when its tracking error stays above 0.05 rad for 0.2 s while its ram is at a\n"
+            "limit (its force limit, or the cushion at a stroke end): the machine cannot do the dig. The\n"
+            "run goes on to its end; the summary says when the stall began, which joint and which limit.\n"
+            "A run diverges when its state turns non-finite (numerics): it stops there.\n\n"
+            "Exit status: 0 ok (a stalled dig included), 1 the run diverged (outputs still written),\n"
+            "2 bad input (nothing written), 130 interrupted by Ctrl-C (nothing written)."
         ),
         formatter_class=formatter,
     )
@@ -356,6 +362,9 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
         ("wall time compile+run (s)", f"{timing['first_call_s']:.2f}", ""),
         ("wall time run (s)", f"{timing['run_s']:.3f}", ""),
     ]
+    if summary["stalled"]:
+        rows.append(("STALLED at t (s)", f"{summary['stall_time_s']:.3f}",
+                     f"{summary['stall_joint']} joint, {_stall_held(summary)}; the run went on"))
     if summary["diverged"]:
         rows.append(("DIVERGED at t (s)", f"{summary['divergence_time_s']:.3f}", "figures of merit cover the run up to it"))
     w0 = max(len(r[0]) for r in rows)
@@ -367,6 +376,13 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
     reading = summary["gains_reading"]
     lines += ["", f"  gains: {reading['reading']};", f"  {reading['other']}."]
     return "\n".join(lines)
+
+
+def _stall_held(summary: dict[str, Any]) -> str:
+    """Which limit held the stalled joint's ram, in words."""
+    return {"force limit": "its ram at its force limit", "stroke end": "its ram at a stroke end",
+            "force limit and stroke end": "its ram at its force limit and a stroke end"}.get(summary.get("stall_limit"),
+                                                                                              "its ram at a limit")
 
 
 def run(args) -> int:
@@ -405,6 +421,10 @@ def _dig(args) -> int:
     names = write_run(prog, out, lambda d: write_dig(d, run, ref, result, summary_doc, record=record))
     print(_fmt_table(run, summary, timing))
     print(f"\nwrote {out}/: {' '.join(names)}")
+    if summary["stalled"]:
+        print(f"{prog}: the {summary['stall_joint']} joint stalled at t = {summary['stall_time_s']:.4f} s "
+              f"({_stall_held(summary)}): the machine cannot do this dig "
+              f"(marked stalled in summary.json)", file=sys.stderr)
     if summary["diverged"]:
         print(f"{prog}: the run diverged at t = {summary['divergence_time_s']:.4f} s "
               f"(outputs written, marked diverged in summary.json)", file=sys.stderr)
