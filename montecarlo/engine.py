@@ -22,10 +22,14 @@ do not depend on where in a call it lands (tested). Another ``block``, dtype or
 CPU instruction set compiles other code and rounds differently.
 
 Failure flags never stop the batch: ``unreachable`` (the sample's dig plan leaves
-the reach, the joint limits or the ram strokes somewhere), ``diverged`` (the
-simulator's divergence test: non-finite state or a joint beyond its limits by
-0.1 rad; ``divergence_time`` says when), ``saturated`` (a ram sat at its force
-limit for some time) and ``failed = unreachable or diverged``.
+the reach, the joint limits or the ram strokes somewhere), ``stalled`` (physics:
+the machine could not do the dig, a joint's tracking error staying above 0.05
+rad for 0.2 s while its ram was at its force limit or a stroke end;
+``stall_time`` says when the first stall began, ``stall_joint`` which joint, 0
+boom, 1 arm, 2 bucket, -1 none), ``diverged`` (numerics: the state turned
+non-finite; ``divergence_time`` says when), ``saturated`` (a ram sat at its
+force limit for some time) and ``failed = unreachable or stalled or diverged``:
+the dig was not done.
 """
 
 from __future__ import annotations
@@ -54,10 +58,10 @@ OUTPUTS = (
     *(f"peak_force_{r}" for r in RAMS),
     *(f"peak_ratio_{r}" for r in RAMS),
     *(f"saturation_time_{r}" for r in RAMS),
-    "fill", "dig_time", "energy", "divergence_time",
-    "diverged", "saturated", "unreachable", "failed",
+    "fill", "dig_time", "energy", "divergence_time", "stall_time", "stall_joint",
+    "diverged", "stalled", "saturated", "unreachable", "failed",
 )
-FLAGS = ("diverged", "saturated", "unreachable", "failed")
+FLAGS = ("diverged", "stalled", "saturated", "unreachable", "failed")
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
 #: where each sampled non-soil parameter goes in the scenario: ``(form, tree
@@ -215,15 +219,17 @@ class DigBatch:
             "max_edge_error_x": s.max_tip_error[:, 0], "max_edge_error_z": s.max_tip_error[:, 1],
             "fill": s.fill, "dig_time": s.dig_time, "energy": s.energy,
             "divergence_time": s.divergence_time,
+            "stall_time": s.stall_time, "stall_joint": s.stall_joint,
         }
         for i, r in enumerate(RAMS):
             out[f"peak_force_{r}"] = s.peak_ram_force[:, i]
             out[f"peak_ratio_{r}"] = s.peak_force_ratio[:, i]
             out[f"saturation_time_{r}"] = s.saturation_time[:, i]
         out["diverged"] = s.diverged
+        out["stalled"] = s.stalled
         out["saturated"] = jnp.any(s.saturation_time > 0, axis=-1)
         out["unreachable"] = unreachable
-        out["failed"] = s.diverged | unreachable
+        out["failed"] = s.diverged | s.stalled | unreachable
         return out
 
     # -- calling ---------------------------------------------------------------------

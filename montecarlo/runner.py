@@ -33,7 +33,7 @@ from exdyn_jax.scenario import Scenario
 from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBatch, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
 
-VERSION = 2  # 2: the compiled block is part of a run's identity
+VERSION = 3  # 2: the compiled block is part of a run's identity; 3: the stall flags, the rams' cushions
 
 
 class RunError(ValueError):

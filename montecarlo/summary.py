@@ -2,18 +2,22 @@
 
 Input is the results table of a run, ``{column: (n,) array}``: ``sample``,
 ``soil_class``, ``model``, the sampled parameters (``montecarlo.spec``), the
-outputs of each dig (:data:`OUTPUTS`) and the flags ``diverged``,
-``unreachable``, ``saturated`` and ``failed`` (``diverged or unreachable``).
+outputs of each dig (:data:`OUTPUTS`), the failure times ``divergence_time`` and
+``stall_time``, the ``stall_joint`` and the flags ``diverged`` (numerics: the
+state turned non-finite), ``stalled`` (physics: the machine could not do the
+dig), ``unreachable``, ``saturated`` and ``failed`` (``diverged or stalled or
+unreachable``: the dig was not done).
 
 * :func:`summarize` gives the content of ``summary.json``: failure counts (in
-  total, by soil class, by model), per output the count, mean, standard
-  deviation, min, 5/50/95th percentiles and max over the samples that did not
-  fail (in total, by class, by model), the ram peaks against their force limits,
-  and Spearman rank correlations of every sampled parameter with the key outputs.
-  Failed samples are counted but excluded from every output statistic (a
-  diverged dig's errors and forces say nothing about the machine). Every
-  non-finite number becomes ``None`` (JSON ``null``), so
-  ``json.dumps(summary, allow_nan=False)`` always works.
+  total, by soil class, by model; stalls apart from divergences, with their
+  times and joints), per output the count, mean, standard deviation, min,
+  5/50/95th percentiles and max over the samples that did not fail (in total,
+  by class, by model), the ram peaks against their force limits, and Spearman
+  rank correlations of every sampled parameter with the key outputs. Failed
+  samples are counted but excluded from every output statistic (a diverged
+  dig's errors and forces say nothing about the machine; a stalled one's
+  describe a dig that was not done). Every non-finite number becomes ``None``
+  (JSON ``null``), so ``json.dumps(summary, allow_nan=False)`` always works.
 * :func:`plot_summary` writes the figures (PNG, Agg canvas, atomic writes).
 
 The layout of ``summary.json`` and the figures are described in
@@ -39,10 +43,12 @@ from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES
 
 __all__ = [
+    "FAILURE_TIMES",
     "FLAGS",
     "KEY_OUTPUTS",
     "OUTPUTS",
     "RAMS",
+    "STALL_JOINTS",
     "UNITS",
     "class_table",
     "jsonable",
@@ -60,7 +66,11 @@ OUTPUTS = (
     "fill", "dig_time", "energy",
 )
 #: boolean columns; ``failed`` is the one that excludes a sample
-FLAGS = ("failed", "diverged", "unreachable", "saturated")
+FLAGS = ("failed", "diverged", "stalled", "unreachable", "saturated")
+#: the failures' times, s (``inf`` where none)
+FAILURE_TIMES = ("divergence_time", "stall_time")
+#: the joints, by their index in the ``stall_joint`` column (-1: none)
+STALL_JOINTS = RAMS
 #: outputs whose rank correlation with each sampled parameter is reported;
 #: ``failed`` (0/1, over every sample) says which parameters drive the failures
 KEY_OUTPUTS = (
@@ -74,7 +84,7 @@ UNITS = {
     **{f"peak_force_{r}": "N" for r in RAMS},
     **{f"peak_ratio_{r}": "1" for r in RAMS},
     **{f"saturation_time_{r}": "s" for r in RAMS},
-    "fill": "1", "dig_time": "s", "energy": "J", "divergence_time": "s",
+    "fill": "1", "dig_time": "s", "energy": "J", "divergence_time": "s", "stall_time": "s", "stall_joint": "1",
 }
 # a peak within 0.1 % of the limit counts as reaching it: the controller clips at
 # the limit, and the ratio of the clipped force to the limit is 1 up to rounding
@@ -110,10 +120,10 @@ def _checked(table: Mapping[str, Any], sampled: Sequence[str]) -> tuple[dict[str
     dup = {s for s in sampled if sampled.count(s) > 1}
     if dup:
         raise ValueError(f"sampled: {min(dup)!r} is named twice")
-    clash = [s for s in sampled if s in (*_IDENTITY, *OUTPUTS, *FLAGS, "divergence_time")]
+    clash = [s for s in sampled if s in (*_IDENTITY, *OUTPUTS, *FLAGS, *FAILURE_TIMES, "stall_joint")]
     if clash:
         raise ValueError(f"sampled: {clash[0]!r} is a result column, not a sampled parameter")
-    need = (*_IDENTITY, *sampled, *OUTPUTS, "divergence_time", *FLAGS)
+    need = (*_IDENTITY, *sampled, *OUTPUTS, *FAILURE_TIMES, "stall_joint", *FLAGS)
     missing = [c for c in need if c not in table]
     if missing:
         raise ValueError(f"table: missing column(s) {', '.join(map(repr, missing))}")
@@ -131,14 +141,23 @@ def _checked(table: Mapping[str, Any], sampled: Sequence[str]) -> tuple[dict[str
             a = a.astype(str)
         elif c in FLAGS:
             a = _as_bool(a, c)
+        elif c == "stall_joint":
+            if a.dtype.kind not in "iuf" or not np.all(np.isin(a, np.arange(-1, len(STALL_JOINTS)))):
+                raise ValueError(f"table column 'stall_joint': must hold joint indices -1 (none), 0 .. {len(STALL_JOINTS) - 1}")
+            a = a.astype(np.int64)
         elif c != "sample":
             if a.dtype.kind not in "iuf":
                 raise ValueError(f"table column {c!r}: must be numeric, got dtype {a.dtype}")
             a = a.astype(np.float64)
         cols[c] = a
-    bad = np.flatnonzero((cols["diverged"] | cols["unreachable"]) & ~cols["failed"])
+    bad = np.flatnonzero((cols["diverged"] | cols["stalled"] | cols["unreachable"]) & ~cols["failed"])
     if bad.size:
-        raise ValueError(f"table column 'failed': sample {cols['sample'][bad[0]]} is diverged or unreachable but not failed")
+        raise ValueError(f"table column 'failed': sample {cols['sample'][bad[0]]} is diverged, stalled or unreachable "
+                         f"but not failed")
+    bad = np.flatnonzero(cols["stalled"] != (cols["stall_joint"] >= 0))
+    if bad.size:
+        raise ValueError(f"table column 'stall_joint': sample {cols['sample'][bad[0]]} has a stall joint that its "
+                         f"'stalled' flag does not match")
     return cols, int(n)
 
 
@@ -293,8 +312,8 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
 
     Args:
         table: ``{column: (n,)}`` with ``sample``, ``soil_class``, ``model``,
-            the ``sampled`` columns, :data:`OUTPUTS`, ``divergence_time`` and
-            :data:`FLAGS` (SI; see :data:`UNITS`).
+            the ``sampled`` columns, :data:`OUTPUTS`, :data:`FAILURE_TIMES`,
+            ``stall_joint`` and :data:`FLAGS` (SI; see :data:`UNITS`).
         sampled: the sampled parameter columns (e.g. ``spec.sampled_names()``).
         limits: optional ``{ram: (push, pull)}`` force limits, N (positive
             magnitudes), reported next to the ram peaks.
@@ -319,6 +338,8 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
     for key, groups in by.items():
         failures[key] = {g: _flag_counts(cols, rows) for g, rows in groups}
     failures["divergence_time"] = _stats_of(cols["divergence_time"][cols["diverged"]])
+    failures["stall_time"] = _stats_of(cols["stall_time"][cols["stalled"]])
+    failures["stall_joint"] = {j: int(np.sum(cols["stall_joint"] == i)) for i, j in enumerate(STALL_JOINTS)}
 
     outputs: dict[str, Any] = {}
     for o in OUTPUTS:
@@ -500,14 +521,14 @@ def _sensitivity_figure(sens, path: Path, dpi: int) -> Path:
 def _flags_figure(cols, classes, path: Path, dpi: int) -> Path:
     fig = _new_figure((max(6.0, 0.9 * len(classes) + 3.0), 3.8))
     ax = fig.subplots()
-    flags = ("diverged", "unreachable", "saturated")
+    flags = ("stalled", "diverged", "unreachable", "saturated")
     width = 0.8 / len(flags)
     x = np.arange(len(classes))
     top = 0.0
     for k, f in enumerate(flags):
         frac = [np.mean(cols[f][cols["soil_class"] == c]) * 100.0 for c in classes]
         top = max(top, *frac) if frac else top
-        bars = ax.bar(x + (k - 1) * width, frac, width, label=f)
+        bars = ax.bar(x + (k - (len(flags) - 1) / 2) * width, frac, width, label=f)
         for b, c in zip(bars, classes):
             cnt = int(np.sum(cols[f][cols["soil_class"] == c]))
             if cnt:
@@ -533,7 +554,7 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
       most rank-correlated with.
     * ``sensitivity.png``: heat map of the Spearman correlations (sampled
       parameters x key outputs), annotated; grey ``n/a`` where undefined.
-    * ``flags_by_class.png``: diverged / unreachable / saturated, % per class.
+    * ``flags_by_class.png``: stalled / diverged / unreachable / saturated, % per class.
 
     Each PNG is written atomically (temporary file in ``out_dir``, ``os.replace``).
     """

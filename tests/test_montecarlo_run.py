@@ -382,16 +382,17 @@ def test_failure_flags_mark_samples_without_stopping_the_batch(tmp_path):
     assert list(unreachable) == expected
     assert 0 < unreachable.sum() < 6, t["cut_depth"]
     failed = t["failed"].astype(bool)
-    assert (failed == (unreachable | t["diverged"].astype(bool))).all()
+    assert (failed == (unreachable | t["diverged"].astype(bool) | t["stalled"].astype(bool))).all()
     assert t["saturated"].astype(bool).any()  # stiff clay at depth: the rams reach their limits
     s = json.loads((out / "summary.json").read_text())
     assert s["failures"]["unreachable"] == unreachable.sum()
 
 
 @pytest.mark.slow
-def test_diverging_digs_are_flagged_with_their_time(tmp_path, capsys):
+def test_stalling_digs_are_flagged_with_their_time_and_joint(tmp_path, capsys):
     # stiff clay under eq. (86) holds the full bucket so hard that the rams cannot lift
-    # it out: the joints leave their limits (about 4.2 s); dry sand digs normally
+    # it out: a joint stalls at its ram's force limit (about 1.1-1.3 s) and the dig runs on
+    # to its end; dry sand digs normally
     spec = tmp_path / "mixed.toml"
     spec.write_text(textwrap.dedent(
         """
@@ -408,18 +409,28 @@ def test_diverging_digs_are_flagged_with_their_time(tmp_path, capsys):
                "--no-progress", "--no-figures", "--devices", "1", "--block", "8"])
     assert rc == 0
     t = _table(out)
-    diverged = t["diverged"].astype(bool)
-    assert diverged.any() and not diverged.all(), t["soil_class"]
+    stalled = t["stalled"].astype(bool)
+    assert stalled.any() and not stalled.all(), t["soil_class"]
+    assert not t["diverged"].astype(bool).any() and np.all(np.isinf(t["divergence_time"]))
+    assert (t["failed"].astype(bool) == stalled).all()
     # the counts are said at the end, not only in the files
     lines = capsys.readouterr().out.splitlines()
-    at = lines.index(f"  failed: {diverged.sum()} of 6 digs ({diverged.sum()} diverged, 0 unreachable), "
+    k = int(stalled.sum())
+    at = lines.index(f"  failed: {k} of 6 digs ({k} stalled, 0 diverged, 0 unreachable), "
                      "flagged in samples.csv and left out of the statistics above")
-    assert lines[at + 1] == f"  saturated: {t['saturated'].sum()} of 6 digs held a ram at its force limit for a while"
-    assert set(t["soil_class"][diverged]) == {"stiff_clay"}
-    assert np.all((t["divergence_time"][diverged] > 0) & (t["divergence_time"][diverged] <= 5.0))
-    assert np.all(np.isinf(t["divergence_time"][~diverged]))
-    assert np.all(t["fill"][~diverged] > 0.99)  # the others fill the bucket
+    joints = ", ".join(f"{j} {n}" for i, j in enumerate(("boom", "arm", "bucket")) if (n := int(np.sum(t["stall_joint"] == i))))
+    assert lines[at + 1] == (f"  stalled: {k} of 6 digs, the machine could not do them (physics; the joint that "
+                             f"stalled first: {joints})")
+    assert lines[at + 2] == f"  saturated: {t['saturated'].sum()} of 6 digs held a ram at its force limit for a while"
+    assert set(t["soil_class"][stalled]) == {"stiff_clay"}
+    assert np.all((t["stall_time"][stalled] > 1.0) & (t["stall_time"][stalled] < 1.5))
+    assert np.all(np.isin(t["stall_joint"][stalled], (0, 1, 2))) and np.all(t["stall_joint"][~stalled] == -1)
+    assert np.all(np.isinf(t["stall_time"][~stalled]))
+    assert np.all(t["fill"][~stalled] > 0.99)  # the others fill the bucket
     assert np.all(np.isfinite(t["mse"]))
+    s = json.loads((out / "summary.json").read_text())["failures"]
+    assert s["stalled"] == k and s["diverged"] == 0 and sum(s["stall_joint"].values()) == k
+    assert s["stall_time"]["count"] == k
 
 
 @pytest.mark.parametrize(
@@ -664,6 +675,8 @@ def test_each_sample_is_the_dig_that_simulate_runs(spec_file):
         assert got["peak_force_boom"][i] == pytest.approx(float(want.peak_ram_force[0]), rel=1e-9)
         assert got["fill"][i] == pytest.approx(float(want.fill), rel=1e-9, abs=1e-12)
         assert bool(got["diverged"][i]) == bool(want.diverged)
+        assert bool(got["stalled"][i]) == bool(want.stalled) and got["stall_joint"][i] == int(want.stall_joint)
+        assert got["stall_time"][i] == float(want.stall_time)
 
 
 @pytest.mark.slow

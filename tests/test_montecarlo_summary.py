@@ -21,6 +21,15 @@ SAMPLED = ("cohesion", "phi", "cut_depth", "kf")
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+def no_failures(t, n):
+    """The failure columns of ``n`` digs none of which failed."""
+    t["divergence_time"] = np.full(n, np.inf)
+    t["stall_time"] = np.full(n, np.inf)
+    t["stall_joint"] = np.full(n, -1, np.int32)
+    for f in FLAGS:
+        t[f] = np.zeros(n, bool)
+
+
 def synthetic(n=3000, seed=0, fail_every=0):
     """A results table where ``mse`` rises monotonically (not linearly) with
     ``cohesion`` and nothing else; ``fill`` falls with ``cut_depth``; ``kf`` is
@@ -43,9 +52,7 @@ def synthetic(n=3000, seed=0, fail_every=0):
     for r in ("boom", "arm", "bucket"):
         t[f"peak_ratio_{r}"] = rng.uniform(0.5, 1.0, n)
     t["peak_ratio_boom"][: n // 10] = 1.0  # at the limit
-    t["divergence_time"] = np.full(n, np.inf)
-    for f in FLAGS:
-        t[f] = np.zeros(n, bool)
+    no_failures(t, n)
     if fail_every:
         rows = np.arange(n) % fail_every == 0
         t["diverged"][rows] = True
@@ -53,6 +60,11 @@ def synthetic(n=3000, seed=0, fail_every=0):
         t["divergence_time"][rows] = rng.uniform(0.5, 4.0, rows.sum())
         t["mse"][rows] = 1e9  # garbage that must not reach the statistics
         t["unreachable"][1] = t["failed"][1] = True
+        stalls = np.arange(n) % fail_every == 3  # the machine could not do these: counted apart
+        t["stalled"][stalls] = t["failed"][stalls] = True
+        t["stall_time"][stalls] = rng.uniform(1.0, 3.0, stalls.sum())
+        t["stall_joint"][stalls] = np.arange(stalls.sum()) % 3
+        t["mse"][stalls] = 1e8
     t["saturated"] = t["peak_ratio_boom"] >= 1.0
     return t
 
@@ -83,12 +95,18 @@ def test_failed_samples_are_counted_and_excluded():
     assert s["n"] == len(failed) and s["n_ok"] == int(ok.sum())
     f = s["failures"]
     assert f["failed"] == int(failed.sum()) and f["diverged"] == int(t["diverged"].sum()) and f["unreachable"] == 1
+    assert f["stalled"] == int(t["stalled"].sum()) > 0 and not np.any(t["stalled"] & t["diverged"])
+    assert f["failed"] == f["diverged"] + f["stalled"] + 1  # the unreachable one: row 1
     assert f["saturated"] == int(t["saturated"].sum())
     for c, counts in f["by_class"].items():
         rows = t["soil_class"] == c
         assert counts == {"n": int(rows.sum()), **{k: int((t[k] & rows).sum()) for k in FLAGS}}
     assert sum(v["n"] for v in f["by_model"].values()) == s["n"]
     assert f["divergence_time"]["count"] == int(t["diverged"].sum())
+    stalls = t["stall_time"][t["stalled"]]
+    assert f["stall_time"]["count"] == stalls.size and f["stall_time"]["min"] == stalls.min()
+    assert f["stall_joint"] == {j: int(np.sum(t["stall_joint"] == i)) for i, j in enumerate(("boom", "arm", "bucket"))}
+    assert sum(f["stall_joint"].values()) == f["stalled"]
     assert s["outputs"]["mse"]["all"]["max"] < 1.0  # the garbage of failed rows is not there
     assert s["outputs"]["mse"]["all"]["count"] == int(ok.sum())
     # failures driven by nothing sampled: a weak correlation, but defined
@@ -137,6 +155,10 @@ def test_summary_is_strict_json_with_nulls_for_non_finite():
     (lambda t: t.pop("mse"), "missing column.*'mse'"),
     (lambda t: t.update(fill=t["fill"][:-1]), "'fill': has"),
     (lambda t: t["diverged"].__setitem__(3, True), "'failed': sample 3"),
+    (lambda t: (t["stalled"].__setitem__(4, True), t["stall_joint"].__setitem__(4, 1)), "'failed': sample 4"),
+    (lambda t: t["stall_joint"].__setitem__(5, 2), "'stall_joint': sample 5"),
+    (lambda t: t["stall_joint"].__setitem__(6, 3), "'stall_joint': must hold joint indices"),
+    (lambda t: t.pop("stall_time"), "missing column.*'stall_time'"),
     (lambda t: t.update(energy=t["energy"].astype(str)), "'energy': must be numeric"),
     (lambda t: t.update(saturated=np.full(len(t["sample"]), 2)), "'saturated': a flag"),
 ])
@@ -205,9 +227,7 @@ def test_summary_of_a_table_built_from_drawn_samples(tmp_path):
     for o in OUTPUTS:
         t[o] = rng.uniform(0.0, 1.0, n)
     t["energy"] = 1e3 * t["cohesion"] / 1e4 + rng.uniform(0, 1, n)  # driven by cohesion
-    t["divergence_time"] = np.full(n, np.inf)
-    for f in FLAGS:
-        t[f] = np.zeros(n, bool)
+    no_failures(t, n)
     s = summarize(t, sampled=spec.sampled_names())
     assert s["n"] == 800 and set(s["classes"]) == set(np.unique(smp.soil_class))
     assert s["sensitivity"]["ranking"]["energy"][0] == "cohesion"

@@ -30,6 +30,10 @@ DESCRIPTION = (
     "counts, rank correlations of each sampled parameter with each output, throughput, what\n"
     "reproduces the run) and figures (histograms by soil class, peak ram force against its limit,\n"
     "sensitivity chart).\n\n"
+    "A dig fails when its plan leaves the reach (unreachable), when the machine cannot do it\n"
+    "(stalled: a joint's tracking error stays above 0.05 rad for 0.2 s while its ram is at its force\n"
+    "limit or a stroke end; the dig runs on to its end) or when the simulation's state turns\n"
+    "non-finite (diverged: numerics). Failed digs are counted apart and left out of the statistics.\n\n"
     "Several processes (a cluster): start one per node with --coordinator HOST:PORT --num-processes P\n"
     "--process-id I (jax.distributed); they share the chunks and process 0 writes the summary.\n\n"
     "Exit status: 0 done (failed samples are flagged, not fatal, and counted at the end), 2 bad input\n"
@@ -222,10 +226,16 @@ def _print_summary(result, spec_path) -> None:
     # the flags last, where they are read: a run with failed digs still exits 0
     fails, n = s["failures"], run["n"]
     if fails["failed"]:
-        print(f"  failed: {fails['failed']} of {n} digs ({fails['diverged']} diverged, {fails['unreachable']} unreachable), "
-              f"flagged in samples.csv and left out of the statistics above")
+        print(f"  failed: {fails['failed']} of {n} digs ({fails['stalled']} stalled, {fails['diverged']} diverged, "
+              f"{fails['unreachable']} unreachable), flagged in samples.csv and left out of the statistics above")
     else:
         print(f"  failed: none of the {n} digs")
+    if fails["stalled"]:
+        joints = ", ".join(f"{j} {k}" for j, k in fails["stall_joint"].items() if k)
+        print(f"  stalled: {fails['stalled']} of {n} digs, the machine could not do them (physics; the joint that "
+              f"stalled first: {joints})")
+    if fails["diverged"]:
+        print(f"  diverged: {fails['diverged']} of {n} digs, the simulation's state turned non-finite (numerics)")
     print(f"  saturated: {fails['saturated']} of {n} digs held a ram at its force limit for a while")
     print(f"  written to {result.out}/ (samples.csv, classes.csv, summary.json{', figures' if 'figures' in s else ''})")
 
@@ -262,12 +272,12 @@ def _print_timing_and_classes(result) -> None:
     rate = f"; {run['steps_per_s'] / 1e6:.2f} M controller steps/s" if run.get("steps_per_s") else ""
     print(f"  first chunk written after {_fmt(first, '.1f')} s; all done in {_fmt(total, '.1f')} s{rate}")
     t = result.classes
-    print(f"  {'soil class':14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'diverged':>9s} "
-          f"{'unreach.':>9s} {'saturated':>10s}")
+    print(f"  {'soil class':14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'stalled':>8s} "
+          f"{'diverged':>9s} {'unreach.':>9s} {'saturated':>10s}")
     for i, name in enumerate(t["soil_class"]):
         p50, p90 = (None if t[k][i] != t[k][i] else float(t[k][i]) for k in ("mse_p50", "mse_p90"))
         print(f"  {name:14s} {t['count'][i]:6d} {_fmt(p50):>10s} {_fmt(p90):>10s} {t['failed'][i]:7d} "
-              f"{t['diverged'][i]:9d} {t['unreachable'][i]:9d} {t['saturated'][i]:10d}")
+              f"{t['stalled'][i]:8d} {t['diverged'][i]:9d} {t['unreachable'][i]:9d} {t['saturated'][i]:10d}")
 
 
 def run(args) -> int:
