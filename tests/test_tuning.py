@@ -253,7 +253,7 @@ def test_tune_reports_the_printed_gains_and_the_dig(tuned):
     assert not report["compared"]["paper-torque"]["met"]
     dig = report["dig_check"]
     assert set(dig) == {"start", "tuned", "paper-acceleration", "paper-torque"}
-    assert not dig["tuned"]["diverged"]
+    assert not dig["tuned"]["diverged"] and not dig["tuned"]["stalled"]
     # mm-level tracking in the dig (the unstable force-feedback regime, Kf >= 0.95, gives ~1e-5)
     assert dig["tuned"]["mse_rad2"] < 1e-6 and dig["tuned"]["max_tip_error_z_m"] < 0.01
 

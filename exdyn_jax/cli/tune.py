@@ -266,6 +266,7 @@ def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
             **{k: summary["tracking"][k] for k in ("mse_rad2", "rms_rad", "max_tip_error_x_m", "max_tip_error_z_m")},
             "saturation_time_s": {k: v["saturation_time_s"] for k, v in summary["rams"].items()},
             "diverged": summary["diverged"],
+            "stalled": summary["stalled"],
         }
     return out
 
