@@ -195,12 +195,14 @@ def drive_feasibility(scenario: Scenario, reference: Reference) -> Feasibility:
 
 
 def stall_limit(scenario: Scenario, result: SimResult, stall_window: float = STALL_WINDOW) -> str | None:
-    """Which limit held the stalled joint's ram through the first stall's window
+    """Which limits held the stalled joint's ram through the first stall's window
     (``stall_window`` s from ``summary.stall_time``, as the run was simulated
-    with): ``"force limit"`` (the commanded force clipped), ``"stroke end"``
-    (its cushion engaged: the ram within ``end_stop_smoothing`` of a stroke end
-    or beyond it), ``"force limit and stroke end"`` (both, at once or in turn);
-    ``None`` without a stall or without recorded signals."""
+    with), joined by ``" and "``: ``"force limit"`` (the commanded force
+    clipped; on the hydraulic drive ``"spool at its stop"``, the spool command
+    saturated, and ``"port relief open"``, a chamber above the relief setting)
+    and ``"stroke end"`` (its cushion engaged: the ram within
+    ``end_stop_smoothing`` of a stroke end or beyond it); ``None`` without a
+    stall or without recorded signals."""
     s = result.summary
     if not bool(s.stalled) or result.saturated is None:
         return None
@@ -213,12 +215,16 @@ def stall_limit(scenario: Scenario, result: SimResult, stall_window: float = STA
     d = float(np.asarray(end_stops(scenario.machine).end_stop_smoothing))
     length = np.asarray(result.ram_length, dtype=float)[rows, j]
     at_end = (length <= float(np.asarray(rams.length_min)[j]) + d) | (length >= float(np.asarray(rams.length_max)[j]) - d)
-    saturated = np.asarray(result.saturated)[rows, j]
-    if saturated.all() and not at_end.any():
-        return "force limit"
-    if at_end.all() and not saturated.any():
-        return "stroke end"
-    return "force limit and stroke end"
+    if result.p_head is None:
+        limits = {"force limit": np.asarray(result.saturated)[rows, j]}
+    else:
+        relief = float(np.asarray(rams.relief_pressure))
+        limits = {"spool at its stop": np.abs(np.asarray(result.spool_cmd)[rows, j]) >= 1.0,
+                  "port relief open": (np.asarray(result.p_head)[rows, j] > relief)
+                  | (np.asarray(result.p_rod)[rows, j] > relief)}
+    limits["stroke end"] = at_end
+    held = [name for name, flags in limits.items() if flags.any()]
+    return " and ".join(held) if held else None
 
 
 def summarize(scenario: Scenario, result: SimResult) -> dict[str, Any]:

@@ -276,3 +276,20 @@ def test_gradients_of_a_hydraulic_dig_loss_equal_finite_differences():
         e = jnp.zeros(4).at[i].set(step)
         fd = float(f(x0 + e) - f(x0 - e)) / (2 * step)
         np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9 * abs(float(f(x0))) / step), i
+
+
+def test_exdyn_dig_hydraulic_in_stiff_clay_stalls_and_says_so(tmp_path):
+    """The drive cannot dig the stiff clay at the paper's pace: the run ends
+    normally (exit 0) with the stall reported, and nothing is marked diverged."""
+    from tests.test_cli import run_main
+
+    out = tmp_path / "stiff"
+    code, stdout, stderr = run_main(["dig", "--actuator", "hydraulic", "--soil", "stiff_clay", "--duration", "1.5",
+                                     "--out", out, "--no-progress"])
+    assert code == 0, stderr
+    assert "needs" in stderr and "of the force the drive holds" in stderr  # the plan check before the run
+    assert "STALLED at t (s)" in stdout and "stalled at t =" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stalled"] and not summary["diverged"]
+    assert summary["stall_joint"] == "arm" and 0.5 < summary["stall_time_s"] < 1.3
+    assert "spool at its stop" in summary["stall_limit"]
