@@ -149,6 +149,7 @@ def test_slowed_dig_tracks_and_keeps_pressures_positive(slowed_dig):
     np.testing.assert_allclose(np.asarray(sm.mse), float(jnp.mean((r.q - r.q_des) ** 2)), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_paper_pace_is_flow_limited():
     """At the paper's pace the plan asks the bucket ram for more than its valve
     passes: the feasibility check says so, and in the run the spools saturate."""
@@ -161,6 +162,7 @@ def test_paper_pace_is_flow_limited():
     assert float(np.max(r.summary.max_tip_error)) > 0.1
 
 
+@pytest.mark.slow
 def test_pump_flow_sharing_in_the_closed_loop():
     """At the paper's pace the valves ask for more than the pump gives: with flow
     sharing the delivered flow stays at the limit (within the sharing's smoothing)
@@ -182,6 +184,7 @@ def test_pump_flow_sharing_in_the_closed_loop():
     assert float(shared.summary.mse) > float(ideal.summary.mse)
 
 
+@pytest.mark.slow
 def test_velocity_mode_and_sensor_effects_run(slowed_dig, machine):
     s, ref, _ = slowed_dig
     ctrl = dataclasses.replace(s.controller, inner=default_inner_loop(machine, "velocity"), delay=True,
@@ -200,6 +203,7 @@ def test_hydraulic_needs_a_drive_and_a_known_actuator(slowed_dig):
                  actuator="hydraulic")
 
 
+@pytest.mark.slow
 def test_default_substeps_are_the_drive_s(slowed_dig):
     s, ref, r = slowed_dig
     from exdyn_jax.sim_options import SimOptions
@@ -278,6 +282,7 @@ def test_gradients_of_a_hydraulic_dig_loss_equal_finite_differences():
         np.testing.assert_allclose(g[i], fd, rtol=1e-4, atol=1e-9 * abs(float(f(x0))) / step), i
 
 
+@pytest.mark.slow
 def test_exdyn_dig_hydraulic_in_stiff_clay_stalls_and_says_so(tmp_path):
     """The drive cannot dig the stiff clay at the paper's pace: the run ends
     normally (exit 0) with the stall reported, and nothing is marked diverged."""
