@@ -93,6 +93,20 @@ def convergence(gains: str, ts: float):
           f"max relative dp {dp:.2e}")
 
 
+def timed(fn, args, repeats: int):
+    """``(compile s, median run s)`` of the jitted ``fn`` on ``args``."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - t0)
+    return t_compile, statistics.median(runs)
+
+
 def speed(gains: str, repeats: int):
     print(f"speed, the 5 s dig (time scale 1), {gains}; median of {repeats} compiled runs")
     base = scenario_for(gains, 1.0)
@@ -102,16 +116,7 @@ def speed(gains: str, repeats: int):
         times = {}
         for act in ("force", "hydraulic"):
             fn = jax.jit(lambda s, ref, act=act: simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator=act))
-            t0 = time.perf_counter()
-            compiled = fn.lower(s, ref).compile()
-            t_compile = time.perf_counter() - t0
-            jax.block_until_ready(compiled(s, ref))
-            runs = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(s, ref))
-                runs.append(time.perf_counter() - t0)
-            times[act] = statistics.median(runs)
+            t_compile, times[act] = timed(fn, (s, ref), repeats)
             steps = ref.t.shape[0]
             print(f"  {np.dtype(dtype).name:8s} {act:9s} compile {t_compile:6.2f} s  run {1e3 * times[act]:8.1f} ms  "
                   f"{steps / times[act] / 1e3:8.1f} k control steps/s")
@@ -130,16 +135,8 @@ def sweep(gains: str, repeats: int):
     for name, act, opt in variants:
         fn = jax.jit(lambda s, ref, act=act, opt=opt: simulate(s.machine, s.soil, s.contact, s.controller, ref,
                                                                actuator=act, options=opt, record=False))
-        t0 = time.perf_counter()
-        compiled = fn.lower(s, ref).compile()
-        t_compile = time.perf_counter() - t0
-        jax.block_until_ready(compiled(s, ref))
-        runs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(s, ref))
-            runs.append(time.perf_counter() - t0)
-        print(f"  {name:34s} compile {t_compile:6.2f} s  run {1e3 * statistics.median(runs):8.1f} ms")
+        t_compile, t_run = timed(fn, (s, ref), repeats)
+        print(f"  {name:34s} compile {t_compile:6.2f} s  run {1e3 * t_run:8.1f} ms")
 
 
 def main():
