@@ -79,7 +79,7 @@ def assert_summaries_match(batch: SimSummary, vmapped: SimSummary, chaotic=()):
         assert x.shape == y.shape, name
         if name in EXACT_FIELDS:
             continue
-        if name == "reference_outside":  # a PathReference's only
+        if name in ("reference_outside", "drive"):  # a PathReference's only; the hydraulic drive's only
             assert getattr(b, name) is None and getattr(v, name) is None
             continue
         assert np.all(np.isfinite(x)), name
