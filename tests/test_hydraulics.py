@@ -162,11 +162,14 @@ def test_rest_state_is_an_exact_equilibrium(machine, pose):
 # ----------------------------------------------------------------------------- accuracy
 
 
-def _ivp(machine, x0, u, dt):
-    """DOP853 (rtol 1e-10) of the same right-hand side, jitted. The commands are held
-    (zero-order hold); an interval of samples with one command is one hold, integrated
-    in one call with the samples as output times."""
+def _ivp(machine, x0, u, dt, method="DOP853"):
+    """``method`` (DOP853, or the implicit Radau IIA with the exact Jacobian; rtol
+    1e-10) on the same right-hand side, jitted. The commands are held (zero-order
+    hold); an interval of samples with one command is one hold, integrated in one
+    call with the samples as output times."""
     f = jax.jit(_rhs(machine))
+    jac = jax.jit(jax.jacfwd(_rhs(machine)))
+    extra = {"jac": lambda uj: (lambda t, y: np.asarray(jac(jnp.asarray(y), uj)))} if method == "Radau" else {}
     scale = np.concatenate([np.full(7, 1e-12), np.full(6, 1e-3), np.full(3, 1e-12)])  # pressures in Pa
     out = [np.asarray(x0)]
     x = np.asarray(x0)
@@ -174,8 +177,8 @@ def _ivp(machine, x0, u, dt):
     for a, b in zip(np.concatenate([[0], change]), np.concatenate([change, [len(u)]])):
         uj = jnp.asarray(u[a])
         t_eval = np.arange(1, b - a + 1) * dt
-        sol = solve_ivp(lambda t, y: np.asarray(f(jnp.asarray(y), uj)), (0.0, (b - a) * dt), x, method="DOP853",
-                        rtol=1e-10, atol=scale, t_eval=t_eval)
+        sol = solve_ivp(lambda t, y: np.asarray(f(jnp.asarray(y), uj)), (0.0, (b - a) * dt), x, method=method,
+                        rtol=1e-10, atol=scale, t_eval=t_eval, **{k: v(uj) for k, v in extra.items()})
         assert sol.success, sol.message
         out.extend(sol.y.T)
         x = sol.y[:, -1]
@@ -198,6 +201,17 @@ def test_hydraulic_rollout_matches_solve_ivp(machine, steps_run):
     assert max(traj.p_head.max(), traj.p_rod.max()) > float(p.relief_pressure)
     assert min(traj.p_head.min(), traj.p_rod.min()) < float(p.tank_pressure)
     assert min(traj.p_head.min(), traj.p_rod.min()) > -0.3e6  # no cavitation at these steps
+
+
+@pytest.mark.slow
+def test_hydraulic_rollout_matches_radau(machine, steps_run):
+    """The same 2 s against an implicit integrator (Radau IIA, exact Jacobian), the
+    kind made for stiff pressure states: 1e-6 rad and 1e-4 relative pressure."""
+    u, traj, _ = steps_run
+    ivp = _ivp(machine, _flat(rest_state(machine, Q0)), u, DT, method="Radau")
+    np.testing.assert_allclose(traj.q, ivp[:, 0:3], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(traj.p_head, ivp[:, 7:10], rtol=1e-4)
+    np.testing.assert_allclose(traj.p_rod, ivp[:, 10:13], rtol=1e-4)
 
 
 def test_halving_the_step_changes_little(steps_run):
