@@ -14,7 +14,9 @@ pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
 * speed: compile time and the compiled run's median of ``--repeats`` (float64
   and float32) for both actuators, and the ratio;
 * sweep: the unrecorded dig on the force model and on the drive with 1, 2
-  and 4 RK4 sub-steps, and with the stages written out.
+  and 4 RK4 sub-steps, and with the stages written out;
+* batch: ``simulate_batch`` over ``--batch`` soils on both actuators, control
+  steps per second.
 
     python benchmarks/hydraulic_dig.py --time-scale 1 2 4 6
 
@@ -139,6 +141,25 @@ def sweep(gains: str, repeats: int):
         print(f"  {name:34s} compile {t_compile:6.2f} s  run {1e3 * t_run:8.1f} ms")
 
 
+def batch_rate(gains: str, repeats: int, size: int):
+    """``simulate_batch`` over ``size`` soils (``k_s`` spread over 0.5-2x) for the
+    first second of the dig slowed four times, both actuators, float64, one device."""
+    from exdyn_jax.simulation import simulate_batch
+
+    s = scenario_for(gains, 4.0)
+    ref = jax.tree_util.tree_map(lambda x: x[:1000], plan_reference(s))
+    soils = dataclasses.replace(s.soil, k_s=jnp.asarray(s.soil.k_s) * jnp.linspace(0.5, 2.0, size))
+    axes = (None, dataclasses.replace(jax.tree_util.tree_map(lambda _: None, s.soil), k_s=0), None, None, None)
+    print(f"batch, {size} digs x 1000 control steps, float64, {gains}; median of {repeats} compiled runs")
+    rates = {}
+    for act in ("force", "hydraulic"):
+        fn = jax.jit(lambda m, soil, c, k, r, act=act: simulate_batch(m, soil, c, k, r, in_axes=axes, actuator=act))
+        t_compile, t_run = timed(fn, (s.machine, soils, s.contact, s.controller, ref), repeats)
+        rates[act] = size * ref.t.shape[0] / t_run
+        print(f"  {act:9s} compile {t_compile:6.2f} s  run {t_run:7.3f} s  {rates[act] / 1e6:6.3f} M control steps/s")
+    print(f"  hydraulic / force rate: {rates['hydraulic'] / rates['force']:.3f}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--gains", default="slow-second-order", help="slow-second-order or a named gain set")
@@ -146,7 +167,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pump", choices=("shared", "ideal"), default="shared",
                     help="the drive's pump: flow sharing at hydraulics.pump_flow (the closed loop's default) or ideal")
-    ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed", "sweep"))
+    ap.add_argument("--batch", type=int, default=512, help="batch size of the batch part")
+    ap.add_argument("--skip", nargs="*", default=[], choices=("table", "convergence", "speed", "sweep", "batch"))
     args = ap.parse_args()
     PUMP["shared"] = args.pump == "shared"
     print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}, "
@@ -160,6 +182,8 @@ def main():
         speed(args.gains, args.repeats)
     if "sweep" not in args.skip:
         sweep(args.gains, args.repeats)
+    if "batch" not in args.skip:
+        batch_rate(args.gains, args.repeats, args.batch)
 
 
 if __name__ == "__main__":

@@ -732,7 +732,8 @@ def simulate_batch(
     key=None,
     stall_error=STALL_ERROR,
     stall_window=STALL_WINDOW,
-    options: SimOptions = SimOptions.batch(),
+    actuator: str = "force",
+    options: SimOptions | None = None,
 ) -> SimSummary:
     """Closed-loop digs of a batch of samples; summaries only.
 
@@ -766,7 +767,11 @@ def simulate_batch(
         key: ``None`` (no sensor noise) or one PRNG key; sample ``i`` draws its
             noise with ``jax.random.split(key, B)[i]``.
         stall_error, stall_window: as for :func:`simulate` (shared by every sample).
-        options: the static layout (default :meth:`SimOptions.batch`). Its
+        actuator: ``"force"`` or ``"hydraulic"``, as for :func:`simulate`
+            (the drive with a sampled :class:`~exdyn_jax.reference.Reference`
+            only).
+        options: the static layout (default :meth:`SimOptions.batch`, on the
+            drive with :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps). Its
             fusion barriers cost a few microseconds each per control step,
             whatever the batch size, and save far more from a few hundred
             samples up; ``options.replace(fusion_barriers="off")`` for a
@@ -787,6 +792,15 @@ def simulate_batch(
     reference ``11 N B`` more. With a ``PathReference`` only the sensor noise
     is precomputed. Split larger batches into chunks.
     """
+    if actuator not in ACTUATORS:
+        raise ValueError(f"simulate_batch: actuator must be one of {ACTUATORS}, got {actuator!r}")
+    hydraulic = actuator == "hydraulic"
+    if hydraulic and machine.hydraulics is None:
+        raise ValueError("simulate_batch: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
+    if hydraulic and isinstance(reference, PathReference):
+        raise ValueError("simulate_batch: the hydraulic drive runs on a sampled Reference, not a PathReference")
+    if options is None:
+        options = SimOptions.batch(substeps=DRIVE_SUBSTEPS) if hydraulic else SimOptions.batch()
     args = (machine, soil, contact, controller, reference)
     axes = _leaf_axes(in_axes, args)
     if isinstance(reference, PathReference):
@@ -804,13 +818,13 @@ def simulate_batch(
     )
     return _simulate_batch(
         machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, stall_error, stall_window,
-        axes_spec=spec, batch=batch, options=options,
+        axes_spec=spec, batch=batch, options=options, hydraulic=hydraulic,
     )
 
 
-@functools.partial(jax.jit, static_argnames=("axes_spec", "batch", "options"))
+@functools.partial(jax.jit, static_argnames=("axes_spec", "batch", "options", "hydraulic"))
 def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key, stall_error,
-                    stall_window, *, axes_spec, batch: int, options: SimOptions):
+                    stall_window, *, axes_spec, batch: int, options: SimOptions, hydraulic: bool = False):
     m_ax, s_ax, c_ax, k_ax, r_ax = (jax.tree_util.tree_unflatten(tree, leaves) for tree, leaves in axes_spec)
     ref = reference
     planned = isinstance(ref, PathReference)
@@ -851,32 +865,39 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         ref_cols = jax.vmap(reference_columns, in_axes=(r_ax,), out_axes=2)(ref) if ref_batched else reference_columns(ref)
         if load_batched:
             load_cols = jax.vmap(
-                lambda m, s, c, k_, r, key_: _load_columns(m, s, c, k_, r, nominal_soil, key_),
+                lambda m, s, c, k_, r, key_: _load_columns(m, s, c, k_, r, nominal_soil, key_, drive=hydraulic),
                 in_axes=(m_ax, s_ax, c_ax, k_ax, r_ax, 0 if noisy else None), out_axes=2,
             )(machine, soil, contact, controller, ref, keys)
         else:
-            load_cols = _load_columns(machine, soil, contact, controller, ref, nominal_soil, None)
+            load_cols = _load_columns(machine, soil, contact, controller, ref, nominal_soil, None, drive=hydraulic)
         periods = jax.vmap(lambda r: r.t[1] - r.t[0], in_axes=(r_ax,))(ref) if ref_batched else ref.t[1] - ref.t[0]
         xs = (jnp.arange(n, dtype=jnp.int32), ref_cols, load_cols)
         sample_args, sample_axes = (periods,), (0 if ref_batched else None,)
         row_axes = (1 if ref_batched else None, 1 if load_batched else None)
 
-        def first_sample(r):
+        def first_sample(m, r):
             return r.q[0], r.qd[0], ()
 
-        start_args, start_axes = (ref,), (r_ax,)
+        start_args, start_axes = (machine, ref), (m_ax, r_ax)
 
         def inputs_of(m, s, c, k_, period, rows, step_index, extra):
             ref_row, load_row = rows
-            return _split_inputs(step_index, ref_row, load_row, torque_space=torque_space, noisy=noisy), extra
+            return _split_inputs(step_index, ref_row, load_row, torque_space=torque_space, noisy=noisy,
+                                 drive=hydraulic), extra
 
-    def start(*args):
-        q_r, qd_r, extra = first_sample(*args)
+    def start(m, *args):
+        q_r, qd_r, extra = first_sample(m, *args)
         q_init = q_r if q0 is None else jnp.asarray(q0, dtype)
         qd_init = qd_r if qd0 is None else jnp.asarray(qd0, dtype)
         plant0 = _as_tuple_state(q_init, qd_init, cut0)
-        state0 = State(plant0, (plant0.q, plant0.qd) if controller.delay else None)
-        return state0, _initial_acc(dtype, n), extra
+        measured0 = (plant0.q, plant0.qd)
+        if hydraulic:  # the drive at its rest pressures for the first pose, spools closed
+            rest = rest_state(m, q_init).drive
+            drive0 = DriveState(*(tuple(jnp.asarray(x, dtype)[i] for i in range(3)) for x in rest))
+            plant0 = plant0._replace(drive=drive0)
+            measured0 = (*measured0, (drive0.p_head, drive0.p_rod))
+        state0 = State(plant0, measured0 if controller.delay else None)
+        return state0, _initial_acc(dtype, n, drive=hydraulic), extra
 
     carry0 = jax.vmap(start, in_axes=start_axes, axis_size=batch)(*start_args)
     varying = _varying_axes((machine, soil, contact, controller, reference, keys))
@@ -907,10 +928,10 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         summary = jax.vmap(summarize, in_axes=(s_ax, c_ax, 0, 0))(soil, contact, final, acc)
         return summary._replace(reference_outside=extra[1])
 
-    def summarize(s, c, r, fin, a):
-        return _summary(Plant(None, s, c), r.t[0], r.t[1] - r.t[0], n, fin.plant, a)
+    def summarize(m, s, c, r, fin, a):
+        return _summary(Plant(m if hydraulic else None, s, c), r.t[0], r.t[1] - r.t[0], n, fin.plant, a)
 
-    return jax.vmap(summarize, in_axes=(s_ax, c_ax, r_ax, 0, 0))(soil, contact, ref, final, acc)
+    return jax.vmap(summarize, in_axes=(m_ax, s_ax, c_ax, r_ax, 0, 0))(machine, soil, contact, ref, final, acc)
 
 
 def _planned_inputs(machine, soil, contact, controller: Controller, path, t, period, plan_carry, nominal_soil, *,

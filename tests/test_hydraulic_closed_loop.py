@@ -298,3 +298,24 @@ def test_exdyn_dig_hydraulic_in_stiff_clay_stalls_and_says_so(tmp_path):
     assert summary["stalled"] and not summary["diverged"]
     assert summary["stall_joint"] == "arm" and 0.5 < summary["stall_time_s"] < 1.3
     assert "spool at its stop" in summary["stall_limit"]
+
+
+def test_batch_on_the_drive_equals_single_runs(slowed_dig):
+    """simulate_batch(actuator="hydraulic") over three soils gives each one's
+    simulate summary (the batch's layout differs: rounding only)."""
+    from exdyn_jax.simulation import simulate_batch
+
+    s, ref, _ = slowed_dig
+    ref = jax.tree_util.tree_map(lambda x: x[:600], ref)  # 0.6 s: into the soil
+    ks = jnp.asarray(s.soil.k_s) * jnp.array([0.5, 1.0, 2.0])
+    soil_ax = dataclasses.replace(jax.tree_util.tree_map(lambda _: None, s.soil), k_s=0)
+    soils = dataclasses.replace(s.soil, k_s=ks)
+    batch = simulate_batch(s.machine, soils, s.contact, s.controller, ref, in_axes=(None, soil_ax, None, None, None),
+                           actuator="hydraulic")
+    for i in range(3):
+        one = simulate(s.machine, dataclasses.replace(s.soil, k_s=ks[i]), s.contact, s.controller, ref,
+                       actuator="hydraulic", record=False).summary
+        np.testing.assert_allclose(float(batch.mse[i]), float(one.mse), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(batch.drive.peak_p_head[i]), np.asarray(one.drive.peak_p_head), rtol=1e-9)
+        np.testing.assert_allclose(float(batch.drive.pump_energy[i]), float(one.drive.pump_energy), rtol=1e-9)
+        assert bool(batch.stalled[i]) == bool(one.stalled)
