@@ -26,7 +26,7 @@ from exdyn_jax.controller import Controller, control_torque_scalar, nominal_mach
 from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, supply_flows
 from exdyn_jax.inner_loop import default_inner_loop, spool_commands
 from exdyn_jax.integrator import rk4
-from exdyn_jax.plant import Plant, PlantState, configuration, soil_terms
+from exdyn_jax.plant import Plant, PlantState, configuration, end_stop_forces, soil_terms
 from exdyn_jax.sim_options import SimOptions
 
 __all__ = ["DriveSignals", "Signals", "State", "StepInputs", "drive_force_limits", "fusion_barrier", "step"]
@@ -97,7 +97,8 @@ class Signals(NamedTuple):
 
     Attributes:
         q, qd: joint angles and rates; tip: the edge ``(x0, z)``, m;
-        ram_length: m; ram_force: applied (clipped) force, N; ram_force_cmd:
+        ram_length: m; ram_force: the force the ram carries, N: the applied
+        (clipped) force plus, at a stroke end, its cushion's; ram_force_cmd:
         commanded force, N; ram_power: ``F_k * dL_k/dt``, W; f_tip: soil force
         on the edge ``(fx, fz)``, N; saturated: whether each ram is at a force
         limit (on the hydraulic drive: its spool command saturated or a relief
@@ -192,7 +193,9 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
     drive_signals = None
     if drive is None:
         inputs_held = forces
-        applied = forces
+        # what the ram carries: the clipped force and, at a stroke end, its cushion (zero inside the stroke)
+        stop = end_stop_forces(machine, here.lengths, ram_rates)
+        applied = tuple(forces[i] + stop[i] for i in range(3))
         saturated = tuple(forces[i] != cmd[i] for i in range(3))
     else:
         loop = default_inner_loop(machine) if controller.inner is None else controller.inner

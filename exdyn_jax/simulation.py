@@ -216,8 +216,9 @@ class SimResult(NamedTuple):
 
     Attributes (when recorded; ``None`` otherwise):
         t ``(N,)`` s; q, qd, q_des, qd_des ``(N, 3)``; tip, tip_des ``(N, 2)`` m;
-        ram_length ``(N, 3)`` m; ram_force ``(N, 3)`` N (applied, after
-        clipping); ram_force_cmd ``(N, 3)`` N (before clipping); f_tip ``(N, 2)``
+        ram_length ``(N, 3)`` m; ram_force ``(N, 3)`` N (what the ram carries:
+        applied after clipping, plus a cushion's force at a stroke end; on the
+        drive, its pressures' and cushion's); ram_force_cmd ``(N, 3)`` N (before clipping); f_tip ``(N, 2)``
         N (soil force on the edge); fill ``(N,)``; saturated ``(N, 3)`` bool;
         summary: :class:`SimSummary`; cut ``(N,)`` m, the cut length
         ``sum(dx)`` (the soil state; zeros without a soil); on the hydraulic

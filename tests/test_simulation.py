@@ -34,7 +34,7 @@ from exdyn_jax.reference import (
     spline_path,
 )
 from exdyn_jax.plant import Plant, PlantState, end_stop_forces, plant_derivative
-from exdyn_jax.rams import ram_lengths
+from exdyn_jax.rams import ram_lengths, ram_lever_arms
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.simulation import STALL_ERROR, STALL_WINDOW, reference_columns, rollout, simulate
 from exdyn_jax.soil import SoilContact
@@ -280,6 +280,13 @@ def test_cushions_hold_a_ram_past_its_stroke_end(scen, joint, target):
     assert s.stall_time == pytest.approx(ref.t[np.argmax(e > STALL_ERROR)], abs=1e-12)
     assert r.saturated[int(round(s.stall_time * 1e3)), joint]
     _check_stall(r, m)
+    # the recorded force is what the ram carries: the clipped command plus the cushion's force
+    rates = np.asarray(jax.vmap(lambda q, qd: ram_lever_arms(m, q) * qd)(r.q, r.qd))
+    stop = np.stack([np.asarray(x) for x in jax.vmap(lambda L, v: jnp.stack(end_stop_forces(m, L, v)))(
+        jnp.asarray(r.ram_length), jnp.asarray(rates)).T])
+    clipped = np.clip(r.ram_force_cmd, -np.asarray(m.rams.force_pull), np.asarray(m.rams.force_push))
+    np.testing.assert_allclose(r.ram_force, clipped + stop.T, rtol=1e-12, atol=1e-6)
+    assert np.abs(stop[joint, -1]) > 1e3  # the cushion carries load at the end of the run
 
 
 def test_stiff_clay_stalls_the_arm(scen):
