@@ -23,13 +23,14 @@ import jax
 import jax.numpy as jnp
 
 from exdyn_jax.controller import Controller, control_torque_scalar, nominal_machine
+from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, supply_flows
 from exdyn_jax.inner_loop import default_inner_loop, spool_commands
 from exdyn_jax.integrator import rk4
 from exdyn_jax.plant import Plant, PlantState, configuration, end_stop_forces, soil_terms
 from exdyn_jax.sim_options import SimOptions
 
-__all__ = ["DriveSignals", "Signals", "State", "StepInputs", "drive_force_limits", "fusion_barrier", "step"]
+__all__ = ["DriveSignals", "Signals", "State", "StepInputs", "fusion_barrier", "step"]
 
 
 class State(NamedTuple):
@@ -120,17 +121,6 @@ class Signals(NamedTuple):
     drive: Any = None
 
 
-def drive_force_limits(machine):
-    """The forces the drive can exert, ``(push, pull)`` 3-tuples, N: one chamber at
-    supply, the other at tank pressure, ``p_s A_h - p_t A_r`` and ``p_s A_r - p_t A_h``."""
-    push, pull = [], []
-    for i in range(3):
-        p = ram_parameters(machine, i)
-        push.append(p.supply_pressure * p.area_head - p.tank_pressure * p.area_rod)
-        pull.append(p.supply_pressure * p.area_rod - p.tank_pressure * p.area_head)
-    return tuple(push), tuple(pull)
-
-
 def fusion_barrier(options: SimOptions, k):
     """The run-time ``True`` the fusion barriers branch on (the period index is never
     negative; unbatched under ``vmap``, so the barriers stay conditionals), or ``None``."""
@@ -187,7 +177,7 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
     if drive is None:
         push, pull = machine.rams.force_push, machine.rams.force_pull
     else:
-        push, pull = drive_force_limits(machine)
+        push, pull = ram_force_limits(machine)  # the drive's, not the rams' relief limits
     forces = tuple(jnp.clip(cmd[i], -pull[i], push[i]) for i in range(3))
     ram_rates = tuple(here.levers[i] * qd[i] for i in range(3))
     drive_signals = None

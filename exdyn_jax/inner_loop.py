@@ -53,8 +53,8 @@ __all__ = [
 
 MODES = ("force", "velocity")
 
-#: The force loop's default bandwidth, rad/s: below the spool's own (1 / tau_v =
-#: 100 rad/s) so that the spool lag adds little phase, above the outer loop's
+#: The force loop's default bandwidth, rad/s: below the spool's own (1 / tau_v)
+#: so that the spool lag adds little phase, above the outer loop's
 #: joint bandwidth so that the ram forces follow the outer controller.
 DEFAULT_FORCE_BANDWIDTH = 60.0
 
@@ -154,6 +154,8 @@ def spool_commands(loop: InnerLoop, machine: Machine, *, force_cmd, speed_d, spe
 
     All per-ram arguments are 3-tuples of scalars.
     """
+    if loop.mode == "velocity":  # the fixed spool-to-speed map: the no-load speeds at full spool
+        extend, retract = ram_speed_limits(machine, jnp.zeros(3))
     out = []
     for i in range(3):
         p = ram_parameters(machine, i)
@@ -162,7 +164,6 @@ def spool_commands(loop: InnerLoop, machine: Machine, *, force_cmd, speed_d, spe
             u = (loop.feedforward[i] * flow_feedforward(speed_d[i], p_head[i], p_rod[i], p)
                  + loop.force_gain[i] * (force_cmd[i] - f_meas))
         else:
-            extend, retract = ram_speed_limits(machine, jnp.zeros(3))
             u = jnp.where(speed_cmd[i] >= 0, speed_cmd[i] / extend[i], speed_cmd[i] / retract[i])
         out.append(jnp.clip(u, -1.0, 1.0))
     return tuple(out)

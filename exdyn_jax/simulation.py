@@ -38,6 +38,7 @@ from exdyn_jax._xla.chunked_scan import chunk_rows, scan_in_chunks
 from exdyn_jax._xla.flat_carry import follow, stack_scalars, unstack_scalars
 from exdyn_jax._xla.packing import pack, unpack
 from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
+from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.hydraulic_drive import DriveState
 from exdyn_jax.hydraulics import SUBSTEPS as DRIVE_SUBSTEPS
 from exdyn_jax.hydraulics import rest_state
@@ -47,7 +48,7 @@ from exdyn_jax.machine import Machine
 from exdyn_jax.plant import Plant, PlantState, force_model_machine, stroke_end_engaged
 from exdyn_jax.reference import PathReference, Reference, reference_at, reference_outside
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.closed_loop import Signals, State, StepInputs, drive_force_limits, fusion_barrier, step
+from exdyn_jax.closed_loop import Signals, State, StepInputs, fusion_barrier, step
 
 __all__ = [
     "ACTUATORS",
@@ -331,7 +332,7 @@ def _accumulate(acc, plant: Plant, sig: Signals, inputs: StepInputs, ok, period,
     rams = plant.machine.rams
     forces = sig.ram_force
     e = tuple(inputs.q_d[i] - sig.q[i] for i in range(3))
-    push, pull = (rams.force_push, rams.force_pull) if sig.drive is None else drive_force_limits(plant.machine)
+    push, pull = (rams.force_push, rams.force_pull) if sig.drive is None else ram_force_limits(plant.machine)
     limit = tuple(jnp.where(forces[i] >= 0, push[i], pull[i]) for i in range(3))
     power = sum(jnp.maximum(p, 0.0) for p in sig.ram_power)
     if plant.soil is None:
