@@ -24,9 +24,9 @@ import jax.numpy as jnp
 
 from exdyn_jax.controller import Controller, control_torque_scalar, nominal_machine
 from exdyn_jax.drive_capability import ram_force_limits
-from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, supply_flows
+from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, spool_zero_crossings, supply_flows
 from exdyn_jax.inner_loop import default_inner_loop, spool_commands
-from exdyn_jax.integrator import rk4
+from exdyn_jax.integrator import rk4, step_lengths
 from exdyn_jax.plant import Plant, PlantState, configuration, end_stop_forces, soil_terms
 from exdyn_jax.sim_options import SimOptions
 
@@ -207,12 +207,16 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
 
     h = period / options.substeps
 
-    def sub_step(x, first=None):
-        return rk4(plant, x, inputs_held, h, stages=options.stages, solve=options.solve, barrier=barrier,
+    def sub_step(x, first=None, length=h):
+        return rk4(plant, x, inputs_held, length, stages=options.stages, solve=options.solve, barrier=barrier,
                    barrier_solve=options.fusion_barriers == "full", first=first, packed=packed)
 
     new = state.plant
-    if drive is not None and options.substeps > 1:
+    if drive is not None and options.spool_crossings:
+        # steps end where a spool reverses: a loop over their lengths, one copy of the plant in the program
+        lengths = step_lengths(period, options.substeps, spool_zero_crossings(machine, drive.spool, inputs_held, period))
+        new, _ = jax.lax.scan(lambda x, length: (sub_step(x, length=length), None), new, lengths)
+    elif drive is not None and options.substeps > 1:
         # the drive needs several sub-steps a period: a loop keeps one copy of the plant in the program
         new, _ = jax.lax.scan(lambda x, _: (sub_step(x), None), new, None, length=options.substeps)
     else:

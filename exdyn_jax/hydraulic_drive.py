@@ -48,6 +48,7 @@ __all__ = [
     "relief_flow",
     "sharing_factor",
     "spool_rate",
+    "spool_zero_crossings",
     "supply_demand",
     "supply_flows",
     "supply_share",
@@ -288,6 +289,33 @@ def pressure_rates(length, rate, p_head, p_rod, spool, p: RamParameters, share=N
 def spool_rate(spool, command, p: RamParameters):
     """``du/dt = (clip(u_cmd, -1, 1) - u) / tau_v``, 1/s."""
     return (jnp.clip(command, -1.0, 1.0) - spool) / p.spool_time_constant
+
+
+def spool_zero_crossings(machine: Machine, spool, commands, period):
+    """When each spool passes through zero within a period of held commands, s (3-tuple).
+
+    With the command ``u_c = clip(u_cmd, -1, 1)`` held, the spool follows
+    ``u(t) = u_c + (u_0 - u_c) exp(-t / tau_v)`` and crosses zero at
+    ``t* = tau_v ln((u_c - u_0) / u_c)`` where ``u_0`` and ``u_c`` have opposite
+    signs; ``period`` where it does not cross within the period. There the
+    valve's flows have a kink (``u+ = max(u, 0)``): an integrator step that
+    straddles it loses RK4's order, one that ends on it does not.
+
+    Args:
+        machine: the machine (``hydraulics.spool_time_constant``).
+        spool, commands: the spool positions and commands at the period's
+            start (3-tuples, dimensionless).
+        period: the period's length, s.
+    """
+    out = []
+    for i in range(3):
+        tau = jnp.asarray(machine.hydraulics.spool_time_constant)[..., i]
+        c = jnp.clip(commands[i], -1.0, 1.0)
+        u0 = spool[i]
+        crosses = u0 * c < 0.0
+        ratio = jnp.where(crosses, (c - u0) / jnp.where(crosses, c, 1.0), 1.0)
+        out.append(jnp.minimum(jnp.where(crosses, tau * jnp.log(ratio), period), period))
+    return tuple(out)
 
 
 def _ram(x, i):

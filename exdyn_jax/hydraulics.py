@@ -54,12 +54,13 @@ from exdyn_jax.hydraulic_drive import (
     relief_flow,
     sharing_factor,
     spool_rate,
+    spool_zero_crossings,
     supply_demand,
     supply_flows,
     supply_share,
     valve_flows,
 )
-from exdyn_jax.integrator import rk4
+from exdyn_jax.integrator import rk4, step_lengths
 from exdyn_jax.machine import Hydraulics, Machine, koivo1996_hydraulics
 from exdyn_jax.plant import Plant, PlantState
 from exdyn_jax.rams import ram_lever_arms
@@ -93,16 +94,18 @@ __all__ = [
     "rest_state",
     "sharing_factor",
     "spool_rate",
+    "spool_zero_crossings",
     "supply_demand",
     "supply_flows",
     "supply_share",
     "valve_flows",
 ]
 
-#: RK4 steps per sample of :func:`hydraulic_rollout` by default, for samples of
-#: 1 ms: explicit RK4 needs steps well inside its stability limit to meet the
-#: reference configuration's accuracy (``docs/hydraulics.md``, "Integration").
-SUBSTEPS = 4
+#: RK4 steps per 1 ms sample or control period on the drive by default (62.5 us,
+#: and a step end at each spool reversal, ``SimOptions.spool_crossings``): the
+#: step at which the paper's dig on the drive is converged, a stalled bucket's
+#: soil mode included (``docs/hydraulics.md``, "Integration").
+SUBSTEPS = 16
 
 
 class HydraulicTrajectory(NamedTuple):
@@ -186,11 +189,13 @@ def hydraulic_rollout(machine: Machine, s0: PlantState, u_cmd, dt, soil=None, co
             each held for one ``dt`` (zero-order hold).
         dt: sample period, s; each takes ``options.substeps`` RK4 steps
             (default :data:`SUBSTEPS`, chosen for ``dt = 1 ms``: keep
-            ``dt / substeps`` at 0.25 ms or less).
+            ``dt / substeps`` at 62.5 us or less), and with
+            ``options.spool_crossings`` (the default) one more for each spool
+            that reverses within the sample.
         soil, contact: a soil and its :class:`~exdyn_jax.soil.SoilContact`
             (both or neither; neither = free air), as for ``rollout``.
-        options: static layout; ``substeps``, ``stages``, ``solve``,
-            ``checkpoint`` and ``fusion_barriers`` apply.
+        options: static layout; ``substeps``, ``spool_crossings``, ``stages``,
+            ``solve``, ``checkpoint`` and ``fusion_barriers`` apply.
 
     Returns:
         :class:`HydraulicTrajectory` with ``N + 1`` rows.
@@ -213,14 +218,17 @@ def hydraulic_rollout(machine: Machine, s0: PlantState, u_cmd, dt, soil=None, co
         command, index = xs
         barrier = fusion_barrier(options, index)
 
-        def sub_step(state, _):
-            return rk4(plant, state, _three(command), h, stages=options.stages, solve=options.solve,
+        def sub_step(state, length):
+            return rk4(plant, state, _three(command), length, stages=options.stages, solve=options.solve,
                        barrier=barrier, barrier_solve=options.fusion_barriers == "full"), None
 
-        if substeps == 1:
-            new, _ = sub_step(state, None)
+        if options.spool_crossings:  # steps also end where a spool reverses (SimOptions.spool_crossings)
+            lengths = step_lengths(dt, substeps, spool_zero_crossings(machine, state.drive.spool, _three(command), dt))
+            new, _ = jax.lax.scan(sub_step, state, lengths)
+        elif substeps == 1:
+            new, _ = sub_step(state, h)
         else:  # a loop, not unrolled: one copy of the plant in the compiled program
-            new, _ = jax.lax.scan(sub_step, state, None, length=substeps)
+            new, _ = jax.lax.scan(lambda x, _: sub_step(x, h), state, None, length=substeps)
         return new, new
 
     if options.checkpoint:

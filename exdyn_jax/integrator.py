@@ -20,7 +20,7 @@ from exdyn_jax._xla.flat_carry import stack_scalars, unstack_scalars
 from exdyn_jax._xla.packing import unpack
 from exdyn_jax.plant import Plant, PlantState, plant_derivative
 
-__all__ = ["rk4"]
+__all__ = ["rk4", "step_lengths"]
 
 _OFFSETS = (0.5, 0.5, 1.0, 0.0)  # where the next stage is, in steps
 _WEIGHTS = (1.0, 2.0, 2.0, 1.0)  # in sixths of a step
@@ -104,3 +104,15 @@ def _rk4_written_out(plant, state, ram_forces, dt, dtype, *, solve, barrier, bar
             trial = jax.tree_util.tree_map(lambda x, d, c=offsets[i]: x + c * d, state, k)
         total = jax.tree_util.tree_map(lambda x, d, c=weights[i]: x + c * d, total, k)
     return total
+
+
+def step_lengths(period, substeps: int, breaks):
+    """The lengths (s) of ``substeps + len(breaks)`` steps that cover ``period``:
+    the uniform grid of ``substeps`` steps with the times ``breaks`` (each in
+    ``0 .. period``) added as step ends. A break on a grid point, or at the
+    period's end, gives a step of zero length, which leaves the state as it is.
+    ``(substeps + len(breaks),)``, in the dtype of the breaks."""
+    dtype = jnp.result_type(*breaks)
+    grid = [jnp.asarray(period * k / substeps, dtype) + 0.0 * breaks[0] for k in range(substeps + 1)]
+    points = jnp.sort(jnp.stack(grid + [jnp.clip(b, 0.0, period) for b in breaks]))
+    return points[1:] - points[:-1]

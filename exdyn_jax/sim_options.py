@@ -32,6 +32,11 @@ class SimOptions:
 
     Attributes:
         substeps: RK4 steps per control period (or per sample of a rollout).
+        spool_crossings: on the hydraulic drive, end a step wherever a spool
+            passes through zero within the period (at most three more steps a
+            period, :func:`exdyn_jax.hydraulic_drive.spool_zero_crossings`):
+            the valve flows' kink there otherwise costs RK4 its order
+            (``docs/hydraulics.md``, "Integration"). No effect without a drive.
         stages: ``"scan"``: the four RK4 stages are a ``lax.scan`` over their
             coefficients, so the plant's right-hand side is compiled once
             (about four times less compile time, the same run time for one
@@ -61,6 +66,7 @@ class SimOptions:
     """
 
     substeps: int = 1
+    spool_crossings: bool = True
     stages: str = "scan"
     constants: str = "packed"
     solve: str = "adjugate"
@@ -79,6 +85,8 @@ class SimOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"SimOptions.{name} must be a positive integer; got {value!r}")
+        if not isinstance(self.spool_crossings, bool):
+            raise ValueError(f"SimOptions.spool_crossings must be True or False; got {self.spool_crossings!r}")
         if self.chunk is not None and (isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1):
             raise ValueError(f"SimOptions.chunk must be None or a positive integer; got {self.chunk!r}")
         if self.constants == "packed" and self.fusion_barriers != "off":

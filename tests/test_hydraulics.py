@@ -27,7 +27,9 @@ from exdyn_jax.hydraulics import (  # noqa: E402
     ram_parameters,
     ramp,
     rest_state,
+    spool_zero_crossings,
 )
+from exdyn_jax.integrator import step_lengths  # noqa: E402
 from exdyn_jax.plant import Plant, PlantState, plant_derivative  # noqa: E402
 from exdyn_jax.rams import ram_lengths, ram_lever_arms  # noqa: E402
 
@@ -115,6 +117,60 @@ def test_ramp_is_exactly_zero_below_and_once_differentiable():
         s_lo, s_hi = grad(jnp.array([at - eps, at + eps]))
         assert abs(float(s_hi - s_lo)) < 1e-5
     np.testing.assert_allclose(grad(jnp.array([0.5 * d, 3 * d])), [0.5, 1.0], rtol=1e-14)
+
+
+def test_spool_zero_crossings_are_where_the_spool_passes_zero(machine):
+    """The held command's first-order spool passes zero at ``tau ln((u_c - u_0) / u_c)``."""
+    tau = np.asarray(machine.hydraulics.spool_time_constant)
+    period = 1e-3
+    u0 = (0.02, -0.01, 0.3)
+    cmd = (-0.8, 3.0, 0.5)  # the arm's command is clipped to 1 by the valve; the bucket does not reverse
+    t = [float(x) for x in spool_zero_crossings(machine, u0, cmd, period)]
+    for i in range(2):
+        c = float(np.clip(cmd[i], -1, 1))
+        assert 0.0 < t[i] < period
+        assert abs(c + (u0[i] - c) * np.exp(-t[i] / tau[i])) < 1e-15
+    assert t[2] == period
+    far = spool_zero_crossings(machine, (0.5, 0.0, -0.2), (-0.5, 0.5, 0.0), period)
+    assert [float(x) for x in far] == [period, period, period]  # too slow to reach zero; already at zero; command zero
+
+
+def test_step_lengths_cover_the_period_and_end_on_the_breaks():
+    h = step_lengths(1e-3, 4, (jnp.asarray(0.1e-3), jnp.asarray(1e-3), jnp.asarray(0.5e-3)))
+    h = np.asarray(h)
+    assert h.shape == (7,) and np.all(h >= 0)
+    np.testing.assert_allclose(h.sum(), 1e-3, rtol=1e-15)
+    ends = np.cumsum(h)
+    for b in (0.1e-3, 0.25e-3, 0.5e-3, 0.75e-3):
+        assert np.min(np.abs(ends - b)) < 1e-18
+    assert np.sum(h == 0.0) == 2  # the break on a grid point, the one at the period's end
+
+
+def test_steps_ending_at_spool_reversals_restore_the_order(machine):
+    """Spools reversing every 25-30 ms: steps that straddle the valve's kink at
+    ``u = 0`` lose RK4's order there; ending steps on the crossings (the
+    default) cuts the error in ``q`` against a fine run by far more than a
+    halved step would."""
+    n = 600
+    t = np.arange(n) * DT
+    u = np.zeros((n, 3))
+    u[:, 1] = 0.1 * np.sign(np.sin(2 * np.pi * t / 0.06 + 0.3))
+    u[:, 2] = -0.08 * np.sign(np.sin(2 * np.pi * t / 0.05 + 1.0))
+    s0 = rest_state(machine, Q0)
+
+    def run(substeps, crossings):
+        opts = ex.SimOptions.vmapped(substeps=substeps, spool_crossings=crossings)
+        return jax.device_get(hydraulic_rollout(machine, s0, u, DT, options=opts))
+
+    fine = run(32, True)
+    dq, dp = {}, {}
+    for c in (False, True):
+        r = run(4, c)
+        dq[c] = np.max(np.abs(r.q - fine.q))
+        dp[c] = max(np.max(np.abs(r.p_head - fine.p_head) / fine.p_head), np.max(np.abs(r.p_rod - fine.p_rod) / fine.p_rod))
+    assert dq[True] < 0.05 * dq[False] and dq[True] < 1e-9
+    assert dp[True] < 0.3 * dp[False] and dp[True] < 1e-5
+    assert np.ptp(fine.spool[:, 1]) > 0.15  # the spools did reverse
 
 
 def test_ram_parameters_match_the_spec(machine):

@@ -397,7 +397,7 @@ def _link_side_rates(machine, state):
 @jax.jit
 def _energy_run(machine, s0, u):
     """The plant with the power terms as quadrature states, in the rollout's RK4
-    (four steps per 1 ms sample, the stages in hydraulic_rollout's order)."""
+    (four uniform steps per 1 ms sample, the stages in hydraulic_rollout's order)."""
     plant, h = Plant(machine), DT / 4
     x0 = (_scalars(s0), jnp.zeros(len(_QUADRATURES)))
 
@@ -481,7 +481,9 @@ def test_energy_balance(balances, case):
     np.testing.assert_allclose(e["work"], e["mechanical"], rtol=1e-6, atol=1e-6 * e["pump"])
     np.testing.assert_allclose(e["stored"], e["compression"], rtol=1e-6, atol=1e-6 * e["pump"])
     # the quadrature ran along the rollout's own trajectory
-    np.testing.assert_allclose(q, hydraulic_rollout(m, rest_state(m, q0), u, DT).q[1:], rtol=0, atol=1e-12)
+    same_steps = ex.SimOptions.vmapped(substeps=4, spool_crossings=False)
+    np.testing.assert_allclose(q, hydraulic_rollout(m, rest_state(m, q0), u, DT, options=same_steps).q[1:],
+                               rtol=0, atol=1e-12)
     # and the balance is not carried by one term: every loss the run should have is there
     assert e["pump"] > 5e4 and e["meter_in"] > 0.2 * e["pump"] and e["meter_out"] > 1e3 and e["tank"] > 1e3
     assert abs(e["work"]) > 100.0 and e["friction"] > 100.0 and e["stored"] > 1e3 and e["makeup"] > 1.0

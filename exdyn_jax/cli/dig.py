@@ -51,7 +51,7 @@ MAX_CONTROL_PERIODS = 1e7
 MAX_RK4_STEPS = 1e9
 
 #: the longest RK4 step the hydraulic drive takes by default, s
-DRIVE_STEP = 0.25e-3
+DRIVE_STEP = 1e-3 / 16
 
 _mass_offset = number_type("greater than -1", lambda v: v > -1)
 _seed = number_type("a non-negative integer", lambda v: v >= 0, int)
@@ -134,7 +134,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                       help="RK4 step, s; must divide the control period (default: one step per period)")
     step.add_argument("--substeps", type=positive_int, default=None, metavar="N",
                       help="RK4 steps per control period (default: 1; with --actuator hydraulic steps of "
-                           "0.25 ms or less, 4 at 1 kHz)")
+                           "62.5 us or less, 16 at 1 kHz, plus a step end at each spool reversal)")
     g.add_argument("--float32", action="store_true", help="simulate in float32 (default: float64)")
     g = dig.add_argument_group("output")
     g.add_argument("--out", default="runs/dig", metavar="DIR",
@@ -241,7 +241,7 @@ def _prepare(args):
                              f"into a whole number of steps (got {ratio:g})")
     elif args.substeps is not None:
         substeps = args.substeps
-    else:  # the drive's pressures need steps of 0.25 ms or less (docs/hydraulics.md, "Integration")
+    else:  # the drive needs steps of 62.5 us or less (docs/hydraulics.md, "Integration")
         substeps = max(1, math.ceil(period / DRIVE_STEP * (1 - 1e-9))) if hydraulic else 1
     dt = period / substeps
     if args.record:
@@ -416,7 +416,8 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
            + (f" ({opts['inner_bandwidth_rad_s']:g} rad/s)" if opts['inner_loop'] == 'force' else "")
            + (f", plan slowed {opts['time_scale']:g}x" if opts.get('time_scale') else "")]
           if opts.get("actuator") == "hydraulic" else []),
-        f"           {s.rate:g} Hz control, RK4 {1e3 * run.dt:g} ms ({run.substeps} per period), "
+        f"           {s.rate:g} Hz control, RK4 {1e3 * run.dt:g} ms ({run.substeps} per period"
+        f"{', steps ending at spool reversals' if opts.get('actuator') == 'hydraulic' else ''}), "
         f"{opts['duration_s']:.3f} s simulated, {'float32' if opts['float32'] else 'float64'}",
         "",
     ]
