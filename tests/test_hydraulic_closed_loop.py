@@ -319,3 +319,36 @@ def test_batch_on_the_drive_equals_single_runs(slowed_dig):
         np.testing.assert_allclose(np.asarray(batch.drive.peak_p_head[i]), np.asarray(one.drive.peak_p_head), rtol=1e-9)
         np.testing.assert_allclose(float(batch.drive.pump_energy[i]), float(one.drive.pump_energy), rtol=1e-9)
         assert bool(batch.stalled[i]) == bool(one.stalled)
+
+
+@pytest.mark.slow
+def test_force_model_is_the_limit_of_a_stiff_fast_drive(slowed_dig):
+    """Scaling the drive by ``k`` (bulk modulus and valve flows times ``k``, spool
+    time constant and force-loop period over ``k``) moves the hydraulic dig onto
+    the force model's: over the slowed dig's first 2 s (free air, then into the
+    soil, no ram at a relief or a spool stop) the joint angles' largest
+    difference falls with every doubling of ``k``, below 6e-4 rad at ``k = 4``
+    (1.4e-3 at ``k = 1``), and the ram forces agree to 1.5 % of their peak."""
+    from exdyn_jax.sim_options import SimOptions
+
+    s, ref, _ = slowed_dig
+    ref = jax.tree_util.tree_map(lambda a: a[:2000], ref)
+    force = simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator="force")
+    peak = np.max(np.abs(np.asarray(force.ram_force)), axis=0)
+    dq, df = [], []
+    for k in (1, 2, 4):
+        h = s.machine.hydraulics
+        h = dataclasses.replace(h, bulk_modulus=h.bulk_modulus * k, valve_rated_flow=h.valve_rated_flow * k,
+                                spool_time_constant=h.spool_time_constant / k)
+        m = dataclasses.replace(s.machine, hydraulics=h)
+        ctrl = dataclasses.replace(s.controller, inner=default_inner_loop(m, bandwidth=60.0 * k))
+        # one step for all k, short enough for the stiffest (the pressure slopes grow as k^2)
+        r = simulate(m, s.soil, s.contact, ctrl, ref, actuator="hydraulic", options=SimOptions.single(substeps=64))
+        assert float(np.max(r.summary.drive.relief_time)) == 0.0
+        assert float(np.max(r.summary.drive.spool_saturation_time)) == 0.0
+        dq.append(float(np.max(np.abs(np.asarray(r.q - force.q)))))
+        # after the first 0.1 s: the force model applies its first command at once, the drive builds it up
+        df.append(float(np.max(np.abs(np.asarray(r.ram_force - force.ram_force))[100:] / peak)))
+    assert dq[0] > dq[1] > dq[2], dq
+    assert dq[2] < 6e-4 and dq[2] < 0.5 * dq[0], dq
+    assert df[2] < 0.015 and df[2] < 0.6 * df[0], df
