@@ -7,18 +7,20 @@ each ``--time-scale``, prints for both actuators: tracking MSE, the largest
 edge errors, the spools' saturation time, the reliefs' open time, the lowest
 pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
 
-* convergence: the same dig (time scales 1 and 4) with the RK4 step halved
-  (8 sub-steps per 1 ms period against the default 4): the largest change in
-  ``q`` (rad) and the largest relative change in the pressures (relative to
-  the larger of the pressure and 0.1 MPa);
+* convergence: the same dig (time scales 1 and 4, each of ``--gains``) at
+  half the default step (``hydraulics.SUBSTEPS`` sub-steps per 1 ms period,
+  16) against the default, and the default against half of it, with steps
+  ending at the spools' reversals, and the last without them: the largest
+  change in ``q`` (rad) and in the pressures (relative to the larger of the
+  pressure and 0.1 MPa, and to the supply pressure);
 * speed: compile time and the compiled run's median of ``--repeats`` (float64
   and float32) for both actuators, and the ratio;
-* sweep: the unrecorded dig on the force model and on the drive with 1, 2
-  and 4 RK4 sub-steps, and with the stages written out;
+* sweep: the unrecorded dig on the force model and on the drive with 1, 4
+  and 16 RK4 sub-steps, and 16 without the step ends at spool reversals;
 * batch: ``simulate_batch`` over ``--batch`` soils on both actuators, control
   steps per second.
 
-    python benchmarks/hydraulic_dig.py --time-scale 1 2 4 6
+    python benchmarks/hydraulic_dig.py --time-scale 1 2 4 6 --gains slow-second-order paper-acceleration
 
 CPU, the process's default device; compile times include tracing.
 """
@@ -40,6 +42,7 @@ import numpy as np  # noqa: E402
 
 from exdyn_jax.controller import second_order_gains  # noqa: E402
 from exdyn_jax.dig_run import cast_scenario  # noqa: E402
+from exdyn_jax.hydraulics import SUBSTEPS  # noqa: E402
 from exdyn_jax.reference import scale_plan  # noqa: E402
 from exdyn_jax.scenario import drive_feasibility, paper_scenario, plan_reference  # noqa: E402
 from exdyn_jax.sim_options import SimOptions  # noqa: E402
@@ -56,8 +59,8 @@ def scenario_for(gains: str, time_scale: float):
                                plan=scale_plan(s.plan, time_scale))
 
 
-def run(s, ref, actuator, substeps=None, record=True):
-    options = None if substeps is None else SimOptions.single(substeps=substeps)
+def run(s, ref, actuator, substeps=None, record=True, crossings=True):
+    options = None if substeps is None else SimOptions.single(substeps=substeps, spool_crossings=crossings)
     return jax.block_until_ready(simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator=actuator,
                                           options=options, record=record))
 
@@ -85,14 +88,23 @@ def table(gains: str, scales):
 
 
 def convergence(gains: str, ts: float):
+    """The default step against half of it, and RK4 without step ends at the spools' reversals."""
     s = scenario_for(gains, ts)
     ref = plan_reference(s)
-    a, b = run(s, ref, "hydraulic", 4), run(s, ref, "hydraulic", 8)
-    dq = float(jnp.max(jnp.abs(a.q - b.q)))
-    dp = max(float(jnp.max(jnp.abs(x - y) / jnp.maximum(jnp.abs(y), 1e5))) for x, y in ((a.p_head, b.p_head),
-                                                                                         (a.p_rod, b.p_rod)))
-    print(f"step halved (4 -> 8 sub-steps per 1 ms), {gains}, time scale {ts:g}: max |dq| {dq:.2e} rad, "
-          f"max relative dp {dp:.2e}")
+    runs = {(n, c): run(s, ref, "hydraulic", n, crossings=c)
+            for n, c in ((SUBSTEPS // 2, True), (SUBSTEPS, True), (2 * SUBSTEPS, True), (SUBSTEPS, False),
+                         (2 * SUBSTEPS, False))}
+    ps = float(s.machine.hydraulics.supply_pressure)
+    for (n, c), (m, c2) in ((((SUBSTEPS // 2, True)), (SUBSTEPS, True)), ((SUBSTEPS, True), (2 * SUBSTEPS, True)),
+                            ((SUBSTEPS, False), (2 * SUBSTEPS, False))):
+        a, b = runs[(n, c)], runs[(m, c2)]
+        dq = float(jnp.max(jnp.abs(a.q - b.q)))
+        pairs = ((a.p_head, b.p_head), (a.p_rod, b.p_rod))
+        dp = max(float(jnp.max(jnp.abs(x - y) / jnp.maximum(jnp.abs(y), 1e5))) for x, y in pairs)
+        dps = max(float(jnp.max(jnp.abs(x - y))) for x, y in pairs) / ps
+        print(f"{gains}, time scale {ts:g}, {n} -> {m} sub-steps per 1 ms, step ends at spool reversals "
+              f"{'on' if c else 'off'}: max |dq| {dq:.2e} rad, max |dp| / max(|p|, 0.1 MPa) {dp:.2e}, "
+              f"max |dp| / p_s {dps:.2e}")
 
 
 def timed(fn, args, repeats: int):
@@ -126,13 +138,14 @@ def speed(gains: str, repeats: int):
 
 
 def sweep(gains: str, repeats: int):
-    """The unrecorded 5 s dig: the force model, and the drive with 1, 2 and 4 sub-steps
-    and with the RK4 stages written out (float64)."""
+    """The unrecorded 5 s dig: the force model, and the drive with 1, 4 and 16
+    sub-steps (and step ends at the spools' reversals), and 16 without them (float64)."""
     s = scenario_for(gains, 1.0)
     ref = plan_reference(s)
     variants = [("force", "force", SimOptions.single())]
-    variants += [(f"hydraulic, {n} sub-steps", "hydraulic", SimOptions.single(substeps=n)) for n in (1, 2, 4)]
-    variants.append(("hydraulic, 4, stages written out", "hydraulic", SimOptions.single(substeps=4, stages="unrolled")))
+    variants += [(f"hydraulic, {n} sub-steps", "hydraulic", SimOptions.single(substeps=n)) for n in (1, 4, 16)]
+    variants.append(("hydraulic, 16, no reversal step ends", "hydraulic",
+                     SimOptions.single(substeps=16, spool_crossings=False)))
     print(f"sweep, the 5 s dig unrecorded, float64, {gains}; median of {repeats} compiled runs")
     for name, act, opt in variants:
         fn = jax.jit(lambda s, ref, act=act, opt=opt: simulate(s.machine, s.soil, s.contact, s.controller, ref,
@@ -162,7 +175,8 @@ def batch_rate(gains: str, repeats: int, size: int):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--gains", default="slow-second-order", help="slow-second-order or a named gain set")
+    ap.add_argument("--gains", nargs="+", default=["slow-second-order"],
+                    help="slow-second-order or named gain sets (the convergence part runs each; the rest the first)")
     ap.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 4.0, 6.0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pump", choices=("shared", "ideal"), default="shared",
@@ -173,17 +187,19 @@ def main():
     PUMP["shared"] = args.pump == "shared"
     print(f"device {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, jax {jax.__version__}, "
           f"pump {args.pump}")
+    gains = args.gains[0]
     if "table" not in args.skip:
-        table(args.gains, args.time_scale)
+        table(gains, args.time_scale)
     if "convergence" not in args.skip:
-        for ts in (1.0, 4.0):
-            convergence(args.gains, ts)
+        for g in args.gains:
+            for ts in (1.0, 4.0):
+                convergence(g, ts)
     if "speed" not in args.skip:
-        speed(args.gains, args.repeats)
+        speed(gains, args.repeats)
     if "sweep" not in args.skip:
-        sweep(args.gains, args.repeats)
+        sweep(gains, args.repeats)
     if "batch" not in args.skip:
-        batch_rate(args.gains, args.repeats, args.batch)
+        batch_rate(gains, args.repeats, args.batch)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ times, from rest at ``Q0``; the reliefs and make-up valves open in it) and print
 
 * accuracy: for each number of RK4 sub-steps per 1 ms sample, the largest
   difference in ``q`` (rad) and the largest relative difference in the
-  pressures against the same run at 64 sub-steps, and against halving the step;
+  pressures against the same run at 64 sub-steps, and against halving the
+  step, with steps ending at the spools' reversals (the default) and without;
 * stability: for RK4 steps around the predicted limit (one sub-step per
   sample, the samples' length varied, the same command history in time),
   whether the run stays bounded (pressures within -10 .. 100 MPa, a
@@ -45,9 +46,9 @@ def spool_steps(dt: float, duration: float = 2.0, scale: float = 1.0) -> np.ndar
     return u
 
 
-def run(machine, dt, substeps, scale=1.0):
+def run(machine, dt, substeps, scale=1.0, crossings=True):
     s0 = rest_state(machine, Q0)
-    opts = ex.SimOptions.vmapped(substeps=substeps)
+    opts = ex.SimOptions.vmapped(substeps=substeps, spool_crossings=crossings)
     return jax.device_get(hydraulic_rollout(machine, s0, spool_steps(dt, scale=scale), dt, options=opts))
 
 
@@ -83,15 +84,18 @@ def main():
     print(f"pressures in the run: {min(ref.p_head.min(), ref.p_rod.min()) / 1e6:.3f} .. "
           f"{max(ref.p_head.max(), ref.p_rod.max()) / 1e6:.2f} MPa")
     print("accuracy at dt = 1 ms: substeps, step ms, max |dq| rad and max |dp|/p against 64 sub-steps; "
-          "against twice the sub-steps")
+          "against twice the sub-steps; against 64 without step ends at the spools' reversals")
     runs = {n: run(m, dt, n) for n in (1, 2, 4, 8, 16, 32)}
+    plain = {n: run(m, dt, n, crossings=False) for n in (1, 2, 4, 8, 16)}
+    ref_plain = run(m, dt, 64, crossings=False)
     for n in (1, 2, 4, 8, 16):
         dq, dp = differences(runs[n], ref)
         hq, hp = differences(runs[n], runs[2 * n])
-        print(f"  {n:3d}  {dt / n * 1e3:.4f}  {dq:.2e}  {dp:.2e}   {hq:.2e}  {hp:.2e}")
+        pq, pp = differences(plain[n], ref_plain)
+        print(f"  {n:3d}  {dt / n * 1e3:.4f}  {dq:.2e}  {dp:.2e}   {hq:.2e}  {hp:.2e}   {pq:.2e}  {pp:.2e}")
     print("accuracy with steps of +-1.0 (full spool): substeps, max |dq|, max |dp|/p against 64 sub-steps")
     full = run(m, dt, 64, scale=1.0 / 0.6)
-    for n in (1, 2, 4, 8):
+    for n in (1, 2, 4, 8, 16):
         dq, dp = differences(run(m, dt, n, scale=1.0 / 0.6), full)
         print(f"  {n:3d}  {dq:.2e}  {dp:.2e}")
     lam = stiffest_eigenvalue(m, ref, spool_steps(dt))
@@ -101,7 +105,7 @@ def main():
           f"over 1.0e3 1/s during {np.sum(lam > 1e3) * dt * 1e3:.0f} ms of the 2 s")
     print("stability: one RK4 step per sample of h ms: bounded?, max |dq| rad against the converged run")
     for h in (0.5, 1.0, 1.04, 1.1, 1.2, 1.5, 2.0, 3.0):
-        r = run(m, h * 1e-3, 1)
+        r = run(m, h * 1e-3, 1, crossings=False)
         p = np.concatenate([r.p_head, r.p_rod])
         ok = bool(np.all(np.isfinite(p)) and p.min() > -10e6 and p.max() < 100e6 and np.all(np.isfinite(r.q)))
         t_ref = np.arange(ref.q.shape[0]) * dt
