@@ -14,7 +14,8 @@ pressure and the plan's feasibility; then, for the hydraulic 5 s dig,
   change in ``q`` (rad) and in the pressures (relative to the larger of the
   pressure and 0.1 MPa, and to the supply pressure);
 * speed: compile time and the compiled run's median of ``--repeats`` (float64
-  and float32) for both actuators, and the ratio;
+  and float32) for both actuators, and the ratio; the same for the gradient of
+  the dig's tracking MSE with respect to the gains ``kp`` (float64);
 * sweep: the unrecorded dig on the force model and on the drive with 1, 4
   and 16 RK4 sub-steps, and 16 without the step ends at spool reversals;
 * batch: ``simulate_batch`` over ``--batch`` soils on both actuators, control
@@ -135,6 +136,20 @@ def speed(gains: str, repeats: int):
             print(f"  {np.dtype(dtype).name:8s} {act:9s} compile {t_compile:6.2f} s  run {1e3 * times[act]:8.1f} ms  "
                   f"{steps / times[act] / 1e3:8.1f} k control steps/s")
         print(f"  {np.dtype(dtype).name:8s} hydraulic / force run time: {times['hydraulic'] / times['force']:.2f}")
+    print(f"gradient of the 5 s dig's tracking MSE with respect to the gains kp (3,), float64, unrecorded; "
+          f"median of {repeats}")
+    ref = plan_reference(base)
+    times = {}
+    for act in ("force", "hydraulic"):
+        def loss(kp, s, ref, act=act):
+            c = dataclasses.replace(s.controller, gains=dataclasses.replace(s.controller.gains, kp=kp))
+            return simulate(s.machine, s.soil, s.contact, c, ref, actuator=act, record=False).summary.mse
+
+        fn = jax.jit(jax.grad(loss))
+        kp = jnp.asarray(base.controller.gains.kp, jnp.float64)
+        t_compile, times[act] = timed(fn, (kp, base, ref), repeats)
+        print(f"  float64  {act:9s} compile {t_compile:6.2f} s  run {1e3 * times[act]:8.1f} ms")
+    print(f"  float64  hydraulic / force gradient time: {times['hydraulic'] / times['force']:.2f}")
 
 
 def sweep(gains: str, repeats: int):
