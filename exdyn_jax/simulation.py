@@ -769,9 +769,7 @@ def simulate_batch(
         key: ``None`` (no sensor noise) or one PRNG key; sample ``i`` draws its
             noise with ``jax.random.split(key, B)[i]``.
         stall_error, stall_window: as for :func:`simulate` (shared by every sample).
-        actuator: ``"force"`` or ``"hydraulic"``, as for :func:`simulate`
-            (the drive with a sampled :class:`~exdyn_jax.reference.Reference`
-            only).
+        actuator: ``"force"`` or ``"hydraulic"``, as for :func:`simulate`.
         options: the static layout (default :meth:`SimOptions.batch`, on the
             drive with :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps). Its
             fusion barriers cost a few microseconds each per control step,
@@ -799,8 +797,6 @@ def simulate_batch(
     hydraulic = actuator == "hydraulic"
     if hydraulic and machine.hydraulics is None:
         raise ValueError("simulate_batch: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
-    if hydraulic and isinstance(reference, PathReference):
-        raise ValueError("simulate_batch: the hydraulic drive runs on a sampled Reference, not a PathReference")
     if options is None:
         options = SimOptions.batch(substeps=DRIVE_SUBSTEPS) if hydraulic else SimOptions.batch()
     args = (machine, soil, contact, controller, reference)
@@ -840,8 +836,9 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
         path_ax = r_ax.path
         period = ref.t[1] - ref.t[0]
         noise = None
-        if noisy:  # (N, 6, B): the sensor noise of q and qd, as a sampled reference's columns hold it
-            noise = jax.vmap(lambda k_, c: _noise_columns(k_, c, n, dtype), in_axes=(0, k_ax), out_axes=2)(keys, controller)
+        if noisy:  # (N, 6, B): the sensor noise of q and qd (and on the drive (N, 12, B) with the pressures')
+            noise = jax.vmap(lambda k_, c: _noise_columns(k_, c, n, dtype, hydraulic), in_axes=(0, k_ax),
+                             out_axes=2)(keys, controller)
         xs = (jnp.arange(n, dtype=jnp.int32), ref.t, noise)
         sample_args, sample_axes = (ref.path,), (path_ax,)
         row_axes = (None, 1 if noisy else None)
@@ -858,6 +855,8 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
                                       barrier=fusion_barrier(options, step_index))
             if noisy:
                 x = x._replace(noise_q=_three(noise_row, 0), noise_qd=_three(noise_row, 3))
+                if hydraulic:
+                    x = x._replace(noise_p=(_three(noise_row, 6), _three(noise_row, 9)))
             return x._replace(k=step_index), plan
     else:
         ref_batched = _batched(r_ax)
@@ -924,10 +923,10 @@ def _simulate_batch(machine, soil, contact, controller, reference, nominal_soil,
     (final, acc, extra), _ = jax.lax.scan(body, carry0, xs, unroll=options.unroll)
 
     if planned:
-        def summarize(s, c, fin, a):
-            return _summary(Plant(None, s, c), ref.t[0], ref.t[1] - ref.t[0], n, fin.plant, a)
+        def summarize(m, s, c, fin, a):
+            return _summary(Plant(m if hydraulic else None, s, c), ref.t[0], ref.t[1] - ref.t[0], n, fin.plant, a)
 
-        summary = jax.vmap(summarize, in_axes=(s_ax, c_ax, 0, 0))(soil, contact, final, acc)
+        summary = jax.vmap(summarize, in_axes=(m_ax, s_ax, c_ax, 0, 0))(machine, soil, contact, final, acc)
         return summary._replace(reference_outside=extra[1])
 
     def summarize(m, s, c, r, fin, a):

@@ -352,3 +352,40 @@ def test_force_model_is_the_limit_of_a_stiff_fast_drive(slowed_dig):
     assert dq[0] > dq[1] > dq[2], dq
     assert dq[2] < 6e-4 and dq[2] < 0.5 * dq[0], dq
     assert df[2] < 0.015 and df[2] < 0.6 * df[0], df
+
+
+@pytest.mark.slow
+def test_planned_paths_on_the_drive_match_the_sampled_ones(slowed_dig):
+    """simulate_batch on the drive with per-sample dig plans given as paths
+    (each instant evaluated inside the time loop, as the Monte-Carlo engine does
+    for sampled cut depths) against the same plans sampled beforehand, with
+    sensor noise on the joints and the pressures: equal to rounding, which the
+    closed loop carries to about 1e-9."""
+    from exdyn_jax.pytree import replace
+    from exdyn_jax.reference import PathReference, PiecewisePath, dig_path, path_reference, sample_reference
+    from exdyn_jax.simulation import simulate_batch
+
+    s, _, _ = slowed_dig
+    m, duration = s.machine, 0.8
+    depths = np.array([0.4, 0.55])
+    paths = [dig_path(replace(s.plan, cut_depth=np.float64(d))) for d in depths]
+    sampled = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[sample_reference(m, p, s.rate, duration, check=False)
+                                                                 for p in paths])
+    grid = path_reference(paths[0], s.rate, duration)
+    planned = PathReference(t=grid.t, path=PiecewisePath(breaks=paths[0].breaks, coeffs=jnp.stack([p.coeffs for p in paths])))
+    soils = dataclasses.replace(s.soil, h=jnp.asarray(depths))
+    soil_ax = dataclasses.replace(jax.tree_util.tree_map(lambda _: None, s.soil), h=0)
+    ctrl = dataclasses.replace(s.controller, noise_q=np.full(3, 1e-5), noise_qd=np.full(3, 1e-4), noise_p=np.full(3, 0.05e6))
+    key = jax.random.key(7)
+
+    def run(ref, ref_ax):
+        return jax.device_get(simulate_batch(m, soils, s.contact, ctrl, ref, in_axes=(None, soil_ax, None, None, ref_ax),
+                                             nominal_soil=s.soil, key=key, actuator="hydraulic"))
+
+    want = run(sampled, 0)
+    got = run(planned, PathReference(t=None, path=PiecewisePath(breaks=None, coeffs=0)))
+    np.testing.assert_allclose(got.mse, want.mse, rtol=1e-7)
+    np.testing.assert_allclose(got.drive.peak_p_head, want.drive.peak_p_head, rtol=1e-7)
+    np.testing.assert_allclose(got.drive.pump_energy, want.drive.pump_energy, rtol=1e-7)
+    np.testing.assert_array_equal(got.reference_outside, [False, False])
+    assert np.all(got.drive.peak_p_head[:, 0] > 5e6) and got.mse[0] != got.mse[1]  # the boom works; the plans differ
