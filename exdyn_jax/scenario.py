@@ -159,7 +159,8 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
 
     def go():
         out = simulate(s.machine, s.soil, s.contact, s.controller, ref, nominal_soil=s.controller_soil, key=key,
-                       options=SimOptions(substeps=s.substeps), record=record, actuator=s.actuator)
+                       options=SimOptions(substeps=s.substeps, solve="cholesky" if s.actuator == "hydraulic" else "adjugate"),
+                       record=record, actuator=s.actuator)
         return jax.block_until_ready(out)
 
     t0 = time.perf_counter()

@@ -539,7 +539,7 @@ def simulate(
             RK4 ``substeps`` per control period, ``checkpoint`` for gradients of
             long runs; :meth:`SimOptions.single` for one trajectory (the
             default; on the hydraulic drive with
-            :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps),
+            :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps and the Cholesky solve),
             :meth:`SimOptions.vmapped` under ``jax.vmap``.
 
     Returns:
@@ -551,7 +551,8 @@ def simulate(
     if hydraulic and machine.hydraulics is None:
         raise ValueError("simulate: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
     if options is None:
-        options = SimOptions.single(substeps=DRIVE_SUBSTEPS) if hydraulic else SimOptions.single()
+        # on the drive the Cholesky solve runs a quarter faster than the adjugate (benchmarks.md)
+        options = SimOptions.single(substeps=DRIVE_SUBSTEPS, solve="cholesky") if hydraulic else SimOptions.single()
     ref = reference
     dtype = jnp.result_type(ref.q)
     if not hydraulic:

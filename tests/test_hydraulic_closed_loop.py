@@ -209,7 +209,7 @@ def test_default_substeps_are_the_drive_s(slowed_dig):
     from exdyn_jax.sim_options import SimOptions
 
     again = simulate(s.machine, s.soil, s.contact, s.controller, ref, actuator="hydraulic",
-                     options=SimOptions.single(substeps=SUBSTEPS), record=False)
+                     options=SimOptions.single(substeps=SUBSTEPS, solve="cholesky"), record=False)
     assert float(again.summary.mse) == float(r.summary.mse)
 
 
