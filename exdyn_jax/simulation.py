@@ -772,7 +772,7 @@ def simulate_batch(
         stall_error, stall_window: as for :func:`simulate` (shared by every sample).
         actuator: ``"force"`` or ``"hydraulic"``, as for :func:`simulate`.
         options: the static layout (default :meth:`SimOptions.batch`, on the
-            drive with :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps). Its
+            drive with :data:`exdyn_jax.hydraulics.SUBSTEPS` sub-steps and scanned stages). Its
             fusion barriers cost a few microseconds each per control step,
             whatever the batch size, and save far more from a few hundred
             samples up; ``options.replace(fusion_barriers="off")`` for a
@@ -799,7 +799,8 @@ def simulate_batch(
     if hydraulic and machine.hydraulics is None:
         raise ValueError("simulate_batch: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
     if options is None:
-        options = SimOptions.batch(substeps=DRIVE_SUBSTEPS) if hydraulic else SimOptions.batch()
+        # on the drive scanned stages run a third faster (the step ends leave no first stage to reuse)
+        options = SimOptions.batch(substeps=DRIVE_SUBSTEPS, stages="scan") if hydraulic else SimOptions.batch()
     args = (machine, soil, contact, controller, reference)
     axes = _leaf_axes(in_axes, args)
     if isinstance(reference, PathReference):

@@ -264,10 +264,14 @@ def simulate_varied(batched: Scenario, axes: Scenario, *, reference=None, key=No
                     **keywords):
     """:func:`~exdyn_jax.simulation.simulate_batch` of a varied scenario: its
     controller soil as the shared ``nominal_soil``; ``options`` (default
-    :meth:`SimOptions.batch` with the scenario's ``substeps``) and the other
-    ``keywords`` (``q0``, ``stall_error`` ...) go to ``simulate_batch``.
+    :meth:`SimOptions.batch` with the scenario's ``substeps``, on the drive with
+    scanned stages as :func:`~exdyn_jax.simulation.simulate_batch` takes them) and the other
+    ``keywords`` (``q0``, ``stall_error`` ...; ``actuator`` defaults to the
+    scenario's) go to ``simulate_batch``.
     Returns the :class:`~exdyn_jax.simulation.SimSummary` with a leading batch axis."""
     args, in_axes = batch_arguments(batched, axes, reference=reference)
-    options = SimOptions.batch(substeps=batched.substeps) if options is None else options
+    if options is None:
+        options = SimOptions.batch(substeps=batched.substeps, **({"stages": "scan"} if batched.actuator == "hydraulic" else {}))
+    keywords.setdefault("actuator", batched.actuator)
     return simulate_batch(*args, in_axes=in_axes, nominal_soil=batched.controller_soil, key=key, options=options,
                           **keywords)

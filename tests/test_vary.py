@@ -183,6 +183,25 @@ def test_batch_equals_a_loop_in_soil_with_per_sample_plans(base):
     assert got.energy[1] > got.energy[0]
 
 
+def test_a_varied_drive_runs_on_the_drive(base):
+    """A scenario with ``actuator="hydraulic"`` varied in its drive's parameters
+    runs on the hydraulic plant, each sample as its own simulate."""
+    from exdyn_jax.hydraulics import SUBSTEPS
+
+    drive = replace(base, soil=None, actuator="hydraulic", substeps=SUBSTEPS)
+    h = drive.machine.hydraulics
+    batched, axes = vary(drive, {"machine.hydraulics.bulk_modulus": float(h.bulk_modulus) * np.array([0.5, 1.5])})
+    got = simulate_varied(batched, axes)
+    assert got.drive is not None and got.drive.peak_p_head.shape == (2, 3)
+    for i in range(2):
+        one = _sample(batched, axes, i)
+        want = simulate(one.machine, None, one.contact, one.controller, plan_reference(one), actuator="hydraulic",
+                        record=False).summary
+        np.testing.assert_allclose(got.mse[i], want.mse, rtol=1e-9)
+        np.testing.assert_allclose(got.drive.peak_p_head[i], want.drive.peak_p_head, rtol=1e-9)
+    assert got.drive.peak_p_head[0, 0] != got.drive.peak_p_head[1, 0]
+
+
 def test_gradient_through_the_scenario_matches_finite_differences(base):
     """d mse / d phi of an FEE soil, through jax.grad of a function of the whole Scenario."""
     fee = soil_preset("silty_clay", "fee")
