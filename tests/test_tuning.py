@@ -341,3 +341,29 @@ def test_tune_meets_the_spec_from_the_paper_gains_and_in_torque_space(start):
     assert np.all(res.metrics.settling_time <= 0.100)
     if start == "paper-acceleration":
         assert max(res.initial_metrics.overshoot) > 20.0  # the printed gains are far from the spec
+
+
+def test_the_report_names_what_was_checked():
+    """A met spec is reported as checked: the nominal experiments against the
+    spec, the others against the robust limits only, with the count of those
+    outside the nominal limits, the step sizes and whether a ram saturated."""
+    from tuning.experiments import StepExperiments
+    from tuning.metrics import ExactMetrics
+    from tuning.spec import TuningSpec, check_spec
+    from tuning.tuner import _describe
+
+    ex = StepExperiments(q_operating=np.zeros((4, 3)), step=np.array([[1e-3, 0, 0], [-2e-3, 0, 0], [0, 5e-3, 0], [0, 0, 3e-4]]),
+                         mass_offset=np.full(4, 0.1), payload=np.zeros(4), depth=np.full(4, -1.0), joint=(0, 0, 1, 2),
+                         nominal=(True, False, True, True), labels=("a", "b", "c", "d"))
+    ones = np.ones(4, bool)
+    metrics = ExactMetrics(overshoot=np.array([10.2, 11.5, 9.8, 10.0]), settling_time=np.array([0.09, 0.11, 0.1, 0.08]),
+                           rise_time=np.zeros(4), steady_state_error=np.zeros(4), peak_time=np.zeros(4), settled=ones)
+    spec = TuningSpec()
+    check = check_spec(spec, ex, metrics, 0.3)
+    assert check.met
+    msg = _describe(check, np.full(4, 0.5), np.zeros(4, bool), ex, spec, metrics, 0.3)
+    assert "every experiment" not in msg
+    assert "3 nominal experiments" in msg and "the other 1" in msg and "1 of them outside the nominal limits" in msg
+    assert "0.3-5 mrad" in msg and "small-signal" in msg
+    saturated = _describe(check, np.array([0.5, 1.0, 0.2, 0.3]), np.zeros(4, bool), ex, spec, metrics, 0.3)
+    assert "force limits (peak force / limit 1.000)" in saturated and "small-signal" not in saturated

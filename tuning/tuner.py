@@ -330,18 +330,39 @@ class TuneResult:
         return self.check.met
 
 
-def _describe(check: SpecCheck, peak_force_ratio, diverged, experiments: StepExperiments) -> str:
+def _describe(check: SpecCheck, peak_force_ratio, diverged, experiments: StepExperiments, spec: TuningSpec,
+              metrics: ExactMetrics, horizon: float) -> str:
+    """The outcome in words, naming what was checked: the nominal experiments
+    against the spec, the rest against the relaxed robust limits only (how many
+    of those lie outside the nominal limits), the step sizes, and whether a ram
+    reached its force limit."""
     if np.any(np.asarray(diverged)):
         k = int(np.flatnonzero(np.asarray(diverged))[0])
         return f"the closed loop diverged on {int(np.sum(diverged))} experiment(s), first: {experiments.labels[k]}"
+    peak = float(np.max(np.asarray(peak_force_ratio)))
     if check.met:
-        return "spec met on every experiment"
+        nominal = np.asarray(experiments.nominal, bool)
+        os_ = np.asarray(metrics.overshoot)
+        ts = np.asarray(metrics.settling_or_horizon(horizon))
+        inside = ((os_ >= spec.overshoot - spec.overshoot_tolerance) & (os_ <= spec.overshoot + spec.overshoot_tolerance)
+                  & (ts <= spec.settling_time))
+        steps = 1e3 * np.abs(np.asarray(experiments.size))
+        others = int(np.sum(~nominal))
+        msg = (f"spec met on the {int(nominal.sum())} nominal experiments ({spec.overshoot:g} +- "
+               f"{spec.overshoot_tolerance:g} % overshoot, settling within {spec.settling_time:g} s)")
+        if others:
+            msg += (f"; the other {others} (model error, payload, soil) meet the robust limits "
+                    f"({spec.robust_overshoot:g} %, {spec.robust_settling_time:g} s), "
+                    f"{int(np.sum(~inside & ~nominal))} of them outside the nominal limits")
+        msg += f"; steps of {steps.min():.3g}-{steps.max():.3g} mrad"
+        msg += (", no ram at its force limit (small-signal)" if peak < 0.999
+                else f", the rams at their force limits (peak force / limit {peak:.3f})")
+        return msg
     parts = []
     for name in check.binding:
         c = check.constraints[name]
         parts.append(f"{name} (got {c['value']:.4g}, on {c['experiment']})")
     msg = "spec NOT met; binding: " + "; ".join(parts)
-    peak = float(np.max(np.asarray(peak_force_ratio)))
     if peak >= 0.999:
         msg += f"; the rams reach their force limits (peak force / limit {peak:.3f}): the target asks for more force than they have"
     return msg
@@ -595,7 +616,8 @@ def tune(
         wall_time=time.perf_counter() - t_start,
         compile_time=compile_time,
         history=history,
-        message=_describe(best.check, best.peak_force_ratio, best.diverged, experiments),
+        message=_describe(best.check, best.peak_force_ratio, best.diverged, experiments, spec, best.exact,
+                          options.duration),
     )
 
 
