@@ -62,6 +62,16 @@ OUTPUTS = (
     "diverged", "stalled", "saturated", "unreachable", "failed",
 )
 FLAGS = ("diverged", "stalled", "saturated", "unreachable", "failed")
+#: the hydraulic drive's columns, after :data:`OUTPUTS`, in a run on the drive:
+#: the highest chamber pressure of each ram (Pa), the time a port relief of it
+#: was open and its spool at a stop (s), the lowest pressure of any chamber (Pa),
+#: the pump's energy (J) and its time at the flow limit (s)
+DRIVE_OUTPUTS = (
+    *(f"peak_pressure_{r}" for r in RAMS),
+    *(f"relief_time_{r}" for r in RAMS),
+    *(f"spool_saturation_time_{r}" for r in RAMS),
+    "min_pressure", "pump_energy", "pump_limit_time",
+)
 # sampled names that change the dig plan (and so need a reference per sample)
 PLAN_PARAMETERS = ("cut_depth", "ground_height")
 #: where each sampled non-soil parameter goes in the scenario: ``(form, tree
@@ -80,12 +90,40 @@ PARAMETER_PATHS = {
     "kd_scale": ("scale", ("controller.gains.kd",)),
     "kf": ("set", ("controller.gains.kf",)),
     "mass_scale": ("scale", tuple(f"machine.links.{f}" for f in ("mass", "inertia_xx", "inertia_yy", "inertia_zz"))),
+    "bulk_modulus_scale": ("scale", ("machine.hydraulics.bulk_modulus",)),
+    "valve_flow_scale": ("scale", ("machine.hydraulics.valve_rated_flow",)),
+    "dead_volume_scale": ("scale", ("machine.hydraulics.dead_volume_head", "machine.hydraulics.dead_volume_rod")),
+    "pump_flow_scale": ("scale", ("machine.hydraulics.pump_flow",)),
 }
 #: rows per device of every compiled call: a multiple of the widest vector loop
 #: (so no row falls in a remainder loop), large enough that the batched step's
 #: fixed cost per control period is spread over many samples, and small enough
 #: that the default run (1000 digs) on a two-core host fills one call
 DEFAULT_BLOCK = 512
+
+
+def base_for_spec(base: Scenario, spec) -> Scenario:
+    """The base scenario as a spec runs it: the plan (and the simulated time) slowed by ``spec.time_scale``,
+    and with ``spec.actuator == "hydraulic"`` on the drive: the machine's
+    ``hydraulics`` with the shared pump (``flow_sharing``, as ``exdyn dig
+    --actuator hydraulic``), steps of at most ``1 ms / hydraulics.SUBSTEPS``."""
+    import math
+
+    from exdyn_jax.hydraulics import SUBSTEPS
+    from exdyn_jax.reference import scale_plan
+
+    s = base
+    if spec.time_scale != 1.0:  # the simulated time with the plan
+        duration = None if s.duration is None else float(s.duration) * spec.time_scale
+        s = dataclasses.replace(s, plan=scale_plan(s.plan, spec.time_scale), duration=duration)
+    if spec.actuator == "hydraulic":
+        m = s.machine
+        if m.hydraulics is None:
+            raise ValueError("actuator = 'hydraulic': the machine has no hydraulic drive ([hydraulics] table)")
+        m = dataclasses.replace(m, hydraulics=dataclasses.replace(m.hydraulics, flow_sharing=True))
+        substeps = max(int(s.substeps), math.ceil(SUBSTEPS * 1e3 / float(s.rate) * (1 - 1e-9)))
+        s = dataclasses.replace(s, machine=m, actuator="hydraulic", substeps=substeps)
+    return s
 
 
 def cast_tree(tree, dtype):
@@ -156,6 +194,9 @@ class DigBatch:
         self.block = int(block)
         self.rows = self.block * len(self.devices)
         self._compiled = None
+        self.hydraulic = self.base.actuator == "hydraulic"
+        #: the result columns of this batch: :data:`OUTPUTS`, on the drive also :data:`DRIVE_OUTPUTS`
+        self.outputs = (*OUTPUTS, *DRIVE_OUTPUTS) if self.hydraulic else OUTPUTS
         self.per_plan = any(n in self.names for n in PLAN_PARAMETERS)
         b = self.base
         self.shared_reference = None
@@ -230,6 +271,15 @@ class DigBatch:
         out["saturated"] = jnp.any(s.saturation_time > 0, axis=-1)
         out["unreachable"] = unreachable
         out["failed"] = s.diverged | s.stalled | unreachable
+        if self.hydraulic:
+            d = s.drive
+            for i, r in enumerate(RAMS):
+                out[f"peak_pressure_{r}"] = jnp.maximum(d.peak_p_head[:, i], d.peak_p_rod[:, i])
+                out[f"relief_time_{r}"] = d.relief_time[:, i]
+                out[f"spool_saturation_time_{r}"] = d.spool_saturation_time[:, i]
+            out["min_pressure"] = jnp.min(d.min_pressure, axis=-1)
+            out["pump_energy"] = d.pump_energy
+            out["pump_limit_time"] = d.pump_limit_time
         return out
 
     # -- calling ---------------------------------------------------------------------
@@ -274,7 +324,7 @@ class DigBatch:
             args = jax.device_put(({n: a[rows] for n, a in v.items()}, w[rows]), device)
             pending.append(program(*args))  # dispatched asynchronously: the devices run together
         parts = jax.device_get(pending)
-        return {key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in OUTPUTS}
+        return {key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in self.outputs}
 
     def __call__(self, values: Mapping[str, np.ndarray], models: np.ndarray) -> dict[str, np.ndarray]:
         """Any number of rows, in calls of :attr:`rows` (the last one padded)."""
@@ -286,7 +336,7 @@ class DigBatch:
             pv, pm = padded({k: np.asarray(values[k])[start:stop] for k in self.names}, models[start:stop], self.rows)
             res = self.run_call(pv, pm)
             parts.append({k: a[: stop - start] for k, a in res.items()})
-        return {k: np.concatenate([p[k] for p in parts]) for k in OUTPUTS}
+        return {k: np.concatenate([p[k] for p in parts]) for k in self.outputs}
 
 
 def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
@@ -299,4 +349,4 @@ def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
 
 
-__all__ = ["DEFAULT_BLOCK", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "PARAMETER_PATHS", "RAMS", "DigBatch", "cast_tree", "padded", "reference_flags"]
+__all__ = ["DEFAULT_BLOCK", "DRIVE_OUTPUTS", "base_for_spec", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "PARAMETER_PATHS", "RAMS", "DigBatch", "cast_tree", "padded", "reference_flags"]

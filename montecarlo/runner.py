@@ -30,7 +30,7 @@ import numpy as np
 from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
 from exdyn_jax.scenario import Scenario
-from montecarlo.engine import DEFAULT_BLOCK, OUTPUTS, DigBatch, padded
+from montecarlo.engine import DEFAULT_BLOCK, DigBatch, base_for_spec, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
 
 VERSION = 3  # 2: the compiled block is part of a run's identity; 3: the stall flags, the rams' cushions
@@ -208,6 +208,7 @@ def run_montecarlo(
 
     t_start = time.perf_counter()  # the user's clock: compile, runs, files, figures
     first_chunk_s = None
+    base = base_for_spec(base, spec)
     out = Path(out)
     dtype = np.dtype(dtype)
     if dtype not in (np.float64, np.float32):
@@ -334,8 +335,8 @@ def run_montecarlo(
                     if lo >= hi:
                         break
                     c = bounds[j][0]
-                    dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in OUTPUTS})
-                    for key in OUTPUTS:
+                    dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in batch.outputs})
+                    for key in batch.outputs:
                         dest[key][lo - offsets[j]: hi - offsets[j]] = res[key][lo - at: hi - at]
                 while k < len(bounds) and offsets[k + 1] <= end:  # chunks complete after this call
                     c, a, b = bounds[k]
@@ -371,10 +372,13 @@ def run_montecarlo(
     if storage.have_parquet():
         storage.write_table(out / "samples.parquet", table)
 
-    limits = {
-        r: (float(np.asarray(base.machine.rams.force_push)[i]), float(np.asarray(base.machine.rams.force_pull)[i]))
-        for i, r in enumerate(("boom", "arm", "bucket"))
-    }
+    if base.actuator == "hydraulic":  # the drive holds what its pressures give, not the rams' force limits
+        from exdyn_jax.drive_capability import ram_force_limits
+
+        push, pull = (np.asarray(x) for x in ram_force_limits(base.machine))
+    else:
+        push, pull = np.asarray(base.machine.rams.force_push), np.asarray(base.machine.rams.force_pull)
+    limits = {r: (float(push[i]), float(pull[i])) for i, r in enumerate(("boom", "arm", "bucket"))}
     stats = summarize(table, sampled=list(names), limits=limits)
     classes = class_table(table)
     storage.write_table(out / "classes.csv", classes)

@@ -74,7 +74,9 @@ from exdyn_jax.soil_classes import (
 )
 
 __all__ = [
+    "ACTUATORS",
     "DISTRIBUTIONS",
+    "DRIVE_PARAMETERS",
     "DOMAINS",
     "MODEL_USES",
     "NON_SOIL_PARAMETERS",
@@ -89,6 +91,7 @@ __all__ = [
     "TruncNormal",
     "Uniform",
     "default_spec_path",
+    "hydraulic_spec_path",
     "draw_samples",
     "load_spec",
     "spec_from_dict",
@@ -107,7 +110,12 @@ RATIO_PARAMETERS = ("delta_ratio", "adhesion_ratio")
 #: every per-class quantity: the soil properties and the two ratios
 SOIL_QUANTITIES = (*SOIL_PROPERTIES, *RATIO_PARAMETERS)
 #: parameters outside the soil, sampled only when a spec names them (else the engine's base value)
-NON_SOIL_PARAMETERS = ("cut_depth", "ground_height", "mass_offset", "kp_scale", "kd_scale", "kf", "mass_scale")
+#: the hydraulic drive's parameters, as factors on the machine's (``actuator = "hydraulic"`` only)
+DRIVE_PARAMETERS = ("bulk_modulus_scale", "valve_flow_scale", "dead_volume_scale", "pump_flow_scale")
+NON_SOIL_PARAMETERS = ("cut_depth", "ground_height", "mass_offset", "kp_scale", "kd_scale", "kf", "mass_scale",
+                       *DRIVE_PARAMETERS)
+#: what drives the rams: the paper's ideal force sources, or the hydraulic drive (docs/hydraulics.md)
+ACTUATORS = ("force", "hydraulic")
 _ALL_NAMES = (*SOIL_QUANTITIES, *NON_SOIL_PARAMETERS)
 # derived property -> (its ratio, the property the ratio multiplies)
 _DERIVED = {"delta": ("delta_ratio", "phi"), "adhesion": ("adhesion_ratio", "cohesion")}
@@ -168,6 +176,7 @@ DOMAINS: Mapping[str, _Domain] = {
     "kd_scale": _Domain(0.0, math.inf, True, True, ""),
     "kf": _Domain(0.0, math.inf, False, True, ""),
     "mass_scale": _Domain(0.0, math.inf, True, True, ""),
+    **{name: _Domain(0.0, math.inf, True, True, "") for name in DRIVE_PARAMETERS},
 }
 
 
@@ -332,6 +341,10 @@ class MonteCarloSpec:
         parameters: ``{quantity: ParameterSpec}``, the explicit distributions.
         source: where the spec came from (file path), for messages; not compared.
         description: free text of the spec (optional).
+        actuator: ``"force"`` (the paper's model, the default) or ``"hydraulic"``
+            (the valve-controlled drive with the shared pump, at its default step).
+        time_scale: the dig plan's pace: every phase's duration times this (1:
+            the plan as given; the paper's dig needs about 4 on the drive).
     """
 
     classes: Mapping[str, float]
@@ -339,6 +352,8 @@ class MonteCarloSpec:
     parameters: Mapping[str, ParameterSpec] = dataclasses.field(default_factory=dict)
     source: str | None = dataclasses.field(default=None, compare=False)
     description: str | None = None
+    actuator: str = "force"
+    time_scale: float = 1.0
 
     def __post_init__(self):
         _validate(self)
@@ -480,6 +495,15 @@ def _validate(spec: MonteCarloSpec) -> None:
         _check_fee_wedge(spec, pre)
     if spec.description is not None and not isinstance(spec.description, str):
         raise SpecError(f"{pre}description: must be a string, got {spec.description!r}")
+    if spec.actuator not in ACTUATORS:
+        raise SpecError(f"{pre}actuator: {_unknown('actuator ' + repr(spec.actuator), str(spec.actuator), ACTUATORS)}")
+    if not _is_number(spec.time_scale) or not math.isfinite(spec.time_scale) or spec.time_scale <= 0:
+        raise SpecError(f"{pre}time_scale: must be a positive number (the plan's durations times it), got {spec.time_scale!r}")
+    if spec.actuator != "hydraulic":
+        for name in DRIVE_PARAMETERS:
+            if name in spec.parameters:
+                raise SpecError(f"{pre}parameters.{name}: samples the hydraulic drive, but the spec's actuator is "
+                                f"{spec.actuator!r}; add actuator = \"hydraulic\" or drop this entry")
 
 
 def _check_fee_wedge(spec: MonteCarloSpec, pre: str) -> None:
@@ -566,7 +590,7 @@ def _parse_parameter(name: str, table, pre: str) -> ParameterSpec:
     return ParameterSpec(dist=dist, by_class=by_class)
 
 
-_SECTIONS = ("description", "classes", "models", "parameters")
+_SECTIONS = ("description", "actuator", "time_scale", "classes", "models", "parameters")
 
 
 def spec_from_dict(data: Mapping, source: str | None = None) -> MonteCarloSpec:
@@ -597,7 +621,14 @@ def spec_from_dict(data: Mapping, source: str | None = None) -> MonteCarloSpec:
     description = data.get("description")
     if description is not None and not isinstance(description, str):
         raise SpecError(f"{pre}description: must be a string, got {description!r}")
-    return MonteCarloSpec(classes=classes, models=models, parameters=parameters, source=source, description=description)
+    actuator = data.get("actuator", "force")
+    if not isinstance(actuator, str):
+        raise SpecError(f"{pre}actuator: must be one of {', '.join(ACTUATORS)} (a string), got {actuator!r}")
+    time_scale = data.get("time_scale", 1.0)
+    if not _is_number(time_scale):
+        raise SpecError(f"{pre}time_scale: must be a positive number, got {time_scale!r}")
+    return MonteCarloSpec(classes=classes, models=models, parameters=parameters, source=source, description=description,
+                          actuator=actuator, time_scale=float(time_scale))
 
 
 def load_spec(path: str | os.PathLike) -> MonteCarloSpec:
@@ -621,6 +652,10 @@ def spec_to_dict(spec: MonteCarloSpec) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if spec.description is not None:
         out["description"] = spec.description
+    if spec.actuator != "force":  # the defaults are left out: a force-model spec reads as it always did
+        out["actuator"] = spec.actuator
+    if spec.time_scale != 1.0:
+        out["time_scale"] = float(spec.time_scale)
     out["classes"] = {k: float(w) for k, w in spec.classes.items()}
     out["models"] = {k: float(w) for k, w in spec.models.items()}
     params = {}
@@ -637,6 +672,11 @@ def spec_to_dict(spec: MonteCarloSpec) -> dict[str, Any]:
 def default_spec_path() -> Path:
     """The shipped example spec, ``montecarlo/data/soils.toml``."""
     return Path(__file__).resolve().parent / "data" / "soils.toml"
+
+
+def hydraulic_spec_path() -> Path:
+    """The shipped example spec on the hydraulic drive, ``montecarlo/data/hydraulic.toml``."""
+    return Path(__file__).resolve().parent / "data" / "hydraulic.toml"
 
 
 # ----------------------------------------------------------------------------- random numbers

@@ -44,6 +44,7 @@ from exdyn_jax.soil_classes import SOIL_CLASSES
 
 __all__ = [
     "FAILURE_TIMES",
+    "DRIVE_OUTPUTS",
     "FLAGS",
     "KEY_OUTPUTS",
     "OUTPUTS",
@@ -67,6 +68,13 @@ OUTPUTS = (
 )
 #: boolean columns; ``failed`` is the one that excludes a sample
 FLAGS = ("failed", "diverged", "stalled", "unreachable", "saturated")
+#: the hydraulic drive's columns (a run with ``actuator = "hydraulic"``)
+DRIVE_OUTPUTS = (
+    *(f"peak_pressure_{r}" for r in RAMS),
+    *(f"relief_time_{r}" for r in RAMS),
+    *(f"spool_saturation_time_{r}" for r in RAMS),
+    "min_pressure", "pump_energy", "pump_limit_time",
+)
 #: the failures' times, s (``inf`` where none)
 FAILURE_TIMES = ("divergence_time", "stall_time")
 #: the joints, by their index in the ``stall_joint`` column (-1: none)
@@ -85,6 +93,10 @@ UNITS = {
     **{f"peak_ratio_{r}": "1" for r in RAMS},
     **{f"saturation_time_{r}": "s" for r in RAMS},
     "fill": "1", "dig_time": "s", "energy": "J", "divergence_time": "s", "stall_time": "s", "stall_joint": "1",
+    **{f"peak_pressure_{r}": "Pa" for r in RAMS},
+    **{f"relief_time_{r}": "s" for r in RAMS},
+    **{f"spool_saturation_time_{r}": "s" for r in RAMS},
+    "min_pressure": "Pa", "pump_energy": "J", "pump_limit_time": "s",
 }
 # a peak within 0.1 % of the limit counts as reaching it: the controller clips at
 # the limit, and the ratio of the clipped force to the limit is 1 up to rounding
@@ -363,9 +375,11 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
             "peak_ratio_p95": outputs[f"peak_ratio_{r}"]["all"]["p95"],
         }
 
+    drive = _drive_summary(table, cols) if "pump_energy" in table else None
     summary = {
         "n": n,
         "n_ok": int(ok.sum()),
+        **({"drive": drive} if drive is not None else {}),
         "classes": classes,
         "models": models,
         "failures": failures,
@@ -375,6 +389,46 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
         "sensitivity": rank_correlations(cols, sampled=sampled),
     }
     return jsonable(summary)
+
+
+def _drive_columns(table: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for c in DRIVE_OUTPUTS:
+        if c not in table:
+            raise ValueError(f"table: a run on the hydraulic drive needs column {c!r}")
+        a = np.asarray(table[c])
+        if a.ndim != 1 or len(a) != n or a.dtype.kind not in "iuf":
+            raise ValueError(f"table column {c!r}: must be a numeric column of {n} rows")
+        out[c] = a.astype(np.float64)
+    return out
+
+
+def _drive_summary(table: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """The drive's statistics over every dig that ran its course (stalled ones
+    included: a stall against a relief is what the drive does; unreachable and
+    diverged ones excluded)."""
+    rows = ~(cols["unreachable"] | cols["diverged"])
+    d = _drive_columns(table, len(rows))
+    rams = {}
+    for r in RAMS:
+        relief = d[f"relief_time_{r}"][rows]
+        rams[r] = {
+            "peak_pressure": _stats_of(d[f"peak_pressure_{r}"][rows]),
+            "relief_time": _stats_of(relief),
+            "relief_opened": int(np.sum(relief > 0)),
+            "spool_saturation_time": _stats_of(d[f"spool_saturation_time_{r}"][rows]),
+            "stalled": int(np.sum(cols["stalled"] & rows & (cols["stall_joint"] == RAMS.index(r)))),
+        }
+    low = d["min_pressure"][rows]
+    return {
+        "n": int(rows.sum()),
+        "rams": rams,
+        "min_pressure": _stats_of(low),
+        "below_zero": int(np.sum(low < 0)),
+        "pump_energy": _stats_of(d["pump_energy"][rows]),
+        "pump_limit_time": _stats_of(d["pump_limit_time"][rows]),
+        "stall_time": _stats_of(cols["stall_time"][rows & cols["stalled"]]),
+    }
 
 
 # ----------------------------------------------------------------------------- figures
@@ -555,6 +609,9 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
     * ``sensitivity.png``: heat map of the Spearman correlations (sampled
       parameters x key outputs), annotated; grey ``n/a`` where undefined.
     * ``flags_by_class.png``: stalled / diverged / unreachable / saturated, % per class.
+    * ``drive.png`` (a run on the hydraulic drive): per ram the peak chamber
+      pressure and the time at its relief, the pump's energy and the stall
+      times, stacked by soil class.
 
     Each PNG is written atomically (temporary file in ``out_dir``, ``os.replace``).
     """
@@ -575,4 +632,38 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
         _ram_figure(cols, ok, classes, sampled, sens, out_dir / "ram_peaks.png", dpi),
         _sensitivity_figure(sens, out_dir / "sensitivity.png", dpi),
         _flags_figure(cols, classes, out_dir / "flags_by_class.png", dpi),
+        *([_drive_figure(table, cols, classes, out_dir / "drive.png", dpi)] if "pump_energy" in table else []),
     ]
+
+
+def _drive_figure(table, cols, classes, path: Path, dpi: int) -> Path:
+    """The drive's figure: per ram the peak chamber pressure and the time at its
+    relief, the pump's energy and the stall times, stacked by soil class (every
+    dig that ran its course, stalled ones included)."""
+    rows = ~(cols["unreachable"] | cols["diverged"])
+    d = _drive_columns(table, len(rows))
+    colors = _colors(classes)
+    fig = _new_figure((13.0, 6.6))
+    axes = fig.subplots(2, 4).ravel()
+    panels = [(f"peak_pressure_{r}", 1e-6, f"peak {r} chamber pressure, MPa") for r in RAMS]
+    panels.append(("pump_energy", 1e-3, "pump energy, kJ"))
+    panels += [(f"relief_time_{r}", 1.0, f"{r} at its relief, s") for r in RAMS]
+    panels.append(("stall_time", 1.0, "stall time, s (stalled digs)"))
+    for ax, (name, scale, label) in zip(axes, panels):
+        y = (cols[name] if name == "stall_time" else d[name]) * scale
+        use = rows & np.isfinite(y) & (cols["stalled"] if name == "stall_time" else True)
+        bins = _bins(y[use])
+        stack = [y[use & (cols["soil_class"] == c)] for c in classes]
+        if use.any():
+            ax.hist(stack, bins=bins, stacked=True, color=[colors[c] for c in classes], label=classes)
+        else:
+            _no_data(ax, "none")
+        ax.set_xlabel(label)
+        ax.set_ylabel("digs")
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside right upper", fontsize=8, title="soil class")
+    n_stall = int(np.sum(cols["stalled"] & rows))
+    fig.suptitle(f"The hydraulic drive over {int(rows.sum())} digs ({n_stall} stalled)")
+    return save_figure(fig, path, dpi)

@@ -21,7 +21,10 @@ DESCRIPTION = (
     "Default spec: the shipped example (a mixture of sands, loams and clays; Alekseeva, FEE and\n"
     "Zelenin models; cut depth 0.3-0.6 m; mass offset 0-20 %), on the default dig of 'exdyn dig'.\n"
     "The controller plans its desired load with --controller-soil (default: the paper's silty clay),\n"
-    "not with the sampled soil.\n\n"
+    "not with the sampled soil. A spec with actuator = \"hydraulic\" runs the digs on the hydraulic\n"
+    "drive (the shared pump; its bulk modulus, valve flows, dead volumes and pump flow may be sampled)\n"
+    "and adds per dig the peak chamber pressures, time at relief, spool saturation, pump energy and the\n"
+    "stall report, with a figure (drive.png); '--spec hydraulic' is the shipped example.\n\n"
     "Writes into --out: manifest.json, chunks/chunk-*.parquet|csv, samples.csv (and samples.parquet\n"
     "with pyarrow): one row per sample with the sampled values, tracking MSE, largest edge error,\n"
     "peak ram forces and their ratio to the limits, saturation time, bucket fill, dig time, energy and\n"
@@ -52,7 +55,9 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     p = verbs.add_parser("montecarlo", help="run many digs over sampled soil conditions and summarise the spread",
                          description=DESCRIPTION, formatter_class=formatter)
     g = p.add_argument_group("sampling")
-    g.add_argument("--spec", default=None, metavar="FILE", help="sampling spec TOML (default: the shipped example, montecarlo/data/soils.toml)")
+    g.add_argument("--spec", default=None, metavar="FILE|hydraulic",
+                   help="sampling spec TOML (default: the shipped example, montecarlo/data/soils.toml; 'hydraulic': the "
+                        "shipped example on the hydraulic drive, montecarlo/data/hydraulic.toml)")
     g.add_argument("--n", type=positive_int, default=1000, metavar="N", help="number of sampled digs")
     g.add_argument("--seed", type=seed, default=0, metavar="SEED", help="seed; sample i depends on (seed, i) only")
     g = p.add_argument_group("base scenario")
@@ -134,12 +139,13 @@ def _prepare(args):
     from exdyn_jax.soil import SoilContact
     from exdyn_jax.soil_classes import PRESET_NAMES, soil_preset
     from exdyn_jax.scenario import Scenario
-    from montecarlo.spec import SpecError, default_spec_path, load_spec
+    from montecarlo.spec import SpecError, default_spec_path, hydraulic_spec_path, load_spec
 
     out = Path(args.out)
     check_out(out)
-    spec_path = Path(args.spec) if args.spec is not None else default_spec_path()
-    if args.spec is not None:
+    named = {None: default_spec_path(), "hydraulic": hydraulic_spec_path()}
+    spec_path = named[args.spec] if args.spec in named and not Path(str(args.spec)).exists() else Path(args.spec)
+    if args.spec not in named or Path(str(args.spec)).exists():
         existing_file(args.spec, "--spec")
     try:
         spec = load_spec(spec_path)
@@ -222,6 +228,18 @@ def _print_summary(result, spec_path) -> None:
         st = outs.get(key, {}).get("all") if isinstance(outs.get(key), dict) else None
         if st:
             print(f"  {label:28s} {_fmt(st.get('p5')):>10s} {_fmt(st.get('p50')):>10s} {_fmt(st.get('p95')):>10s}")
+    drive = s.get("drive")
+    if drive:
+        for r, d in drive["rams"].items():
+            peak = d["peak_pressure"]
+            print(f"  {r + ' peak pressure MPa':28s} {_fmt(peak['p5'] and peak['p5'] / 1e6):>10s} "
+                  f"{_fmt(peak['p50'] and peak['p50'] / 1e6):>10s} {_fmt(peak['p95'] and peak['p95'] / 1e6):>10s}"
+                  f"   relief opened in {d['relief_opened']} digs")
+        pe = drive["pump_energy"]
+        print(f"  {'pump energy kJ':28s} {_fmt(pe['p5'] and pe['p5'] / 1e3):>10s} {_fmt(pe['p50'] and pe['p50'] / 1e3):>10s} "
+              f"{_fmt(pe['p95'] and pe['p95'] / 1e3):>10s}")
+        if drive["below_zero"]:
+            print(f"  a chamber pressure went below zero in {drive['below_zero']} digs (the make-up valves fell short)")
     _print_timing_and_classes(result)
     # the flags last, where they are read: a run with failed digs still exits 0
     fails, n = s["failures"], run["n"]
