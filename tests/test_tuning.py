@@ -350,7 +350,7 @@ def test_the_report_names_what_was_checked():
     from tuning.experiments import StepExperiments
     from tuning.metrics import ExactMetrics
     from tuning.spec import TuningSpec, check_spec
-    from tuning.tuner import _describe
+    from tuning.tuner import describe_outcome
 
     ex = StepExperiments(q_operating=np.zeros((4, 3)), step=np.array([[1e-3, 0, 0], [-2e-3, 0, 0], [0, 5e-3, 0], [0, 0, 3e-4]]),
                          mass_offset=np.full(4, 0.1), payload=np.zeros(4), depth=np.full(4, -1.0), joint=(0, 0, 1, 2),
@@ -361,9 +361,9 @@ def test_the_report_names_what_was_checked():
     spec = TuningSpec()
     check = check_spec(spec, ex, metrics, 0.3)
     assert check.met
-    msg = _describe(check, np.full(4, 0.5), np.zeros(4, bool), ex, spec, metrics, 0.3)
+    msg = describe_outcome(check, np.full(4, 0.5), np.zeros(4, bool), ex, spec, metrics, 0.3)
     assert "every experiment" not in msg
     assert "3 nominal experiments" in msg and "the other 1" in msg and "1 of them outside the nominal limits" in msg
     assert "0.3-5 mrad" in msg and "small-signal" in msg
-    saturated = _describe(check, np.array([0.5, 1.0, 0.2, 0.3]), np.zeros(4, bool), ex, spec, metrics, 0.3)
+    saturated = describe_outcome(check, np.array([0.5, 1.0, 0.2, 0.3]), np.zeros(4, bool), ex, spec, metrics, 0.3)
     assert "force limits (peak force / limit 1.000)" in saturated and "small-signal" not in saturated

@@ -330,7 +330,7 @@ class TuneResult:
         return self.check.met
 
 
-def _describe(check: SpecCheck, peak_force_ratio, diverged, experiments: StepExperiments, spec: TuningSpec,
+def describe_outcome(check: SpecCheck, peak_force_ratio, diverged, experiments: StepExperiments, spec: TuningSpec,
               metrics: ExactMetrics, horizon: float) -> str:
     """The outcome in words, naming what was checked: the nominal experiments
     against the spec, the rest against the relaxed robust limits only (how many
@@ -616,9 +616,9 @@ def tune(
         wall_time=time.perf_counter() - t_start,
         compile_time=compile_time,
         history=history,
-        message=_describe(best.check, best.peak_force_ratio, best.diverged, experiments, spec, best.exact,
+        message=describe_outcome(best.check, best.peak_force_ratio, best.diverged, experiments, spec, best.exact,
                           options.duration),
     )
 
 
-__all__ = ["DAMPING_DOWN", "DAMPING_MIN", "DAMPING_UP", "RIDGE", "lm_options", "metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["DAMPING_DOWN", "DAMPING_MIN", "DAMPING_UP", "RIDGE", "describe_outcome", "lm_options", "metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
