@@ -27,6 +27,7 @@ drive's power balance at any state.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -69,6 +70,7 @@ from exdyn_jax.sim_options import SimOptions
 __all__ = [
     "FLOW_SHARING_WIDTH",
     "SUBSTEPS",
+    "drive_substeps",
     "DriveState",
     "HydraulicTrajectory",
     "Hydraulics",
@@ -106,6 +108,12 @@ __all__ = [
 #: step at which the paper's dig on the drive is converged, a stalled bucket's
 #: soil mode included (``docs/hydraulics.md``, "Integration").
 SUBSTEPS = 16
+
+
+def drive_substeps(period: float) -> int:
+    """RK4 steps per control period of ``period`` s that keep the drive's steps
+    at ``1 ms / SUBSTEPS`` or shorter."""
+    return max(1, math.ceil(float(period) * 1e3 * SUBSTEPS * (1 - 1e-9)))
 
 
 class HydraulicTrajectory(NamedTuple):

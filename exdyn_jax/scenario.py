@@ -28,8 +28,7 @@ from exdyn_jax.drive_capability import Feasibility, plan_feasibility, ram_force_
 from exdyn_jax.names import GAIN_CHOICES, JOINT_NAMES, PAPER_MSE, RAMS
 from exdyn_jax.reference import DigPlan, PiecewisePath, Reference, default_dig_plan, dig_path, sample_reference, validate_plan
 from exdyn_jax.plant import end_stops
-from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.simulation import STALL_WINDOW, SimResult, simulate
+from exdyn_jax.simulation import STALL_WINDOW, SimResult, default_options, simulate
 from exdyn_jax.soil import SoilContact, silty_clay_1996
 
 __all__ = [
@@ -159,8 +158,8 @@ def run_scenario(scenario: Scenario, *, reference: Reference | None = None, key=
 
     def go():
         out = simulate(s.machine, s.soil, s.contact, s.controller, ref, nominal_soil=s.controller_soil, key=key,
-                       options=SimOptions(substeps=s.substeps, solve="cholesky" if s.actuator == "hydraulic" else "adjugate"),
-                       record=record, actuator=s.actuator)
+                       options=default_options(s.actuator).replace(substeps=s.substeps), record=record,
+                       actuator=s.actuator)
         return jax.block_until_ready(out)
 
     t0 = time.perf_counter()

@@ -57,6 +57,7 @@ __all__ = [
     "STALL_WINDOW",
     "SimResult",
     "SimSummary",
+    "default_options",
     "desired_load",
     "reference_columns",
     "rollout",
@@ -489,6 +490,30 @@ def _unflatten_carry(carry, like_state: State, like_acc):
     return state, acc
 
 
+def default_options(actuator: str = "force", *, batch: bool = False) -> SimOptions:
+    """The layout :func:`simulate` (or, with ``batch``, :func:`simulate_batch`)
+    takes for ``actuator`` when given none: :meth:`SimOptions.single` or
+    :meth:`SimOptions.batch`; on the drive with :data:`exdyn_jax.hydraulics.SUBSTEPS`
+    sub-steps, and in the layout measured faster there (``docs/benchmarks.md``):
+    the Cholesky solve for one trajectory, scanned stages for batches (the step
+    ends at spool reversals leave no first stage to reuse)."""
+    if actuator != "hydraulic":
+        return SimOptions.batch() if batch else SimOptions.single()
+    if batch:
+        return SimOptions.batch(substeps=DRIVE_SUBSTEPS, stages="scan")
+    return SimOptions.single(substeps=DRIVE_SUBSTEPS, solve="cholesky")
+
+
+def _drive_asked(caller: str, machine: Machine, actuator: str) -> bool:
+    """Whether ``actuator`` is the hydraulic drive; a ValueError naming ``caller``
+    for an unknown actuator or a drive the machine does not have."""
+    if actuator not in ACTUATORS:
+        raise ValueError(f"{caller}: actuator must be one of {ACTUATORS}, got {actuator!r}")
+    if actuator == "hydraulic" and machine.hydraulics is None:
+        raise ValueError(f"{caller}: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
+    return actuator == "hydraulic"
+
+
 @functools.partial(jax.jit, static_argnames=("record", "actuator", "options"))
 def simulate(
     machine: Machine,
@@ -545,14 +570,9 @@ def simulate(
     Returns:
         :class:`SimResult`. For many runs at once see :func:`simulate_batch`.
     """
-    if actuator not in ACTUATORS:
-        raise ValueError(f"simulate: actuator must be one of {ACTUATORS}, got {actuator!r}")
-    hydraulic = actuator == "hydraulic"
-    if hydraulic and machine.hydraulics is None:
-        raise ValueError("simulate: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
+    hydraulic = _drive_asked("simulate", machine, actuator)
     if options is None:
-        # on the drive the Cholesky solve runs a quarter faster than the adjugate (benchmarks.md)
-        options = SimOptions.single(substeps=DRIVE_SUBSTEPS, solve="cholesky") if hydraulic else SimOptions.single()
+        options = default_options(actuator)
     ref = reference
     dtype = jnp.result_type(ref.q)
     if not hydraulic:
@@ -793,14 +813,9 @@ def simulate_batch(
     reference ``11 N B`` more. With a ``PathReference`` only the sensor noise
     is precomputed. Split larger batches into chunks.
     """
-    if actuator not in ACTUATORS:
-        raise ValueError(f"simulate_batch: actuator must be one of {ACTUATORS}, got {actuator!r}")
-    hydraulic = actuator == "hydraulic"
-    if hydraulic and machine.hydraulics is None:
-        raise ValueError("simulate_batch: actuator='hydraulic' needs a machine with a hydraulic drive (machine.hydraulics)")
+    hydraulic = _drive_asked("simulate_batch", machine, actuator)
     if options is None:
-        # on the drive scanned stages run a third faster (the step ends leave no first stage to reuse)
-        options = SimOptions.batch(substeps=DRIVE_SUBSTEPS, stages="scan") if hydraulic else SimOptions.batch()
+        options = default_options(actuator, batch=True)
     args = (machine, soil, contact, controller, reference)
     axes = _leaf_axes(in_axes, args)
     if isinstance(reference, PathReference):

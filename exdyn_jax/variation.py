@@ -40,7 +40,7 @@ import numpy as np
 from exdyn_jax.reference import PathReference, PiecewisePath, dig_path, path_reference
 from exdyn_jax.scenario import Scenario, plan_reference
 from exdyn_jax.sim_options import SimOptions
-from exdyn_jax.simulation import simulate_batch
+from exdyn_jax.simulation import default_options, simulate_batch
 
 __all__ = ["Scale", "VaryError", "batch_arguments", "batch_size", "leaf_paths", "scale", "simulate_varied", "vary"]
 
@@ -264,14 +264,14 @@ def simulate_varied(batched: Scenario, axes: Scenario, *, reference=None, key=No
                     **keywords):
     """:func:`~exdyn_jax.simulation.simulate_batch` of a varied scenario: its
     controller soil as the shared ``nominal_soil``; ``options`` (default
-    :meth:`SimOptions.batch` with the scenario's ``substeps``, on the drive with
-    scanned stages as :func:`~exdyn_jax.simulation.simulate_batch` takes them) and the other
+    :func:`~exdyn_jax.simulation.default_options` of its actuator for batches, with
+    the scenario's ``substeps``) and the other
     ``keywords`` (``q0``, ``stall_error`` ...; ``actuator`` defaults to the
     scenario's) go to ``simulate_batch``.
     Returns the :class:`~exdyn_jax.simulation.SimSummary` with a leading batch axis."""
     args, in_axes = batch_arguments(batched, axes, reference=reference)
     if options is None:
-        options = SimOptions.batch(substeps=batched.substeps, **({"stages": "scan"} if batched.actuator == "hydraulic" else {}))
+        options = default_options(batched.actuator, batch=True).replace(substeps=batched.substeps)
     keywords.setdefault("actuator", batched.actuator)
     return simulate_batch(*args, in_axes=in_axes, nominal_soil=batched.controller_soil, key=key, options=options,
                           **keywords)

@@ -42,9 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exdyn_jax.hydraulics import drive_substeps
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import RAMS
-from exdyn_jax.reference import Reference, dig_path, reference_outside, sample_reference
+from exdyn_jax.reference import Reference, dig_path, reference_outside, sample_reference, scale_plan
 from exdyn_jax.scenario import Scenario
 from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES, SOIL_PROPERTIES, make_soil
@@ -107,11 +108,6 @@ def base_for_spec(base: Scenario, spec) -> Scenario:
     and with ``spec.actuator == "hydraulic"`` on the drive: the machine's
     ``hydraulics`` with the shared pump (``flow_sharing``, as ``exdyn dig
     --actuator hydraulic``), steps of at most ``1 ms / hydraulics.SUBSTEPS``."""
-    import math
-
-    from exdyn_jax.hydraulics import SUBSTEPS
-    from exdyn_jax.reference import scale_plan
-
     s = base
     if spec.time_scale != 1.0:  # the simulated time with the plan
         duration = None if s.duration is None else float(s.duration) * spec.time_scale
@@ -121,7 +117,7 @@ def base_for_spec(base: Scenario, spec) -> Scenario:
         if m.hydraulics is None:
             raise ValueError("actuator = 'hydraulic': the machine has no hydraulic drive ([hydraulics] table)")
         m = dataclasses.replace(m, hydraulics=dataclasses.replace(m.hydraulics, flow_sharing=True))
-        substeps = max(int(s.substeps), math.ceil(SUBSTEPS * 1e3 / float(s.rate) * (1 - 1e-9)))
+        substeps = max(int(s.substeps), drive_substeps(1.0 / float(s.rate)))
         s = dataclasses.replace(s, machine=m, actuator="hydraulic", substeps=substeps)
     return s
 

@@ -27,6 +27,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
 from exdyn_jax.scenario import Scenario
@@ -373,8 +374,6 @@ def run_montecarlo(
         storage.write_table(out / "samples.parquet", table)
 
     if base.actuator == "hydraulic":  # the drive holds what its pressures give, not the rams' force limits
-        from exdyn_jax.drive_capability import ram_force_limits
-
         push, pull = (np.asarray(x) for x in ram_force_limits(base.machine))
     else:
         push, pull = np.asarray(base.machine.rams.force_push), np.asarray(base.machine.rams.force_pull)

@@ -41,6 +41,7 @@ from exdyn_jax.plotting import new_figure as _new_figure
 from exdyn_jax.names import RAMS
 from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES
+from montecarlo.engine import DRIVE_OUTPUTS  # the hydraulic drive's columns (a run with actuator = "hydraulic")
 
 __all__ = [
     "FAILURE_TIMES",
@@ -68,13 +69,6 @@ OUTPUTS = (
 )
 #: boolean columns; ``failed`` is the one that excludes a sample
 FLAGS = ("failed", "diverged", "stalled", "unreachable", "saturated")
-#: the hydraulic drive's columns (a run with ``actuator = "hydraulic"``)
-DRIVE_OUTPUTS = (
-    *(f"peak_pressure_{r}" for r in RAMS),
-    *(f"relief_time_{r}" for r in RAMS),
-    *(f"spool_saturation_time_{r}" for r in RAMS),
-    "min_pressure", "pump_energy", "pump_limit_time",
-)
 #: the failures' times, s (``inf`` where none)
 FAILURE_TIMES = ("divergence_time", "stall_time")
 #: the joints, by their index in the ``stall_joint`` column (-1: none)

@@ -50,9 +50,6 @@ MAX_CONTROL_PERIODS = 1e7
 # likewise for the integration steps, which cost time rather than memory
 MAX_RK4_STEPS = 1e9
 
-#: the longest RK4 step the hydraulic drive takes by default, s
-DRIVE_STEP = 1e-3 / 16
-
 _mass_offset = number_type("greater than -1", lambda v: v > -1)
 _seed = number_type("a non-negative integer", lambda v: v >= 0, int)
 
@@ -241,8 +238,12 @@ def _prepare(args):
                              f"into a whole number of steps (got {ratio:g})")
     elif args.substeps is not None:
         substeps = args.substeps
-    else:  # the drive needs steps of 62.5 us or less (docs/hydraulics.md, "Integration")
-        substeps = max(1, math.ceil(period / DRIVE_STEP * (1 - 1e-9))) if hydraulic else 1
+    elif hydraulic:  # the drive's step (docs/hydraulics.md, "Integration")
+        from exdyn_jax.hydraulics import drive_substeps
+
+        substeps = drive_substeps(period)
+    else:
+        substeps = 1
     dt = period / substeps
     if args.record:
         ratio = args.rate / args.record_rate

@@ -143,10 +143,13 @@ def _prepare(args):
 
     out = Path(args.out)
     check_out(out)
-    named = {None: default_spec_path(), "hydraulic": hydraulic_spec_path()}
-    spec_path = named[args.spec] if args.spec in named and not Path(str(args.spec)).exists() else Path(args.spec)
-    if args.spec not in named or Path(str(args.spec)).exists():
+    if args.spec is None:
+        spec_path = default_spec_path()
+    elif args.spec == "hydraulic" and not Path(args.spec).exists():  # a file of that name wins
+        spec_path = hydraulic_spec_path()
+    else:
         existing_file(args.spec, "--spec")
+        spec_path = Path(args.spec)
     try:
         spec = load_spec(spec_path)
     except SpecError as exc:
