@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from exdyn_jax.controller import Controller, control_torque_scalar, nominal_machine
+from exdyn_jax.controller import Controller, control_torque_scalar, controller_model
 from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.hydraulic_drive import end_stop_force, ram_force, ram_parameters, spool_zero_crossings, supply_flows
 from exdyn_jax.inner_loop import default_inner_loop, spool_commands
@@ -139,7 +139,7 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
         period: the control period, s (the ram forces are held over it).
         options: the static layout.
         nominal: the controller's model of the machine, when the caller has it
-            (default: ``nominal_machine(plant.machine, controller.mass_offset)``).
+            (default: ``controller_model(plant.machine, controller)``).
         packed: the loop's constants packed for reverse mode (see
             :func:`exdyn_jax.integrator.rk4`), with ``options.constants == "packed"``.
 
@@ -148,7 +148,7 @@ def step(plant: Plant, controller: Controller, state: State, inputs: StepInputs,
     """
     barrier = fusion_barrier(options, inputs.k)
     machine = plant.machine
-    nominal = nominal_machine(machine, controller.mass_offset) if nominal is None else nominal
+    nominal = controller_model(machine, controller) if nominal is None else nominal
     q, qd, cut, drive = state.plant.q, state.plant.qd, state.plant.cut, state.plant.drive
     here = configuration(machine, q, barrier)
     if inputs.noise_q is not None:

@@ -48,6 +48,7 @@ __all__ = [
     "second_order_gains",
     "Controller",
     "nominal_machine",
+    "controller_model",
     "feedforward_torque",
     "control_torque_scalar",
     "control_torque",
@@ -142,6 +143,12 @@ class Controller:
         gains: :class:`Gains`.
         mass_offset: fractional offset of the nominal model's link masses
             (0.1 = the paper's +10 %).
+        inertia_offset: fractional offset of the nominal model's centroidal
+            link inertias (0: the plant's inertias, as in the paper's +10 %
+            model, which scales the masses only).
+        friction_scale: the nominal model's joint friction (viscous and
+            Coulomb) over the plant's (1: the plant's exact friction; 0: a
+            model without friction).
         noise_q: ``(3,)`` standard deviation of the joint-angle sensor noise, rad.
         noise_qd: ``(3,)`` standard deviation of the joint-rate sensor noise, rad/s.
         noise_p: ``(3,)`` standard deviation of the chamber-pressure sensors'
@@ -155,6 +162,8 @@ class Controller:
 
     gains: Gains
     mass_offset: Any = 0.1
+    inertia_offset: Any = 0.0
+    friction_scale: Any = 1.0
     noise_q: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
     noise_qd: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
     noise_p: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
@@ -162,10 +171,29 @@ class Controller:
     delay: bool = static_field(default=False)
 
 
-def nominal_machine(machine: Machine, mass_offset) -> Machine:
-    """The controller's model: ``machine`` with every link mass scaled by ``1 + mass_offset``."""
+def nominal_machine(machine: Machine, mass_offset, inertia_offset=0.0, friction_scale=1.0) -> Machine:
+    """The controller's model: ``machine`` with every link mass scaled by
+    ``1 + mass_offset``, the centroidal inertias by ``1 + inertia_offset`` and
+    the joint friction (viscous and Coulomb; the smoothing rate kept) by
+    ``friction_scale``. Python-number defaults leave those parts untouched."""
     links = dataclasses.replace(machine.links, mass=machine.links.mass * (1.0 + mass_offset))
-    return dataclasses.replace(machine, links=links)
+    if not (isinstance(inertia_offset, (int, float)) and inertia_offset == 0.0):
+        scale = 1.0 + inertia_offset
+        links = dataclasses.replace(links, inertia_zz=links.inertia_zz * scale, inertia_xx=links.inertia_xx * scale,
+                                    inertia_yy=links.inertia_yy * scale)
+    out = dataclasses.replace(machine, links=links)
+    if not (isinstance(friction_scale, (int, float)) and friction_scale == 1.0):
+        f = machine.friction
+        out = dataclasses.replace(out, friction=dataclasses.replace(f, viscous=f.viscous * friction_scale,
+                                                                     coulomb=f.coulomb * friction_scale))
+    return out
+
+
+def controller_model(machine: Machine, controller: "Controller") -> Machine:
+    """The model the controller's inverse dynamics uses:
+    :func:`nominal_machine` with the controller's mass and inertia offsets and
+    friction scale."""
+    return nominal_machine(machine, controller.mass_offset, controller.inertia_offset, controller.friction_scale)
 
 
 def feedforward_torque(nominal: Machine, gains: Gains, q_d, qd_d, qdd_d, load_d):

@@ -37,7 +37,7 @@ from exdyn_jax._xla.barriers import runtime_identity
 from exdyn_jax._xla.chunked_scan import chunk_rows, scan_in_chunks
 from exdyn_jax._xla.flat_carry import follow, stack_scalars, unstack_scalars
 from exdyn_jax._xla.packing import pack, unpack
-from exdyn_jax.controller import Controller, feedforward_torque, nominal_machine
+from exdyn_jax.controller import Controller, controller_model, feedforward_torque
 from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.hydraulic_drive import DriveState
 from exdyn_jax.hydraulics import SUBSTEPS as DRIVE_SUBSTEPS
@@ -438,7 +438,7 @@ def _load_columns(machine, soil, contact, controller: Controller, ref: Reference
     (3), then ff (3) in torque space only (in acceleration space ff is load_d), then
     the sensor noise of q and qd (3 + 3) if ``key`` is given, and on the drive
     that of the head and rod pressures (3 + 3)."""
-    nominal = nominal_machine(machine, controller.mass_offset)
+    nominal = controller_model(machine, controller)
     ctrl_soil = soil if nominal_soil is None else nominal_soil
     _, load_d = desired_load(None if soil is None else ctrl_soil, contact, nominal, ref)
     columns = [load_d]
@@ -580,7 +580,7 @@ def simulate(
         # kept out of the loop's constants, would be packed, unpacked and carried through reverse mode
         machine = force_model_machine(machine)
     plant = Plant(machine, soil, contact)
-    nominal = nominal_machine(machine, controller.mass_offset)
+    nominal = controller_model(machine, controller)
     n = ref.q.shape[0]
     period = ref.t[1] - ref.t[0]
     noisy = key is not None
@@ -964,7 +964,7 @@ def _planned_inputs(machine, soil, contact, controller: Controller, path, t, per
     its limits so far."""
     rate_sum, outside = plan_carry
     p, pd, q_d, qd_d, qdd_d, c3 = runtime_identity(barrier, tuple(reference_at(machine, path, t, barrier)))
-    nominal = nominal_machine(machine, controller.mass_offset)
+    nominal = controller_model(machine, controller)
     ctrl_soil = soil if nominal_soil is None else nominal_soil
     if soil is None:  # free air: no desired load (as desired_load without a soil)
         load = jnp.zeros(3, q_d.dtype)

@@ -8,12 +8,14 @@ from exdyn_jax.controller import (
     Controller,
     GainsError,
     control_torque,
+    controller_model,
     damping_for_overshoot,
     nominal_machine,
     paper_gains,
     second_order_gains,
 )
 from exdyn_jax.dynamics import inverse_dynamics, mass_matrix
+from exdyn_jax.machine import koivo1996
 
 Q = jnp.array([0.3, -1.4, -0.9])
 QD = jnp.array([0.2, -0.3, 0.5])
@@ -82,5 +84,22 @@ def test_controller_is_a_pytree_with_static_delay():
 
     c = Controller(gains=paper_gains(), delay=True)
     leaves, tree = jax.tree_util.tree_flatten(c)
-    assert len(leaves) == 7  # kp, kd, kf, mass_offset, noise_q, noise_qd, noise_p (inner=None: no leaves)
+    assert len(leaves) == 9  # kp, kd, kf, mass_offset, inertia_offset, friction_scale, noise_q, noise_qd, noise_p (inner=None: no leaves)
     assert jax.tree_util.tree_unflatten(tree, leaves).delay is True
+
+
+def test_controller_model_scales_masses_inertias_and_friction():
+    """The controller's model: masses, centroidal inertias and friction each by its own factor."""
+    machine = koivo1996()
+    c = Controller(gains=paper_gains(), mass_offset=0.1, inertia_offset=0.2, friction_scale=0.5)
+    model = controller_model(machine, c)
+    for name in ("inertia_zz", "inertia_xx", "inertia_yy"):
+        np.testing.assert_allclose(getattr(model.links, name), 1.2 * np.asarray(getattr(machine.links, name)))
+    np.testing.assert_allclose(model.links.mass, 1.1 * np.asarray(machine.links.mass))
+    np.testing.assert_allclose(model.friction.viscous, 0.5 * np.asarray(machine.friction.viscous))
+    np.testing.assert_allclose(model.friction.coulomb, 0.5 * np.asarray(machine.friction.coulomb))
+    np.testing.assert_allclose(model.friction.velocity_scale, machine.friction.velocity_scale)
+    # the defaults: the paper's model, the plant's inertias and friction
+    plain = controller_model(machine, Controller(gains=paper_gains()))
+    np.testing.assert_allclose(plain.links.inertia_zz, machine.links.inertia_zz)
+    np.testing.assert_allclose(plain.friction.coulomb, machine.friction.coulomb)
