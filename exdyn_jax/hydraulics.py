@@ -135,10 +135,11 @@ class HydraulicTrajectory(NamedTuple):
     cut: Any
 
 
-def holding_forces(machine: Machine, q):
-    """Ram forces that hold pose ``q`` (3,) still against gravity, ``F_hold = Gamma^-1 G``, ``(3,)`` N."""
+def holding_forces(machine: Machine, q, payload_mass=0.0):
+    """Ram forces that hold pose ``q`` (3,) still against gravity, ``F_hold = Gamma^-1 G``, ``(3,)`` N
+    (``payload_mass`` kg of soil in the bucket included)."""
     q = jnp.asarray(q)
-    return gravity_torques(machine, q) / ram_lever_arms(machine, q)
+    return gravity_torques(machine, q, payload_mass=payload_mass) / ram_lever_arms(machine, q)
 
 
 def hydraulic_stiffness(machine: Machine, lengths):
@@ -149,8 +150,9 @@ def hydraulic_stiffness(machine: Machine, lengths):
     return p.bulk_modulus * (p.area_head**2 / v_h + p.area_rod**2 / v_r)
 
 
-def rest_state(machine: Machine, q0) -> PlantState:
-    """The plant at rest at pose ``q0`` ``(3,)`` rad with the valves closed.
+def rest_state(machine: Machine, q0, payload_mass=0.0) -> PlantState:
+    """The plant at rest at pose ``q0`` ``(3,)`` rad with the valves closed
+    (holding ``payload_mass`` kg of soil in the bucket besides the links).
 
     ``qd = 0``, spools at 0, cut length 0, and the chamber pressures that give
     the holding force ``F_hold = Gamma^-1 G`` (:func:`holding_forces`) with the
@@ -167,7 +169,7 @@ def rest_state(machine: Machine, q0) -> PlantState:
     """
     q0 = jnp.asarray(q0)
     p = ram_parameters(machine)
-    f_hold = holding_forces(machine, q0)
+    f_hold = holding_forces(machine, q0, payload_mass)
     pt = jnp.asarray(p.tank_pressure, q0.dtype)
     head_loaded = f_hold >= pt * (p.area_head - p.area_rod)
     p_head = jnp.where(head_loaded, (f_hold + pt * p.area_rod) / p.area_head, pt)

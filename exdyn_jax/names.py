@@ -7,6 +7,7 @@ __all__ = [
     "GAIN_CHOICES",
     "PAPER_MSE",
     "JOINT_NAMES",
+    "GROUP_NAMES",
     "RAMS",
 ]
 
@@ -21,6 +22,9 @@ PAPER_MSE = 8.095e-4
 
 #: The digging model's joints, in order (theta2, theta3, theta4).
 JOINT_NAMES = ("boom", "arm", "bucket")
+
+#: Groups of the tuner's step experiments: a step of each joint, and steps of the edge.
+GROUP_NAMES = (*JOINT_NAMES, "edge")
 
 #: The hydraulic rams, in the order of the joints they drive (boom, arm and
 #: bucket cylinders): the names of every per-ram output and figure.

@@ -557,7 +557,8 @@ def simulate(
         actuator: static; ``"force"`` (the paper's rams as ideal force
             sources) or ``"hydraulic"``: the drive of ``machine.hydraulics``,
             started at rest pressures for the holding forces at ``q0``
-            (:func:`exdyn_jax.hydraulics.rest_state`, spools closed), with the
+            (:func:`exdyn_jax.hydraulics.rest_state`, spools closed; soil
+            already in the bucket, ``cut0``, held too where ``contact.payload``), with the
             controller's ram forces turned into spool commands by its inner
             loop (:mod:`exdyn_jax.inner_loop`).
         options: the static layout (:class:`~exdyn_jax.sim_options.SimOptions`):
@@ -591,7 +592,9 @@ def simulate(
     plant0 = _as_tuple_state(q_init, qd_init, cut0)
     measured0 = (plant0.q, plant0.qd)
     if hydraulic:
-        rest = rest_state(machine, q_init).drive
+        # at rest with the soil already in the bucket (cut0) held as well
+        held = 0.0 if soil is None else soil_lib.payload_mass(soil, contact, jnp.asarray(cut0, dtype))
+        rest = rest_state(machine, q_init, held).drive
         drive0 = DriveState(*(tuple(jnp.asarray(x, dtype)[i] for i in range(3)) for x in rest))
         plant0 = plant0._replace(drive=drive0)
         measured0 = (*measured0, (drive0.p_head, drive0.p_rod))

@@ -70,7 +70,7 @@ def test_resume_of_a_folder_that_is_not_a_run(tmp_path, capsys, files, message):
 
 
 # a small tuning run: the nominal steps of one pose in free air, one iteration
-SMALL_TUNE = ["tune", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
+SMALL_TUNE = ["tune", "--set", "small-signal", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
               "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "1", "--compare", "none",
               "--no-dig-check"]
 

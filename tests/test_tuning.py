@@ -110,8 +110,9 @@ def test_invalid_spec_names_the_option(kwargs, name):
         (["--overshoot", "-1"], "--overshoot"),
         (["--settling", "0"], "--settling"),
         (["--robust-overshoot", "5"], "--robust-overshoot"),
-        (["--mass-offsets", "a,b"], "--mass-offsets"),
-        (["--steps", "1e-3,2e-3"], "--steps"),
+        (["--set", "small-signal", "--mass-offsets", "a,b"], "--mass-offsets"),
+        (["--set", "small-signal", "--steps", "1e-3,2e-3"], "--steps"),
+        (["--payload", "20"], "--payload: applies to '--set small-signal' only"),
         (["--machine", "nope.toml"], "--machine"),
         (["--horizon", "0.1"], "--horizon"),
         (["--compare", "nope"], "--compare"),
@@ -217,10 +218,10 @@ def test_closed_loop_equilibrium_balances_gravity_and_differentiates(space, sett
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """One full `exdyn tune` run with the defaults (the robust set of 108 experiments)."""
+    """One full `exdyn tune` run on the small-signal set (108 experiments), otherwise the defaults."""
     prev = bool(jax.config.read("jax_enable_x64"))
     out = tmp_path_factory.mktemp("tune") / "run"
-    rc = main(["tune", "--no-progress", "--out", str(out)])
+    rc = main(["tune", "--set", "small-signal", "--no-progress", "--out", str(out)])
     jax.config.update("jax_enable_x64", prev)
     return rc, out
 
@@ -291,7 +292,7 @@ def test_infeasible_target_reports_the_binding_constraint(tmp_path, capsys):
     """A settling time the ram force limits cannot deliver ends with the best gains and the binding constraint."""
     out = tmp_path / "tune"
     rc = main([
-        "tune", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
+        "tune", "--set", "small-signal", "--no-progress", "--settling", "0.01", "--robust-settling", "0.012", "--horizon", "0.05",
         "--mass-offsets", "0.1", "--payload", "0", "--soil-depth", "0", "--iterations", "3", "--compare", "none",
         "--no-dig-check", "--out", str(out),
     ])
@@ -364,6 +365,6 @@ def test_the_report_names_what_was_checked():
     msg = describe_outcome(check, np.full(4, 0.5), np.zeros(4, bool), ex, spec, metrics, 0.3)
     assert "every experiment" not in msg
     assert "3 nominal experiments" in msg and "the other 1" in msg and "1 of them outside the nominal limits" in msg
-    assert "0.3-5 mrad" in msg and "small-signal" in msg
+    assert "joint steps of 0.3-5 mrad" in msg and "exact sensors, no delay" in msg and "small-signal" in msg
     saturated = describe_outcome(check, np.array([0.5, 1.0, 0.2, 0.3]), np.zeros(4, bool), ex, spec, metrics, 0.3)
-    assert "force limits (peak force / limit 1.000)" in saturated and "small-signal" not in saturated
+    assert "force limits (large-step; peak force / limit 1.000)" in saturated and "small-signal" not in saturated

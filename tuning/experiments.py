@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -40,13 +41,17 @@ from exdyn_jax.controller import Controller, Gains, nominal_machine
 from exdyn_jax.closed_form import closed_form_gravity, closed_form_mass_matrix
 from exdyn_jax.kinematics import inverse_kinematics, tip_position
 from exdyn_jax.machine import Machine
-from exdyn_jax.names import JOINT_NAMES
+from exdyn_jax.names import GROUP_NAMES, JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.scenario import Scenario
 from exdyn_jax.simulation import simulate
-from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.soil import AlekseevaSoil, SoilContact, payload_mass
+from exdyn_jax.hydraulics import drive_substeps
 from exdyn_jax.step_response import joint_index
+
+#: The actuators the experiments run on.
+ACTUATORS = ("force", "hydraulic")
 
 
 #: Default step sizes per joint, rad: about a quarter of the largest step the
@@ -58,6 +63,10 @@ DEFAULT_STEP_SIZES = (2.5e-4, 1.2e-3, 5.0e-3)
 #: Free-air experiments put the ground line this far below the edge, m.
 FREE_AIR_CLEARANCE = 50.0
 
+#: The group index of edge steps (after the three joints).
+EDGE = 3
+
+
 
 class ExperimentError(ValueError):
     """An experiment set is malformed; the message names the option."""
@@ -65,19 +74,36 @@ class ExperimentError(ValueError):
 
 @pytree_dataclass
 class StepExperiments:
-    """``E`` joint-step experiments (every numeric leaf has a leading axis ``E``).
+    """``E`` step experiments (every numeric leaf has a leading axis ``E``).
+
+    An experiment steps either one joint's reference (a *joint step*, measured
+    on that joint's angle, rad) or the edge's reference along a direction at a
+    fixed bucket angle (an *edge step*, all three joints move, measured on the
+    edge's displacement along the direction, m).
 
     Attributes:
         q_operating: ``(E, 3)`` held reference before the step, rad.
-        step: ``(E, 3)`` reference step, rad (one non-zero entry: the stepped joint).
+        step: ``(E, 3)`` reference step, rad (a joint step: one non-zero entry;
+            an edge step: the inverse kinematics of the edge's step).
         mass_offset: ``(E,)`` offset of the controller model's link masses (0.1: +10 %).
         payload: ``(E,)`` soil in the bucket that the controller does not model, kg.
         depth: ``(E,)`` ground line above the edge, m (engaged bucket); negative
             means free air.
-        joint: ``E`` static stepped-joint indices (0 boom, 1 arm, 2 bucket).
-        nominal: ``E`` static flags, true for the nominal experiments (the
-            paper's +10 % model, free air, no payload, the drag pose).
+        inertia_offset: ``(E,)`` offset of the controller model's centroidal
+            inertias (``None``: 0, the plant's).
+        friction_scale: ``(E,)`` the controller model's joint friction over the
+            plant's (``None``: 1, the plant's exact friction).
+        edge_step: ``(E, 2)`` the edge's step ``(dx, dz)``, m, for edge steps
+            (zeros for joint steps; ``None``: joint steps only).
+        noise_q, noise_qd: ``(E,)`` standard deviation of the joint-angle (rad)
+            and joint-rate (rad/s) sensor noise (``None``: noise-free sensors).
+        seed: ``(E,)`` int, the noise's seed per experiment (``None``: 0, ...).
+        joint: ``E`` static group indices: 0 boom, 1 arm, 2 bucket (joint
+            steps), 3 edge (:data:`GROUP_NAMES`).
+        nominal: ``E`` static flags, true for the nominal experiments.
         labels: ``E`` static descriptions.
+        delay: static; the controller acts on the previous sample's
+            measurement (one-sample delay) in every experiment of the set.
     """
 
     q_operating: Any
@@ -85,37 +111,71 @@ class StepExperiments:
     mass_offset: Any
     payload: Any
     depth: Any
+    inertia_offset: Any = None
+    friction_scale: Any = None
+    edge_step: Any = None
+    noise_q: Any = None
+    noise_qd: Any = None
+    seed: Any = None
     joint: tuple = static_field(default=())
     nominal: tuple = static_field(default=())
     labels: tuple = static_field(default=())
+    delay: bool = static_field(default=False)
 
     def __len__(self) -> int:
         return len(self.joint)
 
     @property
+    def is_edge(self) -> np.ndarray:
+        """``(E,)`` bool, true for the edge steps."""
+        return np.asarray(self.joint, int) == EDGE
+
+    @property
     def size(self) -> np.ndarray:
-        """``(E,)`` signed step of the stepped joint, rad."""
+        """``(E,)`` the step in its measured unit: the stepped joint's signed
+        step, rad, or the edge step's length, m."""
         step = np.asarray(self.step)
-        return step[np.arange(len(self)), np.asarray(self.joint, int)]
+        joint = np.asarray(self.joint, int)
+        out = step[np.arange(len(self)), np.minimum(joint, 2)]
+        if self.edge_step is not None:
+            out = np.where(joint == EDGE, np.linalg.norm(np.asarray(self.edge_step), axis=-1), out)
+        return out
+
+    @property
+    def units(self) -> tuple:
+        """``E`` units of :attr:`size` and of the responses: ``"rad"`` or ``"m"``."""
+        return tuple("m" if j == EDGE else "rad" for j in self.joint)
 
     @property
     def engaged(self) -> np.ndarray:
         return np.asarray(self.depth) > 0
 
+    def _column(self, name, default):
+        value = getattr(self, name)
+        return np.full(len(self), default, float) if value is None else np.asarray(value, float)
+
     def rows(self) -> list[dict[str, Any]]:
         """One plain dict per experiment (for reports)."""
         out = []
+        inertia, friction = self._column("inertia_offset", 0.0), self._column("friction_scale", 1.0)
+        noise_q = self._column("noise_q", 0.0)
         for i in range(len(self)):
+            edge = self.joint[i] == EDGE
             out.append(
                 {
                     "label": self.labels[i],
-                    "joint": JOINT_NAMES[self.joint[i]],
-                    "step_rad": float(self.size[i]),
+                    "joint": GROUP_NAMES[self.joint[i]],
+                    "step_rad": None if edge else float(self.size[i]),
+                    "edge_step_m": np.asarray(self.edge_step)[i].tolist() if edge else None,
                     "q_operating_rad": np.asarray(self.q_operating)[i].tolist(),
                     "mass_offset": float(np.asarray(self.mass_offset)[i]),
+                    "inertia_offset": float(inertia[i]),
+                    "friction_scale": float(friction[i]),
                     "payload_kg": float(np.asarray(self.payload)[i]),
                     "soil_depth_m": float(max(np.asarray(self.depth)[i], 0.0)),
                     "engaged": bool(self.engaged[i]),
+                    "encoder_noise_rad": float(noise_q[i]),
+                    "delay": bool(self.delay),
                     "nominal": bool(self.nominal[i]),
                 }
             )
@@ -241,6 +301,190 @@ def nominal_experiments(machine: Machine, plan: DigPlan, *, sizes: Sequence[floa
     return make_experiments(machine, {"drag-middle": dig_poses(machine, plan)["drag-middle"]}, sizes=sizes)
 
 
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """How an experiment's plant and controller model differ.
+
+    Attributes:
+        name: short description (in the labels).
+        mass_offset, inertia_offset: the controller model's link masses and
+            centroidal inertias over the plant's, minus one.
+        friction_scale: the controller model's joint friction over the plant's.
+        payload_fraction: unmodelled soil in the bucket, a fraction of a full
+            bucket (``soil.density * plan.fill_volume``).
+        depth: edge depth in soil, m, or ``None`` for free air.
+    """
+
+    name: str
+    mass_offset: float
+    inertia_offset: float
+    friction_scale: float
+    payload_fraction: float
+    depth: float | None
+
+
+#: The realistic set's conditions. The first is the nominal one: the paper's
+#: +10 % model with its inertias scaled alike and a friction estimate 20 % low,
+#: empty bucket, free air. The others bracket it: a model heavier and more
+#: viscous than the plant; a light model lifting a full bucket it does not know
+#: of (the bucket leaving the cut); a model without friction with the edge 5 cm
+#: in the soil (the bucket starts at rest there; the soil reacts as it moves).
+REALISTIC_CONDITIONS = (
+    Condition("nominal model", 0.10, 0.10, 0.8, 0.0, None),
+    Condition("heavy model", 0.15, 0.25, 1.3, 0.0, None),
+    Condition("light model, full bucket", -0.05, -0.10, 0.5, 1.0, None),
+    Condition("frictionless model, in soil", 0.10, 0.0, 0.0, 0.0, 0.05),
+)
+
+#: Joint steps of the realistic set, deg (signed: both directions of travel).
+REALISTIC_JOINT_STEPS_DEG = (1.0, -2.0, 5.0)
+
+#: Edge steps of the realistic set along the dig, m (positive: toward the
+#: machine, the drag's direction), at the pose's bucket angle.
+REALISTIC_EDGE_STEPS = (0.05, -0.10, 0.20)
+
+#: Sensor noise of the realistic set: the encoder's 1e-4 rad (that of
+#: ``exdyn dig --record``) and a rate estimate good to 5e-3 rad/s.
+REALISTIC_NOISE_Q = 1e-4
+REALISTIC_NOISE_QD = 5e-3
+
+#: The set names of :func:`experiment_set`.
+EXPERIMENT_SETS = ("realistic", "small-signal")
+
+
+def full_bucket(soil: AlekseevaSoil, plan: DigPlan) -> float:
+    """The soil a full bucket holds, kg: ``density * V_b``."""
+    return float(soil.density) * float(plan.fill_volume)
+
+
+def realistic_experiments(
+    machine: Machine,
+    plan: DigPlan,
+    soil: AlekseevaSoil,
+    *,
+    joint_steps_deg: Sequence[float] = REALISTIC_JOINT_STEPS_DEG,
+    edge_steps: Sequence[float] = REALISTIC_EDGE_STEPS,
+    conditions: Sequence[Condition] = REALISTIC_CONDITIONS,
+    noise_q: float = REALISTIC_NOISE_Q,
+    noise_qd: float = REALISTIC_NOISE_QD,
+    delay: bool = True,
+) -> StepExperiments:
+    """Steps a control engineer would accept: every joint stepped by each of
+    ``joint_steps_deg`` and the edge along the dig by each of ``edge_steps``
+    (m), at the start, middle and end of the drag of ``plan``, under each of
+    ``conditions`` (the first is nominal); the rams' force limits act, the
+    sensors are noisy (``noise_q`` rad, ``noise_qd`` rad/s, a seed per
+    experiment) and the controller reads them one sample late (``delay``).
+
+    The nominal experiments are the first joint step of each joint and the
+    first edge step, at the drag's middle, under the first condition.
+
+    Raises:
+        ExperimentError: a step leaves the joint limits or the reach, or an
+            option is empty or out of range (named).
+    """
+    if not conditions:
+        raise ExperimentError("conditions: at least one is needed")
+    if not joint_steps_deg and not edge_steps:
+        raise ExperimentError("joint_steps_deg, edge_steps: at least one step is needed")
+    for name, values in (("joint_steps_deg", joint_steps_deg), ("edge_steps", edge_steps)):
+        if any(not (math.isfinite(v) and v != 0.0) for v in values):
+            raise ExperimentError(f"{name}: each step must be finite and non-zero, got {list(values)}")
+    for c in conditions:
+        if not (c.mass_offset > -1 and c.inertia_offset > -1 and c.friction_scale >= 0 and c.payload_fraction >= 0):
+            raise ExperimentError(f"conditions[{c.name!r}]: offsets must exceed -1, friction scale and payload be non-negative")
+        if c.depth is not None and not c.depth > 0:
+            raise ExperimentError(f"conditions[{c.name!r}]: depth must be positive (m) or None (free air), got {c.depth}")
+    if not (noise_q >= 0 and noise_qd >= 0):
+        raise ExperimentError(f"noise_q, noise_qd: must be non-negative, got {noise_q}, {noise_qd}")
+    poses = dig_poses(machine, plan)
+    bucket = full_bucket(soil, plan)
+    lo, hi = np.asarray(machine.joints.lower, float), np.asarray(machine.joints.upper, float)
+    cols: dict[str, list] = {k: [] for k in ("q", "step", "edge", "m", "i", "f", "p", "d", "j", "nom", "label")}
+
+    def add(group, pname, q, step, edge, c, nominal, what):
+        for qq, which in ((q, "pose"), (q + step, "stepped reference")):
+            if np.any(qq < lo) or np.any(qq > hi) or not np.all(np.isfinite(qq)):
+                raise ExperimentError(f"{what} at {pname}: the {which} {np.round(qq, 4).tolist()} leaves the joint limits or the reach")
+        env = "free air" if c.depth is None else f"soil {c.depth:g} m"
+        cols["q"].append(q)
+        cols["step"].append(step)
+        cols["edge"].append(edge)
+        cols["m"].append(c.mass_offset)
+        cols["i"].append(c.inertia_offset)
+        cols["f"].append(c.friction_scale)
+        cols["p"].append(c.payload_fraction * bucket)
+        cols["d"].append(-1.0 if c.depth is None else float(c.depth))
+        cols["j"].append(group)
+        cols["nom"].append(nominal)
+        cols["label"].append(f"{what} @ {pname}, {c.name}, payload {c.payload_fraction * bucket:.0f} kg, {env}")
+
+    for ci, c in enumerate(conditions):
+        for pname, q in poses.items():
+            q = np.asarray(q, float)
+            for j in range(3):
+                for k, deg in enumerate(joint_steps_deg):
+                    step = np.zeros(3)
+                    step[j] = math.radians(deg)
+                    add(j, pname, q, step, np.zeros(2), c, ci == 0 and k == 0 and pname == "drag-middle",
+                        f"{JOINT_NAMES[j]} {deg:+g} deg")
+            tip = np.asarray(tip_position(machine, q), float)
+            for k, dx in enumerate(edge_steps):
+                # along the dig: the drag runs toward the machine, -x
+                edge = np.array([-dx, 0.0])
+                target = inverse_kinematics(machine, tip[0] + edge[0], tip[1] + edge[1], float(np.sum(q)), check=False)
+                step = np.asarray(target, float) - q
+                add(EDGE, pname, q, step, edge, c, ci == 0 and k == 0 and pname == "drag-middle", f"edge {dx * 100:+g} cm")
+    e = len(cols["j"])
+    return StepExperiments(
+        q_operating=np.stack(cols["q"]),
+        step=np.stack(cols["step"]),
+        mass_offset=np.asarray(cols["m"]),
+        payload=np.asarray(cols["p"]),
+        depth=np.asarray(cols["d"]),
+        inertia_offset=np.asarray(cols["i"]),
+        friction_scale=np.asarray(cols["f"]),
+        edge_step=np.stack(cols["edge"]),
+        noise_q=np.full(e, float(noise_q)),
+        noise_qd=np.full(e, float(noise_qd)),
+        seed=np.arange(e, dtype=np.uint32),
+        joint=tuple(cols["j"]),
+        nominal=tuple(bool(v) for v in cols["nom"]),
+        labels=tuple(cols["label"]),
+        delay=bool(delay),
+    )
+
+
+def set_summary(experiments: StepExperiments) -> str:
+    """What the set steps and how it senses, in words (for reports): the
+    joint and edge step sizes, sensor noise and delay."""
+    size = np.abs(np.asarray(experiments.size, float))
+    edge = experiments.is_edge
+    parts = []
+    if np.any(~edge):
+        deg = np.degrees(size[~edge])
+        parts.append(f"joint steps of {deg.min():.3g}-{deg.max():.3g} deg" if deg.min() >= 0.5
+                     else f"joint steps of {1e3 * size[~edge].min():.3g}-{1e3 * size[~edge].max():.3g} mrad")
+    if np.any(edge):
+        parts.append(f"edge steps of {100 * size[edge].min():.3g}-{100 * size[edge].max():.3g} cm")
+    noisy = experiments.noise_q is not None and np.any(np.asarray(experiments.noise_q) > 0)
+    parts.append("noisy sensors" if noisy else "exact sensors")
+    parts.append("one-sample delay" if experiments.delay else "no delay")
+    return ", ".join(parts)
+
+
+def experiment_set(name: str, machine: Machine, plan: DigPlan, soil: AlekseevaSoil, **options) -> StepExperiments:
+    """The named set: ``"realistic"`` (:func:`realistic_experiments`, the
+    default of ``exdyn tune``) or ``"small-signal"`` (:func:`robust_experiments`:
+    steps small enough that no ram reaches its force limit, exact sensors, no
+    delay); ``options`` go to that function."""
+    if name == "realistic":
+        return realistic_experiments(machine, plan, soil, **options)
+    if name == "small-signal":
+        return robust_experiments(machine, plan, **options)
+    raise ExperimentError(f"set: must be one of {EXPERIMENT_SETS}, got {name!r}")
+
+
 # ----------------------------------------------------------------------------- equilibrium
 
 
@@ -263,13 +507,14 @@ def _solve3(a, b):
     return (c0 * b[0] + c1 * b[1] + c2 * b[2]) / det
 
 
-def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, payload=0.0, iterations: int = 3):
+def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, payload=0.0, iterations: int = 3, inertia_offset=0.0):
     """Rest pose ``(..., 3)`` of the closed loop holding the reference ``q_d`` ``(..., 3)``.
 
     At rest the soil exerts no force (its direction is regularised to zero) and
     friction vanishes, so the pose solves ``tau_cmd(q) = G(q)`` with the plant's
     gravity (payload included) and the command of the mismatched controller:
-    ``D_hat(q) Kp (q_d - q) + G_hat(q)`` (acceleration space) or
+    ``D_hat(q) Kp (q_d - q) + G_hat(q)`` (acceleration space; ``D_hat`` with
+    the model's inertia offset, ``inertia_offset``) or
     ``Kp (q_d - q) + G_hat(q_d)`` (torque space). Newton's method from ``q_d``
     (the offset is micro- to milliradians, so a few iterations reach machine
     precision). Differentiable: the derivative is the implicit one (one Newton
@@ -285,8 +530,8 @@ def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, pa
 
     def equations(params):
         """The residual ``R(q)`` ``(3,)`` N m and its Jacobian for one set of parameters."""
-        machine_, kp, offset, q_ref, load = params
-        nominal = nominal_machine(machine_, offset)
+        machine_, kp, offset, q_ref, load, inertia = params
+        nominal = nominal_machine(machine_, offset, inertia)
         if accel:
             # G is linear in the masses, so G_hat(q) - G(q) is the gravity of the
             # mass differences: offset * m, and the payload taken away at G4
@@ -304,8 +549,8 @@ def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, pa
 
         return residual, jax.jacfwd(residual)
 
-    def solve(machine_, kp, offset, q_ref, load):
-        params = (machine_, kp, offset, q_ref, load)
+    def solve(machine_, kp, offset, q_ref, load, inertia):
+        params = (machine_, kp, offset, q_ref, load, inertia)
         residual, jacobian = equations(jax.lax.stop_gradient(params))
         # Newton with the parameters frozen (unrolled: a few closed-form steps,
         # and no derivative is carried through them) ...
@@ -322,8 +567,8 @@ def closed_loop_equilibrium(machine: Machine, gains: Gains, mass_offset, q_d, pa
     q_d = jnp.asarray(q_d)
     fn = solve
     for _ in range(q_d.ndim - 1):
-        fn = jax.vmap(fn, in_axes=(None, None, None, 0, None))
-    return fn(machine, jnp.asarray(gains.kp), mass_offset, q_d, payload)
+        fn = jax.vmap(fn, in_axes=(None, None, None, 0, None, None))
+    return fn(machine, jnp.asarray(gains.kp), mass_offset, q_d, payload, jnp.asarray(inertia_offset, q_d.dtype))
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -334,14 +579,22 @@ class StepResponses(NamedTuple):
 
     Attributes:
         t: ``(N,)`` s from the step.
-        y: ``(E, N)`` the stepped joint's angle minus its starting value, rad.
-        target: ``(E,)`` the final value: rest pose of the stepped reference
-            minus the starting one, for the stepped joint, rad.
+        y: ``(E, N)`` the measured quantity minus its starting value: the
+            stepped joint's angle (rad) or the edge's displacement along its
+            step (m).
+        target: ``(E,)`` the final value: the same quantity at the rest pose of
+            the stepped reference minus the starting one.
         q: ``(E, N, 3)`` joint angles, rad.
         ram_force_cmd: ``(E, N, 3)`` commanded ram forces, N.
         peak_force_ratio: ``(E, 3)`` largest applied force over its limit.
         saturation_time: ``(E, 3)`` time at a force limit, s.
         diverged: ``(E,)`` bool.
+        relief_time, spool_saturation_time: ``(E, 3)`` s, on the hydraulic
+            drive: time with a port relief open, time with the spool command
+            at its stop (``None`` on the force model).
+        pump_limit_time: ``(E,)`` s, time the pump delivered its whole flow
+            (hydraulic drive with flow sharing; ``None`` otherwise).
+        min_pressure: ``(E, 3)`` lowest chamber pressure per ram, Pa (drive only).
     """
 
     t: Any
@@ -352,12 +605,47 @@ class StepResponses(NamedTuple):
     peak_force_ratio: Any
     saturation_time: Any
     diverged: Any
+    relief_time: Any = None
+    spool_saturation_time: Any = None
+    pump_limit_time: Any = None
+    min_pressure: Any = None
 
 
-def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, joint_onehot, rate, n, substeps):
-    dtype = jnp.result_type(q_op)
-    q_d = q_op + step
-    q_start, q_end = closed_loop_equilibrium(machine, gains, mass_offset, jnp.stack([q_op, q_d]), payload)
+class StepOutputs(NamedTuple):
+    """What :func:`one_step` gives for one experiment (see :class:`StepResponses`)."""
+
+    y: Any
+    target: Any
+    q: Any
+    ram_force_cmd: Any
+    peak_force_ratio: Any
+    saturation_time: Any
+    diverged: Any
+    drive: Any  # DriveSummary on the hydraulic drive, else None
+
+
+def _or(value, default, dtype):
+    return jnp.asarray(default, dtype) if value is None else value
+
+
+def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *, rate, n, substeps,
+             actuator: str = "force", inner=None) -> StepOutputs:
+    """One experiment (``ex``: a single row of a :class:`StepExperiments`, its
+    leaves without the leading axis; ``joint_onehot`` ``(3,)``, zeros for an
+    edge step) for ``n`` samples at ``rate`` Hz on ``actuator`` (``inner``: the
+    drive's :class:`~exdyn_jax.inner_loop.InnerLoop`, ``None`` for its default)."""
+    dtype = jnp.result_type(ex.q_operating)
+    q_op, payload, depth = ex.q_operating, ex.payload, ex.depth
+    q_d = q_op + ex.step
+    inertia = _or(ex.inertia_offset, 0.0, dtype)
+    friction = _or(ex.friction_scale, 1.0, dtype)
+    cut0 = _payload_cut(soil, payload)
+    # what the plant carries: a full bucket's volume is capped by a smooth min
+    # (soil_volume), a little below density * b h cut0
+    held = payload_mass(soil, contact, cut0)
+    # friction vanishes at rest; the model's inertias weigh the PD term (D_hat Kp e)
+    q_start, q_end = closed_loop_equilibrium(machine, gains, ex.mass_offset, jnp.stack([q_op, q_d]), held,
+                                             inertia_offset=inertia)
     # the ground line is placed once, relative to the edge at rest: geometry, not a
     # function of the gains (its tangent would reach every soil-force evaluation)
     z_edge = jax.lax.stop_gradient(tip_position(machine, q_start)[1])
@@ -368,31 +656,60 @@ def _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, d
     t = jnp.arange(n, dtype=dtype) / rate
     zeros = jnp.zeros((n, 3), dtype)
     ref = Reference(t=t, cartesian=jnp.broadcast_to(cart, (n, 3)), cartesian_rate=zeros, q=jnp.broadcast_to(q_d, (n, 3)), qd=zeros, qdd=zeros)
-    ctrl = Controller(gains=gains, mass_offset=mass_offset)
+    noisy = ex.noise_q is not None
+    ctrl = Controller(gains=gains, mass_offset=ex.mass_offset, inertia_offset=inertia, friction_scale=friction,
+                      noise_q=jnp.broadcast_to(_or(ex.noise_q, 0.0, dtype), (3,)),
+                      noise_qd=jnp.broadcast_to(_or(ex.noise_qd, 0.0, dtype), (3,)), inner=inner, delay=ex.delay)
+    key = jax.random.PRNGKey(_or(ex.seed, 0, jnp.uint32)) if noisy else None
+    hydraulic = actuator == "hydraulic"
+    # vmapped over the experiments; the drive's stages scanned (as its batches)
+    options = SimOptions.vmapped(substeps=substeps, **({"stages": "scan"} if hydraulic else {}))
     res = simulate(
-        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=_payload_cut(soil, payload),
-        options=SimOptions.vmapped(substeps=substeps),  # vmapped over the experiments
+        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=cut0, key=key,
+        actuator=actuator, options=options,
     )
     y = res.q @ joint_onehot - q_start @ joint_onehot
     target = (q_end - q_start) @ joint_onehot
-    s = res.summary
-    return y, target, res.q, res.ram_force_cmd, s.peak_force_ratio, s.saturation_time, s.diverged
+    if ex.edge_step is not None:  # edge steps: the displacement along the step's direction
+        length = jnp.linalg.norm(ex.edge_step)
+        is_edge = length > 0
+        unit = ex.edge_step / jnp.where(is_edge, length, 1.0)
+        tip0 = tip_position(machine, q_start)
+        y = jnp.where(is_edge, (res.tip - tip0) @ unit, y)
+        target = jnp.where(is_edge, (tip_position(machine, q_end) - tip0) @ unit, target)
+    sm = res.summary
+    return StepOutputs(y, target, res.q, res.ram_force_cmd, sm.peak_force_ratio, sm.saturation_time, sm.diverged,
+                       sm.drive if hydraulic else None)
 
 
-@functools.partial(jax.jit, static_argnames=("duration", "rate", "substeps"))
-def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int):
+def _responses(out: StepOutputs, t) -> StepResponses:
+    d = out.drive
+    return StepResponses(t, out.y, out.target, out.q, out.ram_force_cmd, out.peak_force_ratio, out.saturation_time,
+                         out.diverged,
+                         relief_time=None if d is None else d.relief_time,
+                         spool_saturation_time=None if d is None else d.spool_saturation_time,
+                         pump_limit_time=None if d is None else d.pump_limit_time,
+                         min_pressure=None if d is None else d.min_pressure)
+
+
+def group_onehot(experiments: StepExperiments, dtype):
+    """``(E, 3)`` the stepped joint of each experiment, one-hot (zeros for edge steps)."""
+    return jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("duration", "rate", "substeps", "actuator"))
+def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int,
+                    actuator: str = "force", inner=None):
     """The step responses of every experiment of ``experiments`` with ``gains``,
     ``duration`` s at ``rate`` Hz (``substeps`` RK4 steps per period): the
     primal simulation that the derivative-free tuner runs."""
     n = int(round(duration * rate)) + 1
-    onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=jnp.result_type(experiments.q_operating))
-    run = functools.partial(_one_step, machine, soil, contact, gains, rate=rate, n=n, substeps=substeps)
-    out = jax.vmap(run)(
-        experiments.q_operating, experiments.step, experiments.mass_offset, experiments.payload, experiments.depth, onehot
-    )
-    y, target, q, cmd, ratio, sat, diverged = out
-    t = jnp.arange(n, dtype=y.dtype) / rate
-    return StepResponses(t, y, target, q, cmd, ratio, sat, diverged)
+    onehot = group_onehot(experiments, jnp.result_type(experiments.q_operating))
+    run = functools.partial(one_step, machine, soil, contact, gains, rate=rate, n=n, substeps=substeps, actuator=actuator,
+                            inner=inner)
+    out = jax.vmap(run)(experiments, onehot)
+    t = jnp.arange(n, dtype=out.y.dtype) / rate
+    return _responses(out, t)
 
 
 def step_contact(contact: SoilContact | None = None) -> SoilContact:
@@ -411,18 +728,35 @@ def simulate_steps(
     contact: SoilContact | None = None,
     duration: float = 0.3,
     rate: float = 1000.0,
-    substeps: int = 1,
+    substeps: int | None = None,
+    actuator: str = "force",
+    inner=None,
 ) -> StepResponses:
     """Run every experiment of the set for one set of gains (jit, vmapped over
     the experiments; differentiable with respect to the gains and every numeric
     leaf). ``duration`` s at the controller ``rate`` Hz, ``substeps`` RK4 steps
-    per control period. ``soil`` is what an engaged bucket digs and what weighs
-    in it."""
+    per control period (default: 1 on the force model, the drive's step
+    :func:`exdyn_jax.hydraulics.drive_substeps` on the hydraulic drive).
+    ``soil`` is what an engaged bucket digs and what weighs in it. ``actuator``
+    is ``"force"`` (the paper's ideal rams) or ``"hydraulic"`` (the drive of
+    ``machine.hydraulics``, started at the rest pressures that hold the pose and
+    the payload, with the inner loop ``inner``, default
+    :func:`~exdyn_jax.inner_loop.default_inner_loop`)."""
     if not (duration > 0 and rate > 0):
         raise ExperimentError(f"duration and rate must be positive, got {duration} s and {rate} Hz")
     if len(experiments) == 0:
         raise ExperimentError("experiments: the set is empty")
-    return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), int(substeps))
+    substeps = experiment_substeps(actuator, rate) if substeps is None else int(substeps)
+    return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), substeps,
+                           actuator, inner)
+
+
+def experiment_substeps(actuator: str, rate: float) -> int:
+    """RK4 steps per control period of the experiments: one on the force model
+    (its 1 ms step), the drive's own step on the hydraulic drive."""
+    if actuator not in ACTUATORS:
+        raise ExperimentError(f"actuator: must be one of {ACTUATORS}, got {actuator!r}")
+    return drive_substeps(1.0 / rate) if actuator == "hydraulic" else 1
 
 
 def scenario_steps(scenario: Scenario, experiments: StepExperiments, *, duration: float = 0.3) -> StepResponses:
@@ -446,11 +780,29 @@ def scenario_experiments(scenario: Scenario, *, robust: bool = True, **options) 
 
 
 __all__ = [
+    "ACTUATORS",
+    "Condition",
     "DEFAULT_STEP_SIZES",
+    "EXPERIMENT_SETS",
+    "REALISTIC_CONDITIONS",
+    "REALISTIC_EDGE_STEPS",
+    "REALISTIC_JOINT_STEPS_DEG",
+    "REALISTIC_NOISE_Q",
+    "REALISTIC_NOISE_QD",
+    "experiment_set",
+    "set_summary",
+    "full_bucket",
+    "realistic_experiments",
+    "EDGE",
+    "GROUP_NAMES",
     "JOINT_NAMES",
     "ExperimentError",
     "StepExperiments",
+    "StepOutputs",
     "StepResponses",
+    "experiment_substeps",
+    "group_onehot",
+    "one_step",
     "closed_loop_equilibrium",
     "dig_poses",
     "make_experiments",

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from tuning.experiments import JOINT_NAMES, StepExperiments
+from tuning.experiments import GROUP_NAMES, StepExperiments
 from tuning.metrics import ExactMetrics
 
 
@@ -109,12 +109,12 @@ def check_spec(spec: TuningSpec, experiments: StepExperiments, metrics: ExactMet
     def add(name, value, limit, upper, j, k):
         met = bool(value <= limit) if upper else bool(value >= limit)
         scale = spec.overshoot_tolerance if "overshoot" in name else spec.settling_time
-        constraints[name] = {"value": float(value), "limit": float(limit), "met": met, "joint": JOINT_NAMES[j], "experiment": experiments.labels[k]}
+        constraints[name] = {"value": float(value), "limit": float(limit), "met": met, "joint": GROUP_NAMES[j], "experiment": experiments.labels[k]}
         if not met:
             violations.append((abs(value - limit) / scale, name))
 
     for j in sorted(set(joint.tolist())):
-        name = JOINT_NAMES[j]
+        name = GROUP_NAMES[j]
         on_joint = np.flatnonzero(joint == j)
         k_r_os = on_joint[int(np.argmax(os_[on_joint]))]
         k_r_ts = on_joint[int(np.argmax(ts[on_joint]))]

@@ -53,10 +53,14 @@ from exdyn_jax.controller import Gains, second_order_gains
 from exdyn_jax.levenberg_marquardt import DenseNormal, DenseSolve, LMOptions, acceptance, propose, update_damping
 from exdyn_jax.machine import Machine
 from exdyn_jax.soil import AlekseevaSoil, SoilContact
+from exdyn_jax.inner_loop import InnerLoop, default_inner_loop, force_loop_bandwidths
 from tuning.experiments import (
     StepExperiments,
     StepResponses,
-    _one_step,
+    experiment_substeps,
+    group_onehot,
+    set_summary,
+    one_step,
     simulate_steps,
     step_contact,
 )
@@ -83,9 +87,31 @@ def evaluation_bar(desc: str, most: int, done: int = 0):
 
 
 def gains_from_log(theta, space: str = "acceleration") -> Gains:
-    """Gains from ``theta = log [Kp; Kd; Kf]`` ``(3, 3)`` (rows: gain, columns: joint)."""
+    """Gains from ``theta = log [Kp; Kd; Kf; ...]`` ``(3 or 4, 3)`` (rows: gain, columns: joint)."""
     g = jnp.exp(jnp.asarray(theta))
     return Gains(kp=g[0], kd=g[1], kf=g[2], space=space)
+
+
+#: Bounds of the drive's force-loop bandwidth that the tuner searches, rad/s:
+#: below 5 the loop is slower than any joint it serves; above 400 the spool's
+#: 10 ms lag leaves it with a damping ratio of 0.08.
+INNER_BANDWIDTH_BOUNDS = (5.0, 400.0)
+
+
+def inner_from_log(machine: Machine, theta, like: InnerLoop | None = None) -> InnerLoop:
+    """The drive's inner loop with force-loop bandwidths ``exp(theta[3])``
+    ``(3,)`` rad/s (:func:`~exdyn_jax.inner_loop.force_loop_bandwidths`), the
+    other settings from ``like`` (default: the drive's default loop)."""
+    like = default_inner_loop(machine) if like is None else like
+    theta = jnp.asarray(theta)
+    gain = jnp.exp(theta[3]) / force_loop_bandwidths(machine, jnp.ones(3, theta.dtype))
+    return InnerLoop(force_gain=gain, feedforward=like.feedforward, position_gain=like.position_gain, mode=like.mode)
+
+
+def inner_bandwidths(machine: Machine, inner: InnerLoop | None) -> np.ndarray:
+    """``(3,)`` force-loop bandwidths of ``inner`` (default loop for ``None``), rad/s."""
+    inner = default_inner_loop(machine) if inner is None else inner
+    return np.asarray(force_loop_bandwidths(machine, inner.force_gain), float)
 
 
 def log_gains(gains: Gains, kf_floor: float = 0.1) -> np.ndarray:
@@ -158,6 +184,13 @@ class TunerOptions:
             the start's space, with its force gains) as the second iterate and
             continue from the better of the two (default). From far-off starts,
             such as the paper's printed gains, the local steps find no way down.
+        actuator: ``"force"`` (the paper's ideal rams) or ``"hydraulic"`` (the
+            drive; its inner force loops' bandwidths are tuned too, a fourth
+            log-gain per joint, within :data:`INNER_BANDWIDTH_BOUNDS`).
+        tune_inner: on the drive, tune the inner loops' bandwidths (default);
+            false keeps the start's.
+        patience: stop after this many consecutive Levenberg-Marquardt trials
+            that lower nothing (the spec is out of reach from here).
     """
 
     method: str = "gauss-newton"
@@ -179,8 +212,13 @@ class TunerOptions:
     shared_kf: bool = True
     exact_values: bool = True
     design_start: bool = True
+    actuator: str = "force"
+    tune_inner: bool = True
+    patience: int = 8
 
     def __post_init__(self):
+        if self.actuator not in ("force", "hydraulic"):
+            raise ValueError(f"actuator: must be 'force' or 'hydraulic', got {self.actuator!r}")
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
@@ -206,36 +244,55 @@ def lm_options(options: TunerOptions) -> LMOptions:
 _propose = jax.jit(propose, static_argnames=("solve",))
 
 
-def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, rate, n, theta_own, q_op, step, mass_offset, payload, depth, onehot):
+def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, rate, n, substeps, actuator, inner_like,
+                        theta_own, ex, onehot):
     """Smooth metrics ``(3,)`` of one experiment as a function of its joint's
-    log-gains: overshoot %, settling time s, and the mean squared error (in band
-    widths) after ``late_after`` s."""
+    log-gains ``theta_own`` (``(R,)``: Kp, Kd, Kf and, on the drive, the
+    force-loop bandwidth): overshoot %, settling time s, and the mean squared
+    error (in band widths) after ``late_after`` s."""
     mix = theta * (1.0 - onehot)[None, :] + theta_own[:, None] * onehot[None, :]
     gains = gains_from_log(mix, space)
-    y, target, _, cmd, ratio, _, diverged = _one_step(machine, soil, contact, gains, q_op, step, mass_offset, payload, depth, onehot, rate=rate, n=n, substeps=1)
+    inner = inner_from_log(machine, mix, inner_like) if mix.shape[0] > 3 else inner_like
+    out = one_step(machine, soil, contact, gains, ex, onehot, rate=rate, n=n, substeps=substeps, actuator=actuator, inner=inner)
+    y, target = out.y, out.target
     t = jnp.arange(n, dtype=y.dtype) / rate
     r = y / target
     os_ = smooth_overshoot(r)
     ts = smooth_settling_time(t, r, band)
     late = jnp.sum(jnp.where(t > late_after, ((r - 1.0) / band) ** 2, 0.0)) / n
     metrics = jnp.stack([os_, ts, late])
-    return metrics, (metrics, y, target, jnp.max(ratio), diverged)
+    limits = _limit_times(out)
+    return metrics, (metrics, y, target, jnp.max(out.peak_force_ratio), out.diverged, limits)
 
 
-@functools.partial(jax.jit, static_argnames=("space", "duration", "rate"))
-def metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float, rate: float):
-    """The step-response metrics of every experiment at the design ``theta``,
-    with their Jacobians in ``theta`` (forward mode): what the tuner's
-    Gauss-Newton steps are built from."""
+def _limit_times(out) -> Any:
+    """``(4, 3)`` s per ram: at its force limit, relief open, spool at its stop,
+    and (one column, repeated) the pump at its flow limit; zeros where the
+    actuator has no such limit."""
+    zero = jnp.zeros_like(out.saturation_time)
+    d = out.drive
+    if d is None:
+        return jnp.stack([out.saturation_time, zero, zero, zero])
+    return jnp.stack([out.saturation_time, d.relief_time, d.spool_saturation_time, zero + d.pump_limit_time])
+
+
+@functools.partial(jax.jit, static_argnames=("space", "duration", "rate", "substeps", "actuator"))
+def metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float,
+                          rate: float, substeps: int = 1, actuator: str = "force", inner_like=None):
+    """The step-response metrics of every experiment at the design ``theta``
+    ``(R, 3)``, with their Jacobians in the stepped joint's column of ``theta``
+    (forward mode): what the tuner's Gauss-Newton steps are built from. Edge
+    steps (no stepped joint) get zero Jacobians."""
     n = int(round(duration * rate)) + 1
-    onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
-    f = functools.partial(_experiment_metrics, machine, soil, contact, theta, space, band, late_after, rate, n)
+    onehot = group_onehot(experiments, theta.dtype)
+    f = functools.partial(_experiment_metrics, machine, soil, contact, theta, space, band, late_after, rate, n, substeps, actuator,
+                          inner_like)
 
-    def one(q_op, step, m, p, d, oh):
-        own = theta @ oh  # (3,) this joint's log-gains
-        return jax.jacfwd(lambda th: f(th, q_op, step, m, p, d, oh), has_aux=True)(own)
+    def one(ex, oh):
+        own = theta @ oh  # (R,) this joint's log-gains
+        return jax.jacfwd(lambda th: f(th, ex, oh), has_aux=True)(own)
 
-    jac, aux = jax.vmap(one)(experiments.q_operating, experiments.step, experiments.mass_offset, experiments.payload, experiments.depth, onehot)
+    jac, aux = jax.vmap(one)(experiments, onehot)
     return jac, aux
 
 
@@ -308,6 +365,9 @@ class TuneResult:
         history: :class:`TuneHistory`.
         message: what happened, in words (which constraint binds if the spec
             was not met).
+        inner, initial_inner: on the hydraulic drive, the tuned and the
+            starting :class:`~exdyn_jax.inner_loop.InnerLoop` (``None`` on the
+            force model).
     """
 
     gains: Gains
@@ -324,6 +384,8 @@ class TuneResult:
     compile_time: float
     history: TuneHistory
     message: str
+    inner: Any = None
+    initial_inner: Any = None
 
     @property
     def met(self) -> bool:
@@ -346,7 +408,6 @@ def describe_outcome(check: SpecCheck, peak_force_ratio, diverged, experiments: 
         ts = np.asarray(metrics.settling_or_horizon(horizon))
         inside = ((os_ >= spec.overshoot - spec.overshoot_tolerance) & (os_ <= spec.overshoot + spec.overshoot_tolerance)
                   & (ts <= spec.settling_time))
-        steps = 1e3 * np.abs(np.asarray(experiments.size))
         others = int(np.sum(~nominal))
         msg = (f"spec met on the {int(nominal.sum())} nominal experiments ({spec.overshoot:g} +- "
                f"{spec.overshoot_tolerance:g} % overshoot, settling within {spec.settling_time:g} s)")
@@ -354,27 +415,30 @@ def describe_outcome(check: SpecCheck, peak_force_ratio, diverged, experiments: 
             msg += (f"; the other {others} (model error, payload, soil) meet the robust limits "
                     f"({spec.robust_overshoot:g} %, {spec.robust_settling_time:g} s), "
                     f"{int(np.sum(~inside & ~nominal))} of them outside the nominal limits")
-        msg += f"; steps of {steps.min():.3g}-{steps.max():.3g} mrad"
+        msg += f"; {set_summary(experiments)}"
         msg += (", no ram at its force limit (small-signal)" if peak < 0.999
-                else f", the rams at their force limits (peak force / limit {peak:.3f})")
+                else f", the rams at their force limits (large-step; peak force / limit {peak:.3f})")
         return msg
     parts = []
     for name in check.binding:
         c = check.constraints[name]
         parts.append(f"{name} (got {c['value']:.4g}, on {c['experiment']})")
-    msg = "spec NOT met; binding: " + "; ".join(parts)
+    msg = f"spec NOT met ({set_summary(experiments)}); binding: " + "; ".join(parts)
     if peak >= 0.999:
         msg += f"; the rams reach their force limits (peak force / limit {peak:.3f}): the target asks for more force than they have"
     return msg
 
 
-def verify(machine, soil, gains, experiments, spec: TuningSpec, *, contact=None, duration: float = 0.3, rate: float = 1000.0):
+def verify(machine, soil, gains, experiments, spec: TuningSpec, *, contact=None, duration: float = 0.3, rate: float = 1000.0,
+           actuator: str = "force", inner=None):
     """Exact metrics and spec check of ``gains`` on every experiment (one
-    simulation of the set, ``duration`` s). A diverged experiment fails the check.
+    simulation of the set, ``duration`` s, on ``actuator`` with the drive's
+    inner loop ``inner``). A diverged experiment fails the check.
 
     Returns ``(check, metrics, responses)``.
     """
-    res = jax.device_get(simulate_steps(machine, soil, gains, experiments, contact=contact, duration=duration, rate=rate))
+    res = jax.device_get(simulate_steps(machine, soil, gains, experiments, contact=contact, duration=duration, rate=rate,
+                                        actuator=actuator, inner=inner))
     metrics = exact_metrics(res.t, res.y, res.target, band=spec.band)
     check = check_spec(spec, experiments, metrics, duration)
     diverged = np.flatnonzero(np.asarray(res.diverged))
@@ -396,32 +460,45 @@ def design_for_spec(machine: Machine, experiments: StepExperiments, spec: Tuning
     return Gains(kp=design.kp, kd=design.kd, kf=np.broadcast_to(np.asarray(like.kf, float), (3,)), space=like.space)
 
 
-def design_theta(machine: Machine, experiments: StepExperiments, spec: TuningSpec, initial: Gains, theta0, kf_max: float, shared_kf: bool):
-    """Log-gains ``(3, 3)`` of :func:`design_for_spec` in the search space, or
-    None when the start ``theta0`` already is that design (the design-start
-    rule of the tuner and of the Nelder-Mead baseline)."""
-    theta = np.asarray(search_space(design_for_spec(machine, experiments, spec, initial), kf_max, shared_kf)[0])
+def design_theta(machine: Machine, experiments: StepExperiments, spec: TuningSpec, initial: Gains, theta0, kf_max: float, shared_kf: bool,
+                 inner_bandwidth=None):
+    """Log-gains ``(R, 3)`` of :func:`design_for_spec` in the search space (the
+    start's inner loops kept), or None when the start ``theta0`` already is
+    that design (the design-start rule of the tuner and of the Nelder-Mead
+    baseline)."""
+    theta = np.asarray(search_space(design_for_spec(machine, experiments, spec, initial), kf_max, shared_kf, inner_bandwidth)[0])
     return None if np.allclose(theta, np.asarray(theta0), rtol=0, atol=1e-9) else theta
 
 
 def project(theta, kf_max: float):
-    """Clamp the force log-gains (row 2) at ``log(kf_max)``."""
+    """Clamp the force log-gains (row 2) at ``log(kf_max)`` and, with a fourth
+    row, the inner loops' log-bandwidths to :data:`INNER_BANDWIDTH_BOUNDS`."""
     theta = jnp.asarray(theta)
-    return theta.at[2].set(jnp.minimum(theta[2], math.log(kf_max)))
+    theta = theta.at[2].set(jnp.minimum(theta[2], math.log(kf_max)))
+    if theta.shape[0] > 3:
+        lo, hi = (math.log(b) for b in INNER_BANDWIDTH_BOUNDS)
+        theta = theta.at[3].set(jnp.clip(theta[3], lo, hi))
+    return theta
 
 
-def search_space(initial: Gains, kf_max: float, shared_kf: bool):
-    """Starting log-gains ``(3, 3)`` and the map ``P`` from the search variables
+def search_space(initial: Gains, kf_max: float, shared_kf: bool, inner_bandwidth=None):
+    """Starting log-gains ``(R, 3)`` and the map ``P`` from the search variables
     to the flat log-gains (``theta = P z``): the identity, or with ``shared_kf``
-    a ``(9, 7)`` map whose last variable is the one force log-gain (the start's
-    geometric mean), clamped at ``kf_max``."""
+    a map whose last variable is the one force log-gain (the start's
+    geometric mean), clamped at ``kf_max``. With ``inner_bandwidth`` ``(3,)``
+    rad/s a fourth row holds the inner loops' log-bandwidths (``R = 4``)."""
     theta0 = log_gains(initial)
-    tie = np.eye(9)
+    if inner_bandwidth is not None:
+        theta0 = np.concatenate([theta0, np.log(np.asarray(inner_bandwidth, float)).reshape(1, 3)])
+    size = theta0.size
+    tie = np.eye(size)
     if shared_kf:
         theta0[2] = np.mean(theta0[2])
-        tie = np.zeros((9, 7))
-        tie[:6, :6] = np.eye(6)
-        tie[6:, 6] = 1.0
+        free = [k for k in range(size) if k // 3 != 2]  # every log-gain but the three Kf
+        tie = np.zeros((size, len(free) + 1))
+        for col, k in enumerate(free):
+            tie[k, col] = 1.0
+        tie[6:9, -1] = 1.0
     return project(theta0, kf_max), tie
 
 
@@ -436,6 +513,7 @@ class _Evaluation(NamedTuple):
     target: Any
     peak_force_ratio: Any
     diverged: Any
+    limit_times: Any  # (E, 4, 3) s: force limit, relief, spool stop, pump (see _limit_times)
 
 
 def tune(
@@ -448,8 +526,10 @@ def tune(
     contact: SoilContact | None = None,
     options: TunerOptions = TunerOptions(),
     progress: bool | Callable = False,
+    inner: InnerLoop | None = None,
 ) -> TuneResult:
-    """Tune per-joint ``Kp, Kd, Kf`` (log-gains) to meet ``spec`` on ``experiments``.
+    """Tune per-joint ``Kp, Kd, Kf`` (log-gains; on the hydraulic drive also
+    the inner force loops' bandwidths) to meet ``spec`` on ``experiments``.
 
     Args:
         machine: the true plant.
@@ -460,6 +540,8 @@ def tune(
         contact: soil contact settings (default :class:`~exdyn_jax.soil.SoilContact`).
         options: :class:`TunerOptions`.
         progress: show a progress bar (tqdm), or a callable ``f(iteration, objective, check)``.
+        inner: on the drive, the starting inner loop (default
+            :func:`~exdyn_jax.inner_loop.default_inner_loop`, force mode).
 
     Returns:
         :class:`TuneResult`. When the spec cannot be met the result holds the best
@@ -470,11 +552,19 @@ def tune(
         raise ValueError("experiments: the set is empty")
     contact = step_contact(contact)
     space = initial.space
-    theta, tie = search_space(initial, options.kf_max, options.shared_kf)
-    kf_var = np.zeros(tie.shape[1], bool)
-    kf_var[6:] = True
+    hydraulic = options.actuator == "hydraulic"
+    if hydraulic and inner is None:
+        inner = default_inner_loop(machine)
+    if hydraulic and inner.mode != "force":
+        raise ValueError("inner: the tuner tunes the force mode's inner loop; the velocity mode ignores the outer gains")
+    start_bandwidth = inner_bandwidths(machine, inner) if hydraulic and options.tune_inner else None
+    theta, tie = search_space(initial, options.kf_max, options.shared_kf, start_bandwidth)
+    rows = theta.shape[0]
+    kf_var = np.any(tie[6:9] > 0, axis=0)
+    inner_var = np.any(tie[9:] > 0, axis=0)
+    substeps = experiment_substeps(options.actuator, options.rate)
     nominal = jnp.asarray(experiments.nominal, bool)
-    onehot = jax.nn.one_hot(jnp.asarray(experiments.joint), 3, dtype=theta.dtype)
+    onehot = group_onehot(experiments, theta.dtype)
     n = int(round(options.duration * options.rate)) + 1
     t = np.arange(n) / options.rate
     joint = np.asarray(experiments.joint, int)
@@ -492,8 +582,9 @@ def tune(
 
     def evaluate(th) -> _Evaluation:
         nonlocal compile_time
-        jac, aux = metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration, options.rate)
-        metrics, y, target, ratio, diverged = aux
+        jac, aux = metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration,
+                                         options.rate, substeps, options.actuator, inner)
+        metrics, y, target, ratio, diverged, limits = aux
         y, target = np.asarray(y), np.asarray(target)
         exact = exact_metrics(t, y, target, band=spec.band)
         if options.exact_values:
@@ -507,7 +598,8 @@ def tune(
         if math.isnan(compile_time):
             compile_time = time.perf_counter() - t_start
         check = check_spec(spec, experiments, exact, options.duration)
-        return _Evaluation(th, r, jr, 0.5 * float(r_np @ r_np), check, exact, y, target, np.asarray(ratio), np.asarray(diverged))
+        return _Evaluation(th, r, jr, 0.5 * float(r_np @ r_np), check, exact, y, target, np.asarray(ratio), np.asarray(diverged),
+                           np.asarray(limits))
 
     history = TuneHistory()
     bar = None
@@ -546,7 +638,8 @@ def tune(
             # far-off starts (the paper's printed gains put the poles near the 1 kHz
             # sampling limit) leave the local steps nowhere to go: the textbook design
             # for the spec is one more simulation, and the search continues from the better
-            theta_design = design_theta(machine, experiments, spec, initial, theta, options.kf_max, options.shared_kf)
+            theta_design = design_theta(machine, experiments, spec, initial, theta, options.kf_max, options.shared_kf,
+                                        start_bandwidth)
             if theta_design is not None:
                 candidate = evaluate(jnp.asarray(theta_design))
                 it += 1
@@ -561,7 +654,7 @@ def tune(
                 grad = jnp.einsum("r,rgj->gj", current.residuals, current.jacobian).reshape(-1) @ jnp.asarray(tie)
                 updates, opt_state = optimizer.update(grad, opt_state, z)
                 z = optax.apply_updates(z, updates)
-                theta_new = project((jnp.asarray(tie) @ z).reshape(3, 3), options.kf_max)
+                theta_new = project((jnp.asarray(tie) @ z).reshape(rows, 3), options.kf_max)
                 z = jnp.asarray(np.linalg.lstsq(tie, np.asarray(theta_new).reshape(-1), rcond=None)[0])
                 current = evaluate(theta_new)
                 it += 1
@@ -575,16 +668,19 @@ def tune(
             # the force log-gains are bounded above: one at its bound that the
             # step would raise is held there (the solver's active set), so the
             # other gains' step does not count on it
-            upper = jnp.asarray(np.where(kf_var, math.log(options.kf_max), np.inf))
+            upper = jnp.asarray(np.where(kf_var, math.log(options.kf_max),
+                                         np.where(inner_var, math.log(INNER_BANDWIDTH_BOUNDS[1]), np.inf)))
+            lower = jnp.asarray(np.where(inner_var, math.log(INNER_BANDWIDTH_BOUNDS[0]), -np.inf))
             lam, nu = jnp.asarray(lm.damping), jnp.asarray(lm.damping_up)
-            while not done and it < options.iterations:
-                jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 9) @ tie
+            idle = 0  # consecutive trials that lowered nothing
+            while not done and it < options.iterations and idle < options.patience:
+                jr = np.asarray(current.jacobian).reshape(current.jacobian.shape[0], 3 * rows) @ tie
                 r = np.asarray(current.residuals)
                 z = jnp.asarray(np.asarray(current.theta).reshape(-1)[pick])
                 # a step limit in log-gain units: the metrics are strongly nonlinear far out
                 z_trial, predicted = _propose(lm, DenseSolve(), z, DenseNormal(jnp.asarray(jr.T @ jr), jnp.asarray(jr.T @ r)), lam,
-                                              upper=upper)
-                trial = evaluate(jnp.asarray((tie @ np.asarray(z_trial)).reshape(3, 3)))
+                                              upper=upper, lower=lower)
+                trial = evaluate(jnp.asarray((tie @ np.asarray(z_trial)).reshape(rows, 3)))
                 it += 1
                 best = trial if better(trial, best) else best
                 done = record(trial, it) and options.stop_when_met
@@ -592,6 +688,7 @@ def tune(
                 taken, rho, _ = acceptance(lm, current.value, trial.value, predicted)
                 taken = bool(taken) or ok(trial)
                 lam, nu = update_damping(lm, lam, nu, taken, rho)
+                idle = 0 if taken else idle + 1
                 if taken:
                     current = trial
     finally:  # also on Ctrl-C: the bar's line ends before what follows
@@ -599,11 +696,20 @@ def tune(
             bar.close()
     g = gains_from_log(best.theta, space)
     gains = Gains(kp=np.asarray(g.kp), kd=np.asarray(g.kd), kf=np.asarray(g.kf), space=space)
+    tuned_inner = inner
+    if hydraulic and rows > 3:
+        tuned_inner = jax.tree_util.tree_map(np.asarray, inner_from_log(machine, best.theta, inner))
+    lt = np.asarray(best.limit_times)
     responses = StepResponses(
-        t=t, y=best.y, target=best.target, q=None, ram_force_cmd=None, peak_force_ratio=best.peak_force_ratio, saturation_time=None, diverged=best.diverged
+        t=t, y=best.y, target=best.target, q=None, ram_force_cmd=None, peak_force_ratio=best.peak_force_ratio,
+        saturation_time=lt[:, 0], diverged=best.diverged,
+        relief_time=lt[:, 1] if hydraulic else None, spool_saturation_time=lt[:, 2] if hydraulic else None,
+        pump_limit_time=lt[:, 3, 0] if hydraulic else None,
     )
     return TuneResult(
         gains=gains,
+        inner=tuned_inner,
+        initial_inner=inner,
         initial=initial,
         check=best.check,
         metrics=best.exact,
@@ -621,4 +727,4 @@ def tune(
     )
 
 
-__all__ = ["DAMPING_DOWN", "DAMPING_MIN", "DAMPING_UP", "RIDGE", "describe_outcome", "lm_options", "metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]
+__all__ = ["INNER_BANDWIDTH_BOUNDS", "inner_bandwidths", "inner_from_log", "DAMPING_DOWN", "DAMPING_MIN", "DAMPING_UP", "RIDGE", "describe_outcome", "lm_options", "metrics_and_jacobians", "evaluation_bar", "design_for_spec", "design_theta", "project", "search_space", "TuneHistory", "TuneResult", "TunerOptions", "gains_from_log", "log_gains", "tune", "verify"]

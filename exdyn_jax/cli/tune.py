@@ -19,18 +19,23 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from exdyn_jax.names import JOINT_NAMES
+from exdyn_jax.names import GROUP_NAMES, JOINT_NAMES
 
 __all__ = ["DESCRIPTION", "add_parser", "run"]
 
 DESCRIPTION = (
-    "Tune per-joint Kp, Kd, Kf so that joint steps of the closed loop (with the primary controller's\n"
-    "mass offset) meet an overshoot and settling spec, robustly over a set of experiments: the three\n"
-    "joints stepped at the start, middle and end of the dig's drag, the controller model's masses\n"
-    "+5/+10/+15 %, 0 or --payload kg of unmodelled soil in the bucket, in free air and with the edge\n"
-    "--soil-depth m in soil (108 experiments by default). Starts from the second-order design\n"
+    "Tune per-joint Kp, Kd, Kf (and, on the hydraulic drive, the inner force loops' bandwidths) so\n"
+    "that steps of the closed loop meet an overshoot and settling spec, robustly over a set of\n"
+    "experiments. The default set ('--set realistic', 144 experiments): joint steps of +1, -2 and +5 deg\n"
+    "and edge steps along the dig of +5, -10 and +20 cm, at the start, middle and end of the dig's drag,\n"
+    "with the rams' limits acting, noisy sensors read one sample late, and a controller model wrong in\n"
+    "masses, inertias and friction, with up to a full bucket it does not know of, in free air and in\n"
+    "soil. '--set small-signal' is the older set of steps too small to saturate a ram (0.25-5 mrad;\n"
+    "--mass-offsets, --payload, --soil-depth, --steps apply to it). Starts from the second-order design\n"
     "(zeta from the overshoot, omega_n from the settling time, Kf = 0.9), tunes the log-gains by\n"
-    "Gauss-Newton steps through the simulator, and verifies every experiment with the exact metrics.\n\n"
+    "Gauss-Newton steps through the simulator, and verifies every experiment with the exact metrics.\n"
+    "Where the spec is not met it says, per joint, the best settling the second-order designs reach at\n"
+    "the target overshoot and the limit that binds (--frontier: the whole front, frontier.png).\n\n"
     "Writes into --out: gains.toml (for 'exdyn dig --gains'), report.json, steps.csv, steps.png.\n"
     "Also verifies the paper's printed gains (--compare) on the same set and reports what they give;\n"
     "with --baseline also runs scipy's Nelder-Mead on the same exact objective and reports it.\n\n"
@@ -52,12 +57,16 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--robust-overshoot", type=float, default=12.0, metavar="PCT", help="largest overshoot on any experiment, percent")
     g.add_argument("--robust-settling", type=float, default=0.12, metavar="S", help="latest settling on any experiment, s")
     g = p.add_argument_group("experiments")
+    g.add_argument("--set", dest="experiment_set", default="realistic", choices=("realistic", "small-signal"),
+                   help="the experiment set: realistic large steps with limits, noise and delay, or small-signal steps")
+    g.add_argument("--actuator", default="force", choices=("force", "hydraulic"),
+                   help="the rams: the paper's ideal force sources, or the hydraulic drive (its inner loops tuned too)")
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="machine: preset name or a TOML/JSON machine file")
     g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE", help="soil of the engaged experiments: 'silty_clay_1996' or a soil TOML file")
-    g.add_argument("--mass-offsets", default="0.05,0.10,0.15", metavar="LIST", help="controller-model mass offsets (fractions, comma-separated); the nominal is 0.10")
-    g.add_argument("--payload", type=non_negative, default=20.0, metavar="KG", help="unmodelled soil in the bucket in the loaded experiments, kg (0: none)")
-    g.add_argument("--soil-depth", type=non_negative, default=0.1, metavar="M", help="edge depth in soil of the engaged experiments, m (0: free air only)")
-    g.add_argument("--steps", default=None, metavar="LIST", help="step sizes boom,arm,bucket in rad (default 2.5e-4,1.2e-3,5e-3: a quarter of what saturates a ram)")
+    g.add_argument("--mass-offsets", default=None, metavar="LIST", help="small-signal set: controller-model mass offsets (fractions, comma-separated; default 0.05,0.10,0.15); the nominal is 0.10")
+    g.add_argument("--payload", type=non_negative, default=None, metavar="KG", help="small-signal set: unmodelled soil in the bucket in the loaded experiments, kg (default 20; 0: none)")
+    g.add_argument("--soil-depth", type=non_negative, default=None, metavar="M", help="small-signal set: edge depth in soil of the engaged experiments, m (default 0.1; 0: free air only)")
+    g.add_argument("--steps", default=None, metavar="LIST", help="small-signal set: step sizes boom,arm,bucket in rad (default 2.5e-4,1.2e-3,5e-3: a quarter of what saturates a ram)")
     g.add_argument("--horizon", type=positive, default=0.3, metavar="S", help="recorded time after each step, s")
     g.add_argument("--rate", type=positive, default=1000.0, metavar="HZ", help="controller rate, Hz")
     g = p.add_argument_group("tuner")
@@ -74,6 +83,15 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help=f"named gains also verified on the set and reported, comma-separated from {', '.join(GAIN_CHOICES)} ('none': no comparison)")
     g.add_argument("--baseline", action="store_true", help="also run the gradient-free baseline (scipy Nelder-Mead) on the same objective")
     g.add_argument("--baseline-evaluations", type=positive_int, default=600, metavar="N", help="most simulations of the baseline")
+    g.add_argument("--no-inner-tuning", action="store_true", help="hydraulic drive: keep the inner force loops at --inner-bandwidth")
+    g.add_argument("--inner-bandwidth", type=positive, default=60.0, metavar="RAD_S",
+                   help="hydraulic drive: the inner force loops' starting bandwidth, rad/s")
+    g.add_argument("--feasibility", action="store_true",
+                   help="sweep the second-order designs at the target overshoot even when the spec is met (done anyway when it is not)")
+    g.add_argument("--frontier", action="store_true",
+                   help="sweep the designs over several overshoot targets too and draw the achievable front (frontier.png, frontier.csv)")
+    g.add_argument("--sweep-horizon", type=positive, default=1.5, metavar="S",
+                   help="recorded time after each step in the design sweep, s (at least 1.5 x its slowest target, 1 s)")
     g.add_argument("--no-dig-check", action="store_true", help="skip the check of the tuned gains on the default dig (tracking error, ram saturation)")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("output")
@@ -107,6 +125,7 @@ def _prepare(args):
         ExperimentError,
         dig_poses,
         make_experiments,
+        realistic_experiments,
     )
     from tuning.spec import SpecError, TuningSpec
 
@@ -134,21 +153,35 @@ def _prepare(args):
     else:
         cfg = load_option_file(args.soil, "--soil", load_soil, ConfigError, " (and not 'silty_clay_1996')")
         soil, contact = cfg.soil, cfg.make_contact()
-    offsets = _floats(args.mass_offsets, "--mass-offsets")
-    if any(not v > -1 for v in offsets):
-        raise UsageError(f"--mass-offsets {args.mass_offsets!r}: each must be greater than -1")
-    if 0.1 not in offsets:
-        offsets = sorted([*offsets, 0.1])  # the nominal experiments use the paper's +10 %
-    sizes = DEFAULT_STEP_SIZES if args.steps is None else _floats(args.steps, "--steps", 3)
     plan = default_dig_plan(soil)
-    try:
-        experiments = make_experiments(
-            machine, dig_poses(machine, plan), sizes=sizes, mass_offsets=offsets,
-            payloads=(0.0,) if args.payload == 0 else (0.0, args.payload),
-            depths=(None,) if args.soil_depth == 0 else (None, args.soil_depth), nominal_pose="drag-middle",
-        )
-    except ExperimentError as exc:
-        raise UsageError(f"experiments: {exc}") from None
+    small = {"--mass-offsets": args.mass_offsets, "--payload": args.payload, "--soil-depth": args.soil_depth, "--steps": args.steps}
+    if args.experiment_set == "realistic":
+        given = [name for name, value in small.items() if value is not None]
+        if given:
+            raise UsageError(f"{given[0]}: applies to '--set small-signal' only (the realistic set is fixed; see docs/tuning.md)")
+        try:
+            experiments = realistic_experiments(machine, plan, soil)
+        except ExperimentError as exc:
+            raise UsageError(f"experiments: {exc}") from None
+    else:
+        offsets = _floats(args.mass_offsets or "0.05,0.10,0.15", "--mass-offsets")
+        if any(not v > -1 for v in offsets):
+            raise UsageError(f"--mass-offsets {args.mass_offsets!r}: each must be greater than -1")
+        if 0.1 not in offsets:
+            offsets = sorted([*offsets, 0.1])  # the nominal experiments use the paper's +10 %
+        sizes = DEFAULT_STEP_SIZES if args.steps is None else _floats(args.steps, "--steps", 3)
+        payload = 20.0 if args.payload is None else args.payload
+        depth = 0.1 if args.soil_depth is None else args.soil_depth
+        try:
+            experiments = make_experiments(
+                machine, dig_poses(machine, plan), sizes=sizes, mass_offsets=offsets,
+                payloads=(0.0,) if payload == 0 else (0.0, payload),
+                depths=(None,) if depth == 0 else (None, depth), nominal_pose="drag-middle",
+            )
+        except ExperimentError as exc:
+            raise UsageError(f"experiments: {exc}") from None
+    if args.sweep_horizon < 1.5:
+        raise UsageError(f"--sweep-horizon {args.sweep_horizon:g}: must be at least 1.5 s (1.5 x the sweep's slowest target, 1 s)")
     compare = [] if args.compare.strip().lower() == "none" else [c.strip() for c in args.compare.split(",") if c.strip()]
     from exdyn_jax.names import GAIN_CHOICES
 
@@ -208,7 +241,7 @@ def _steps_csv(t, experiments, before, after) -> str:
     for name, (y, target) in (("before", before), ("after", after)):
         y, target = np.asarray(y), np.asarray(target)
         for i in range(len(experiments)):
-            head = [i, experiments.labels[i], JOINT_NAMES[experiments.joint[i]], name]
+            head = [i, experiments.labels[i], GROUP_NAMES[experiments.joint[i]], name]
             tail = [repr(float(sizes[i])), repr(float(target[i]))]
             w.writerows([*head, f"{t[k]:.4f}", *tail, repr(float(y[i, k]))] for k in range(len(t)))
     return buf.getvalue()
@@ -240,12 +273,37 @@ def _nominal(experiments, metrics, horizon) -> dict[str, dict[str, float]]:
     out = {}
     ts = metrics.settling_or_horizon(horizon)
     for i in np.flatnonzero(np.asarray(experiments.nominal)):
-        out[JOINT_NAMES[experiments.joint[i]]] = {"overshoot": float(metrics.overshoot[i]), "settling_time": float(ts[i])}
+        out[GROUP_NAMES[experiments.joint[i]]] = {"overshoot": float(metrics.overshoot[i]), "settling_time": float(ts[i])}
     return out
 
 
-def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
-    """The default dig of ``soil`` with each set of gains: tracking and saturation."""
+def _point_dict(p) -> dict[str, Any]:
+    return {"overshoot_target_pct": p.overshoot_target, "settling_target_s": p.settling_target, "gains": _gains_dict(p.gains),
+            "worst_overshoot_pct": p.worst_overshoot, "worst_settling_s": p.worst_settling,
+            "nominal_overshoot_pct": p.nominal_overshoot, "nominal_settling_s": p.nominal_settling,
+            "met_robust": p.met_robust, "limit_counts": p.limit_counts, "diverged": p.diverged}
+
+
+def _frontier_csv(points) -> str:
+    """One row per design and group: targets, worst and nominal metrics, whether on the front."""
+    from tuning.feasibility import pareto_front
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["group", "overshoot_target_pct", "settling_target_s", "worst_overshoot_pct", "worst_settling_s",
+                "nominal_overshoot_pct", "nominal_settling_s", "met_robust", "on_front"])
+    for g in points[0].worst_settling:
+        on_front = {id(p) for p in pareto_front(points, g)}
+        for p in points:
+            w.writerow([g, p.overshoot_target, p.settling_target, repr(p.worst_overshoot[g]), repr(p.worst_settling[g]),
+                        repr(p.nominal_overshoot[g]), repr(p.nominal_settling[g]), int(p.met_robust[g]), int(id(p) in on_front)])
+    return buf.getvalue()
+
+
+def _dig_check(machine, soil, contact, gains: dict, actuator: str = "force", inner: dict | None = None) -> dict[str, Any]:
+    """The default dig of ``soil`` with each set of gains on ``actuator`` (on
+    the drive with ``inner[name]``, the default loop where absent): tracking
+    and saturation."""
     import jax
 
     from exdyn_jax.controller import Controller
@@ -258,9 +316,10 @@ def _dig_check(machine, soil, contact, gains: dict) -> dict[str, Any]:
     con = SoilContact(ground_height=plan.ground_height) if contact is None else contact
     out, ref = {}, None
     for name, g in gains.items():
-        scenario = Scenario(machine=machine, soil=soil, contact=con, plan=plan, controller=Controller(gains=g, mass_offset=0.1))
+        ctrl = Controller(gains=g, mass_offset=0.1, inner=(inner or {}).get(name))
+        scenario = Scenario(machine=machine, soil=soil, contact=con, plan=plan, controller=ctrl)
         ref = plan_reference(scenario) if ref is None else ref  # the same path for every set of gains
-        result = simulate(machine, soil, con, scenario.controller, ref)
+        result = simulate(machine, soil, con, scenario.controller, ref, actuator=actuator)
         summary = summarize(scenario, jax.device_get(result))
         out[name] = {
             **{k: summary["tracking"][k] for k in ("mse_rad2", "rms_rad", "max_tip_error_x_m", "max_tip_error_z_m")},
@@ -290,8 +349,9 @@ def _run(args) -> int:
     from exdyn_jax.io import atomic_write_text
     from exdyn_jax.config_io import save_gains
     from tuning.baselines import nelder_mead
-    from tuning.plotting import plot_step_responses
-    from tuning.tuner import TunerOptions, tune, verify
+    from tuning.experiments import set_summary
+    from tuning.plotting import plot_frontier, plot_step_responses
+    from tuning.tuner import TunerOptions, inner_bandwidths, tune, verify
 
     prog = "exdyn tune"
     try:
@@ -300,7 +360,18 @@ def _run(args) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     options = TunerOptions(method=args.method, iterations=args.iterations, duration=args.horizon, rate=args.rate, kf_max=args.kf_max,
-                           shared_kf=not args.per_joint_kf, design_start=not args.no_design_start)
+                           shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, actuator=args.actuator,
+                           tune_inner=not args.no_inner_tuning)
+    hydraulic = args.actuator == "hydraulic"
+    inner0 = None
+    if hydraulic:
+        from exdyn_jax.inner_loop import InnerLoopError, default_inner_loop
+
+        try:
+            inner0 = default_inner_loop(machine, bandwidth=args.inner_bandwidth)
+        except InnerLoopError as exc:
+            print(f"{prog}: error: --inner-bandwidth: {exc}", file=sys.stderr)
+            return 2
     progress = not args.no_progress
 
     def say(line: str) -> None:  # what the run is doing where it waits without a bar
@@ -311,7 +382,7 @@ def _run(args) -> int:
     import jax
 
     try:
-        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress)
+        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress, inner=inner0)
     except jax.errors.JaxRuntimeError as exc:
         if "RESOURCE_EXHAUSTED" not in str(exc):
             raise
@@ -324,9 +395,34 @@ def _run(args) -> int:
     if compare:
         say(f"verifying {', '.join(compare)} on the same experiments")
     for name, gains in compare.items():
-        check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate)
+        check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate,
+                                     actuator=args.actuator, inner=inner0)
         compared[name] = (gains, check, metrics, res)
     baseline = None
+    feas = front = None
+    if args.frontier or args.feasibility or not result.met:
+        from tuning.feasibility import DEFAULT_SETTLING_TARGETS, FRONTIER_OVERSHOOTS, design_sweep, feasibility
+
+        overshoots = sorted({*FRONTIER_OVERSHOOTS, spec.overshoot}) if args.frontier else [spec.overshoot]
+        targets = sorted({*DEFAULT_SETTLING_TARGETS, spec.settling_time})
+        total = len(overshoots) * len(targets)
+        say(f"sweeping {total} second-order designs ({', '.join(f'{v:g}' for v in overshoots)} % overshoot; settling "
+            f"{targets[0]:g}-{targets[-1]:g} s) over the set for the feasibility" + (" and the front" if args.frontier else ""))
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc="design sweep", unit="design", dynamic_ncols=True)
+        try:
+            points = design_sweep(machine, soil, experiments, spec, overshoots=overshoots, settling_targets=targets,
+                                  kf=min(0.9, args.kf_max), contact=contact, duration=max(args.sweep_horizon, 1.5 * targets[-1]),
+                                  rate=args.rate, actuator=args.actuator, inner=inner0,
+                                  progress=None if bar is None else (lambda done, n: bar.update(1)))
+        finally:
+            if bar is not None:
+                bar.close()
+        feas = feasibility(points, spec, args.actuator)
+        front = points if args.frontier else None
     if args.baseline:
         say(f"running the Nelder-Mead baseline: at most {args.baseline_evaluations} evaluations")
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
@@ -334,7 +430,8 @@ def _run(args) -> int:
                                shared_kf=not args.per_joint_kf, design_start=not args.no_design_start, progress=progress)
     if not args.no_dig_check:
         say("checking the gains on the default dig")
-    dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare})
+    dig_check = None if args.no_dig_check else _dig_check(machine, soil, contact, {"start": initial, "tuned": result.gains, **compare},
+                                                          args.actuator, {"start": inner0, "tuned": result.inner})
     horizon = args.horizon
     t = np.asarray(result.responses.t)
     rows = [(name, check, _nominal(experiments, metrics, horizon)) for name, (_, check, metrics, _) in compared.items()]
@@ -354,7 +451,16 @@ def _run(args) -> int:
         "gains": {"before": _gains_dict(initial), "after": _gains_dict(result.gains), "start": start_label},
         "constraints": {"before": result.initial_check.constraints, "after": result.check.constraints},
         "worst": {"before": result.initial_check.worst, "after": result.check.worst},
+        "actuator": args.actuator,
+        "inner_loop": None if not hydraulic else {
+            "tuned": not args.no_inner_tuning,
+            "bandwidth_rad_s": {"before": inner_bandwidths(machine, inner0).tolist(),
+                                "after": inner_bandwidths(machine, result.inner).tolist()},
+            "force_gain_per_N": {"before": np.asarray(inner0.force_gain, float).tolist(),
+                                 "after": np.asarray(result.inner.force_gain, float).tolist()},
+        },
         "experiments": {
+            "set": args.experiment_set, "summary": set_summary(experiments),
             "count": len(experiments), "horizon_s": horizon, "rate_hz": args.rate,
             "before": _metrics_rows(experiments, result.initial_metrics, None),
             "after": _metrics_rows(experiments, result.metrics, result.responses.peak_force_ratio),
@@ -368,6 +474,11 @@ def _run(args) -> int:
             for name, (gains, check, metrics, res) in compared.items()
         },
         "dig_check": dig_check,
+        "feasibility": None if feas is None else {
+            "method": "second-order designs at the target overshoot, worst case over the set per group",
+            "feasible": feas.feasible, "groups": feas.rows,
+            "designs": [_point_dict(p) for p in feas.points],
+        },
         "baseline": None if baseline is None else {
             "method": "scipy Nelder-Mead on the exact objective", "gains": _gains_dict(baseline.gains), "met": baseline.met,
             "evaluations": baseline.evaluations, "wall_time_s": baseline.wall_time, "time_to_spec_s": baseline.time_to_spec,
@@ -383,6 +494,10 @@ def _run(args) -> int:
         before = (result.initial_y, result.initial_target)
         atomic_write_text(d / "steps.csv", _steps_csv(t, experiments, before, (result.responses.y, result.responses.target)))
         plot_step_responses(t, experiments, result.initial_y, result.responses.y, result.responses.target, spec, d / "steps.png")
+        if front is not None:
+            atomic_write_text(d / "frontier.csv", _frontier_csv(front))
+            plot_frontier(front, spec, d / "frontier.png",
+                          title=f"second-order designs on the {args.experiment_set} set, {args.actuator} drive")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
         atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
@@ -399,9 +514,16 @@ def _run(args) -> int:
             sat = ", ".join(f"{k} {v:.3f} s" for k, v in d["saturation_time_s"].items())
             print(f"  {name:<20} MSE {d['mse_rad2']:.3e} rad^2, largest edge error x {d['max_tip_error_x_m'] * 1e3:.1f} / z {d['max_tip_error_z_m'] * 1e3:.1f} mm; saturated: {sat}")
     print(result.message)
+    if feas is not None:
+        print(f"\nfeasibility at {spec.overshoot:g} % overshoot (second-order designs, worst case over the set; "
+              f"binding limit read at the {spec.settling_time:g} s design):")
+        print(feas.table())
     g = result.gains
     print(f"gains ({g.space} space): Kp = {np.round(np.asarray(g.kp), 1).tolist()}, Kd = {np.round(np.asarray(g.kd), 2).tolist()}, "
           f"Kf = {np.round(np.asarray(g.kf), 3).tolist()}")
+    if hydraulic:
+        print(f"inner force loops: bandwidth {np.round(inner_bandwidths(machine, result.inner), 1).tolist()} rad/s"
+              + (" (not tuned)" if args.no_inner_tuning else ""))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0 if result.met else 1
 

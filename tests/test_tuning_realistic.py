@@ -1,0 +1,186 @@
+"""The realistic tuning set, the step experiments on the hydraulic drive, and the feasibility front."""
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from exdyn_jax.cli import main
+from exdyn_jax.controller import second_order_gains
+from exdyn_jax.kinematics import tip_position
+from exdyn_jax.machine import koivo1996
+from exdyn_jax.reference import default_dig_plan
+from exdyn_jax.soil import silty_clay_1996
+from tuning.experiments import (
+    EDGE,
+    Condition,
+    ExperimentError,
+    full_bucket,
+    realistic_experiments,
+    set_summary,
+    simulate_steps,
+)
+from tuning.feasibility import DesignPoint, binding_limit, design_sweep, feasibility, pareto_front
+from tuning.spec import TuningSpec
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    prev = bool(jax.config.read("jax_enable_x64"))
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", prev)
+
+
+@pytest.fixture(scope="module")
+def plant():
+    m, soil = koivo1996(), silty_clay_1996()
+    return m, soil, default_dig_plan(soil)
+
+
+def test_the_realistic_set_has_large_steps_model_errors_a_full_bucket_noise_and_delay(plant):
+    m, soil, plan = plant
+    ex = realistic_experiments(m, plan, soil)
+    groups = np.asarray(ex.joint)
+    # 4 conditions x 3 poses x (3 joints x 3 steps + 3 edge steps)
+    assert len(ex) == 144 and [int(np.sum(groups == g)) for g in range(4)] == [36, 36, 36, 36]
+    joint_deg = sorted({round(math.degrees(v), 9) for v in ex.size[groups < EDGE]})
+    assert joint_deg == [-2.0, 1.0, 5.0]
+    assert sorted({round(v, 9) for v in ex.size[groups == EDGE]}) == [0.05, 0.1, 0.2]
+    # one nominal experiment per group: the first step, drag middle, the first condition
+    nominal = np.flatnonzero(ex.nominal)
+    assert sorted(groups[nominal].tolist()) == [0, 1, 2, 3]
+    assert all("drag-middle" in ex.labels[i] and "nominal model" in ex.labels[i] for i in nominal)
+    # the model is wrong in masses, inertias and friction; up to a full bucket; free air and soil
+    assert {float(v) for v in ex.inertia_offset} >= {0.1, -0.1, 0.25}
+    assert 0.0 in set(ex.friction_scale.tolist()) and 1.0 not in set(ex.friction_scale.tolist())
+    assert np.max(ex.payload) == pytest.approx(full_bucket(soil, plan)) and 1000 < full_bucket(soil, plan) < 1200
+    assert np.any(ex.engaged) and np.any(~ex.engaged)
+    assert ex.delay and np.all(ex.noise_q > 0) and np.all(ex.noise_qd > 0) and len(set(ex.seed.tolist())) == 144
+    assert set_summary(ex) == "joint steps of 1-5 deg, edge steps of 5-20 cm, noisy sensors, one-sample delay"
+
+
+def test_an_edge_step_moves_the_edge_along_the_dig_at_a_fixed_bucket_angle(plant):
+    m, soil, plan = plant
+    ex = realistic_experiments(m, plan, soil)
+    for i in np.flatnonzero(ex.is_edge):
+        q0, q1 = np.asarray(ex.q_operating[i]), np.asarray(ex.q_operating[i] + ex.step[i])
+        moved = np.asarray(tip_position(m, q1)) - np.asarray(tip_position(m, q0))
+        np.testing.assert_allclose(moved, ex.edge_step[i], atol=1e-9)
+        assert ex.edge_step[i][1] == 0.0 and np.sum(q1) == pytest.approx(np.sum(q0), abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "options, fragment",
+    [
+        ({"joint_steps_deg": (1.0, 0.0)}, "joint_steps_deg"),
+        ({"edge_steps": (math.nan,)}, "edge_steps"),
+        ({"conditions": ()}, "conditions"),
+        ({"conditions": (Condition("bad", -1.5, 0.0, 1.0, 0.0, None),)}, "conditions['bad']"),
+        ({"conditions": (Condition("deep", 0.1, 0.0, 1.0, 0.0, -0.1),)}, "conditions['deep']: depth"),
+        ({"joint_steps_deg": (80.0,)}, "leaves the joint limits"),
+        ({"noise_q": -1.0}, "noise_q"),
+    ],
+)
+def test_bad_realistic_options_are_named(plant, options, fragment):
+    m, soil, plan = plant
+    with pytest.raises(ExperimentError) as err:
+        realistic_experiments(m, plan, soil, **options)
+    assert fragment in str(err.value)
+
+
+def test_the_final_value_is_where_the_loop_comes_to_rest(plant):
+    """With a full bucket the controller does not know of and a model wrong in
+    masses, inertias and friction, each response ends at the closed-loop
+    equilibrium the experiments measure against (the model's inertias weigh
+    its PD term; the plant carries the full bucket's capped volume)."""
+    m, soil, plan = plant
+    cond = Condition("light model, full bucket", -0.05, -0.1, 0.5, 1.0, None)
+    ex = realistic_experiments(m, plan, soil, conditions=(cond,), noise_q=0.0, noise_qd=0.0, delay=False, edge_steps=(0.05,))
+    r = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.45, kf=0.9), ex, duration=3.0))
+    ratio = r.y[:, -1] / r.target
+    assert np.all(np.abs(ratio - 1.0) < 2e-3), {ex.labels[i]: float(ratio[i]) for i in np.flatnonzero(np.abs(ratio - 1) >= 2e-3)}
+    # the model error is in the loop: another inertia offset changes the responses
+    other = realistic_experiments(m, plan, soil, conditions=(Condition("x", -0.05, 0.2, 0.5, 1.0, None),), noise_q=0.0,
+                                  noise_qd=0.0, delay=False, edge_steps=(0.05,))
+    r2 = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.45, kf=0.9), other, duration=0.3))
+    assert np.max(np.abs(r2.y - r.y[:, :301])) > 1e-4
+
+
+def test_on_the_drive_a_held_pose_with_a_full_bucket_stays_put(plant):
+    """The drive starts at the rest pressures that hold the links and the
+    payload, so a (vanishing) step leaves the pose where it is."""
+    m, soil, plan = plant
+    cond = Condition("full bucket", 0.1, 0.0, 1.0, 1.0, None)
+    ex = realistic_experiments(m, plan, soil, conditions=(cond,), joint_steps_deg=(1e-9,), edge_steps=(), noise_q=0.0,
+                               noise_qd=0.0, delay=False)
+    r = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.3, kf=0.9), ex, duration=0.2, actuator="hydraulic"))
+    drift = np.max(np.abs(r.q - r.q[:, :1]))
+    assert drift < 2e-5, drift
+    assert r.relief_time.shape == (9, 3) and r.spool_saturation_time.shape == (9, 3) and np.all(r.relief_time == 0)
+    force = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.3, kf=0.9), ex, duration=0.05))
+    assert force.relief_time is None and force.spool_saturation_time is None
+
+
+def _point(os_t, ts_t, worst_os, worst_ts):
+    return DesignPoint(os_t, ts_t, None, {"boom": worst_os}, {"boom": worst_ts}, {"boom": worst_os}, {"boom": worst_ts},
+                       {"boom": worst_os <= 12 and worst_ts <= 0.12}, {"boom": {"failing": 0}}, 0)
+
+
+def test_the_front_keeps_the_designs_no_other_beats_in_both():
+    pts = [_point(10, 0.1, 40.0, 0.3), _point(10, 0.2, 11.0, 0.35), _point(10, 0.3, 9.0, 0.5), _point(5, 0.2, 12.0, 0.4),
+           _point(5, 0.3, 4.0, 0.6)]
+    front = pareto_front(pts, "boom")
+    assert [(p.overshoot_target, p.settling_target) for p in front] == [(10, 0.1), (10, 0.2), (10, 0.3), (5, 0.3)]
+
+
+def test_the_binding_limit_is_the_most_frequent_active_one_else_the_dynamics():
+    assert binding_limit({"failing": 0}, True) is None
+    assert binding_limit({"failing": 5, "ram force": 5, "valve opening": 2}, True) == "ram force"
+    assert binding_limit({"failing": 5, "relief valve": 3, "valve opening": 3}, True) == "relief valve"
+    assert binding_limit({"failing": 4}, True) == "hydraulic resonance"
+    assert binding_limit({"failing": 4}, False) == "model error and delay"
+
+
+def test_the_sweep_reads_the_force_limit_and_the_best_settling(plant):
+    """Three boom steps of 5 deg: at 0.1 s the design asks more force than the
+    boom ram has; a slower design settles within the robust limit."""
+    m, soil, plan = plant
+    ex = realistic_experiments(m, plan, soil, joint_steps_deg=(5.0,), edge_steps=(), conditions=(
+        Condition("nominal model", 0.10, 0.10, 0.8, 0.0, None),), noise_q=0.0, noise_qd=0.0)
+    spec = TuningSpec(robust_settling_time=0.5)
+    points = design_sweep(m, soil, ex, spec, settling_targets=(0.1, 0.3), duration=0.8)
+    feas = feasibility(points, spec)
+    boom = feas.rows["boom"]
+    assert boom["binding_limit"] == "ram force" and boom["limit_counts"]["ram force"] >= 1
+    fast, slow = points
+    assert fast.worst_overshoot["boom"] > spec.robust_overshoot
+    assert set(feas.rows) == {"boom", "arm", "bucket"}
+    for name, row in feas.rows.items():
+        if row["best_settling_s"] is not None:
+            assert row["worst_overshoot_pct"] <= spec.robust_overshoot
+    assert "ram force" in feas.table()
+    with pytest.raises(ValueError, match="duration"):
+        design_sweep(m, soil, ex, spec, settling_targets=(1.0,), duration=1.0)
+
+
+@pytest.mark.slow
+def test_tune_on_the_realistic_set_says_what_is_out_of_reach_and_draws_the_front(tmp_path, capsys):
+    out = tmp_path / "tune"
+    rc = main(["tune", "--no-progress", "--iterations", "2", "--compare", "none", "--no-dig-check", "--frontier",
+               "--out", str(out)])
+    assert rc == 1
+    report = json.loads((out / "report.json").read_text())
+    assert not report["met"] and report["experiments"]["set"] == "realistic" and report["experiments"]["count"] == 144
+    assert "NOT met (joint steps of 1-5 deg, edge steps of 5-20 cm, noisy sensors, one-sample delay)" in report["message"]
+    feas = report["feasibility"]
+    assert set(feas["groups"]) == {"boom", "arm", "bucket", "edge"} and not feas["feasible"]
+    from tuning.feasibility import LIMITS
+
+    assert all(row["binding_limit"] in LIMITS for row in feas["groups"].values())
+    assert {"frontier.png", "frontier.csv", "steps.png", "report.json", "gains.toml", "steps.csv"} <= set(report["files"])
+    assert (out / "frontier.png").stat().st_size > 10_000
+    text = capsys.readouterr().out
+    assert "feasibility at 10 % overshoot" in text and "binding limit" in text
