@@ -22,7 +22,7 @@ from tuning.experiments import (
     set_summary,
     simulate_steps,
 )
-from tuning.feasibility import DesignPoint, binding_limit, design_sweep, feasibility, pareto_front
+from tuning.feasibility import DesignPoint, binding_limit, design_sweep, feasibility, miss_cause, pareto_front
 from tuning.spec import TuningSpec
 
 
@@ -136,12 +136,17 @@ def test_the_front_keeps_the_designs_no_other_beats_in_both():
     assert [(p.overshoot_target, p.settling_target) for p in front] == [(10, 0.1), (10, 0.2), (10, 0.3), (5, 0.3)]
 
 
-def test_the_binding_limit_is_the_most_frequent_active_one_else_the_dynamics():
-    assert binding_limit({"failing": 0}, True) is None
-    assert binding_limit({"failing": 5, "ram force": 5, "valve opening": 2}, True) == "ram force"
-    assert binding_limit({"failing": 5, "relief valve": 3, "valve opening": 3}, True) == "relief valve"
-    assert binding_limit({"failing": 4}, True) == "hydraulic resonance"
-    assert binding_limit({"failing": 4}, False) == "model error and delay"
+def test_each_miss_has_one_cause_and_the_group_the_most_frequent():
+    spec = TuningSpec()
+    both = {"valve opening": True, "ram force": True}
+    assert miss_cause(both, 50.0, spec, True) == "valve opening"
+    assert miss_cause({}, 50.0, spec, True) == "hydraulic resonance"
+    assert miss_cause({}, 50.0, spec, False) == "model error and delay"
+    assert miss_cause({}, 3.0, spec, True) == "inner force loop"
+    assert miss_cause({}, 3.0, spec, False) == "soil or friction creep"
+    assert binding_limit({"failing": 0}) is None
+    assert binding_limit({"failing": 7, "ram force": 5, "valve opening": 2}) == "ram force"
+    assert binding_limit({"failing": 6, "relief valve": 3, "valve opening": 3}) == "relief valve"
 
 
 def test_the_sweep_reads_the_force_limit_and_the_best_settling(plant):
@@ -184,3 +189,33 @@ def test_tune_on_the_realistic_set_says_what_is_out_of_reach_and_draws_the_front
     assert (out / "frontier.png").stat().st_size > 10_000
     text = capsys.readouterr().out
     assert "feasibility at 10 % overshoot" in text and "binding limit" in text
+
+
+@pytest.mark.slow
+def test_on_the_drive_the_tuner_differentiates_the_inner_loop_bandwidth(plant):
+    """The fourth log-gain of a joint, its force loop's bandwidth, has the
+    derivative finite differences of the simulation give."""
+    from tuning.experiments import nominal_experiments, step_contact
+    from tuning.tuner import inner_bandwidths, log_gains, metrics_and_jacobians
+
+    m, soil, plan = plant
+    ex = nominal_experiments(m, plan, sizes=(1e-2, 1.2e-3, 5e-3))
+    ex = type(ex)(q_operating=ex.q_operating[:1], step=ex.step[:1], mass_offset=ex.mass_offset[:1], payload=ex.payload[:1],
+                  depth=ex.depth[:1], joint=ex.joint[:1], nominal=ex.nominal[:1], labels=ex.labels[:1])
+    theta = np.concatenate([log_gains(second_order_gains(0.10, 0.3, kf=0.9)), np.log(inner_bandwidths(m, None))[None, :]])
+    contact = step_contact(None)
+
+    def run(th):
+        return metrics_and_jacobians(m, soil, contact, jax.numpy.asarray(th), ex, "acceleration", 0.02, 0.05, 0.15, 1000.0,
+                                     16, "hydraulic", None)
+
+    jac, aux = run(theta)
+    assert jac.shape == (1, 3, 4)
+    h = 1e-5
+    up, down = theta.copy(), theta.copy()
+    up[3, 0] += h
+    down[3, 0] -= h
+    fd = (np.asarray(run(up)[1][0]) - np.asarray(run(down)[1][0])) / (2 * h)
+    # the late error (third metric) is smooth in the gains; it must move with the inner bandwidth
+    assert abs(fd[0, 2]) > 1e-6
+    np.testing.assert_allclose(np.asarray(jac)[0, 2, 3], fd[0, 2], rtol=1e-4)

@@ -15,13 +15,18 @@ time among the designs aimed at that overshoot whose worst overshoot stays withi
 the robust limit.
 
 The *binding limit* of a group is read from the design aimed at the spec itself,
-on the experiments of that group that miss the robust limits: the limit that was
-active in most of them, in the order relief valve, pump flow, valve opening
-(spool at its stop), ram force; where none was active, the dynamics themselves
-(on the hydraulic drive, the loop against the drive's lightly damped
-resonance; on the force model, the model error and the sensor delay). This is
-a reading of what the simulation shows, not a proof that no other controller
-could do better.
+on the experiments of that group that miss the robust limits. Each of them is
+given one cause: the first actuator limit that was active in it, in the order
+relief valve, pump flow, valve opening (spool at its stop), ram force; where
+none was, the shape of the miss: an overshoot beyond the limit is the loop's
+own dynamics (on the hydraulic drive, against its lightly damped resonance; on
+the force model, the model error and the sensor delay), a response that is
+still short of its band at the end is a creep (on the drive, the inner force
+loop: a step asks no speed of the flow feedforward, so the motion's flow comes
+from the force error, which acts as a damper; on the force model, the soil,
+a stiff damper at rest, or friction). The group's binding limit is the most
+frequent cause. This is a reading of what the simulation shows, not a proof
+that no other controller could do better.
 """
 
 from __future__ import annotations
@@ -48,7 +53,9 @@ __all__ = [
     "LIMITS",
     "DesignPoint",
     "Feasibility",
+    "ACTUATOR_LIMITS",
     "binding_limit",
+    "miss_cause",
     "design_sweep",
     "feasibility",
     "pareto_front",
@@ -60,8 +67,12 @@ DEFAULT_SETTLING_TARGETS = (0.1, 0.15, 0.2, 0.3, 0.45, 0.7, 1.0)
 #: Overshoot targets of the full front (``exdyn tune --frontier``), percent.
 FRONTIER_OVERSHOOTS = (2.0, 5.0, 10.0, 15.0, 25.0)
 
-#: The limits a group can be bound by, in the order they are looked for.
-LIMITS = ("relief valve", "pump flow", "valve opening", "ram force", "hydraulic resonance", "model error and delay")
+#: The actuator limits, in the order they are looked for.
+ACTUATOR_LIMITS = ("relief valve", "pump flow", "valve opening", "ram force")
+
+#: Every cause a group can be bound by: the actuator limits, then the
+#: dynamics (overshoot: drive, force model; creep: drive, force model).
+LIMITS = (*ACTUATOR_LIMITS, "hydraulic resonance", "model error and delay", "inner force loop", "soil or friction creep")
 
 #: Time above which a limit counts as active in an experiment, s.
 ACTIVE_TIME = 1e-3
@@ -80,9 +91,14 @@ class DesignPoint:
             experiment (NaN where the group has none).
         met_robust: ``{group: bool}``, every experiment of the group within the
             robust limits.
-        limit_counts: ``{group: {limit: count}}`` over the group's experiments
-            that miss the spec's robust limits (``"failing"``: how many do).
+        limit_counts: ``{group: {cause: count}}`` over the group's experiments
+            that miss the spec's robust limits (``"failing"``: how many do;
+            the causes: :data:`LIMITS`, one per experiment).
         diverged: experiments whose simulation diverged.
+        free_air_overshoot, free_air_settling: ``{group: value}``, the worst
+            over the group's free-air experiments (NaN where it has none): in
+            soil the regularised soil force is a stiff damper at rest, and
+            responses there creep to their final value on its time scale.
     """
 
     overshoot_target: float
@@ -95,6 +111,8 @@ class DesignPoint:
     met_robust: dict
     limit_counts: dict
     diverged: int
+    free_air_overshoot: dict = dataclasses.field(default_factory=dict)
+    free_air_settling: dict = dataclasses.field(default_factory=dict)
 
 
 def _limit_flags(responses, group: int, i: int) -> dict[str, bool]:
@@ -114,18 +132,24 @@ def _limit_flags(responses, group: int, i: int) -> dict[str, bool]:
     }
 
 
-def binding_limit(counts: dict[str, int], hydraulic: bool) -> str | None:
-    """The limit named for a group from its ``counts`` over the failing
-    experiments (``None`` when none fails): the most frequent actuator limit
-    (ties in :data:`LIMITS` order), else the dynamics."""
-    failing = counts.get("failing", 0)
-    if failing == 0:
+def miss_cause(flags: dict[str, bool], overshoot: float, spec: TuningSpec, hydraulic: bool) -> str:
+    """The one cause of a miss (see the module docstring): the first active
+    actuator limit of ``flags``, else overshoot or creep."""
+    for name in ACTUATOR_LIMITS:
+        if flags.get(name):
+            return name
+    if overshoot > spec.robust_overshoot:
+        return "hydraulic resonance" if hydraulic else "model error and delay"
+    return "inner force loop" if hydraulic else "soil or friction creep"
+
+
+def binding_limit(counts: dict[str, int]) -> str | None:
+    """The cause named for a group from its ``counts`` of causes over the
+    failing experiments (``None`` when none fails): the most frequent, ties
+    in :data:`LIMITS` order."""
+    if counts.get("failing", 0) == 0:
         return None
-    actuator = [(counts.get(name, 0), -k, name) for k, name in enumerate(LIMITS[:4])]
-    n, _, name = max(actuator)
-    if n > 0:
-        return name
-    return "hydraulic resonance" if hydraulic else "model error and delay"
+    return max((counts.get(name, 0), -k, name) for k, name in enumerate(LIMITS))[2]
 
 
 def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpec, gains: Gains, *, contact, duration, rate,
@@ -139,7 +163,8 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
     diverged = np.asarray(res.diverged, bool)
     groups = np.asarray(experiments.joint, int)
     nominal = np.asarray(experiments.nominal, bool)
-    out: dict[str, dict] = {k: {} for k in ("wo", "ws", "no", "ns", "met", "lim")}
+    out: dict[str, dict] = {k: {} for k in ("wo", "ws", "no", "ns", "met", "lim", "fo", "fs")}
+    free = ~np.asarray(experiments.engaged, bool)
     for g in sorted(set(groups.tolist())):
         name = GROUP_NAMES[g]
         on = np.flatnonzero(groups == g)
@@ -147,6 +172,9 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
         bad_ts = np.where(diverged[on], np.inf, ts[on])
         out["wo"][name] = float(np.max(bad_os))
         out["ws"][name] = float(np.max(bad_ts))
+        air = free[on]
+        out["fo"][name] = float(np.max(bad_os[air])) if np.any(air) else math.nan
+        out["fs"][name] = float(np.max(bad_ts[air])) if np.any(air) else math.nan
         nom = np.flatnonzero(nominal & (groups == g))
         out["no"][name] = float(os_[nom[0]]) if nom.size else math.nan
         out["ns"][name] = float(ts[nom[0]]) if nom.size else math.nan
@@ -154,11 +182,12 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
         out["met"][name] = failing.size == 0
         counts = {"failing": int(failing.size)}
         for i in failing:
-            for limit, flag in _limit_flags(res, g, int(i)).items():
-                counts[limit] = counts.get(limit, 0) + int(flag)
+            cause = miss_cause(_limit_flags(res, g, int(i)), float(bad_os[np.flatnonzero(on == i)[0]]), spec,
+                               actuator == "hydraulic")
+            counts[cause] = counts.get(cause, 0) + 1
         out["lim"][name] = counts
     return DesignPoint(float(overshoot_target), float(settling_target), gains, out["wo"], out["ws"], out["no"], out["ns"],
-                       out["met"], out["lim"], int(diverged.sum()))
+                       out["met"], out["lim"], int(diverged.sum()), out["fo"], out["fs"])
 
 
 def design_sweep(
@@ -222,9 +251,11 @@ class Feasibility:
     Attributes:
         rows: ``{group: {"best_settling_s", "design_settling_target_s",
             "worst_overshoot_pct", "meets_target", "binding_limit",
-            "limit_counts"}}``; ``best_settling_s`` is ``None`` where no design
-            of the sweep keeps the group's worst overshoot within the robust
-            limit.
+            "limit_counts", "free_air_best_settling_s",
+            "free_air_design_settling_target_s"}}``; ``best_settling_s`` is
+            ``None`` where no design of the sweep keeps the group's worst
+            overshoot within the robust limit (the ``free_air_`` entries: the
+            same over the group's free-air experiments).
         points: the sweep's designs.
         feasible: every group reaches the spec's robust settling time.
     """
@@ -235,13 +266,17 @@ class Feasibility:
 
     def table(self) -> str:
         """The rows as a fixed-width text table."""
-        head = f"{'group':<7} {'best settling':>13} {'design target':>13} {'worst OS %':>10}  binding limit at the spec's target"
+        head = (f"{'group':<7} {'best settling':>13} {'(design)':>9} {'worst OS %':>10} {'free air':>9} {'(design)':>9}"
+                f"  binding limit at the spec's target")
         lines = [head, "-" * len(head)]
+
+        def cell(value, fmt):
+            return "none" if value is None else fmt.format(value)
+
         for name, r in self.rows.items():
-            best = "none" if r["best_settling_s"] is None else f"{r['best_settling_s']:.3f} s"
-            tgt = "-" if r["design_settling_target_s"] is None else f"{r['design_settling_target_s']:g} s"
-            wo = "-" if r["worst_overshoot_pct"] is None else f"{r['worst_overshoot_pct']:.1f}"
-            lines.append(f"{name:<7} {best:>13} {tgt:>13} {wo:>10}  {r['binding_limit'] or 'none (the target is met)'}")
+            lines.append(f"{name:<7} {cell(r['best_settling_s'], '{:.3f} s'):>13} {cell(r['design_settling_target_s'], '{:g} s'):>9} "
+                         f"{cell(r['worst_overshoot_pct'], '{:.1f}'):>10} {cell(r['free_air_best_settling_s'], '{:.3f} s'):>9} "
+                         f"{cell(r['free_air_design_settling_target_s'], '{:g} s'):>9}  {r['binding_limit'] or 'none (the target is met)'}")
         return "\n".join(lines)
 
 
@@ -261,13 +296,17 @@ def feasibility(points: Sequence[DesignPoint], spec: TuningSpec, actuator: str =
         reach = best is not None and best.worst_settling[group] <= spec.robust_settling_time
         feasible &= reach
         counts = fastest.limit_counts[group]
+        air = [p for p in at_spec if p.free_air_overshoot.get(group, math.nan) <= spec.robust_overshoot and p.diverged == 0]
+        best_air = min(air, key=lambda p: p.free_air_settling[group]) if air else None
         rows[group] = {
             "best_settling_s": None if best is None else best.worst_settling[group],
             "design_settling_target_s": None if best is None else best.settling_target,
             "worst_overshoot_pct": None if best is None else best.worst_overshoot[group],
             "meets_target": bool(reach),
-            "binding_limit": binding_limit(counts, actuator == "hydraulic"),
+            "binding_limit": binding_limit(counts),
             "limit_counts": dict(counts),
             "checked_at_settling_target_s": fastest.settling_target,
+            "free_air_best_settling_s": None if best_air is None else best_air.free_air_settling[group],
+            "free_air_design_settling_target_s": None if best_air is None else best_air.settling_target,
         }
     return Feasibility(rows, list(points), bool(feasible))

@@ -281,7 +281,8 @@ def _point_dict(p) -> dict[str, Any]:
     return {"overshoot_target_pct": p.overshoot_target, "settling_target_s": p.settling_target, "gains": _gains_dict(p.gains),
             "worst_overshoot_pct": p.worst_overshoot, "worst_settling_s": p.worst_settling,
             "nominal_overshoot_pct": p.nominal_overshoot, "nominal_settling_s": p.nominal_settling,
-            "met_robust": p.met_robust, "limit_counts": p.limit_counts, "diverged": p.diverged}
+            "met_robust": p.met_robust, "limit_counts": p.limit_counts, "diverged": p.diverged,
+            "free_air_worst_overshoot_pct": p.free_air_overshoot, "free_air_worst_settling_s": p.free_air_settling}
 
 
 def _frontier_csv(points) -> str:
