@@ -21,10 +21,10 @@ relief valve, pump flow, valve opening (spool at its stop), ram force; where
 none was, the shape of the miss: an overshoot beyond the limit is the loop's
 own dynamics (on the hydraulic drive, against its lightly damped resonance; on
 the force model, the model error and the sensor delay), a response that is
-still short of its band at the end is a creep (on the drive, the inner force
-loop: a step asks no speed of the flow feedforward, so the motion's flow comes
-from the force error, which acts as a damper; on the force model, the soil,
-a stiff damper at rest, or friction). The group's binding limit is the most
+still short of its band at the end is a creep (on the drive, named after the
+inner force loop, through which the spool's opening follows the force error;
+on the force model, the soil, a stiff damper at rest, or friction; see
+``docs/tuning.md`` for what was measured of each). The group's binding limit is the most
 frequent cause. This is a reading of what the simulation shows, not a proof
 that no other controller could do better.
 """
