@@ -188,7 +188,7 @@ def test_tune_on_the_realistic_set_says_what_is_out_of_reach_and_draws_the_front
     assert {"frontier.png", "frontier.csv", "steps.png", "report.json", "gains.toml", "steps.csv"} <= set(report["files"])
     assert (out / "frontier.png").stat().st_size > 10_000
     text = capsys.readouterr().out
-    assert "feasibility at 10 % overshoot" in text and "binding limit" in text
+    assert "feasibility within 12 % worst overshoot" in text and "binding limit" in text
 
 
 @pytest.mark.slow

@@ -368,10 +368,12 @@ def realistic_experiments(
     noise_q: float = REALISTIC_NOISE_Q,
     noise_qd: float = REALISTIC_NOISE_QD,
     delay: bool = True,
+    poses: dict[str, Any] | None = None,
 ) -> StepExperiments:
     """Steps a control engineer would accept: every joint stepped by each of
     ``joint_steps_deg`` and the edge along the dig by each of ``edge_steps``
-    (m), at the start, middle and end of the drag of ``plan``, under each of
+    (m), at the start, middle and end of the drag of ``plan`` (or at
+    ``poses``, ``{name: (3,) rad}``, a subset of :func:`dig_poses`), under each of
     ``conditions`` (the first is nominal); the rams' force limits act, the
     sensors are noisy (``noise_q`` rad, ``noise_qd`` rad/s, a seed per
     experiment) and the controller reads them one sample late (``delay``).
@@ -397,7 +399,9 @@ def realistic_experiments(
             raise ExperimentError(f"conditions[{c.name!r}]: depth must be positive (m) or None (free air), got {c.depth}")
     if not (noise_q >= 0 and noise_qd >= 0):
         raise ExperimentError(f"noise_q, noise_qd: must be non-negative, got {noise_q}, {noise_qd}")
-    poses = dig_poses(machine, plan)
+    poses = dig_poses(machine, plan) if poses is None else poses
+    if not poses:
+        raise ExperimentError("poses: at least one operating pose is needed")
     bucket = full_bucket(soil, plan)
     lo, hi = np.asarray(machine.joints.lower, float), np.asarray(machine.joints.upper, float)
     cols: dict[str, list] = {k: [] for k in ("q", "step", "edge", "m", "i", "f", "p", "d", "j", "nom", "label")}

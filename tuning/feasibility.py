@@ -49,6 +49,7 @@ from tuning.spec import TuningSpec
 
 __all__ = [
     "DEFAULT_SETTLING_TARGETS",
+    "FEASIBILITY_OVERSHOOTS",
     "FRONTIER_OVERSHOOTS",
     "LIMITS",
     "DesignPoint",
@@ -66,6 +67,10 @@ DEFAULT_SETTLING_TARGETS = (0.1, 0.15, 0.2, 0.3, 0.45, 0.7, 1.0)
 
 #: Overshoot targets of the full front (``exdyn tune --frontier``), percent.
 FRONTIER_OVERSHOOTS = (2.0, 5.0, 10.0, 15.0, 25.0)
+
+#: Overshoot targets of the feasibility sweep (with the spec's own), percent:
+#: the designs aimed at the spec's overshoot or below.
+FEASIBILITY_OVERSHOOTS = (2.0, 5.0)
 
 #: The actuator limits, in the order they are looked for.
 ACTUATOR_LIMITS = ("relief valve", "pump flow", "valve opening", "ram force")
@@ -95,6 +100,8 @@ class DesignPoint:
             that miss the spec's robust limits (``"failing"``: how many do;
             the causes: :data:`LIMITS`, one per experiment).
         diverged: experiments whose simulation diverged.
+        worst_overshoot_label: ``{group: label}`` of the experiment with the
+            worst overshoot.
         free_air_overshoot, free_air_settling: ``{group: value}``, the worst
             over the group's free-air experiments (NaN where it has none): in
             soil the regularised soil force is a stiff damper at rest, and
@@ -113,6 +120,7 @@ class DesignPoint:
     diverged: int
     free_air_overshoot: dict = dataclasses.field(default_factory=dict)
     free_air_settling: dict = dataclasses.field(default_factory=dict)
+    worst_overshoot_label: dict = dataclasses.field(default_factory=dict)
 
 
 def _limit_flags(responses, group: int, i: int) -> dict[str, bool]:
@@ -163,7 +171,7 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
     diverged = np.asarray(res.diverged, bool)
     groups = np.asarray(experiments.joint, int)
     nominal = np.asarray(experiments.nominal, bool)
-    out: dict[str, dict] = {k: {} for k in ("wo", "ws", "no", "ns", "met", "lim", "fo", "fs")}
+    out: dict[str, dict] = {k: {} for k in ("wo", "ws", "no", "ns", "met", "lim", "fo", "fs", "wl")}
     free = ~np.asarray(experiments.engaged, bool)
     for g in sorted(set(groups.tolist())):
         name = GROUP_NAMES[g]
@@ -171,6 +179,7 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
         bad_os = np.where(diverged[on], np.inf, os_[on])
         bad_ts = np.where(diverged[on], np.inf, ts[on])
         out["wo"][name] = float(np.max(bad_os))
+        out["wl"][name] = experiments.labels[int(on[int(np.argmax(bad_os))])]
         out["ws"][name] = float(np.max(bad_ts))
         air = free[on]
         out["fo"][name] = float(np.max(bad_os[air])) if np.any(air) else math.nan
@@ -187,7 +196,7 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
             counts[cause] = counts.get(cause, 0) + 1
         out["lim"][name] = counts
     return DesignPoint(float(overshoot_target), float(settling_target), gains, out["wo"], out["ws"], out["no"], out["ns"],
-                       out["met"], out["lim"], int(diverged.sum()), out["fo"], out["fs"])
+                       out["met"], out["lim"], int(diverged.sum()), out["fo"], out["fs"], out["wl"])
 
 
 def design_sweep(
@@ -266,41 +275,52 @@ class Feasibility:
 
     def table(self) -> str:
         """The rows as a fixed-width text table."""
-        head = (f"{'group':<7} {'best settling':>13} {'(design)':>9} {'worst OS %':>10} {'free air':>9} {'(design)':>9}"
-                f"  binding limit at the spec's target")
+        head = (f"{'group':<7} {'best settling':>13} {'(design)':>12} {'worst OS %':>10} {'free air':>9} {'(design)':>12}"
+                f"  binding limit at the spec's design")
         lines = [head, "-" * len(head)]
 
         def cell(value, fmt):
             return "none" if value is None else fmt.format(value)
 
         for name, r in self.rows.items():
-            lines.append(f"{name:<7} {cell(r['best_settling_s'], '{:.3f} s'):>13} {cell(r['design_settling_target_s'], '{:g} s'):>9} "
+            design = "none" if r["design_settling_target_s"] is None else \
+                f"{r['design_overshoot_target_pct']:g}%/{r['design_settling_target_s']:g}s"
+            air = "none" if r["free_air_design_settling_target_s"] is None else \
+                f"{r['free_air_design_overshoot_target_pct']:g}%/{r['free_air_design_settling_target_s']:g}s"
+            lines.append(f"{name:<7} {cell(r['best_settling_s'], '{:.3f} s'):>13} {design:>12} "
                          f"{cell(r['worst_overshoot_pct'], '{:.1f}'):>10} {cell(r['free_air_best_settling_s'], '{:.3f} s'):>9} "
-                         f"{cell(r['free_air_design_settling_target_s'], '{:g} s'):>9}  {r['binding_limit'] or 'none (the target is met)'}")
+                         f"{air:>12}  {r['binding_limit'] or 'none (the target is met)'}")
+        for name, r in self.rows.items():
+            if r["best_settling_s"] is None:
+                lines.append(f"{name}: no design keeps the worst overshoot within the limit; the least is "
+                             f"{r['lowest_worst_overshoot_pct']:.1f} %, on {r['lowest_worst_overshoot_on']}")
         return "\n".join(lines)
 
 
 def feasibility(points: Sequence[DesignPoint], spec: TuningSpec, actuator: str = "force") -> Feasibility:
     """The feasibility rows of a sweep: per group, the best worst-case
-    settling among the designs aimed at the spec's overshoot that keep the
-    worst overshoot within the robust limit, and the limit that binds the
-    design aimed at the spec's settling time (the sweep's fastest target)."""
+    settling among the designs that keep the worst overshoot within the
+    robust limit (any overshoot target), and the limit that binds the design
+    aimed at the spec itself (its overshoot, and the target nearest its
+    settling time)."""
     at_spec = [p for p in points if abs(p.overshoot_target - spec.overshoot) < 1e-9]
     if not at_spec:
         raise ValueError(f"the sweep has no design aimed at the spec's overshoot ({spec.overshoot:g} %)")
     fastest = min(at_spec, key=lambda p: abs(p.settling_target - spec.settling_time))
     rows, feasible = {}, True
     for group in at_spec[0].worst_settling:
-        ok = [p for p in at_spec if p.worst_overshoot[group] <= spec.robust_overshoot and p.diverged == 0]
+        ok = [p for p in points if p.worst_overshoot[group] <= spec.robust_overshoot and p.diverged == 0]
         best = min(ok, key=lambda p: p.worst_settling[group]) if ok else None
         reach = best is not None and best.worst_settling[group] <= spec.robust_settling_time
         feasible &= reach
         counts = fastest.limit_counts[group]
-        air = [p for p in at_spec if p.free_air_overshoot.get(group, math.nan) <= spec.robust_overshoot and p.diverged == 0]
+        air = [p for p in points if p.free_air_overshoot.get(group, math.nan) <= spec.robust_overshoot and p.diverged == 0]
         best_air = min(air, key=lambda p: p.free_air_settling[group]) if air else None
+        floor = min(points, key=lambda p: p.worst_overshoot[group])
         rows[group] = {
             "best_settling_s": None if best is None else best.worst_settling[group],
             "design_settling_target_s": None if best is None else best.settling_target,
+            "design_overshoot_target_pct": None if best is None else best.overshoot_target,
             "worst_overshoot_pct": None if best is None else best.worst_overshoot[group],
             "meets_target": bool(reach),
             "binding_limit": binding_limit(counts),
@@ -308,5 +328,9 @@ def feasibility(points: Sequence[DesignPoint], spec: TuningSpec, actuator: str =
             "checked_at_settling_target_s": fastest.settling_target,
             "free_air_best_settling_s": None if best_air is None else best_air.free_air_settling[group],
             "free_air_design_settling_target_s": None if best_air is None else best_air.settling_target,
+            "free_air_design_overshoot_target_pct": None if best_air is None else best_air.overshoot_target,
+            # the least worst overshoot any design reaches, and on which experiment
+            "lowest_worst_overshoot_pct": floor.worst_overshoot[group],
+            "lowest_worst_overshoot_on": floor.worst_overshoot_label.get(group),
         }
     return Feasibility(rows, list(points), bool(feasible))

@@ -402,9 +402,16 @@ def _run(args) -> int:
     baseline = None
     feas = front = None
     if args.frontier or args.feasibility or not result.met:
-        from tuning.feasibility import DEFAULT_SETTLING_TARGETS, FRONTIER_OVERSHOOTS, design_sweep, feasibility
+        from tuning.feasibility import (
+            DEFAULT_SETTLING_TARGETS,
+            FEASIBILITY_OVERSHOOTS,
+            FRONTIER_OVERSHOOTS,
+            design_sweep,
+            feasibility,
+        )
 
-        overshoots = sorted({*FRONTIER_OVERSHOOTS, spec.overshoot}) if args.frontier else [spec.overshoot]
+        overshoots = sorted({*(FRONTIER_OVERSHOOTS if args.frontier else FEASIBILITY_OVERSHOOTS), spec.overshoot})
+        overshoots = [v for v in overshoots if v <= spec.overshoot or args.frontier]
         targets = sorted({*DEFAULT_SETTLING_TARGETS, spec.settling_time})
         total = len(overshoots) * len(targets)
         say(f"sweeping {total} second-order designs ({', '.join(f'{v:g}' for v in overshoots)} % overshoot; settling "
@@ -476,7 +483,7 @@ def _run(args) -> int:
         },
         "dig_check": dig_check,
         "feasibility": None if feas is None else {
-            "method": "second-order designs at the target overshoot, worst case over the set per group",
+            "method": "second-order designs, worst case over the set per group; best settling among the designs within the robust overshoot",
             "feasible": feas.feasible, "groups": feas.rows,
             "designs": [_point_dict(p) for p in feas.points],
         },
@@ -516,8 +523,9 @@ def _run(args) -> int:
             print(f"  {name:<20} MSE {d['mse_rad2']:.3e} rad^2, largest edge error x {d['max_tip_error_x_m'] * 1e3:.1f} / z {d['max_tip_error_z_m'] * 1e3:.1f} mm; saturated: {sat}")
     print(result.message)
     if feas is not None:
-        print(f"\nfeasibility at {spec.overshoot:g} % overshoot (second-order designs, worst case over the set; "
-              f"binding limit read at the {spec.settling_time:g} s design):")
+        print(f"\nfeasibility within {spec.robust_overshoot:g} % worst overshoot (second-order designs aimed at "
+              f"{', '.join(f'{v:g}' for v in sorted({p.overshoot_target for p in feas.points}))} %, worst case over the set; "
+              f"binding limit read at the {spec.overshoot:g} % / {spec.settling_time:g} s design):")
         print(feas.table())
     g = result.gains
     print(f"gains ({g.space} space): Kp = {np.round(np.asarray(g.kp), 1).tolist()}, Kd = {np.round(np.asarray(g.kd), 2).tolist()}, "
