@@ -311,7 +311,7 @@ def write_dig(d: Path, run: DigRun, ref, result, summary_doc: dict[str, Any], *,
             machine_ref="true_machine.toml", ground_height=ground,
             notes=f"synthetic sensor log of an exdyn dig; true soil in {'true_soil.toml' if s.soil is not None else '(free air)'}",
         )
-        rec = dataclasses.replace(rec, meta={**rec.meta, **cut_meta})
+        rec = dataclasses.replace(rec, meta={**rec.meta, **cut_meta, **({"extra_columns": RUN_LOG_DRIVE_EXTRAS} if hydraulic else {})})
         if abs(record.rate - s.rate) <= 1e-9 * s.rate:  # each logged force held until the next sample
             rec = dataclasses.replace(rec, meta={**rec.meta, "force_hold": "zero-order"})
         else:  # between samples the controller's held outputs: a staircase

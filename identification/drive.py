@@ -90,6 +90,7 @@ __all__ = [
     "MAX_DELAY_S",
     "SPOOL_SETTLE_S",
     "drive_data",
+    "drive_equation_sides",
     "drive_parameter_values",
     "drive_residuals",
     "fit_drive",
@@ -341,6 +342,24 @@ def drive_residuals(machine: Machine, p, arrays) -> jax.Array:
     return jnp.concatenate([r_h, r_r], axis=1)[arrays["keep"]]
 
 
+def drive_equation_sides(fit: "DriveFit", d: DriveData, machine: Machine):
+    """The two sides of the fitted interval equations of one log (the used intervals).
+
+    Returns ``(t, measured, predicted)``: ``(M,)`` each interval's middle, s;
+    ``(M, 3, 2)`` ``1/beta int V dp`` (m^3) of each ram's head and rod chamber,
+    and the net flow volume into it that the fitted drive gives
+    (valve, relief, make-up, piston and leakage; m^3)."""
+    interval = max(1, round(fit.interval_s / d.dt))
+    a = _log_arrays(d, machine, interval, fit.exclude_relief)
+    p = jnp.asarray(fit.estimate)
+    r = np.asarray(drive_residuals(machine, p, a))
+    keep = a["keep"]
+    measured = np.concatenate([a["vdp_h"][keep], a["vdp_r"][keep]], axis=1) / float(fit.estimate[0])
+    predicted = measured - r
+    t = 0.5 * (d.t[a["starts"][keep]] + d.t[a["ends"][keep]])
+    return t, measured.reshape(-1, 2, 3).transpose(0, 2, 1), predicted.reshape(-1, 2, 3).transpose(0, 2, 1)
+
+
 def _log_arrays(d: DriveData, machine: Machine, interval: int, exclude_relief: bool) -> dict[str, Any]:
     cmd, ph, pr, h = _hold_grid(d)
     pieces = _interval_pieces(d, machine, interval, exclude_relief)
@@ -366,8 +385,13 @@ class DriveFit:
         singular_values: of the column-scaled, weighted Jacobian.
         residual_rms: ``(3, 2)`` m^3, RMS of each ram's head and rod equation at the fit.
         intervals: equations (intervals) used, per log; of: intervals in all.
-        machine: the prior machine with the fitted drive.
+        machine: the prior machine with the fitted drive (a negative
+            leakage estimate taken as 0, as a machine's leakage must be).
         converged, steps: the final Levenberg-Marquardt fit's.
+        interval_s: the integral form's interval, s.
+        weights: ``(6,)`` the final weights of the head (boom, arm, bucket)
+            and rod equations, 1/m^3.
+        exclude_relief: the intervals with a relief open were left out.
     """
 
     names: tuple[str, ...]
@@ -387,6 +411,7 @@ class DriveFit:
     steps: int
     interval_s: float
     weights: np.ndarray
+    exclude_relief: bool = True
 
     def as_dict(self, truth: np.ndarray | None = None) -> dict[str, Any]:
         """The report's ``hydraulic`` section; ``truth`` ``(11,)`` adds true values and errors in standard errors."""
@@ -548,8 +573,17 @@ def fit_drive(
     fitted_mask = ~np.asarray(held)
     return DriveFit(names=DRIVE_PARAMETERS, units=DRIVE_UNITS, estimate=estimate, std_error=std, prior=p0, fitted=fitted_mask,
                     correlation=corr, undetermined=tuple(statements), singular_values=s, residual_rms=rms, intervals=counts, of=of,
-                    machine=jax.tree_util.tree_map(np.asarray, machine_with_drive(machine, jnp.asarray(estimate))),
-                    converged=bool(sol.converged), steps=int(sol.steps), interval_s=float(interval_s), weights=weights)
+                    machine=_fitted_machine(machine, estimate),
+                    converged=bool(sol.converged), steps=int(sol.steps), interval_s=float(interval_s), weights=weights,
+                    exclude_relief=bool(exclude_relief))
+
+
+def _fitted_machine(machine: Machine, estimate) -> Machine:
+    """The prior machine with the fitted drive, a negative leakage (a true zero
+    within its error bars) taken as zero: a machine's leakage is non-negative."""
+    p = np.asarray(estimate, np.float64).copy()
+    p[4:7] = np.maximum(p[4:7], 0.0)
+    return jax.tree_util.tree_map(np.asarray, machine_with_drive(machine, jnp.asarray(p)))
 
 
 def _statements(free, lost, zero_cols, null, null_sv, estimate, std, data) -> list[str]:

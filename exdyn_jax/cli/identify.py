@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -15,8 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DESCRIPTION", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "fitted_contact", "plot_angles", "plot_soil",
-           "run", "sim_window", "soil_entries"]
+__all__ = ["DESCRIPTION", "DRIVE_GROUP", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "drive_summary_table", "fitted_contact",
+           "plot_angles", "plot_drive_fit", "plot_soil", "run", "sim_window", "soil_entries"]
 
 DESCRIPTION = (
     "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
@@ -38,6 +39,15 @@ DESCRIPTION = (
     "The cut's slice depth h, width b and bucket volume V_b are taken as known per log: --cut-depth,\n"
     "else the sidecar's cut_depth_m / cut_width_m / bucket_volume_m3, else (h) the depth the edge\n"
     "reached, else the prior soil's.\n\n"
+    "--fit hydraulic (alone or with the others, e.g. --fit inertial,friction,hydraulic) fits the\n"
+    "hydraulic drive too: bulk modulus, valve rated flows, leakages, spool time constants and the\n"
+    "spool commands' delay, by the equation error of the chamber pressure equations integrated over\n"
+    "--drive-interval (docs/identification-hydraulic.md). It needs logs with the six chamber\n"
+    "pressures and the spool commands u_cmd_boom, u_cmd_arm, u_cmd_bucket (exdyn dig --actuator\n"
+    "hydraulic --record; best at the valve controller's rate, --record-rate 1000), at their own\n"
+    "rate (no --rate), and a prior machine with the drive's configuration (flow sharing, pump flow)\n"
+    "as the logged machine has it; the rest of the drive is taken as known. It adds a 'hydraulic'\n"
+    "section to report.json, the fitted drive to fitted_machine.toml and drive.png.\n\n"
     "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
@@ -51,6 +61,8 @@ DESCRIPTION = (
 
 MIN_PRIOR_WIDTH = 1e-6
 MIN_CUTOFF_HZ = 0.01
+#: ``--fit``'s group of the hydraulic drive (:mod:`identification.drive`), beside the links' groups
+DRIVE_GROUP = "hydraulic"
 
 
 def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argparse.ArgumentParser:
@@ -70,7 +82,8 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--machine", default="koivo1996", metavar="NAME|FILE", help="prior machine: preset name or a TOML/JSON machine file")
     g.add_argument("--soil", default="silty_clay_1996", metavar="NAME|FILE|none",
                    help="prior soil (Alekseeva, eq. 86): 'silty_clay_1996', a soil class NAME, a soil TOML file, or 'none' (no soil terms)")
-    g.add_argument("--fit", default="inertial,friction,soil", metavar="LIST", help="parameter groups to fit: inertial, friction, soil")
+    g.add_argument("--fit", default="inertial,friction,soil", metavar="LIST",
+                   help="parameter groups to fit: inertial, friction, soil, hydraulic (the drive)")
     g.add_argument("--soil-per-dig", action="store_true", help="one set of soil constants per log (the machine stays shared)")
     g.add_argument("--cut-depth", default=None, metavar="M[,M...]", help="slice depth h of each log's cut, m (one for all or one per log)")
     g = p.add_argument_group("method")
@@ -112,6 +125,10 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--switch-fraction", type=non_negative, default=0.2, metavar="F",
                    help="leave out samples (ls, equation) and windows (simulation) where a ram force jumps by more "
                         "than F times its push limit between samples (0: keep them)")
+    g.add_argument("--drive-interval", type=positive, default=0.02, metavar="S",
+                   help="--fit hydraulic: interval of the pressure equations' integral form, s")
+    g.add_argument("--drive-delay", choices=("fit", "zero"), default="fit",
+                   help="--fit hydraulic: fit the delay of the logged spool commands behind the pressures, or take it as zero")
     g.add_argument("--keep-stall", action="store_true",
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
@@ -179,12 +196,18 @@ def _prepare(args, staged: list):
     check_out(out, overwrite=args.overwrite)
     machine = machine_option(args.machine)
     soil, soil_cfg = _prior_soil(args.soil)
-    fit = _list(args.fit, "--fit", FIT_GROUPS)
+    fit = _list(args.fit, "--fit", (*FIT_GROUPS, DRIVE_GROUP))
     if not fit:
-        raise UsageError("--fit: give at least one of inertial, friction, soil")
+        raise UsageError("--fit: give at least one of inertial, friction, soil, hydraulic")
+    drive = DRIVE_GROUP in fit
+    fit = tuple(g for g in fit if g != DRIVE_GROUP)
+    if drive and machine.hydraulics is None:
+        raise UsageError(f"--fit hydraulic: the prior machine {args.machine} has no [hydraulics] table")
+    if drive and args.rate is not None:
+        raise UsageError("--fit hydraulic: the drive fit uses each log at its own rate (the spool commands' hold); leave out --rate")
     if soil is None and "soil" in fit:
         fit = tuple(g for g in fit if g != "soil")
-        if not fit:
+        if not fit and not drive:
             raise UsageError("--fit soil needs a prior soil (--soil none was given)")
     if args.soil_per_dig and soil is None:
         raise UsageError("--soil-per-dig needs a prior soil (--soil none was given)")
@@ -252,11 +275,46 @@ def _prepare(args, staged: list):
     if "soil" in fit and all(is_free_air(log) for log in logs):
         notes.append("every log is in free air (sidecar free_air): the soil is not fitted and no soil file is written")
         fit = tuple(g for g in fit if g != "soil")
-        if not fit:
+        if not fit and not drive:
             raise UsageError("--fit soil: every log is in free air (sidecar free_air), so there is no soil to fit")
-    if args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
+    if fit and args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
-    return machine, soil, fit, sensors, cut_depths, logs, paths, out, notes
+    drive_logs = _drive_logs(paths, logs, machine, notes) if drive else None
+    return machine, soil, fit, sensors, cut_depths, logs, paths, out, notes, drive_logs
+
+
+def _drive_logs(paths, logs, machine, notes: list[str]):
+    """The drive fit's signals of each log (:func:`identification.drive.drive_data`)
+    and the true drive constants where every log is synthetic and names the same
+    machine file (else None); UsageError naming the file and the missing column."""
+    import numpy as np
+
+    from exdyn_jax.cli.common import UsageError
+    from exdyn_jax.records import RecordError, read_record
+    from identification.drive import DriveError, drive_data, drive_parameter_values
+
+    data, truths = [], []
+    for p, log in zip(paths, logs):
+        try:
+            record = read_record(p)
+            data.append(drive_data(record, log, machine))
+        except (RecordError, DriveError) as exc:
+            raise UsageError(str(exc)) from None
+        truth = None
+        if record.meta.get("source") == "simulation":
+            try:
+                true_machine = record.load_machine()
+            except Exception:  # the sidecar's machine does not load: no truth to compare with, not an error of the fit
+                true_machine = None
+            if true_machine is not None and true_machine.hydraulics is not None:
+                truth = drive_parameter_values(true_machine)
+                if bool(true_machine.hydraulics.flow_sharing) != bool(machine.hydraulics.flow_sharing):
+                    notes.append(f"{p}: the machine that simulated this log has flow sharing "
+                                 f"{'on' if true_machine.hydraulics.flow_sharing else 'off'}, the prior machine "
+                                 f"{'on' if machine.hydraulics.flow_sharing else 'off'}: the drive fit models the prior's")
+        truths.append(truth)
+    same = all(t is not None for t in truths) and all(np.array_equal(t, truths[0]) for t in truths)
+    return data, (truths[0] if same else None)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -630,7 +688,7 @@ def _identify(args, staged: list) -> int:
     prog = "exdyn identify"
     t_start = time.perf_counter()
     try:
-        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes = _prepare(args, staged)
+        machine, soil, fit, sensors, cut_depths, logs, paths, out, notes, drive_logs = _prepare(args, staged)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -644,51 +702,146 @@ def _identify(args, staged: list) -> int:
     except ValueError as exc:  # the option objects name the field
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
-                         cut_depths=cut_depths, hold=None if args.force_hold == "auto" else args.force_hold, sensors=sensors,
-                         force_noise=args.force_noise, start=args.start, optimizer=args.optimizer,
-                         steps=None if args.method == "simulation" else args.steps, progress=say, **options)
-    except IdentifyError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except TooFewEquations as exc:  # the logs, as resampled and selected, cannot determine the parameters
-        hint = (" (a larger --reject)" if args.reject is not None else
-                " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)")
-        print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
-        return 2
-    except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
-        print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
-        return 1
-    say("predicting every log's ram forces with the fitted machine (compiling the prediction program on the first run; "
-        "cached afterwards)")
-    preds = _predictions(ident)
-    report = _report(ident, paths, logs, time.perf_counter() - t_start)
+    ident = None
+    if fit:
+        try:
+            ident = identify(logs, machine, soil, method=args.method, fit=fit, soil_per_dig=args.soil_per_dig, holdout=args.holdout,
+                             cut_depths=cut_depths, hold=None if args.force_hold == "auto" else args.force_hold, sensors=sensors,
+                             force_noise=args.force_noise, start=args.start, optimizer=args.optimizer,
+                             steps=None if args.method == "simulation" else args.steps, progress=say, **options)
+        except IdentifyError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+        except TooFewEquations as exc:  # the logs, as resampled and selected, cannot determine the parameters
+            hint = (" (a larger --reject)" if args.reject is not None else
+                    " (longer logs, or a higher --rate)" if args.rate is not None else " (longer or more logs)")
+            print(f"{prog}: error: {exc}{hint}", file=sys.stderr)
+            return 2
+        except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
+            print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
+            return 1
+    drive_fit, drive_time = None, 0.0
+    if drive_logs is not None:
+        from identification.drive import DriveError, fit_drive
+
+        t0 = time.perf_counter()
+        try:
+            drive_fit = fit_drive(drive_logs[0], machine, interval_s=args.drive_interval, fit_delay=args.drive_delay == "fit",
+                                  progress=say)
+        except DriveError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+        drive_time = time.perf_counter() - t0
+    fitted_machine = ident.machine if ident is not None else machine
+    if drive_fit is not None:  # the links' fit with the drive's
+        fitted_machine = dataclasses.replace(fitted_machine, hydraulics=drive_fit.machine.hydraulics)
+    preds = None
+    if ident is not None:
+        say("predicting every log's ram forces with the fitted machine (compiling the prediction program on the first run; "
+            "cached afterwards)")
+        preds = _predictions(ident)
+        report = _report(ident, paths, logs, time.perf_counter() - t_start)
+    else:
+        report = _drive_only_report(args, paths, logs, time.perf_counter() - t_start)
+    if drive_fit is not None:
+        report["options"] = {**report["options"], "fit": [*report["options"]["fit"], DRIVE_GROUP],
+                             "drive_interval_s": float(args.drive_interval), "drive_delay": args.drive_delay}
+        report["hydraulic"] = {**drive_fit.as_dict(drive_logs[1]), "logs": [str(p) for p in paths],
+                               "truth": "the machine file of the synthetic logs' sidecars" if drive_logs[1] is not None else None}
+        report["timing_s"]["drive_s"] = drive_time
+        report["timing_s"]["total"] = time.perf_counter() - t_start
 
     def writer(d: Path) -> None:
-        save_machine(ident.machine, d / "fitted_machine.toml")
-        fitted = [s for s in ident.soils if s is not None]
-        if fitted:
-            if args.soil_per_dig:
-                for log, s in zip(ident.train, ident.soils):
-                    if s is None:
-                        continue
-                    save_soil(d / f"soil_{log.source.parent.name if log.source else 'log'}_{log.source.stem if log.source else ''}.toml",
-                              s, fitted_contact([log]))
-            else:
-                save_soil(d / "fitted_soil.toml", fitted[0], fitted_contact(ident.train))
-        atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
-        if not args.no_figures:
-            _plot(ident, preds, d, say)
+        save_machine(fitted_machine, d / "fitted_machine.toml")
+        if ident is not None:
+            fitted = [s for s in ident.soils if s is not None]
+            if fitted:
+                if args.soil_per_dig:
+                    for log, s in zip(ident.train, ident.soils):
+                        if s is None:
+                            continue
+                        save_soil(d / f"soil_{log.source.parent.name if log.source else 'log'}_{log.source.stem if log.source else ''}.toml",
+                                  s, fitted_contact([log]))
+                else:
+                    save_soil(d / "fitted_soil.toml", fitted[0], fitted_contact(ident.train))
+            atomic_write_text(d / "predictions.csv", _predictions_csv(preds))
+            if not args.no_figures:
+                _plot(ident, preds, d, say)
+        if drive_fit is not None and not args.no_figures:
+            from exdyn_jax.plotting import save_figure
+
+            save_figure(plot_drive_fit(drive_fit, drive_logs[0], machine), d / "drive.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
         atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
 
     say(f"writing {out}")
     names = write_run(prog, out, writer, ours=tuple(p.out.name for p in staged))
-    print(_summary_table(ident))
+    if ident is not None:
+        print(_summary_table(ident))
+    if drive_fit is not None:
+        if ident is not None:
+            print()
+        print(drive_summary_table(drive_fit, drive_logs[1]))
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
+
+
+def _drive_only_report(args, paths, logs, wall_s: float) -> dict[str, Any]:
+    """report.json of a fit of the drive alone (``--fit hydraulic``)."""
+    from exdyn_jax import __version__
+
+    return {"exdyn_version": __version__, "verb": "identify", "method": "drive",
+            "options": {"fit": []},
+            "logs": [{**log.to_dict(), "role": "fit"} for log in logs], "timing_s": {"total": wall_s}}
+
+
+def drive_summary_table(drive_fit, truth=None) -> str:
+    """The drive fit's estimates as printed by ``exdyn identify`` (with the true values when known)."""
+    import numpy as np
+
+    head = f"  {'drive parameter':28s} {'estimate':>12s} {'std error':>11s} {'unit':>11s}" + (f" {'true':>12s}" if truth is not None else "")
+    lines = ["exdyn identify: hydraulic drive, equation error of the pressure equations", "", head]
+    for i, (n, u) in enumerate(zip(drive_fit.names, drive_fit.units)):
+        e, s = drive_fit.estimate[i], drive_fit.std_error[i]
+        se = "held" if not drive_fit.fitted[i] else "undetermined" if not np.isfinite(s) else f"{s:11.3g}"
+        lines.append(f"  {n:28s} {e:12.5g} {se:>11s} {u:>11s}" + (f" {truth[i]:12.5g}" if truth is not None else ""))
+    for statement in drive_fit.undetermined:
+        lines.append(f"  note: {statement}")
+    return "\n".join(lines)
+
+
+def plot_drive_fit(drive_fit, data, machine):
+    """Per ram, the two sides of the fitted pressure equations over each interval
+    (``1/beta int V dp`` measured against the flow volume the fitted drive
+    gives), head and rod chambers, logs one after another. Returns the Figure."""
+    import numpy as np
+
+    from exdyn_jax.plotting import new_figure
+    from identification.drive import drive_equation_sides
+
+    fig = new_figure((10, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    offset = 0.0
+    for k, d in enumerate(data):
+        t, lhs, rhs = drive_equation_sides(drive_fit, d, machine)
+        t = t - d.t[0] + offset
+        # a gap where intervals were left out, not a line across it
+        gap = np.flatnonzero(np.diff(t) > 1.5 * drive_fit.interval_s) + 1
+        t, lhs, rhs = (np.insert(x.astype(float), gap, np.nan, axis=0) for x in (t, lhs, rhs))
+        for j, ax in enumerate(axes):
+            for c, (chamber, color) in enumerate((("head", "C0"), ("rod", "C1"))):
+                ax.plot(t, 1e3 * lhs[:, j, c], ".", ms=2, color="0.4", label="measured, 1/beta int V dp" if (k, c) == (0, 0) else None)
+                ax.plot(t, 1e3 * rhs[:, j, c], lw=0.9, color=color, label=f"fitted drive, {chamber} chamber" if k == 0 else None)
+        offset = float(d.t[-1] - d.t[0]) + offset + LOG_GAP_S
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"{('boom', 'arm', 'bucket')[j]} (L)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"pressure equations over {drive_fit.interval_s:g} s intervals: compressed volume against the fitted "
+                      "drive's net flow", fontsize=10)
+    axes[-1].set_xlabel("time, logs one after another (s)")
+    return fig
 
 
 def _fit_options(args) -> dict:
