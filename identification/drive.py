@@ -598,6 +598,12 @@ def _statements(free, lost, zero_cols, null, null_sv, estimate, std, data) -> li
             if name.endswith(f"[{ram}]") and not any(np.any(np.abs(d.command[:, i]) > 0) for d in data):
                 why = f": the {ram} valve's command is zero throughout (its valve never opened)"
         out.append(f"these data do not determine {name}{why}")
+    for i, ram in enumerate(RAM_NAMES):
+        name = f"valve_rated_flow[{ram}]"
+        j = np.flatnonzero(names == name)
+        if j.size and not zero_cols[j[0]] and not any(np.any(np.abs(d.command[:, i]) > 0) for d in data):
+            out.append(f"{name}: the {ram} valve's command is zero throughout; the rated flow acts only through the "
+                       f"gains it sets of the {ram} ram's relief and make-up valves")
     for v, sv in zip(null, null_sv):
         big = np.flatnonzero(v**2 > 0.01)
         if big.size and not all(zero_cols[big]):

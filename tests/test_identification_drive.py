@@ -1,0 +1,211 @@
+"""Identification of the hydraulic drive (``identification.drive``, ``exdyn identify --fit hydraulic``).
+
+Recovery through the whole pipeline: a machine whose drive differs from the
+``koivo1996`` one in every fitted constant digs on the hydraulic drive
+(``exdyn dig --actuator hydraulic --record``, the default sensor noise:
+1e-4 rad on the angles, 0.5 % on each pressure), and ``exdyn identify --fit
+hydraulic`` starts from the ``koivo1996`` drive.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import exdyn_jax as ex
+from exdyn_jax import cli
+from exdyn_jax.machine import load_machine, save_machine
+from identification.drive import DRIVE_PARAMETERS, drive_parameter_values
+
+# the true drive: every fitted constant away from the prior's (koivo1996: 1e9 Pa,
+# 1.5/1.25/0.85e-3 m^3/s, no leakage, 10 ms)
+TRUE_DRIVE = dict(bulk_modulus=np.float64(1.3e9), valve_rated_flow=np.array([1.35e-3, 1.1e-3, 0.8e-3]),
+                  leakage=np.array([2e-12, 1e-12, 1e-12]), spool_time_constant=np.array([0.012, 0.008, 0.015]))
+# what the recovery must reach besides |error| < 4 standard errors (measured on this
+# 2 s dig: at most 0.2 % on beta and the flows, 14 % on a leakage, 1.2 % on tau_v)
+RELATIVE_BOUND = {"bulk_modulus": 0.01, "valve_rated_flow": 0.01, "leakage": 0.3, "spool_time_constant": 0.05}
+
+
+def run_main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _machines(folder: Path) -> tuple[Path, Path]:
+    """The true machine (drive changed) and the prior (koivo1996's drive), both
+    with the flow-sharing pump that ``exdyn dig --actuator hydraulic`` runs."""
+    m = ex.koivo1996()
+    prior = dataclasses.replace(m, hydraulics=dataclasses.replace(m.hydraulics, flow_sharing=True))
+    truth = dataclasses.replace(prior, hydraulics=dataclasses.replace(prior.hydraulics, **TRUE_DRIVE))
+    save_machine(truth, folder / "truth.toml")
+    save_machine(prior, folder / "prior.toml")
+    return folder / "truth.toml", folder / "prior.toml"
+
+
+@pytest.fixture(scope="module")
+def drive_dig(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("drive")
+    truth, prior = _machines(folder)
+    code, _, stderr = run_main(["dig", "--actuator", "hydraulic", "--machine", truth, "--record", "--record-rate", "1000",
+                                "--duration", "2", "--seed", "3", "--out", folder / "dig", "--no-progress"])
+    assert code == 0, stderr
+    return folder, folder / "dig" / "record.csv", prior
+
+
+@pytest.fixture(scope="module")
+def drive_fit(drive_dig):
+    folder, record, prior = drive_dig
+    out = folder / "id"
+    code, stdout, stderr = run_main(["identify", record, "--machine", prior, "--fit", "hydraulic", "--no-figures",
+                                     "--no-progress", "--out", out])
+    assert code == 0, stderr
+    return out, json.loads((out / "report.json").read_text()), stdout
+
+
+def test_the_record_logs_what_a_machine_logs(drive_dig):
+    _, record, _ = drive_dig
+    header = record.read_text().splitlines()[0].split(",")
+    for name in ("p_head_boom", "p_rod_bucket", "u_cmd_boom", "u_cmd_arm", "u_cmd_bucket"):
+        assert name in header
+    sidecar = json.loads(record.with_suffix(".json").read_text())
+    assert "u_cmd_boom, u_cmd_arm, u_cmd_bucket" in sidecar["extra_columns"]
+
+
+def test_drive_recovered_within_its_standard_errors(drive_fit):
+    out, report, stdout = drive_fit
+    params = {p["name"]: p for p in report["hydraulic"]["parameters"]}
+    assert list(params) == list(DRIVE_PARAMETERS)
+    assert report["hydraulic"]["truth"] is not None  # the record's sidecar machine
+    for name, p in params.items():
+        assert p["fitted"] and p["std_error"] is not None and p["std_error"] > 0, name
+        assert abs(p["error"]) < 4 * p["std_error"], (name, p["error"] / p["std_error"])
+        group = name.split("[")[0]
+        if group in RELATIVE_BOUND:
+            assert abs(p["error"]) < RELATIVE_BOUND[group] * abs(p["true"]), (name, p["error"] / p["true"])
+            # and the prior was far: the fit moved it
+            assert abs(p["prior"] - p["true"]) > 2 * abs(p["error"]), name
+    assert abs(params["command_delay"]["estimate"]) < 1e-3  # no delay in the simulated log
+    # the machine file carries the fitted drive
+    h = load_machine(out / "fitted_machine.toml").hydraulics
+    assert float(h.bulk_modulus) == pytest.approx(params["bulk_modulus"]["estimate"], rel=1e-12)
+    assert np.allclose(np.asarray(h.spool_time_constant),
+                       [params[f"spool_time_constant[{n}]"]["estimate"] for n in ("boom", "arm", "bucket")], rtol=1e-12)
+    assert bool(h.flow_sharing)  # the prior's configuration kept
+    assert "valve_rated_flow[bucket]" in stdout
+
+
+def test_drive_beside_the_links(drive_dig, tmp_path):
+    _, record, prior = drive_dig
+    out = tmp_path / "both"
+    code, stdout, stderr = run_main(["identify", record, "--machine", prior, "--fit", "inertial,friction,hydraulic",
+                                     "--no-figures", "--no-progress", "--out", out])
+    assert code == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["options"]["fit"] == ["inertial", "friction", "hydraulic"]
+    assert report["base_parameters"] and report["hydraulic"]["parameters"]
+    fitted = load_machine(out / "fitted_machine.toml")
+    beta = next(p for p in report["hydraulic"]["parameters"] if p["name"] == "bulk_modulus")["estimate"]
+    assert float(fitted.hydraulics.bulk_modulus) == pytest.approx(beta, rel=1e-12)
+    # the links' fit is in the same file: its masses are not the prior's any more
+    assert not np.allclose(np.asarray(fitted.links.mass), np.asarray(ex.koivo1996().links.mass))
+
+
+def _rewrite(record: Path, dest: Path, drop: tuple[str, ...]) -> Path:
+    """A copy of ``record`` (CSV and sidecar) without the columns ``drop``."""
+    dest.mkdir(parents=True, exist_ok=True)
+    rows = list(csv.reader(record.open()))
+    keep = [i for i, n in enumerate(rows[0]) if n not in drop]
+    with (dest / "record.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([[r[i] for i in keep] for r in rows])
+    sidecar = json.loads(record.with_suffix(".json").read_text())
+    sidecar["machine"] = str(record.parent / sidecar["machine"])
+    (dest / "record.json").write_text(json.dumps(sidecar))
+    return dest / "record.csv"
+
+
+def test_a_log_without_commands_or_pressures_is_named(drive_dig, tmp_path):
+    _, record, prior = drive_dig
+    no_cmd = _rewrite(record, tmp_path / "no_cmd", ("u_cmd_arm",))
+    code, stdout, stderr = run_main(["identify", no_cmd, "--machine", prior, "--fit", "hydraulic", "--out", tmp_path / "o1"])
+    assert code == 2 and str(no_cmd) in stderr and "'u_cmd_arm'" in stderr
+    assert not (tmp_path / "o1").exists()
+    # forces instead of pressures: the links could use it, the drive cannot
+    rows = list(csv.reader(record.open()))
+    machine = load_machine(prior)
+    from exdyn_jax.records import pressures_to_forces
+
+    col = {n: i for i, n in enumerate(rows[0])}
+    ph = np.array([[float(r[col[f"p_head_{n}"]]) for n in ("boom", "arm", "bucket")] for r in rows[1:]])
+    pr = np.array([[float(r[col[f"p_rod_{n}"]]) for n in ("boom", "arm", "bucket")] for r in rows[1:]])
+    forces = pressures_to_forces(machine, ph, pr)
+    dest = tmp_path / "forces"
+    path = _rewrite(record, dest, tuple(f"p_{s}_{n}" for s in ("head", "rod") for n in ("boom", "arm", "bucket")))
+    rows2 = list(csv.reader(path.open()))
+    rows2[0] += ["F_boom", "F_arm", "F_bucket"]
+    for r, f in zip(rows2[1:], forces):
+        r += [repr(float(x)) for x in f]
+    with path.open("w", newline="") as fh:
+        csv.writer(fh).writerows(rows2)
+    code, _, stderr = run_main(["identify", path, "--machine", prior, "--fit", "inertial,hydraulic", "--out", tmp_path / "o2"])
+    assert code == 2 and str(path) in stderr and "'p_head_boom'" in stderr
+    code, _, stderr = run_main(["identify", record, "--machine", prior, "--fit", "hydraulic", "--rate", "500", "--out", tmp_path / "o3"])
+    assert code == 2 and "--rate" in stderr
+
+
+def test_an_unopened_valve_is_reported_undetermined(tmp_path):
+    """Free air, the bucket's valve never commanded: its rated flow and spool
+    time constant have no effect on any equation, and the report says so."""
+    from exdyn_jax.hydraulics import hydraulic_rollout, ram_parameters, rest_state
+    from exdyn_jax.records import write_record
+
+    truth_path, prior_path = _machines(tmp_path)
+    truth = load_machine(truth_path)
+    dt, n = 1e-3, 1200
+    t = np.arange(n) * dt
+    u_cmd = np.stack([0.3 * np.sin(2 * np.pi * 1.3 * t), 0.4 * np.sin(2 * np.pi * 2.1 * t + 0.5), 0 * t], axis=1)
+    q0 = jnp.asarray([0.0053, -1.4700, -0.2265])
+    s0 = rest_state(truth, q0)
+    # the bucket's chambers 2 MPa above the rest state's (its force unchanged), so
+    # that the arm's motion never pulls one below tank pressure: the make-up
+    # valve, whose gain the rated flow also sets, stays shut
+    p = ram_parameters(truth)
+    d_rod = 2e6
+    d_head = d_rod * float(p.area_rod[2] / p.area_head[2])
+    s0 = s0._replace(drive=s0.drive._replace(p_head=s0.drive.p_head.at[2].add(d_head), p_rod=s0.drive.p_rod.at[2].add(d_rod)))
+    traj = jax.tree_util.tree_map(np.asarray, hydraulic_rollout(truth, s0, jnp.asarray(u_cmd), dt))
+    assert traj.p_head[:, 2].min() > 1.2 * float(truth.hydraulics.tank_pressure)
+    rng = np.random.default_rng(0)
+    rows = slice(0, n)  # row k: the state at t_k and the command held over [t_k, t_k+1]
+    data = {"t": traj.t[rows], "q": traj.q[rows] + 1e-4 * rng.standard_normal((n, 3)),
+            "pressure_head": traj.p_head[rows] * (1 + 0.005 * rng.standard_normal((n, 3))),
+            "pressure_rod": traj.p_rod[rows] * (1 + 0.005 * rng.standard_normal((n, 3)))}
+    for j, name in enumerate(("boom", "arm", "bucket")):
+        data[f"u_cmd_{name}"] = u_cmd[:, j]
+    path = write_record(tmp_path / "air" / "record.csv", data, str(truth_path), -1.5, 1000.0,
+                        meta={"source": "simulation", "free_air": True, "force_hold": "zero-order"})
+    out = tmp_path / "id"
+    code, stdout, stderr = run_main(["identify", path, "--machine", prior_path, "--fit", "hydraulic", "--no-figures",
+                                     "--no-progress", "--out", out])
+    assert code == 0, stderr
+    report = json.loads((out / "report.json").read_text())["hydraulic"]
+    params = {p["name"]: p for p in report["parameters"]}
+    for name in ("valve_rated_flow[bucket]", "spool_time_constant[bucket]"):
+        assert params[name]["std_error"] is None, name  # infinite: undetermined
+        assert any(name in s and "never opened" in s for s in report["identifiability"]["undetermined"]), name
+        assert "undetermined" in stdout
+    # the boom's and arm's valves and the bulk modulus are still found
+    for name in ("bulk_modulus", "valve_rated_flow[boom]", "valve_rated_flow[arm]", "spool_time_constant[arm]"):
+        p = params[name]
+        assert p["std_error"] is not None and abs(p["error"]) < 4 * p["std_error"], name
+    assert np.all(np.isfinite(drive_parameter_values(load_machine(out / "fitted_machine.toml"))))
