@@ -31,7 +31,8 @@ from identification.drive import DRIVE_PARAMETERS, drive_parameter_values
 TRUE_DRIVE = dict(bulk_modulus=np.float64(1.3e9), valve_rated_flow=np.array([1.35e-3, 1.1e-3, 0.8e-3]),
                   leakage=np.array([2e-12, 1e-12, 1e-12]), spool_time_constant=np.array([0.012, 0.008, 0.015]))
 # what the recovery must reach besides |error| < 4 standard errors (measured on this
-# 2 s dig: at most 0.2 % on beta and the flows, 14 % on a leakage, 1.2 % on tau_v)
+# 2 s dig: 0.12 % on beta, at most 0.41 % on a rated flow, 7.7 % on a leakage and
+# 1.3 % on a spool time constant, every error within 2 standard errors)
 RELATIVE_BOUND = {"bulk_modulus": 0.01, "valve_rated_flow": 0.01, "leakage": 0.3, "spool_time_constant": 0.05}
 
 
