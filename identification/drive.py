@@ -50,10 +50,11 @@ integral form.
 
 Samples left out: the first :data:`SPOOL_SETTLE_S` of each log (the spool's
 start is not logged: it is taken at the first command, and the error has
-died out after some time constants) and, where ``exclude_relief``, the
-intervals in which a logged pressure is above the relief setting (the relief
-valve's characteristic is then what the equations are about, and it is taken
-as known).
+died out after some time constants) and, where ``exclude_relief``, a ram's
+two equations over the intervals in which one of its logged pressures is
+above the relief setting (the relief valve's characteristic is then what the
+equations are about, and it is taken as known; the other rams' equations of
+the interval stay).
 
 :func:`drive_data` makes the per-log arrays (:class:`DriveData`) from a record
 and its loaded :class:`~identification.data.DigLog`; :func:`fit_drive` fits
@@ -270,14 +271,15 @@ def _interval_pieces(d: DriveData, machine: Machine, interval: int, exclude_reli
     leak = 0.5 * (dp[1:] + dp[:-1]) * d.dt
     cs = lambda x: np.concatenate([np.zeros((1, 3)), np.cumsum(x, axis=0)])
     span = lambda x: cs(x)[ends] - cs(x)[starts]
-    keep = d.t[starts] - d.t[0] >= SPOOL_SETTLE_S
-    if exclude_relief:
+    settled = d.t[starts] - d.t[0] >= SPOOL_SETTLE_S
+    use = np.broadcast_to(settled[:, None], (starts.size, 3)).copy()  # per interval and ram
+    if exclude_relief:  # a ram's relief is in its own two equations only
         relief = np.asarray(p.relief_pressure, np.float64)
-        over = ((d.p_head > relief) | (d.p_rod > relief)).any(axis=1)
-        over_c = np.concatenate([[0], np.cumsum(over)])
-        keep &= (over_c[ends + 1] - over_c[starts]) == 0
-    return dict(starts=starts, ends=ends, keep=keep, vdp_h=span(vdp_h), vdp_r=span(vdp_r), leak=span(leak),
-                dl=d.length[ends] - d.length[starts], a_h=a_h, a_r=a_r)
+        over = (d.p_head > relief) | (d.p_rod > relief)
+        over_c = np.concatenate([np.zeros((1, 3)), np.cumsum(over, axis=0)])
+        use &= (over_c[ends + 1] - over_c[starts]) == 0
+    return dict(starts=starts, ends=ends, keep=use.any(axis=1), mask=np.concatenate([use, use], axis=1).astype(np.float64),
+                vdp_h=span(vdp_h), vdp_r=span(vdp_r), leak=span(leak), dl=d.length[ends] - d.length[starts], a_h=a_h, a_r=a_r)
 
 
 def _spool_midpoints(cmd, u0, tau, delay, h):
@@ -330,16 +332,17 @@ def _valve_integrals(machine: Machine, p, cmd, ph, pr, h, delay, starts, ends, p
 
 
 def drive_residuals(machine: Machine, p, arrays) -> jax.Array:
-    """``(M, 6)`` residuals of the interval equations (head, rod of boom, arm,
-    bucket per row), m^3, at the drive parameters ``p`` ``(11,)``, for one
-    log's ``arrays`` (from :func:`_log_arrays`)."""
+    """``(M, 6)`` residuals of the interval equations (head of boom, arm,
+    bucket, then rod of boom, arm, bucket per row), m^3, at the drive
+    parameters ``p`` ``(11,)``, for one log's used intervals (``arrays`` from
+    :func:`_log_arrays`); an equation left out (a relief open) is 0."""
     ih, ir = _valve_integrals(machine, p, arrays["cmd"], arrays["ph"], arrays["pr"], arrays["h"], p[10],
                               arrays["starts"], arrays["ends"], arrays["periods"])
     inv_beta = 1.0 / p[0]
     leak = p[4:7] * arrays["leak"]
     r_h = inv_beta * arrays["vdp_h"] - (ih - arrays["a_h"] * arrays["dl"] - leak)
     r_r = inv_beta * arrays["vdp_r"] - (ir + arrays["a_r"] * arrays["dl"] + leak)
-    return jnp.concatenate([r_h, r_r], axis=1)[arrays["keep"]]
+    return (jnp.concatenate([r_h, r_r], axis=1) * arrays["mask"])[arrays["keep"]]
 
 
 def drive_equation_sides(fit: "DriveFit", d: DriveData, machine: Machine):
@@ -348,13 +351,15 @@ def drive_equation_sides(fit: "DriveFit", d: DriveData, machine: Machine):
     Returns ``(t, measured, predicted)``: ``(M,)`` each interval's middle, s;
     ``(M, 3, 2)`` ``1/beta int V dp`` (m^3) of each ram's head and rod chamber,
     and the net flow volume into it that the fitted drive gives
-    (valve, relief, make-up, piston and leakage; m^3)."""
+    (valve, relief, make-up, piston and leakage; m^3); NaN for a ram's
+    equations left out (its relief open)."""
     interval = max(1, round(fit.interval_s / d.dt))
     a = _log_arrays(d, machine, interval, fit.exclude_relief)
     p = jnp.asarray(fit.estimate)
     r = np.asarray(drive_residuals(machine, p, a))
     keep = a["keep"]
-    measured = np.concatenate([a["vdp_h"][keep], a["vdp_r"][keep]], axis=1) / float(fit.estimate[0])
+    used = a["mask"][keep] > 0
+    measured = np.where(used, np.concatenate([a["vdp_h"][keep], a["vdp_r"][keep]], axis=1) / float(fit.estimate[0]), np.nan)
     predicted = measured - r
     t = 0.5 * (d.t[a["starts"][keep]] + d.t[a["ends"][keep]])
     return t, measured.reshape(-1, 2, 3).transpose(0, 2, 1), predicted.reshape(-1, 2, 3).transpose(0, 2, 1)
@@ -384,14 +389,16 @@ class DriveFit:
         undetermined: statements of what these data cannot determine.
         singular_values: of the column-scaled, weighted Jacobian.
         residual_rms: ``(3, 2)`` m^3, RMS of each ram's head and rod equation at the fit.
-        intervals: equations (intervals) used, per log; of: intervals in all.
+        intervals: intervals used, per log; of: intervals in all;
+            equations: equations used, per log (six per interval, less
+            those of a ram with its relief open).
         machine: the prior machine with the fitted drive (a negative
             leakage estimate taken as 0, as a machine's leakage must be).
         converged, steps: the final Levenberg-Marquardt fit's.
         interval_s: the integral form's interval, s.
         weights: ``(6,)`` the final weights of the head (boom, arm, bucket)
             and rod equations, 1/m^3.
-        exclude_relief: the intervals with a relief open were left out.
+        exclude_relief: a ram's equations with its relief open were left out.
     """
 
     names: tuple[str, ...]
@@ -406,6 +413,7 @@ class DriveFit:
     residual_rms: np.ndarray
     intervals: list[int]
     of: list[int]
+    equations: list[int]
     machine: Machine
     converged: bool
     steps: int
@@ -436,6 +444,7 @@ class DriveFit:
             "residual_rms_m3": {n: {"head": f(self.residual_rms[j, 0]), "rod": f(self.residual_rms[j, 1])}
                                 for j, n in enumerate(RAM_NAMES)},
             "intervals_used": list(self.intervals),
+            "equations_used": list(self.equations),
             "intervals": list(self.of),
             "converged": bool(self.converged),
             "steps": int(self.steps),
@@ -459,8 +468,10 @@ def _solve(machine, z0, lower, upper, arrays, weights, *, held):
 
 
 def _rms(machine, z, arrays) -> np.ndarray:
+    """``(6,)`` RMS of each equation over the intervals where it is used, m^3."""
     r = np.concatenate([np.asarray(drive_residuals(machine, _to_p(jnp.asarray(z)), a)) for a in arrays])
-    return np.sqrt(np.mean(r**2, axis=0)) if r.size else np.full(6, np.nan)
+    n = np.concatenate([np.asarray(a["mask"])[np.asarray(a["keep"])] for a in arrays]).sum(axis=0)
+    return np.sqrt(np.sum(r**2, axis=0) / np.maximum(n, 1))
 
 
 def fit_drive(
@@ -482,8 +493,8 @@ def fit_drive(
             (``machine.hydraulics.flow_sharing`` and ``pump_flow`` included).
         interval_s: the integral form's interval, s (rounded to whole samples).
         fit_delay: fit the command delay (else held at 0).
-        exclude_relief: leave out the intervals with a logged pressure above
-            the relief setting.
+        exclude_relief: leave out a ram's equations over the intervals with
+            one of its logged pressures above the relief setting.
         rtol: relative singular-value threshold of the undetermined directions.
         block: intervals per block of the serial covariance (default the links').
         progress: called with a line of text at each stage.
@@ -500,17 +511,19 @@ def fit_drive(
         raise DriveError("logs: no logs given to the drive fit")
     if not (math.isfinite(interval_s) and interval_s > 0):
         raise DriveError(f"interval_s: must be a positive number of seconds, got {interval_s!r}")
-    arrays, counts, of = [], [], []
+    arrays, counts, of, equations = [], [], [], []
     for d in data:
         interval = max(1, round(interval_s / d.dt))
         a = _log_arrays(d, machine, interval, exclude_relief)
         counts.append(int(a["keep"].size))
+        equations.append(int(np.asarray(a["mask"])[a["keep"]].sum()))
         of.append(int(a["starts"].size))
         arrays.append(jax.tree_util.tree_map(lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, a))
-    if sum(counts) < 2 * _N:
-        raise DriveError(f"logs: {sum(counts)} usable intervals of {interval_s:g} s for {_N} drive parameters: give longer logs")
-    say(f"drive: {sum(counts)} of {sum(of)} intervals of {interval_s:g} s"
-        + (" (the spool's settling and the relief's openings left out)" if exclude_relief else " (the spool's settling left out)"))
+    if sum(equations) < 2 * _N:
+        raise DriveError(f"logs: {sum(equations)} usable equations over intervals of {interval_s:g} s for {_N} drive "
+                         "parameters: give longer logs")
+    say(f"drive: {sum(equations)} equations over {sum(counts)} of {sum(of)} intervals of {interval_s:g} s"
+        + (" (the spool's settling and each ram's relief openings left out)" if exclude_relief else " (the spool's settling left out)"))
     p0 = drive_parameter_values(machine)
     z0 = np.asarray(_to_z(p0))
     held = tuple(bool(x) for x in np.r_[np.zeros(_N - 1, bool), [not fit_delay]])
@@ -551,8 +564,9 @@ def fit_drive(
         offset += int(np.asarray(a["ends"])[-1]) + 10
     rows = np.concatenate(rows)
     S = block_scores_outer(g, serial_blocks(rows, np.ones(M, bool), block))
-    dof = max(6 * M - int(ok.sum()), 1)
-    cov_z = bread @ S @ bread * (6 * M / dof)
+    n_eq = sum(equations)
+    dof = max(n_eq - int(ok.sum()), 1)
+    cov_z = bread @ S @ bread * (n_eq / dof)
     null = Vt[~ok]
     lost = (np.sum(null**2, axis=0) > _LOADING_TOL) | zero_cols
     p_hat = np.asarray(_to_p(z))
@@ -573,6 +587,7 @@ def fit_drive(
     fitted_mask = ~np.asarray(held)
     return DriveFit(names=DRIVE_PARAMETERS, units=DRIVE_UNITS, estimate=estimate, std_error=std, prior=p0, fitted=fitted_mask,
                     correlation=corr, undetermined=tuple(statements), singular_values=s, residual_rms=rms, intervals=counts, of=of,
+                    equations=equations,
                     machine=_fitted_machine(machine, estimate),
                     converged=bool(sol.converged), steps=int(sol.steps), interval_s=float(interval_s), weights=weights,
                     exclude_relief=bool(exclude_relief))

@@ -31,8 +31,8 @@ from identification.drive import DRIVE_PARAMETERS, drive_parameter_values
 TRUE_DRIVE = dict(bulk_modulus=np.float64(1.3e9), valve_rated_flow=np.array([1.35e-3, 1.1e-3, 0.8e-3]),
                   leakage=np.array([2e-12, 1e-12, 1e-12]), spool_time_constant=np.array([0.012, 0.008, 0.015]))
 # what the recovery must reach besides |error| < 4 standard errors (measured on this
-# 2 s dig: 0.12 % on beta, at most 0.41 % on a rated flow, 7.7 % on a leakage and
-# 1.3 % on a spool time constant, every error within 2 standard errors)
+# 2 s dig: 0.12 % on beta, at most 0.25 % on a rated flow, 9.5 % on a leakage and
+# 1.2 % on a spool time constant, every error within 1.9 standard errors)
 RELATIVE_BOUND = {"bulk_modulus": 0.01, "valve_rated_flow": 0.01, "leakage": 0.3, "spool_time_constant": 0.05}
 
 
@@ -110,10 +110,14 @@ def test_drive_beside_the_links(drive_dig, tmp_path):
     _, record, prior = drive_dig
     out = tmp_path / "both"
     code, stdout, stderr = run_main(["identify", record, "--machine", prior, "--fit", "inertial,friction,hydraulic",
-                                     "--no-figures", "--no-progress", "--out", out])
+                                     "--drive-delay", "zero", "--no-figures", "--no-progress", "--out", out])
     assert code == 0, stderr
     report = json.loads((out / "report.json").read_text())
     assert report["options"]["fit"] == ["inertial", "friction", "hydraulic"]
+    assert report["options"]["drive_delay"] == "zero"
+    delay = report["hydraulic"]["parameters"][-1]
+    assert delay["name"] == "command_delay" and not delay["fitted"] and delay["estimate"] == 0.0
+    assert "held" in stdout
     assert report["base_parameters"] and report["hydraulic"]["parameters"]
     fitted = load_machine(out / "fitted_machine.toml")
     beta = next(p for p in report["hydraulic"]["parameters"] if p["name"] == "bulk_modulus")["estimate"]
