@@ -214,3 +214,51 @@ def test_an_unopened_valve_is_reported_undetermined(tmp_path):
         p = params[name]
         assert p["std_error"] is not None and abs(p["error"]) < 4 * p["std_error"], name
     assert np.all(np.isfinite(drive_parameter_values(load_machine(out / "fitted_machine.toml"))))
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.4e-3, 0.5e-3, 2.7e-3, -1.3e-3])
+def test_spool_lag_of_the_delayed_commands_is_exact(delay):
+    """The spool at the control periods' midpoints against a reference: the lag
+    solved exactly over 1 us pieces of the delayed staircase."""
+    from identification.drive import _spool_midpoints
+
+    rng = np.random.default_rng(1)
+    h, H = 1e-3, 40
+    cmd = np.clip(np.cumsum(0.3 * rng.standard_normal((H, 3)), axis=0), -1, 1)
+    tau = np.array([0.01, 0.004, 0.02])
+    u = np.asarray(_spool_midpoints(jnp.asarray(cmd), jnp.asarray(cmd[0]), jnp.asarray(tau), delay, h))
+    # reference: 1 us pieces, each with the command the valve sees then (logged at t - delay)
+    fine = 1000
+    dt = h / fine
+    state = cmd[0].copy()
+    expected = np.empty_like(cmd)
+    for j in range(H):
+        for i in range(fine):
+            t = (j + (i + 0.5) / fine) * h - delay  # the piece's middle, in the log's time
+            c = cmd[int(np.clip(np.floor(t / h), 0, H - 1))]
+            state = c + (state - c) * np.exp(-dt / tau)
+            if i == fine // 2 - 1:
+                expected[j] = state
+    # the delays are whole microseconds, so the pieces resolve the switches exactly (measured: 3.6e-13)
+    assert np.max(np.abs(u - expected)) < 1e-9
+
+
+def test_a_command_delay_is_recovered(drive_dig, tmp_path):
+    """The spool commands logged 3 ms before they reach the valve (the rows
+    shifted): the fitted delay is 3 ms."""
+    _, record, prior = drive_dig
+    rows = list(csv.reader(record.open()))
+    cols = [i for i, n in enumerate(rows[0]) if n.startswith("u_cmd_")]
+    shift = 3
+    body = rows[1:]
+    shifted = [[(body[k + shift][i] if i in cols else v) for i, v in enumerate(r)] for k, r in enumerate(body[:-shift])]
+    path = _rewrite(record, tmp_path / "early", ())
+    with path.open("w", newline="") as f:
+        csv.writer(f).writerows([rows[0], *shifted])
+    out = tmp_path / "id"
+    code, _, stderr = run_main(["identify", path, "--machine", prior, "--fit", "hydraulic", "--no-figures", "--no-progress",
+                                "--out", out])
+    assert code == 0, stderr
+    delay = json.loads((out / "report.json").read_text())["hydraulic"]["parameters"][-1]
+    assert delay["name"] == "command_delay"
+    assert abs(delay["estimate"] - shift * 1e-3) < max(4 * delay["std_error"], 0.2e-3), delay
