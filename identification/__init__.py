@@ -13,6 +13,10 @@
 
 * :mod:`identification.simulation_error`: the simulation-error fit by
   multiple shooting through the open-loop rollout, with sensor terms.
+* :mod:`identification.drive`: the hydraulic drive's constants (bulk
+  modulus, valve rated flows, leakages, spool time constants, command delay)
+  from logged pressures and spool commands, by the equation error of the
+  pressure equations' integral form (``exdyn identify --fit hydraulic``).
 * :mod:`identification.design`: an exciting trajectory minimising the
   condition number of the regressor within the machine's limits.
 * :mod:`identification.holdout`: many logs as one data set, held-out split,

@@ -97,6 +97,7 @@ __all__ = [
     "fit_drive",
     "machine_with_drive",
     "missing_drive_columns",
+    "spool_midpoints",
 ]
 
 #: The log's spool-command columns (dimensionless, the valve's -1 .. 1), boom, arm, bucket.
@@ -282,7 +283,7 @@ def _interval_pieces(d: DriveData, machine: Machine, interval: int, exclude_reli
                 vdp_h=span(vdp_h), vdp_r=span(vdp_r), leak=span(leak), dl=d.length[ends] - d.length[starts], a_h=a_h, a_r=a_r)
 
 
-def _spool_midpoints(cmd, u0, tau, delay, h):
+def spool_midpoints(cmd, u0, tau, delay, h):
     """Spool positions at the midpoints of the control periods, ``(H, 3)``.
 
     ``cmd`` ``(H, 3)``: each period's command as logged; the valve sees it
@@ -320,7 +321,7 @@ def _valve_integrals(machine: Machine, p, cmd, ph, pr, h, delay, starts, ends, p
     ``(M, 3)`` each, m^3, by the midpoint rule over the control periods."""
     m = machine_with_drive(machine, p)
     rp = ram_parameters(m)
-    u = _spool_midpoints(cmd, cmd[0], rp.spool_time_constant, delay, h)
+    u = spool_midpoints(cmd, cmd[0], rp.spool_time_constant, delay, h)
     share = supply_share(m, DriveState(ph, pr, u))
     q_h, q_r = valve_flows(u, ph, pr, rp, None if share is None else share[..., None])
     net_h = (q_h - relief_flow(ph, rp) + makeup_flow(ph, rp)) * h
@@ -515,6 +516,10 @@ def fit_drive(
     for d in data:
         interval = max(1, round(interval_s / d.dt))
         a = _log_arrays(d, machine, interval, exclude_relief)
+        if not a["keep"].size:
+            raise DriveError(f"{d.source}: no usable interval of {interval_s:g} s (the log lasts {d.t[-1] - d.t[0]:g} s, its "
+                             f"first {SPOOL_SETTLE_S:g} s are left out, and a ram with its relief open leaves out its "
+                             "equations): give a longer log or a shorter --drive-interval")
         counts.append(int(a["keep"].size))
         equations.append(int(np.asarray(a["mask"])[a["keep"]].sum()))
         of.append(int(a["starts"].size))

@@ -220,13 +220,13 @@ def test_an_unopened_valve_is_reported_undetermined(tmp_path):
 def test_spool_lag_of_the_delayed_commands_is_exact(delay):
     """The spool at the control periods' midpoints against a reference: the lag
     solved exactly over 1 us pieces of the delayed staircase."""
-    from identification.drive import _spool_midpoints
+    from identification.drive import spool_midpoints
 
     rng = np.random.default_rng(1)
     h, H = 1e-3, 40
     cmd = np.clip(np.cumsum(0.3 * rng.standard_normal((H, 3)), axis=0), -1, 1)
     tau = np.array([0.01, 0.004, 0.02])
-    u = np.asarray(_spool_midpoints(jnp.asarray(cmd), jnp.asarray(cmd[0]), jnp.asarray(tau), delay, h))
+    u = np.asarray(spool_midpoints(jnp.asarray(cmd), jnp.asarray(cmd[0]), jnp.asarray(tau), delay, h))
     # reference: 1 us pieces, each with the command the valve sees then (logged at t - delay)
     fine = 1000
     dt = h / fine
