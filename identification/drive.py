@@ -73,7 +73,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exdyn_jax.hydraulic_drive import DriveState, makeup_flow, ram_parameters, relief_flow, supply_share, valve_flows
+from exdyn_jax.hydraulic_drive import (
+    DriveState,
+    makeup_flow,
+    pressure_rates,
+    ram_parameters,
+    relief_flow,
+    supply_share,
+    valve_flows,
+)
 from exdyn_jax.levenberg_marquardt import LMOptions, least_squares
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import RAMS as RAM_NAMES
@@ -89,6 +97,8 @@ __all__ = [
     "DriveFit",
     "LEAKAGE_SCALE",
     "MAX_DELAY_S",
+    "PRESSURE_SUBSTEPS",
+    "PRESSURE_WINDOW_S",
     "SPOOL_SETTLE_S",
     "drive_data",
     "drive_equation_sides",
@@ -97,6 +107,8 @@ __all__ = [
     "fit_drive",
     "machine_with_drive",
     "missing_drive_columns",
+    "pressure_errors",
+    "simulated_pressures",
     "spool_midpoints",
 ]
 
@@ -283,37 +295,47 @@ def _interval_pieces(d: DriveData, machine: Machine, interval: int, exclude_reli
                 vdp_h=span(vdp_h), vdp_r=span(vdp_r), leak=span(leak), dl=d.length[ends] - d.length[starts], a_h=a_h, a_r=a_r)
 
 
-def spool_midpoints(cmd, u0, tau, delay, h):
-    """Spool positions at the midpoints of the control periods, ``(H, 3)``.
-
-    ``cmd`` ``(H, 3)``: each period's command as logged; the valve sees it
-    ``delay`` s later (``delay`` may be negative). Each period splits into two
-    halves; within a half the delayed command switches at most once, at
-    ``t_j + (delay mod h)``, and the lag ``du/dt = (c - u) / tau`` is solved
-    exactly on each piece, so ``u_(j+1) = a u_j + b_j`` with ``a = exp(-h / tau)``:
-    a linear recurrence (a scan)."""
+def _spool_path(cmd, u0, tau, delay, h):
+    """The spool's exact lag over the control periods: the position at each
+    period's start ``(H, 3)``, the commands the valve sees before and after
+    the delayed switch within each period ``(H, 3)`` each, and the switch's
+    time into the period, s (see :func:`spool_midpoints`)."""
     H = cmd.shape[0]
     shift = jnp.floor(delay / h)
     phase = delay - shift * h  # in [0, h): when in each period the delayed command switches
     idx = jnp.arange(H) - shift.astype(jnp.int32)
     new = cmd[jnp.clip(idx, 0, H - 1)]
     old = cmd[jnp.clip(idx - 1, 0, H - 1)]
-    half = 0.5 * h
-    a1, b1 = jnp.minimum(phase, half), half - jnp.minimum(phase, half)  # first half: old for a1, new for b1
-    a2 = jnp.maximum(phase - half, 0.0)  # second half: old for a2, new for the rest
-    b2 = half - a2
-    e = lambda s: jnp.exp(-s / tau)
-    # after the first half: u e^{-h/2 tau} + old (1 - e^{-a1}) e^{-b1} + new (1 - e^{-b1})
-    c_mid = old * (1 - e(a1)) * e(b1) + new * (1 - e(b1))
-    # the second half: the command is old for a2 only if the switch is in the second half (then a1 = h/2, b1 = 0)
-    c_end = c_mid * e(half) + old * (1 - e(a2)) * e(b2) + new * (1 - e(b2))
-    a = e(h)
+    c_end = _spool_within(jnp.zeros_like(cmd), old, new, phase, h, tau)  # the commands' part of u_(j+1)
+    a = jnp.exp(-h / tau)
 
     def step(u, c):  # u_(j+1) = a u_j + c_end_j
         return a * u + c, u
 
     _, u_start = jax.lax.scan(step, u0, c_end)
-    return u_start * e(half) + c_mid
+    return u_start, old, new, phase
+
+
+def _spool_within(u_start, old, new, phase, s, tau):
+    """The spool ``s`` s into a period (``0 <= s <= h``) from ``u_start``: the
+    command ``old`` until ``phase``, ``new`` after it, the lag solved exactly
+    on each piece."""
+    e = lambda x: jnp.exp(-x / tau)
+    a = jnp.minimum(phase, s)  # time under the old command
+    b = s - a
+    return u_start * e(s) + old * (1 - e(a)) * e(b) + new * (1 - e(b))
+
+
+def spool_midpoints(cmd, u0, tau, delay, h):
+    """Spool positions at the midpoints of the control periods, ``(H, 3)``.
+
+    ``cmd`` ``(H, 3)``: each period's command as logged; the valve sees it
+    ``delay`` s later (``delay`` may be negative), so within each period the
+    command switches once, at ``t_j + (delay mod h)``. The lag ``du/dt = (c -
+    u) / tau`` is solved exactly on each piece, so ``u_(j+1) = a u_j + b_j``
+    with ``a = exp(-h / tau)``: a linear recurrence (a scan)."""
+    u_start, old, new, phase = _spool_path(cmd, u0, tau, delay, h)
+    return _spool_within(u_start, old, new, phase, 0.5 * h, tau)
 
 
 def _valve_integrals(machine: Machine, p, cmd, ph, pr, h, delay, starts, ends, periods):
@@ -371,6 +393,100 @@ def _log_arrays(d: DriveData, machine: Machine, interval: int, exclude_relief: b
     pieces = _interval_pieces(d, machine, interval, exclude_relief)
     keep = np.flatnonzero(pieces.pop("keep"))
     return dict(cmd=cmd, ph=ph, pr=pr, h=h, periods=d.periods, keep=keep, **pieces)
+
+
+# ----------------------------------------------------------------------------- simulated pressures
+
+
+#: Window of the simulated-pressure check, s: each window starts from the logged pressures.
+PRESSURE_WINDOW_S = 0.1
+#: RK4 steps per control period of the simulated-pressure check.
+PRESSURE_SUBSTEPS = 4
+
+
+@functools.partial(jax.jit, static_argnames=("window", "periods", "substeps"))
+def _simulate(machine, p, cmd, p_head, p_rod, length, h, *, window, periods, substeps):
+    """The chambers' pressures simulated over the control periods, reset to
+    the logged ones every ``window`` samples; returns the pressures at the
+    periods' ends ``(H, 3)`` each."""
+    m = machine_with_drive(machine, p)
+    rp = ram_parameters(m)
+    tau = rp.spool_time_constant
+    u_start, old, new, phase = _spool_path(cmd, cmd[0], tau, p[10], h)
+    H = cmd.shape[0]
+    j = jnp.arange(H)
+    reset = (j % (window * periods)) == 0
+    lo, frac = j // periods, ((j % periods) / periods)[:, None]
+    at = lambda x: x[lo] * (1 - frac) + x[jnp.minimum(lo + 1, x.shape[0] - 1)] * frac  # a row signal at the periods' starts
+    frac1 = (((j + 1) % periods) / periods)[:, None]
+    lo1 = (j + 1) // periods
+    at_end = lambda x: x[jnp.minimum(lo1, x.shape[0] - 1)] * (1 - frac1) + x[jnp.minimum(lo1 + 1, x.shape[0] - 1)] * frac1
+    dt = h / substeps
+
+    def period(state, xs):
+        ph, pr = state
+        restart, ph0, pr0, l0, l1, us, o, nw, ph_ = xs
+        ph, pr = jnp.where(restart, ph0, ph), jnp.where(restart, pr0, pr)
+        rate = (l1 - l0) / h  # the ram's rate, held over the period (the logged lengths at its ends)
+
+        def f(t, y):
+            u = _spool_within(us, o, nw, ph_, t, tau)
+            share = supply_share(m, DriveState(y[0], y[1], u))
+            return jnp.stack(pressure_rates(l0 + rate * t, rate, y[0], y[1], u, rp, share))
+
+        def rk4(y, i):
+            t = i * dt
+            k1 = f(t, y)
+            k2 = f(t + dt / 2, y + dt / 2 * k1)
+            k3 = f(t + dt / 2, y + dt / 2 * k2)
+            k4 = f(t + dt, y + dt * k3)
+            return y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+        y, _ = jax.lax.scan(rk4, jnp.stack([ph, pr]), jnp.arange(substeps))
+        return (y[0], y[1]), y
+
+    xs = (reset, at(p_head), at(p_rod), at(length), at_end(length), u_start, old, new, jnp.broadcast_to(phase, cmd.shape))
+    _, ys = jax.lax.scan(period, (p_head[0], p_rod[0]), xs)
+    return ys[:, 0], ys[:, 1]
+
+
+def simulated_pressures(machine: Machine, p, d: DriveData, window_s: float = PRESSURE_WINDOW_S,
+                        substeps: int = PRESSURE_SUBSTEPS) -> tuple[np.ndarray, np.ndarray]:
+    """The chamber pressures the drive ``p`` (:data:`DRIVE_PARAMETERS`)
+    simulates for one log, open loop in windows: a check of a fit on the
+    pressures themselves, not a fit.
+
+    Each window of ``window_s`` starts from the logged pressures and the exact
+    spool of the logged (delayed) commands; the chamber equations
+    (:func:`exdyn_jax.hydraulic_drive.pressure_rates`, flow sharing as the
+    machine has it) are integrated by RK4, ``substeps`` steps per control
+    period, with the ram lengths linear between the logged ones.
+
+    Returns:
+        ``(p_head, p_rod)``, ``(N, 3)`` each, Pa: row 0 the logged, each later
+        row simulated from its window's start.
+    """
+    cmd, _, _, h = _hold_grid(d)
+    window = max(1, round(window_s / d.dt))
+    ph, pr = _simulate(machine, jnp.asarray(p, jnp.float64), jnp.asarray(cmd), jnp.asarray(d.p_head), jnp.asarray(d.p_rod),
+                       jnp.asarray(d.length), h, window=window, periods=d.periods, substeps=int(substeps))
+    rows = np.arange(d.periods - 1, cmd.shape[0], d.periods)  # the periods ending on a row
+    out_h = np.concatenate([d.p_head[:1], np.asarray(ph)[rows]])
+    out_r = np.concatenate([d.p_rod[:1], np.asarray(pr)[rows]])
+    return out_h, out_r
+
+
+def pressure_errors(machine: Machine, p, data: Sequence[DriveData], window_s: float = PRESSURE_WINDOW_S) -> np.ndarray:
+    """``(3, 2)`` RMS of the simulated minus the logged pressures (:func:`simulated_pressures`)
+    of each ram's head and rod chamber over all logs, Pa (the first
+    :data:`SPOOL_SETTLE_S` of each log left out)."""
+    sq, n = np.zeros((3, 2)), 0
+    for d in data:
+        ph, pr = simulated_pressures(machine, p, d, window_s)
+        use = d.t - d.t[0] >= SPOOL_SETTLE_S
+        sq += np.stack([np.sum((ph - d.p_head)[use] ** 2, axis=0), np.sum((pr - d.p_rod)[use] ** 2, axis=0)], axis=1)
+        n += int(use.sum())
+    return np.sqrt(sq / max(n, 1))
 
 
 # ----------------------------------------------------------------------------- the fit

@@ -97,6 +97,11 @@ def test_drive_recovered_within_its_standard_errors(drive_fit):
             # and the prior was far: the fit moved it
             assert abs(p["prior"] - p["true"]) > 2 * abs(p["error"]), name
     assert abs(params["command_delay"]["estimate"]) < 1e-3  # no delay in the simulated log
+    # the check on the pressures themselves: the fitted drive simulates them far better than the prior
+    sim = report["hydraulic"]["simulated_pressures"]["rms_pa"]
+    for ram in ("boom", "arm", "bucket"):
+        for chamber in ("head", "rod"):
+            assert sim["fitted"][ram][chamber] < 0.25 * sim["prior"][ram][chamber], (ram, chamber)
     # the machine file carries the fitted drive
     h = load_machine(out / "fitted_machine.toml").hydraulics
     assert float(h.bulk_modulus) == pytest.approx(params["bulk_modulus"]["estimate"], rel=1e-12)
@@ -262,3 +267,23 @@ def test_a_command_delay_is_recovered(drive_dig, tmp_path):
     delay = json.loads((out / "report.json").read_text())["hydraulic"]["parameters"][-1]
     assert delay["name"] == "command_delay"
     assert abs(delay["estimate"] - shift * 1e-3) < max(4 * delay["std_error"], 0.2e-3), delay
+
+
+def test_simulated_pressures_follow_a_noise_free_log(drive_dig):
+    """The true drive, simulated in windows from the noise-free run log's own
+    pressures, motion and commands, reproduces the logged pressures (the check
+    is about the drive alone: the links' motion is the log's)."""
+    from exdyn_jax.records import read_record
+    from identification.data import load_logs
+    from identification.drive import drive_data, pressure_errors
+
+    folder, record, prior = drive_dig
+    run_log = record.parent / "dig.csv"
+    machine = load_machine(prior)
+    data = [drive_data(read_record(run_log), load_logs([run_log], machine=machine)[0], machine)]
+    truth = drive_parameter_values(load_machine(record.parent / "true_machine.toml"))
+    err = pressure_errors(machine, truth, data)
+    scale = np.sqrt(np.mean(data[0].p_head ** 2, axis=0))
+    assert np.all(err < 50e3), err  # measured: 1 to 29 kPa, against pressures of 10 to 20 MPa RMS
+    assert np.all(err < 0.005 * scale[:, None]), err
+    assert np.all(pressure_errors(machine, drive_parameter_values(machine), data) > 10 * err)  # the prior's drive does not

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["DESCRIPTION", "DRIVE_GROUP", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "drive_summary_table", "fitted_contact",
-           "plot_angles", "plot_drive_fit", "plot_soil", "run", "sim_window", "soil_entries"]
+           "plot_angles", "plot_drive_fit", "plot_drive_pressures", "plot_soil", "run", "sim_window", "soil_entries"]
 
 DESCRIPTION = (
     "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
@@ -47,7 +47,8 @@ DESCRIPTION = (
     "hydraulic --record; best at the valve controller's rate, --record-rate 1000), at their own\n"
     "rate (no --rate), and a prior machine with the drive's configuration (flow sharing, pump flow)\n"
     "as the logged machine has it; the rest of the drive is taken as known. It adds a 'hydraulic'\n"
-    "section to report.json, the fitted drive to fitted_machine.toml and drive.png.\n\n"
+    "section to report.json (with the pressures simulated in windows by the fitted and the prior\n"
+    "drive, as a check), the fitted drive to fitted_machine.toml, drive.png and pressures.png.\n\n"
     "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
@@ -720,7 +721,7 @@ def _identify(args, staged: list) -> int:
         except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
             print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
             return 1
-    drive_fit, drive_time = None, 0.0
+    drive_fit, drive_time, drive_time_sim, simulated = None, 0.0, 0.0, None
     if drive_logs is not None:
         from identification.drive import DriveError, fit_drive
 
@@ -732,6 +733,17 @@ def _identify(args, staged: list) -> int:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         drive_time = time.perf_counter() - t0
+        from identification.drive import PRESSURE_WINDOW_S, drive_parameter_values, pressure_errors
+
+        say(f"drive: simulating the pressures open loop in {PRESSURE_WINDOW_S:g} s windows, fitted and prior drive")
+        t0 = time.perf_counter()
+        rms = {"fitted": pressure_errors(machine, drive_fit.estimate, drive_logs[0]),
+               "prior": pressure_errors(machine, drive_parameter_values(machine), drive_logs[0])}
+        simulated = {"window_s": PRESSURE_WINDOW_S,
+                     "what": "RMS of the simulated minus the logged pressures, each window started from the logged ones",
+                     "rms_pa": {k: {n: {"head": float(v[j, 0]), "rod": float(v[j, 1])} for j, n in enumerate(("boom", "arm", "bucket"))}
+                                for k, v in rms.items()}}
+        drive_time_sim = time.perf_counter() - t0
     fitted_machine = ident.machine if ident is not None else machine
     if drive_fit is not None:  # the links' fit with the drive's
         fitted_machine = dataclasses.replace(fitted_machine, hydraulics=drive_fit.machine.hydraulics)
@@ -748,7 +760,9 @@ def _identify(args, staged: list) -> int:
                              "drive_interval_s": float(args.drive_interval), "drive_delay": args.drive_delay}
         report["hydraulic"] = {**drive_fit.as_dict(drive_logs[1]), "logs": [str(p) for p in paths],
                                "truth": "the machine file of the synthetic logs' sidecars" if drive_logs[1] is not None else None}
+        report["hydraulic"]["simulated_pressures"] = simulated
         report["timing_s"]["drive_s"] = drive_time
+        report["timing_s"]["drive_pressures_s"] = drive_time_sim
         report["timing_s"]["total"] = time.perf_counter() - t_start
 
     def writer(d: Path) -> None:
@@ -771,6 +785,7 @@ def _identify(args, staged: list) -> int:
             from exdyn_jax.plotting import save_figure
 
             save_figure(plot_drive_fit(drive_fit, drive_logs[0], machine), d / "drive.png")
+            save_figure(plot_drive_pressures(drive_fit, drive_logs[0], machine), d / "pressures.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
         atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
@@ -783,6 +798,9 @@ def _identify(args, staged: list) -> int:
         if ident is not None:
             print()
         print(drive_summary_table(drive_fit, drive_logs[1]))
+        worst = {k: max(max(c.values()) for c in v.values()) / 1e6 for k, v in simulated["rms_pa"].items()}
+        print(f"  simulated pressures ({simulated['window_s']:g} s windows), worst chamber's RMS error: "
+              f"{worst['fitted']:.3g} MPa fitted, {worst['prior']:.3g} MPa prior")
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
 
@@ -809,6 +827,38 @@ def drive_summary_table(drive_fit, truth=None) -> str:
     for statement in drive_fit.undetermined:
         lines.append(f"  note: {statement}")
     return "\n".join(lines)
+
+
+def plot_drive_pressures(drive_fit, data, machine):
+    """Per ram, the logged chamber pressures against those the fitted drive
+    simulates open loop in windows from the logged ones
+    (:func:`identification.drive.simulated_pressures`), logs one after
+    another. Returns the Figure."""
+    import numpy as np
+
+    from exdyn_jax.plotting import new_figure
+    from identification.drive import PRESSURE_WINDOW_S, simulated_pressures
+
+    fig = new_figure((10, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    offset = 0.0
+    for k, d in enumerate(data):
+        ph, pr = simulated_pressures(machine, drive_fit.estimate, d)
+        t = d.t - d.t[0] + offset
+        for j, ax in enumerate(axes):
+            for c, (chamber, logged, sim, color) in enumerate((("head", d.p_head, ph, "C0"), ("rod", d.p_rod, pr, "C1"))):
+                ax.plot(t, logged[:, j] / 1e6, color="0.55", lw=0.6, label="logged" if (k, c) == (0, 0) else None)
+                ax.plot(t, sim[:, j] / 1e6, color=color, lw=0.9, ls=(0, (4, 2)),
+                        label=f"simulated, {chamber} chamber" if k == 0 else None)
+        offset = float(t[-1]) + LOG_GAP_S
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"{('boom', 'arm', 'bucket')[j]} (MPa)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"chamber pressures: logged, and simulated by the fitted drive from the logged motion and spool "
+                      f"commands,\nrestarted from the logged pressures every {PRESSURE_WINDOW_S:g} s", fontsize=10)
+    axes[-1].set_xlabel("time, logs one after another (s)")
+    return fig
 
 
 def plot_drive_fit(drive_fit, data, machine):
