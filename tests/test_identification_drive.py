@@ -287,3 +287,28 @@ def test_simulated_pressures_follow_a_noise_free_log(drive_dig):
     assert np.all(err < 50e3), err  # measured: 1 to 29 kPa, against pressures of 10 to 20 MPa RMS
     assert np.all(err < 0.005 * scale[:, None]), err
     assert np.all(pressure_errors(machine, drive_parameter_values(machine), data) > 10 * err)  # the prior's drive does not
+
+
+def test_the_last_log_is_held_out_and_its_pressures_predicted(drive_dig, tmp_path):
+    """Two logs (the dig's two seconds apart): the drive is fitted on the first
+    and predicts the second's pressures as well as it fits its own."""
+    _, record, prior = drive_dig
+    rows = list(csv.reader(record.open()))
+    paths = []
+    for k, part in enumerate((rows[1:1001], rows[1001:])):
+        path = _rewrite(record, tmp_path / f"part{k}", ())
+        with path.open("w", newline="") as f:
+            csv.writer(f).writerows([rows[0], *part])
+        paths.append(path)
+    out = tmp_path / "id"
+    code, stdout, stderr = run_main(["identify", *paths, "--machine", prior, "--fit", "hydraulic", "--no-figures", "--no-progress",
+                                     "--out", out])
+    assert code == 0, stderr
+    report = json.loads((out / "report.json").read_text())["hydraulic"]
+    assert report["logs"] == [str(paths[0])] and report["held_out"]["logs"] == [str(paths[1])]
+    fitted, held = report["simulated_pressures"]["rms_pa"], report["held_out"]["simulated_pressures"]["rms_pa"]
+    for ram in ("boom", "arm", "bucket"):
+        for chamber in ("head", "rod"):
+            assert held["fitted"][ram][chamber] < 0.25 * held["prior"][ram][chamber], (ram, chamber)
+            assert held["fitted"][ram][chamber] < 2 * fitted["fitted"][ram][chamber], (ram, chamber)
+    assert "held-out logs" in stdout

@@ -48,7 +48,8 @@ DESCRIPTION = (
     "rate (no --rate), and a prior machine with the drive's configuration (flow sharing, pump flow)\n"
     "as the logged machine has it; the rest of the drive is taken as known. It adds a 'hydraulic'\n"
     "section to report.json (with the pressures simulated in windows by the fitted and the prior\n"
-    "drive, as a check), the fitted drive to fitted_machine.toml, drive.png and pressures.png.\n\n"
+    "drive, as a check; the drive is fitted on the logs --holdout leaves, the held-out ones are\n"
+    "simulated), the fitted drive to fitted_machine.toml, drive.png and pressures.png.\n\n"
     "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
@@ -721,28 +722,35 @@ def _identify(args, staged: list) -> int:
         except FloatingPointError as exc:  # a fit's cost went non-finite: not an input error, but no traceback either
             print(f"{prog}: the fit failed: {exc} (nothing written; try --method ls, or a wider --prior)", file=sys.stderr)
             return 1
-    drive_fit, drive_time, drive_time_sim, simulated = None, 0.0, 0.0, None
+    drive_fit, drive_time, drive_time_sim, simulated, held_drive = None, 0.0, 0.0, None, None
     if drive_logs is not None:
-        from identification.drive import DriveError, fit_drive
+        from identification.drive import PRESSURE_WINDOW_S, DriveError, drive_parameter_values, fit_drive, pressure_errors
 
+        # the links' convention: the last log held out when there are two or more, the last --holdout K else
+        n_logs = len(drive_logs[0])
+        n_held = (1 if n_logs >= 2 else 0) if args.holdout is None else args.holdout
+        train, held = drive_logs[0][:n_logs - n_held], drive_logs[0][n_logs - n_held:]
         t0 = time.perf_counter()
         try:
-            drive_fit = fit_drive(drive_logs[0], machine, interval_s=args.drive_interval, fit_delay=args.drive_delay == "fit",
-                                  progress=say)
+            drive_fit = fit_drive(train, machine, interval_s=args.drive_interval, fit_delay=args.drive_delay == "fit", progress=say)
         except DriveError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         drive_time = time.perf_counter() - t0
-        from identification.drive import PRESSURE_WINDOW_S, drive_parameter_values, pressure_errors
-
         say(f"drive: simulating the pressures open loop in {PRESSURE_WINDOW_S:g} s windows, fitted and prior drive")
         t0 = time.perf_counter()
-        rms = {"fitted": pressure_errors(machine, drive_fit.estimate, drive_logs[0]),
-               "prior": pressure_errors(machine, drive_parameter_values(machine), drive_logs[0])}
-        simulated = {"window_s": PRESSURE_WINDOW_S,
-                     "what": "RMS of the simulated minus the logged pressures, each window started from the logged ones",
-                     "rms_pa": {k: {n: {"head": float(v[j, 0]), "rod": float(v[j, 1])} for j, n in enumerate(("boom", "arm", "bucket"))}
-                                for k, v in rms.items()}}
+
+        def simulated_rms(data):
+            rms = {"fitted": pressure_errors(machine, drive_fit.estimate, data),
+                   "prior": pressure_errors(machine, drive_parameter_values(machine), data)}
+            return {"window_s": PRESSURE_WINDOW_S,
+                    "what": "RMS of the simulated minus the logged pressures, each window started from the logged ones",
+                    "rms_pa": {k: {n: {"head": float(v[j, 0]), "rod": float(v[j, 1])} for j, n in enumerate(("boom", "arm", "bucket"))}
+                               for k, v in rms.items()}}
+
+        simulated = simulated_rms(train)
+        if held:
+            held_drive = {"logs": [d.source for d in held], "simulated_pressures": simulated_rms(held)}
         drive_time_sim = time.perf_counter() - t0
     fitted_machine = ident.machine if ident is not None else machine
     if drive_fit is not None:  # the links' fit with the drive's
@@ -758,9 +766,10 @@ def _identify(args, staged: list) -> int:
     if drive_fit is not None:
         report["options"] = {**report["options"], "fit": [*report["options"]["fit"], DRIVE_GROUP],
                              "drive_interval_s": float(args.drive_interval), "drive_delay": args.drive_delay}
-        report["hydraulic"] = {**drive_fit.as_dict(drive_logs[1]), "logs": [str(p) for p in paths],
+        report["hydraulic"] = {**drive_fit.as_dict(drive_logs[1]), "logs": [d.source for d in train],
                                "truth": "the machine file of the synthetic logs' sidecars" if drive_logs[1] is not None else None}
         report["hydraulic"]["simulated_pressures"] = simulated
+        report["hydraulic"]["held_out"] = held_drive
         report["timing_s"]["drive_s"] = drive_time
         report["timing_s"]["drive_pressures_s"] = drive_time_sim
         report["timing_s"]["total"] = time.perf_counter() - t_start
@@ -798,9 +807,11 @@ def _identify(args, staged: list) -> int:
         if ident is not None:
             print()
         print(drive_summary_table(drive_fit, drive_logs[1]))
-        worst = {k: max(max(c.values()) for c in v.values()) / 1e6 for k, v in simulated["rms_pa"].items()}
-        print(f"  simulated pressures ({simulated['window_s']:g} s windows), worst chamber's RMS error: "
-              f"{worst['fitted']:.3g} MPa fitted, {worst['prior']:.3g} MPa prior")
+        for what, sim in (("", simulated), (", held-out logs", None if held_drive is None else held_drive["simulated_pressures"])):
+            if sim is not None:
+                worst = {k: max(max(c.values()) for c in v.values()) / 1e6 for k, v in sim["rms_pa"].items()}
+                print(f"  simulated pressures ({sim['window_s']:g} s windows{what}), worst chamber's RMS error: "
+                      f"{worst['fitted']:.3g} MPa fitted, {worst['prior']:.3g} MPa prior")
     print(f"\nwrote {out}/: {' '.join(names)}")
     return 0
 
