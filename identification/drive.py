@@ -479,14 +479,14 @@ def simulated_pressures(machine: Machine, p, d: DriveData, window_s: float = PRE
 def pressure_errors(machine: Machine, p, data: Sequence[DriveData], window_s: float = PRESSURE_WINDOW_S) -> np.ndarray:
     """``(3, 2)`` RMS of the simulated minus the logged pressures (:func:`simulated_pressures`)
     of each ram's head and rod chamber over all logs, Pa (the first
-    :data:`SPOOL_SETTLE_S` of each log left out)."""
+    :data:`SPOOL_SETTLE_S` of each log left out; NaN if nothing is left)."""
     sq, n = np.zeros((3, 2)), 0
     for d in data:
         ph, pr = simulated_pressures(machine, p, d, window_s)
         use = d.t - d.t[0] >= SPOOL_SETTLE_S
         sq += np.stack([np.sum((ph - d.p_head)[use] ** 2, axis=0), np.sum((pr - d.p_rod)[use] ** 2, axis=0)], axis=1)
         n += int(use.sum())
-    return np.sqrt(sq / max(n, 1))
+    return np.sqrt(sq / n) if n else np.full((3, 2), np.nan)
 
 
 # ----------------------------------------------------------------------------- the fit

@@ -809,7 +809,8 @@ def _identify(args, staged: list) -> int:
         print(drive_summary_table(drive_fit, drive_logs[1]))
         for what, sim in (("", simulated), (", held-out logs", None if held_drive is None else held_drive["simulated_pressures"])):
             if sim is not None:
-                worst = {k: max(max(c.values()) for c in v.values()) / 1e6 for k, v in sim["rms_pa"].items()}
+                worst = {k: max([x for c in v.values() for x in c.values() if math.isfinite(x)], default=math.nan) / 1e6
+                         for k, v in sim["rms_pa"].items()}
                 print(f"  simulated pressures ({sim['window_s']:g} s windows{what}), worst chamber's RMS error: "
                       f"{worst['fitted']:.3g} MPa fitted, {worst['prior']:.3g} MPa prior")
     print(f"\nwrote {out}/: {' '.join(names)}")
