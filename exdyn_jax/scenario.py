@@ -197,12 +197,12 @@ def drive_feasibility(scenario: Scenario, reference: Reference) -> Feasibility:
 def stall_limit(scenario: Scenario, result: SimResult, stall_window: float = STALL_WINDOW) -> str | None:
     """Which limits held the stalled joint's ram through the first stall's window
     (``stall_window`` s from ``summary.stall_time``, as the run was simulated
-    with), joined by ``" and "``: ``"force limit"`` (the commanded force
-    clipped; on the hydraulic drive ``"spool at its stop"``, the spool command
-    saturated, and ``"port relief open"``, a chamber above the relief setting)
-    and ``"stroke end"`` (its cushion engaged: the ram within
-    ``end_stop_smoothing`` of a stroke end or beyond it); ``None`` without a
-    stall or without recorded signals."""
+    with), joined by ``" and "``: what the stall test reads
+    (:func:`exdyn_jax.simulation.stall_held`): ``"force limit"`` (the
+    commanded force clipped, force model), ``"spool at its stop"`` (the spool
+    command saturated, hydraulic drive) and ``"stroke end"`` (its cushion
+    engaged: the ram within ``end_stop_smoothing`` of a stroke end or beyond
+    it); ``None`` without a stall or without recorded signals."""
     s = result.summary
     if not bool(s.stalled) or result.saturated is None:
         return None
@@ -218,10 +218,7 @@ def stall_limit(scenario: Scenario, result: SimResult, stall_window: float = STA
     if result.p_head is None:
         limits = {"force limit": np.asarray(result.saturated)[rows, j]}
     else:
-        relief = float(np.asarray(rams.relief_pressure))
-        limits = {"spool at its stop": np.abs(np.asarray(result.spool_cmd)[rows, j]) >= 1.0,
-                  "port relief open": (np.asarray(result.p_head)[rows, j] > relief)
-                  | (np.asarray(result.p_rod)[rows, j] > relief)}
+        limits = {"spool at its stop": np.abs(np.asarray(result.spool_cmd)[rows, j]) >= 1.0}
     limits["stroke end"] = at_end
     held = [name for name, flags in limits.items() if flags.any()]
     return " and ".join(held) if held else None

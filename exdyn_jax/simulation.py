@@ -15,7 +15,8 @@ batch runs need not store trajectories. Two ways a dig can fail are told
 apart. Divergence, a non-finite state (numerics), freezes the state and is
 reported with its time, instead of returning garbage. A stall, a joint whose
 tracking error stays above ``stall_error`` for ``stall_window`` seconds while
-its ram is at a limit (its force limit or the cushion at a stroke end), is the
+its ram is at a limit (its force limit, on the drive its spool at its stop,
+or the cushion at a stroke end: :func:`stall_held`), is the
 machine unable to do the dig (physics): the run goes on to its end and the
 summary says when the first stall began and which joint it was.
 
@@ -63,6 +64,7 @@ __all__ = [
     "rollout",
     "simulate",
     "simulate_batch",
+    "stall_held",
 ]
 
 
@@ -156,7 +158,8 @@ class SimSummary(NamedTuple):
         stalled: whether a joint stalled: its tracking error ``|q_d - q|``
             stayed above ``stall_error`` for ``stall_window`` s of consecutive
             control periods while its ram was at a limit (at its force limit,
-            or its cushion engaged at a stroke end). The run went on.
+            on the drive its spool at its stop, or its cushion engaged at a
+            stroke end; :func:`stall_held`). The run went on.
         stall_time: the start of the first stall's window, s (``inf`` if none).
         stall_joint: int32, the joint that stalled first (0 boom, 1 arm,
             2 bucket; the lowest of those that stalled in the same period), -1 if none.
@@ -307,12 +310,30 @@ def _stall_limits(stall_error, stall_window, period, dtype):
     return jnp.asarray(stall_error, dtype), window
 
 
+def stall_held(machine: Machine, sig: Signals) -> tuple:
+    """Whether each ram is held at a limit, as the stall test reads it (3-tuple of bool).
+
+    On the force model: its force command clipped (``Signals.saturated``). On
+    the hydraulic drive: its spool command at its stop, the valve open as far
+    as it goes. Not a port relief by itself: the soil can hold one chamber at
+    the relief setting while the other is pressurised, and the ram then still
+    delivers what the controller asks, short of what the drive holds (were the
+    load beyond that, the inner loop would open the spool to its stop). Nor a
+    force command beyond the drive's limit while the spool has travel left:
+    with stiff gains any lag commands that, and the drive still has reserve.
+    And in either, its cushion engaged at a stroke end."""
+    at_end = stroke_end_engaged(machine, sig.ram_length)
+    if sig.drive is None:
+        return tuple(sig.saturated[i] | at_end[i] for i in range(3))
+    return tuple((jnp.abs(sig.drive.spool_cmd[i]) >= 1.0) | at_end[i] for i in range(3))
+
+
 def _stall_test(acc, plant: Plant, sig: Signals, inputs: StepInputs, stall, n: int):
     """The stall accumulators after a period (:data:`_STALL_FIELDS`)."""
     error, window = stall
-    at_end = stroke_end_engaged(plant.machine, sig.ram_length)
+    held = stall_held(plant.machine, sig)
     run = tuple(
-        jnp.where((jnp.abs(inputs.q_d[i] - sig.q[i]) > error) & (sig.saturated[i] | at_end[i]),
+        jnp.where((jnp.abs(inputs.q_d[i] - sig.q[i]) > error) & held[i],
                   acc["stall_run"][i] + 1, 0).astype(jnp.int32)
         for i in range(3)
     )

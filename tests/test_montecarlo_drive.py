@@ -137,3 +137,81 @@ def test_exdyn_montecarlo_on_the_shipped_drive_example(tmp_path, capsys):
     assert s["drive"]["n"] == 4 and set(s["drive"]["rams"]) == {"boom", "arm", "bucket"}
     assert s["run"]["steps_per_dig"] == 401  # 0.1 s at a quarter of the pace
     assert "drive.png" in s["figures"] and (out / "drive.png").stat().st_size > 10_000
+
+
+def _held(machine, spool_cmd=0.5, cmd=1e5, relief=False, length=None):
+    """The stall test's "held at a limit" for one drive state, equal on every ram."""
+    from exdyn_jax.closed_loop import DriveSignals, Signals
+    from exdyn_jax.simulation import stall_held
+
+    mid = tuple(0.5 * (float(np.asarray(machine.rams.length_min)[i]) + float(np.asarray(machine.rams.length_max)[i]))
+                for i in range(3))
+    three = lambda v: (v,) * 3  # noqa: E731
+    drive = DriveSignals(p_head=three(3.2e7 if relief else 2e7), p_rod=three(1.8e7), spool=three(spool_cmd),
+                         spool_cmd=three(spool_cmd), relief=three(relief), pump_flow=0.0)
+    sig = Signals(q=three(0.0), qd=three(0.0), tip=(0.0, 0.0), ram_length=mid if length is None else three(length),
+                  ram_force=three(cmd), ram_force_cmd=three(cmd), ram_power=three(0.0), f_tip=(0.0, 0.0),
+                  saturated=three(relief or abs(spool_cmd) >= 1), cut=0.0, drive=drive)
+    return [bool(h) for h in stall_held(machine, sig)]
+
+
+def test_a_port_relief_alone_does_not_hold_a_ram_for_the_stall_test():
+    """On the drive a ram is at a limit for the stall test when its spool is at
+    its stop (or it is at a stroke end): not for a chamber at the relief setting
+    while the other is pressurised (the ram still delivers the command), nor for
+    a force command beyond the drive's limit while the spool has travel left."""
+    from exdyn_jax.drive_capability import ram_force_limits
+
+    m = koivo1996()
+    push, pull = (np.asarray(x) for x in ram_force_limits(m))
+    assert _held(m) == [False] * 3
+    assert _held(m, relief=True) == [False] * 3
+    assert _held(m, cmd=float(push.max()) * 2.0) == [False] * 3
+    assert _held(m, spool_cmd=-1.0) == [True] * 3
+    assert _held(m, spool_cmd=1.0, cmd=-float(pull.max()) * 2.0, relief=True) == [True] * 3
+    assert _held(m, length=float(np.asarray(m.rams.length_max).max()) + 0.1) == [True] * 3  # beyond a stroke end
+
+
+@pytest.mark.slow
+def test_the_drive_is_not_stalled_while_a_relief_opens_below_the_force_limit():
+    """Sample 3 of the shipped drive example (silty clay, 0.3 s gains): from 9.2 s
+    the soil holds the bucket ram's head chamber at its relief while the ram
+    delivers the commanded force, below the drive's limit, and the bucket runs
+    0.05-0.15 rad ahead. That is not a stall (the force model, with the same
+    command, would not flag it: its bucket stalls at 11.23 s, and the drive's
+    arm at 11.07 s, each at its limit)."""
+    from exdyn_jax.drive_capability import ram_force_limits
+    from exdyn_jax.simulation import default_options
+    from exdyn_jax.variation import vary
+
+    spec = load_spec(hydraulic_spec_path())
+    m, plan = koivo1996(), default_dig_plan()
+    base = Scenario(machine=m, soil=None, plan=plan, contact=SoilContact(ground_height=plan.ground_height),
+                    controller=Controller(gains=second_order_gains(0.10, 0.3), mass_offset=np.float64(0.1)),
+                    controller_soil=silty_clay_1996(), rate=1000.0, duration=10.4 / spec.time_scale)
+    base = base_for_spec(base, spec)
+    samples = draw_samples(spec, 4, seed=0)
+    assert samples.soil_class[3] == "silty_clay"
+    batch = DigBatch(base, tuple(samples.values), ("alekseeva",), block=1, devices=jax.local_devices()[:1])
+    b = batch.base
+    batched, axes = vary(b, batch.changes({k: np.asarray(v)[3:4] for k, v in samples.values.items()}, np.eye(3)[[0]]))
+    one = jax.tree_util.tree_map(lambda a, x: x if a is None else x[0], axes, batched, is_leaf=lambda x: x is None)
+    ref = sample_reference(b.machine, b.reference_path(), b.rate, b.duration, check=False)
+    r = simulate(one.machine, one.soil, one.contact, one.controller, ref, nominal_soil=one.controller_soil,
+                 actuator="hydraulic", options=default_options("hydraulic").replace(substeps=b.substeps))
+    assert not bool(r.summary.stalled)  # up to 10.4 s
+    j = 2  # the bucket
+    relief = float(np.asarray(m.rams.relief_pressure))
+    error = np.abs(np.asarray(r.q_des)[:, j] - np.asarray(r.q)[:, j])
+    open_ = (np.asarray(r.p_head)[:, j] > relief) | (np.asarray(r.p_rod)[:, j] > relief)
+    push, _ = ram_force_limits(one.machine)
+    cmd = np.asarray(r.ram_force_cmd)[:, j]
+    # the old rule (a relief open counted as a limit) held for 0.2 s from about 9.2 s
+    old = (error > 0.05) & open_
+    runs = np.convolve(old.astype(int), np.ones(200, int), "valid") == 200
+    first = int(np.argmax(runs))
+    assert runs.any() and 9.0 < float(np.asarray(r.t)[first]) < 9.4
+    window = slice(first, first + 200)
+    assert np.all(cmd[window] < 0.9 * float(push[j]))  # the command inside what the drive holds
+    np.testing.assert_allclose(np.asarray(r.ram_force)[window, j], cmd[window], rtol=0.06)  # and delivered
+    assert np.all(np.abs(np.asarray(r.spool_cmd)[window, j]) < 1.0)

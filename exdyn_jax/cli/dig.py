@@ -479,7 +479,7 @@ def _fmt_table(run, summary: dict[str, Any], timing: dict[str, float]) -> str:
 def _stall_held(summary: dict[str, Any]) -> str:
     """Which limit held the stalled joint's ram, in words."""
     words = {"force limit": "its ram at its force limit", "stroke end": "its ram at a stroke end",
-             "spool at its stop": "its spool at its stop", "port relief open": "a port relief of its ram open"}
+             "spool at its stop": "its spool at its stop"}
     limit = summary.get("stall_limit")
     return " and ".join(words[x] for x in limit.split(" and ")) if limit else "its ram at a limit"
 
