@@ -51,7 +51,7 @@ from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES, SOIL_PROPERTIES, make_soil
 from exdyn_jax.variation import leaf_paths, scale, simulate_varied, vary
 from exdyn_jax.xla_options import BATCH_COMPILER_OPTIONS
-from montecarlo.spec import NON_SOIL_PARAMETERS, SOIL_QUANTITIES
+from montecarlo.spec import DRIVE_PARAMETERS, NON_SOIL_PARAMETERS, SOIL_QUANTITIES
 
 # columns of the per-sample results, after the sample index, class, model and the sampled values
 OUTPUTS = (
@@ -103,16 +103,27 @@ PARAMETER_PATHS = {
 DEFAULT_BLOCK = 512
 
 
-def base_for_spec(base: Scenario, spec) -> Scenario:
+def base_for_spec(base: Scenario, spec, actuator: str | None = None) -> Scenario:
     """The base scenario as a spec runs it: the plan (and the simulated time) slowed by ``spec.time_scale``,
-    and with ``spec.actuator == "hydraulic"`` on the drive: the machine's
-    ``hydraulics`` with the shared pump (``flow_sharing``, as ``exdyn dig
-    --actuator hydraulic``), steps of at most ``1 ms / hydraulics.SUBSTEPS``."""
+    and on the hydraulic drive: the machine's ``hydraulics`` with the shared pump
+    (``flow_sharing``, as ``exdyn dig --actuator hydraulic``), steps of at most
+    ``1 ms / hydraulics.SUBSTEPS``.
+
+    Args:
+        actuator: which of the spec's actuators (``"force"`` or ``"hydraulic"``);
+            ``None``: the spec's only one (a mixture must name it).
+    """
+    if actuator is None:
+        if len(spec.actuators()) != 1:
+            raise ValueError(f"the spec mixes actuators {spec.actuators()}: name the one to run")
+        actuator = spec.actuators()[0]
+    if actuator not in spec.actuators():
+        raise ValueError(f"actuator {actuator!r}: not one of the spec's ({', '.join(spec.actuators())})")
     s = base
     if spec.time_scale != 1.0:  # the simulated time with the plan
         duration = None if s.duration is None else float(s.duration) * spec.time_scale
         s = dataclasses.replace(s, plan=scale_plan(s.plan, spec.time_scale), duration=duration)
-    if spec.actuator == "hydraulic":
+    if actuator == "hydraulic":
         m = s.machine
         if m.hydraulics is None:
             raise ValueError("actuator = 'hydraulic': the machine has no hydraulic drive ([hydraulics] table)")
@@ -335,6 +346,12 @@ class DigBatch:
         return {k: np.concatenate([p[k] for p in parts]) for k in self.outputs}
 
 
+def batch_names(names, actuator: str) -> tuple[str, ...]:
+    """The sampled names a batch of ``actuator`` takes: all of ``names``, less
+    the drive's parameters for the force model (they are NaN in its rows)."""
+    return tuple(n for n in names if actuator == "hydraulic" or n not in DRIVE_PARAMETERS)
+
+
 def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     """Rows repeated from the last one up to ``size`` (so every chunk has the
     compiled shape); the caller drops the padding."""
@@ -345,4 +362,4 @@ def padded(values: Mapping[str, np.ndarray], models: np.ndarray, size: int):
     return {k: np.asarray(v)[idx] for k, v in values.items()}, np.asarray(models)[idx]
 
 
-__all__ = ["DEFAULT_BLOCK", "DRIVE_OUTPUTS", "base_for_spec", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "PARAMETER_PATHS", "RAMS", "DigBatch", "cast_tree", "padded", "reference_flags"]
+__all__ = ["DEFAULT_BLOCK", "DRIVE_OUTPUTS", "base_for_spec", "batch_names", "FLAGS", "OUTPUTS", "PLAN_PARAMETERS", "PARAMETER_PATHS", "RAMS", "DigBatch", "cast_tree", "padded", "reference_flags"]

@@ -31,10 +31,10 @@ from exdyn_jax.drive_capability import ram_force_limits
 from exdyn_jax.io import atomic_write_text
 from montecarlo import storage
 from exdyn_jax.scenario import Scenario
-from montecarlo.engine import DEFAULT_BLOCK, DigBatch, base_for_spec, padded
+from montecarlo.engine import DEFAULT_BLOCK, DigBatch, base_for_spec, batch_names, padded
 from montecarlo.spec import MonteCarloSpec, Samples, draw_samples, spec_to_dict
 
-VERSION = 3  # 2: the compiled block is part of a run's identity; 3: the stall flags, the rams' cushions
+VERSION = 4  # 2: the compiled block is part of a run's identity; 3: the stall flags, the rams' cushions; 4: the actuator column, the drive's stall test
 
 
 class RunError(ValueError):
@@ -54,6 +54,8 @@ class RunResult:
         run_s: wall time of the chunks simulated here (compile apart), s.
         classes: the table by soil class of classes.csv (process 0;
             :func:`montecarlo.summary.class_table`).
+        actuators: with more than one actuator drawn, the table by actuator of
+            actuators.csv (:func:`montecarlo.summary.actuator_table`), else ``None``.
     """
 
     out: Path
@@ -64,6 +66,7 @@ class RunResult:
     compile_s: float
     run_s: float
     classes: dict[str, np.ndarray] | None = None
+    actuators: dict[str, np.ndarray] | None = None
 
 
 def _barrier(name: str) -> None:
@@ -74,12 +77,13 @@ def _barrier(name: str) -> None:
 
 
 def sample_table(samples: Samples, start: int, stop: int) -> dict[str, np.ndarray]:
-    """The leading columns of rows ``start:stop``: index, class, model, sampled values."""
+    """The leading columns of rows ``start:stop``: index, class, model, actuator, sampled values."""
     s = samples.slice(start, stop)
     table: dict[str, np.ndarray] = {
         "sample": np.arange(start, stop, dtype=np.int64),
         "soil_class": np.asarray(s.soil_class, dtype=str),
         "model": np.asarray(s.model, dtype=str),
+        "actuator": np.asarray(s.actuator, dtype=str),
     }
     for k, v in s.values.items():
         table[k] = np.asarray(v, dtype=np.float64)
@@ -121,6 +125,17 @@ def program_bytes(compiled) -> int:
     if m is None:
         return 0
     return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+
+
+def actuator_limits(base: Scenario) -> dict[str, tuple[float, float]]:
+    """``{ram: (push, pull)}``, N: the force limits of the base's actuator (on the
+    drive what its pressures give, ``drive_capability.ram_force_limits``, else the
+    rams' ``force_push`` / ``force_pull``)."""
+    if base.actuator == "hydraulic":
+        push, pull = (np.asarray(x) for x in ram_force_limits(base.machine))
+    else:
+        push, pull = np.asarray(base.machine.rams.force_push), np.asarray(base.machine.rams.force_pull)
+    return {r: (float(push[i]), float(pull[i])) for i, r in enumerate(("boom", "arm", "bucket"))}
 
 
 def _check_manifest(old: Mapping[str, Any], new: Mapping[str, Any], out: Path) -> None:
@@ -205,11 +220,12 @@ def run_montecarlo(
             without a progress bar (compiling, writing the summary).
     """
     from montecarlo.host import cpu_info
-    from montecarlo.summary import class_table, plot_summary, summarize
+    from montecarlo.summary import actuator_table, class_table, plot_summary, summarize
 
     t_start = time.perf_counter()  # the user's clock: compile, runs, files, figures
     first_chunk_s = None
-    base = base_for_spec(base, spec)
+    bases = {a: base_for_spec(base, spec, a) for a in spec.actuators()}  # one program per actuator
+    base = next(iter(bases.values()))  # what every actuator shares: the plan's pace and the simulated time
     out = Path(out)
     dtype = np.dtype(dtype)
     if dtype not in (np.float64, np.float32):
@@ -266,29 +282,37 @@ def run_montecarlo(
     samples = draw_samples(spec, n, seed)
     names = tuple(samples.values)
     models = sorted(set(np.asarray(samples.model).tolist()))
+    actuator_col = np.asarray(samples.actuator)
+    present = [a for a in spec.actuators() if np.any(actuator_col == a)]  # a small run may draw one actuator only
 
-    def compiled_batch(block: int):
+    def compiled_batches(block: int):
+        """A batch per actuator drawn, each compiled for ``block`` rows; and the
+        most memory any of their programs needs."""
         if status is not None:
-            status(f"compiling the batch program for calls of {block} rows per device "
-                   "(slow on a first run, cached afterwards)")
-        batch = DigBatch(base, names, models, dtype, devices, block=block)
-        return batch, batch.compile()
+            status(f"compiling the batch program{'s' * (len(present) > 1)} ({' and '.join(present)}) for calls of "
+                   f"{block} rows per device (slow on a first run, cached afterwards)")
+        out_ = {}
+        for a in present:
+            # the model forms of the whole run, not of this actuator's rows: the program (a single
+            # form or the mixed soil) is then the one a run of this actuator alone compiles
+            batch = DigBatch(bases[a], batch_names(names, a), models, dtype, devices, block=block)
+            out_[a] = batch, batch.compile()
+        return out_, max(program_bytes(c) for _, c in out_.values())
 
     compile_s = 0.0
     if pid == 0:
         t0 = time.perf_counter()
-        batch, compiled = compiled_batch(block)
+        batches, need = compiled_batches(block)
         budget = available_memory(devices[0])
-        while auto_block and budget is not None and batch.block > 1 and program_bytes(compiled) * ndev > MEMORY_SHARE * budget:
+        while auto_block and budget is not None and block > 1 and need * ndev > MEMORY_SHARE * budget:
             # memory grows with the block: halve it as often as the estimate says, then compile to check
-            halvings = max(1, math.ceil(math.log2(program_bytes(compiled) * ndev / (MEMORY_SHARE * budget))))
-            batch, compiled = compiled_batch(max(1, batch.block >> halvings))
-        if budget is not None and program_bytes(compiled) * ndev > budget:  # before anything is written
-            need = program_bytes(compiled) * ndev
-            raise RunError(f"{'--block' if not auto_block else 'a block of'} {batch.block}: needs {need / 2**30:.3g} GiB on the "
+            halvings = max(1, math.ceil(math.log2(need * ndev / (MEMORY_SHARE * budget))))
+            block = max(1, block >> halvings)
+            batches, need = compiled_batches(block)
+        if budget is not None and need * ndev > budget:  # before anything is written
+            raise RunError(f"{'--block' if not auto_block else 'a block of'} {block}: needs {need * ndev / 2**30:.3g} GiB on the "
                            f"{ndev} device(s), {budget / 2**30:.3g} GiB are free; "
                            f"{'use a smaller --block, ' if not auto_block else ''}a shorter --duration or a lower --rate")
-        block = batch.block
         if auto_chunk:
             size = min(block * ndev, n)
         compile_s = time.perf_counter() - t0
@@ -298,9 +322,12 @@ def run_montecarlo(
         taken = storage.read_manifest(out)["identity"]
         size, block, fmt = int(taken["chunk"]), int(taken["block"]), taken["format"]
         t0 = time.perf_counter()
-        batch, compiled = compiled_batch(block)
+        batches, _ = compiled_batches(block)
         compile_s = time.perf_counter() - t0
     n_chunks = int(math.ceil(n / size))
+    # the result columns: every batch's, in order (the drive's after the force model's); a
+    # force-model row has none of the drive's and gets NaN there
+    outputs = list(dict.fromkeys(k for b, _ in batches.values() for k in b.outputs))
 
     mine = [c for c in range(n_chunks) if c % pcount == pid]
     done = [c for c in mine if storage.chunk_path(out, c, fmt).exists()]
@@ -316,32 +343,47 @@ def run_montecarlo(
                    dynamic_ncols=True)
     try:
         if todo:
-            # the rows of the chunks to run, in order, go through calls of the one
-            # compiled shape wherever the chunks begin and end
+            # the rows of the chunks to run, in order, go through calls of one compiled
+            # shape wherever the chunks begin and end; each actuator's rows through its
+            # own program, in sample order
             bounds = [(c, c * size, min(n, (c + 1) * size)) for c in todo]
             order = np.concatenate([np.arange(a, b) for _, a, b in bounds])
             offsets = np.cumsum([0] + [b - a for _, a, b in bounds])  # chunk k's rows are order[offsets[k]:offsets[k + 1]]
+            queues = {a: np.flatnonzero(actuator_col[order] == a) for a in batches}  # positions in order
+            taken = dict.fromkeys(batches, 0)
             results: dict[int, dict[str, np.ndarray]] = {}
+            filled = np.zeros(len(bounds), np.int64)  # rows of each chunk computed so far
             k = 0  # the first chunk not written yet
-            for at in range(0, len(order), batch.rows):
-                idx = order[at: at + batch.rows]
-                pv, pm = padded({name: np.asarray(samples.values[name])[idx] for name in names},
+            while k < len(bounds):
+                # the next call: of the actuator whose next row comes first, so that the chunks
+                # fill, and are written, in order
+                a = min((g for g in queues if taken[g] < len(queues[g])), key=lambda g: queues[g][taken[g]])
+                batch, _ = batches[a]
+                pos = queues[a][taken[a]: taken[a] + batch.rows]
+                taken[a] += len(pos)
+                idx = order[pos]
+                pv, pm = padded({name: np.asarray(samples.values[name])[idx] for name in batch.names},
                                 np.asarray(samples.model)[idx], batch.rows)
                 t1 = time.perf_counter()
                 res = batch.run_call(pv, pm)
                 run_s += time.perf_counter() - t1
-                end = at + len(idx)
-                for j in range(k, len(bounds)):
-                    lo, hi = max(at, offsets[j]), min(end, offsets[j + 1])
-                    if lo >= hi:
-                        break
+                chunk_of = np.searchsorted(offsets, pos, side="right") - 1
+                for j in np.unique(chunk_of):
+                    sel = chunk_of == j
                     c = bounds[j][0]
-                    dest = results.setdefault(c, {key: np.empty(offsets[j + 1] - offsets[j], res[key].dtype) for key in batch.outputs})
+                    rows_j = offsets[j + 1] - offsets[j]
+                    if c not in results:  # NaN where no batch writes: the drive's columns of force-model rows
+                        kinds = {key: res[key].dtype if key in res else dtype for key in outputs}
+                        results[c] = {key: np.full(rows_j, np.nan, kd) if np.issubdtype(kd, np.floating)
+                                      else np.empty(rows_j, kd) for key, kd in kinds.items()}
+                    dest = results[c]
+                    at = pos[sel] - offsets[j]
                     for key in batch.outputs:
-                        dest[key][lo - offsets[j]: hi - offsets[j]] = res[key][lo - at: hi - at]
-                while k < len(bounds) and offsets[k + 1] <= end:  # chunks complete after this call
-                    c, a, b = bounds[k]
-                    rows = sample_table(samples, a, b)
+                        dest[key][at] = res[key][: len(pos)][sel]
+                    filled[j] += int(sel.sum())
+                while k < len(bounds) and filled[k] == offsets[k + 1] - offsets[k]:  # chunks complete after this call
+                    c, lo, hi = bounds[k]
+                    rows = sample_table(samples, lo, hi)
                     rows.update(results.pop(c))
                     storage.write_table(storage.chunk_path(out, c, fmt), rows)
                     if first_chunk_s is None:
@@ -373,14 +415,15 @@ def run_montecarlo(
     if storage.have_parquet():
         storage.write_table(out / "samples.parquet", table)
 
-    if base.actuator == "hydraulic":  # the drive holds what its pressures give, not the rams' force limits
-        push, pull = (np.asarray(x) for x in ram_force_limits(base.machine))
-    else:
-        push, pull = np.asarray(base.machine.rams.force_push), np.asarray(base.machine.rams.force_pull)
-    limits = {r: (float(push[i]), float(pull[i])) for i, r in enumerate(("boom", "arm", "bucket"))}
-    stats = summarize(table, sampled=list(names), limits=limits)
+    limits = {a: actuator_limits(b) for a, b in bases.items()}
+    stats = summarize(table, sampled=list(names), limits=limits[base.actuator] if len(limits) == 1 else None,
+                      limits_by_actuator=limits)
     classes = class_table(table)
     storage.write_table(out / "classes.csv", classes)
+    by_actuator = None
+    if len(present) > 1:
+        by_actuator = actuator_table(table)
+        storage.write_table(out / "actuators.csv", by_actuator)
     simulated = sum(min(size, n - c * size) for c in todo)
     run_info = {
         "n": int(n),
@@ -411,7 +454,7 @@ def run_montecarlo(
         summary["figures"] = [p.name for p in plot_summary(table, out, sampled=list(names))]
     run_info["total_s"] = time.perf_counter() - t_start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s, classes)
+    return RunResult(out, table, summary, len(todo), len(done), compile_s, run_s, classes, by_actuator)
 
 
 __all__ = ["RunError", "RunResult", "run_montecarlo", "sample_table"]

@@ -82,6 +82,7 @@ __all__ = [
     "NON_SOIL_PARAMETERS",
     "RATIO_PARAMETERS",
     "SOIL_QUANTITIES",
+    "STREAMS",
     "LogNormal",
     "MonteCarloSpec",
     "Normal",
@@ -114,15 +115,20 @@ SOIL_QUANTITIES = (*SOIL_PROPERTIES, *RATIO_PARAMETERS)
 DRIVE_PARAMETERS = ("bulk_modulus_scale", "valve_flow_scale", "dead_volume_scale", "pump_flow_scale")
 NON_SOIL_PARAMETERS = ("cut_depth", "ground_height", "mass_offset", "kp_scale", "kd_scale", "kf", "mass_scale",
                        *DRIVE_PARAMETERS)
-#: what drives the rams: the paper's ideal force sources, or the hydraulic drive (docs/hydraulics.md)
+#: what drives the rams: the paper's ideal force sources, or the hydraulic drive (docs/hydraulics.md);
+#: a spec names one, or a mixture of both (``actuator = {force = 1, hydraulic = 1}``)
 ACTUATORS = ("force", "hydraulic")
 _ALL_NAMES = (*SOIL_QUANTITIES, *NON_SOIL_PARAMETERS)
 # derived property -> (its ratio, the property the ratio multiplies)
 _DERIVED = {"delta": ("delta_ratio", "phi"), "adhesion": ("adhesion_ratio", "cohesion")}
 
-# Random stream of each quantity. Fixed numbers (append only, never renumber): a
-# quantity's draws then do not change when a spec adds or drops another quantity.
-_STREAM = {"soil_class": 0, "model": 1, **{name: 2 + k for k, name in enumerate(_ALL_NAMES)}}
+#: the random stream of each drawn quantity (:func:`draw_samples`). Fixed numbers
+#: (append only, never renumber): a quantity's draws then do not change when a
+#: spec adds or drops another quantity.
+STREAMS = {"soil_class": 0, "model": 1, **{name: 2 + k for k, name in enumerate(_ALL_NAMES)}}
+# the actuator of a mixture came after the 21 quantities above, so its number is 23 for good: a
+# quantity added to _ALL_NAMES later must take a number after it (tested: the numbers are distinct)
+STREAMS["actuator"] = 23
 
 #: which soil quantities each model form reads (``soil_classes.MODEL_PROPERTIES``,
 #: plus a ratio where its derived property is read); the non-soil parameters act
@@ -342,7 +348,10 @@ class MonteCarloSpec:
         source: where the spec came from (file path), for messages; not compared.
         description: free text of the spec (optional).
         actuator: ``"force"`` (the paper's model, the default) or ``"hydraulic"``
-            (the valve-controlled drive with the shared pump, at its default step).
+            (the valve-controlled drive with the shared pump, at its default step),
+            or a mixture ``{actuator: weight}`` as written (>= 0, not all 0,
+            normalised like ``classes``): each sample draws its actuator from it
+            (:meth:`actuator_probabilities`, :meth:`actuators`).
         time_scale: the dig plan's pace: every phase's duration times this (1:
             the plan as given; the paper's dig needs about 4 on the drive).
     """
@@ -352,7 +361,7 @@ class MonteCarloSpec:
     parameters: Mapping[str, ParameterSpec] = dataclasses.field(default_factory=dict)
     source: str | None = dataclasses.field(default=None, compare=False)
     description: str | None = None
-    actuator: str = "force"
+    actuator: str | Mapping[str, float] = "force"
     time_scale: float = 1.0
 
     def __post_init__(self):
@@ -367,6 +376,17 @@ class MonteCarloSpec:
     def model_probabilities(self) -> dict[str, float]:
         """``{model: probability}``, the weights normalised to sum 1."""
         return _normalised(self.models)
+
+    def actuator_probabilities(self) -> dict[str, float]:
+        """``{actuator: probability}``: ``{name: 1}`` for one actuator, a mixture's weights normalised."""
+        if isinstance(self.actuator, str):
+            return {self.actuator: 1.0}
+        return _normalised(self.actuator)
+
+    def actuators(self) -> tuple[str, ...]:
+        """The actuators a sample can draw (probability > 0), in :data:`ACTUATORS` order."""
+        p = self.actuator_probabilities()
+        return tuple(a for a in ACTUATORS if p.get(a, 0.0) > 0)
 
     def sampled_names(self) -> tuple[str, ...]:
         """The value columns of :func:`draw_samples`: every soil property and
@@ -439,7 +459,8 @@ def _validate(spec: MonteCarloSpec) -> None:
             raise SpecError(f"{pre}{section}: must name at least one entry with a weight")
         for k, w in table.items():
             if k not in known:
-                raise SpecError(f"{pre}{section}.{k}: {_unknown(section[:-1] if section != 'classes' else 'soil class', k, known)}")
+                what = {"classes": "soil class", "models": "model", "actuator": "actuator"}[section]
+                raise SpecError(f"{pre}{section}.{k}: {_unknown(what, k, known)}")
             if not _is_number(w) or not math.isfinite(w):
                 raise SpecError(f"{pre}{section}.{k}: weight must be a finite number, got {w!r}")
             if w < 0:
@@ -495,15 +516,23 @@ def _validate(spec: MonteCarloSpec) -> None:
         _check_fee_wedge(spec, pre)
     if spec.description is not None and not isinstance(spec.description, str):
         raise SpecError(f"{pre}description: must be a string, got {spec.description!r}")
-    if spec.actuator not in ACTUATORS:
-        raise SpecError(f"{pre}actuator: {_unknown('actuator ' + repr(spec.actuator), str(spec.actuator), ACTUATORS)}")
+    if isinstance(spec.actuator, str):
+        if spec.actuator not in ACTUATORS:
+            raise SpecError(f"{pre}actuator: {_unknown('actuator ' + repr(spec.actuator), str(spec.actuator), ACTUATORS)}")
+    elif isinstance(spec.actuator, Mapping):
+        weights(spec.actuator, "actuator", ACTUATORS)
+    else:
+        raise SpecError(f"{pre}actuator: must be one of {', '.join(ACTUATORS)} or a table of their weights, "
+                        f"got {spec.actuator!r}")
     if not _is_number(spec.time_scale) or not math.isfinite(spec.time_scale) or spec.time_scale <= 0:
         raise SpecError(f"{pre}time_scale: must be a positive number (the plan's durations times it), got {spec.time_scale!r}")
-    if spec.actuator != "hydraulic":
+    if "hydraulic" not in spec.actuators():
+        what = (f"the spec's actuator is {spec.actuator!r}" if isinstance(spec.actuator, str)
+                else "the spec's actuator mixture gives hydraulic no weight")
         for name in DRIVE_PARAMETERS:
             if name in spec.parameters:
-                raise SpecError(f"{pre}parameters.{name}: samples the hydraulic drive, but the spec's actuator is "
-                                f"{spec.actuator!r}; add actuator = \"hydraulic\" or drop this entry")
+                raise SpecError(f"{pre}parameters.{name}: samples the hydraulic drive, but {what}; "
+                                f"add actuator = \"hydraulic\" (or a mixture with it) or drop this entry")
 
 
 def _check_fee_wedge(spec: MonteCarloSpec, pre: str) -> None:
@@ -622,8 +651,11 @@ def spec_from_dict(data: Mapping, source: str | None = None) -> MonteCarloSpec:
     if description is not None and not isinstance(description, str):
         raise SpecError(f"{pre}description: must be a string, got {description!r}")
     actuator = data.get("actuator", "force")
-    if not isinstance(actuator, str):
-        raise SpecError(f"{pre}actuator: must be one of {', '.join(ACTUATORS)} (a string), got {actuator!r}")
+    if isinstance(actuator, Mapping):  # a mixture: weights, as [classes]
+        actuator = _parse_weights(actuator, "actuator", ACTUATORS, pre)
+    elif not isinstance(actuator, str):
+        raise SpecError(f"{pre}actuator: must be one of {', '.join(ACTUATORS)} (a string) or a table of their weights "
+                        f"(actuator = {{force = 0.5, hydraulic = 0.5}}), got {actuator!r}")
     time_scale = data.get("time_scale", 1.0)
     if not _is_number(time_scale):
         raise SpecError(f"{pre}time_scale: must be a positive number, got {time_scale!r}")
@@ -653,7 +685,7 @@ def spec_to_dict(spec: MonteCarloSpec) -> dict[str, Any]:
     if spec.description is not None:
         out["description"] = spec.description
     if spec.actuator != "force":  # the defaults are left out: a force-model spec reads as it always did
-        out["actuator"] = spec.actuator
+        out["actuator"] = spec.actuator if isinstance(spec.actuator, str) else {k: float(w) for k, w in spec.actuator.items()}
     if spec.time_scale != 1.0:
         out["time_scale"] = float(spec.time_scale)
     out["classes"] = {k: float(w) for k, w in spec.classes.items()}
@@ -743,18 +775,25 @@ class Samples:
     Attributes:
         soil_class: ``(n,)`` unicode, the class of each sample.
         model: ``(n,)`` unicode, the soil-model form of each sample.
-        values: ``{name: (n,) float64}`` for ``spec.sampled_names()`` (SI; angles rad).
+        values: ``{name: (n,) float64}`` for ``spec.sampled_names()`` (SI; angles rad);
+            the drive's parameters are NaN in the rows of force-model samples.
         start: global index of the first row (sample ``start + k`` is row ``k``).
+        actuator: ``(n,)`` unicode, what drives each sample's rams (``ACTUATORS``;
+            default: ``"force"`` in every row).
     """
 
     soil_class: np.ndarray
     model: np.ndarray
     values: dict[str, np.ndarray]
     start: int = 0
+    actuator: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.soil_class)
-        bad = [k for k, v in (("model", self.model), *((f"values[{k!r}]", v) for k, v in self.values.items())) if len(v) != n]
+        if self.actuator is None:
+            object.__setattr__(self, "actuator", np.full(n, "force"))
+        bad = [k for k, v in (("model", self.model), ("actuator", self.actuator),
+                              *((f"values[{k!r}]", v) for k, v in self.values.items())) if len(v) != n]
         if bad:
             raise ValueError(f"Samples: {bad[0]} has a different length than soil_class ({n})")
 
@@ -775,11 +814,13 @@ class Samples:
             model=self.model[lo:hi],
             values={k: v[lo:hi] for k, v in self.values.items()},
             start=self.start + lo,
+            actuator=self.actuator[lo:hi],
         )
 
     def columns(self) -> dict[str, np.ndarray]:
-        """``{"sample", "soil_class", "model", *names}``: the leading columns of a results table."""
-        return {"sample": self.index, "soil_class": self.soil_class, "model": self.model, **self.values}
+        """``{"sample", "soil_class", "model", "actuator", *names}``: the leading columns of a results table."""
+        return {"sample": self.index, "soil_class": self.soil_class, "model": self.model, "actuator": self.actuator,
+                **self.values}
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, Samples):
@@ -788,6 +829,7 @@ class Samples:
             self.start == other.start
             and np.array_equal(self.soil_class, other.soil_class)
             and np.array_equal(self.model, other.model)
+            and np.array_equal(self.actuator, other.actuator)
             and self.values.keys() == other.values.keys()
             and all(np.array_equal(v, other.values[k], equal_nan=True) for k, v in self.values.items())
         )
@@ -813,7 +855,10 @@ def draw_samples(spec: MonteCarloSpec, n: int, seed: int, *, start: int = 0) -> 
     ``adhesion = adhesion_ratio * cohesion`` where they are derived (where they
     are drawn directly, the ratio columns hold the implied ``delta / phi`` and
     ``adhesion / cohesion``, NaN where the divisor is 0), then the named non-soil
-    parameters. Sample ``i`` depends on ``(spec, seed, i)`` only.
+    parameters. With a mixture of actuators each sample draws its actuator too,
+    from a stream of its own, and the drive's parameters (drawn for every
+    sample, so a sample's value does not depend on the mixture) are NaN where it
+    is the force model. Sample ``i`` depends on ``(spec, seed, i)`` only.
 
     Args:
         spec: the spec.
@@ -830,7 +875,7 @@ def draw_samples(spec: MonteCarloSpec, n: int, seed: int, *, start: int = 0) -> 
     uniforms = _Uniforms(seed, np.arange(start, start + n, dtype=np.uint64))
 
     def u(name: str) -> np.ndarray:
-        return uniforms(_STREAM[name])
+        return uniforms(STREAMS[name])
 
     classes = list(spec.classes)
     models = list(spec.models)
@@ -863,13 +908,21 @@ def draw_samples(spec: MonteCarloSpec, n: int, seed: int, *, start: int = 0) -> 
                     rat[r] = np.where(b > 0, direct[r] / np.where(b > 0, b, 1.0), np.nan)
                 prop[r] = direct[r]
         values[name], values[ratio] = prop, rat
+    if isinstance(spec.actuator, str):
+        actuator = np.full(n, spec.actuator)
+    else:
+        names = list(spec.actuator)
+        actuator = np.asarray(names, dtype=str)[_categorical(u("actuator"), [spec.actuator[a] for a in names])]
     for name in NON_SOIL_PARAMETERS:
         if name in spec.parameters:
             values[name] = spec.distribution(name).quantile(u(name))
+            if name in DRIVE_PARAMETERS:  # a factor on the drive: none for a force-model sample
+                values[name] = np.where(actuator == "hydraulic", values[name], np.nan)
     ordered = {k: values[k] for k in spec.sampled_names()}
     return Samples(
         soil_class=np.asarray(classes, dtype=str)[ci],
         model=np.asarray(models, dtype=str)[mi],
         values=ordered,
         start=start,
+        actuator=actuator,
     )

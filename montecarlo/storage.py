@@ -103,7 +103,7 @@ def write_table(path: str | os.PathLike, table: Mapping[str, np.ndarray]) -> Pat
 
 
 # the types of a result table's columns that are not float
-RESULT_KINDS = {"sample": "int", "soil_class": "str", "model": "str", **{flag: "bool" for flag in FLAGS}}
+RESULT_KINDS = {"sample": "int", "soil_class": "str", "model": "str", "actuator": "str", **{flag: "bool" for flag in FLAGS}}
 
 
 def read_table(path: str | os.PathLike, kinds: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:

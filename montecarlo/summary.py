@@ -1,7 +1,8 @@
 """What a Monte-Carlo run says: statistics, failure counts, sensitivities, figures.
 
 Input is the results table of a run, ``{column: (n,) array}``: ``sample``,
-``soil_class``, ``model``, the sampled parameters (``montecarlo.spec``), the
+``soil_class``, ``model``, optionally ``actuator`` (``force`` / ``hydraulic``;
+a table without it is the force model's), the sampled parameters (``montecarlo.spec``), the
 outputs of each dig (:data:`OUTPUTS`), the failure times ``divergence_time`` and
 ``stall_time``, the ``stall_joint`` and the flags ``diverged`` (numerics: the
 state turned non-finite), ``stalled`` (physics: the machine could not do the
@@ -12,7 +13,8 @@ unreachable``: the dig was not done).
   total, by soil class, by model; stalls apart from divergences, with their
   times and joints), per output the count, mean, standard deviation, min,
   5/50/95th percentiles and max over the samples that did not fail (in total,
-  by class, by model), the ram peaks against their force limits, and Spearman
+  by class, by model and, with an ``actuator`` column, by actuator), the ram
+  peaks against their force limits, and Spearman
   rank correlations of every sampled parameter with the key outputs. Failed
   samples are counted but excluded from every output statistic (a diverged
   dig's errors and forces say nothing about the machine; a stalled one's
@@ -42,8 +44,10 @@ from exdyn_jax.names import RAMS
 from exdyn_jax.soil import SOIL_MODELS
 from exdyn_jax.soil_classes import SOIL_CLASSES
 from montecarlo.engine import DRIVE_OUTPUTS  # the hydraulic drive's columns (a run with actuator = "hydraulic")
+from montecarlo.spec import ACTUATORS
 
 __all__ = [
+    "ACTUATORS",
     "FAILURE_TIMES",
     "DRIVE_OUTPUTS",
     "FLAGS",
@@ -52,6 +56,7 @@ __all__ = [
     "RAMS",
     "STALL_JOINTS",
     "UNITS",
+    "actuator_table",
     "class_table",
     "jsonable",
     "plot_summary",
@@ -156,6 +161,15 @@ def _checked(table: Mapping[str, Any], sampled: Sequence[str]) -> tuple[dict[str
                 raise ValueError(f"table column {c!r}: must be numeric, got dtype {a.dtype}")
             a = a.astype(np.float64)
         cols[c] = a
+    if "actuator" in table:  # optional: a table without it is the force model's
+        a = np.asarray(table["actuator"])
+        if a.ndim != 1 or len(a) != n:
+            raise ValueError(f"table column 'actuator': must be 1-D with {n} rows, got shape {a.shape}")
+        a = a.astype(str)
+        unknown = sorted(set(a.tolist()) - set(ACTUATORS))
+        if unknown:
+            raise ValueError(f"table column 'actuator': unknown actuator {unknown[0]!r}; known: {', '.join(ACTUATORS)}")
+        cols["actuator"] = a
     bad = np.flatnonzero((cols["diverged"] | cols["stalled"] | cols["unreachable"]) & ~cols["failed"])
     if bad.size:
         raise ValueError(f"table column 'failed': sample {cols['sample'][bad[0]]} is diverged, stalled or unreachable "
@@ -289,31 +303,46 @@ def _check_limits(limits) -> dict[str, tuple[float, float]]:
     return out
 
 
-def class_table(table: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The end-of-run table, one row per soil class (in :data:`SOIL_CLASSES`
-    order, then ``all``): ``soil_class``, ``count``, ``mse_p50`` and ``mse_p90``
-    (rad^2, over the samples that did not fail; NaN if none) and the count of
-    each flag of :data:`FLAGS`. A table like any other (``montecarlo.storage``)."""
-    classes_col = np.asarray(table["soil_class"]).astype(str)
+def _group_table(table: Mapping[str, Any], column: str, order: Sequence[str]) -> dict[str, np.ndarray]:
+    """One row per label of ``column`` (``order`` first, then ``all``): count,
+    MSE median and 90th percentile over the digs that did not fail, flag counts."""
+    labels = np.asarray(table[column]).astype(str)
     mse = np.asarray(table["mse"], dtype=float)
     flags = {f: _as_bool(np.asarray(table[f]), f) for f in FLAGS}
-    rows = [(c, classes_col == c) for c in _groups(classes_col, tuple(SOIL_CLASSES))]
-    rows.append(("all", np.ones(classes_col.shape, bool)))
-    out: dict[str, list] = {"soil_class": [], "count": [], "mse_p50": [], "mse_p90": [], **{f: [] for f in FLAGS}}
+    rows = [(c, labels == c) for c in _groups(labels, tuple(order))]
+    rows.append(("all", np.ones(labels.shape, bool)))
+    out: dict[str, list] = {column: [], "count": [], "mse_p50": [], "mse_p90": [], **{f: [] for f in FLAGS}}
     for name, sel in rows:
         good = mse[sel & ~flags["failed"] & np.isfinite(mse)]
         p50, p90 = np.percentile(good, [50.0, 90.0]) if good.size else (np.nan, np.nan)
-        out["soil_class"].append(name)
+        out[column].append(name)
         out["count"].append(int(sel.sum()))
         out["mse_p50"].append(float(p50))
         out["mse_p90"].append(float(p90))
         for f in FLAGS:
             out[f].append(int(flags[f][sel].sum()))
-    return {k: np.asarray(v, dtype=str if k == "soil_class" else (float if k.startswith("mse") else np.int64))
+    return {k: np.asarray(v, dtype=str if k == column else (float if k.startswith("mse") else np.int64))
             for k, v in out.items()}
 
 
-def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mapping[str, tuple[float, float]] | None = None) -> dict:
+def class_table(table: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The end-of-run table, one row per soil class (in :data:`SOIL_CLASSES`
+    order, then ``all``): ``soil_class``, ``count``, ``mse_p50`` and ``mse_p90``
+    (rad^2, over the samples that did not fail; NaN if none) and the count of
+    each flag of :data:`FLAGS`. A table like any other (``montecarlo.storage``)."""
+    return _group_table(table, "soil_class", tuple(SOIL_CLASSES))
+
+
+def actuator_table(table: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """:func:`class_table` by actuator: one row per actuator of the table's
+    ``actuator`` column (in :data:`ACTUATORS` order), then ``all``."""
+    if "actuator" not in table:
+        raise ValueError("table: no 'actuator' column")
+    return _group_table(table, "actuator", ACTUATORS)
+
+
+def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mapping[str, tuple[float, float]] | None = None,
+              limits_by_actuator: Mapping[str, Mapping[str, tuple[float, float]]] | None = None) -> dict:
     """Statistics of a Monte-Carlo results table, JSON-ready.
 
     Args:
@@ -323,6 +352,9 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
         sampled: the sampled parameter columns (e.g. ``spec.sampled_names()``).
         limits: optional ``{ram: (push, pull)}`` force limits, N (positive
             magnitudes), reported next to the ram peaks.
+        limits_by_actuator: optional ``{actuator: {ram: (push, pull)}}``, the
+            limits of each actuator, reported in each ram's ``by_actuator``
+            (with an ``actuator`` column).
 
     Returns:
         ``{"n", "n_ok", "failures", "outputs", "parameters", "rams",
@@ -334,11 +366,20 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
     """
     cols, n = _checked(table, sampled)
     lim = _check_limits(limits)
+    if limits_by_actuator is not None and not isinstance(limits_by_actuator, Mapping):
+        raise ValueError(f"limits_by_actuator: must map actuator to {{ram: (push, pull)}}, got {type(limits_by_actuator).__name__}")
+    lim_by = {a: _check_limits(v) for a, v in (limits_by_actuator or {}).items()}
+    unknown = sorted(set(lim_by) - set(ACTUATORS))
+    if unknown:
+        raise ValueError(f"limits_by_actuator[{unknown[0]!r}]: unknown actuator; known: {', '.join(ACTUATORS)}")
     ok = ~cols["failed"]
     classes = _groups(cols["soil_class"], tuple(SOIL_CLASSES))
     models = _groups(cols["model"], SOIL_MODELS)
     by = {"by_class": [(c, cols["soil_class"] == c) for c in classes],
           "by_model": [(m, cols["model"] == m) for m in models]}
+    actuators = _groups(cols["actuator"], ACTUATORS) if "actuator" in cols else []
+    if actuators:
+        by["by_actuator"] = [(a, cols["actuator"] == a) for a in actuators]
 
     failures: dict[str, Any] = {f: int(cols[f].sum()) for f in FLAGS}
     for key, groups in by.items():
@@ -357,17 +398,24 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
 
     parameters = {p: _stats_of(cols[p]) for p in sampled}  # as drawn: every sample
 
-    rams: dict[str, Any] = {}
-    for r in RAMS:
-        ratio = cols[f"peak_ratio_{r}"][ok]
+    def ram_entry(r: str, rows: np.ndarray, limit: Mapping[str, tuple[float, float]]) -> dict[str, Any]:
+        ratio = cols[f"peak_ratio_{r}"][ok & rows]
         at = int(np.sum(ratio >= _AT_LIMIT))
-        rams[r] = {
-            "limit_push": lim[r][0] if r in lim else None,
-            "limit_pull": lim[r][1] if r in lim else None,
+        return {
+            "limit_push": limit[r][0] if r in limit else None,
+            "limit_pull": limit[r][1] if r in limit else None,
             "at_limit": at,
             "fraction_at_limit": at / ratio.size if ratio.size else None,
-            "peak_ratio_p95": outputs[f"peak_ratio_{r}"]["all"]["p95"],
+            "peak_ratio_p95": _stats_of(ratio)["p95"],
         }
+
+    rams: dict[str, Any] = {}
+    everyone = np.ones(n, bool)
+    for r in RAMS:
+        rams[r] = ram_entry(r, everyone, lim)
+        if actuators:  # each actuator against its own limits (the ratios are to them already)
+            rams[r]["by_actuator"] = {a: ram_entry(r, rows, lim_by.get(a, lim if len(actuators) == 1 else {}))
+                                      for a, rows in by["by_actuator"]}
 
     drive = _drive_summary(table, cols) if "pump_energy" in table else None
     summary = {
@@ -376,6 +424,7 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
         **({"drive": drive} if drive is not None else {}),
         "classes": classes,
         "models": models,
+        **({"actuators": actuators} if actuators else {}),
         "failures": failures,
         "outputs": outputs,
         "parameters": parameters,
@@ -383,6 +432,12 @@ def summarize(table: Mapping[str, Any], *, sampled: Sequence[str], limits: Mappi
         "sensitivity": rank_correlations(cols, sampled=sampled),
     }
     return jsonable(summary)
+
+
+def _drive_rows(cols: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The rows of digs on the drive (every row of a table without an ``actuator`` column)."""
+    n = len(cols["failed"])
+    return cols["actuator"] == "hydraulic" if "actuator" in cols else np.ones(n, bool)
 
 
 def _drive_columns(table: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
@@ -398,10 +453,11 @@ def _drive_columns(table: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
 
 
 def _drive_summary(table: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """The drive's statistics over every dig that ran its course (stalled ones
-    included: a stall against a relief is what the drive does; unreachable and
-    diverged ones excluded)."""
-    rows = ~(cols["unreachable"] | cols["diverged"])
+    """The drive's statistics over every dig on the drive that ran its course
+    (stalled ones included: a stall against a relief is what the drive does;
+    unreachable and diverged ones excluded; the force model's rows of a mixture
+    have no drive)."""
+    rows = _drive_rows(cols) & ~(cols["unreachable"] | cols["diverged"])
     d = _drive_columns(table, len(rows))
     rams = {}
     for r in RAMS:
@@ -566,7 +622,9 @@ def _sensitivity_figure(sens, path: Path, dpi: int) -> Path:
     return save_figure(fig, path, dpi)
 
 
-def _flags_figure(cols, classes, path: Path, dpi: int) -> Path:
+def _flags_figure(cols, column: str, classes, path: Path, dpi: int) -> Path:
+    """Per label of ``column`` (soil class or actuator) the share of digs flagged."""
+    what = column.replace("_", " ")
     fig = _new_figure((max(6.0, 0.9 * len(classes) + 3.0), 3.8))
     ax = fig.subplots()
     flags = ("stalled", "diverged", "unreachable", "saturated")
@@ -574,20 +632,20 @@ def _flags_figure(cols, classes, path: Path, dpi: int) -> Path:
     x = np.arange(len(classes))
     top = 0.0
     for k, f in enumerate(flags):
-        frac = [np.mean(cols[f][cols["soil_class"] == c]) * 100.0 for c in classes]
+        frac = [np.mean(cols[f][cols[column] == c]) * 100.0 for c in classes]
         top = max(top, *frac) if frac else top
         bars = ax.bar(x + (k - (len(flags) - 1) / 2) * width, frac, width, label=f)
         for b, c in zip(bars, classes):
-            cnt = int(np.sum(cols[f][cols["soil_class"] == c]))
+            cnt = int(np.sum(cols[f][cols[column] == c]))
             if cnt:
                 ax.annotate(str(cnt), (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom", fontsize=7)
-    counts = [int(np.sum(cols["soil_class"] == c)) for c in classes]
+    counts = [int(np.sum(cols[column] == c)) for c in classes]
     ax.set_xticks(x, [f"{c}\n(n = {k})" for c, k in zip(classes, counts)], fontsize=8)
-    ax.set_ylabel("digs flagged, % of the class")
+    ax.set_ylabel(f"digs flagged, % of the {what}")
     ax.set_ylim(0, min(105.0, max(5.0, 1.2 * top)))  # small rates stay readable
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(f"Failure and saturation flags by soil class ({int(cols['failed'].sum())} of {len(cols['failed'])} digs failed)")
+    ax.set_title(f"Failure and saturation flags by {what} ({int(cols['failed'].sum())} of {len(cols['failed'])} digs failed)")
     return save_figure(fig, path, dpi)
 
 
@@ -603,6 +661,8 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
     * ``sensitivity.png``: heat map of the Spearman correlations (sampled
       parameters x key outputs), annotated; grey ``n/a`` where undefined.
     * ``flags_by_class.png``: stalled / diverged / unreachable / saturated, % per class.
+    * ``outputs_by_actuator.png``, ``flags_by_actuator.png`` (a table of more
+      than one actuator): the histograms and the flags per actuator.
     * ``drive.png`` (a run on the hydraulic drive): per ram the peak chamber
       pressure and the time at its relief, the pump's energy and the stall
       times, stacked by soil class.
@@ -616,6 +676,16 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
     models = _groups(cols["model"], SOIL_MODELS)
     sens = rank_correlations(cols, sampled=sampled)
     n, n_ok = len(ok), int(ok.sum())
+    actuators = _groups(cols["actuator"], ACTUATORS) if "actuator" in cols else []
+
+    def by_actuator(actuators):
+        return [
+            _hist_by_group(cols, ok, "actuator", actuators, _HIST_OUTPUTS,
+                           f"Monte-Carlo digs by actuator ({n_ok} of {n} successful; failed digs excluded)",
+                           out_dir / "outputs_by_actuator.png", dpi),
+            _flags_figure(cols, "actuator", actuators, out_dir / "flags_by_actuator.png", dpi),
+        ]
+
     return [
         _hist_by_group(cols, ok, "soil_class", classes, _HIST_OUTPUTS,
                        f"Monte-Carlo digs by soil class ({n_ok} of {n} successful; failed digs excluded)",
@@ -625,7 +695,8 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
                        out_dir / "outputs_by_model.png", dpi),
         _ram_figure(cols, ok, classes, sampled, sens, out_dir / "ram_peaks.png", dpi),
         _sensitivity_figure(sens, out_dir / "sensitivity.png", dpi),
-        _flags_figure(cols, classes, out_dir / "flags_by_class.png", dpi),
+        _flags_figure(cols, "soil_class", classes, out_dir / "flags_by_class.png", dpi),
+        *(by_actuator(actuators) if len(actuators) > 1 else []),
         *([_drive_figure(table, cols, classes, out_dir / "drive.png", dpi)] if "pump_energy" in table else []),
     ]
 
@@ -633,8 +704,8 @@ def plot_summary(table: Mapping[str, Any], out_dir: str | os.PathLike, *, sample
 def _drive_figure(table, cols, classes, path: Path, dpi: int) -> Path:
     """The drive's figure: per ram the peak chamber pressure and the time at its
     relief, the pump's energy and the stall times, stacked by soil class (every
-    dig that ran its course, stalled ones included)."""
-    rows = ~(cols["unreachable"] | cols["diverged"])
+    dig on the drive that ran its course, stalled ones included)."""
+    rows = _drive_rows(cols) & ~(cols["unreachable"] | cols["diverged"])
     d = _drive_columns(table, len(rows))
     colors = _colors(classes)
     fig = _new_figure((13.0, 6.6))

@@ -24,7 +24,9 @@ DESCRIPTION = (
     "not with the sampled soil. A spec with actuator = \"hydraulic\" runs the digs on the hydraulic\n"
     "drive (the shared pump; its bulk modulus, valve flows, dead volumes and pump flow may be sampled)\n"
     "and adds per dig the peak chamber pressures, time at relief, spool saturation, pump energy and the\n"
-    "stall report, with a figure (drive.png); '--spec hydraulic' is the shipped example.\n\n"
+    "stall report, with a figure (drive.png); '--spec hydraulic' is the shipped example. A mixture,\n"
+    "actuator = {force = 1, hydraulic = 1}, draws each dig's actuator, runs each group through its own\n"
+    "program and breaks the summary down by actuator (actuators.csv, *_by_actuator.png).\n\n"
     "Writes into --out: manifest.json, chunks/chunk-*.parquet|csv, samples.csv (and samples.parquet\n"
     "with pyarrow): one row per sample with the sampled values, tracking MSE, largest edge error,\n"
     "peak ram forces and their ratio to the limits, saturation time, bucket fill, dig time, energy and\n"
@@ -232,6 +234,8 @@ def _print_summary(result, spec_path) -> None:
         if st:
             print(f"  {label:28s} {_fmt(st.get('p5')):>10s} {_fmt(st.get('p50')):>10s} {_fmt(st.get('p95')):>10s}")
     drive = s.get("drive")
+    if drive and len(s.get("actuators", [])) > 1:
+        print(f"  on the hydraulic drive ({drive['n']} digs that ran their course):")
     if drive:
         for r, d in drive["rams"].items():
             peak = d["peak_pressure"]
@@ -292,13 +296,15 @@ def _print_timing_and_classes(result) -> None:
     first, total = run.get("first_chunk_s"), run.get("total_s")
     rate = f"; {run['steps_per_s'] / 1e6:.2f} M controller steps/s" if run.get("steps_per_s") else ""
     print(f"  first chunk written after {_fmt(first, '.1f')} s; all done in {_fmt(total, '.1f')} s{rate}")
-    t = result.classes
-    print(f"  {'soil class':14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'stalled':>8s} "
-          f"{'diverged':>9s} {'unreach.':>9s} {'saturated':>10s}")
-    for i, name in enumerate(t["soil_class"]):
-        p50, p90 = (None if t[k][i] != t[k][i] else float(t[k][i]) for k in ("mse_p50", "mse_p90"))
-        print(f"  {name:14s} {t['count'][i]:6d} {_fmt(p50):>10s} {_fmt(p90):>10s} {t['failed'][i]:7d} "
-              f"{t['stalled'][i]:8d} {t['diverged'][i]:9d} {t['unreachable'][i]:9d} {t['saturated'][i]:10d}")
+    for t, column, label in ((result.classes, "soil_class", "soil class"), (result.actuators, "actuator", "actuator")):
+        if t is None:
+            continue
+        print(f"  {label:14s} {'digs':>6s} {'MSE p50':>10s} {'MSE p90':>10s} {'failed':>7s} {'stalled':>8s} "
+              f"{'diverged':>9s} {'unreach.':>9s} {'saturated':>10s}")
+        for i, name in enumerate(t[column]):
+            p50, p90 = (None if t[k][i] != t[k][i] else float(t[k][i]) for k in ("mse_p50", "mse_p90"))
+            print(f"  {name:14s} {t['count'][i]:6d} {_fmt(p50):>10s} {_fmt(p90):>10s} {t['failed'][i]:7d} "
+                  f"{t['stalled'][i]:8d} {t['diverged'][i]:9d} {t['unreachable'][i]:9d} {t['saturated'][i]:10d}")
 
 
 def run(args) -> int:
