@@ -179,6 +179,7 @@ def test_tune_on_the_realistic_set_says_what_is_out_of_reach_and_draws_the_front
     assert rc == 1
     report = json.loads((out / "report.json").read_text())
     assert not report["met"] and report["experiments"]["set"] == "realistic" and report["experiments"]["count"] == 144
+    assert report["gains"]["start"].startswith("the sweep's design nearest the robust limits")
     assert "NOT met (joint steps of 1-5 deg, edge steps of 5-20 cm, noisy sensors, one-sample delay)" in report["message"]
     feas = report["feasibility"]
     assert set(feas["groups"]) == {"boom", "arm", "bucket", "edge"} and not feas["feasible"]
@@ -219,3 +220,16 @@ def test_on_the_drive_the_tuner_differentiates_the_inner_loop_bandwidth(plant):
     # the late error (third metric) is smooth in the gains; it must move with the inner bandwidth
     assert abs(fd[0, 2]) > 1e-6
     np.testing.assert_allclose(np.asarray(jac)[0, 2, 3], fd[0, 2], rtol=1e-4)
+
+
+def test_the_tuner_starts_from_the_sweeps_design_nearest_the_limits():
+    from tuning.feasibility import best_start, spec_excess
+
+    spec = TuningSpec()
+    far = _point(10, 0.1, 200.0, 0.3)
+    near = _point(2, 0.3, 12.5, 0.3)
+    inside = _point(2, 0.45, 8.0, 0.11)
+    assert spec_excess(inside, spec) == 0.0
+    assert spec_excess(near, spec) == pytest.approx(0.5 / 0.5 + (0.3 - 0.12) / 0.005)
+    assert best_start([far, near, inside], spec) is inside
+    assert best_start([far, near], spec) is near

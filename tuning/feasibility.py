@@ -55,6 +55,8 @@ __all__ = [
     "DesignPoint",
     "Feasibility",
     "ACTUATOR_LIMITS",
+    "best_start",
+    "spec_excess",
     "binding_limit",
     "miss_cause",
     "design_sweep",
@@ -334,3 +336,24 @@ def feasibility(points: Sequence[DesignPoint], spec: TuningSpec, actuator: str =
             "lowest_worst_overshoot_on": floor.worst_overshoot_label.get(group),
         }
     return Feasibility(rows, list(points), bool(feasible))
+
+
+def spec_excess(point: DesignPoint, spec: TuningSpec) -> float:
+    """How far a design's worst cases lie outside the robust limits, summed over
+    the joint groups: overshoot in tolerances, settling in 5 % of the spec's
+    settling time (the tuner's residual scales)."""
+    total = 0.0
+    for group, os_ in point.worst_overshoot.items():
+        if group == "edge":  # the tuner does not tune on edge steps
+            continue
+        total += max(os_ - spec.robust_overshoot, 0.0) / spec.overshoot_tolerance
+        total += max(point.worst_settling[group] - spec.robust_settling_time, 0.0) / (0.05 * spec.settling_time)
+    return total + (math.inf if point.diverged else 0.0)
+
+
+def best_start(points: Sequence[DesignPoint], spec: TuningSpec) -> DesignPoint:
+    """The design of the sweep nearest the spec's robust limits
+    (:func:`spec_excess`): where the tuner starts on a set whose spec the
+    second-order design for it misses by far."""
+    return min(points, key=lambda p: (spec_excess(p, spec), p.settling_target))
+

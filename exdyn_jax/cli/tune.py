@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -378,30 +379,10 @@ def _run(args) -> int:
     def say(line: str) -> None:  # what the run is doing where it waits without a bar
         print(f"{prog}: {line}", file=sys.stderr, flush=True)
 
-    say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
-        f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
     import jax
 
-    try:
-        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress, inner=inner0)
-    except jax.errors.JaxRuntimeError as exc:
-        if "RESOURCE_EXHAUSTED" not in str(exc):
-            raise
-        steps = int(round(args.horizon * args.rate)) + 1
-        print(f"{prog}: error: out of memory simulating {len(experiments)} experiments of {steps} steps "
-              f"(--horizon x --rate) with their derivatives; lower --rate or --horizon, or use fewer experiments",
-              file=sys.stderr)
-        return 2
-    compared = {}
-    if compare:
-        say(f"verifying {', '.join(compare)} on the same experiments")
-    for name, gains in compare.items():
-        check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate,
-                                     actuator=args.actuator, inner=inner0)
-        compared[name] = (gains, check, metrics, res)
-    baseline = None
-    feas = front = None
-    if args.frontier or args.feasibility or not result.met:
+    def sweep():
+        """The design sweep, its feasibility and (with --frontier) its front."""
         from tuning.feasibility import (
             DEFAULT_SETTLING_TARGETS,
             FEASIBILITY_OVERSHOOTS,
@@ -429,8 +410,44 @@ def _run(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
-        feas = feasibility(points, spec, args.actuator)
-        front = points if args.frontier else None
+        return feasibility(points, spec, args.actuator), (points if args.frontier else None)
+
+    feas = front = None
+    # on the realistic set the design for the spec is far out of reach: sweep first,
+    # and start the tuner from the design nearest the robust limits
+    swept = args.experiment_set == "realistic" and args.start == "second-order"
+    if swept:
+        from tuning.feasibility import best_start
+
+        feas, front = sweep()
+        nearest = best_start(feas.points, spec)
+        initial = nearest.gains
+        start_label = (f"the sweep's design nearest the robust limits: second-order for {nearest.overshoot_target:g} % / "
+                       f"{nearest.settling_target:g} s, Kf = {min(0.9, args.kf_max):g}")
+        options = dataclasses.replace(options, design_start=False)  # the spec's own design is in the sweep
+        say(f"starting the tuner from {start_label}")
+    say(f"compiling the simulation of the {len(experiments)} step experiments and its derivatives "
+        f"(slow on a first run, cached afterwards), then tuning (evaluations: at most {args.iterations})")
+    try:
+        result = tune(machine, soil, experiments, initial, spec, contact=contact, options=options, progress=progress, inner=inner0)
+    except jax.errors.JaxRuntimeError as exc:
+        if "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        steps = int(round(args.horizon * args.rate)) + 1
+        print(f"{prog}: error: out of memory simulating {len(experiments)} experiments of {steps} steps "
+              f"(--horizon x --rate) with their derivatives; lower --rate or --horizon, or use fewer experiments",
+              file=sys.stderr)
+        return 2
+    compared = {}
+    if compare:
+        say(f"verifying {', '.join(compare)} on the same experiments")
+    for name, gains in compare.items():
+        check, metrics, res = verify(machine, soil, gains, experiments, spec, contact=contact, duration=args.horizon, rate=args.rate,
+                                     actuator=args.actuator, inner=inner0)
+        compared[name] = (gains, check, metrics, res)
+    baseline = None
+    if not swept and (args.frontier or args.feasibility or not result.met):
+        feas, front = sweep()
     if args.baseline:
         say(f"running the Nelder-Mead baseline: at most {args.baseline_evaluations} evaluations")
         baseline = nelder_mead(machine, soil, experiments, initial, spec, contact=contact, duration=args.horizon, rate=args.rate,
@@ -443,7 +460,8 @@ def _run(args) -> int:
     horizon = args.horizon
     t = np.asarray(result.responses.t)
     rows = [(name, check, _nominal(experiments, metrics, horizon)) for name, (_, check, metrics, _) in compared.items()]
-    rows.append(("start: " + ("second-order" if args.start == "second-order" else args.start)[:15], result.initial_check, _nominal(experiments, result.initial_metrics, horizon)))
+    rows.append(("start: " + ("sweep's nearest" if swept else "second-order" if args.start == "second-order" else args.start)[:15],
+                 result.initial_check, _nominal(experiments, result.initial_metrics, horizon)))
     if baseline is not None:
         rows.append(("nelder-mead", baseline.check, _nominal(experiments, baseline.metrics, horizon)))
     rows.append((f"tuned ({args.method})", result.check, _nominal(experiments, result.metrics, horizon)))
