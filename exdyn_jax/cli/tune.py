@@ -88,7 +88,7 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
     g.add_argument("--inner-bandwidth", type=positive, default=60.0, metavar="RAD_S",
                    help="hydraulic drive: the inner force loops' starting bandwidth, rad/s")
     g.add_argument("--feasibility", action="store_true",
-                   help="sweep the second-order designs at the target overshoot even when the spec is met (done anyway when it is not)")
+                   help="small-signal set: sweep the second-order designs even when the spec is met (done anyway when it is not, and always first on the realistic set)")
     g.add_argument("--frontier", action="store_true",
                    help="sweep the designs over several overshoot targets too and draw the achievable front (frontier.png, frontier.csv)")
     g.add_argument("--sweep-horizon", type=positive, default=1.5, metavar="S",
