@@ -26,14 +26,6 @@ from tuning.feasibility import DesignPoint, binding_limit, design_sweep, feasibi
 from tuning.spec import TuningSpec
 
 
-@pytest.fixture(autouse=True)
-def _x64():
-    prev = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", prev)
-
-
 @pytest.fixture(scope="module")
 def plant():
     m, soil = koivo1996(), silty_clay_1996()

@@ -615,29 +615,18 @@ class StepResponses(NamedTuple):
     min_pressure: Any = None
 
 
-class StepOutputs(NamedTuple):
-    """What :func:`one_step` gives for one experiment (see :class:`StepResponses`)."""
-
-    y: Any
-    target: Any
-    q: Any
-    ram_force_cmd: Any
-    peak_force_ratio: Any
-    saturation_time: Any
-    diverged: Any
-    drive: Any  # DriveSummary on the hydraulic drive, else None
-
-
 def _or(value, default, dtype):
     return jnp.asarray(default, dtype) if value is None else value
 
 
 def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *, rate, n, substeps,
-             actuator: str = "force", inner=None) -> StepOutputs:
+             actuator: str = "force", inner=None) -> StepResponses:
     """One experiment (``ex``: a single row of a :class:`StepExperiments`, its
     leaves without the leading axis; ``joint_onehot`` ``(3,)``, zeros for an
     edge step) for ``n`` samples at ``rate`` Hz on ``actuator`` (``inner``: the
-    drive's :class:`~exdyn_jax.inner_loop.InnerLoop`, ``None`` for its default)."""
+    drive's :class:`~exdyn_jax.inner_loop.InnerLoop`, ``None`` for its default).
+    Returns its :class:`StepResponses` without the leading axis and with
+    ``t = None``."""
     dtype = jnp.result_type(ex.q_operating)
     q_op, payload, depth = ex.q_operating, ex.payload, ex.depth
     q_d = q_op + ex.step
@@ -682,14 +671,8 @@ def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *
         y = jnp.where(is_edge, (res.tip - tip0) @ unit, y)
         target = jnp.where(is_edge, (tip_position(machine, q_end) - tip0) @ unit, target)
     sm = res.summary
-    return StepOutputs(y, target, res.q, res.ram_force_cmd, sm.peak_force_ratio, sm.saturation_time, sm.diverged,
-                       sm.drive if hydraulic else None)
-
-
-def _responses(out: StepOutputs, t) -> StepResponses:
-    d = out.drive
-    return StepResponses(t, out.y, out.target, out.q, out.ram_force_cmd, out.peak_force_ratio, out.saturation_time,
-                         out.diverged,
+    d = sm.drive if hydraulic else None
+    return StepResponses(None, y, target, res.q, res.ram_force_cmd, sm.peak_force_ratio, sm.saturation_time, sm.diverged,
                          relief_time=None if d is None else d.relief_time,
                          spool_saturation_time=None if d is None else d.spool_saturation_time,
                          pump_limit_time=None if d is None else d.pump_limit_time,
@@ -712,8 +695,7 @@ def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments,
     run = functools.partial(one_step, machine, soil, contact, gains, rate=rate, n=n, substeps=substeps, actuator=actuator,
                             inner=inner)
     out = jax.vmap(run)(experiments, onehot)
-    t = jnp.arange(n, dtype=out.y.dtype) / rate
-    return _responses(out, t)
+    return out._replace(t=jnp.arange(n, dtype=out.y.dtype) / rate)
 
 
 def step_contact(contact: SoilContact | None = None) -> SoilContact:
@@ -802,7 +784,6 @@ __all__ = [
     "JOINT_NAMES",
     "ExperimentError",
     "StepExperiments",
-    "StepOutputs",
     "StepResponses",
     "experiment_substeps",
     "group_onehot",

@@ -189,12 +189,11 @@ def evaluate_design(machine, soil, experiments: StepExperiments, spec: TuningSpe
         nom = np.flatnonzero(nominal & (groups == g))
         out["no"][name] = float(os_[nom[0]]) if nom.size else math.nan
         out["ns"][name] = float(ts[nom[0]]) if nom.size else math.nan
-        failing = on[(bad_os > spec.robust_overshoot) | (bad_ts > spec.robust_settling_time)]
-        out["met"][name] = failing.size == 0
-        counts = {"failing": int(failing.size)}
-        for i in failing:
-            cause = miss_cause(_limit_flags(res, g, int(i)), float(bad_os[np.flatnonzero(on == i)[0]]), spec,
-                               actuator == "hydraulic")
+        missed = np.flatnonzero((bad_os > spec.robust_overshoot) | (bad_ts > spec.robust_settling_time))
+        out["met"][name] = missed.size == 0
+        counts = {"failing": int(missed.size)}
+        for k in missed:  # positions within the group
+            cause = miss_cause(_limit_flags(res, g, int(on[k])), float(bad_os[k]), spec, actuator == "hydraulic")
             counts[cause] = counts.get(cause, 0) + 1
         out["lim"][name] = counts
     return DesignPoint(float(overshoot_target), float(settling_target), gains, out["wo"], out["ws"], out["no"], out["ns"],

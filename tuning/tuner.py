@@ -265,15 +265,14 @@ def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, 
     return metrics, (metrics, y, target, jnp.max(out.peak_force_ratio), out.diverged, limits)
 
 
-def _limit_times(out) -> Any:
+def _limit_times(out: StepResponses) -> Any:
     """``(4, 3)`` s per ram: at its force limit, relief open, spool at its stop,
     and (one column, repeated) the pump at its flow limit; zeros where the
     actuator has no such limit."""
     zero = jnp.zeros_like(out.saturation_time)
-    d = out.drive
-    if d is None:
+    if out.relief_time is None:
         return jnp.stack([out.saturation_time, zero, zero, zero])
-    return jnp.stack([out.saturation_time, d.relief_time, d.spool_saturation_time, zero + d.pump_limit_time])
+    return jnp.stack([out.saturation_time, out.relief_time, out.spool_saturation_time, zero + out.pump_limit_time])
 
 
 @functools.partial(jax.jit, static_argnames=("space", "duration", "rate", "substeps", "actuator"))

@@ -848,6 +848,7 @@ def plot_drive_pressures(drive_fit, data, machine):
     another. Returns the Figure."""
     import numpy as np
 
+    from exdyn_jax.names import RAMS
     from exdyn_jax.plotting import new_figure
     from identification.drive import PRESSURE_WINDOW_S, simulated_pressures
 
@@ -864,7 +865,7 @@ def plot_drive_pressures(drive_fit, data, machine):
                         label=f"simulated, {chamber} chamber" if k == 0 else None)
         offset = float(t[-1]) + LOG_GAP_S
     for j, ax in enumerate(axes):
-        ax.set_ylabel(f"{('boom', 'arm', 'bucket')[j]} (MPa)")
+        ax.set_ylabel(f"{RAMS[j]} (MPa)")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(f"chamber pressures: logged, and simulated by the fitted drive from the logged motion and spool "
