@@ -64,7 +64,7 @@ from exdyn_jax.hydraulic_drive import (
 from exdyn_jax.integrator import rk4, step_lengths
 from exdyn_jax.machine import Hydraulics, Machine, koivo1996_hydraulics
 from exdyn_jax.plant import Plant, PlantState
-from exdyn_jax.rams import ram_lever_arms
+from exdyn_jax.rams import ram_lengths, ram_lever_arms, ram_velocities
 from exdyn_jax.sim_options import SimOptions
 
 __all__ = [
@@ -94,6 +94,7 @@ __all__ = [
     "ramp",
     "relief_flow",
     "rest_state",
+    "flowing_state",
     "sharing_factor",
     "spool_rate",
     "spool_zero_crossings",
@@ -176,6 +177,60 @@ def rest_state(machine: Machine, q0, payload_mass=0.0) -> PlantState:
     p_rod = jnp.where(head_loaded, pt, (pt * p.area_head - f_hold) / p.area_rod)
     zero = jnp.zeros_like(q0)
     return PlantState(q0, zero, jnp.zeros((), q0.dtype), DriveState(p_head, p_rod, zero))
+
+
+def flowing_state(machine: Machine, q, qd, forces, iterations: int = 8) -> DriveState:
+    """The drive in steady flow: chamber pressures and spool openings ``(3,)``
+    at which each ram moves at the speed that ``qd`` ``(3,)`` rad/s gives at
+    pose ``q`` ``(3,)`` rad while it delivers ``forces`` ``(3,)`` N, with both
+    chamber pressures constant (every flow balance of
+    :func:`~exdyn_jax.hydraulic_drive.pressure_rates` zero, flow sharing as the
+    machine has it).
+
+    The start of a run that begins in motion (a step during a drag): starting
+    there instead of at :func:`rest_state`, the valves already pass the flow
+    that the motion needs. Found by damped Newton steps from the turbulent
+    orifices' closed form (meter-in and meter-out drops in the ratio
+    ``(A_h / A_r)^2``); where a ram hardly moves, the damping keeps its
+    pressures near :func:`rest_state`'s. The caller keeps the forces within
+    what the supply and relief pressures allow.
+    """
+    q = jnp.asarray(q)
+    dtype = q.dtype
+    p = ram_parameters(machine)
+    lengths = ram_lengths(machine, q)
+    speed = ram_velocities(machine, q, jnp.asarray(qd, dtype))
+    forces = jnp.asarray(forces, dtype)
+    a, b = p.area_head, p.area_rod
+    ps, pt = p.supply_pressure, p.tank_pressure
+    r2 = (a / b) ** 2
+    extend = speed >= 0
+    # meter-in to the head and out of the rod (extend), or the reverse
+    p_rod = jnp.where(extend, (a * ps + a * r2 * pt - forces) / (a * r2 + b), (a * pt + a * r2 * ps - forces) / (a * r2 + b))
+    p_rod = jnp.clip(p_rod, pt, ps)
+    p_head = jnp.clip((forces + b * p_rod) / a, pt, ps)
+    drop = jnp.where(extend, ps - p_head, p_head - pt)
+    spool = a * speed / (p.valve_gain * orifice(jnp.maximum(drop, 0.1e6), p.laminar_drop))
+    scale = jnp.asarray([1e7, 1e7, 1.0], dtype)  # Pa, Pa, spool: unknowns of order one
+
+    def residual(x):
+        x = x.reshape(3, 3) * scale[:, None]
+        drive = DriveState(x[0], x[1], x[2])
+        share = supply_share(machine, drive)
+        rh, rr = pressure_rates(lengths, speed, x[0], x[1], x[2], p, share)
+        v_h, v_r = chamber_volumes(lengths, p)
+        # the flow balances (m^3/s, over 1e-3) and the force balance (N, over 1e5)
+        return jnp.concatenate([rh * v_h / p.bulk_modulus / 1e-3, rr * v_r / p.bulk_modulus / 1e-3,
+                                (ram_force(x[0], x[1], 0.0, p) - forces) / 1e5])
+
+    x = (jnp.stack([p_head, p_rod, spool]) / scale[:, None]).reshape(-1)
+    for _ in range(iterations):
+        r = residual(x)
+        jac = jax.jacfwd(residual)(x)
+        normal = jac.T @ jac
+        x = x - jnp.linalg.solve(normal + 1e-9 * jnp.trace(normal) * jnp.eye(9, dtype=dtype), jac.T @ r)
+    x = x.reshape(3, 3) * scale[:, None]
+    return DriveState(x[0], x[1], x[2])
 
 
 def _three(x):

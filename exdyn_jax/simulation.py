@@ -547,6 +547,7 @@ def simulate(
     q0=None,
     qd0=None,
     cut0=0.0,
+    drive0=None,
     key=None,
     stall_error=STALL_ERROR,
     stall_window=STALL_WINDOW,
@@ -568,6 +569,10 @@ def simulate(
         q0, qd0: initial state (default: the reference's first sample).
         cut0: initial cut length sum(dx), m (soil already in the bucket; with
             ``contact.payload`` its mass rides at G4 from the start).
+        drive0: the drive's initial :class:`~exdyn_jax.hydraulic_drive.DriveState`
+            of ``(3,)`` arrays (hydraulic drive only; default: at rest,
+            :func:`exdyn_jax.hydraulics.rest_state`; for a start in motion see
+            :func:`exdyn_jax.hydraulics.flowing_state`).
         key: PRNG key for the sensor noise (no noise when ``None``).
         stall_error, stall_window: the stall test (see :class:`SimSummary`):
             a joint stalls when its tracking error exceeds ``stall_error`` rad
@@ -614,9 +619,10 @@ def simulate(
     measured0 = (plant0.q, plant0.qd)
     if hydraulic:
         # at rest with the soil already in the bucket (cut0) held as well
-        held = 0.0 if soil is None else soil_lib.payload_mass(soil, contact, jnp.asarray(cut0, dtype))
-        rest = rest_state(machine, q_init, held).drive
-        drive0 = DriveState(*(tuple(jnp.asarray(x, dtype)[i] for i in range(3)) for x in rest))
+        if drive0 is None:
+            held = 0.0 if soil is None else soil_lib.payload_mass(soil, contact, jnp.asarray(cut0, dtype))
+            drive0 = rest_state(machine, q_init, held).drive
+        drive0 = DriveState(*(tuple(jnp.asarray(x, dtype)[i] for i in range(3)) for x in drive0))
         plant0 = plant0._replace(drive=drive0)
         measured0 = (*measured0, (drive0.p_head, drive0.p_rod))
     state0 = State(plant0, measured0 if controller.delay else None)
@@ -651,7 +657,7 @@ def simulate(
         body = jax.checkpoint(body, prevent_cse=False)
     carry0 = _flatten_carry(state0, acc0) if options.flat_carry else (state0, acc0)
     carry0 = follow(carry0, state0.plant.q[0])  # saves re-tracing under vmap and jvp
-    varying = _varying_axes((machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, key))
+    varying = _varying_axes((machine, soil, contact, controller, reference, nominal_soil, q0, qd0, cut0, drive0, key))
     if varying:  # vmapped inside shard_map: the carry varies over the same mesh axes as the inputs
         carry0 = _as_varying(carry0, varying)
     chunk = chunk_rows(xs[1]) if options.chunk is None else options.chunk

@@ -26,12 +26,13 @@ from exdyn_jax.hydraulics import (  # noqa: E402
     orifice,
     ram_parameters,
     ramp,
+    flowing_state,
     rest_state,
     spool_zero_crossings,
 )
 from exdyn_jax.integrator import step_lengths  # noqa: E402
 from exdyn_jax.plant import Plant, PlantState, plant_derivative  # noqa: E402
-from exdyn_jax.rams import ram_lengths, ram_lever_arms  # noqa: E402
+from exdyn_jax.rams import ram_lengths, ram_lever_arms, ram_velocities  # noqa: E402
 
 Q0 = np.array([0.3, -1.6, -1.0])
 POSES = (Q0, np.array([0.0, -1.2, -0.5]), np.array([0.6, -2.0, 0.2]))
@@ -213,6 +214,24 @@ def test_rest_state_is_an_exact_equilibrium(machine, pose):
     traj = hydraulic_rollout(machine, s0, np.zeros((50, 3)), DT)
     assert np.max(np.abs(np.asarray(traj.q) - q0)) < 1e-12
     np.testing.assert_allclose(traj.p_head[-1], ph, rtol=1e-12)
+
+
+@pytest.mark.parametrize("direction", (1.0, -1.0))
+def test_flowing_state_passes_the_flow_of_the_motion_at_the_asked_forces(machine, direction):
+    """In steady flow the chambers' pressures hold still while the rams move
+    and deliver the asked forces; the spools open in the direction of travel."""
+    q0 = POSES[0]
+    qd = direction * jnp.asarray([0.05, -0.1, 0.08])
+    forces = ex.gravity_torques(machine, q0) / ram_lever_arms(machine, q0) + jnp.asarray([2e4, -1e4, 5e3])
+    drive = flowing_state(machine, q0, qd, forces)
+    p = ram_parameters(machine)
+    np.testing.assert_allclose(np.asarray(drive.p_head) * p.area_head - np.asarray(drive.p_rod) * p.area_rod, forces, rtol=1e-10)
+    state = PlantState(q0, qd, jnp.zeros(()), drive)
+    d = plant_derivative(Plant(machine), state, jnp.asarray(drive.spool))
+    for x in (*d.drive.p_head, *d.drive.p_rod):  # Pa/s, against pressures of 1e6-1e7 Pa
+        assert abs(float(x)) < 1e-3
+    assert np.all(np.sign(np.asarray(drive.spool)) == np.sign(np.asarray(ram_velocities(machine, q0, qd))))
+    assert np.all(np.abs(np.asarray(drive.spool)) < 1)
 
 
 # ----------------------------------------------------------------------------- accuracy

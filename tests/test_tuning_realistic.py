@@ -16,6 +16,7 @@ from exdyn_jax.soil import silty_clay_1996
 from tuning.experiments import (
     EDGE,
     Condition,
+    dig_poses,
     ExperimentError,
     full_bucket,
     realistic_experiments,
@@ -36,8 +37,8 @@ def test_the_realistic_set_has_large_steps_model_errors_a_full_bucket_noise_and_
     m, soil, plan = plant
     ex = realistic_experiments(m, plan, soil)
     groups = np.asarray(ex.joint)
-    # 4 conditions x 3 poses x (3 joints x 3 steps + 3 edge steps)
-    assert len(ex) == 144 and [int(np.sum(groups == g)) for g in range(4)] == [36, 36, 36, 36]
+    # 5 conditions x 3 poses x (3 joints x 3 steps + 3 edge steps)
+    assert len(ex) == 180 and [int(np.sum(groups == g)) for g in range(4)] == [45, 45, 45, 45]
     joint_deg = sorted({round(math.degrees(v), 9) for v in ex.size[groups < EDGE]})
     assert joint_deg == [-2.0, 1.0, 5.0]
     assert sorted({round(v, 9) for v in ex.size[groups == EDGE]}) == [0.05, 0.1, 0.2]
@@ -50,7 +51,10 @@ def test_the_realistic_set_has_large_steps_model_errors_a_full_bucket_noise_and_
     assert 0.0 in set(ex.friction_scale.tolist()) and 1.0 not in set(ex.friction_scale.tolist())
     assert np.max(ex.payload) == pytest.approx(full_bucket(soil, plan)) and 1000 < full_bucket(soil, plan) < 1200
     assert np.any(ex.engaged) and np.any(~ex.engaged)
-    assert ex.delay and np.all(ex.noise_q > 0) and np.all(ex.noise_qd > 0) and len(set(ex.seed.tolist())) == 144
+    # in the soil at rest, and stepped during a drag with a quarter bucket
+    assert np.sum(ex.moving) == 36 and np.all(ex.engaged[ex.moving]) and set(ex.drag_speed[ex.moving].tolist()) == {0.3}
+    assert np.any(ex.engaged & ~ex.moving) and all("dragging at 0.3 m/s" in ex.labels[i] for i in np.flatnonzero(ex.moving))
+    assert ex.delay and np.all(ex.noise_q > 0) and np.all(ex.noise_qd > 0) and len(set(ex.seed.tolist())) == 180
     assert set_summary(ex) == "joint steps of 1-5 deg, edge steps of 5-20 cm, noisy sensors, one-sample delay"
 
 
@@ -72,6 +76,7 @@ def test_an_edge_step_moves_the_edge_along_the_dig_at_a_fixed_bucket_angle(plant
         ({"conditions": ()}, "conditions"),
         ({"conditions": (Condition("bad", -1.5, 0.0, 1.0, 0.0, None),)}, "conditions['bad']"),
         ({"conditions": (Condition("deep", 0.1, 0.0, 1.0, 0.0, -0.1),)}, "conditions['deep']: depth"),
+        ({"conditions": (Condition("air", 0.1, 0.0, 1.0, 0.0, None, drag_speed=0.3),)}, "conditions['air']: a drag"),
         ({"joint_steps_deg": (80.0,)}, "leaves the joint limits"),
         ({"noise_q": -1.0}, "noise_q"),
     ],
@@ -114,6 +119,59 @@ def test_on_the_drive_a_held_pose_with_a_full_bucket_stays_put(plant):
     assert r.relief_time.shape == (9, 3) and r.spool_saturation_time.shape == (9, 3) and np.all(r.relief_time == 0)
     force = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.3, kf=0.9), ex, duration=0.05))
     assert force.relief_time is None and force.spool_saturation_time is None
+
+
+def _dragging(plant, **options):
+    m, soil, plan = plant
+    cond = Condition("nominal model, quarter bucket", 0.10, 0.10, 0.8, 0.25, 0.10, drag_speed=0.3)
+    return realistic_experiments(m, plan, soil, conditions=(cond,), poses={"drag-start": dig_poses(m, plan)["drag-start"]},
+                                 noise_q=0.0, noise_qd=0.0, **options)
+
+
+def _baseline_run(plant, ex, actuator, duration):
+    """The step-free run of the moving experiments ``ex`` (one pose: one run)."""
+    from tuning.experiments import drag_setup, experiment_substeps, simulate_runs, step_contact
+
+    m, soil, _ = plant
+    contact = step_contact(None)
+    setup = drag_setup(m, soil, contact, ex, duration, 1000.0)
+    assert len(setup.runs) == len(ex) + 1
+    runs = simulate_runs(m, soil, contact, second_order_gains(0.10, 0.45, kf=0.9), setup, duration, 1000.0,
+                         experiment_substeps(actuator, 1000.0), actuator)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[-1] if np.ndim(x) and np.shape(x)[0] == len(setup.runs) else x, runs)
+
+
+def test_a_step_during_a_drag_settles_on_the_quasi_static_final_value(plant):
+    """Stepped while the bucket drags through the soil at 0.3 m/s, each
+    response (against the run without the step) ends on the final value that
+    the two runs' quasi-static tracking errors give, although the step changes
+    the cut: the bucket's final value is 10 % short of its step."""
+    m, soil, plan = plant
+    ex = _dragging(plant, joint_steps_deg=(5.0,), edge_steps=(0.2,))
+    r = jax.device_get(simulate_steps(m, soil, second_order_gains(0.10, 0.45, kf=0.9), ex, duration=3.0))
+    assert not np.any(r.diverged)
+    ratio = r.y[:, -1] / r.target
+    assert np.all(np.abs(ratio - 1) < 0.008), ratio
+    assert np.all(np.abs(r.y[:, 0]) < 1e-12)  # both runs start together
+    shift = r.target / ex.size
+    assert shift[2] < 0.92 and np.max(np.abs(shift - 1)) > 0.08, shift
+    # the run without the step drags at 0.3 m/s from the start, the soil reacting
+    base = _baseline_run(plant, ex, "force", 0.05)
+    tip = np.asarray([tip_position(m, q) for q in base.q[::10]])
+    assert np.all(np.abs(np.linalg.norm(np.diff(tip, axis=0), axis=1) / 0.01 - 0.3) < 0.01)
+
+
+def test_on_the_drive_a_drag_starts_in_steady_flow(plant):
+    """On the drive the moving experiments start with the valves passing the
+    drag's flow at the pressures that carry its load: the step-free run
+    follows its drag without a start-up transient."""
+    m, soil, plan = plant
+    ex = _dragging(plant, joint_steps_deg=(1.0,), edge_steps=())
+    base = _baseline_run(plant, ex, "hydraulic", 0.1)
+    assert not base.diverged and np.all(base.relief_time == 0)
+    tip = np.asarray([tip_position(m, q) for q in base.q[::20]])
+    speed = np.linalg.norm(np.diff(tip, axis=0), axis=1) / 0.02
+    assert np.all(np.abs(speed - 0.3) < 0.01), speed
 
 
 def _point(os_t, ts_t, worst_os, worst_ts):
@@ -170,7 +228,7 @@ def test_tune_on_the_realistic_set_says_what_is_out_of_reach_and_draws_the_front
                "--out", str(out)])
     assert rc == 1
     report = json.loads((out / "report.json").read_text())
-    assert not report["met"] and report["experiments"]["set"] == "realistic" and report["experiments"]["count"] == 144
+    assert not report["met"] and report["experiments"]["set"] == "realistic" and report["experiments"]["count"] == 180
     assert report["gains"]["start"].startswith("the sweep's design nearest the robust limits")
     assert "NOT met (joint steps of 1-5 deg, edge steps of 5-20 cm, noisy sensors, one-sample delay)" in report["message"]
     feas = report["feasibility"]

@@ -37,16 +37,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from exdyn_jax.pytree import pytree_dataclass, static_field
-from exdyn_jax.controller import Controller, Gains, nominal_machine
-from exdyn_jax.closed_form import closed_form_gravity, closed_form_mass_matrix
-from exdyn_jax.kinematics import inverse_kinematics, tip_position
+from exdyn_jax.controller import Controller, Gains, controller_model, nominal_machine
+from exdyn_jax.dynamics import friction_torques, inverse_dynamics
+from exdyn_jax.hydraulic_drive import DriveState
+from exdyn_jax.hydraulics import flowing_state, rest_state
+from exdyn_jax.rams import ram_lever_arms
+from exdyn_jax.closed_form import closed_form_coriolis_matrix, closed_form_gravity, closed_form_mass_matrix
+from exdyn_jax.kinematics import inverse_kinematics, tip_jacobian, tip_position
 from exdyn_jax.machine import Machine
 from exdyn_jax.names import GROUP_NAMES, JOINT_NAMES
 from exdyn_jax.reference import DigPlan, Reference
 from exdyn_jax.sim_options import SimOptions
 from exdyn_jax.scenario import Scenario
-from exdyn_jax.simulation import simulate
-from exdyn_jax.soil import AlekseevaSoil, SoilContact, payload_mass
+from exdyn_jax.simulation import desired_load, simulate
+from exdyn_jax.soil import AlekseevaSoil, SoilContact, payload_mass, tip_force
 from exdyn_jax.hydraulics import drive_substeps
 from exdyn_jax.step_response import joint_index
 
@@ -98,6 +102,10 @@ class StepExperiments:
         noise_q, noise_qd: ``(E,)`` standard deviation of the joint-angle (rad)
             and joint-rate (rad/s) sensor noise (``None``: noise-free sensors).
         seed: ``(E,)`` int, the noise's seed per experiment (``None``: 0, ...).
+        drag_speed: ``(E,)`` m/s; where positive the bucket drags through the
+            soil along the dig at this speed when the step is applied (a
+            *moving* experiment, :func:`one_step`), else it starts at rest
+            (``None``: every experiment at rest).
         joint: ``E`` static group indices: 0 boom, 1 arm, 2 bucket (joint
             steps), 3 edge (:data:`GROUP_NAMES`).
         nominal: ``E`` static flags, true for the nominal experiments.
@@ -117,6 +125,7 @@ class StepExperiments:
     noise_q: Any = None
     noise_qd: Any = None
     seed: Any = None
+    drag_speed: Any = None
     joint: tuple = static_field(default=())
     nominal: tuple = static_field(default=())
     labels: tuple = static_field(default=())
@@ -150,6 +159,11 @@ class StepExperiments:
     def engaged(self) -> np.ndarray:
         return np.asarray(self.depth) > 0
 
+    @property
+    def moving(self) -> np.ndarray:
+        """``(E,)`` bool, true for the experiments stepped during a drag."""
+        return self._column("drag_speed", 0.0) > 0
+
     def _column(self, name, default):
         value = getattr(self, name)
         return np.full(len(self), default, float) if value is None else np.asarray(value, float)
@@ -174,6 +188,7 @@ class StepExperiments:
                     "payload_kg": float(np.asarray(self.payload)[i]),
                     "soil_depth_m": float(max(np.asarray(self.depth)[i], 0.0)),
                     "engaged": bool(self.engaged[i]),
+                    "drag_speed_m_s": float(self._column("drag_speed", 0.0)[i]),
                     "encoder_noise_rad": float(noise_q[i]),
                     "delay": bool(self.delay),
                     "nominal": bool(self.nominal[i]),
@@ -313,6 +328,10 @@ class Condition:
         payload_fraction: unmodelled soil in the bucket, a fraction of a full
             bucket (``soil.density * plan.fill_volume``).
         depth: edge depth in soil, m, or ``None`` for free air.
+        drag_speed: m/s; positive: the bucket drags through the soil along the
+            dig at this speed (toward the machine) and the step is applied on
+            top of the drag, with the soil's reaction already acting; 0: the
+            bucket starts at rest.
     """
 
     name: str
@@ -321,6 +340,7 @@ class Condition:
     friction_scale: float
     payload_fraction: float
     depth: float | None
+    drag_speed: float = 0.0
 
 
 #: The realistic set's conditions. The first is the nominal one: the paper's
@@ -328,12 +348,15 @@ class Condition:
 #: empty bucket, free air. The others bracket it: a model heavier and more
 #: viscous than the plant; a light model lifting a full bucket it does not know
 #: of (the bucket leaving the cut); a model without friction with the edge 5 cm
-#: in the soil (the bucket starts at rest there; the soil reacts as it moves).
+#: in the soil (the bucket starts at rest there; the soil reacts as it moves);
+#: the nominal model stepped while the bucket, a quarter full, drags through
+#: the soil 0.1 m deep at 0.3 m/s (the soil's reaction acts from the start).
 REALISTIC_CONDITIONS = (
     Condition("nominal model", 0.10, 0.10, 0.8, 0.0, None),
     Condition("heavy model", 0.15, 0.25, 1.3, 0.0, None),
     Condition("light model, full bucket", -0.05, -0.10, 0.5, 1.0, None),
     Condition("frictionless model, in soil", 0.10, 0.0, 0.0, 0.0, 0.05),
+    Condition("nominal model, quarter bucket", 0.10, 0.10, 0.8, 0.25, 0.10, drag_speed=0.3),
 )
 
 #: Joint steps of the realistic set, deg (signed: both directions of travel).
@@ -397,6 +420,10 @@ def realistic_experiments(
             raise ExperimentError(f"conditions[{c.name!r}]: offsets must exceed -1, friction scale and payload be non-negative")
         if c.depth is not None and not c.depth > 0:
             raise ExperimentError(f"conditions[{c.name!r}]: depth must be positive (m) or None (free air), got {c.depth}")
+        if not (math.isfinite(c.drag_speed) and c.drag_speed >= 0):
+            raise ExperimentError(f"conditions[{c.name!r}]: drag_speed must be a non-negative speed in m/s, got {c.drag_speed}")
+        if c.drag_speed > 0 and c.depth is None:
+            raise ExperimentError(f"conditions[{c.name!r}]: a drag (drag_speed > 0) needs the edge in soil (a depth)")
     if not (noise_q >= 0 and noise_qd >= 0):
         raise ExperimentError(f"noise_q, noise_qd: must be non-negative, got {noise_q}, {noise_qd}")
     poses = dig_poses(machine, plan) if poses is None else poses
@@ -404,16 +431,19 @@ def realistic_experiments(
         raise ExperimentError("poses: at least one operating pose is needed")
     bucket = full_bucket(soil, plan)
     lo, hi = np.asarray(machine.joints.lower, float), np.asarray(machine.joints.upper, float)
-    cols: dict[str, list] = {k: [] for k in ("q", "step", "edge", "m", "i", "f", "p", "d", "j", "nom", "label")}
+    cols: dict[str, list] = {k: [] for k in ("q", "step", "edge", "m", "i", "f", "p", "d", "v", "j", "nom", "label")}
 
     def add(group, pname, q, step, edge, c, nominal, what):
         for qq, which in ((q, "pose"), (q + step, "stepped reference")):
             if np.any(qq < lo) or np.any(qq > hi) or not np.all(np.isfinite(qq)):
                 raise ExperimentError(f"{what} at {pname}: the {which} {np.round(qq, 4).tolist()} leaves the joint limits or the reach")
         env = "free air" if c.depth is None else f"soil {c.depth:g} m"
+        if c.drag_speed > 0:
+            env += f", dragging at {c.drag_speed:g} m/s"
         cols["q"].append(q)
         cols["step"].append(step)
         cols["edge"].append(edge)
+        cols["v"].append(float(c.drag_speed))
         cols["m"].append(c.mass_offset)
         cols["i"].append(c.inertia_offset)
         cols["f"].append(c.friction_scale)
@@ -452,6 +482,7 @@ def realistic_experiments(
         noise_q=np.full(e, float(noise_q)),
         noise_qd=np.full(e, float(noise_qd)),
         seed=np.arange(e, dtype=np.uint32),
+        drag_speed=np.asarray(cols["v"]),
         joint=tuple(cols["j"]),
         nominal=tuple(bool(v) for v in cols["nom"]),
         labels=tuple(cols["label"]),
@@ -599,6 +630,9 @@ class StepResponses(NamedTuple):
         pump_limit_time: ``(E,)`` s, time the pump delivered its whole flow
             (hydraulic drive with flow sharing; ``None`` otherwise).
         min_pressure: ``(E, 3)`` lowest chamber pressure per ram, Pa (drive only).
+        error_end: ``(E, 3)`` rad, the quasi-static tracking error at the end
+            (:func:`quasi_static_error`; ``None`` for a set without moving
+            experiments).
     """
 
     t: Any
@@ -613,6 +647,197 @@ class StepResponses(NamedTuple):
     spool_saturation_time: Any = None
     pump_limit_time: Any = None
     min_pressure: Any = None
+    error_end: Any = None
+
+
+class DragBaseline(NamedTuple):
+    """The run of a moving experiment without its step (the response of a step
+    during a drag is measured against it).
+
+    Attributes:
+        q: ``(N, 3)`` its joint angles, rad.
+        error_end: ``(3,)`` its quasi-static tracking error at the end, rad.
+    """
+
+    q: Any
+    error_end: Any
+
+
+def drag_reference(machine: Machine, q_operating, step, drag_speed, t) -> Reference:
+    """The reference of a step during a drag, sampled at ``t`` ``(N,)`` s.
+
+    The edge of the pose ``q_operating`` ``(3,)`` rad moves along the dig (toward
+    the machine, ``-x``) at ``drag_speed`` m/s at the pose's height and bucket
+    angle; the joints follow by inverse kinematics, with exact rates and
+    accelerations by forward-mode differentiation, and the step ``(3,)`` rad is
+    added from ``t = 0``. With ``drag_speed = 0`` this is the held reference
+    ``q_operating + step`` exactly (rates and accelerations zero).
+    """
+    tip0 = tip_position(machine, q_operating)
+    phi0 = jnp.sum(q_operating)
+    ik0 = inverse_kinematics(machine, tip0[0], tip0[1], phi0, check=False)
+
+    def q_of(tt):  # the path, exactly the pose at t = 0
+        return inverse_kinematics(machine, tip0[0] - drag_speed * tt, tip0[1], phi0, check=False) - ik0 + q_operating + step
+
+    def rate(tt):
+        return jax.jvp(q_of, (tt,), (jnp.ones_like(tt),))
+
+    def sample(tt):
+        (q, qd), (_, qdd) = jax.jvp(rate, (tt,), (jnp.ones_like(tt),))
+        return q, qd, qdd
+
+    q, qd, qdd = jax.vmap(sample)(t)
+    tip = jax.vmap(lambda qq: tip_position(machine, qq))(q)
+    tip_rate = jax.vmap(lambda qq, vv: tip_jacobian(machine, qq) @ vv)(q, qd)
+    cart = jnp.concatenate([tip, jnp.sum(q, axis=-1, keepdims=True)], axis=-1)
+    cart_rate = jnp.concatenate([tip_rate, jnp.sum(qd, axis=-1, keepdims=True)], axis=-1)
+    return Reference(t=t, cartesian=cart, cartesian_rate=cart_rate, q=q, qd=qd, qdd=qdd)
+
+
+def quasi_static_error(machine: Machine, soil, contact: SoilContact, gains: Gains, nominal: Machine, q_d, qd_d, qdd_d, load_d, cut,
+                       delay_s=0.0, iterations: int = 2):
+    """The tracking error ``e = q_d - q`` ``(3,)`` rad at which the closed loop
+    follows a slowly varying reference: the plant at ``q = q_d - e`` moving with
+    the reference's rate ``qd_d`` and acceleration ``qdd_d`` (rad/s, rad/s^2)
+    needs exactly the torque that the controller (model ``nominal``, the
+    desired load ``load_d`` ``(3,)`` N m) commands there, the soil (cut length
+    ``cut`` m, its payload's weight at G4) acting on both.
+
+    What a moving experiment's response settles to: the difference of this
+    error between the run with the step and the run without it. ``delay_s``
+    is the measurement's delay (the controller sees ``q - qd_d delay_s``).
+    The rams' force limits are not applied, nor the payload's inertia (its
+    torque ``m r^2 qdd_d`` is tens of N m on a drag, the same in both runs).
+    The dynamics are the closed forms of :mod:`exdyn_jax.closed_form` (cheap to
+    compile, equal to the recursion to rounding). Fixed-point steps from zero
+    with the loop's stiffness ``D_hat(q_d) Kp`` (acceleration space) or ``Kp``
+    (torque space) as the Jacobian: the other terms' dependence on ``e`` is of
+    the order of gravity's stiffness, a hundredth of the loop's, so each step
+    gains about two digits.
+    """
+    kp, kd, kf = jnp.asarray(gains.kp), jnp.asarray(gains.kd), jnp.asarray(gains.kf)
+    accel = gains.space == "acceleration"
+    stiffness = closed_form_mass_matrix(nominal, q_d) * kp[None, :] if accel else jnp.diag(kp)
+    held = payload_mass(soil, contact, cut)
+
+    def inverse(m, q, qd, qdd, load=0.0):  # D qdd + C qd + G + B (- J^T f as the load)
+        return (closed_form_mass_matrix(m, q) @ qdd + closed_form_coriolis_matrix(m, q, qd) @ qd + closed_form_gravity(m, q, load)
+                + friction_torques(m, qd))
+
+    def residual(e):
+        q = q_d - e
+        jac = tip_jacobian(machine, q)
+        f = tip_force(soil, contact, tip_position(machine, q), jac @ qd_d, cut)
+        load = -(jac.T @ f)
+        need = inverse(machine, q, qd_d, qdd_d, held) + load
+        q_m, qd_m = q - qd_d * delay_s, qd_d - qdd_d * delay_s
+        e_m, ed_m = q_d - q_m, qd_d - qd_m
+        force = load_d + kf * (load - load_d)
+        if accel:
+            v = qdd_d + kd * ed_m + kp * e_m
+            command = (closed_form_mass_matrix(nominal, q_m) @ v + closed_form_coriolis_matrix(nominal, q_m, qd_m) @ qd_m
+                       + closed_form_gravity(nominal, q_m) + friction_torques(nominal, qd_m) + force)
+        else:
+            command = inverse(nominal, q_d, qd_d, qdd_d) + force + kp * e_m + kd * ed_m
+        return command - need
+
+    e = jnp.zeros_like(q_d)
+    for _ in range(iterations):
+        e = e - _solve3(stiffness, residual(e))
+    return e
+
+
+def drag_ground(machine: Machine, ex: StepExperiments):
+    """The ground line of a moving experiment (one row ``ex``), m: ``ex.depth``
+    above the edge of its pose, along which it drags."""
+    return tip_position(machine, ex.q_operating)[1] + ex.depth
+
+
+class DragInputs(NamedTuple):
+    """What a moving experiment needs besides the gains (:func:`drag_inputs`;
+    without a leading axis inside :func:`one_step`).
+
+    Attributes:
+        ref: its :class:`~exdyn_jax.reference.Reference` ``(N, ...)``, the step included.
+        free: the same drag without the step at the start and the end
+            (:class:`~exdyn_jax.reference.Reference` of 2 samples).
+        load_d_end: the desired load at the end with the step, ``(3,)`` N m.
+        load_free: the desired load without it at the start, ``(3,)`` N m.
+    """
+
+    ref: Any
+    free: Any
+    load_d_end: Any
+    load_free: Any
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _drag_inputs(machine, soil, contact, experiments: StepExperiments, n: int, rate):
+    dtype = jnp.result_type(experiments.q_operating)
+    t = jnp.arange(n, dtype=dtype) / rate
+
+    def one(ex):
+        speed = ex.drag_speed
+        con = dataclasses.replace(contact, ground_height=drag_ground(machine, ex))
+        nominal = nominal_machine(machine, ex.mass_offset, _or(ex.inertia_offset, 0.0, dtype), _or(ex.friction_scale, 1.0, dtype))
+        ref = drag_reference(machine, ex.q_operating, ex.step, speed, t)
+        ends = jnp.asarray([0, n - 1])
+        free = drag_reference(machine, ex.q_operating, jnp.zeros_like(ex.step), speed, t[ends])
+        _, load_d = desired_load(soil, con, nominal, ref)
+        # the desired cut starts at zero: the load at the start is the cutting term's alone
+        _, load_free = desired_load(soil, con, nominal, free)
+        return DragInputs(ref, free, load_d[-1], load_free[0])
+
+    return jax.vmap(one)(experiments)
+
+
+def drag_inputs(machine: Machine, soil, contact: SoilContact, experiments: StepExperiments, duration: float, rate: float) -> DragInputs | None:
+    """The references and desired loads of ``experiments`` for ``duration`` s at
+    ``rate`` Hz (:class:`DragInputs` with a leading axis ``E``), or ``None``
+    for a set without moving experiments. They do not depend on the gains, so
+    the tuner makes them once (and they stay out of its program)."""
+    if experiments.drag_speed is None:
+        return None
+    return _drag_inputs(machine, soil, contact, experiments, int(round(duration * rate)) + 1, float(rate))
+
+
+def drag_baselines(experiments: StepExperiments):
+    """The step-free runs that the moving experiments of ``experiments`` are
+    measured against: one per distinct pose and condition, noise-free.
+
+    Returns:
+        ``(baselines, index)``: a :class:`StepExperiments` of the baselines (or
+        ``None`` when no experiment is moving) and ``(E,)`` int, each
+        experiment's baseline (0 for the experiments at rest: unused).
+    """
+    e = len(experiments)
+    index = np.zeros(e, int)
+    if experiments.drag_speed is None or not np.any(experiments.moving):
+        return None, index
+    cols = ("q_operating", "mass_offset", "payload", "depth", "inertia_offset", "friction_scale", "drag_speed")
+    keys, rows = {}, []
+    for i in np.flatnonzero(experiments.moving):
+        key = tuple(np.round(np.atleast_1d(np.asarray(getattr(experiments, c), float)[i]), 12).tolist() if getattr(experiments, c) is not None
+                    else None for c in cols)
+        key = str(key)
+        if key not in keys:
+            keys[key] = len(rows)
+            rows.append(i)
+        index[i] = keys[key]
+    rows = np.asarray(rows)
+    take = lambda x: None if x is None else np.asarray(x)[rows]  # noqa: E731
+    b = len(rows)
+    baselines = StepExperiments(
+        q_operating=take(experiments.q_operating), step=np.zeros((b, 3)), mass_offset=take(experiments.mass_offset),
+        payload=take(experiments.payload), depth=take(experiments.depth), inertia_offset=take(experiments.inertia_offset),
+        friction_scale=take(experiments.friction_scale),
+        edge_step=None if experiments.edge_step is None else np.zeros((b, 2)),
+        noise_q=None if experiments.noise_q is None else np.zeros(b), noise_qd=None if experiments.noise_qd is None else np.zeros(b),
+        seed=None if experiments.seed is None else take(experiments.seed), drag_speed=take(experiments.drag_speed),
+        joint=tuple(0 for _ in rows), nominal=tuple(False for _ in rows),
+        labels=tuple(f"baseline of {experiments.labels[i]}" for i in rows), delay=experiments.delay)
+    return baselines, index
 
 
 def _or(value, default, dtype):
@@ -620,13 +845,24 @@ def _or(value, default, dtype):
 
 
 def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *, rate, n, substeps,
-             actuator: str = "force", inner=None) -> StepResponses:
+             actuator: str = "force", inner=None, drag: DragInputs | None = None,
+             baseline: DragBaseline | None = None) -> StepResponses:
     """One experiment (``ex``: a single row of a :class:`StepExperiments`, its
     leaves without the leading axis; ``joint_onehot`` ``(3,)``, zeros for an
     edge step) for ``n`` samples at ``rate`` Hz on ``actuator`` (``inner``: the
     drive's :class:`~exdyn_jax.inner_loop.InnerLoop`, ``None`` for its default).
     Returns its :class:`StepResponses` without the leading axis and with
-    ``t = None``."""
+    ``t = None``.
+
+    A moving experiment (``ex.drag_speed > 0``; ``drag``, its row of
+    :func:`drag_inputs`, is then needed) starts on its drag
+    (:func:`drag_reference`) at the quasi-static tracking error of the
+    step-free reference (:func:`quasi_static_error`), moving, with the cut
+    length of its payload and, on the drive, the valves in steady flow
+    (:func:`exdyn_jax.hydraulics.flowing_state`); its response is measured
+    against ``baseline`` (the same run without the step, :func:`drag_baselines`)
+    and its final value is the difference of the two runs' quasi-static
+    errors at the end."""
     dtype = jnp.result_type(ex.q_operating)
     q_op, payload, depth = ex.q_operating, ex.payload, ex.depth
     q_d = q_op + ex.step
@@ -644,21 +880,42 @@ def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *
     z_edge = jax.lax.stop_gradient(tip_position(machine, q_start)[1])
     ground = jnp.where(depth > 0, z_edge + depth, z_edge - FREE_AIR_CLEARANCE)
     con = dataclasses.replace(contact, ground_height=ground)
-    tip = tip_position(machine, q_d)
-    cart = jnp.stack([tip[0], tip[1], jnp.sum(q_d)])
     t = jnp.arange(n, dtype=dtype) / rate
-    zeros = jnp.zeros((n, 3), dtype)
-    ref = Reference(t=t, cartesian=jnp.broadcast_to(cart, (n, 3)), cartesian_rate=zeros, q=jnp.broadcast_to(q_d, (n, 3)), qd=zeros, qdd=zeros)
     noisy = ex.noise_q is not None
     ctrl = Controller(gains=gains, mass_offset=ex.mass_offset, inertia_offset=inertia, friction_scale=friction,
                       noise_q=jnp.broadcast_to(_or(ex.noise_q, 0.0, dtype), (3,)),
                       noise_qd=jnp.broadcast_to(_or(ex.noise_qd, 0.0, dtype), (3,)), inner=inner, delay=ex.delay)
     key = jax.random.PRNGKey(_or(ex.seed, 0, jnp.uint32)) if noisy else None
     hydraulic = actuator == "hydraulic"
+    q0, qd0, drive0 = q_start, jnp.zeros(3, dtype), None
+    moving = drag is not None
+    if not moving:  # at rest: the held reference
+        tip = tip_position(machine, q_d)
+        cart = jnp.stack([tip[0], tip[1], jnp.sum(q_d)])
+        zeros = jnp.zeros((n, 3), dtype)
+        ref = Reference(t=t, cartesian=jnp.broadcast_to(cart, (n, 3)), cartesian_rate=zeros, q=jnp.broadcast_to(q_d, (n, 3)),
+                        qd=zeros, qdd=zeros)
+    else:
+        is_moving = ex.drag_speed > 0
+        ref, free = drag.ref, drag.free  # the held reference where at rest
+        con = dataclasses.replace(con, ground_height=jnp.where(is_moving, drag_ground(machine, ex), con.ground_height))
+        nominal = controller_model(machine, ctrl)
+        delay_s = 1.0 / rate if ex.delay else 0.0
+        # start moving, at the step-free drag's quasi-static error
+        e0 = quasi_static_error(machine, soil, con, gains, nominal, free.q[0], free.qd[0], free.qdd[0], drag.load_free, cut0, delay_s,
+                                iterations=1)
+        q0 = jnp.where(is_moving, free.q[0] - e0, q_start)
+        qd0 = jnp.where(is_moving, free.qd[0], qd0)
+        if hydraulic:  # the valves in the steady flow of the drag
+            f_tip = tip_force(soil, con, tip_position(machine, q0), tip_jacobian(machine, q0) @ qd0, cut0)
+            need = inverse_dynamics(machine, q0, qd0, free.qdd[0], f_tip=f_tip, payload_mass=held) / ram_lever_arms(machine, q0)
+            flowing = flowing_state(machine, q0, qd0, need)
+            rest = rest_state(machine, q_start, held).drive
+            drive0 = DriveState(*(jnp.where(is_moving, a, b) for a, b in zip(flowing, rest)))
     # vmapped over the experiments; the drive's stages scanned (as its batches)
     options = SimOptions.vmapped(substeps=substeps, **({"stages": "scan"} if hydraulic else {}))
     res = simulate(
-        machine, soil, con, ctrl, ref, q0=q_start, qd0=jnp.zeros(3, dtype), cut0=cut0, key=key,
+        machine, soil, con, ctrl, ref, q0=q0, qd0=qd0, cut0=cut0, drive0=drive0, key=key,
         actuator=actuator, options=options,
     )
     y = res.q @ joint_onehot - q_start @ joint_onehot
@@ -670,13 +927,46 @@ def one_step(machine, soil, contact, gains, ex: StepExperiments, joint_onehot, *
         tip0 = tip_position(machine, q_start)
         y = jnp.where(is_edge, (res.tip - tip0) @ unit, y)
         target = jnp.where(is_edge, (tip_position(machine, q_end) - tip0) @ unit, target)
+    e_end = None
+    if moving:
+        e_end = quasi_static_error(machine, soil, con, gains, nominal, ref.q[-1], ref.qd[-1], ref.qdd[-1], drag.load_d_end,
+                                   res.cut[-1], delay_s)
+    if moving and baseline is not None:
+        y, target = against_baseline(machine, ex, joint_onehot, drag, res.q, e_end, baseline, y, target)
     sm = res.summary
     d = sm.drive if hydraulic else None
     return StepResponses(None, y, target, res.q, res.ram_force_cmd, sm.peak_force_ratio, sm.saturation_time, sm.diverged,
                          relief_time=None if d is None else d.relief_time,
                          spool_saturation_time=None if d is None else d.spool_saturation_time,
                          pump_limit_time=None if d is None else d.pump_limit_time,
-                         min_pressure=None if d is None else d.min_pressure)
+                         min_pressure=None if d is None else d.min_pressure,
+                         error_end=e_end)
+
+
+def against_baseline(machine: Machine, ex: StepExperiments, joint_onehot, drag: DragInputs, q, error_end, baseline: DragBaseline, y,
+                     target):
+    """A moving experiment's response and final value (one row ``ex``; ``y``
+    ``(N,)`` and ``target`` are returned unchanged where it is at rest).
+
+    The response is the measured quantity of the run (joint angles ``q``
+    ``(N, 3)``) minus that of its step-free run ``baseline``: the stepped
+    joint's angle, or the edge's displacement along the edge step. The final
+    value is the same difference between the two runs' quasi-static poses at
+    the end, ``q_d - e`` (``error_end`` and the baseline's).
+    """
+    is_moving = ex.drag_speed > 0
+    end_step = drag.ref.q[-1] - error_end
+    end_free = drag.free.q[-1] - baseline.error_end
+    y_move = (q - baseline.q) @ joint_onehot
+    target_move = (end_step - end_free) @ joint_onehot
+    if ex.edge_step is not None:
+        length = jnp.linalg.norm(ex.edge_step)
+        is_edge = length > 0
+        unit = ex.edge_step / jnp.where(is_edge, length, 1.0)
+        tips = jax.vmap(lambda a, b: tip_position(machine, a) - tip_position(machine, b))(q, baseline.q)
+        y_move = jnp.where(is_edge, tips @ unit, y_move)
+        target_move = jnp.where(is_edge, (tip_position(machine, end_step) - tip_position(machine, end_free)) @ unit, target_move)
+    return jnp.where(is_moving, y_move, y), jnp.where(is_moving, target_move, target)
 
 
 def group_onehot(experiments: StepExperiments, dtype):
@@ -686,16 +976,81 @@ def group_onehot(experiments: StepExperiments, dtype):
 
 @functools.partial(jax.jit, static_argnames=("duration", "rate", "substeps", "actuator"))
 def _simulate_steps(machine, soil, contact, gains, experiments: StepExperiments, duration: float, rate: float, substeps: int,
-                    actuator: str = "force", inner=None):
+                    actuator: str = "force", inner=None, drag=None):
     """The step responses of every experiment of ``experiments`` with ``gains``,
     ``duration`` s at ``rate`` Hz (``substeps`` RK4 steps per period): the
-    primal simulation that the derivative-free tuner runs."""
+    primal simulation that the derivative-free tuner runs. ``drag`` (leading
+    axis ``E``): the moving experiments' inputs; their responses are still
+    the raw ones here (:func:`with_baselines` measures them)."""
     n = int(round(duration * rate)) + 1
     onehot = group_onehot(experiments, jnp.result_type(experiments.q_operating))
     run = functools.partial(one_step, machine, soil, contact, gains, rate=rate, n=n, substeps=substeps, actuator=actuator,
                             inner=inner)
-    out = jax.vmap(run)(experiments, onehot)
+    out = jax.vmap(lambda ex, oh, d: run(ex, oh, drag=d))(experiments, onehot, drag)
     return out._replace(t=jnp.arange(n, dtype=out.y.dtype) / rate)
+
+
+class DragSetup(NamedTuple):
+    """What the moving experiments of a set need for one horizon
+    (:func:`drag_setup`).
+
+    Attributes:
+        runs: the set with its step-free runs (:func:`drag_baselines`)
+            appended: what is simulated.
+        drag: the :class:`DragInputs` of ``runs``.
+        index: ``(E,)`` the row of ``runs`` each experiment is measured
+            against (its own where it is at rest: unused).
+    """
+
+    runs: Any
+    drag: Any
+    index: Any
+
+
+def drag_setup(machine: Machine, soil, contact: SoilContact, experiments: StepExperiments, duration: float, rate: float) -> DragSetup | None:
+    """The :class:`DragSetup` of ``experiments`` (``contact`` as the
+    experiments use it, :func:`step_contact`), or ``None`` when none of
+    them moves."""
+    if experiments.drag_speed is None or not np.any(experiments.moving):
+        return None
+    baselines, index = drag_baselines(experiments)
+    e = len(experiments)
+    numeric = {f.name: np.concatenate([np.asarray(getattr(experiments, f.name)), np.asarray(getattr(baselines, f.name))])
+               for f in dataclasses.fields(StepExperiments)
+               if not f.metadata.get("static") and getattr(experiments, f.name) is not None}
+    runs = dataclasses.replace(experiments, **numeric, joint=experiments.joint + baselines.joint,
+                               nominal=experiments.nominal + baselines.nominal, labels=experiments.labels + baselines.labels)
+    index = np.where(experiments.moving, e + index, np.arange(e))
+    return DragSetup(runs, drag_inputs(machine, soil, contact, runs, duration, rate), jnp.asarray(index))
+
+
+def simulate_runs(machine, soil, contact, gains, setup: DragSetup, duration: float, rate: float, substeps: int, actuator: str = "force",
+                  inner=None) -> StepResponses:
+    """The raw responses of ``setup.runs`` with ``gains`` (the program that
+    :func:`simulate_steps` runs for this set, so the two share its compilation);
+    ``contact`` as the experiments use it (:func:`step_contact`)."""
+    return _simulate_steps(machine, soil, contact, gains, setup.runs, float(duration), float(rate), int(substeps), actuator, inner,
+                           setup.drag)
+
+
+def baseline_of(setup: DragSetup, runs: StepResponses) -> DragBaseline:
+    """Each experiment's :class:`DragBaseline` ``(E, ...)`` from the responses
+    of ``setup.runs``."""
+    return DragBaseline(q=runs.q[setup.index], error_end=runs.error_end[setup.index])
+
+
+@jax.jit
+def with_baselines(machine, experiments: StepExperiments, setup: DragSetup, runs: StepResponses) -> StepResponses:
+    """The responses of ``experiments`` from those of ``setup.runs``: the
+    first ``E`` rows, with the moving experiments measured against their
+    step-free runs (:func:`against_baseline`)."""
+    e = len(experiments)
+    own = jax.tree_util.tree_map(lambda x: x if x.ndim == 0 or x.shape[0] != len(setup.runs) else x[:e], runs._replace(t=None))
+    onehot = group_onehot(experiments, own.y.dtype)
+    drag = jax.tree_util.tree_map(lambda x: x[:e], setup.drag)
+    y, target = jax.vmap(functools.partial(against_baseline, machine))(experiments, onehot, drag, own.q, own.error_end,
+                                                                       baseline_of(setup, runs), own.y, own.target)
+    return own._replace(t=runs.t, y=y, target=target)
 
 
 def step_contact(contact: SoilContact | None = None) -> SoilContact:
@@ -733,8 +1088,12 @@ def simulate_steps(
     if len(experiments) == 0:
         raise ExperimentError("experiments: the set is empty")
     substeps = experiment_substeps(actuator, rate) if substeps is None else int(substeps)
-    return _simulate_steps(machine, soil, step_contact(contact), gains, experiments, float(duration), float(rate), substeps,
-                           actuator, inner)
+    contact, duration, rate = step_contact(contact), float(duration), float(rate)
+    setup = drag_setup(machine, soil, contact, experiments, duration, rate)
+    if setup is None:
+        return _simulate_steps(machine, soil, contact, gains, experiments, duration, rate, substeps, actuator, inner)
+    runs = _simulate_steps(machine, soil, contact, gains, setup.runs, duration, rate, substeps, actuator, inner, setup.drag)
+    return with_baselines(machine, experiments, setup, runs)
 
 
 def experiment_substeps(actuator: str, rate: float) -> int:
@@ -768,6 +1127,19 @@ def scenario_experiments(scenario: Scenario, *, robust: bool = True, **options) 
 __all__ = [
     "ACTUATORS",
     "Condition",
+    "DragBaseline",
+    "DragInputs",
+    "DragSetup",
+    "drag_ground",
+    "drag_inputs",
+    "drag_setup",
+    "drag_baselines",
+    "against_baseline",
+    "baseline_of",
+    "with_baselines",
+    "simulate_runs",
+    "drag_reference",
+    "quasi_static_error",
     "DEFAULT_STEP_SIZES",
     "EXPERIMENT_SETS",
     "REALISTIC_CONDITIONS",

@@ -60,6 +60,9 @@ from tuning.experiments import (
     experiment_substeps,
     group_onehot,
     set_summary,
+    baseline_of,
+    drag_setup,
+    simulate_runs,
     one_step,
     simulate_steps,
     step_contact,
@@ -245,7 +248,7 @@ _propose = jax.jit(propose, static_argnames=("solve",))
 
 
 def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, rate, n, substeps, actuator, inner_like,
-                        theta_own, ex, onehot):
+                        theta_own, ex, onehot, drag=None, baseline=None):
     """Smooth metrics ``(3,)`` of one experiment as a function of its joint's
     log-gains ``theta_own`` (``(R,)``: Kp, Kd, Kf and, on the drive, the
     force-loop bandwidth): overshoot %, settling time s, and the mean squared
@@ -253,7 +256,8 @@ def _experiment_metrics(machine, soil, contact, theta, space, band, late_after, 
     mix = theta * (1.0 - onehot)[None, :] + theta_own[:, None] * onehot[None, :]
     gains = gains_from_log(mix, space)
     inner = inner_from_log(machine, mix, inner_like) if mix.shape[0] > 3 else inner_like
-    out = one_step(machine, soil, contact, gains, ex, onehot, rate=rate, n=n, substeps=substeps, actuator=actuator, inner=inner)
+    out = one_step(machine, soil, contact, gains, ex, onehot, rate=rate, n=n, substeps=substeps, actuator=actuator, inner=inner,
+                   drag=drag, baseline=baseline)
     y, target = out.y, out.target
     t = jnp.arange(n, dtype=y.dtype) / rate
     r = y / target
@@ -277,21 +281,25 @@ def _limit_times(out: StepResponses) -> Any:
 
 @functools.partial(jax.jit, static_argnames=("space", "duration", "rate", "substeps", "actuator"))
 def metrics_and_jacobians(machine, soil, contact, theta, experiments: StepExperiments, space: str, band, late_after, duration: float,
-                          rate: float, substeps: int = 1, actuator: str = "force", inner_like=None):
+                          rate: float, substeps: int = 1, actuator: str = "force", inner_like=None, drag=None, baseline=None):
     """The step-response metrics of every experiment at the design ``theta``
     ``(R, 3)``, with their Jacobians in the stepped joint's column of ``theta``
     (forward mode): what the tuner's Gauss-Newton steps are built from. Edge
-    steps (no stepped joint) get zero Jacobians."""
+    steps (no stepped joint) get zero Jacobians. Moving experiments take
+    their inputs ``drag`` (:func:`~tuning.experiments.drag_inputs`) and are
+    measured against their step-free runs ``baseline``
+    (:func:`~tuning.experiments.baseline_of` at ``theta``), which the
+    Jacobians hold constant."""
     n = int(round(duration * rate)) + 1
     onehot = group_onehot(experiments, theta.dtype)
     f = functools.partial(_experiment_metrics, machine, soil, contact, theta, space, band, late_after, rate, n, substeps, actuator,
                           inner_like)
 
-    def one(ex, oh):
+    def one(ex, oh, d, b):
         own = theta @ oh  # (R,) this joint's log-gains
-        return jax.jacfwd(lambda th: f(th, ex, oh), has_aux=True)(own)
+        return jax.jacfwd(lambda th: f(th, ex, oh, d, b), has_aux=True)(own)
 
-    jac, aux = jax.vmap(one)(experiments, onehot)
+    jac, aux = jax.vmap(one)(experiments, onehot, drag, baseline)
     return jac, aux
 
 
@@ -568,6 +576,7 @@ def tune(
     t = np.arange(n) / options.rate
     joint = np.asarray(experiments.joint, int)
     is_nominal = np.asarray(experiments.nominal, bool)
+    drag = drag_setup(machine, soil, contact, experiments, options.duration, options.rate)
 
     @jax.jit
     def residuals_and_jacobian(metrics, jac, th):
@@ -581,8 +590,14 @@ def tune(
 
     def evaluate(th) -> _Evaluation:
         nonlocal compile_time
+        own_drag = baseline = None
+        if drag is not None:  # the step-free runs at this design (the primal program of the set, which verify runs too)
+            runs = simulate_runs(machine, soil, contact, gains_from_log(th, space), drag, options.duration, options.rate, substeps,
+                                 options.actuator, inner_from_log(machine, th, inner) if th.shape[0] > 3 else inner)
+            baseline = baseline_of(drag, runs)
+            own_drag = jax.tree_util.tree_map(lambda x: x[:len(experiments)], drag.drag)
         jac, aux = metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration,
-                                         options.rate, substeps, options.actuator, inner)
+                                         options.rate, substeps, options.actuator, inner, own_drag, baseline)
         metrics, y, target, ratio, diverged, limits = aux
         y, target = np.asarray(y), np.asarray(target)
         exact = exact_metrics(t, y, target, band=spec.band)
