@@ -312,3 +312,110 @@ def test_the_last_log_is_held_out_and_its_pressures_predicted(drive_dig, tmp_pat
             assert held["fitted"][ram][chamber] < 0.25 * held["prior"][ram][chamber], (ram, chamber)
             assert held["fitted"][ram][chamber] < 2 * fitted["fitted"][ram][chamber], (ram, chamber)
     assert "held-out logs" in stdout
+
+
+# ----------------------------------------------------------------------------- the simulation-error fit
+
+# what the simulation-error fit must reach besides |error| < 4 standard errors (measured
+# on the 2 s dig: 0.004 % on beta, at most 0.01 % on a rated flow, 0.7 % on a leakage
+# and 0.02 % on a time constant, every error within 2.3 standard errors)
+SIMULATION_BOUND = {"bulk_modulus": 1e-3, "valve_rated_flow": 1e-3, "leakage": 0.05, "spool_time_constant": 5e-3}
+
+
+@pytest.fixture(scope="module")
+def drive_simulation_fit(drive_dig):
+    folder, record, prior = drive_dig
+    out = folder / "id-sim"
+    code, stdout, stderr = run_main(["identify", record, "--machine", prior, "--soil", record.parent / "true_soil.toml",
+                                     "--fit", "hydraulic", "--drive-method", "simulation", "--no-figures", "--no-progress",
+                                     "--out", out])
+    assert code == 0, stderr
+    return out, json.loads((out / "report.json").read_text()), stdout
+
+
+def test_simulation_error_refines_the_drive(drive_simulation_fit):
+    """``--drive-method simulation`` from the equation-error fit: every constant
+    within 4 of its standard errors of the truth, those errors smaller than the
+    equation error's, and the fit's residuals at the sensors' noise."""
+    out, report, stdout = drive_simulation_fit
+    hyd = report["hydraulic"]
+    assert hyd["drive_method"] == "simulation" and hyd["method"] == "simulation"
+    assert report["options"]["drive_method"] == "simulation" and report["options"]["drive_window_s"] == 0.1
+    params = {p["name"]: p for p in hyd["parameters"]}
+    start = {p["name"]: p for p in hyd["equation_error"]["parameters"]}
+    assert list(params) == list(DRIVE_PARAMETERS) == list(start)
+    for name, p in params.items():
+        assert p["fitted"] and p["std_error"] is not None and p["std_error"] > 0, name
+        assert abs(p["error"]) < 4 * p["std_error"], (name, p["error"] / p["std_error"])
+        assert p["start"] == pytest.approx(start[name]["estimate"], rel=1e-12), name
+        # pressures compared where they are, not inside the valve functions: far more precise
+        assert p["std_error"] < 0.5 * start[name]["std_error"], name
+        group = name.split("[")[0]
+        if group in SIMULATION_BOUND:
+            assert abs(p["error"]) < SIMULATION_BOUND[group] * abs(p["true"]), (name, p["error"] / p["true"])
+    assert abs(params["command_delay"]["estimate"]) < 1e-4
+    # the rows' noise model holds: residual variance about 1, the RMS at the sensors' noise
+    assert 0.8 < hyd["residual_variance"] < 1.25
+    for ram in ("boom", "arm", "bucket"):
+        assert hyd["fit_rms"]["angle_rad"][ram] < 1.2e-4
+        for chamber in ("head", "rod"):
+            assert hyd["fit_rms"]["pressure_pa"][ram][chamber] < 150e3
+    assert hyd["converged"]
+    h = load_machine(out / "fitted_machine.toml").hydraulics
+    assert float(h.bulk_modulus) == pytest.approx(params["bulk_modulus"]["estimate"], rel=1e-12)
+    assert "simulation error of the pressures and angles" in stdout
+
+
+def test_simulation_error_of_the_true_drive_is_the_integrators(drive_dig):
+    """The noise-free run log, each window started from its exact state with the
+    true drive: the rollouts reproduce the logged pressures and angles to the
+    integrator's accuracy (the simulator's own 16 steps per ms: to rounding;
+    the fit's default 4: within 2 kPa and 1e-6 rad), and the prior drive does not."""
+    from exdyn_jax.config_io import load_soil
+    from exdyn_jax.records import read_record
+    from identification.data import load_logs
+    from identification.drive import drive_data
+    from identification.drive_simulation import PRESSURE_UNIT, drive_shooting_problem, simulate_drive_windows
+    from identification.identify import log_soil
+
+    folder, record, prior = drive_dig
+    run_log = record.parent / "dig.csv"
+    machine = load_machine(prior)
+    cfg = load_soil(record.parent / "true_soil.toml")
+    logs = load_logs([run_log], machine=machine, contact=cfg.make_contact(0.0))
+    data = [drive_data(read_record(run_log), logs[0], machine)]
+    truth = drive_parameter_values(load_machine(record.parent / "true_machine.toml"))
+    rows = list(csv.reader(run_log.open()))
+    col = {n: i for i, n in enumerate(rows[0])}
+    table = np.array(rows[1:], float)
+    pick = lambda *names: table[:, [col[n] for n in names]]
+    rams = ("boom", "arm", "bucket")
+    exact = np.concatenate([pick("theta2", "theta3", "theta4"), pick("theta2_dot", "theta3_dot", "theta4_dot"),
+                            pick(*(f"p_head_{r}" for r in rams)) / PRESSURE_UNIT, pick(*(f"p_rod_{r}" for r in rams)) / PRESSURE_UNIT,
+                            pick(*(f"u_{r}" for r in rams)), pick("cut_length")], axis=1)
+    soil = log_soil(logs[0], cfg.soil)[0]
+
+    def worst(p, substeps):
+        problem = drive_shooting_problem(logs, data, machine, start=p, soil=cfg.soil, log_soils=[soil], substeps=substeps)
+        problem = dataclasses.replace(problem, states0=jnp.asarray(exact[np.asarray(problem.start)]))
+        sim = simulate_drive_windows(problem)
+        err = np.abs(sim["predicted"] - sim["measured"])
+        return err[..., :3].max(), err[..., 3:].max()
+
+    angle, pressure = worst(truth, 16)
+    assert angle < 1e-9 and pressure < 1.0, (angle, pressure)  # measured: 2e-16 rad, 2e-8 Pa
+    angle, pressure = worst(truth, None)
+    assert angle < 1e-6 and pressure < 2e3, (angle, pressure)  # measured: 2.5e-7 rad, 0.8 kPa
+    angle, pressure = worst(drive_parameter_values(machine), None)
+    assert pressure > 1e6, pressure  # the prior's drive: MPa off
+
+
+def test_bad_drive_method_options_are_refused(drive_dig, tmp_path):
+    _, record, prior = drive_dig
+    for argv, option in ((["--fit", "inertial", "--drive-method", "simulation"], "--drive-method"),
+                         (["--fit", "hydraulic", "--drive-window", "0.2"], "--drive-window"),
+                         (["--fit", "hydraulic", "--drive-method", "simulation", "--drive-window", "0.0005"], "--drive-window")):
+        out = tmp_path / "o"
+        code, _, stderr = run_main(["identify", record, "--machine", prior, *argv, "--out", out])
+        assert code == 2 and stderr.count("\n") == 1 and f"error: {option}" in stderr, stderr
+        assert not out.exists()

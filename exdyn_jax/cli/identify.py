@@ -49,7 +49,12 @@ DESCRIPTION = (
     "as the logged machine has it; the rest of the drive is taken as known. It adds a 'hydraulic'\n"
     "section to report.json (with the pressures simulated in windows by the fitted and the prior\n"
     "drive, as a check; the drive is fitted on the logs --holdout leaves, the held-out ones are\n"
-    "simulated), the fitted drive to fitted_machine.toml, drive.png and pressures.png.\n\n"
+    "simulated), the fitted drive to fitted_machine.toml, drive.png and pressures.png.\n"
+    "--drive-method simulation refines that fit by the simulation error of the six pressures and the\n"
+    "joint angles: windows of --drive-window rolled out open loop on the whole hydraulic plant\n"
+    "(links, drive, soil) from the logged spool commands, tied by continuity (multiple shooting),\n"
+    "the links and soil held at --machine and --soil (give the digs' soil: a wrong one biases the\n"
+    "drive). Slower; its standard errors hold on long logs, where the equation error's are too small.\n\n"
     "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
@@ -131,6 +136,13 @@ def add_parser(verbs, formatter, positive, non_negative, positive_int) -> argpar
                    help="--fit hydraulic: interval of the pressure equations' integral form, s")
     g.add_argument("--drive-delay", choices=("fit", "zero"), default="fit",
                    help="--fit hydraulic: fit the delay of the logged spool commands behind the pressures, or take it as zero")
+    g.add_argument("--drive-method", choices=("equation", "simulation"), default="equation",
+                   help="--fit hydraulic: 'equation', the equation error of the pressure equations; 'simulation', that fit "
+                        "refined by the simulation error of the pressures and angles (multiple shooting on the whole "
+                        "hydraulic plant driven by the logged spool commands, the links and soil held at --machine and "
+                        "--soil; slower, and free of the pressure noise's bias inside the valve functions)")
+    g.add_argument("--drive-window", type=positive, default=None, metavar="S",
+                   help="--drive-method simulation: window of the multiple shooting, s (default 0.1)")
     g.add_argument("--keep-stall", action="store_true",
                    help="use the samples where the edge is in the soil but nearly at rest (left out of ls/equation by default)")
     g = p.add_argument_group("data")
@@ -207,6 +219,10 @@ def _prepare(args, staged: list):
         raise UsageError(f"--fit hydraulic: the prior machine {args.machine} has no [hydraulics] table")
     if drive and args.rate is not None:
         raise UsageError("--fit hydraulic: the drive fit uses each log at its own rate (the spool commands' hold); leave out --rate")
+    if args.drive_method == "simulation" and not drive:
+        raise UsageError("--drive-method simulation: fits the hydraulic drive; add hydraulic to --fit (e.g. --fit hydraulic)")
+    if args.drive_window is not None and args.drive_method != "simulation":
+        raise UsageError("--drive-window: the window of --drive-method simulation; give --drive-method simulation too")
     if soil is None and "soil" in fit:
         fit = tuple(g for g in fit if g != "soil")
         if not fit and not drive:
@@ -282,7 +298,36 @@ def _prepare(args, staged: list):
     if fit and args.method == "simulation" and len({round(log.sample_rate, 9) for log in logs}) > 1:
         raise UsageError("--method simulation: the logs have different sample rates; give --rate HZ to resample them to one")
     drive_logs = _drive_logs(paths, logs, machine, notes) if drive else None
+    if drive_logs is not None and args.drive_method == "simulation":
+        drive_logs = (*drive_logs, _drive_soils(args, logs, soil, cut_depths))
     return machine, soil, fit, sensors, cut_depths, logs, paths, out, notes, drive_logs
+
+
+def _drive_soils(args, logs, soil, cut_depths):
+    """The simulation-error fit's logs as the plant must see them (a free-air
+    log's ground line out of reach) and each one's soil with its cut geometry
+    (:func:`identification.identify.log_soil`); UsageError naming a bad sidecar value."""
+    from exdyn_jax.cli.common import UsageError
+    from identification.drive_simulation import DEFAULT_WINDOW_S
+    from identification.identify import IdentifyError, is_free_air, log_soil, without_soil
+
+    window = DEFAULT_WINDOW_S if args.drive_window is None else args.drive_window
+    for log in logs:
+        if round(window * log.sample_rate) < 2:
+            raise UsageError(f"--drive-window {window:g}: shorter than two sample periods of {log.source} "
+                             f"({1 / log.sample_rate:g} s)")
+        if log.duration < window:
+            raise UsageError(f"--drive-window {window:g}: longer than {log.source} ({log.duration:g} s)")
+    plant_logs = [without_soil(log) if is_free_air(log) else log for log in logs]
+    if soil is None:
+        return plant_logs, None, None
+    soils = []
+    for i, log in enumerate(plant_logs):
+        try:
+            soils.append(log_soil(log, soil, None if cut_depths is None else cut_depths[i if len(cut_depths) > 1 else 0], i)[0])
+        except IdentifyError as exc:
+            raise UsageError(str(exc)) from None
+    return plant_logs, soil, soils
 
 
 def _drive_logs(paths, logs, machine, notes: list[str]):
@@ -736,6 +781,23 @@ def _identify(args, staged: list) -> int:
         except DriveError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
+        if args.drive_method == "simulation":
+            from identification.drive_simulation import DEFAULT_WINDOW_S, fit_drive_simulation
+
+            plant_logs, drive_soil, drive_soils = drive_logs[2]
+            n_train = len(train)
+            try:
+                drive_fit = fit_drive_simulation(
+                    plant_logs[:n_train], train, machine, start=drive_fit, soil=drive_soil,
+                    log_soils=None if drive_soils is None else drive_soils[:n_train],
+                    window_s=DEFAULT_WINDOW_S if args.drive_window is None else args.drive_window,
+                    fit_delay=args.drive_delay == "fit", progress=say)
+            except DriveError as exc:
+                print(f"{prog}: error: {exc}", file=sys.stderr)
+                return 2
+            except FloatingPointError as exc:
+                print(f"{prog}: the fit failed: {exc} (nothing written; try --drive-method equation)", file=sys.stderr)
+                return 1
         drive_time = time.perf_counter() - t0
         say(f"drive: simulating the pressures open loop in {PRESSURE_WINDOW_S:g} s windows, fitted and prior drive")
         t0 = time.perf_counter()
@@ -765,9 +827,12 @@ def _identify(args, staged: list) -> int:
         report = _drive_only_report(args, paths, logs, time.perf_counter() - t_start)
     if drive_fit is not None:
         report["options"] = {**report["options"], "fit": [*report["options"]["fit"], DRIVE_GROUP],
-                             "drive_interval_s": float(args.drive_interval), "drive_delay": args.drive_delay}
+                             "drive_interval_s": float(args.drive_interval), "drive_delay": args.drive_delay,
+                             "drive_method": args.drive_method,
+                             "drive_window_s": None if args.drive_method != "simulation" else drive_fit.window_s}
         report["hydraulic"] = {**drive_fit.as_dict(drive_logs[1]), "logs": [d.source for d in train],
                                "truth": "the machine file of the synthetic logs' sidecars" if drive_logs[1] is not None else None}
+        report["hydraulic"]["drive_method"] = args.drive_method
         report["hydraulic"]["simulated_pressures"] = simulated
         report["hydraulic"]["held_out"] = held_drive
         report["timing_s"]["drive_s"] = drive_time
@@ -793,7 +858,8 @@ def _identify(args, staged: list) -> int:
         if drive_fit is not None and not args.no_figures:
             from exdyn_jax.plotting import save_figure
 
-            save_figure(plot_drive_fit(drive_fit, drive_logs[0], machine), d / "drive.png")
+            # the pressure equations of the equation-error fit (the simulation-error fit's start)
+            save_figure(plot_drive_fit(getattr(drive_fit, "start", None) or drive_fit, drive_logs[0], machine), d / "drive.png")
             save_figure(plot_drive_pressures(drive_fit, drive_logs[0], machine), d / "pressures.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
@@ -831,13 +897,20 @@ def drive_summary_table(drive_fit, truth=None) -> str:
     import numpy as np
 
     head = f"  {'drive parameter':28s} {'estimate':>12s} {'std error':>11s} {'unit':>11s}" + (f" {'true':>12s}" if truth is not None else "")
-    lines = ["exdyn identify: hydraulic drive, equation error of the pressure equations", "", head]
+    simulation = hasattr(drive_fit, "angle_rms")  # an identification.drive_simulation.DriveSimulationFit
+    what = ("simulation error of the pressures and angles (from the equation-error fit)" if simulation
+            else "equation error of the pressure equations")
+    lines = [f"exdyn identify: hydraulic drive, {what}", "", head]
     for i, (n, u) in enumerate(zip(drive_fit.names, drive_fit.units)):
         e, s = drive_fit.estimate[i], drive_fit.std_error[i]
         se = "held" if not drive_fit.fitted[i] else "undetermined" if not np.isfinite(s) else f"{s:11.3g}"
         lines.append(f"  {n:28s} {e:12.5g} {se:>11s} {u:>11s}" + (f" {truth[i]:12.5g}" if truth is not None else ""))
     for statement in drive_fit.undetermined:
         lines.append(f"  note: {statement}")
+    if simulation:
+        lines.append(f"  fit RMS: angles {', '.join(f'{1e3 * x:.3g}' for x in drive_fit.angle_rms)} mrad; pressures "
+                     f"{np.min(drive_fit.pressure_rms) / 1e3:.3g} to {np.max(drive_fit.pressure_rms) / 1e3:.3g} kPa "
+                     f"(residual variance {drive_fit.residual_variance:.3g})")
     return "\n".join(lines)
 
 
