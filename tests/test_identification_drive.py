@@ -327,12 +327,12 @@ def drive_simulation_fit(drive_dig):
     folder, record, prior = drive_dig
     out = folder / "id-sim"
     code, stdout, stderr = run_main(["identify", record, "--machine", prior, "--soil", record.parent / "true_soil.toml",
-                                     "--fit", "hydraulic", "--drive-method", "simulation", "--no-figures", "--no-progress",
-                                     "--out", out])
+                                     "--fit", "hydraulic", "--drive-method", "simulation", "--no-progress", "--out", out])
     assert code == 0, stderr
     return out, json.loads((out / "report.json").read_text()), stdout
 
 
+@pytest.mark.slow  # about 40 s: a 2 s log, 20 windows of the whole hydraulic plant
 def test_simulation_error_refines_the_drive(drive_simulation_fit):
     """``--drive-method simulation`` from the equation-error fit: every constant
     within 4 of its standard errors of the truth, those errors smaller than the
@@ -364,6 +364,7 @@ def test_simulation_error_refines_the_drive(drive_simulation_fit):
     h = load_machine(out / "fitted_machine.toml").hydraulics
     assert float(h.bulk_modulus) == pytest.approx(params["bulk_modulus"]["estimate"], rel=1e-12)
     assert "simulation error of the pressures and angles" in stdout
+    assert {"drive.png", "pressures.png", "drive_simulation.png"} <= set(report["files"])
 
 
 def test_simulation_error_of_the_true_drive_is_the_integrators(drive_dig):

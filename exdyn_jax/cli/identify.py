@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["DESCRIPTION", "DRIVE_GROUP", "MIN_PRIOR_WIDTH", "MIN_CUTOFF_HZ", "add_parser", "drive_summary_table", "fitted_contact",
-           "plot_angles", "plot_drive_fit", "plot_drive_pressures", "plot_soil", "run", "sim_window", "soil_entries"]
+           "plot_angles", "plot_drive_fit", "plot_drive_pressures", "plot_drive_simulation", "plot_soil", "run", "sim_window", "soil_entries"]
 
 DESCRIPTION = (
     "Fit the machine's masses, centres of mass, inertias and friction, and the soil's constants of\n"
@@ -54,7 +54,8 @@ DESCRIPTION = (
     "joint angles: windows of --drive-window rolled out open loop on the whole hydraulic plant\n"
     "(links, drive, soil) from the logged spool commands, tied by continuity (multiple shooting),\n"
     "the links and soil held at --machine and --soil (give the digs' soil: a wrong one biases the\n"
-    "drive). Slower; its standard errors hold on long logs, where the equation error's are too small.\n\n"
+    "drive). Slower; its standard errors hold on long logs, where the equation error's are too small.\n"
+    "It adds drive_simulation.png (the fitted rollouts against the logged pressures and angles).\n\n"
     "Writes into --out: fitted_machine.toml (usable as --machine by every command), fitted_soil.toml\n"
     "(or soil_<log>.toml per dig with --soil-per-dig), report.json (estimates with standard errors,\n"
     "base parameters, correlations, identifiability statements, residuals, held-out error),\n"
@@ -861,6 +862,8 @@ def _identify(args, staged: list) -> int:
             # the pressure equations of the equation-error fit (the simulation-error fit's start)
             save_figure(plot_drive_fit(getattr(drive_fit, "start", None) or drive_fit, drive_logs[0], machine), d / "drive.png")
             save_figure(plot_drive_pressures(drive_fit, drive_logs[0], machine), d / "pressures.png")
+            if hasattr(drive_fit, "angle_rms"):  # the simulation-error fit's own windows
+                save_figure(plot_drive_simulation(drive_fit), d / "drive_simulation.png")
         names = sorted(p.name for p in d.iterdir())
         report["files"] = sorted([*names, "report.json"])
         atomic_write_text(d / "report.json", json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
@@ -943,6 +946,52 @@ def plot_drive_pressures(drive_fit, data, machine):
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(f"chamber pressures: logged, and simulated by the fitted drive from the logged motion and spool "
                       f"commands,\nrestarted from the logged pressures every {PRESSURE_WINDOW_S:g} s", fontsize=10)
+    axes[-1].set_xlabel("time, logs one after another (s)")
+    return fig
+
+
+def plot_drive_simulation(drive_fit):
+    """The simulation-error fit's windows (:func:`identification.drive_simulation.simulate_drive_windows`):
+    per ram, the logged chamber pressures and the fitted rollouts', and the
+    simulated minus logged joint angles, logs one after another. Returns the Figure."""
+    import numpy as np
+
+    from exdyn_jax.names import RAMS
+    from exdyn_jax.plotting import new_figure
+    from identification.drive_simulation import simulate_drive_windows
+
+    sim = simulate_drive_windows(drive_fit)
+    fig = new_figure((10, 9))
+    axes = fig.subplots(4, 1, sharex=True)
+    offset, last_log = 0.0, None
+    t0 = {}
+    for w in range(sim["t"].shape[0]):
+        log = int(sim["log_index"][w])
+        if log != last_log:
+            if last_log is not None:
+                offset = end + LOG_GAP_S
+            t0[log] = float(sim["t"][w, 0]) - offset
+            last_log = log
+        t = sim["t"][w] - t0[log]
+        end = float(t[-1])
+        for j, ax in enumerate(axes[:3]):
+            for c, color in ((0, "C0"), (1, "C1")):
+                k = 3 + 3 * c + j
+                ax.plot(t, sim["measured"][w, :, k] / 1e6, color="0.55", lw=0.6, label="logged" if (w, c) == (0, 0) else None)
+                ax.plot(t, sim["predicted"][w, :, k] / 1e6, color=color, lw=0.9, ls=(0, (4, 2)),
+                        label=f"simulated, {('head', 'rod')[c]} chamber" if w == 0 else None)
+        for j in range(3):
+            axes[3].plot(t, 1e3 * (sim["predicted"][w, :, j] - sim["measured"][w, :, j]), color=f"C{j}", lw=0.5,
+                         label=("boom", "arm", "bucket")[j] if w == 0 else None)
+    for j, ax in enumerate(axes[:3]):
+        ax.set_ylabel(f"{RAMS[j]} (MPa)")
+    axes[3].set_ylabel("angle: simulated\n- logged (mrad)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[3].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"simulation-error fit: the fitted plant's rollouts from the logged spool commands, windows of "
+                      f"{drive_fit.window_s:g} s tied by continuity", fontsize=10)
     axes[-1].set_xlabel("time, logs one after another (s)")
     return fig
 
