@@ -114,6 +114,7 @@ __all__ = [
     "DEFAULT_PRESSURE_NOISE",
     "DEFAULT_WINDOW_S",
     "FINAL_GTOL",
+    "MISFIT_VARIANCE",
     "PRESSURE_UNIT",
     "PRIOR_WIDTH",
     "SPOOL_SCALE",
@@ -146,6 +147,11 @@ SPOOL_SCALE = 1e-3
 #: Width of the weak prior around the given drive, in the internal units:
 #: a factor e on beta, Q_rated and tau_v, 10 LEAKAGE_SCALE, 10 DELAY_SCALE.
 PRIOR_WIDTH = np.array([1.0] * 4 + [10.0] * 3 + [1.0] * 3 + [10.0])
+#: Above this residual variance of the data rows the fit says that its rollouts
+#: miss the log by more than the sensors' noise. Measured on the 2 s recovery
+#: dig: 0.97 with the true links and soil, 3.0 with the soil's k_s 20 % off
+#: (docs/identification-hydraulic.md, "What this rests on").
+MISFIT_VARIANCE = 1.5
 _STAGES = ("window states", "drive constants and window states")
 #: The window-states stage stops when a taken step lowers its cost by less than
 #: this fraction (it only prepares the start of the full stage).
@@ -683,6 +689,17 @@ class DriveSimulationFit:
     problem: DriveShooting
     x: np.ndarray
 
+    @property
+    def misfit(self) -> str | None:
+        """A warning when the rollouts miss the log by more than the sensors'
+        noise (residual variance above :data:`MISFIT_VARIANCE`), else None."""
+        if not self.residual_variance > MISFIT_VARIANCE:
+            return None
+        return (f"the simulated pressures and angles miss the logged ones by {self.residual_variance:.3g} times the "
+                f"variance the sensors' noise ({self.pressure_noise:g} of each pressure, {self.angle_noise:g} rad) "
+                "explains: an error of the held model (the links, the soil, the drive's fixed constants) or of the "
+                "assumed noise levels; the drive's estimates then carry a bias larger than their standard errors")
+
     def as_dict(self, truth: np.ndarray | None = None) -> dict[str, Any]:
         """The report's ``hydraulic`` section; ``truth`` ``(11,)`` adds true values and errors in standard errors."""
         f = lambda x: None if x is None or not np.isfinite(x) else float(x)
@@ -714,6 +731,7 @@ class DriveSimulationFit:
                         "pressure_pa": {n: {"head": f(self.pressure_rms[j, 0]), "rod": f(self.pressure_rms[j, 1])}
                                         for j, n in enumerate(RAM_NAMES)}},
             "residual_variance": f(self.residual_variance),
+            "misfit": self.misfit,
             "dof": int(self.dof),
             "max_defect": {k: f(v) for k, v in self.max_defect.items()},
             "converged": bool(self.converged),

@@ -355,7 +355,7 @@ def test_simulation_error_refines_the_drive(drive_simulation_fit):
             assert abs(p["error"]) < SIMULATION_BOUND[group] * abs(p["true"]), (name, p["error"] / p["true"])
     assert abs(params["command_delay"]["estimate"]) < 1e-4
     # the rows' noise model holds: residual variance about 1, the RMS at the sensors' noise
-    assert 0.8 < hyd["residual_variance"] < 1.25
+    assert 0.8 < hyd["residual_variance"] < 1.25 and hyd["misfit"] is None
     for ram in ("boom", "arm", "bucket"):
         assert hyd["fit_rms"]["angle_rad"][ram] < 1.2e-4
         for chamber in ("head", "rod"):

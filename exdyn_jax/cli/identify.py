@@ -914,6 +914,8 @@ def drive_summary_table(drive_fit, truth=None) -> str:
         lines.append(f"  fit RMS: angles {', '.join(f'{1e3 * x:.3g}' for x in drive_fit.angle_rms)} mrad; pressures "
                      f"{np.min(drive_fit.pressure_rms) / 1e3:.3g} to {np.max(drive_fit.pressure_rms) / 1e3:.3g} kPa "
                      f"(residual variance {drive_fit.residual_variance:.3g})")
+        if drive_fit.misfit is not None:
+            lines.append(f"  warning: {drive_fit.misfit}")
     return "\n".join(lines)
 
 
