@@ -396,11 +396,12 @@ def test_simulation_error_of_the_true_drive_is_the_integrators(drive_dig):
                             pick(*(f"u_{r}" for r in rams)), pick("cut_length")], axis=1)
     soil = log_soil(logs[0], cfg.soil)[0]
 
-    def worst(p, substeps):
+    def worst(p, substeps, data=data):
         problem = drive_shooting_problem(logs, data, machine, start=p, soil=cfg.soil, log_soils=[soil], substeps=substeps)
         problem = dataclasses.replace(problem, states0=jnp.asarray(exact[np.asarray(problem.start)]))
         sim = simulate_drive_windows(problem)
-        err = np.abs(sim["predicted"] - sim["measured"])
+        # the first and last windows left out: with the commands shifted below, the log lacks what the valves saw there
+        err = np.abs(sim["predicted"] - sim["measured"])[1:-1]
         return err[..., :3].max(), err[..., 3:].max()
 
     angle, pressure = worst(truth, 16)
@@ -409,6 +410,13 @@ def test_simulation_error_of_the_true_drive_is_the_integrators(drive_dig):
     assert angle < 1e-6 and pressure < 2e3, (angle, pressure)  # measured: 2.5e-7 rad, 0.8 kPa
     angle, pressure = worst(drive_parameter_values(machine), None)
     assert pressure > 1e6, pressure  # the prior's drive: MPa off
+    # the commands logged 3 ms before the valves see them (the last rows repeated)
+    cmd = data[0].command
+    early = [dataclasses.replace(data[0], command=np.concatenate([cmd[3:], np.repeat(cmd[-1:], 3, axis=0)]))]
+    delayed = truth.copy()
+    delayed[10] = 3e-3
+    assert worst(delayed, 16, early)[1] < 1.0  # the delay puts them back where they were
+    assert worst(truth, 16, early)[1] > 1e5
 
 
 def test_bad_drive_method_options_are_refused(drive_dig, tmp_path):
