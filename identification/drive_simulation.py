@@ -157,9 +157,12 @@ _STAGES = ("window states", "drive constants and window states")
 #: this fraction (it only prepares the start of the full stage).
 STATES_FTOL = 1e-5
 #: The full stage also stops when a taken step lowered the cost by less than this
-#: fraction and the next step promises no more: on noisy logs the cost's last
-#: digits are rounding, and the loop otherwise runs on until its damping gives up.
-FINAL_GTOL = 1e-9
+#: fraction and the next step promises no more: on noisy logs it otherwise creeps
+#: on for tens of steps, lowering the cost by a few parts in a million each. The
+#: links' tolerance (:data:`identification.simulation_error.FINAL_GTOL`); on the
+#: 2 s recovery dig it stops after 33 steps instead of 50, every constant within
+#: 0.15 of its standard error of where the creep ends.
+FINAL_GTOL = 5e-6
 _SOFT = 1e-3  # the continuity's factor in the window-states stage
 _LOADING_TOL = 1e-6
 
