@@ -565,7 +565,7 @@ def drive_shooting_problem(
     try:
         win = split_windows(list(logs), float(window_s))
     except LogError as exc:
-        raise DriveError(f"--drive-window: {exc}") from None
+        raise DriveError(f"logs: {exc}") from None
     w, m = np.shape(win.q)[:2]
     if m < 3:
         raise DriveError(f"--drive-window {window_s:g}: windows of {m} samples are too short (need at least 3)")
@@ -591,8 +591,9 @@ def drive_shooting_problem(
         spools.append(np.asarray(u_start)[::k])  # at the samples (period starts), (N - 1, 3)
     n_per = (m - 1) * k
     cmd_w = np.stack([periods_cmd[i][s * k:s * k + n_per] for i, s in zip(li, st)])
-    # the delay reaches MAX_DELAY_S, or as far as the neighbouring window's commands go
-    pad = min(math.ceil(MAX_DELAY_S / h) + 1, n_per) if fit_delay else 0
+    # the delay reaches MAX_DELAY_S (a held one, its own value), or as far as the neighbouring window's commands go
+    reach = MAX_DELAY_S if fit_delay else abs(float(p_start[10]))
+    pad = min(math.ceil(reach / h) + 1, n_per) if reach > 0 else 0
     commands = _padded(cmd_w, link, first, pad)
     ph = np.stack([data[i].p_head[s:s + m] for i, s in zip(li, st)])
     pr = np.stack([data[i].p_rod[s:s + m] for i, s in zip(li, st)])

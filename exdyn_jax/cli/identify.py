@@ -313,6 +313,9 @@ def _drive_soils(args, logs, soil, cut_depths):
     from identification.identify import IdentifyError, is_free_air, log_soil, without_soil
 
     window = DEFAULT_WINDOW_S if args.drive_window is None else args.drive_window
+    if len({round(log.sample_rate, 9) for log in logs}) > 1:
+        raise UsageError("--drive-method simulation: the logs have different sample rates; the multiple shooting needs "
+                         "one (and the drive fit each log at its own: no --rate)")
     for log in logs:
         if round(window * log.sample_rate) < 2:
             raise UsageError(f"--drive-window {window:g}: shorter than two sample periods of {log.source} "
