@@ -332,7 +332,7 @@ def drive_simulation_fit(drive_dig):
     return out, json.loads((out / "report.json").read_text()), stdout
 
 
-@pytest.mark.slow  # about 40 s: a 2 s log, 20 windows of the whole hydraulic plant
+@pytest.mark.slow  # 30 to 40 s: a 2 s log, 20 windows of the whole hydraulic plant
 def test_simulation_error_refines_the_drive(drive_simulation_fit):
     """``--drive-method simulation`` from the equation-error fit: every constant
     within 4 of its standard errors of the truth, those errors smaller than the
