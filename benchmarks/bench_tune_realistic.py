@@ -4,7 +4,7 @@ Times, float64 on the local CPU device:
 
 1. one primal simulation of the whole set (the verification's and the sweep's
    program): compile apart from run, control steps per second, for the realistic
-   set (144 experiments) and, as the baseline, the small-signal set (108);
+   set (180 experiments) and, as the baseline, the small-signal set (108);
 2. the tuner from the second-order design (first evaluation, i.e. tracing,
    compiling and one forward-mode simulation, apart from the rest);
 3. the feasibility sweep (the 21 designs `exdyn tune` runs when the spec is not met).
