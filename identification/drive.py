@@ -107,6 +107,8 @@ __all__ = [
     "fit_drive",
     "machine_with_drive",
     "missing_drive_columns",
+    "parameter_entries",
+    "report_number",
     "pressure_errors",
     "simulated_pressures",
     "spool_midpoints",
@@ -540,18 +542,8 @@ class DriveFit:
 
     def as_dict(self, truth: np.ndarray | None = None) -> dict[str, Any]:
         """The report's ``hydraulic`` section; ``truth`` ``(11,)`` adds true values and errors in standard errors."""
-        f = lambda x: None if x is None or not np.isfinite(x) else float(x)
-        params = []
-        for i, (n, u) in enumerate(zip(self.names, self.units)):
-            e, s = self.estimate[i], self.std_error[i]
-            entry = {"name": n, "unit": u, "fitted": bool(self.fitted[i]), "estimate": f(e), "std_error": f(s),
-                     "relative_std_error": f(s / abs(e)) if e and np.isfinite(s) and self.fitted[i] else None,
-                     "prior": f(self.prior[i])}
-            if truth is not None:
-                entry["true"] = f(truth[i])
-                entry["error"] = f(e - truth[i])
-                entry["error_in_std_errors"] = f((e - truth[i]) / s) if np.isfinite(s) and s > 0 else None
-            params.append(entry)
+        f = report_number
+        params = parameter_entries(self, truth)
         return {
             "method": "equation error of the integral form of the chamber pressure equations (identification.drive)",
             "interval_s": self.interval_s,
@@ -566,6 +558,31 @@ class DriveFit:
             "converged": bool(self.converged),
             "steps": int(self.steps),
         }
+
+
+def report_number(x):
+    """A float for a report, or ``None`` for a missing or non-finite value."""
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def parameter_entries(fit, truth: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """The report's per-parameter entries of a drive fit (``names``, ``units``,
+    ``estimate``, ``std_error``, ``fitted`` and ``prior``, order
+    :data:`DRIVE_PARAMETERS`); ``truth`` ``(11,)`` adds true values and errors
+    in standard errors."""
+    f = report_number
+    params = []
+    for i, (n, u) in enumerate(zip(fit.names, fit.units)):
+        e, s = fit.estimate[i], fit.std_error[i]
+        entry = {"name": n, "unit": u, "fitted": bool(fit.fitted[i]), "estimate": f(e), "std_error": f(s),
+                 "relative_std_error": f(s / abs(e)) if e and np.isfinite(s) and fit.fitted[i] else None,
+                 "prior": f(fit.prior[i])}
+        if truth is not None:
+            entry["true"] = f(truth[i])
+            entry["error"] = f(e - truth[i])
+            entry["error_in_std_errors"] = f((e - truth[i]) / s) if np.isfinite(s) and s > 0 else None
+        params.append(entry)
+    return params
 
 
 @functools.partial(jax.jit, static_argnames=("held",))

@@ -98,6 +98,8 @@ from identification.drive import (
     DriveError,
     DriveFit,
     _fitted_machine,
+    parameter_entries,
+    report_number,
     _hold_grid,
     _spool_path,
     _statements,
@@ -706,18 +708,10 @@ class DriveSimulationFit:
 
     def as_dict(self, truth: np.ndarray | None = None) -> dict[str, Any]:
         """The report's ``hydraulic`` section; ``truth`` ``(11,)`` adds true values and errors in standard errors."""
-        f = lambda x: None if x is None or not np.isfinite(x) else float(x)
-        params = []
-        for i, (n, u) in enumerate(zip(self.names, self.units)):
-            e, s = self.estimate[i], self.std_error[i]
-            entry = {"name": n, "unit": u, "fitted": bool(self.fitted[i]), "estimate": f(e), "std_error": f(s),
-                     "relative_std_error": f(s / abs(e)) if e and np.isfinite(s) and self.fitted[i] else None,
-                     "prior": f(self.prior[i]), "start": None if self.start is None else f(self.start.estimate[i])}
-            if truth is not None:
-                entry["true"] = f(truth[i])
-                entry["error"] = f(e - truth[i])
-                entry["error_in_std_errors"] = f((e - truth[i]) / s) if np.isfinite(s) and s > 0 else None
-            params.append(entry)
+        f = report_number
+        params = parameter_entries(self, truth)
+        for i, entry in enumerate(params):  # where the refinement started: the equation-error fit
+            entry["start"] = None if self.start is None else f(self.start.estimate[i])
         return {
             "method": "simulation",
             "what": ("simulation error of the chamber pressures and joint angles, multiple shooting on the coupled "

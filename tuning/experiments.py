@@ -795,7 +795,7 @@ def _drag_inputs(machine, soil, contact, experiments: StepExperiments, n: int, r
 def drag_inputs(machine: Machine, soil, contact: SoilContact, experiments: StepExperiments, duration: float, rate: float) -> DragInputs | None:
     """The references and desired loads of ``experiments`` for ``duration`` s at
     ``rate`` Hz (:class:`DragInputs` with a leading axis ``E``), or ``None``
-    for a set without moving experiments. They do not depend on the gains, so
+    for a set without a ``drag_speed``. They do not depend on the gains, so
     the tuner makes them once (and they stay out of its program)."""
     if experiments.drag_speed is None:
         return None
@@ -815,17 +815,14 @@ def drag_baselines(experiments: StepExperiments):
     index = np.zeros(e, int)
     if experiments.drag_speed is None or not np.any(experiments.moving):
         return None, index
-    cols = ("q_operating", "mass_offset", "payload", "depth", "inertia_offset", "friction_scale", "drag_speed")
-    keys, rows = {}, []
-    for i in np.flatnonzero(experiments.moving):
-        key = tuple(np.round(np.atleast_1d(np.asarray(getattr(experiments, c), float)[i]), 12).tolist() if getattr(experiments, c) is not None
-                    else None for c in cols)
-        key = str(key)
-        if key not in keys:
-            keys[key] = len(rows)
-            rows.append(i)
-        index[i] = keys[key]
-    rows = np.asarray(rows)
+    # what makes two step-free runs the same: the pose and the condition
+    condition = np.column_stack([np.asarray(experiments.q_operating, float)] + [
+        experiments._column(c, 0.0)[:, None] for c in ("mass_offset", "payload", "depth", "inertia_offset", "friction_scale", "drag_speed")])
+    moving = np.flatnonzero(experiments.moving)
+    _, first, which = np.unique(condition[moving], axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # the baselines in the order of their first experiment
+    rows = moving[first[order]]
+    index[moving] = np.argsort(order)[which.reshape(-1)]
     take = lambda x: None if x is None else np.asarray(x)[rows]  # noqa: E731
     b = len(rows)
     baselines = StepExperiments(
@@ -1006,6 +1003,10 @@ class DragSetup(NamedTuple):
     drag: Any
     index: Any
 
+    def experiment_inputs(self) -> DragInputs:
+        """The :class:`DragInputs` of the experiments alone (the first ``E`` rows of ``drag``)."""
+        return jax.tree_util.tree_map(lambda x: x[:len(self.index)], self.drag)
+
 
 def drag_setup(machine: Machine, soil, contact: SoilContact, experiments: StepExperiments, duration: float, rate: float) -> DragSetup | None:
     """The :class:`DragSetup` of ``experiments`` (``contact`` as the
@@ -1045,10 +1046,9 @@ def with_baselines(machine, experiments: StepExperiments, setup: DragSetup, runs
     first ``E`` rows, with the moving experiments measured against their
     step-free runs (:func:`against_baseline`)."""
     e = len(experiments)
-    own = jax.tree_util.tree_map(lambda x: x if x.ndim == 0 or x.shape[0] != len(setup.runs) else x[:e], runs._replace(t=None))
+    own = jax.tree_util.tree_map(lambda x: x[:e], runs._replace(t=None))  # every other field is per run
     onehot = group_onehot(experiments, own.y.dtype)
-    drag = jax.tree_util.tree_map(lambda x: x[:e], setup.drag)
-    y, target = jax.vmap(functools.partial(against_baseline, machine))(experiments, onehot, drag, own.q, own.error_end,
+    y, target = jax.vmap(functools.partial(against_baseline, machine))(experiments, onehot, setup.experiment_inputs(), own.q, own.error_end,
                                                                        baseline_of(setup, runs), own.y, own.target)
     return own._replace(t=runs.t, y=y, target=target)
 

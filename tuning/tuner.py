@@ -595,7 +595,7 @@ def tune(
             runs = simulate_runs(machine, soil, contact, gains_from_log(th, space), drag, options.duration, options.rate, substeps,
                                  options.actuator, inner_from_log(machine, th, inner) if th.shape[0] > 3 else inner)
             baseline = baseline_of(drag, runs)
-            own_drag = jax.tree_util.tree_map(lambda x: x[:len(experiments)], drag.drag)
+            own_drag = drag.experiment_inputs()
         jac, aux = metrics_and_jacobians(machine, soil, contact, th, experiments, space, spec.band, spec.settling_time, options.duration,
                                          options.rate, substeps, options.actuator, inner, own_drag, baseline)
         metrics, y, target, ratio, diverged, limits = aux
